@@ -1,0 +1,35 @@
+# Two commands for a newcomer: `make demo` and `make test` (both set up .venv first).
+
+# Network hygiene: every process started from here discovers ROS peers on localhost only,
+# in a domain of its own (override with `make test ROS_DOMAIN_ID=42`).
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+ROS_DOMAIN_ID ?= 77
+export ROS_DOMAIN_ID
+
+PYTHON ?= python3.11
+VENV := .venv
+STAMP := $(VENV)/.stamp
+PYTEST_ARGS ?=
+
+.PHONY: setup test lint demo clean
+
+setup: $(STAMP)
+
+# Re-installs only when a file that defines the environment changed.
+$(STAMP): requirements.txt setup.py setup.cfg package.xml
+	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet -r requirements.txt
+	$(VENV)/bin/python -m pip install --quiet --no-deps -e .
+	touch $(STAMP)
+
+test: setup
+	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(VENV)/bin/python -m pytest -m linter $(PYTEST_ARGS)
+
+demo: setup
+	$(VENV)/bin/experiment --offline --output results/offline
+
+clean:
+	rm -rf $(VENV) build install log .pytest_cache *.egg-info

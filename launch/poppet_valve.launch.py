@@ -1,0 +1,80 @@
+"""Launch the simulated valve, the CAN bridge, the controller and the ILC node.
+
+For a normal ROS 2 Jazzy install (``launch`` and ``launch_ros`` are not on PyPI, so the
+tests never import this file)::
+
+    ros2 launch poppet_valve_ros poppet_valve.launch.py interface:=socketcan channel:=vcan0
+
+Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that file exists.
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+PACKAGE = 'poppet_valve_ros'
+
+
+def _params_files(executable):
+    """Return the parameter files of an executable that the package installs.
+
+    Parameters
+    ----------
+    executable : str
+        Name of the executable, e.g. ``'controller'``.
+
+    Returns
+    -------
+    list of str
+        ``[<share>/config/<executable>.yaml]`` if that file exists, else ``[]``.
+
+    """
+    path = os.path.join(get_package_share_directory(PACKAGE), 'config', executable + '.yaml')
+    return [path] if os.path.isfile(path) else []
+
+
+def generate_launch_description():
+    """Build the launch description of one valve on one CAN bus.
+
+    Returns
+    -------
+    launch.LaunchDescription
+        The launch arguments ``interface``, ``channel`` and ``node_id`` and the four nodes.
+
+    """
+    interface = LaunchConfiguration('interface')
+    channel = LaunchConfiguration('channel')
+    node_id = LaunchConfiguration('node_id')
+    can_params = {'interface': interface, 'channel': channel, 'node_id': node_id}
+
+    valve_sim = Node(
+        package=PACKAGE, executable='valve_sim', name='valve_sim', output='screen',
+        arguments=['--interface', interface, '--channel', channel, '--node-id', node_id]
+        + sum((['--params', p] for p in _params_files('valve_sim')), []))
+    can_bridge = Node(
+        package=PACKAGE, executable='can_bridge', name='can_bridge', output='screen',
+        parameters=_params_files('can_bridge') + [can_params])
+    controller = Node(
+        package=PACKAGE, executable='controller', name='controller', output='screen',
+        parameters=_params_files('controller'))
+    ilc = Node(
+        package=PACKAGE, executable='ilc', name='ilc', output='screen',
+        parameters=_params_files('ilc'))
+
+    return LaunchDescription([
+        DeclareLaunchArgument(
+            'interface', default_value='socketcan',
+            description='python-can interface name (socketcan, udp_multicast, ...)'),
+        DeclareLaunchArgument(
+            'channel', default_value='vcan0', description='python-can channel'),
+        DeclareLaunchArgument(
+            'node_id', default_value='1', description='CAN node id of the valve (1..127)'),
+        valve_sim,
+        can_bridge,
+        controller,
+        ilc,
+    ])

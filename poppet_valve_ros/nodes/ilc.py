@@ -1,0 +1,28 @@
+"""Placeholder of ``ilc``: ROS 2 iterative learning control node (filled by issue 5)."""
+
+import sys
+
+USAGE = 'usage: ilc [--ros-args ...]'
+
+
+def main(argv=None):
+    """Print the usage and that this executable is not implemented yet.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Command line arguments without the program name (unused).
+
+    Returns
+    -------
+    int
+        Exit status 2: the executable is not implemented yet.
+
+    """
+    print(USAGE, file=sys.stderr)
+    print('ilc: not implemented yet: see issue 5', file=sys.stderr)
+    return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
