@@ -1,4 +1,5 @@
-"""Launch the simulated valve, the CAN bridge, the controller and the ILC node.
+"""
+Launch the simulated valve, the CAN bridge, the controller and the ILC node.
 
 For a normal ROS 2 Jazzy install (``launch`` and ``launch_ros`` are not on PyPI, so the
 tests never import this file)::
@@ -20,7 +21,8 @@ PACKAGE = 'poppet_valve_ros'
 
 
 def _params_files(executable):
-    """Return the parameter files of an executable that the package installs.
+    """
+    Return the parameter files of an executable that the package installs.
 
     Parameters
     ----------
@@ -38,7 +40,8 @@ def _params_files(executable):
 
 
 def generate_launch_description():
-    """Build the launch description of one valve on one CAN bus.
+    """
+    Build the launch description of one valve on one CAN bus.
 
     Returns
     -------

@@ -6,7 +6,8 @@ USAGE = 'usage: experiment [--offline] [--output DIR]'
 
 
 def main(argv=None):
-    """Print the usage and that this command is not implemented yet.
+    """
+    Print the usage and that this command is not implemented yet.
 
     Parameters
     ----------

@@ -6,7 +6,8 @@ USAGE = 'usage: valve_sim [--interface IFACE] [--channel CH] [--node-id N] [--pa
 
 
 def main(argv=None):
-    """Print the usage and that this executable is not implemented yet.
+    """
+    Print the usage and that this executable is not implemented yet.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Placeholder of ``can_bridge``: ROS 2 node bridging the valve CAN protocol (filled by issue 4)."""
+"""Placeholder of ``can_bridge``: ROS 2 node bridging the valve CAN bus (issue 4)."""
 
 import sys
 
@@ -6,7 +6,8 @@ USAGE = 'usage: can_bridge [--ros-args ...]'
 
 
 def main(argv=None):
-    """Print the usage and that this executable is not implemented yet.
+    """
+    Print the usage and that this executable is not implemented yet.
 
     Parameters
     ----------

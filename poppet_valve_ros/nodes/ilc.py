@@ -6,7 +6,8 @@ USAGE = 'usage: ilc [--ros-args ...]'
 
 
 def main(argv=None):
-    """Print the usage and that this executable is not implemented yet.
+    """
+    Print the usage and that this executable is not implemented yet.
 
     Parameters
     ----------

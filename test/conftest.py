@@ -1,0 +1,76 @@
+"""Hermetic test harness: ROS network hygiene, network namespaces, vcan, leak checks."""
+
+import os
+import sys
+
+from poppet_valve_ros import launcher
+import pytest
+
+# Before anything imports rclpy (neither pytest nor launcher does): discovery on this
+# host only, in a domain of this run. A valid ROS_DOMAIN_ID set by the caller (make test,
+# .ci/run) is kept; a missing or invalid one is replaced by one derived from the pid.
+_ROS_ENV = launcher.ros_environment()
+os.environ[launcher.DISCOVERY_RANGE_VAR] = _ROS_ENV[launcher.DISCOVERY_RANGE_VAR]
+os.environ[launcher.DOMAIN_ID_VAR] = _ROS_ENV[launcher.DOMAIN_ID_VAR]
+
+NetNamespace = launcher.NetNamespace
+
+#: Root of the package (the repository): the ament linters check the working directory.
+PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: SocketCAN channel the vcan tests use.
+VCAN_CHANNEL = 'vcan0'
+#: IFF_UP bit of /sys/class/net/<dev>/flags (linux/if.h).
+_IFF_UP = 0x1
+
+
+@pytest.fixture(autouse=True)
+def _linters_run_in_package_root(request, monkeypatch):
+    """Run the ament linter tests from the package root, wherever pytest was started."""
+    if request.node.get_closest_marker('linter') is not None:
+        monkeypatch.chdir(PACKAGE_ROOT)
+
+
+@pytest.fixture(autouse=True)
+def check_unclosed_virtual_channel():
+    """
+    Fail a test that leaves a python-can ``virtual`` channel open.
+
+    In the spirit of python-can's test/conftest.py. python-can is looked at only if the
+    test imported its virtual interface.
+    """
+    yield
+    virtual = sys.modules.get('can.interfaces.virtual')
+    if virtual is None:
+        return
+    leaked = sorted(str(channel) for channel in virtual.channels)
+    virtual.channels.clear()  # do not blame the next test
+    assert not leaked, ('%d unclosed python-can virtual channel(s): %s; call bus.shutdown()'
+                        % (len(leaked), ', '.join(leaked)))
+
+
+@pytest.fixture
+def netns():
+    """
+    Yield an open :class:`~poppet_valve_ros.launcher.NetNamespace`, closed afterwards.
+
+    Skips where private network namespaces cannot be made (not root, no unshare).
+    """
+    reason = NetNamespace.unavailable_reason()
+    if reason is not None:
+        pytest.skip('cannot make a private network namespace: %s' % reason)
+    with NetNamespace() as namespace:
+        yield namespace
+
+
+@pytest.fixture
+def vcan():
+    """Yield the name of the ``vcan0`` SocketCAN channel if it exists and is up."""
+    path = '/sys/class/net/%s' % VCAN_CHANNEL
+    hint = ('on Linux as root: modprobe vcan; ip link add dev %s type vcan; '
+            'ip link set up %s' % (VCAN_CHANNEL, VCAN_CHANNEL))
+    if not os.path.isdir(path):
+        pytest.skip('%s not present (%s)' % (VCAN_CHANNEL, hint))
+    with open(os.path.join(path, 'flags')) as flags:
+        if not int(flags.read().strip(), 16) & _IFF_UP:
+            pytest.skip('%s is down (ip link set up %s)' % (VCAN_CHANNEL, VCAN_CHANNEL))
+    return VCAN_CHANNEL
