@@ -1,0 +1,243 @@
+"""Tests of the process launcher: ROS environment guard and private network namespaces."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+from poppet_valve_ros import launcher
+from poppet_valve_ros.launcher import NetNamespace
+from poppet_valve_ros.launcher import RosEnvironmentError
+from poppet_valve_ros.launcher import ros_environment
+from poppet_valve_ros.launcher import spawn_ros_process
+import pytest
+
+#: Prints the two ROS network variables of its environment as JSON.
+PRINT_ENV = ('import json, os; print(json.dumps({k: os.environ.get(k) for k in '
+             '("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}))')
+#: Time a helper process gets to finish [s].
+PROCESS_TIMEOUT = 30.0
+#: Administratively scoped IPv4 group and port of the multicast test.
+MCAST_GROUP = '239.255.74.1'
+MCAST_PORT = 47_101
+
+
+def _touch_cmd(path):
+    """Return a command that creates a file: proof that a process was started."""
+    return [sys.executable, '-c', 'open(%r, "w").close()' % str(path)]
+
+
+def test_ros_environment_sets_localhost_and_domain():
+    env = ros_environment(base={'PATH': '/usr/bin', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'},
+                          domain_id=42)
+    assert env == {'PATH': '/usr/bin', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                   'ROS_DOMAIN_ID': '42'}
+
+
+def test_ros_environment_keeps_valid_domain_and_replaces_invalid():
+    assert ros_environment(base={'ROS_DOMAIN_ID': '17'})['ROS_DOMAIN_ID'] == '17'
+    for bad in ('', '0', 'abc', '500'):
+        domain = int(ros_environment(base={'ROS_DOMAIN_ID': bad})['ROS_DOMAIN_ID'])
+        assert domain == launcher.default_domain_id()
+        assert 1 <= domain <= 100
+
+
+def test_ros_environment_does_not_modify_base():
+    base = {'ROS_DOMAIN_ID': '3'}
+    ros_environment(base=base, domain_id=5)
+    assert base == {'ROS_DOMAIN_ID': '3'}
+
+
+@pytest.mark.parametrize('domain_id', [0, -1, 102, 'x'])
+def test_ros_environment_rejects_bad_domain_id(domain_id):
+    with pytest.raises(ValueError, match='ROS_DOMAIN_ID'):
+        ros_environment(domain_id=domain_id)
+
+
+@pytest.mark.parametrize('discovery', [None, 'SUBNET', 'SYSTEM_DEFAULT', 'OFF', 'localhost'])
+def test_spawn_refuses_without_localhost_discovery(tmp_path, discovery):
+    env = ros_environment(domain_id=7)
+    if discovery is None:
+        del env['ROS_AUTOMATIC_DISCOVERY_RANGE']
+    else:
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery
+    marker = tmp_path / 'started'
+    with pytest.raises(RosEnvironmentError, match='ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        spawn_ros_process(_touch_cmd(marker), env)
+    time.sleep(0.2)
+    assert not marker.exists(), 'the process was started although refused'
+
+
+@pytest.mark.parametrize('domain', [None, '0', '', '999'])
+def test_spawn_refuses_without_valid_domain_id(tmp_path, domain):
+    env = ros_environment(domain_id=7)
+    if domain is None:
+        del env['ROS_DOMAIN_ID']
+    else:
+        env['ROS_DOMAIN_ID'] = domain
+    marker = tmp_path / 'started'
+    with pytest.raises(RosEnvironmentError, match='ROS_DOMAIN_ID'):
+        spawn_ros_process(_touch_cmd(marker), env)
+    time.sleep(0.2)
+    assert not marker.exists(), 'the process was started although refused'
+
+
+def test_spawn_refuses_implicit_environment():
+    with pytest.raises(RosEnvironmentError):
+        spawn_ros_process([sys.executable, '-c', 'pass'], None)
+    assert issubclass(RosEnvironmentError, RuntimeError)
+
+
+def test_spawn_rejects_env_given_twice():
+    env = ros_environment(domain_id=7)
+    with pytest.raises(TypeError):
+        spawn_ros_process([sys.executable, '-c', 'pass'], env, env=env)
+
+
+def test_spawn_starts_process_with_hygienic_environment():
+    env = ros_environment(domain_id=23)
+    proc = spawn_ros_process([sys.executable, '-c', PRINT_ENV], env,
+                             stdout=subprocess.PIPE, text=True)
+    out, _ = proc.communicate(timeout=PROCESS_TIMEOUT)
+    assert proc.returncode == 0
+    assert json.loads(out) == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                               'ROS_DOMAIN_ID': '23'}
+
+
+def test_conftest_set_hygienic_environment_for_this_run():
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert 1 <= int(os.environ['ROS_DOMAIN_ID']) <= 101
+    launcher.check_ros_environment(os.environ)
+
+
+# Receives one datagram on the group and prints it; says 'ready' once it has joined.
+_MCAST_RECV = textwrap.dedent('''
+    import socket, struct, sys
+    group, port = sys.argv[1], int(sys.argv[2])
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.bind(('', port))
+    mreq = struct.pack('4s4s', socket.inet_aton(group), socket.inet_aton('0.0.0.0'))
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+    s.settimeout(20)
+    print('ready', flush=True)
+    data, addr = s.recvfrom(1024)
+    print(data.decode(), flush=True)
+''')
+# Sends one datagram to the group (route lookup picks lo, the only device).
+_MCAST_SEND = textwrap.dedent('''
+    import socket, sys
+    group, port = sys.argv[1], int(sys.argv[2])
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+    s.sendto(b'hello-from-netns', (group, port))
+''')
+
+
+@pytest.mark.netns
+def test_netns_has_only_loopback_with_multicast(netns):
+    out = netns.run(['ip', '-o', 'link', 'show'], capture_output=True, text=True,
+                    timeout=PROCESS_TIMEOUT, check=True).stdout
+    links = [line.split(':')[1].strip() for line in out.splitlines() if line.strip()]
+    assert links == ['lo']
+    assert 'UP' in out and 'MULTICAST' in out
+    routes = netns.run(['ip', 'route', 'show'], capture_output=True, text=True,
+                       timeout=PROCESS_TIMEOUT, check=True).stdout
+    assert '224.0.0.0/4 dev lo' in routes
+    assert netns.inode != launcher._net_namespace_inode()
+
+
+@pytest.mark.netns
+def test_netns_multicast_between_two_processes(netns):
+    receiver = netns.popen([sys.executable, '-c', _MCAST_RECV, MCAST_GROUP, str(MCAST_PORT)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert receiver.stdout.readline().strip() == 'ready', receiver.stderr.read()
+    sender = netns.run([sys.executable, '-c', _MCAST_SEND, MCAST_GROUP, str(MCAST_PORT)],
+                       capture_output=True, text=True, timeout=PROCESS_TIMEOUT)
+    assert sender.returncode == 0, sender.stderr
+    out, err = receiver.communicate(timeout=PROCESS_TIMEOUT)
+    assert receiver.returncode == 0, err
+    assert out.strip() == 'hello-from-netns'
+
+
+@pytest.mark.netns
+def test_netns_python_can_udp_multicast(netns):
+    """Two processes exchange a CAN frame over python-can udp_multicast in the namespace."""
+    peer = textwrap.dedent('''
+        import sys, can
+        from can.interfaces.udp_multicast import UdpMulticastBus
+        role = sys.argv[1]
+        group = UdpMulticastBus.DEFAULT_GROUP_IPv4
+        with can.Bus(interface='udp_multicast', channel=group) as bus:
+            if role == 'recv':
+                print('ready', flush=True)
+                msg = bus.recv(timeout=20)
+                print(hex(msg.arbitration_id), bytes(msg.data).hex(), flush=True)
+            else:
+                bus.send(can.Message(arbitration_id=0x123, data=[1, 2, 3],
+                                     is_extended_id=False))
+    ''')
+    receiver = netns.popen([sys.executable, '-c', peer, 'recv'], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    assert receiver.stdout.readline().strip() == 'ready', receiver.stderr.read()
+    sender = netns.run([sys.executable, '-c', peer, 'send'], capture_output=True, text=True,
+                       timeout=PROCESS_TIMEOUT)
+    assert sender.returncode == 0, sender.stderr
+    out, err = receiver.communicate(timeout=PROCESS_TIMEOUT)
+    assert receiver.returncode == 0, err
+    assert out.split() == ['0x123', '010203']
+
+
+@pytest.mark.netns
+def test_netns_ros_process_runs_inside(netns):
+    env = ros_environment(domain_id=31)
+    proc = spawn_ros_process(['ip', '-o', 'link', 'show'], env, netns=netns,
+                             stdout=subprocess.PIPE, text=True)
+    out, _ = proc.communicate(timeout=PROCESS_TIMEOUT)
+    assert proc.returncode == 0
+    assert [line.split(':')[1].strip() for line in out.splitlines()] == ['lo']
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    with pytest.raises(RosEnvironmentError):
+        spawn_ros_process(['true'], env, netns=netns)
+
+
+@pytest.mark.netns
+def test_netns_teardown_leaves_no_process():
+    reason = NetNamespace.unavailable_reason()
+    if reason is not None:
+        pytest.skip('cannot make a private network namespace: %s' % reason)
+    ns = NetNamespace()
+    with ns:
+        inode = ns.inode
+        holder = ns.holder_pid
+        child = ns.popen(['sleep', '1000'])
+        # A grandchild in a session of its own escapes the child's process group: the
+        # namespace scan must still find and kill it.
+        ns.popen(['sh', '-c', 'setsid sleep 1001 & wait'])
+        # A process that ignores SIGTERM is killed after the grace period.
+        stubborn = ns.popen([sys.executable, '-c',
+                             'import signal, time; signal.signal(signal.SIGTERM, '
+                             'signal.SIG_IGN); print("ok", flush=True); time.sleep(1000)'],
+                            stdout=subprocess.PIPE, text=True)
+        assert stubborn.stdout.readline().strip() == 'ok'
+        deadline = time.monotonic() + 5.0
+        while len(ns.processes()) < 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        in_ns = ns.processes()
+        assert holder in in_ns and child.pid in in_ns and stubborn.pid in in_ns
+        assert len(in_ns) >= 5  # holder, sleep, sh, setsid'd sleep, python
+    assert not ns.is_open
+    assert child.returncode is not None and stubborn.returncode is not None
+    assert launcher._wait_gone(in_ns, 5.0) == set()
+    assert launcher.pids_in_net_namespace(inode) == []
+    ns.close()  # safe to call twice
+    with pytest.raises(RuntimeError):
+        ns.popen(['true'])
+
+
+def test_netns_rejects_bad_timeout():
+    with pytest.raises(ValueError, match='start_timeout'):
+        NetNamespace(start_timeout=0)
