@@ -1,9 +1,12 @@
 # Two commands for a newcomer: `make demo` and `make test` (both set up .venv first).
 
 # Network hygiene: every process started from here discovers ROS peers on localhost only,
-# in a domain of its own (override with `make test ROS_DOMAIN_ID=42`).
+# in a domain of its own: derived from the process id (1..100) unless given, e.g.
+# `make test ROS_DOMAIN_ID=42`.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-ROS_DOMAIN_ID ?= 77
+ifeq ($(origin ROS_DOMAIN_ID),undefined)
+ROS_DOMAIN_ID := $(shell echo $$(( $$$$ % 100 + 1 )))
+endif
 export ROS_DOMAIN_ID
 
 PYTHON ?= python3.11

@@ -47,8 +47,8 @@ def workspace(tmp_path_factory):
          '--build-base', str(ws / 'build'), '--install-base', str(ws / 'install'),
          '--event-handlers', 'console_direct-'],
         cwd=ws, env=env, capture_output=True, text=True, timeout=BUILD_TIMEOUT)
-    assert result.returncode == 0, 'colcon build failed:\n%s\n%s' % (result.stdout,
-                                                                      result.stderr)
+    assert result.returncode == 0, (
+        'colcon build failed:\n%s\n%s' % (result.stdout, result.stderr))
     return ws
 
 
