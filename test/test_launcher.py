@@ -241,3 +241,39 @@ def test_netns_teardown_leaves_no_process():
 def test_netns_rejects_bad_timeout():
     with pytest.raises(ValueError, match='start_timeout'):
         NetNamespace(start_timeout=0)
+
+
+def test_leaked_virtual_channel_fails_the_test(pytester):
+    """The autouse fixture of conftest.py fails a test that leaves a virtual bus open."""
+    with open(os.path.join(os.path.dirname(__file__), 'conftest.py')) as conftest:
+        pytester.makeconftest(conftest.read())
+    # The leaked bus stays referenced (an unreferenced one is shut down by its __del__).
+    pytester.makepyfile(test_leak='''
+        import can
+
+        KEPT = []
+
+        def test_closes():
+            with can.Bus(interface='virtual', channel='closed_channel'):
+                pass
+
+        def test_leaks():
+            KEPT.append(can.Bus(interface='virtual', channel='leaked_channel'))
+
+        def test_after_leak():
+            pass
+    ''')
+    result = pytester.runpytest_subprocess('-p', 'no:cacheprovider')
+    result.assert_outcomes(passed=3, errors=1)
+    result.stdout.fnmatch_lines(['*1 unclosed python-can virtual channel(s): leaked_channel*'])
+
+
+@pytest.mark.vcan
+def test_vcan_round_trip(vcan):
+    """On a box with vcan0 up, a frame sent on one socketcan bus reaches another."""
+    import can
+    with can.Bus(interface='socketcan', channel=vcan) as rx, \
+            can.Bus(interface='socketcan', channel=vcan) as tx:
+        tx.send(can.Message(arbitration_id=0x7A1, data=b'\x01\x02', is_extended_id=False))
+        msg = rx.recv(timeout=2.0)
+    assert msg is not None and msg.arbitration_id == 0x7A1 and bytes(msg.data) == b'\x01\x02'
