@@ -1,0 +1,297 @@
+"""
+The 2-DOF control loop of Fig. 5 with its trial manager.
+
+``u = C_FB (y_ref - y) + f + dither`` every sample, where the feedforward ``f`` of a
+trial is interpolated from the lookup table at the trial's initial pressure
+difference. Phases: ``HOLD`` at the reference's start position (the upstream pressure
+is averaged over the last ``pressure_window`` s), ``TRIAL`` along the reference,
+``SETTLE`` back to the start (a minimum-jerk return while ``f`` fades linearly to 0),
+then ``HOLD`` again. A new table takes effect at the start of the next trial, never
+inside one. This class knows neither ROS nor CAN; the controller node and the offline
+experiment both drive it.
+"""
+
+from dataclasses import dataclass, field
+import enum
+import math
+
+import numpy as np
+
+from poppet_valve_ros.controllers.dither import Dither
+from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.controllers.pid import PidController, PidGains
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.metrics import rmse_mm
+from poppet_valve_ros.valve_model.pneumatics import P_ATM
+
+
+class Phase(enum.Enum):
+    """Phase of the trial manager."""
+
+    DISABLED = 0
+    HOLD = 1
+    TRIAL = 2
+    SETTLE = 3
+
+
+@dataclass
+class TrialRecord:
+    """
+    Everything the ILC needs from one trial (and what a plot needs).
+
+    Attributes
+    ----------
+    trial_id : int
+        Counter of trials started by this loop.
+    dp_init_pa : float
+        Initial pressure difference, mean upstream minus ambient [Pa].
+    sample_rate_hz : float
+        Sample rate of the arrays [Hz].
+    reference_name : str
+        Name of the reference followed.
+    reference, position, error, feedforward, current : numpy.ndarray
+        Per sample: ``y_ref`` [m], measured ``y`` [m], ``e = y_ref - y`` [m],
+        feedforward ``f`` [A] and total commanded current [A].
+    upstream_pressure : numpy.ndarray
+        Measured upstream absolute pressure [Pa] per sample.
+    faults : list of str
+        Why the trial must not be learned from (empty when valid).
+
+    """
+
+    trial_id: int
+    dp_init_pa: float
+    sample_rate_hz: float
+    reference_name: str
+    reference: np.ndarray
+    position: np.ndarray
+    error: np.ndarray
+    feedforward: np.ndarray
+    current: np.ndarray
+    upstream_pressure: np.ndarray
+    faults: list = field(default_factory=list)
+
+    @property
+    def is_valid(self):
+        """Tell whether the trial saw no fault."""
+        return not self.faults
+
+    @property
+    def rmse_mm(self):
+        """RMSE of the position error [mm] (paper units)."""
+        return rmse_mm(self.error)
+
+
+class ControlLoop:
+    """
+    PID + interpolated feedforward + dither, with hold/trial/settle phases.
+
+    Parameters
+    ----------
+    reference : poppet_valve_ros.references.Reference
+        Trial reference; its rate is the loop rate.
+    table : LookupTable, optional
+        Feedforward table at the loop rate; ``None`` means no feedforward.
+    gains : PidGains
+        Feedback gains (eq. 8).
+    current_limit : float
+        Output limit [A].
+    dither_amplitude : float
+        400 Hz dither amplitude [A]; 0 disables it.
+    dither_frequency_hz : float
+        Dither frequency [Hz].
+    hold_time : float
+        Minimum hold before a trial [s].
+    pressure_window : float
+        Averaging window of the upstream pressure for ``dP_init`` [s], <= ``hold_time``.
+    settle_time : float
+        Return time after a trial [s].
+    ambient_pressure_pa : float
+        Downstream (atmospheric) pressure [Pa] subtracted to get ``dP_init``.
+    hold_tolerance : float
+        A trial starts only once ``|y_ref - y|`` stayed below this [m] over the whole
+        pressure window, so every trial starts from the same steady state.
+
+    """
+
+    def __init__(self, reference, table=None, gains=PidGains(), current_limit=2.0,
+                 dither_amplitude=0.04, dither_frequency_hz=400.0, hold_time=0.1,
+                 pressure_window=0.05, settle_time=0.05, ambient_pressure_pa=P_ATM,
+                 hold_tolerance=1.2e-5):
+        rate = reference.sample_rate_hz
+        for name, value in (('hold_time', hold_time), ('pressure_window', pressure_window),
+                            ('settle_time', settle_time)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValveConfigError(f'{name} must be > 0 s, got {value!r}')
+        if not (math.isfinite(hold_tolerance) and hold_tolerance > 0.0):
+            raise ValveConfigError(f'hold_tolerance must be > 0 m, got {hold_tolerance!r}')
+        if pressure_window > hold_time:
+            raise ValveConfigError(f'pressure_window ({pressure_window} s) must not exceed '
+                                   f'hold_time ({hold_time} s)')
+        self.reference = reference
+        self.sample_rate_hz = rate
+        self.pid = PidController(gains, rate, current_limit)
+        self.dither = Dither(dither_amplitude, dither_frequency_hz, rate)
+        self.ambient_pressure_pa = float(ambient_pressure_pa)
+        self._hold_ticks = max(1, int(round(hold_time * rate)))
+        self._window = max(1, int(round(pressure_window * rate)))
+        self._settle = max(1, int(round(settle_time * rate)))
+        self._pressures = np.zeros(self._window)
+        self._hold_errors = np.zeros(self._window)
+        self.hold_tolerance = float(hold_tolerance)
+        self._table = None
+        self._pending_table = None
+        self.feedforward_override = None
+        self.set_table(table)
+        self._table = self._pending_table
+        self.trial_id = 0
+        self.completed = []
+        self.auto_repeat = False
+        self._requested = False
+        self.phase = Phase.DISABLED
+        self._k = 0
+
+    # -- configuration (takes effect between trials) ---------------------------------
+
+    def set_table(self, table):
+        """Queue a new table (or ``None``); it applies at the start of the next trial."""
+        if table is not None:
+            if not isinstance(table, LookupTable):
+                raise ValveConfigError(f'table must be a LookupTable, got {type(table)!r}')
+            table.check_compatible(len(self.reference), self.sample_rate_hz)
+        self._pending_table = table
+
+    @property
+    def table(self):
+        """Return the table in use (a queued one replaces it at the next trial)."""
+        return self._table
+
+    def request_trial(self):
+        """Start a trial as soon as the hold has lasted ``hold_time``."""
+        self._requested = True
+
+    def enable(self, enabled=True):
+        """Enable (start holding) or disable (zero current, trial aborted)."""
+        if enabled and self.phase is Phase.DISABLED:
+            self.pid.reset()
+            self._enter_hold()
+        elif not enabled:
+            if self.phase is Phase.TRIAL:
+                self.mark_fault('disabled during the trial')
+                self._finish_trial()
+            self.phase = Phase.DISABLED
+
+    def mark_fault(self, reason):
+        """Mark the running trial invalid (a fault, a lost sample, a late command)."""
+        if self.phase is Phase.TRIAL and reason not in self._faults:
+            self._faults.append(reason)
+
+    # -- the sample -------------------------------------------------------------------
+
+    def step(self, position_m, upstream_pressure_pa):
+        """
+        One control sample.
+
+        Parameters
+        ----------
+        position_m : float
+            Measured poppet position [m].
+        upstream_pressure_pa : float
+            Measured upstream absolute pressure [Pa].
+
+        Returns
+        -------
+        float
+            Coil current command [A].
+
+        """
+        phase = self.phase
+        if phase is Phase.DISABLED:
+            return 0.0
+        k = self._k
+        if phase is Phase.HOLD:
+            y_ref, f = self.reference.start, 0.0
+            slot = k % self._window
+            self._pressures[slot] = upstream_pressure_pa
+            self._hold_errors[slot] = y_ref - position_m
+            if (k + 1 >= self._hold_ticks and (self._requested or self.auto_repeat)
+                    and slot % 16 == 0
+                    and np.max(np.abs(self._hold_errors)) <= self.hold_tolerance):
+                self._start_trial()
+                return self._command(y_ref, position_m, f)
+        elif phase is Phase.TRIAL:
+            y_ref = self._ref_array[k]
+            f = self._ff[k]
+            u = self._command(y_ref, position_m, f)
+            self._rec_y[k] = position_m
+            self._rec_u[k] = u
+            self._rec_p[k] = upstream_pressure_pa
+            if k + 1 >= self._ref_array.size:
+                self._finish_trial()
+            else:
+                self._k = k + 1
+            return u
+        else:
+            s = min(1.0, (k + 1) / self._settle)
+            blend = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+            y_ref = self._settle_from + (self.reference.start - self._settle_from) * blend
+            f = self._settle_ff * (1.0 - s)
+            if k + 1 >= self._settle:
+                self._enter_hold()
+                return self._command(y_ref, position_m, f)
+        self._k = k + 1
+        return self._command(y_ref, position_m, f)
+
+    def _command(self, y_ref, y, f):
+        return self.pid.update(y_ref, y, f + self.dither.next())
+
+    # -- phase changes ------------------------------------------------------------------
+
+    def _enter_hold(self):
+        self.phase = Phase.HOLD
+        self._hold_errors.fill(np.inf)
+        self._k = 0
+
+    def _start_trial(self):
+        self._requested = False
+        self._table = self._pending_table
+        n = len(self.reference)
+        dp = float(np.mean(self._pressures)) - self.ambient_pressure_pa
+        self._dp_init = max(0.0, dp)
+        if self.feedforward_override is not None:
+            ff = np.asarray(self.feedforward_override(self._dp_init), dtype=float)
+        elif self._table is not None:
+            ff = self._table.interpolate(self._dp_init)
+        else:
+            ff = np.zeros(n)
+        if ff.shape != (n,):
+            raise ValveConfigError(f'feedforward must have {n} samples, got {ff.shape}')
+        self.trial_id += 1
+        self._ref_array = self.reference.positions
+        self._ff = ff
+        self._rec_y = np.empty(n)
+        self._rec_u = np.empty(n)
+        self._rec_p = np.empty(n)
+        self._faults = []
+        self.phase = Phase.TRIAL
+        self._k = 0
+
+    def _finish_trial(self):
+        k = self._k + 1
+        ref = self._ref_array[:k]
+        y = self._rec_y[:k]
+        if k < self._ref_array.size:
+            self.mark_fault(f'trial cut short after {k} of {self._ref_array.size} samples')
+        self.completed.append(TrialRecord(
+            self.trial_id, self._dp_init, self.sample_rate_hz, self.reference.name,
+            ref.copy(), y.copy(), ref - y, self._ff[:k].copy(), self._rec_u[:k].copy(),
+            self._rec_p[:k].copy(), list(self._faults)))
+        self._settle_from = float(ref[-1])
+        self._settle_ff = float(self._ff[k - 1])
+        self.phase = Phase.SETTLE
+        self._k = 0
+
+    def pop_completed(self):
+        """Return and forget the trial records finished since the last call."""
+        done, self.completed = self.completed, []
+        return done

@@ -1,0 +1,150 @@
+"""
+Learning a lookup table trial by trial: which row, when to stop, when to roll back.
+
+A trial updates the row whose pressure is within ``tolerance_pa`` of the trial's
+initial pressure difference (eq. 5 applied to the feedforward the trial actually
+used); a trial between table pressures (farther than the tolerance from every row) is
+not learned from, since it belongs to no row: the interpolation of eq. (6) serves it.
+A row stops learning once converged (its best RMSE improved by less than
+``convergence_tol`` over the last ``patience`` trials) and is then frozen at its best
+feedforward. A trial whose RMSE exceeds the row's best by more than
+``rollback_margin`` rolls the row back to that best feedforward. Faulty trials are
+refused. None of this knows ROS; the ilc node and the offline experiment use it.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from poppet_valve_ros.errors import ValveConfigError
+
+
+@dataclass
+class RowState:
+    """Learning state of one table row."""
+
+    best_rmse_mm: float = float('inf')
+    best_row: np.ndarray = None
+    history_mm: list = field(default_factory=list)
+    is_converged: bool = False
+    updates: int = 0
+
+
+@dataclass(frozen=True)
+class LearnOutcome:
+    """
+    What one trial did to the table.
+
+    Attributes
+    ----------
+    action : str
+        ``'updated'``, ``'converged'`` (row frozen, not updated), ``'rolled_back'``,
+        ``'rejected'`` (faulty trial or an update beyond the current limit) or
+        ``'out_of_table'``.
+    row_index : int or None
+        Row concerned.
+    rmse_mm : float
+        RMSE of the trial [mm].
+    message : str
+        Human-readable reason.
+
+    """
+
+    action: str
+    row_index: object
+    rmse_mm: float
+    message: str
+
+
+class TableLearner:
+    """
+    Apply the ILC update of eq. (5) to the rows of a :class:`LookupTable`.
+
+    Parameters
+    ----------
+    table : LookupTable
+        Initial table (e.g. zeros).
+    ilc : IlcUpdate
+        Update law at the table's rate.
+    tolerance_pa : float
+        Largest distance [Pa] between a trial's ``dP_init`` and a row's pressure.
+    convergence_tol : float within [0, 1)
+        Relative improvement of the best RMSE below which a row counts as converged.
+    patience : int
+        Trials over which that improvement is judged, >= 1.
+    rollback_margin : float
+        Relative RMSE increase over the best that triggers a roll-back, > 0.
+
+    """
+
+    def __init__(self, table, ilc, tolerance_pa=12_500.0, convergence_tol=0.03, patience=4,
+                 rollback_margin=0.5):
+        if abs(ilc.sample_rate_hz - table.sample_rate_hz) > 1e-9 * table.sample_rate_hz:
+            raise ValveConfigError(f'ILC rate {ilc.sample_rate_hz} Hz differs from the table '
+                                   f'rate {table.sample_rate_hz} Hz')
+        if not tolerance_pa >= 0.0:
+            raise ValveConfigError(f'tolerance_pa must be >= 0 Pa, got {tolerance_pa!r}')
+        if not 0.0 <= convergence_tol < 1.0:
+            raise ValveConfigError(f'convergence_tol must be in [0, 1), got {convergence_tol!r}')
+        if int(patience) < 1:
+            raise ValveConfigError(f'patience must be >= 1, got {patience!r}')
+        if not rollback_margin > 0.0:
+            raise ValveConfigError(f'rollback_margin must be > 0, got {rollback_margin!r}')
+        self.table = table
+        self.ilc = ilc
+        self.tolerance_pa = float(tolerance_pa)
+        self.convergence_tol = float(convergence_tol)
+        self.patience = int(patience)
+        self.rollback_margin = float(rollback_margin)
+        self.rows = [RowState() for _ in table.pressures_pa]
+
+    def learn(self, record):
+        """
+        Learn from one :class:`~poppet_valve_ros.controllers.control_loop.TrialRecord`.
+
+        Returns
+        -------
+        LearnOutcome
+            The action taken; ``self.table`` holds the (possibly) new table.
+
+        """
+        rmse = record.rmse_mm
+        if not record.is_valid:
+            return LearnOutcome('rejected', None, rmse,
+                                'trial saw a fault: ' + '; '.join(record.faults))
+        idx = self.table.index_of(record.dp_init_pa, self.tolerance_pa)
+        if idx is None:
+            return LearnOutcome('out_of_table', None, rmse,
+                                f'dP_init {record.dp_init_pa:.0f} Pa is farther than '
+                                f'{self.tolerance_pa:.0f} Pa from every row')
+        ff = np.asarray(record.feedforward, dtype=float)
+        if ff.size != self.table.n_samples:
+            return LearnOutcome('rejected', idx, rmse, f'trial has {ff.size} samples, the '
+                                f'table {self.table.n_samples}')
+        state = self.rows[idx]
+        state.history_mm.append(rmse)
+        if state.is_converged:
+            return LearnOutcome('converged', idx, rmse, 'row converged; not updated')
+        if rmse > state.best_rmse_mm * (1.0 + self.rollback_margin):
+            self.table = self.table.with_row(idx, state.best_row)
+            return LearnOutcome('rolled_back', idx, rmse,
+                                f'RMSE {rmse:.4f} mm is worse than the best '
+                                f'{state.best_rmse_mm:.4f} mm by more than '
+                                f'{self.rollback_margin:.0%}: row restored')
+        if rmse < state.best_rmse_mm:
+            state.best_rmse_mm = rmse
+            state.best_row = ff.copy()
+        recent = state.history_mm[-(self.patience + 1):]
+        if (len(state.history_mm) > self.patience
+                and min(recent[1:]) > recent[0] * (1.0 - self.convergence_tol)):
+            state.is_converged = True
+            self.table = self.table.with_row(idx, state.best_row)
+            return LearnOutcome('converged', idx, rmse,
+                                f'best RMSE {state.best_rmse_mm:.4f} mm; row frozen')
+        new_row = self.ilc.update(ff, record.error)
+        limit = self.table.current_limit
+        if limit is not None and np.max(np.abs(new_row)) > limit:
+            return LearnOutcome('rejected', idx, rmse, 'update exceeds the current limit')
+        self.table = self.table.with_row(idx, new_row)
+        state.updates += 1
+        return LearnOutcome('updated', idx, rmse, f'row {idx} updated')

@@ -1,0 +1,1 @@
+"""valve_model."""
