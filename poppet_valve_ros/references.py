@@ -119,10 +119,10 @@ def ramp(start, end, ramp_time, delay=0.02, duration=0.2, sample_rate_hz=16_000.
 
 
 #: The reference used to reproduce the paper (assumption: the paper gives no numbers).
-#: A fast opening from 0.05 mm to 0.32 mm in 4 ms, 20 ms into a 0.2 s trial
+#: A fast opening from 0.04 mm to 0.32 mm in 4 ms, 20 ms into a 0.2 s trial
 #: (3,200 samples at 16 kHz); fast against the 42 Hz loop, so feedback alone lags and
 #: the flow rises quickly enough to make the supply ring.
-PAPER_REFERENCE = dict(start=0.05e-3, end=0.32e-3, rise_time=4.0e-3, delay=0.02, duration=0.2)
+PAPER_REFERENCE = dict(start=0.04e-3, end=0.32e-3, rise_time=4.0e-3, delay=0.02, duration=0.2)
 
 
 def paper_reference(sample_rate_hz=16_000.0):

@@ -32,10 +32,13 @@ class PoppetParams:
                           'tau of eq. (7): coil current loop and sensing latency')
     current_limit: float = _p(2.0, 'A', 'assumption', 'coil driver saturation')
     stroke: float = _p(1.0e-3, 'm', 'assumption', 'mechanical end stop; seat at 0 m')
-    seat_radius: float = _p(1.0e-3, 'm', 'calibration',
+    seat_radius: float = _p(0.75e-3, 'm', 'calibration',
                             'r of eq. (3); pressure area pi r^2')
     flow_force_coefficient: float = _p(3.0, 'm/s', 'calibration',
                                        'F_flow = c * mdot (jet momentum, closing)')
+    jet_thrust_coefficient: float = _p(0.22, '1', 'calibration',
+                                       'share of the choked jet pressure thrust '
+                                       '(p* - p_atm) A_eff that opens the poppet')
     coulomb_friction: float = _p(8.0e-3, 'N', 'assumption', 'sliding (Coulomb) friction')
     static_friction: float = _p(1.4e-2, 'N', 'assumption', 'break-away (stiction) force')
     stribeck_velocity: float = _p(1.0e-3, 'm/s', 'assumption', 'Stribeck decay velocity')
@@ -63,10 +66,14 @@ class SupplyParams:
     gas_viscosity: float = _p(1.81e-5, 'Pa s', 'assumption', 'air at 20 degC')
     inlet_volume: float = _p(6.0e-5, 'm^3', 'calibration',
                              'volume between tube and orifice, sensor block')
-    full_conductance: float = _p(2.1e-8, 'm^3/(s Pa)', 'assumption',
-                                 'ISO 6358 C at full stroke (1.3 L/(s bar) ANR)')
-    conductance_exponent: float = _p(1.5, '1', 'assumption',
-                                     'C = C_full (y / stroke)^n: progressive (contoured) trim')
+    full_conductance: float = _p(6.3e-9, 'm^3/(s Pa)', 'assumption',
+                                 'ISO 6358 C of the open valve (0.38 L/(s bar) ANR)')
+    curtain_opening: float = _p(1.8e-4, 'm', 'assumption',
+                                'opening y_c where the curtain area meets the port area')
+    conductance_exponent: float = _p(3.0, '1', 'assumption',
+                                     'n: C grows as (y/y_c)^n below y_c (contoured trim)')
+    knee_sharpness: float = _p(2.0, '1', 'assumption',
+                               'k of C = C_full s^n / (1 + s^(n k))^(1/k), s = y/y_c')
     leak_conductance: float = _p(1.0e-12, 'm^3/(s Pa)', 'assumption', 'seat leak')
     critical_ratio: float = _p(0.40, '1', 'assumption', 'ISO 6358 b of the valve')
 

@@ -14,6 +14,22 @@ RHO_0 = 1.185
 T_0 = 293.15
 #: Standard atmospheric pressure [Pa].
 P_ATM = 101_325.0
+#: Ratio of specific heats of air [1].
+GAMMA_AIR = 1.4
+#: Critical pressure ratio of an ideal nozzle, (2 / (gamma + 1))^(gamma / (gamma - 1)).
+NOZZLE_CRITICAL_RATIO = (2.0 / (GAMMA_AIR + 1.0)) ** (GAMMA_AIR / (GAMMA_AIR - 1.0))
+
+
+def choked_flux_per_area(temperature=T_0):
+    """
+    Choked mass flux of an ideal nozzle per upstream pressure [kg/(s m^2 Pa)] = [s/m].
+
+    ``mdot = A p_u sqrt(gamma / (R T)) (2 / (gamma + 1))^((gamma + 1) / (2 (gamma - 1)))``;
+    used to turn a sonic conductance into an effective flow area.
+    """
+    g = GAMMA_AIR
+    return math.sqrt(g / (R_AIR * temperature)) * (2.0 / (g + 1.0)) ** (
+        (g + 1.0) / (2.0 * (g - 1.0)))
 
 
 def iso6358_mass_flow(conductance, p_up, p_down, critical_ratio, temperature=T_0):

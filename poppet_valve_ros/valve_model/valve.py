@@ -24,7 +24,11 @@ Forces on the poppet (eq. 3-4, opening positive):
 - ``-(p_in - p_atm) pi r^2``: pressure force ``dP pi r^2`` of eq. (3), computed from
   the *instantaneous* inlet pressure, so its static part is ``dP_init pi r^2`` and the
   drop and ringing of the supply when the valve opens fast form the dynamic part;
-- ``-c mdot``: jet (flow) force, part of ``F_flow`` of eq. (4);
+- ``-c mdot``: jet momentum (flow) force, part of ``F_flow`` of eq. (4);
+- ``+kappa max(0, b* p_in - p_atm) A_eff(y)``: pressure thrust of the choked,
+  under-expanded jet in the seat gap (``b*`` the ideal-nozzle critical ratio, ``A_eff``
+  the effective area of the sonic conductance); zero below about 0.09 MPa and growing
+  with pressure above, the other part of ``F_flow``;
 - friction: viscous ``D v`` plus Coulomb/Stribeck stick-slip (Karnopp model).
 
 Nothing in here is scripted in time: every disturbance the controller sees comes from
@@ -38,7 +42,8 @@ import random
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.valve_model.params import ValveParams
 from poppet_valve_ros.valve_model.pneumatics import (
-    iso6358_mass_flow, line_pressure_drop, R_AIR, RHO_0, T_0)
+    choked_flux_per_area, iso6358_mass_flow, line_pressure_drop, NOZZLE_CRITICAL_RATIO,
+    R_AIR, RHO_0, T_0)
 
 #: One sample of the firmware's sensors, as the valve reports it.
 ValveMeasurement = namedtuple('ValveMeasurement', [
@@ -100,6 +105,8 @@ class SimulatedValve:
             2.0 * sp.line_diameter * line_area ** 2)                 # [1/m^4]
         self._rt = R_AIR * sp.temperature
         self._flow_scale = RHO_0 * math.sqrt(T_0 / sp.temperature)
+        # Effective area per sonic conductance [m^2 per m^3/(s Pa)].
+        self._area_per_conductance = self._flow_scale / choked_flux_per_area(sp.temperature)
 
     def reset(self, supply_gauge_pa=0.0, position_m=0.0, seed=None):
         """
@@ -139,8 +146,9 @@ class SimulatedValve:
 
     def _conductance(self, y):
         sp = self.params.supply
-        return sp.leak_conductance + sp.full_conductance * (
-            y / self.params.poppet.stroke) ** sp.conductance_exponent
+        sn = (y / sp.curtain_opening) ** sp.conductance_exponent
+        return sp.leak_conductance + sp.full_conductance * sn / (
+            1.0 + sn ** sp.knee_sharpness) ** (1.0 / sp.knee_sharpness)
 
     def _steady_supply(self, y):
         """Steady tank pressure, line flow and inlet pressure at opening ``y`` [m]."""
@@ -205,6 +213,8 @@ class SimulatedValve:
         h = 1.0 / (self.sample_rate_hz * self.substeps)
         m, d, kf = pp.mass, pp.damping, pp.force_constant
         area, c_jet = self._area, pp.flow_force_coefficient
+        thrust = pp.jet_thrust_coefficient * self._area_per_conductance
+        b_star = NOZZLE_CRITICAL_RATIO
         fs = pp.static_friction * self._friction_scale
         fc = pp.coulomb_friction * self._friction_scale
         vs, v_stick, stroke = pp.stribeck_velocity, pp.stick_velocity, pp.stroke
@@ -215,22 +225,27 @@ class SimulatedValve:
         p_set = p_atm + self.supply_setpoint_gauge_pa + self._supply_offset
         reg_gain, reg_max = sp.regulator_gain, sp.regulator_max_flow
         reg_alpha = h / sp.regulator_time_constant
-        cond0, flow_scale, expo = sp.leak_conductance, self._flow_scale, sp.conductance_exponent
-        c_scale = sp.full_conductance / stroke ** expo
+        cond0, c_full, flow_scale = sp.leak_conductance, sp.full_conductance, self._flow_scale
+        expo, knee, inv_knee = sp.conductance_exponent, sp.knee_sharpness, 1.0 / sp.knee_sharpness
+        inv_curtain = 1.0 / sp.curtain_opening
         y, v = self.y, self.v
         p_tank, q, p_in, mdot_reg = self.p_tank, self.q_line, self.p_in, self.mdot_reg
         f_coil = kf * i
         mdot = 0.0
         for _ in range(self.substeps):
-            # ISO 6358 flow through the opening; C grows progressively with y.
+            # ISO 6358 flow through the opening: C grows progressively with y (contoured
+            # trim) and saturates once the curtain area meets the port area.
             if p_in > p_atm:
                 ratio = p_atm / p_in
-                mdot = (cond0 + c_scale * y ** expo) * flow_scale * p_in
+                sn = (y * inv_curtain) ** expo
+                cond = cond0 + c_full * sn / (1.0 + sn ** knee) ** inv_knee
+                mdot = cond * flow_scale * p_in
                 if ratio > b:
                     x = (ratio - b) / (1.0 - b)
                     mdot *= math.sqrt(1.0 - x * x)
+                f_thrust = thrust * cond * max(0.0, b_star * p_in - p_atm)
             else:
-                mdot = 0.0
+                mdot = f_thrust = 0.0
             # Regulator: droop law with a first-order lag, relieving when above setpoint.
             target = min(max(reg_gain * (p_set - p_tank), -reg_max), reg_max)
             mdot_reg += reg_alpha * (target - mdot_reg)
@@ -240,8 +255,8 @@ class SimulatedValve:
             # Isothermal mass balances of tank and inlet volume.
             p_tank += h * k_tank * (mdot_reg - q)
             p_in += h * k_in * (q - mdot)
-            # Poppet, eq. (3)-(4): coil, pressure force dP pi r^2, jet force.
-            f_drive = f_coil - (p_in - p_atm) * area - c_jet * mdot
+            # Poppet, eq. (3)-(4): coil, pressure force dP pi r^2, flow force F_flow.
+            f_drive = f_coil - (p_in - p_atm) * area - c_jet * mdot + f_thrust
             if v == 0.0:
                 if abs(f_drive) <= fs:
                     continue                     # stuck: friction balances the drive

@@ -1,0 +1,112 @@
+"""
+Figures like the paper's Figs. 3, 6, 7 and 9, as PNG files (matplotlib, Agg backend).
+
+Positions in mm, pressures in MPa, mass flow in g/s, time in ms: the paper's units.
+"""
+
+import os
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _t_ms(record):
+    return np.arange(len(record.position)) / record.sample_rate_hz * 1e3
+
+
+def _position_panel(ax, examples, p_mpa, modes, title):
+    ref_drawn = False
+    for ff, label in modes:
+        item = examples.get((p_mpa, ff))
+        if item is None:
+            continue
+        rec = item[0]
+        t = _t_ms(rec)
+        if not ref_drawn:
+            ax.plot(t, rec.reference * 1e3, 'k--', lw=1, label='reference')
+            ref_drawn = True
+        ax.plot(t, rec.position * 1e3, lw=1.2, label=f'{label} ({rec.rmse_mm:.4f} mm)')
+    ax.set_title(title, fontsize=9)
+    ax.set_ylabel('poppet position [mm]')
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+
+
+def write_figures(run, output_dir):
+    """Write ``fig3.png``, ``fig6.png``, ``fig7.png``, ``fig9.png``; return their paths."""
+    plt = _plt()
+    examples, table = run['examples'], run['table']
+    paths = []
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    item = examples.get((0.3, 'none'))
+    if item is not None:
+        rec, flow = item
+        t = _t_ms(rec)
+        axes[0].plot(t, flow * 1e3)
+        axes[1].plot(t, rec.upstream_pressure / 1e6)
+    axes[0].set_ylabel('mass flow [g/s]')
+    axes[1].set_ylabel('upstream pressure [MPa abs]')
+    axes[1].set_xlabel('time [ms]')
+    axes[0].set_title('Fig. 3: feedback only at 0.30 MPa: the supply drops and rings', fontsize=9)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    paths.append(_save(fig, output_dir, 'fig3.png'))
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    t = np.arange(table.n_samples) / table.sample_rate_hz * 1e3
+    for p, row in zip(table.pressures_pa, table.rows):
+        ax.plot(t, row, lw=1, label=f'{p / 1e6:.2f} MPa')
+    ax.set_xlabel('time [ms]')
+    ax.set_ylabel('feedforward current [A]')
+    ax.set_title('Fig. 6: feedforward rows learned by ILC', fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    paths.append(_save(fig, output_dir, 'fig6.png'))
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 9), sharex=True)
+    _position_panel(axes[0], examples, 0.25, [('none', 'FB only'), ('table', 'table')],
+                    'Fig. 7 (a): 0.250 MPa')
+    _position_panel(axes[1], examples, 0.3, [('none', 'FB only'), ('table', 'table')],
+                    'Fig. 7 (b): 0.300 MPa')
+    _position_panel(axes[2], examples, 0.275, [('row_0.250', 'row 0.250'),
+                                               ('row_0.300', 'row 0.300'),
+                                               ('interpolated', 'interpolated')],
+                    'Fig. 7 (c): 0.275 MPa')
+    axes[2].set_xlabel('time [ms]')
+    paths.append(_save(fig, output_dir, 'fig7.png'))
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 9), sharex=True)
+    _position_panel(axes[0], examples, 0.0, [('none', 'Case 1'), ('ilc_no_air', 'Case 2')],
+                    'Fig. 9 (a): 0.000 MPa')
+    cases = [('none', 'Case 1'), ('ilc_no_air', 'Case 2'), ('interpolated', 'Case 3')]
+    _position_panel(axes[1], examples, 0.275, cases, 'Fig. 9 (b): 0.275 MPa')
+    for ff, label in cases:
+        item = examples.get((0.275, ff))
+        if item is not None:
+            axes[2].plot(_t_ms(item[0]), item[1] * 1e3, lw=1, label=label)
+    axes[2].set_ylabel('mass flow [g/s]')
+    axes[2].set_xlabel('time [ms]')
+    axes[2].set_title('Fig. 9 (c): mass flow at 0.275 MPa', fontsize=9)
+    axes[2].legend(fontsize=7)
+    axes[2].grid(alpha=0.3)
+    paths.append(_save(fig, output_dir, 'fig9.png'))
+    return paths
+
+
+def _save(fig, output_dir, name):
+    path = os.path.join(output_dir, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path

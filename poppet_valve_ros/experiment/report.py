@@ -1,0 +1,152 @@
+"""
+Write ``results.json`` and ``report.md``: our figures beside the paper's, in its units.
+
+The report also checks the targets of the reproduction (DESIGN section 5 and the
+science issue) against the figures and says which hold, so a reader sees at once what
+the run shows and what it does not.
+"""
+
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from poppet_valve_ros.valve_model.params import parameter_table
+
+
+def _row(rows, table, dp, ff):
+    for r in rows:
+        if r['table'] == table and abs(r['dp_init_mpa'] - dp) < 1e-9 and r['ff'] == ff:
+            return r['rmse_mm']
+    return None
+
+
+def check_targets(results):
+    """
+    Evaluate the reproduction targets.
+
+    Returns
+    -------
+    list of (str, bool, str)
+        ``(target, holds, figures)`` per target.
+
+    """
+    rows, learning = results['rows'], results['learning']
+    out = []
+
+    def add(name, ok, detail):
+        out.append((name, bool(ok), detail))
+
+    fb = {float(k): v[0] for k, v in learning.items()}
+    final = {float(k): v[-1] for k, v in learning.items()}
+    bands = {0.0: (0.021, 0.032), 0.25: (0.040, 0.070), 0.3: (0.080, 0.130)}
+    for p, (lo, hi) in bands.items():
+        if p in fb:
+            add(f'feedback only at {p:.3f} MPa within {lo}-{hi} mm', lo <= fb[p] <= hi,
+                f'{fb[p]:.4f} mm')
+    ps = sorted(fb)
+    add('feedback-only RMSE rises with pressure over the table',
+        all(fb[a] < fb[b] for a, b in zip(ps, ps[1:])),
+        ', '.join(f'{p:.2f}: {fb[p]:.4f}' for p in ps))
+    add('ILC floor within 0.002-0.010 mm at every table pressure',
+        all(0.002 <= v <= 0.010 for v in final.values()),
+        ', '.join(f'{p:.2f}: {final[p]:.4f}' for p in ps))
+    cuts = {p: 1.0 - final[p] / fb[p] for p in ps}
+    add('ILC cuts RMSE by >= 80 % at every table pressure', all(c >= 0.8 for c in cuts.values()),
+        ', '.join(f'{p:.2f}: {100 * c:.0f} %' for p, c in cuts.items()))
+    iters = {}
+    for p in ps:
+        curve = learning[f'{p:.3f}']
+        iters[p] = next(j for j, v in enumerate(curve) if v <= 1.1 * curve[-1])
+    add('each pressure within 10 % of its final RMSE in <= 8 iterations',
+        all(v <= 8 for v in iters.values()),
+        ', '.join(f'{p:.2f}: {v}' for p, v in iters.items()))
+    r250 = _row(rows, 'II', 0.275, 'row_0.250')
+    r300 = _row(rows, 'II', 0.275, 'row_0.300')
+    rint = _row(rows, 'II', 0.275, 'interpolated')
+    if None not in (r250, r300, rint):
+        add('at 0.275 MPa the interpolated row beats both neighbours', rint < min(r250, r300),
+            f'interpolated {rint:.4f}, row 0.250 {r250:.4f}, row 0.300 {r300:.4f} mm')
+    c2 = _row(rows, 'III', 0.275, 'ilc_no_air')
+    c3 = _row(rows, 'III', 0.275, 'interpolated')
+    if None not in (c2, c3):
+        add('Case 3 at least 70 % below Case 2 at 0.275 MPa', c3 <= 0.3 * c2,
+            f'Case 2 {c2:.4f}, Case 3 {c3:.4f} mm ({100 * (1 - c3 / c2):.0f} % lower)')
+    evals = [r for r in rows if r['table'] == 'eval' and r['ff'] == 'interpolated']
+    for r in evals:
+        p = r['dp_init_mpa']
+        lower = max((q for q in ps if q <= p), default=None)
+        upper = min((q for q in ps if q >= p), default=None)
+        if lower is None or upper is None:
+            continue
+        floor = max(final[lower], final[upper])
+        add(f'interpolated table at {p:.3f} MPa within 2x the neighbours\' floor',
+            r['rmse_mm'] <= 2.0 * floor, f'{r["rmse_mm"]:.4f} mm against 2 x {floor:.4f} mm')
+    return out
+
+
+def write_json(path, data):
+    """Write ``data`` as JSON atomically (temporary file, fsync, rename)."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.json')
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as stream:
+            json.dump(data, stream, indent=1)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _fmt(x, digits=4):
+    return '-' if x is None else f'{x:.{digits}f}'
+
+
+def render_markdown(results, command, elapsed_s=None, figures=()):
+    """Return the text of ``report.md``."""
+    rows, learning = results['rows'], results['learning']
+    lines = ['# Reproduction of the paper\'s Tables II and III', '',
+             f'Made by `{command}`' + (f' in {elapsed_s:.1f} s.' if elapsed_s else '.'), '',
+             f'Control rate {results["sample_rate_hz"]:.0f} Hz, seed {results["seed"]}, '
+             f'{results["iterations"]} ILC updates per table pressure, each evaluated RMSE the '
+             f'mean of {results["eval_trials"]} trials. RMSE of the measured poppet position '
+             'over the 0.2 s trial, in mm (the paper\'s unit; SI inside).', '']
+    for table, title in (('II', 'Table II: FF control with pressure dependency'),
+                         ('III', 'Table III: three FF controllers'),
+                         ('eval', 'Extra pressures')):
+        sel = [r for r in rows if r['table'] == table]
+        if not sel:
+            continue
+        lines += [f'## {title}', '',
+                  '| dP_init [MPa] | FF | case | RMSE here [mm] | paper [mm] |',
+                  '|---|---|---|---|---|']
+        for r in sel:
+            lines.append(f'| {r["dp_init_mpa"]:.3f} | {r["ff"]} | '
+                         f'{r["case"] if r["case"] is not None else ""} | '
+                         f'{_fmt(r["rmse_mm"])} | {_fmt(r["paper_rmse_mm"])} |')
+        lines.append('')
+    lines += ['## Learning curves', '',
+              '| dP_init [MPa] | RMSE per trial [mm] (first: feedback only) |', '|---|---|']
+    for key, curve in learning.items():
+        lines.append(f'| {key} | ' + ' '.join(f'{v:.4f}' for v in curve) + ' |')
+    lines += ['', '## Targets', '', '| target | holds | figures |', '|---|---|---|']
+    for name, ok, detail in check_targets(results):
+        lines.append(f'| {name} | {"yes" if ok else "NO"} | {detail} |')
+    lines += ['', '## Simulated valve parameters', '',
+              '| parameter | value | unit | source | note |', '|---|---|---|---|---|']
+    for name, value, unit, source, note in parameter_table():
+        lines.append(f'| {name} | {value:.6g} | {unit} | {source} | {note} |')
+    if figures:
+        lines += ['', '## Figures', '']
+        lines += [f'![{os.path.basename(f)}]({os.path.basename(f)})' for f in figures]
+    return '\n'.join(lines) + '\n'
+
+
+def learning_table_dict(table):
+    """Plain mapping of a learned table for ``results.json`` consumers."""
+    return {'pressures_mpa': (np.asarray(table.pressures_pa) / 1e6).tolist(),
+            'sample_rate_hz': table.sample_rate_hz, 'n_samples': int(table.n_samples)}
