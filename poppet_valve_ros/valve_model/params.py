@@ -58,19 +58,19 @@ class SupplyParams:
     regulator_time_constant: float = _p(0.25, 's', 'assumption',
                                         'slow regulator response (Sec. I, [6], [11])')
     regulator_max_flow: float = _p(5.0e-2, 'kg/s', 'assumption', 'regulator capacity')
-    line_length: float = _p(1.5, 'm', 'calibration', 'tank to valve tube length')
+    line_length: float = _p(1.5, 'm', 'assumption', 'tank to valve tube length')
     line_diameter: float = _p(6.0e-3, 'm', 'assumption', 'tube inner diameter')
     line_friction_factor: float = _p(0.025, '1', 'assumption', 'Darcy factor, turbulent')
     filter_resistance: float = _p(2.0e6, 'Pa s/kg', 'calibration',
                                   'linear (laminar) resistance of the supply filter')
     gas_viscosity: float = _p(1.81e-5, 'Pa s', 'assumption', 'air at 20 degC')
-    inlet_volume: float = _p(6.0e-5, 'm^3', 'calibration',
+    inlet_volume: float = _p(6.0e-5, 'm^3', 'assumption',
                              'volume between tube and orifice, sensor block')
     full_conductance: float = _p(6.3e-9, 'm^3/(s Pa)', 'assumption',
                                  'ISO 6358 C of the open valve (0.38 L/(s bar) ANR)')
-    curtain_opening: float = _p(1.8e-4, 'm', 'assumption',
+    curtain_opening: float = _p(1.8e-4, 'm', 'calibration',
                                 'opening y_c where the curtain area meets the port area')
-    conductance_exponent: float = _p(3.0, '1', 'assumption',
+    conductance_exponent: float = _p(3.0, '1', 'calibration',
                                      'n: C grows as (y/y_c)^n below y_c (contoured trim)')
     knee_sharpness: float = _p(2.0, '1', 'assumption',
                                'k of C = C_full s^n / (1 + s^(n k))^(1/k), s = y/y_c')
