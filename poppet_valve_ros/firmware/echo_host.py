@@ -280,12 +280,46 @@ class EchoHost:
         return trace
 
 
+def _lockstep_session(host, args, summary):
+    host.wait_for(lambda f: isinstance(f, ValveState), 10.0)
+    start = time.perf_counter()
+    stop_tick = args.enable_tick + args.ticks - 1
+    trace = host.run_lockstep(stop_tick + 1, sine_policy(args.enable_tick), timeout=30.0,
+                              stop_tick=stop_tick)
+    elapsed = time.perf_counter() - start
+    rows = [row for row in trace if row[0] >= args.enable_tick]
+    summary.update(ticks=len(rows), ticks_per_s=len(trace) / elapsed,
+                   digest=trace_digest(rows), first_tick=trace[0][0] if trace else None)
+    # Stop answering: the watchdog must put the valve in SAFE.
+    t_stop = time.monotonic()
+    state = host.wait_for(lambda f: isinstance(f, ValveState) and f.watchdog_tripped, 2.0)
+    summary['safe_after_s'] = None if state is None else time.monotonic() - t_stop
+    beat = host.wait_for(lambda f: isinstance(f, Heartbeat) and f.node_id == args.node_id,
+                         1.0)
+    summary['heartbeat_state'] = None if beat is None else beat.state.name
+    return len(rows) == args.ticks
+
+
+def _supply_session(host, args, summary):
+    host.wait_for(lambda f: isinstance(f, SupplyState), 2.0)
+    summary['supply_before_pa'] = host.supply.pressure_pa if host.supply else None
+    end = time.monotonic() + args.supply_wait
+    while time.monotonic() < end:
+        host.send_supply(args.supply_pa)
+        host.wait_for(lambda f: False, 0.05)
+    summary['supply_after_pa'] = host.supply.pressure_pa if host.supply else None
+    summary['supply_setpoint_pa'] = host.supply.setpoint_pa if host.supply else None
+    return host.supply is not None
+
+
 def main(argv=None):
     """
     Run a scripted session against a valve and print a JSON summary to stdout.
 
-    The session: a lockstep run of ``--ticks`` ticks with the sine profile (trace digest,
-    tick rate), then a supply setpoint step and the supply pressure before and after.
+    Sessions: ``lockstep`` answers DISABLE up to ``--enable-tick``, then ENABLE with the
+    sine profile for ``--ticks`` ticks (trace digest, tick rate), then stops answering and
+    times the watchdog; ``supply`` sends a supply setpoint for ``--supply-wait`` seconds
+    and reports the supply pressure before and after.
 
     Parameters
     ----------
@@ -302,39 +336,21 @@ def main(argv=None):
     parser.add_argument('--interface', required=True)
     parser.add_argument('--channel', required=True)
     parser.add_argument('--node-id', type=int, default=1)
+    parser.add_argument('--session', choices=('lockstep', 'supply'), default='lockstep')
     parser.add_argument('--ticks', type=int, default=2000)
     parser.add_argument('--enable-tick', type=int, default=50)
     parser.add_argument('--supply-pa', type=float, default=301_325.0)
     parser.add_argument('--supply-wait', type=float, default=1.0)
     args = parser.parse_args(argv)
-    summary = {}
+    summary = {'session': args.session}
     with can.Bus(interface=args.interface, channel=args.channel) as bus:
         host = EchoHost(bus, node_id=args.node_id)
-        host.wait_for(lambda f: isinstance(f, ValveState), 10.0)
-        start = time.perf_counter()
-        stop_tick = args.enable_tick + args.ticks - 1
-        trace = host.run_lockstep(stop_tick + 1, sine_policy(args.enable_tick), timeout=30.0,
-                                  stop_tick=stop_tick)
-        elapsed = time.perf_counter() - start
-        rows = [row for row in trace if row[0] >= args.enable_tick]
-        summary.update(ticks=len(rows), ticks_per_s=len(trace) / elapsed,
-                       digest=trace_digest(rows), first_tick=trace[0][0] if trace else None)
-        # Stop answering: the watchdog must put the valve in SAFE.
-        hb = host.wait_for(lambda f: isinstance(f, Heartbeat) and f.node_id == args.node_id
-                           and f.state.name == 'SAFE', 2.0)
-        summary['safe_after_silence'] = hb is not None
-        host.wait_for(lambda f: isinstance(f, SupplyState), 2.0)
-        summary['supply_before_pa'] = host.supply.pressure_pa if host.supply else None
-        end = time.monotonic() + args.supply_wait
-        while time.monotonic() < end:
-            host.send_supply(args.supply_pa)
-            host.wait_for(lambda f: False, 0.05)
-        summary['supply_after_pa'] = host.supply.pressure_pa if host.supply else None
-        summary['supply_setpoint_pa'] = host.supply.setpoint_pa if host.supply else None
+        session = _lockstep_session if args.session == 'lockstep' else _supply_session
+        ok = session(host, args, summary)
         summary['host_rejects'] = host.rejects
         summary['counters'] = {'%d.%s' % key: value for key, value in host.counters.items()}
     print(json.dumps(summary), flush=True)
-    return 0 if summary['ticks'] == args.ticks else 1
+    return 0 if ok else 1
 
 
 if __name__ == '__main__':

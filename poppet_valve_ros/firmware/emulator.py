@@ -45,7 +45,8 @@ Timing rules.
   GenMsgCycleTime); the multiplexed counter advances by one per heartbeat.
 - SUPPLY_STATE every 10 ms (DBC GenMsgCycleTime): of wall clock in realtime, of simulated
   time in lockstep (every ``round(0.01 * rate_hz)`` ticks), so a lockstep trace is the same
-  frame sequence for a seed and the supply pressure is sampled on the simulation's clock.
+  frame sequence for a seed and the supply pressure is sampled on the simulation's clock;
+  in lockstep also after 100 ms of wall clock without one (the simulation idling).
 
 Receive rules: a frame whose node id (the low 7 bits of the identifier) is neither the
 valve's nor the regulator's is ignored silently; so are extended identifiers and frames at
@@ -472,12 +473,9 @@ class ValveFirmware:
             if self._t_heartbeat <= now:
                 self._t_heartbeat = now + self.heartbeat_period_s
         deadline = self._t_heartbeat
-        if self.config.mode == REALTIME and self._supply_cmd_id is not None:
+        if self._supply_cmd_id is not None:
             if now >= self._t_supply:
                 self._send_supply_state()
-                self._t_supply += self.supply_period_s
-                if self._t_supply <= now:
-                    self._t_supply = now + self.supply_period_s
             deadline = min(deadline, self._t_supply)
         if self.state is FirmwareState.ACTIVE:
             t_trip = self._t_last_valid + self.watchdog_s
@@ -684,6 +682,12 @@ class ValveFirmware:
         self._t_sent = now
 
     def _send_supply_state(self):
+        # Realtime: every supply period of wall clock. Lockstep: every supply period of
+        # simulated time (from _advance), and at least once per heartbeat period of wall
+        # clock, so a host still hears the regulator while the simulation idles.
+        period = (self.supply_period_s if self.config.mode == REALTIME
+                  else self.heartbeat_period_s)
+        self._t_supply = time.monotonic() + period
         pressure = self._sample.supply_pressure_pa if self._sample is not None \
             else self.ambient_pa
         bounds = self._ranges['supply_pressure']

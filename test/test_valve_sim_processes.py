@@ -1,0 +1,96 @@
+"""
+``valve_sim`` as a process, with a host process, over udp_multicast in a namespace and vcan0.
+
+udp_multicast runs only inside the private network namespace of the ``netns`` fixture, so
+nothing leaves its loopback. Both processes are ROS-free and started with plain
+subprocess (``netns.popen`` / ``netns.run``). Figures are printed; run with ``-s``.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import sysconfig
+
+import pytest
+
+#: The installed console script.
+VALVE_SIM = os.path.join(sysconfig.get_path('scripts'), 'valve_sim')
+#: Multicast group of the udp_multicast bus (python-can's default IPv4 group).
+GROUP = '239.74.163.2'
+#: Longest run of one host session [s].
+SESSION_TIMEOUT = 90.0
+#: Ticks traced per lockstep session.
+TICKS = 1000
+
+
+def _start_sim(popen, interface, channel, *extra):
+    cmd = [VALVE_SIM, '--interface', interface, '--channel', channel, '--seed', '11',
+           '--status-period', '1'] + list(extra)
+    return popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _stop_sim(sim):
+    sim.send_signal(signal.SIGTERM)
+    try:
+        _, err = sim.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        sim.kill()
+        _, err = sim.communicate()
+        pytest.fail('valve_sim did not stop on SIGTERM:\n%s' % err)
+    assert sim.returncode == 0, err
+    lines = [line for line in err.splitlines() if line.startswith('valve_sim node')]
+    assert lines, err
+    return lines[-1]
+
+
+def _host(run, interface, channel, *extra):
+    cmd = [sys.executable, '-m', 'poppet_valve_ros.firmware.echo_host', '--interface',
+           interface, '--channel', channel] + list(extra)
+    result = run(cmd, capture_output=True, text=True, timeout=SESSION_TIMEOUT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _sessions(popen, run, interface, channel):
+    digests = []
+    for _ in range(2):
+        # 5 Hz idle pace: before the ENABLE tick the host's answers, not the clock, pace.
+        sim = _start_sim(popen, interface, channel, '--idle-rate', '5')
+        try:
+            summary = _host(run, interface, channel, '--ticks', str(TICKS))
+        finally:
+            status = _stop_sim(sim)
+        print('\n%s lockstep across processes: %d ticks at %.0f ticks/s, SAFE %.0f ms after '
+              'the host went silent (heartbeat %s)\n  %s'
+              % (interface, summary['ticks'], summary['ticks_per_s'],
+                 1e3 * summary['safe_after_s'], summary['heartbeat_state'], status))
+        assert summary['ticks'] == TICKS
+        assert summary['safe_after_s'] is not None and summary['safe_after_s'] < 0.3
+        assert summary['heartbeat_state'] == 'SAFE'
+        digests.append(summary['digest'])
+    assert digests[0] == digests[1], 'same seed, same commands: the same trace'
+    sim = _start_sim(popen, interface, channel, '--mode', 'realtime', '--rate', '1000')
+    try:
+        summary = _host(run, interface, channel, '--session', 'supply', '--supply-pa',
+                        '301325', '--supply-wait', '0.8')
+    finally:
+        status = _stop_sim(sim)
+    print('%s supply: %.0f -> %.0f Pa (setpoint echo %.1f Pa)\n  %s'
+          % (interface, summary['supply_before_pa'], summary['supply_after_pa'],
+             summary['supply_setpoint_pa'], status))
+    assert summary['supply_setpoint_pa'] == pytest.approx(301_325.0, abs=0.1)
+    assert summary['supply_after_pa'] > summary['supply_before_pa'] + 5_000.0
+
+
+@pytest.mark.slow
+@pytest.mark.netns
+def test_valve_sim_process_over_udp_multicast_in_namespace(netns):
+    _sessions(netns.popen, netns.run, 'udp_multicast', GROUP)
+
+
+@pytest.mark.slow
+@pytest.mark.vcan
+def test_valve_sim_process_over_vcan(vcan):
+    _sessions(subprocess.Popen, subprocess.run, 'socketcan', vcan)
