@@ -52,15 +52,13 @@ class IlcUpdate:
     q_cutoff_hz : float
         ``omega_0 / 2 pi`` of eq. (9) [Hz]; paper 300 Hz.
     learning_gain : float within (0, 2)
-        Scale of ``L e``; 1 is the paper's law as written. Default 0.5: with air, the
-        poppet-pressure coupling makes the true process sensitivity differ from the
-        nominal one around 20-30 Hz, and the unity-gain law then diverges slowly in the
-        simulation; 0.5 keeps ``|1 - gain L P|`` below 1 there.
+        Scale of ``L e``; 1 (default) is the paper's law. Below 1 learning is slower but
+        more robust to a process sensitivity that differs from the nominal one.
 
     """
 
     def __init__(self, sample_rate_hz=16_000.0, gains=PidGains(), plant=NominalPlant(),
-                 q_cutoff_hz=300.0, learning_gain=0.5):
+                 q_cutoff_hz=300.0, learning_gain=1.0):
         if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
             raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
         if not (math.isfinite(q_cutoff_hz) and 0 < q_cutoff_hz < sample_rate_hz / 2):

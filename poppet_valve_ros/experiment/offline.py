@@ -64,7 +64,7 @@ class ExperimentConfig:
     eval_pressures_mpa: tuple = ()
     seed: int = 1
     sample_rate_hz: float = 16_000.0
-    learning_gain: float = 0.5
+    learning_gain: float = 1.0
     supply_tolerance_pa: float = 1_500.0
     supply_settle_time: float = 0.3
     max_wait: float = 20.0

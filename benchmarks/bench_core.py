@@ -1,0 +1,76 @@
+"""
+Speed of the ROS-free core; prints figures, asserts nothing.
+
+Run: ``.venv/bin/python benchmarks/bench_core.py`` (add ``--full`` for the whole offline
+reproduction). Figures: one ILC update of a 3,200-sample trial [ms]; the simulated
+valve alone and valve plus control loop, in samples per second and as a multiple of
+real time at 16 kHz; the offline reproduction [s].
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from poppet_valve_ros.controllers.control_loop import ControlLoop
+from poppet_valve_ros.controllers.ilc import IlcUpdate
+from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.valve_model.valve import SimulatedValve
+
+RATE_HZ = 16_000.0
+
+
+def bench_ilc(repeats=200):
+    """Return the median time of one ILC update of a 3,200-sample trial [s]."""
+    rng = np.random.default_rng(1)
+    ilc = IlcUpdate(RATE_HZ)
+    f = rng.normal(0, 0.01, 3200)
+    e = rng.normal(0, 1e-5, 3200)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ilc.update(f, e)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def bench_valve(seconds=2.0, with_loop=False):
+    """Return samples per second of the valve (optionally with the control loop)."""
+    ref = paper_reference(RATE_HZ)
+    valve = SimulatedValve(seed=1)
+    valve.reset(supply_gauge_pa=300_000.0, position_m=ref.start)
+    loop = ControlLoop(ref)
+    loop.enable()
+    loop.auto_repeat = True
+    n = int(seconds * RATE_HZ)
+    m = valve.step(0.0)
+    t0 = time.perf_counter()
+    if with_loop:
+        for _ in range(n):
+            m = valve.step(loop.step(m.position_m, m.upstream_pressure_pa))
+    else:
+        for k in range(n):
+            m = valve.step(0.3 + 0.01 * (k % 40 < 20))
+    return n / (time.perf_counter() - t0)
+
+
+def main():
+    """Print the figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument('--full', action='store_true', help='also time the offline run')
+    args = parser.parse_args()
+    print(f'ILC update, 3,200 samples:          {bench_ilc() * 1e3:8.2f} ms (median)')
+    for with_loop in (False, True):
+        rate = bench_valve(with_loop=with_loop)
+        name = 'valve + control loop' if with_loop else 'simulated valve alone'
+        print(f'{name:<34} {rate:8.0f} samples/s = {rate / RATE_HZ:5.1f} x real time at 16 kHz')
+    if args.full:
+        from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
+
+        t0 = time.perf_counter()
+        run_offline(ExperimentConfig())
+        print(f'offline reproduction (defaults):    {time.perf_counter() - t0:8.1f} s')
+
+
+if __name__ == '__main__':
+    main()
