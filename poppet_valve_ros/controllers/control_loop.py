@@ -78,8 +78,8 @@ class TrialRecord:
 
     @property
     def rmse_mm(self):
-        """RMSE of the position error [mm] (paper units)."""
-        return rmse_mm(self.error)
+        """Return the RMSE of the position error [mm] (paper units); NaN if empty."""
+        return rmse_mm(self.error) if self.error.size else float('nan')
 
 
 class ControlLoop:
@@ -178,7 +178,7 @@ class ControlLoop:
         elif not enabled:
             if self.phase is Phase.TRIAL:
                 self.mark_fault('disabled during the trial')
-                self._finish_trial()
+                self._finish_trial(self._k)
             self.phase = Phase.DISABLED
 
     def mark_fault(self, reason):
@@ -227,7 +227,7 @@ class ControlLoop:
             self._rec_u[k] = u
             self._rec_p[k] = upstream_pressure_pa
             if k + 1 >= self._ref_array.size:
-                self._finish_trial()
+                self._finish_trial(k + 1)
             else:
                 self._k = k + 1
             return u
@@ -276,8 +276,8 @@ class ControlLoop:
         self.phase = Phase.TRIAL
         self._k = 0
 
-    def _finish_trial(self):
-        k = self._k + 1
+    def _finish_trial(self, k):
+        """Close the trial after its first ``k`` recorded samples."""
         ref = self._ref_array[:k]
         y = self._rec_y[:k]
         if k < self._ref_array.size:
@@ -286,8 +286,8 @@ class ControlLoop:
             self.trial_id, self._dp_init, self.sample_rate_hz, self.reference.name,
             ref.copy(), y.copy(), ref - y, self._ff[:k].copy(), self._rec_u[:k].copy(),
             self._rec_p[:k].copy(), list(self._faults)))
-        self._settle_from = float(ref[-1])
-        self._settle_ff = float(self._ff[k - 1])
+        self._settle_from = float(ref[-1]) if k else self.reference.start
+        self._settle_ff = float(self._ff[k - 1]) if k else 0.0
         self.phase = Phase.SETTLE
         self._k = 0
 
