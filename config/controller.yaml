@@ -1,0 +1,35 @@
+# Parameters of the controller node (README "Nodes"): `controller --ros-args --params-file
+# config/controller.yaml`. SI units (m, A, s, Pa). Values are the paper's (Sec. VI-C) and
+# the defaults of poppet_valve_ros.controllers.control_loop.ControlLoop.
+controller:
+  ros__parameters:
+    # PID of eq. (8): C(s) = kp + ki/s + kd s/(td s + 1), input error [m], output [A].
+    kp: 442.0                   # [A/m]
+    ki: 10000.0                 # [A/(m s)]
+    kd: 0.819                   # [A s/m]
+    td: 0.00066                 # [s]
+    current_limit: 2.0          # [A], symmetric
+    dither_amplitude: 0.04      # [A], 0 disables
+    dither_frequency_hz: 400.0  # [Hz]
+    reference:
+      type: paper               # paper | step | ramp (start..duration ignored for paper)
+      start: 0.00004            # [m]
+      end: 0.00032              # [m]
+      rise_time: 0.004          # [s] (ramp time for 'ramp')
+      delay: 0.02               # [s]
+      duration: 0.2             # [s]
+    sample_rate_hz: 16000.0     # rate of valve/state [Hz]: 16000 in lockstep
+    hold_time: 0.1              # [s]
+    pressure_window: 0.05       # [s], <= hold_time
+    settle_time: 0.05           # [s]
+    hold_tolerance: 0.000012    # [m]
+    ambient_pressure_pa: 101325.0
+    auto_repeat: false
+    start_enabled: false
+    max_sample_gap: 0.0         # [s]; 0 off (lockstep stamps are wall clock)
+    command_deadline: 0.0       # [s]; 0 off (lockstep waits for every command)
+    table:
+      # Row pressures dP_init [Pa] (paper Sec. V-B). `rows` unset: all-zero rows (feedback
+      # only); the ilc node writes a learned file of the same form (table_file).
+      pressures_pa: [0.0, 50000.0, 100000.0, 150000.0, 200000.0, 250000.0, 300000.0]
+      sample_rate_hz: 16000.0

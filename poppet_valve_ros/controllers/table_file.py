@@ -1,0 +1,208 @@
+"""
+Lookup tables as ROS parameter values and as ROS 2 parameter files, without ROS.
+
+A table travels as three parameters (``table.pressures_pa``, ``table.rows`` row-major,
+``table.sample_rate_hz``) and is saved as a parameter file in the standard form
+``<node>: ros__parameters: table: {...}`` that ``controller --ros-args --params-file``
+loads. Files are written atomically (temporary file in the same directory, fsync,
+rename, fsync of the directory), so a reader (or a restart after ``kill -9``) sees either
+the previous complete file or the new complete one, never a torn one. The YAML is
+written here with the standard library only; floats always carry a ``.`` so that YAML
+1.1 loaders (PyYAML, rcl's libyaml parser) read them as floats, never as strings.
+"""
+
+import math
+import os
+import tempfile
+
+import numpy as np
+
+from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.errors import ValveConfigError
+
+#: Parameter names of a table (prefix ``table.``).
+PRESSURES = 'table.pressures_pa'
+ROWS = 'table.rows'
+RATE = 'table.sample_rate_hz'
+
+
+def table_from_parameters(pressures_pa, rows, sample_rate_hz, n_samples=None,
+                          current_limit=None):
+    """
+    Build a table from its parameter values.
+
+    Parameters
+    ----------
+    pressures_pa : sequence of float
+        Row pressures [Pa], strictly increasing; empty means no table.
+    rows : sequence of float
+        Rows flattened row-major [A]; empty means all-zero rows of ``n_samples``.
+    sample_rate_hz : float
+        Rate of the rows [Hz].
+    n_samples : int, optional
+        Samples per row when ``rows`` is empty.
+    current_limit : float, optional
+        Largest allowed ``|value|`` [A].
+
+    Returns
+    -------
+    LookupTable or None
+        ``None`` when ``pressures_pa`` is empty, or ``rows`` is empty without ``n_samples``.
+
+    Raises
+    ------
+    ValveConfigError
+        With the reason: unsorted pressures, a row length that does not divide, NaN,
+        a value beyond the current limit, a bad rate.
+
+    """
+    p = [float(x) for x in pressures_pa]
+    flat = np.asarray(list(rows), dtype=float)
+    if not p:
+        if flat.size:
+            raise ValveConfigError(f'{ROWS} holds {flat.size} values but {PRESSURES} is empty')
+        return None
+    if flat.size == 0:
+        if n_samples is None:
+            return None
+        return LookupTable(p, np.zeros((len(p), int(n_samples))), float(sample_rate_hz),
+                           current_limit=current_limit)
+    if flat.size % len(p):
+        raise ValveConfigError(f'{ROWS} holds {flat.size} values, not a multiple of the '
+                               f'{len(p)} pressures of {PRESSURES}')
+    return LookupTable(p, flat.reshape(len(p), -1), float(sample_rate_hz),
+                       current_limit=current_limit)
+
+
+def table_to_parameters(table):
+    """
+    Return ``{name: value}`` of the three table parameters (plain floats and lists).
+
+    Parameters
+    ----------
+    table : LookupTable
+        The table.
+
+    Returns
+    -------
+    dict
+        ``table.pressures_pa`` [Pa], ``table.rows`` [A] row-major, ``table.sample_rate_hz``.
+
+    """
+    return {PRESSURES: [float(x) for x in table.pressures_pa],
+            ROWS: [float(x) for x in table.rows.reshape(-1)],
+            RATE: float(table.sample_rate_hz)}
+
+
+def yaml_float(value):
+    """
+    Format a float so YAML 1.1 reads it back as a float, exactly (``repr`` digits).
+
+    Raises
+    ------
+    ValveConfigError
+        For NaN or infinity (a table never holds them).
+
+    """
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValveConfigError(f'cannot write the non-finite value {value!r}')
+    text = repr(value)
+    if 'e' in text and '.' not in text:
+        mantissa, exponent = text.split('e')
+        text = f'{mantissa}.0e{exponent}'
+    elif '.' not in text and 'e' not in text:
+        text += '.0'
+    return text
+
+
+def _yaml_value(value):
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return yaml_float(value)
+    if isinstance(value, str):
+        return "'" + value.replace("'", "''") + "'"
+    values = list(value)
+    if not values:
+        raise ValveConfigError('an empty list has no parameter type; leave it out')
+    return '[' + ', '.join(_yaml_value(v) for v in values) + ']'
+
+
+def parameter_file_text(node_name, parameters):
+    """
+    Render ``{dotted.name: value}`` as a ROS 2 parameter file for ``node_name``.
+
+    Parameters
+    ----------
+    node_name : str
+        Key of the node, e.g. ``controller``, ``/ns/controller`` or ``/**/controller``.
+    parameters : dict
+        Dotted parameter names to bool, int, float, str or non-empty lists of those.
+
+    Returns
+    -------
+    str
+        The YAML text, nested by the dots of the names.
+
+    """
+    tree = {}
+    for name, value in parameters.items():
+        node = tree
+        *path, leaf = name.split('.')
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    lines = [f"'{node_name}':", '  ros__parameters:']
+
+    def emit(mapping, indent):
+        for key in sorted(mapping):
+            value = mapping[key]
+            if isinstance(value, dict):
+                lines.append(f'{" " * indent}{key}:')
+                emit(value, indent + 2)
+            else:
+                lines.append(f'{" " * indent}{key}: {_yaml_value(value)}')
+
+    emit(tree, 4)
+    return '\n'.join(lines) + '\n'
+
+
+def write_atomically(path, text):
+    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename, dir fsync)."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.yaml')
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def write_table_file(path, table, node_name='controller'):
+    """
+    Save ``table`` atomically as a parameter file of ``node_name``.
+
+    Parameters
+    ----------
+    path : str
+        Target file; its directory must exist.
+    table : LookupTable
+        The table to save.
+    node_name : str
+        Key of the node in the file (the controller's name).
+
+    """
+    write_atomically(path, parameter_file_text(node_name, table_to_parameters(table)))

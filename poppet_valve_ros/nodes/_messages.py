@@ -1,0 +1,106 @@
+"""
+Message conversions shared by the controller and ilc nodes (no node, no maths).
+
+Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one message per trial
+(rclpy has no intra-process path or loaned messages: DESIGN section 7)::
+
+    data[0]  trial id                      layout.data_offset = 4 (these header values)
+    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 2,
+    data[2]  sample period [s]                            stride 2 n   (rows: f, e)
+    data[3]  valid flag (1.0 valid, 0.0)   layout.dim[1]: label 'samples' or
+    data[4 : 4 + n]       feedforward f [A]               'samples;faults:<r1>; <r2>',
+    data[4 + n : 4 + 2n]  error e = y_ref - y [m]         size n, stride n
+
+so ``data[4:]`` is the 2 x n row-major array (feedforward, error) of the trial, and the
+faults that made the trial invalid travel with it in the label of ``dim[1]``.
+"""
+
+import numpy as np
+from poppet_valve_ros.controllers.control_loop import TrialRecord
+from poppet_valve_ros.errors import ValveConfigError
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import MultiArrayDimension
+
+#: Joint name of the poppet, as in ``valve/state``.
+JOINT = 'poppet'
+#: Header values before the arrays of a trial message.
+HEADER_VALUES = 4
+_REFERENCE = 'reference:'
+_SAMPLES = 'samples'
+_FAULTS = ';faults:'
+
+
+def pack_trial(record):
+    """Return the ``Float64MultiArray`` of a :class:`TrialRecord` (layout above)."""
+    n = len(record.error)
+    msg = Float64MultiArray()
+    msg.layout.data_offset = HEADER_VALUES
+    faults = (_FAULTS + '; '.join(record.faults)) if record.faults else ''
+    msg.layout.dim = [
+        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=2, stride=2 * n),
+        MultiArrayDimension(label=_SAMPLES + faults, size=n, stride=n)]
+    data = np.empty(HEADER_VALUES + 2 * n)
+    data[:HEADER_VALUES] = (record.trial_id, record.dp_init_pa,
+                            1.0 / record.sample_rate_hz, 1.0 if record.is_valid else 0.0)
+    data[HEADER_VALUES:HEADER_VALUES + n] = record.feedforward
+    data[HEADER_VALUES + n:] = record.error
+    msg.data = data.tolist()
+    return msg
+
+
+def unpack_trial(msg):
+    """
+    Rebuild a :class:`TrialRecord` from a trial message (reference/position not carried).
+
+    Raises
+    ------
+    ValveConfigError
+        When the layout is not the one above.
+
+    """
+    dims = msg.layout.dim
+    if (len(dims) != 2 or msg.layout.data_offset != HEADER_VALUES or dims[0].size != 2
+            or not dims[0].label.startswith(_REFERENCE)
+            or not dims[1].label.startswith(_SAMPLES)):
+        raise ValveConfigError('controller/trial message does not have the trial layout')
+    n = dims[1].size
+    data = np.asarray(msg.data, dtype=float)
+    if data.size != HEADER_VALUES + 2 * n or n == 0:
+        raise ValveConfigError(f'trial message holds {data.size} values, expected '
+                               f'{HEADER_VALUES} + 2 * {n}')
+    trial_id, dp_init, period, valid = data[:HEADER_VALUES]
+    label = dims[1].label
+    faults = label[label.index(_FAULTS) + len(_FAULTS):].split('; ') if _FAULTS in label \
+        else []
+    if valid < 0.5 and not faults:
+        faults = ['marked invalid']
+    ff = data[HEADER_VALUES:HEADER_VALUES + n].copy()
+    err = data[HEADER_VALUES + n:].copy()
+    empty = np.full(n, np.nan)
+    return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
+                       dims[0].label[len(_REFERENCE):], empty, empty.copy(), err, ff,
+                       empty.copy(), empty.copy(), faults)
+
+
+def joint_state(stamp, position, effort=None):
+    """Return a one-joint ``JointState`` (joint ``poppet``) with ``stamp``."""
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = [JOINT]
+    msg.position = [float(position)]
+    if effort is not None:
+        msg.effort = [float(effort)]
+    return msg
+
+
+def table_parameters(values):
+    """Return rclpy ``Parameter`` objects of ``{name: value}`` (floats or float lists)."""
+    out = []
+    for name, value in values.items():
+        if isinstance(value, (list, tuple)):
+            out.append(Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in value]))
+        else:
+            out.append(Parameter(name, Parameter.Type.DOUBLE, float(value)))
+    return out
