@@ -1,0 +1,157 @@
+"""ControlLoop trial manager driving the SimulatedValve at 16 kHz (fixed seeds)."""
+
+import numpy as np
+from poppet_valve_ros.controllers.control_loop import ControlLoop, Phase
+from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.valve_model.pneumatics import P_ATM
+from poppet_valve_ros.valve_model.valve import SimulatedValve
+import pytest
+
+FS = 16_000.0
+SEED = 11
+
+
+class Bench:
+    """Valve and loop stepped together; remembers phases and measured positions."""
+
+    def __init__(self, gauge_pa=0.2e6, seed=SEED, table=None):
+        self.reference = paper_reference(FS)
+        self.valve = SimulatedValve(sample_rate_hz=FS, seed=seed)
+        self.valve.reset(supply_gauge_pa=gauge_pa, position_m=self.reference.start)
+        self.loop = ControlLoop(self.reference, table=table)
+        self.m = self.valve.step(0.0)
+        self.phases = []
+        self.positions = []
+        self.commands = []
+
+    def step(self, n=1):
+        for _ in range(n):
+            u = self.loop.step(self.m.position_m, self.m.upstream_pressure_pa)
+            self.commands.append(u)
+            self.phases.append(self.loop.phase)
+            self.positions.append(self.m.position_m)
+            self.m = self.valve.step(u)
+
+    def run_until_record(self, limit=20_000):
+        for _ in range(limit):
+            self.step()
+            done = self.loop.pop_completed()
+            if done:
+                return done[0]
+        raise AssertionError('no trial finished')
+
+
+def _const_table(value, n=3200, rate=FS):
+    return LookupTable([0.0, 0.15e6, 0.3e6], np.full((3, n), value), rate, current_limit=2.0)
+
+
+def test_disabled_loop_outputs_zero():
+    bench = Bench()
+    bench.loop.request_trial()
+    bench.step(2000)
+    assert bench.loop.phase is Phase.DISABLED
+    assert all(u == 0.0 for u in bench.commands)
+    assert bench.loop.pop_completed() == []
+
+
+def test_no_trial_without_request():
+    bench = Bench()
+    bench.loop.enable()
+    bench.step(4000)
+    assert all(p is Phase.HOLD for p in bench.phases)
+
+
+def test_trial_starts_after_hold_time_and_settled_hold_and_records_3200_samples():
+    bench = Bench(gauge_pa=0.2e6)
+    loop = bench.loop
+    loop.enable()
+    loop.request_trial()
+    record = bench.run_until_record()
+    phases = bench.phases
+    start = next(k for k, p in enumerate(phases) if p is Phase.TRIAL) - 1
+    print('trial started at tick', start, 'dp_init', record.dp_init_pa, 'Pa,',
+          f'RMSE {record.rmse_mm:.4f} mm')
+    # hold_time 0.1 s at 16 kHz = 1600 ticks (ControlLoop default).
+    assert start + 1 >= 1600
+    # Settled hold: |y_ref - y| <= 12 um over the 0.05 s pressure window before it.
+    window = np.array(bench.positions[start + 1 - 800:start + 1])
+    assert np.max(np.abs(window - bench.reference.start)) <= loop.hold_tolerance
+    assert len(record.position) == 3200 and len(record.error) == 3200
+    assert len(record.feedforward) == 3200 and len(record.current) == 3200
+    assert record.sample_rate_hz == FS and record.reference_name == 'paper'
+    assert record.is_valid and record.faults == []
+    # dP_init: mean upstream gauge pressure over the window, the supply 0.2 MPa gauge.
+    assert record.dp_init_pa == pytest.approx(0.2e6, abs=2_000.0)
+    np.testing.assert_allclose(record.error, record.reference - record.position)
+    np.testing.assert_array_equal(record.feedforward, 0.0)    # no table: no feedforward
+    assert np.max(np.abs(record.current)) <= 2.0
+    # Then: settle, and back to hold.
+    bench.step(900)
+    assert loop.phase is Phase.HOLD
+
+
+def test_table_set_during_a_trial_applies_to_the_next():
+    bench = Bench(gauge_pa=0.0, table=_const_table(0.01))
+    loop = bench.loop
+    loop.enable()
+    loop.request_trial()
+    while loop.phase is not Phase.TRIAL:
+        bench.step()
+    bench.step(100)
+    loop.set_table(_const_table(-0.01))
+    assert loop.table.rows[0, 0] == 0.01                 # still the old one in use
+    first = bench.run_until_record()
+    np.testing.assert_allclose(first.feedforward, 0.01, rtol=1e-12)
+    loop.request_trial()
+    second = bench.run_until_record()
+    np.testing.assert_allclose(second.feedforward, -0.01, rtol=1e-12)
+    assert second.trial_id == first.trial_id + 1
+    assert loop.table.rows[0, 0] == -0.01
+
+
+def test_disable_mid_trial_gives_faulty_record():
+    bench = Bench(gauge_pa=0.0)
+    loop = bench.loop
+    loop.enable()
+    loop.request_trial()
+    while loop.phase is not Phase.TRIAL:
+        bench.step()
+    bench.step(500)
+    loop.enable(False)
+    records = loop.pop_completed()
+    assert len(records) == 1
+    record = records[0]
+    print('faults:', record.faults)
+    assert not record.is_valid
+    assert any('disabled' in f for f in record.faults)
+    assert len(record.position) < 3200
+    assert loop.step(1e-4, P_ATM) == 0.0
+    assert loop.phase is Phase.DISABLED
+
+
+@pytest.mark.parametrize('table', [_const_table(0.0, n=1600),
+                                   _const_table(0.0, n=200, rate=1_000.0),
+                                   _const_table(0.0, n=3200, rate=1_000.0)],
+                         ids=['wrong-length', 'wrong-rate', 'wrong-rate-same-length'])
+def test_set_table_rejects_incompatible_table(table):
+    loop = ControlLoop(paper_reference(FS))
+    with pytest.raises(ValveConfigError):
+        loop.set_table(table)
+    with pytest.raises(ValveConfigError):
+        ControlLoop(paper_reference(FS), table=table)
+
+
+def test_set_table_rejects_non_table():
+    loop = ControlLoop(paper_reference(FS))
+    with pytest.raises(ValveConfigError):
+        loop.set_table(np.zeros((3, 3200)))
+
+
+@pytest.mark.parametrize('kwargs', [{'hold_time': 0.0}, {'settle_time': -1.0},
+                                    {'pressure_window': 0.2, 'hold_time': 0.1},
+                                    {'hold_tolerance': 0.0}])
+def test_control_loop_rejects_bad_settings(kwargs):
+    with pytest.raises(ValveConfigError):
+        ControlLoop(paper_reference(FS), **kwargs)
