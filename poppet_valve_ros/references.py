@@ -149,4 +149,5 @@ def from_spec(spec, sample_rate_hz=16_000.0):
     try:
         return builders[kind](sample_rate_hz=sample_rate_hz, **spec)
     except TypeError as exc:
-        raise ValveConfigError(f'bad keys for reference {kind!r}: {exc}') from exc
+        raise ValveConfigError(f'unknown or missing keys for reference {kind!r}: {exc}'
+                               ) from exc

@@ -98,7 +98,7 @@ def test_kwargs_callables_reject_unknown_keywords(name):
     with pytest.raises(Exception) as info:
         KWARGS_PROBES[name]()
     print(name, '->', type(info.value).__name__, info.value)
-    assert isinstance(info.value, (TypeError, ValueError, AttributeError))
+    assert isinstance(info.value, (TypeError, ValueError))
     assert 'colour' in str(info.value)
 
 

@@ -110,8 +110,6 @@ def test_from_spec_rejects_unknown_keys(spec):
     assert 'amplitude' in str(info.value) or "'rise'" in str(info.value)
 
 
-@pytest.mark.xfail(strict=True, reason='core bug (message): from_spec reports an unknown key '
-                   'as "bad keys ... unexpected keyword argument", without the word "unknown"')
 def test_from_spec_unknown_key_message_says_unknown():
     with pytest.raises(ValveConfigError, match='unknown'):
         from_spec({'type': 'paper', 'amplitude': 1.0})

@@ -187,8 +187,6 @@ def test_resampled_keeps_duration_constant_and_smooth_rows(src, dst):
     assert err.max() < 2e-2
 
 
-@pytest.mark.xfail(strict=True, reason='core bug: the even-width moving average of '
-                   'LookupTable.resampled is centred half an old sample late, not zero-phase')
 @pytest.mark.parametrize('src, dst', [(2e3, 1e3), (16e3, 1e3)])
 def test_downsampling_is_zero_phase(src, dst):
     # The docstring promises a zero-phase moving average: a zero-phase average of a

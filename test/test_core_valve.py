@@ -117,9 +117,6 @@ def test_zero_supply_keeps_atmospheric_within_a_trial():
     assert valve.mass_flow_kg_s == 0.0 or valve.p_in > P_ATM
 
 
-@pytest.mark.xfail(strict=True, reason='core bug: at 0 Pa gauge setpoint the supply drift '
-                   'moves the regulator setpoint, the relieving regulator pulls the tank '
-                   'below atmospheric (about -600 Pa with seed 0 after 2 s) or fills it')
 def test_zero_supply_stays_atmospheric_over_seconds():
     valve = SimulatedValve(seed=0)
     valve.reset(supply_gauge_pa=0.0, position_m=0.0)

@@ -169,10 +169,15 @@ class LookupTable:
         if ratio > 1.0:
             width = int(round(ratio))
             if width > 1:
-                kernel = np.ones(width) / width
-                rows = np.array([np.convolve(np.pad(r, (width // 2, width - 1 - width // 2),
-                                                    mode='edge'), kernel, mode='valid')
-                                 for r in rows])
+                # A symmetric (odd-length) window keeps the average zero-phase: an even
+                # width w becomes w + 1 taps with half weights at both ends.
+                if width % 2:
+                    kernel = np.ones(width) / width
+                else:
+                    kernel = np.concatenate([[0.5], np.ones(width - 1), [0.5]]) / width
+                half = len(kernel) // 2
+                rows = np.array([np.convolve(np.pad(r, (half, half), mode='edge'), kernel,
+                                             mode='valid') for r in rows])
         t_old = np.arange(self.n_samples) / self.sample_rate_hz
         t_new = np.arange(n_new) / sample_rate_hz
         new_rows = np.array([np.interp(t_new, t_old, r) for r in rows])

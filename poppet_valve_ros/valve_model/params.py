@@ -195,11 +195,18 @@ class ValveParams:
     def replace(self, **groups):
         """Return a copy with some fields replaced, e.g. poppet={'mass': 3e-3}."""
         kwargs = {}
+        known = {'poppet', 'supply', 'sensors', 'variation', 'physics_rate_hz'}
         for name, changes in groups.items():
+            if name not in known:
+                raise ValveConfigError(f'unknown valve parameter group {name!r}; known: '
+                                       f'{sorted(known)}')
             if name == 'physics_rate_hz':
                 kwargs[name] = changes
-            else:
+                continue
+            try:
                 kwargs[name] = replace(getattr(self, name), **changes)
+            except TypeError as exc:
+                raise ValveConfigError(f'unknown {name} parameter: {exc}') from exc
         return replace(self, **kwargs)
 
 

@@ -222,7 +222,9 @@ class SimulatedValve:
         lam, kt, inert = self._r_lam, self._k_turb, self._line_inertance_inv
         rf = sp.filter_resistance
         k_tank, k_in = rt / sp.tank_volume, rt / sp.inlet_volume
-        p_set = p_atm + self.supply_setpoint_gauge_pa + self._supply_offset
+        # The drift acts on a set regulator only; a regulator never goes below ambient.
+        gauge = self.supply_setpoint_gauge_pa
+        p_set = p_atm + (max(0.0, gauge + self._supply_offset) if gauge > 0.0 else 0.0)
         reg_gain, reg_max = sp.regulator_gain, sp.regulator_max_flow
         reg_alpha = h / sp.regulator_time_constant
         cond0, c_full, flow_scale = sp.leak_conductance, sp.full_conductance, self._flow_scale
