@@ -1,0 +1,59 @@
+"""The ``experiment`` command end to end: offline run, outputs, bad arguments."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROW_KEYS = {'table', 'dp_init_mpa', 'ff', 'case', 'rmse_mm', 'paper_rmse_mm'}
+
+
+def run_experiment(*args, timeout=300):
+    """Run ``python -m poppet_valve_ros.experiment.experiment ARGS``; return the process."""
+    return subprocess.run([sys.executable, '-m', 'poppet_valve_ros.experiment.experiment',
+                           *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_offline_run_writes_results_report_and_figures(tmp_path):
+    out = tmp_path / 'run'
+    proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
+                          '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3')
+    print(proc.stderr[-600:])
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads((out / 'results.json').read_text())
+    assert results['sample_rate_hz'] == 16_000.0
+    assert set(results['learning']) == {'0.000', '0.050', '0.100', '0.150', '0.200',
+                                        '0.250', '0.300'}
+    assert all(len(curve) == 3 for curve in results['learning'].values())
+    tables = [r['table'] for r in results['rows']]
+    assert tables.count('II') == 7 and tables.count('III') == 5 and tables.count('eval') == 3
+    for row in results['rows']:
+        assert ROW_KEYS <= set(row)
+        assert row['rmse_mm'] > 0.0
+    report = (out / 'report.md').read_text()
+    assert '0.0546' in report and 'Table III' in report and '## Targets' in report
+    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png'):
+        data = (out / name).read_bytes()
+        assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000, name
+    assert not [f for f in os.listdir(out) if f.startswith('.tmp-')]
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--offline', '--iterations', '-1'], 'iterations'),
+    (['--offline', '--eval-pressures', '0.9'], 'pressures'),
+    (['--offline', '--config', '/nonexistent/valve.yaml'], 'cannot read'),
+    (['--offline', '--bogus'], 'unrecognized arguments'),
+])
+def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):
+    proc = run_experiment(*args, '--output', str(tmp_path / 'x'), timeout=60)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert not (tmp_path / 'x' / 'results.json').exists()
+
+
+def test_without_offline_says_issue_6(tmp_path):
+    proc = run_experiment('--output', str(tmp_path), timeout=60)
+    assert proc.returncode == 2 and 'issue 6' in proc.stderr
