@@ -206,3 +206,53 @@ def write_table_file(path, table, node_name='controller'):
 
     """
     write_atomically(path, parameter_file_text(node_name, table_to_parameters(table)))
+
+
+def read_table_file(path, node_name=None, current_limit=None):
+    """
+    Load the table of a parameter file written by :func:`write_table_file`.
+
+    ``rclpy.parameter.parameter_dict_from_yaml_file`` is not used: rclpy 7.1.6 turns each
+    value back into text with ``str()`` and parses it again, so a list holding ``1e-05``
+    (Python's spelling, not a YAML 1.1 float) comes back as one string. rcl's parser
+    behind ``--params-file`` reads these files correctly.
+
+    Parameters
+    ----------
+    path : str
+        The file.
+    node_name : str, optional
+        Key of the node; ``None`` takes the only node in the file.
+    current_limit : float, optional
+        Largest allowed ``|value|`` [A].
+
+    Returns
+    -------
+    LookupTable or None
+        ``None`` when the file holds no ``table.rows``.
+
+    Raises
+    ------
+    ValveConfigError
+        When the file is not a parameter file of one node, or the table is invalid.
+
+    """
+    import yaml  # PyYAML comes with rclpy; imported here so the core needs only numpy
+
+    with open(path, encoding='utf-8') as stream:
+        content = yaml.safe_load(stream)
+    if not isinstance(content, dict) or not content:
+        raise ValveConfigError(f'{path} is not a ROS 2 parameter file')
+    if node_name is None:
+        if len(content) != 1:
+            raise ValveConfigError(f'{path} holds several nodes {sorted(content)}: name one')
+        node_name = next(iter(content))
+    try:
+        table = content[node_name]['ros__parameters']['table']
+    except (KeyError, TypeError) as exc:
+        raise ValveConfigError(f'{path} has no {node_name}: ros__parameters: table') from exc
+    if not isinstance(table, dict) or 'rows' not in table:
+        return None
+    return table_from_parameters(table.get('pressures_pa', []), table['rows'],
+                                 float(table.get('sample_rate_hz', 16_000.0)),
+                                 current_limit=current_limit)

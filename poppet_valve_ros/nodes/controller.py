@@ -110,10 +110,15 @@ class ObservedControlLoop(ControlLoop):
 
 
 class Controller(Node):
-    """The controller node; ``qos_depth`` is the history depth of every topic."""
+    """
+    The controller node.
 
-    def __init__(self, qos_depth=10):
-        super().__init__('controller')
+    ``qos_depth`` is the history depth of every topic; further keyword arguments go to
+    :class:`rclpy.node.Node` (e.g. ``parameter_overrides``, ``namespace``).
+    """
+
+    def __init__(self, qos_depth=10, **node_kwargs):
+        super().__init__('controller', **node_kwargs)
         for name, (default, text, bounds, live) in PARAMETERS.items():
             self.declare_parameter(name, default, _descriptor(text, bounds, not live))
         values = {name: self._value(name) for name in PARAMETERS}

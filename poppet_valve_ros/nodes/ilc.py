@@ -1,28 +1,214 @@
-"""Placeholder of ``ilc``: ROS 2 iterative learning control node (filled by issue 5)."""
+"""
+``ilc``: learns the lookup table from the controller's trial records (issue 5).
 
+Each ``controller/trial`` record goes to
+:meth:`~poppet_valve_ros.controllers.table_learning.TableLearner.learn` (eq. 5 on the row
+of the trial's pressure):
+
+- a trial farther than ``tolerance_pa`` from every table pressure is ``out_of_table`` and
+  not learned from: it belongs to no row, the interpolation of eq. (6) serves it;
+- a trial that saw a fault (lost sample, late command, disable...) is refused, and the
+  log says why (the reasons travel in the record);
+- a converged row is frozen at its best feedforward and no longer updated;
+- an update that made the row worse by more than ``rollback_margin`` is rolled back.
+
+Whenever the table changed, the node sets it on itself (``table.*`` parameters), pushes it
+to the controller with one atomic ``set_parameters_atomically`` call through its
+parameter service (asynchronous: the executor never blocks) and saves it atomically as a
+``<controller_node>: ros__parameters:`` file (``table_file``) that
+``controller --ros-args --params-file`` loads. Topics and parameters: README "Nodes".
+"""
+
+import inspect
+import os
 import sys
 
-USAGE = 'usage: ilc [--ros-args ...]'
+from poppet_valve_ros.controllers.ilc import IlcUpdate
+from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
+from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.controllers.table_file import read_table_file
+from poppet_valve_ros.controllers.table_file import table_from_parameters
+from poppet_valve_ros.controllers.table_file import table_to_parameters
+from poppet_valve_ros.controllers.table_file import write_table_file
+from poppet_valve_ros.controllers.table_learning import TableLearner
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.nodes import _messages
+import rclpy
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rcl_interfaces.msg import FloatingPointRange
+from rcl_interfaces.msg import IntegerRange
+from rcl_interfaces.msg import ParameterDescriptor
+from std_msgs.msg import Float64MultiArray
+
+_INF = 1.0e12
+# Defaults are the core's, so the node learns as the offline reproduction does.
+_ILC = {k: p.default for k, p in inspect.signature(IlcUpdate).parameters.items()}
+_LEARNER = {k: p.default for k, p in inspect.signature(TableLearner).parameters.items()}
+_GAINS = PidGains()
+#: name -> (default or Parameter.Type, description, (low, high) or None).
+PARAMETERS = {
+    'tolerance_pa': (float(_LEARNER['tolerance_pa']), 'largest |dP_init - row pressure| of '
+                     'a trial learned into that row [Pa]', (0.0, 1.0e7)),
+    'convergence_tol': (float(_LEARNER['convergence_tol']), 'relative improvement of the '
+                        'best RMSE under which a row is converged', (0.0, 0.999)),
+    'patience': (int(_LEARNER['patience']), 'trials over which convergence is judged',
+                 (1, 1_000_000)),
+    'rollback_margin': (float(_LEARNER['rollback_margin']), 'relative RMSE increase over '
+                        'the best that rolls a row back', (1.0e-6, 1.0e3)),
+    'learning_gain': (float(_ILC['learning_gain']), 'scale of L e in eq. (5), within (0, 2)',
+                      (1.0e-6, 1.999)),
+    'q_cutoff_hz': (float(_ILC['q_cutoff_hz']), 'cut-off of the robustness filter Q, eq. (9) '
+                    '[Hz]', (1.0, 1.0e5)),
+    'kp': (_GAINS.kp, 'controller gain used in L, eq. (10) [A/m]', (0.0, _INF)),
+    'ki': (_GAINS.ki, 'controller gain used in L [A/(m s)]', (0.0, _INF)),
+    'kd': (_GAINS.kd, 'controller gain used in L [A s/m]', (0.0, _INF)),
+    'td': (_GAINS.td, 'derivative filter time constant used in L [s]', (0.0, 1.0)),
+    'current_limit': (2.0, 'largest |feedforward| a learned row may hold [A]', (1.0e-3, 100.0)),
+    'table.pressures_pa': (list(PAPER_PRESSURES_PA), 'row pressures dP_init [Pa]', None),
+    'table.rows': (Parameter.Type.DOUBLE_ARRAY, 'rows [A] row-major; unset: zeros (or the '
+                   'table_file when it exists)', None),
+    'table.sample_rate_hz': (16_000.0, 'rate of the rows [Hz]', (1.0, 1.0e6)),
+    'table_file': ('', "learned table file (controller parameter form); '' = not saved",
+                   None),
+    'controller_node': ('controller', 'controller node whose parameters are set (its name, '
+                        'or /namespace/name)', None),
+}
 
 
-def main(argv=None):
+def _descriptor(name, text, bounds, default):
+    # The table parameters are written by the node itself; the rest are fixed at start.
+    descriptor = ParameterDescriptor(description=text, read_only=not name.startswith('table.'))
+    if bounds is not None and isinstance(default, int):
+        descriptor.integer_range = [IntegerRange(from_value=bounds[0], to_value=bounds[1],
+                                                 step=1)]
+    elif bounds is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=bounds[0], to_value=bounds[1], step=0.0)]
+    return descriptor
+
+
+class Ilc(Node):
     """
-    Print the usage and that this executable is not implemented yet.
+    The ilc node; the learner starts on the first record (its length and rate).
 
-    Parameters
-    ----------
-    argv : list of str, optional
-        Command line arguments without the program name (unused).
-
-    Returns
-    -------
-    int
-        Exit status 2: the executable is not implemented yet.
-
+    ``qos_depth`` is the history depth of the trial subscription; further keyword
+    arguments go to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``).
     """
-    print(USAGE, file=sys.stderr)
-    print('ilc: not implemented yet: see issue 5', file=sys.stderr)
-    return 2
+
+    def __init__(self, qos_depth=10, **node_kwargs):
+        super().__init__('ilc', **node_kwargs)
+        for name, (default, text, bounds) in PARAMETERS.items():
+            self.declare_parameter(name, default, _descriptor(name, text, bounds, default))
+        self.values = {name: self._value(name) for name in PARAMETERS}
+        v = self.values
+        self.gains = PidGains(v['kp'], v['ki'], v['kd'], v['td'])
+        self.learner = None
+        #: LearnOutcome of every record, in order (tests read it).
+        self.outcomes = []
+        #: Tables pushed to the controller, and accepted by it.
+        self.pushed = self.accepted = 0
+        self._controller = AsyncParameterClient(self, v['controller_node'])
+        self.create_subscription(Float64MultiArray, 'controller/trial', self.trial_callback,
+                                 qos_depth)
+
+    def _value(self, name):
+        try:
+            return self.get_parameter(name).value
+        except ParameterUninitializedException:
+            return []
+
+    def _initial_table(self, n_samples, rate):
+        v, path = self.values, self.values['table_file']
+        pressures, rows, rows_rate = v['table.pressures_pa'], v['table.rows'], \
+            v['table.sample_rate_hz']
+        table = None
+        if not rows and path and os.path.exists(path):
+            table = read_table_file(path, v['controller_node'], v['current_limit'])
+            self.get_logger().info(f'resuming from the learned table {path}')
+        if table is None:
+            table = table_from_parameters(pressures, rows, rows_rate if rows else rate,
+                                          n_samples=n_samples, current_limit=v['current_limit'])
+        if abs(table.sample_rate_hz - rate) > 1e-9 * rate:
+            table = table.resampled(rate)
+        table.check_compatible(n_samples, rate)
+        return table
+
+    def trial_callback(self, msg):
+        """Learn from one trial record; push and save the table if it changed."""
+        try:
+            record = _messages.unpack_trial(msg)
+            if self.learner is None:
+                v = self.values
+                table = self._initial_table(record.error.size, record.sample_rate_hz)
+                ilc = IlcUpdate(record.sample_rate_hz, self.gains, q_cutoff_hz=v['q_cutoff_hz'],
+                                learning_gain=v['learning_gain'])
+                self.learner = TableLearner(table, ilc, v['tolerance_pa'], v['convergence_tol'],
+                                            v['patience'], v['rollback_margin'])
+            before = self.learner.table
+            outcome = self.learner.learn(record)
+        except (ValveConfigError, RuntimeError, KeyError) as exc:
+            self.get_logger().error(f'trial record not learned: {exc}')
+            return
+        self.outcomes.append(outcome)
+        log = self.get_logger()
+        text = (f'trial {record.trial_id} at {record.dp_init_pa * 1e-6:.4f} MPa, RMSE '
+                f'{outcome.rmse_mm:.4f} mm: {outcome.action}: {outcome.message}')
+        if outcome.action == 'rejected':
+            log.warn('refused ' + text)
+        elif outcome.action == 'rolled_back':
+            log.warn(text)
+        else:
+            log.info(text)
+        if self.learner.table is not before:
+            self._publish_table(self.learner.table)
+
+    def _publish_table(self, table):
+        parameters = _messages.table_parameters(table_to_parameters(table))
+        self.set_parameters(parameters)
+        if self._controller.services_are_ready():
+            self.pushed += 1
+            self._controller.set_parameters_atomically(parameters, self._pushed_callback)
+        else:
+            self.get_logger().warn(f'{self.values["controller_node"]} parameter services not '
+                                   f'available: table not pushed (kept for the next one)')
+        path = self.values['table_file']
+        if path:
+            write_table_file(path, table, self.values['controller_node'])
+
+    def _pushed_callback(self, future):
+        result = future.result()
+        if result is None:
+            self.get_logger().error(f'table push failed: {future.exception()}')
+        elif result.result.successful:
+            self.accepted += 1
+        else:
+            self.get_logger().error(f'controller refused the table: {result.result.reason}')
+
+
+def main(args=None):
+    """Run the ilc node (``--ros-args --params-file config/ilc.yaml``)."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = Ilc()
+        try:
+            from rclpy.experimental import EventsExecutor
+            executor = EventsExecutor()
+        except ImportError:  # pragma: no cover - rclpy without the events executor
+            executor = rclpy.executors.SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
 
 
 if __name__ == '__main__':
