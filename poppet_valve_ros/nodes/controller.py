@@ -25,6 +25,7 @@ from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
 import rclpy
+import rclpy.utilities
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -306,8 +307,15 @@ class Controller(Node):
             self.get_logger().warn(f'valve/enable refused: {result.message}')
 
 
+USAGE = ('usage: controller [--ros-args --params-file config/controller.yaml -p name:=value ...]')
+
+
 def main(args=None):
     """Run the controller node (``--ros-args --params-file config/controller.yaml``)."""
+    argv = sys.argv if args is None else args
+    if {'-h', '--help'} & set(rclpy.utilities.remove_ros_args(argv)[1:]):
+        print(USAGE)
+        return 0
     rclpy.init(args=args)
     node = None
     try:

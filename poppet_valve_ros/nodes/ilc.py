@@ -34,6 +34,7 @@ from poppet_valve_ros.controllers.table_learning import TableLearner
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
 import rclpy
+import rclpy.utilities
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -189,8 +190,15 @@ class Ilc(Node):
             self.get_logger().error(f'controller refused the table: {result.result.reason}')
 
 
+USAGE = ('usage: ilc [--ros-args --params-file config/ilc.yaml -p name:=value ...]')
+
+
 def main(args=None):
     """Run the ilc node (``--ros-args --params-file config/ilc.yaml``)."""
+    argv = sys.argv if args is None else args
+    if {'-h', '--help'} & set(rclpy.utilities.remove_ros_args(argv)[1:]):
+        print(USAGE)
+        return 0
     rclpy.init(args=args)
     node = None
     try:
