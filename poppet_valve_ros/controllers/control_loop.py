@@ -150,6 +150,10 @@ class ControlLoop:
         self._requested = False
         self.phase = Phase.DISABLED
         self._k = 0
+        #: Reference of the last sample [m] (what the controller publishes).
+        self.last_reference_m = reference.start
+        #: Feedforward of the last sample [A], without the dither.
+        self.last_feedforward_a = 0.0
 
     # -- configuration (takes effect between trials) ---------------------------------
 
@@ -243,6 +247,8 @@ class ControlLoop:
         return self._command(y_ref, position_m, f)
 
     def _command(self, y_ref, y, f):
+        self.last_reference_m = y_ref
+        self.last_feedforward_a = f
         return self.pid.update(y_ref, y, f + self.dither.next())
 
     # -- phase changes ------------------------------------------------------------------

@@ -99,17 +99,6 @@ def _descriptor(description, bounds, read_only):
     return descriptor
 
 
-class ObservedControlLoop(ControlLoop):
-    """A :class:`ControlLoop` that keeps the last sample's ``y_ref`` [m] (for topics)."""
-
-    last_reference = 0.0
-
-    def _command(self, y_ref, y, f):
-        # The core exposes no per-sample reference; its protected hook is the seam.
-        self.last_reference = y_ref
-        return super()._command(y_ref, y, f)
-
-
 class Controller(Node):
     """
     The controller node.
@@ -124,7 +113,7 @@ class Controller(Node):
             self.declare_parameter(name, default, _descriptor(text, bounds, not live))
         values = {name: self._value(name) for name in PARAMETERS}
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
-        self.loop = ObservedControlLoop(
+        self.loop = ControlLoop(
             self.reference, table=self._table(values), gains=self._gains(values),
             current_limit=values['current_limit'],
             dither_amplitude=values['dither_amplitude'],
@@ -259,7 +248,7 @@ class Controller(Node):
         deadline = self._values['command_deadline']
         if deadline > 0.0 and time.time_ns() - stamp_ns > deadline * 1e9:
             loop.mark_fault(f'late command (> {deadline} s after its sample)')
-        y_ref = loop.last_reference
+        y_ref = loop.last_reference_m
         self._reference_pub.publish(_messages.joint_state(stamp, y_ref))
         self._error_pub.publish(_messages.joint_state(stamp, y_ref - y))
         if loop.completed:
