@@ -1,28 +1,428 @@
-"""Placeholder of ``can_bridge``: ROS 2 node bridging the valve CAN bus (issue 4)."""
+"""
+``can_bridge``: ROS 2 node between the valve CAN bus and the ROS graph (issue 4).
 
+Topics, services and parameters are tabled in the README section "Nodes". The logic lives
+in :mod:`poppet_valve_ros.bridge` (no ROS); this file only converts messages and owns the
+threads: a reader thread that blocks in ``bus.recv`` and publishes each new sample at once
+(no python-can Notifier: DESIGN section 7), and the executor thread whose command callback
+encodes and sends at once. Header stamps are the frames' python-can receive timestamps
+(epoch seconds, as the ROS system clock) when within 1 s of the node clock, else the node
+clock at receive.
+"""
+
+import math
 import sys
+import threading
+import time
 
-USAGE = 'usage: can_bridge [--ros-args ...]'
+import can
+from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import KeyValue
+from poppet_valve_ros.bridge import BridgeConfig
+from poppet_valve_ros.bridge import BridgeCore
+from poppet_valve_ros.bridge import BusGone
+from poppet_valve_ros.bridge import BusSupervisor
+from poppet_valve_ros.bridge import CommandRejected
+from poppet_valve_ros.bridge import frame_stamp_ns
+from poppet_valve_ros.bridge import PressureSample
+from poppet_valve_ros.bridge import SupplySample
+from poppet_valve_ros.bridge import ValveSample
+from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
+from poppet_valve_ros.can_codec import ValveMode
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import remove_ros_args
+from rcl_interfaces.msg import FloatingPointRange
+from rcl_interfaces.msg import IntegerRange
+from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
+from sensor_msgs.msg import FluidPressure
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+from std_srvs.srv import Trigger
+
+USAGE = ('usage: can_bridge [--single-threaded-executor] [--ros-args -p can_interface:=... '
+         '-p can_channel:=... -p node_id:=N ... | --params-file config/can_bridge.yaml]')
+#: Joint name of the poppet in ``valve/state``.
+JOINT = 'poppet'
+#: Period of the E2E and heartbeat timeout checks in the reader thread [s].
+POLL_PERIOD = 0.01
+#: Re-send period of the supply setpoint (DBC GenMsgCycleTime of SUPPLY_COMMAND) [s].
+SUPPLY_PERIOD = 0.1
 
 
-def main(argv=None):
+def _float(text, low, high, default):
+    return (default, ParameterDescriptor(description=text, floating_point_range=[
+        FloatingPointRange(from_value=low, to_value=high, step=0.0)]))
+
+
+def _int(text, low, high, default):
+    return (default, ParameterDescriptor(description=text, integer_range=[
+        IntegerRange(from_value=low, to_value=high, step=1)]))
+
+
+#: name -> (default, descriptor, changeable at runtime).
+PARAMETERS = {
+    'can_interface': ('virtual', ParameterDescriptor(
+        description='python-can interface (socketcan, udp_multicast, virtual, pcan, ...)'),
+        False),
+    'can_channel': ('vcan0', ParameterDescriptor(description='python-can channel'), False),
+    'node_id': _int('CAN node id of the valve', 1, 15, 1) + (False,),
+    'supply_node_id': _int('CAN node id of the supply regulator; 0: none', 0, 15, 15)
+    + (False,),
+    'bitrate': _int('CAN bitrate [bit/s]; 0: leave the interface as configured',
+                    0, 8_000_000, 0) + (False,),
+    'fd': (False, ParameterDescriptor(description='open the bus in CAN FD mode (frames '
+                                      'stay classic)'), False),
+    'receive_timeout': _float('bus.recv timeout of the reader thread [s]',
+                              0.001, 1.0, 0.05) + (True,),
+    'valve_lost_timeout': _float('heartbeat silence after which a node is lost [s]',
+                                 0.01, 60.0, 0.35) + (True,),
+    'state_timeout': _float('E2E NO_DATA timeout of VALVE_STATE/PRESSURE [s]',
+                            0.001, 60.0, 0.5) + (False,),
+    'reconnect_backoff_initial': _float('first delay before reopening a vanished bus [s]',
+                                        0.001, 60.0, 0.1) + (True,),
+    'reconnect_backoff_max': _float('largest reopen delay (doubling backoff) [s]',
+                                    0.001, 600.0, 5.0) + (True,),
+    'command_deadline': _float('largest age of the answered sample when a command is '
+                               'sent [s]', 0.0001, 10.0, 0.05) + (True,),
+    'diagnostics_period': _float('period of /diagnostics [s]', 0.05, 60.0, 1.0) + (False,),
+    'tick_rate': _float('firmware control tick rate, for the velocity [Hz]',
+                        1.0, 100_000.0, 16_000.0) + (False,),
+    'velocity_cutoff': _float('cutoff of the velocity low-pass [Hz]',
+                              0.1, 100_000.0, 1_000.0) + (False,),
+    'stamp_map_size': _int('recent valve/state stamps a command may answer', 1, 4096, 64)
+    + (False,),
+}
+
+
+def check_parameters(values):
     """
-    Print the usage and that this executable is not implemented yet.
+    Return why a set of parameter values is invalid, or None (ranges beyond descriptors).
 
     Parameters
     ----------
-    argv : list of str, optional
-        Command line arguments without the program name (unused).
+    values : dict of str to object
+        Parameter values (those declared so far).
 
     Returns
     -------
-    int
-        Exit status 2: the executable is not implemented yet.
+    str or None
+        Reason quoting the bad value, None if valid.
 
     """
-    print(USAGE, file=sys.stderr)
-    print('can_bridge: not implemented yet: see issue 4', file=sys.stderr)
-    return 2
+    for name, value in values.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            return '%s=%r is not finite' % (name, value)
+    interface = values.get('can_interface')
+    if interface is not None and interface not in can.VALID_INTERFACES:
+        return 'can_interface=%r is not a python-can interface: %s' % (
+            interface, ', '.join(sorted(can.VALID_INTERFACES)))
+    if values.get('can_channel', 'x') == '':
+        return 'can_channel must not be empty'
+    if values.get('supply_node_id') and values.get('supply_node_id') == values.get('node_id'):
+        return 'supply_node_id=%r equals node_id: each node needs its own id (0: no ' \
+            'regulator)' % values['supply_node_id']
+    initial, high = values.get('reconnect_backoff_initial'), values.get('reconnect_backoff_max')
+    if initial is not None and high is not None and initial > high:
+        return 'reconnect_backoff_initial=%r s exceeds reconnect_backoff_max=%r s' % (
+            initial, high)
+    return None
+
+
+class CanBridge(Node):
+    """Bridge of one valve (and its supply regulator) on one CAN bus; see the module."""
+
+    def __init__(self, **kwargs):
+        super().__init__('can_bridge', **kwargs)
+        self._params = {}
+        self.add_on_set_parameters_callback(self._validate_callback)
+        for name, (default, descriptor, changeable) in PARAMETERS.items():
+            descriptor.read_only = not changeable
+            self._params[name] = self.declare_parameter(name, default, descriptor).value
+        self.add_post_set_parameters_callback(self._apply_callback)
+        p = self._params
+        self.core = BridgeCore(BridgeConfig(
+            node_id=p['node_id'], supply_node_id=p['supply_node_id'] or None,
+            state_timeout=p['state_timeout'], valve_lost_timeout=p['valve_lost_timeout'],
+            command_deadline=p['command_deadline'], tick_rate=p['tick_rate'],
+            velocity_cutoff=p['velocity_cutoff'], stamp_map_size=p['stamp_map_size']))
+        bus_kwargs = {'interface': p['can_interface'], 'channel': p['can_channel']}
+        bus_kwargs.update({'bitrate': p['bitrate']} if p['bitrate'] else {})
+        bus_kwargs.update({'fd': True} if p['fd'] else {})
+        self.supervisor = BusSupervisor(lambda: can.Bus(**bus_kwargs),
+                                        p['reconnect_backoff_initial'],
+                                        p['reconnect_backoff_max'], log=self._log)
+        self._state_pub = self.create_publisher(JointState, 'valve/state', 10)
+        self._pressure_pub = self.create_publisher(FluidPressure, 'valve/upstream_pressure', 10)
+        self._supply_pub = self.create_publisher(FluidPressure, 'supply/pressure', 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(JointState, 'valve/current_command', self.command_callback, 10)
+        self.create_subscription(FluidPressure, 'supply/setpoint', self.setpoint_callback, 10)
+        self.create_service(SetBool, 'valve/enable', self.enable_callback)
+        self.create_service(Trigger, 'valve/reset_fault', self.reset_fault_callback)
+        self.create_timer(p['diagnostics_period'], self.diagnostics_callback)
+        self._setpoint = None
+        if self.core.config.supply_node_id is not None:
+            self.create_timer(SUPPLY_PERIOD, self.supply_timer_callback)
+        self._hardware_id = 'valve %d on %s:%s' % (p['node_id'], p['can_interface'],
+                                                   p['can_channel'])
+        self._stop = threading.Event()
+        self.supervisor.ensure_open()
+        self._reader = threading.Thread(target=self._reader_loop, name='can_bridge_reader',
+                                        daemon=True)
+        self._reader.start()
+
+    # -- parameters --------------------------------------------------------------------
+
+    def _validate_callback(self, parameters):
+        values = dict(self._params, **{param.name: param.value for param in parameters})
+        reason = check_parameters(values)
+        return SetParametersResult(successful=reason is None, reason=reason or '')
+
+    def _apply_callback(self, parameters):
+        for param in parameters:
+            self._params[param.name] = param.value
+        if hasattr(self, 'core'):
+            self.core.command_deadline = self._params['command_deadline']
+            self.core.valve.timeout = self._params['valve_lost_timeout']
+            if self.core.supply is not None:
+                self.core.supply.timeout = self._params['valve_lost_timeout']
+            self.supervisor.backoff_initial = self._params['reconnect_backoff_initial']
+            self.supervisor.backoff_max = self._params['reconnect_backoff_max']
+
+    # -- reader thread (hot path in) ---------------------------------------------------
+
+    def _reader_loop(self):
+        next_poll = 0.0
+        while not self._stop.is_set():
+            try:
+                next_poll = self._reader_step(next_poll)
+            except Exception as exc:  # the reader must never die; count and go on
+                self.core.rx_rejected.inc('internal_error')
+                self.get_logger().error('reader: %s: %s' % (type(exc).__name__, exc),
+                                        throttle_duration_sec=1.0)
+
+    def _reader_step(self, next_poll):
+        """Receive (or reopen) once, publish what is new, run the timeouts."""
+        core, supervisor, clock = self.core, self.supervisor, self.get_clock()
+        bus = supervisor.ensure_open()
+        msg = None
+        if bus is None:
+            self._stop.wait(min(max(supervisor.seconds_to_next_attempt(), 0.001),
+                                self._params['receive_timeout']))
+        else:
+            try:
+                msg = bus.recv(self._params['receive_timeout'])
+            except BUS_FAILURES as exc:
+                core.bus_errors.inc('recv')
+                supervisor.lost('%s: %s' % (type(exc).__name__, exc))
+        now = time.monotonic()
+        if msg is not None:
+            supervisor.mark_healthy()
+            stamp = frame_stamp_ns(msg.timestamp, clock.now().nanoseconds)
+            out = core.on_frame(msg.arbitration_id, msg.data, now, stamp,
+                                is_extended_id=msg.is_extended_id,
+                                is_remote_frame=msg.is_remote_frame,
+                                is_error_frame=msg.is_error_frame)
+            if out is not None:
+                self._publish(out)
+        if now >= next_poll:
+            next_poll = now + POLL_PERIOD
+            for event in core.poll(now):
+                self._publish(event)
+        return next_poll
+
+    def _publish(self, out):
+        if isinstance(out, ValveSample):
+            msg = JointState(name=[JOINT], position=[out.position_m],
+                             velocity=[out.velocity_mps], effort=[out.current_a])
+            _stamp(msg, out.stamp_ns)
+            self._state_pub.publish(msg)
+        elif isinstance(out, (PressureSample, SupplySample)):
+            msg = FluidPressure(fluid_pressure=out.pressure_pa, variance=0.0)
+            _stamp(msg, out.stamp_ns)
+            (self._pressure_pub if isinstance(out, PressureSample) else self._supply_pub) \
+                .publish(msg)
+        else:
+            self._log(out.level, out.text)
+
+    def _log(self, level, text):
+        # One call site per severity: rclpy loggers refuse a severity change at one site.
+        logger = self.get_logger()
+        if level == 'error':
+            logger.error(text)
+        elif level == 'warn':
+            logger.warning(text)
+        else:
+            logger.info(text)
+
+    # -- executor thread (hot path out) ------------------------------------------------
+
+    def _send(self, arbitration_id, data, counters):
+        try:
+            self.supervisor.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                             is_extended_id=False))
+            return True
+        except BusGone:
+            counters.inc('bus_gone')
+        except BUS_FAILURES:
+            self.core.bus_errors.inc('send')
+            counters.inc('send_error')
+        return False
+
+    def command_callback(self, msg):
+        """Send the coil current ``effort[0]`` [A] answering the sample ``header.stamp``."""
+        core = self.core
+        if len(msg.effort) < 1:
+            core.cmd_rejected.inc('bad_message')
+            return self._reject('command without effort[0] (coil current [A])')
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        start = time.monotonic()
+        try:
+            arbitration_id, data, _, age = core.command(stamp, msg.effort[0], start)
+        except CommandRejected as exc:
+            return self._reject('command rejected (%s): %s' % (exc.cause, exc))
+        if self._send(arbitration_id, data, core.cmd_rejected):
+            core.latency.add(age + time.monotonic() - start)  # state frame in -> command out
+            core.tx_frames.inc('VALVE_COMMAND')
+
+    def _reject(self, text):
+        self.get_logger().warning(text, throttle_duration_sec=1.0)
+
+    def setpoint_callback(self, msg):
+        """Send the absolute supply pressure setpoint ``fluid_pressure`` [Pa]."""
+        try:
+            frame = self.core.supply_frame(msg.fluid_pressure)
+        except CommandRejected as exc:
+            return self._reject('supply setpoint rejected (%s): %s' % (exc.cause, exc))
+        self._setpoint = msg.fluid_pressure
+        if self._send(*frame, self.core.setpoint_rejected):
+            self.core.tx_frames.inc('SUPPLY_COMMAND')
+
+    def supply_timer_callback(self):
+        """Repeat the last valid supply setpoint (DBC cycle time 100 ms)."""
+        if self._setpoint is not None and self.supervisor.bus is not None:
+            if self._send(*self.core.supply_frame(self._setpoint), self.core.setpoint_rejected):
+                self.core.tx_frames.inc('SUPPLY_COMMAND')
+
+    def _mode_request(self, mode):
+        self.core.request_mode(mode)
+        frame = self.core.mode_frame(time.monotonic())
+        if frame is not None and self._send(frame[0], frame[1], self.core.cmd_rejected):
+            self.core.tx_frames.inc('VALVE_COMMAND')
+            return True, '%s sent answering tick %d' % (mode.name, frame[2])
+        return True, '%s set; it goes with the next command' % mode.name
+
+    def enable_callback(self, request, response):
+        """Set the mode of the commands: ENABLE (true) or DISABLE (false)."""
+        mode = ValveMode.ENABLE if request.data else ValveMode.DISABLE
+        response.success, response.message = self._mode_request(mode)
+        return response
+
+    def reset_fault_callback(self, request, response):
+        """Send one RESET_FAULT frame (coil off) to clear a latched fault."""
+        response.success, response.message = self._mode_request(ValveMode.RESET_FAULT)
+        return response
+
+    def diagnostics_callback(self):
+        """Publish the counters, E2E states, latency, bus and valve state."""
+        sections = self.core.diagnostics(time.monotonic())
+        supervisor = self.supervisor
+        bus = {'state': supervisor.state, 'reconnects': supervisor.reconnects,
+               'open failures': supervisor.open_failures,
+               'bus failures': supervisor.bus_failures,
+               'backoff_s': supervisor.backoff, 'last error': supervisor.last_error}
+        bus_level = DiagnosticStatus.OK if supervisor.state == 'open' else DiagnosticStatus.ERROR
+        valve = sections['valve']
+        valve_level = {'alive': DiagnosticStatus.OK, 'unknown': DiagnosticStatus.WARN}.get(
+            valve['liveness'], DiagnosticStatus.ERROR)
+        if valve.get('fault') or valve.get('firmware state') == 'FAULT':
+            valve_level = DiagnosticStatus.ERROR
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [
+            _status('%s: CAN bus' % self.get_name(), bus_level, 'bus %s' % supervisor.state,
+                    self._hardware_id, dict(bus=bus, **{k: sections[k] for k in (
+                        'frames', 'rejected', 'commands', 'bus errors', 'e2e', 'latency')})),
+            _status('%s: valve' % self.get_name(), valve_level, 'valve %s' % valve['liveness'],
+                    self._hardware_id, {'valve': valve, 'regulator': sections['regulator']}),
+        ]
+        self._diag_pub.publish(array)
+
+    def destroy_node(self):
+        """Stop the reader thread and close the bus, then destroy the node."""
+        self._stop.set()
+        if self._reader.is_alive() and self._reader is not threading.current_thread():
+            self._reader.join(timeout=2.0)
+        self.supervisor.close()
+        return super().destroy_node()
+
+
+def _stamp(msg, stamp_ns):
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+
+
+def _status(name, level, message, hardware_id, sections):
+    values = [KeyValue(key='%s/%s' % (section, key), value=str(value))
+              for section, items in sections.items() for key, value in items.items()]
+    return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,
+                            values=values)
+
+
+def make_executor(single_threaded=False, context=None):
+    """
+    Return the executor of the node: EventsExecutor, or SingleThreadedExecutor on request.
+
+    Parameters
+    ----------
+    single_threaded : bool, optional
+        Use :class:`rclpy.executors.SingleThreadedExecutor` (default False).
+    context : rclpy.Context, optional
+        Context (default: the global one).
+
+    Returns
+    -------
+    rclpy.executors.Executor
+        The executor.
+
+    """
+    if not single_threaded:
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except (ImportError, RuntimeError):  # not built in this rclpy: fall back
+            pass
+    return SingleThreadedExecutor(context=context)
+
+
+def main(args=None):
+    """Run the node until SIGINT or shutdown (Jazzy demo skeleton); ``--help``: usage."""
+    argv = remove_ros_args(sys.argv if args is None else args)[1:]
+    if '-h' in argv or '--help' in argv:
+        print(USAGE)
+        return 0
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = CanBridge()
+        executor = make_executor('--single-threaded-executor' in argv)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except InvalidParameterValueException as exc:
+        print('can_bridge: %s' % exc, file=sys.stderr)
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
 
 
 if __name__ == '__main__':

@@ -1,0 +1,531 @@
+"""
+The bridge between the valve CAN frames and ROS samples and commands, without ROS.
+
+Threads. :meth:`BridgeCore.on_frame` and :meth:`BridgeCore.poll` run in the reader thread
+only; :meth:`BridgeCore.command`, :meth:`BridgeCore.mode_frame` and
+:meth:`BridgeCore.supply_frame` in the executor thread only. Each side has its own
+:class:`~poppet_valve_ros.can_codec.ValveProtocol` (the codec is not thread-safe: receive
+checkers on one side, send counters on the other); what they share (the stamp map, the
+counters) is locked.
+
+Command convention. A command answers a published VALVE_STATE sample, named by the sample's
+stamp. It is rejected (never sent), with a cause counted in :attr:`BridgeCore.cmd_rejected`:
+``bad_message`` (no current), ``not_finite`` (NaN or infinite current), ``unknown_stamp``
+(not the stamp of one of the last ``stamp_map_size`` samples), ``late`` (the sample was
+received more than ``command_deadline`` ago), ``superseded`` (a command for this tick or a
+newer one was already sent: the newest command wins, one command per tick),
+``out_of_range`` (outside the DBC range of ``current_setpoint``), ``bus_gone`` and
+``send_error`` (counted by the caller when the bus refuses it).
+"""
+
+import dataclasses
+import math
+import typing
+
+from poppet_valve_ros.bridge.liveness import NodeLiveness
+from poppet_valve_ros.bridge.stamps import StampTickMap
+from poppet_valve_ros.bridge.stats import Counters
+from poppet_valve_ros.bridge.stats import LatencyStats
+from poppet_valve_ros.bridge.velocity import VelocityFilter
+from poppet_valve_ros.can_codec import Emergency
+from poppet_valve_ros.can_codec import FirmwareState
+from poppet_valve_ros.can_codec import FrameDecodeError
+from poppet_valve_ros.can_codec import FrameEncodeError
+from poppet_valve_ros.can_codec import Heartbeat
+from poppet_valve_ros.can_codec import SupplyState
+from poppet_valve_ros.can_codec import tick_delta
+from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.can_codec import ValvePressure
+from poppet_valve_ros.can_codec import ValveProtocol
+from poppet_valve_ros.can_codec import ValveState
+from poppet_valve_ros.can_codec.errors import DECODE_CAUSES
+
+#: Causes of a rejected received frame beyond the codec's :data:`DECODE_CAUSES`:
+#: ``not_newer`` a VALID sample whose tick is not newer than the last published one;
+#: ``remote_frame`` a remote (RTR) frame; ``error_frame`` a CAN error frame;
+#: ``internal_error`` a frame whose handling raised (a bug; logged, the reader goes on).
+RX_CAUSES = DECODE_CAUSES + ('not_newer', 'remote_frame', 'error_frame', 'internal_error')
+#: Causes of a rejected command (see the module docstring).
+COMMAND_CAUSES = ('bad_message', 'not_finite', 'unknown_stamp', 'late', 'superseded',
+                  'out_of_range', 'bus_gone', 'send_error')
+#: Causes of a rejected supply setpoint.
+SETPOINT_CAUSES = ('not_finite', 'out_of_range', 'no_regulator', 'bus_gone', 'send_error')
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeConfig:
+    """
+    Settings of :class:`BridgeCore` (the ROS parameters of the same names).
+
+    Attributes
+    ----------
+    node_id : int within [1, 15]
+        Valve node id.
+    supply_node_id : int within [1, 15] or None
+        Regulator node id; None: no regulator.
+    state_timeout : float > 0
+        E2E NO_DATA timeout of VALVE_STATE and VALVE_PRESSURE [s].
+    valve_lost_timeout : float > 0
+        Heartbeat silence after which a node is lost [s].
+    command_deadline : float > 0
+        Largest age of the answered sample at send time [s].
+    tick_rate : float > 0
+        Firmware control tick rate, for the velocity [Hz].
+    velocity_cutoff : float > 0
+        Velocity low-pass cutoff [Hz].
+    stamp_map_size : int >= 1
+        Recent samples whose stamps commands may name.
+    dbc_path : str or None
+        Protocol DBC (None: the package's).
+
+    """
+
+    node_id: int = 1
+    supply_node_id: typing.Optional[int] = 15
+    state_timeout: float = 0.5
+    valve_lost_timeout: float = 0.35
+    command_deadline: float = 0.05
+    tick_rate: float = 16_000.0
+    velocity_cutoff: float = 1_000.0
+    stamp_map_size: int = 64
+    dbc_path: typing.Optional[str] = None
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ValveSample:
+    """A new VALVE_STATE sample: stamp [ns], tick, position [m], velocity [m/s], current [A]."""
+
+    stamp_ns: int
+    tick: int
+    position_m: float
+    velocity_mps: float
+    current_a: float
+    frame: ValveState
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class PressureSample:
+    """A new VALVE_PRESSURE sample: stamp [ns], tick, absolute upstream pressure [Pa]."""
+
+    stamp_ns: int
+    tick: int
+    pressure_pa: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SupplySample:
+    """A new SUPPLY_STATE sample: stamp [ns], absolute supply pressure and setpoint [Pa]."""
+
+    stamp_ns: int
+    pressure_pa: float
+    setpoint_pa: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Event:
+    """Something to log: level ``'info'``, ``'warn'`` or ``'error'`` and a text."""
+
+    level: str
+    text: str
+
+
+class CommandRejected(ValueError):
+    """
+    A command or setpoint was not sent; ``cause`` says why, the message quotes the value.
+
+    Parameters
+    ----------
+    cause : str
+        One of :data:`COMMAND_CAUSES` or :data:`SETPOINT_CAUSES`.
+    reason : str
+        Explanation.
+
+    """
+
+    def __init__(self, cause, reason):
+        super().__init__(reason)
+        self.cause = cause
+
+
+class BridgeCore:
+    """
+    Frame-to-sample and command-to-frame logic of one valve and its regulator.
+
+    Parameters
+    ----------
+    config : BridgeConfig
+        Settings.
+
+    """
+
+    def __init__(self, config):
+        self.config = config
+        timeouts = {'VALVE_STATE': config.state_timeout, 'VALVE_PRESSURE': config.state_timeout}
+        self._rx = ValveProtocol(config.node_id, config.dbc_path,
+                                 supply_node_id=config.supply_node_id, e2e_timeouts_s=timeouts)
+        self._tx = ValveProtocol(config.node_id, config.dbc_path,
+                                 supply_node_id=config.supply_node_id)
+        self.command_deadline = config.command_deadline
+        self.rx_frames = Counters()
+        self.tx_frames = Counters()
+        self.rx_rejected = Counters(RX_CAUSES)
+        self.cmd_rejected = Counters(COMMAND_CAUSES)
+        self.setpoint_rejected = Counters(SETPOINT_CAUSES)
+        self.bus_errors = Counters(('recv', 'send', 'error_frame'))
+        self.latency = LatencyStats()
+        self.stamps = StampTickMap(config.stamp_map_size)
+        self.velocity = VelocityFilter(config.tick_rate, config.velocity_cutoff)
+        self.valve = NodeLiveness(config.valve_lost_timeout)
+        self.supply = None if config.supply_node_id is None \
+            else NodeLiveness(config.valve_lost_timeout)
+        self.last_emergency = {}
+        self.last_state = None
+        self.mode = ValveMode.DISABLE
+        self._pending_mode = None
+        self._answered_tick = None
+        self._state_tick = None
+        self._pressure_tick = None
+        self._pressure_stamp = None
+        self._no_data = []
+
+    @property
+    def rx_protocol(self):
+        """Codec of the reader thread (its checkers hold the E2E states)."""
+        return self._rx
+
+    # -- reader thread -----------------------------------------------------------------
+
+    def on_frame(self, arbitration_id, data, now, stamp_ns, *, is_extended_id=False,
+                 is_remote_frame=False, is_error_frame=False):
+        """
+        Judge one received frame.
+
+        Parameters
+        ----------
+        arbitration_id : int
+            CAN identifier.
+        data : bytes-like
+            Frame data.
+        now : float
+            Monotonic receive time [s].
+        stamp_ns : int
+            Receive stamp for ROS headers [ns] (see :func:`~stamps.frame_stamp_ns`).
+        is_extended_id, is_remote_frame, is_error_frame : bool, optional
+            python-can flags of the frame.
+
+        Returns
+        -------
+        ValveSample, PressureSample, SupplySample, Event or None
+            What to publish or log; None for a rejected frame (counted by cause) or one
+            that only updates state (heartbeat).
+
+        """
+        if is_error_frame:
+            self.rx_rejected.inc('error_frame')
+            self.bus_errors.inc('error_frame')
+            return None
+        if is_remote_frame:
+            self.rx_rejected.inc('remote_frame')
+            return None
+        try:
+            frame = self._rx.receive(arbitration_id, data, now, is_extended_id=is_extended_id)
+        except FrameDecodeError as exc:
+            self.rx_rejected.inc(exc.cause)
+            return None
+        self.rx_frames.inc(frame.MESSAGE)
+        if isinstance(frame, ValveState):
+            return self._on_state(frame, now, stamp_ns)
+        if isinstance(frame, ValvePressure):
+            if self._pressure_tick is not None and \
+                    tick_delta(frame.tick, self._pressure_tick) <= 0:
+                self.rx_rejected.inc('not_newer')
+                return None
+            self._pressure_tick = frame.tick
+            if self._pressure_stamp is not None and stamp_ns <= self._pressure_stamp:
+                stamp_ns = self._pressure_stamp + 1
+            self._pressure_stamp = stamp_ns
+            return PressureSample(stamp_ns, frame.tick, frame.pressure_pa)
+        if isinstance(frame, SupplyState):
+            return SupplySample(stamp_ns, frame.pressure_pa, frame.setpoint_pa)
+        if isinstance(frame, Heartbeat):
+            return self._on_heartbeat(frame, now)
+        if isinstance(frame, Emergency):
+            self.last_emergency[frame.node_id] = frame
+            code = getattr(frame.error_code, 'name', '0x%04x' % frame.error_code)
+            return Event('warn' if frame.error_code else 'info',
+                         'EMCY from node %d: %s (register 0x%02x, tick %d, info %d)'
+                         % (frame.node_id, code, frame.error_register, frame.error_tick,
+                            frame.error_info))
+        return None  # a host frame echoed on the bus (another host?): valid, not ours
+
+    def _on_state(self, frame, now, stamp_ns):
+        step = None
+        if self._state_tick is not None:
+            step = tick_delta(frame.tick, self._state_tick)
+            if step <= 0:
+                self.rx_rejected.inc('not_newer')
+                return None
+        self._state_tick = frame.tick
+        self.last_state = frame
+        velocity = self.velocity.update(frame.position_m, step)
+        stamp_ns = self.stamps.add(stamp_ns, frame.tick, now)
+        return ValveSample(stamp_ns, frame.tick, frame.position_m, velocity, frame.current_a,
+                           frame)
+
+    def _on_heartbeat(self, frame, now):
+        monitor = self.valve if frame.node_id == self.config.node_id else self.supply
+        what = monitor.on_heartbeat(frame, now)
+        name = 'valve %d' % frame.node_id if monitor is self.valve \
+            else 'regulator %d' % frame.node_id
+        if what == 'rebooted' and monitor is self.valve:
+            # Ticks restart with the firmware: forget them, so new samples are not "old".
+            self._state_tick = None
+            self._pressure_tick = None
+            self.stamps.clear()
+            self.velocity.reset()
+        if what is None:
+            return None
+        state = FirmwareState(frame.state).name
+        level = 'warn' if what == 'rebooted' else 'info'
+        return Event(level, '%s heartbeat %s: state %s, boot_id %d'
+                     % (name, what, state, frame.boot_id))
+
+    def poll(self, now):
+        """
+        Run the timeouts: E2E NO_DATA and heartbeat loss.
+
+        Parameters
+        ----------
+        now : float
+            Monotonic time [s].
+
+        Returns
+        -------
+        list of Event
+            Nodes declared lost by this call.
+
+        """
+        self._no_data = self._rx.check_timeouts(now)
+        events = []
+        for name, monitor in (('valve', self.valve), ('regulator', self.supply)):
+            if monitor is not None and monitor.check(now):
+                events.append(Event('error', '%s lost: no heartbeat for %.3g s (limit %.3g s)'
+                                    % (name, monitor.age(now), monitor.timeout)))
+        return events
+
+    # -- executor thread ---------------------------------------------------------------
+
+    def command(self, stamp_ns, current_a, now):
+        """
+        Turn a current command into a VALVE_COMMAND frame, or reject it.
+
+        Parameters
+        ----------
+        stamp_ns : int
+            Stamp of the sample answered [ns].
+        current_a : float
+            Coil current [A].
+        now : float
+            Monotonic time [s].
+
+        Returns
+        -------
+        tuple of (int, bytes, int, float)
+            Arbitration id, data, tick answered and age of the sample [s].
+
+        Raises
+        ------
+        CommandRejected
+            With a cause of :data:`COMMAND_CAUSES` (counted here).
+
+        """
+        try:
+            if not isinstance(current_a, float) or not math.isfinite(current_a):
+                raise CommandRejected('not_finite', 'current %r A is not finite' % (current_a,))
+            entry = self.stamps.lookup(stamp_ns)
+            if entry is None:
+                raise CommandRejected('unknown_stamp', 'stamp %d ns is not one of the last %d '
+                                      'valve/state samples' % (stamp_ns,
+                                                               self.config.stamp_map_size))
+            return self._frame_for(entry[0], entry[1], current_a, now)
+        except CommandRejected as exc:
+            self.cmd_rejected.inc(exc.cause)
+            raise
+
+    def _frame_for(self, tick, received, current_a, now):
+        age = now - received
+        if age > self.command_deadline:
+            raise CommandRejected('late', 'sample of tick %d is %.3g ms old, deadline %.3g ms'
+                                  % (tick, age * 1e3, self.command_deadline * 1e3))
+        if self._answered_tick is not None and tick_delta(tick, self._answered_tick) <= 0:
+            raise CommandRejected('superseded', 'tick %d already answered (newest answered '
+                                  '%d)' % (tick, self._answered_tick))
+        mode = self.mode
+        if self._pending_mode is not None:
+            mode, current_a = self._pending_mode, 0.0
+        try:
+            arbitration_id, data = self._tx.encode_command(current_a, mode, tick)
+        except FrameEncodeError as exc:
+            raise CommandRejected('out_of_range' if exc.cause == 'out_of_range'
+                                  else 'not_finite', str(exc)) from None
+        self._pending_mode = None
+        self._answered_tick = tick
+        return arbitration_id, data, tick, age
+
+    def request_mode(self, mode):
+        """
+        Set the mode of the commands: ENABLE or DISABLE (kept), RESET_FAULT (one frame).
+
+        ENABLE after a watchdog trip (last VALVE_STATE ``watchdog_tripped``) first sends one
+        DISABLE frame: the firmware re-enables only on an ENABLE that follows a DISABLE.
+        One-shot modes (DISABLE arming, RESET_FAULT) go with a current of 0 A on the next
+        frame, sent by :meth:`mode_frame` or riding on the next command.
+
+        Parameters
+        ----------
+        mode : poppet_valve_ros.can_codec.ValveMode
+            Requested mode.
+
+        """
+        mode = ValveMode(mode)
+        if mode is ValveMode.RESET_FAULT:
+            self._pending_mode = mode
+            return
+        self.mode = mode
+        state = self.last_state
+        if mode is ValveMode.ENABLE and state is not None and state.watchdog_tripped:
+            self._pending_mode = ValveMode.DISABLE
+        elif mode is ValveMode.DISABLE:
+            self._pending_mode = ValveMode.DISABLE
+
+    def mode_frame(self, now):
+        """
+        Send a pending one-shot mode now, answering the newest sample if still unanswered.
+
+        Parameters
+        ----------
+        now : float
+            Monotonic time [s].
+
+        Returns
+        -------
+        tuple of (int, bytes, int, float) or None
+            As :meth:`command`; None if nothing is pending or no fresh unanswered sample
+            exists (the mode then rides on the next command).
+
+        """
+        newest = self.stamps.newest()
+        if self._pending_mode is None or newest is None:
+            return None
+        try:
+            return self._frame_for(newest[1], newest[2], 0.0, now)
+        except CommandRejected:
+            return None
+
+    def supply_frame(self, setpoint_pa):
+        """
+        Turn an absolute supply setpoint into a SUPPLY_COMMAND frame, or reject it.
+
+        Parameters
+        ----------
+        setpoint_pa : float
+            Absolute pressure setpoint [Pa].
+
+        Returns
+        -------
+        tuple of (int, bytes)
+            Arbitration id and data.
+
+        Raises
+        ------
+        CommandRejected
+            With a cause of :data:`SETPOINT_CAUSES` (counted here).
+
+        """
+        try:
+            if self.config.supply_node_id is None:
+                raise CommandRejected('no_regulator', 'no regulator node (supply_node_id 0)')
+            if not isinstance(setpoint_pa, float) or not math.isfinite(setpoint_pa):
+                raise CommandRejected('not_finite', 'setpoint %r Pa is not finite'
+                                      % (setpoint_pa,))
+            try:
+                return self._tx.encode_supply_command(setpoint_pa)
+            except FrameEncodeError as exc:
+                raise CommandRejected('out_of_range', str(exc)) from None
+        except CommandRejected as exc:
+            self.setpoint_rejected.inc(exc.cause)
+            raise
+
+    # -- diagnostics -------------------------------------------------------------------
+
+    def diagnostics(self, now):
+        """
+        Collect the figures of the bridge.
+
+        Parameters
+        ----------
+        now : float
+            Monotonic time [s].
+
+        Returns
+        -------
+        dict of str to dict
+            Sections ``frames``, ``rejected``, ``commands``, ``e2e``, ``latency``,
+            ``valve``, ``regulator``: each a dict of str to a plain value.
+
+        """
+        e2e = {}
+        for name, node in self._rx.streams:
+            if name in ('VALVE_COMMAND', 'SUPPLY_COMMAND'):
+                continue
+            checker = self._rx.checker(name, node)
+            e2e['%s/%d status' % (name, node)] = checker.status.name
+            e2e['%s/%d lost_frames' % (name, node)] = checker.lost_frames
+            for status, count in checker.counts.items():
+                if count:
+                    e2e['%s/%d %s' % (name, node, status.name)] = count
+        latency = self.latency.summary()
+        valve = self._liveness_section(self.valve, now)
+        state = self.last_state
+        if state is not None:
+            valve.update(tick=state.tick, enabled=state.enabled, saturated=state.saturated,
+                         watchdog_tripped=state.watchdog_tripped, fault=state.fault)
+        valve['command mode'] = self.mode.name
+        emcy = self.last_emergency.get(self.config.node_id)
+        if emcy is not None:
+            valve['last emcy'] = getattr(emcy.error_code, 'name', emcy.error_code)
+        return {
+            'frames': dict({'in %s' % k: v for k, v in self.rx_frames.snapshot().items()},
+                           **{'out %s' % k: v for k, v in self.tx_frames.snapshot().items()}),
+            'rejected': self.rx_rejected.snapshot(),
+            'commands': dict({'rejected %s' % k: v
+                              for k, v in self.cmd_rejected.snapshot().items()},
+                             **{'setpoint rejected %s' % k: v
+                                for k, v in self.setpoint_rejected.snapshot().items()}),
+            'bus errors': self.bus_errors.snapshot(),
+            'e2e': e2e,
+            'latency': {'count': latency['count'],
+                        'median_us': _us(latency['median_s']),
+                        'p99_us': _us(latency['p99_s']), 'max_us': _us(latency['max_s'])},
+            'valve': valve,
+            'regulator': self._liveness_section(self.supply, now),
+        }
+
+    @staticmethod
+    def _liveness_section(monitor, now):
+        if monitor is None:
+            return {'liveness': 'not served'}
+        section = {'liveness': monitor.status, 'losses': monitor.losses,
+                   'reboots': monitor.reboots}
+        beat = monitor.heartbeat
+        if beat is not None:
+            section.update({'firmware state': FirmwareState(beat.state).name,
+                            'boot_id': beat.boot_id,
+                            'fault_code': getattr(beat.fault_code, 'name', beat.fault_code),
+                            'heartbeat age_s': round(monitor.age(now), 4)})
+            section.update({'firmware %s' % k: v for k, v in sorted(monitor.diag.items())})
+        return section
+
+
+def _us(seconds):
+    return None if seconds is None else round(seconds * 1e6, 1)

@@ -1,0 +1,331 @@
+"""
+can_bridge node in one process over python-can ``virtual``: a codec-built peer plays the valve.
+
+The bridge and the test's nodes share one SingleThreadedExecutor: rclpy 7.1.6's
+EventsExecutor deadlocks when another thread of the same process publishes to a
+subscription it serves (Fast DDS delivers intra-process data in the publisher's thread,
+which holds the GIL), so the EventsExecutor is exercised across processes only.
+"""
+
+import math
+import random
+import threading
+import time
+import uuid
+
+import can
+from poppet_valve_ros.can_codec import FirmwareState
+from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.can_codec import ValveProtocol
+from poppet_valve_ros.nodes.can_bridge import CanBridge
+import pytest
+import rclpy
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import ParameterNotDeclaredException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: I100 (ROS messages last)
+from sensor_msgs.msg import FluidPressure
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+from std_srvs.srv import Trigger
+
+pytestmark = pytest.mark.ros
+
+
+def wait_for(predicate, timeout=5.0, period=0.005):
+    """Poll ``predicate`` until true or ``timeout`` [s]; return its last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() > deadline:
+            return value
+        time.sleep(period)
+
+
+class Harness:
+    """A bridge, a checker node, an executor thread and a peer bus playing the valve."""
+
+    def __init__(self, context, echo=False, **params):
+        self.channel = 'bridge_%s' % uuid.uuid4().hex[:8]
+        overrides = [Parameter('can_channel', value=self.channel),
+                     Parameter('diagnostics_period', value=0.1)]
+        overrides += [Parameter(k, value=v) for k, v in params.items()]
+        self.peer = can.Bus(interface='virtual', channel=self.channel)
+        self.valve = ValveProtocol(1)
+        self.bridge = CanBridge(context=context, parameter_overrides=overrides)
+        self.node = rclpy.create_node('checker_%s' % uuid.uuid4().hex[:8], context=context)
+        self.states, self.pressures, self.supplies, self.diags = [], [], [], []
+        self.echo_current = 0.25 if echo else None
+        self.node.create_subscription(JointState, 'valve/state', self._on_state, 100)
+        self.node.create_subscription(FluidPressure, 'valve/upstream_pressure',
+                                      self.pressures.append, 100)
+        self.node.create_subscription(FluidPressure, 'supply/pressure',
+                                      self.supplies.append, 100)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        self.commands = self.node.create_publisher(JointState, 'valve/current_command', 10)
+        self.setpoints = self.node.create_publisher(FluidPressure, 'supply/setpoint', 10)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.bridge)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+        wait_for(lambda: self.commands.get_subscription_count() > 0
+                 and self.bridge.count_subscribers('valve/state') > 0)
+
+    def _on_state(self, msg):
+        self.states.append(msg)
+        if self.echo_current is not None:
+            out = JointState(effort=[self.echo_current])
+            out.header.stamp = msg.header.stamp
+            self.commands.publish(out)
+
+    def send(self, encoded):
+        self.peer.send(can.Message(arbitration_id=encoded[0], data=encoded[1],
+                                   is_extended_id=False))
+
+    def received(self, timeout=0.3, duration=2.0):
+        """Decode the frames the bridge sent, until ``timeout`` [s] of silence or ``duration``."""
+        frames = []
+        deadline = time.monotonic() + duration
+        while time.monotonic() < deadline:
+            msg = self.peer.recv(timeout)
+            if msg is None:
+                break
+            frames.append(self.valve.decode(msg.arbitration_id, msg.data))
+        return frames
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=1.0)
+        self.thread.join(timeout=2.0)
+        self.bridge.destroy_node()
+        self.node.destroy_node()
+        self.peer.shutdown()
+
+
+@pytest.fixture
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def harness(context):
+    made = []
+
+    def make(**kwargs):
+        made.append(Harness(context, **kwargs))
+        return made[-1]
+    yield make
+    for item in made:
+        item.close()
+
+
+def test_state_pressure_supply_published_with_units_and_stamps(harness):
+    h = harness()
+    h.send(h.valve.encode_heartbeat(FirmwareState.READY, 1))
+    before = time.time()
+    for tick in range(6):
+        h.send(h.valve.encode_state(1e-4 + tick * 1e-6, 0.5, tick))
+        h.send(h.valve.encode_pressure(200_000.0 + tick, tick))
+        h.send(h.valve.encode_supply_state(300_000.0, 310_000.0))
+    after = time.time()
+    assert wait_for(lambda: len(h.states) == 5 and len(h.pressures) == 5
+                    and len(h.supplies) == 5)
+    first, last = h.states[0], h.states[-1]
+    assert last.name == ['poppet']
+    assert last.position[0] == pytest.approx(1e-4 + 5e-6, abs=1e-7)    # m
+    assert last.effort[0] == pytest.approx(0.5)                        # A
+    assert math.isnan(first.velocity[0])                               # no predecessor
+    assert last.velocity[0] == pytest.approx(1e-6 * 16_000, rel=0.1)   # m/s at 16 kHz
+    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in h.states]
+    assert stamps == sorted(stamps) and before - 1e-3 <= stamps[0] <= after + 1e-3
+    assert h.pressures[-1].fluid_pressure == pytest.approx(200_005.0, abs=0.1)  # Pa abs.
+    assert h.pressures[-1].variance == 0.0
+    assert h.supplies[-1].fluid_pressure == pytest.approx(300_000.0, abs=0.1)
+    assert h.bridge.core.rx_rejected['initial'] == 4  # first of each stream not used
+
+
+def test_command_answered_by_stamp_carries_the_tick(harness):
+    h = harness(echo=True)
+    for tick in range(100, 111):
+        h.send(h.valve.encode_state(1e-4, 0.0, tick))
+        wait_for(lambda: h.bridge.core.tx_frames['VALVE_COMMAND'] >= tick - 100, 2.0)
+    frames = h.received()
+    assert [f.tick for f in frames] == list(range(101, 111))
+    assert all(f.current_a == pytest.approx(0.25) and f.mode is ValveMode.DISABLE
+               for f in frames)
+    client = h.node.create_client(SetBool, 'valve/enable')
+    assert client.wait_for_service(timeout_sec=2.0)
+    future = client.call_async(SetBool.Request(data=True))
+    assert wait_for(future.done) and future.result().success
+    h.send(h.valve.encode_state(1e-4, 0.0, 111))
+    frames = h.received()
+    assert [(f.tick, f.mode) for f in frames] == [(111, ValveMode.ENABLE)]
+    assert h.bridge.core.latency.summary()['count'] == 11
+
+
+def test_reset_fault_sends_one_frame_for_the_newest_tick(harness):
+    h = harness()
+    for tick in (7, 8):
+        h.send(h.valve.encode_state(1e-4, 0.0, tick, fault=True))
+    assert wait_for(lambda: len(h.states) == 1)
+    client = h.node.create_client(Trigger, 'valve/reset_fault')
+    assert client.wait_for_service(timeout_sec=2.0)
+    future = client.call_async(Trigger.Request())
+    assert wait_for(future.done) and future.result().success, future.result()
+    frames = h.received()
+    assert [(f.tick, f.mode, f.current_a) for f in frames] == [(8, ValveMode.RESET_FAULT, 0.0)]
+
+
+def test_bad_commands_never_reach_the_bus_and_are_counted(harness):
+    h = harness()
+    for tick in (1, 2):
+        h.send(h.valve.encode_state(1e-4, 0.0, tick))
+    assert wait_for(lambda: len(h.states) == 1)
+    stamp = h.states[0].header.stamp
+
+    def command(current, stamp=stamp, effort=True):
+        msg = JointState(effort=[current] if effort else [])
+        msg.header.stamp = stamp
+        h.commands.publish(msg)
+
+    for value in (math.nan, math.inf, -math.inf, 5.0, -3.3):
+        command(value)
+    command(0.1, effort=False)
+    unknown = JointState().header.stamp
+    unknown.sec = 12
+    command(0.1, stamp=unknown)
+    rejected = h.bridge.core.cmd_rejected
+    assert wait_for(lambda: rejected.total() == 7)
+    assert h.received() == []
+    h.bridge.set_parameters([Parameter('command_deadline', value=5.0)])
+    command(0.1)                    # the one good command
+    command(0.2)                    # same stamp again: the tick is already answered
+    assert wait_for(lambda: rejected['superseded'] == 1)
+    assert [f.current_a for f in h.received()] == [pytest.approx(0.1)]
+    h.bridge.set_parameters([Parameter('command_deadline', value=0.001)])
+    for tick in (3, 4):             # after > state_timeout: the first is E2E INITIAL again
+        h.send(h.valve.encode_state(1e-4, 0.0, tick))
+    assert wait_for(lambda: len(h.states) == 2)
+    time.sleep(0.01)
+    command(0.1, stamp=h.states[1].header.stamp)
+    assert wait_for(lambda: rejected['late'] == 1)
+    assert h.received() == []
+    counts = rejected.snapshot()
+    print('rejected commands by cause:', counts)
+    assert counts['not_finite'] == 3 and counts['out_of_range'] == 2
+    assert counts['bad_message'] == 1 and counts['unknown_stamp'] == 1
+
+
+def test_hostile_frames_flood_counted_and_node_stays_up(harness):
+    h = harness()
+    rng = random.Random(4)
+    sent = 0
+    for _ in range(3000):
+        arbitration_id = rng.randrange(0x800)
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        h.peer.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                is_extended_id=False))
+        sent += 1
+    for _ in range(200):  # valid ids with corrupt payloads
+        arbitration_id, data = h.valve.encode_state(1e-4, 0.0, 5)
+        h.peer.send(can.Message(arbitration_id=arbitration_id,
+                                data=bytes([data[0] ^ 0x5A]) + data[1:], is_extended_id=False))
+        sent += 1
+    h.peer.send(can.Message(arbitration_id=0x181, is_remote_frame=True, is_extended_id=False))
+    h.peer.send(can.Message(arbitration_id=0x1234567, data=b'\x00', is_extended_id=True))
+    sent += 2
+    rejected = h.bridge.core.rx_rejected
+    assert wait_for(lambda: rejected.total() + h.bridge.core.rx_frames.total() >= sent, 20.0)
+    for tick in (1000, 1001):
+        h.send(h.valve.encode_state(2e-4, 0.0, tick))
+    assert wait_for(lambda: any(m.position[0] == pytest.approx(2e-4) for m in h.states))
+    counts = rejected.snapshot()
+    print('hostile frames sent: %d, rejected by cause: %s' % (sent, counts))
+    assert counts['bad_crc'] >= 200 and counts['remote_frame'] == 1
+    assert counts['unknown_id'] > 2000 and counts['internal_error'] == 0
+    assert h.bridge.supervisor.state == 'open'
+    assert wait_for(lambda: h.diags and any(
+        kv.key == 'rejected/bad_crc' and int(kv.value) >= 200
+        for s in h.diags[-1].status for kv in s.values), 3.0)
+
+
+def test_heartbeat_loss_after_timeout_not_before_first(harness):
+    h = harness(valve_lost_timeout=0.2)
+    time.sleep(0.4)
+    assert h.bridge.core.valve.status == 'unknown'     # nothing lost before any heartbeat
+    for _ in range(3):
+        time.sleep(0.05)
+        h.send(h.valve.encode_heartbeat(FirmwareState.READY, 1))
+        stopped = time.monotonic()
+    assert h.bridge.core.valve.status in ('alive', 'unknown')
+    assert wait_for(lambda: h.bridge.core.valve.status == 'lost', 2.0)
+    elapsed = time.monotonic() - stopped
+    print('valve declared lost %.3f s after the last heartbeat (limit 0.2 s)' % elapsed)
+    assert 0.2 <= elapsed + 0.005 and elapsed < 0.35
+    assert wait_for(lambda: any(s.message == 'valve lost' for s in h.diags[-1].status), 1.0)
+
+
+def test_bus_vanishes_reconnects_with_backoff(harness):
+    h = harness(reconnect_backoff_initial=0.05)
+    supervisor = h.bridge.supervisor
+    supervisor.bus.shutdown()                  # the bridge's bus vanishes under the reader
+    assert wait_for(lambda: supervisor.reconnects == 1 and supervisor.state == 'open', 3.0)
+    assert h.bridge.core.bus_errors['recv'] >= 1
+    for tick in (1, 2):
+        h.send(h.valve.encode_state(1e-4, 0.0, tick))
+    assert wait_for(lambda: len(h.states) == 1), 'no sample after the reconnect'
+    assert wait_for(lambda: any(kv.key == 'bus/reconnects' and kv.value == '1'
+                                for s in h.diags[-1].status for kv in s.values), 2.0)
+
+
+def test_supply_setpoint_sent_and_bad_rejected(harness):
+    h = harness()
+    h.setpoints.publish(FluidPressure(fluid_pressure=300_000.0))
+    h.setpoints.publish(FluidPressure(fluid_pressure=math.nan))
+    h.setpoints.publish(FluidPressure(fluid_pressure=-5.0))
+    frames = h.received(timeout=0.3, duration=0.5)
+    assert frames and all(f.setpoint_pa == pytest.approx(300_000.0) for f in frames)
+    rejected = h.bridge.core.setpoint_rejected.snapshot()
+    assert rejected['not_finite'] == 1 and rejected['out_of_range'] == 1
+
+
+@pytest.mark.parametrize('name, value, reason', [
+    ('node_id', 0, 'out of range'), ('node_id', 16, 'out of range'),
+    ('supply_node_id', 1, 'equals node_id'), ('can_interface', 'nope', 'not a python-can'),
+    ('can_channel', '', 'must not be empty'), ('bitrate', -1, 'out of range'),
+    ('receive_timeout', 0.0, 'out of range'), ('valve_lost_timeout', math.nan, 'out of range'),
+    ('state_timeout', -1.0, 'out of range'), ('command_deadline', 100.0, 'out of range'),
+    ('reconnect_backoff_initial', 9.0, 'exceeds reconnect_backoff_max'),
+    ('reconnect_backoff_max', 0.0, 'out of range'), ('diagnostics_period', 0.0, 'out of range'),
+    ('fd', 'yes', 'type'),
+])
+def test_bad_parameter_rejected_at_start_with_reason(context, name, value, reason):
+    overrides = [Parameter(name, value=value)]
+    if name == 'reconnect_backoff_initial':
+        overrides.append(Parameter('reconnect_backoff_max', value=1.0))
+    with pytest.raises((InvalidParameterValueException, InvalidParameterTypeException)) \
+            as info:
+        CanBridge(context=context, parameter_overrides=overrides)
+    print('%s=%r rejected: %s' % (name, value, info.value))
+    assert reason in str(info.value).lower(), str(info.value)
+
+
+def test_bad_parameter_rejected_at_runtime_with_reason(harness):
+    h = harness()
+    results = h.bridge.set_parameters([
+        Parameter('command_deadline', value=-1.0), Parameter('node_id', value=3),
+        Parameter('reconnect_backoff_initial', value=50.0),
+        Parameter('valve_lost_timeout', value=math.inf), Parameter('command_deadline', value=0.1)])
+    reasons = [r.reason for r in results]
+    print('runtime rejections:', reasons)
+    assert [r.successful for r in results] == [False, False, False, False, True]
+    assert 'read-only' in reasons[1] and 'exceeds' in reasons[2] and 'range' in reasons[3]
+    assert h.bridge.core.command_deadline == 0.1
+    with pytest.raises(ParameterNotDeclaredException):
+        h.bridge.set_parameters([Parameter('undeclared_thing', value=1)])
