@@ -412,7 +412,10 @@ def main(args=None):
         node = CanBridge()
         executor = make_executor('--single-threaded-executor' in argv)
         executor.add_node(node)
-        executor.spin()
+        # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
+        # at 100 % CPU and ignores SIGINT; spin_once in a loop blocks and stops on shutdown.
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except InvalidParameterValueException as exc:
