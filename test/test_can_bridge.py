@@ -214,7 +214,7 @@ def test_bad_commands_never_reach_the_bus_and_are_counted(harness):
     assert wait_for(lambda: len(h.states) == 2)
     time.sleep(0.01)
     command(0.1, stamp=h.states[1].header.stamp)
-    assert wait_for(lambda: rejected['late'] == 1)
+    assert wait_for(lambda: rejected['late'] == 1), rejected.snapshot()
     assert h.received() == []
     counts = rejected.snapshot()
     print('rejected commands by cause:', counts)

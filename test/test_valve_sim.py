@@ -253,7 +253,9 @@ def test_every_reject_counted_by_cause_and_reported_in_heartbeats():
 
 def test_hostile_flood_keeps_emulator_up_and_ticking():
     rng = random.Random(12345)
-    with rig(seed=5) as (firmware, host):
+    # A 2 s watchdog: the flood shares two cores with the host thread and may starve it for
+    # longer than the default 0.2 s; this test is about rejects, the watchdog has its own.
+    with rig(seed=5, watchdog_s=2.0) as (firmware, host):
         stop = threading.Event()
         sent = [0]
         attacker = can.Bus(interface='virtual', channel=host.bus.channel_id)
