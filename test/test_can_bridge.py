@@ -31,18 +31,9 @@ from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
+from stack_helpers import wait_for  # noqa: F401,I100 (shared test helper, also imported from here)
 
 pytestmark = pytest.mark.ros
-
-
-def wait_for(predicate, timeout=5.0, period=0.005):
-    """Poll ``predicate`` until true or ``timeout`` [s]; return its last value."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value or time.monotonic() > deadline:
-            return value
-        time.sleep(period)
 
 
 class Harness:

@@ -1,0 +1,294 @@
+"""
+Shared helpers of the stack tests (issue 5): polling, the offline reference, processes.
+
+Imports no rclpy at module level, so ROS-free tests may use it too. Run as a script it is
+the checker process of ``test_stack_processes`` (see :func:`checker_main`): a ROS node in
+the test's namespace that drives the controller and prints one JSON line.
+"""
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import sysconfig
+import time
+
+#: Folder of the installed console scripts (valve_sim, can_bridge, controller, ilc).
+SCRIPTS = sysconfig.get_path('scripts')
+#: Time a process gets to stop after SIGINT/SIGTERM before SIGKILL [s].
+STOP_TIMEOUT = 10.0
+
+
+def wait_for(predicate, timeout=5.0, period=0.005):
+    """Poll ``predicate`` until true or ``timeout`` [s]; return its last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() > deadline:
+            return value
+        time.sleep(period)
+
+
+def offline_trial(seed, dp_pa=0.0, sample_rate_hz=16_000.0):
+    """Return the RMSE [mm] of the first feedback-only trial on the offline bench."""
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    from poppet_valve_ros.experiment.offline import OfflineBench
+    bench = OfflineBench(ExperimentConfig(seed=seed, sample_rate_hz=sample_rate_hz))
+    bench.set_supply(dp_pa)
+    return bench.run_trial().rmse_mm
+
+
+def offline_curve(seed, p_mpa, iterations, sample_rate_hz):
+    """Return the offline learning curve (RMSE [mm] per trial) of one row, same seed."""
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    from poppet_valve_ros.experiment.offline import learn_table
+    from poppet_valve_ros.experiment.offline import OfflineBench
+    config = ExperimentConfig(seed=seed, table_pressures_mpa=(p_mpa,), iterations=iterations,
+                              sample_rate_hz=sample_rate_hz)
+    _, curves, _ = learn_table(OfflineBench(config), config)
+    return list(curves[f'{p_mpa:.3f}'])
+
+
+def script(name):
+    """Return the path of an installed console script."""
+    return os.path.join(SCRIPTS, name)
+
+
+def stop_process(proc, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
+    """Stop a process with ``sig``, SIGKILL after ``timeout`` [s]; return its output."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return (out or '') + (err or '')
+
+
+def read_line(proc, prefix, timeout):
+    """Return the first stdout line of ``proc`` that starts with ``prefix`` (or raise)."""
+    deadline = time.monotonic() + timeout
+    seen = []
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.1)
+        if not ready:
+            if proc.poll() is not None:
+                break
+            continue
+        line = proc.stdout.readline()
+        if not line:
+            break
+        seen.append(line)
+        if line.startswith(prefix):
+            return line
+    raise TimeoutError('no %r line within %g s; got %r' % (prefix, timeout, seen[-20:]))
+
+
+# -- the checker process ----------------------------------------------------------------
+
+class _Checker:
+    """ROS side of the checker: clients of the controller, table events, CAN sniffer."""
+
+    def __init__(self, args):
+        import rclpy
+        from rcl_interfaces.msg import ParameterEvent
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import FluidPressure
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        from std_srvs.srv import SetBool
+        from std_srvs.srv import Trigger
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.args = args
+        rclpy.init()
+        self.node = rclpy.create_node('stack_checker')
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.rmse_mm, self.table_events, self.supply, self.reference = [], 0, None, None
+        self.diag_state = None
+        node = self.node
+        node.create_subscription(Float64, 'controller/trial_rmse',
+                                 lambda m: self.rmse_mm.append(m.data * 1e3), 10)
+        node.create_subscription(ParameterEvent, '/parameter_events', self._on_event, 10)
+        node.create_subscription(FluidPressure, 'supply/pressure', self._on_supply, 10)
+        node.create_subscription(JointState, 'controller/reference', self._on_reference, 10)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.setpoint_pub = node.create_publisher(FluidPressure, 'supply/setpoint', 10)
+        self.enable = node.create_client(SetBool, 'controller/enable')
+        self.start = node.create_client(Trigger, 'controller/start_trial')
+        self.valve_enable = node.create_client(SetBool, 'valve/enable')
+        self.get_params = node.create_client(GetParameters, 'controller/get_parameters')
+        self._types = (SetBool, Trigger, FluidPressure, GetParameters)
+
+    def _on_event(self, msg):
+        if msg.node.rstrip('/').endswith('controller') and any(
+                p.name == 'table.rows' for p in msg.changed_parameters + msg.new_parameters):
+            self.table_events += 1
+
+    def _on_supply(self, msg):
+        self.supply = msg.fluid_pressure
+
+    def _on_reference(self, msg):
+        self.reference = msg.position[0] if msg.position else None
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            for kv in status.values:
+                if kv.key == 'valve/firmware state':
+                    self.diag_state = kv.value
+
+    def spin_until(self, predicate, timeout):
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.02)
+        return True
+
+    def call(self, client, request, timeout=20.0):
+        if not self.spin_until(client.service_is_ready, timeout):
+            raise TimeoutError('service %s not available' % client.srv_name)
+        future = client.call_async(request)
+        if not self.spin_until(future.done, timeout):
+            raise TimeoutError('no answer from %s' % client.srv_name)
+        return future.result()
+
+    def prepare(self):
+        """Enable the controller (and with it the valve) and set the supply."""
+        set_bool, _, pressure, _ = self._types
+        # The controller forwards enable to valve/enable once it sees that service.
+        if not self.spin_until(self.valve_enable.service_is_ready, 30.0):
+            raise TimeoutError('valve/enable not available')
+        self.spin_until(lambda: False, 0.5)  # let the controller discover it too
+        assert self.call(self.enable, set_bool.Request(data=True)).success
+        target = self.args.supply_pa
+        self.setpoint_pub.publish(pressure(fluid_pressure=target))
+        if not self.spin_until(lambda: self.supply is not None
+                               and abs(self.supply - target) < 1_500.0, 30.0):
+            raise TimeoutError('supply %r Pa did not reach %r Pa' % (self.supply, target))
+
+    def trial(self, timeout=60.0):
+        """Start one trial and return its RMSE [mm]."""
+        _, trigger, _, _ = self._types
+        n = len(self.rmse_mm)
+        response = self.call(self.start, trigger.Request())
+        assert response.success, response.message
+        if not self.spin_until(lambda: len(self.rmse_mm) > n, timeout):
+            raise TimeoutError('no trial RMSE within %g s' % timeout)
+        return self.rmse_mm[-1]
+
+    def learn(self, trials):
+        """Run trials, each after the table the ilc learned from the one before."""
+        curve = []
+        for j in range(trials):
+            events = self.table_events
+            curve.append(self.trial())
+            if j + 1 < trials:  # the ilc pushes its new table: wait for the controller
+                self.spin_until(lambda: self.table_events > events, 10.0)
+        return curve
+
+    def table_rows(self):
+        """Return the controller's ``table.rows`` parameter (list of float)."""
+        request = self._types[3].Request(names=['table.rows'])
+        return list(self.call(self.get_params, request).values[0].double_array_value)
+
+    def close(self):
+        import rclpy
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _sniff_watchdog(args, checker, timeout, on_open):
+    """
+    Watch the bus (and ``/diagnostics``) until the valve reports SAFE.
+
+    ``on_open()`` is called once the sniffing bus is open. Returns the epoch times of the
+    last VALVE_COMMAND seen, the EMCY WATCHDOG frame and the first SAFE heartbeat, and the
+    firmware state the bridge's diagnostics reported.
+    """
+    import can
+    from poppet_valve_ros.can_codec import Emergency
+    from poppet_valve_ros.can_codec import ErrorCode
+    from poppet_valve_ros.can_codec import FirmwareState
+    from poppet_valve_ros.can_codec import Heartbeat
+    from poppet_valve_ros.can_codec import ValveProtocol
+    protocol = ValveProtocol(1)
+    command_id = protocol.arbitration_id('VALVE_COMMAND')
+    out = {'last_command': None, 'emcy_watchdog': None, 'safe_heartbeat': None,
+           'diag_state': None}
+    bus = can.Bus(interface=args.interface, channel=args.channel)
+    try:
+        on_open()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and out['safe_heartbeat'] is None:
+            msg = bus.recv(0.01)
+            if msg is None:
+                continue
+            if msg.arbitration_id == command_id:
+                out['last_command'] = msg.timestamp or time.time()
+                continue
+            try:
+                frame = protocol.decode(msg.arbitration_id, msg.data)
+            except Exception:
+                continue
+            stamp = msg.timestamp or time.time()
+            if isinstance(frame, Emergency) and frame.error_code == ErrorCode.WATCHDOG:
+                out['emcy_watchdog'] = out['emcy_watchdog'] or stamp
+            if isinstance(frame, Heartbeat) and frame.node_id == 1 and \
+                    frame.state == FirmwareState.SAFE:
+                out['safe_heartbeat'] = stamp
+        checker.spin_until(lambda: checker.diag_state == 'SAFE', 3.0)
+        out['diag_state'] = checker.diag_state
+    finally:
+        bus.shutdown()
+    return out
+
+
+def checker_main(argv=None):
+    """
+    Run the checker: ``learn`` trials, ``watchdog`` (mid-trial kill) or ``resume``.
+
+    ``learn N``: enable, set the supply, N trials, print ``{"rmse_mm": [...]}``.
+    ``watchdog``: enable, set the supply, start a trial, print ``MIDTRIAL <epoch>`` once the
+    reference moved, then sniff the bus for the watchdog trip (the test kills the controller
+    meanwhile) and print the times. ``resume``: the controller's ``table.rows`` and one trial.
+    """
+    import argparse
+    parser = argparse.ArgumentParser(prog='stack_checker')
+    parser.add_argument('action', choices=('learn', 'watchdog', 'resume'))
+    parser.add_argument('--trials', type=int, default=4)
+    parser.add_argument('--supply-pa', type=float, required=True)
+    parser.add_argument('--interface', default='udp_multicast')
+    parser.add_argument('--channel', default='239.74.163.2')
+    parser.add_argument('--start', type=float, default=4e-5, help='hold reference [m]')
+    args = parser.parse_args(argv)
+    checker = _Checker(args)
+    try:
+        checker.prepare()
+        result = {}
+        if args.action == 'learn':
+            result['rmse_mm'] = checker.learn(args.trials)
+        elif args.action == 'watchdog':
+            _, trigger, _, _ = checker._types
+            assert checker.call(checker.start, trigger.Request()).success
+            moved = checker.spin_until(lambda: checker.reference is not None
+                                       and checker.reference > args.start + 2e-6, 60.0)
+            if not moved:
+                raise TimeoutError('the trial did not start')
+            result.update(_sniff_watchdog(
+                args, checker, 10.0, lambda: print('MIDTRIAL %.6f' % time.time(), flush=True)))
+        else:
+            result['table_rows'] = checker.table_rows()
+            result['rmse_mm'] = [checker.trial()]
+        print('RESULT ' + json.dumps(result), flush=True)
+    finally:
+        checker.close()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(checker_main())
