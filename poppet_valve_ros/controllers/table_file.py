@@ -12,11 +12,10 @@ written here with the standard library only; floats always carry a ``.`` so that
 """
 
 import math
-import os
-import tempfile
 
 import numpy as np
 
+from poppet_valve_ros.atomic_file import write_atomically
 from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.errors import ValveConfigError
 
@@ -168,27 +167,6 @@ def parameter_file_text(node_name, parameters):
 
     emit(tree, 4)
     return '\n'.join(lines) + '\n'
-
-
-def write_atomically(path, text):
-    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename, dir fsync)."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.yaml')
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    dir_fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def write_table_file(path, table, node_name='controller'):

@@ -8,10 +8,10 @@ the run shows and what it does not.
 
 import json
 import os
-import tempfile
 
 import numpy as np
 
+from poppet_valve_ros.atomic_file import write_atomically
 from poppet_valve_ros.valve_model.params import parameter_table
 
 
@@ -87,19 +87,8 @@ def check_targets(results):
 
 
 def write_json(path, data):
-    """Write ``data`` as JSON atomically (temporary file, fsync, rename)."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix='.tmp-', suffix='.json')
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as stream:
-            json.dump(data, stream, indent=1)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` as JSON atomically (see :func:`poppet_valve_ros.atomic_file`)."""
+    write_atomically(path, json.dumps(data, indent=1))
 
 
 def _fmt(x, digits=4):
