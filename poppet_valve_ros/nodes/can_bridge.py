@@ -30,12 +30,8 @@ from poppet_valve_ros.bridge import SupplySample
 from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
 from poppet_valve_ros.can_codec import ValveMode
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.exceptions import InvalidParameterValueException
-from rclpy.executors import SingleThreadedExecutor
+from poppet_valve_ros.nodes._runner import run_node
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from rcl_interfaces.msg import FloatingPointRange
 from rcl_interfaces.msg import IntegerRange
 from rcl_interfaces.msg import ParameterDescriptor
@@ -374,58 +370,9 @@ def _status(name, level, message, hardware_id, sections):
                             values=values)
 
 
-def make_executor(single_threaded=False, context=None):
-    """
-    Return the executor of the node: EventsExecutor, or SingleThreadedExecutor on request.
-
-    Parameters
-    ----------
-    single_threaded : bool, optional
-        Use :class:`rclpy.executors.SingleThreadedExecutor` (default False).
-    context : rclpy.Context, optional
-        Context (default: the global one).
-
-    Returns
-    -------
-    rclpy.executors.Executor
-        The executor.
-
-    """
-    if not single_threaded:
-        try:
-            from rclpy.experimental import EventsExecutor
-            return EventsExecutor(context=context)
-        except (ImportError, RuntimeError):  # not built in this rclpy: fall back
-            pass
-    return SingleThreadedExecutor(context=context)
-
-
 def main(args=None):
     """Run the node until SIGINT or shutdown (Jazzy demo skeleton); ``--help``: usage."""
-    argv = remove_ros_args(sys.argv if args is None else args)[1:]
-    if '-h' in argv or '--help' in argv:
-        print(USAGE)
-        return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = CanBridge()
-        executor = make_executor('--single-threaded-executor' in argv)
-        executor.add_node(node)
-        # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
-        # at 100 % CPU and ignores SIGINT; spin_once in a loop blocks and stops on shutdown.
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except InvalidParameterValueException as exc:
-        print('can_bridge: %s' % exc, file=sys.stderr)
-        return 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(CanBridge, args, USAGE, 'can_bridge')
 
 
 if __name__ == '__main__':

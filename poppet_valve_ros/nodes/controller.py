@@ -22,12 +22,10 @@ from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
+from poppet_valve_ros.nodes._runner import run_node
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
-import rclpy
-import rclpy.utilities
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rcl_interfaces.msg import FloatingPointRange
@@ -301,31 +299,7 @@ USAGE = ('usage: controller [--ros-args --params-file config/controller.yaml -p 
 
 def main(args=None):
     """Run the controller node (``--ros-args --params-file config/controller.yaml``)."""
-    argv = sys.argv if args is None else args
-    if {'-h', '--help'} & set(rclpy.utilities.remove_ros_args(argv)[1:]):
-        print(USAGE)
-        return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Controller()
-        try:
-            from rclpy.experimental import EventsExecutor
-            executor = EventsExecutor()
-        except ImportError:  # pragma: no cover - rclpy without the events executor
-            executor = rclpy.executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
-        # at 100 % CPU and ignores SIGINT; spin_once in a loop blocks and stops on shutdown.
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(Controller, args, USAGE, 'controller')
 
 
 if __name__ == '__main__':

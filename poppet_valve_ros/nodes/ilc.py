@@ -33,10 +33,8 @@ from poppet_valve_ros.controllers.table_file import write_table_file
 from poppet_valve_ros.controllers.table_learning import TableLearner
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
-import rclpy
-import rclpy.utilities
+from poppet_valve_ros.nodes._runner import run_node
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
@@ -77,12 +75,17 @@ PARAMETERS = {
                    None),
     'controller_node': ('controller', 'controller node whose parameters are set (its name, '
                         'or /namespace/name)', None),
+    'learning_enabled': (True, 'learn from trial records; false: records are ignored (e.g. '
+                         'while a table is evaluated); changeable at run time', None),
 }
+#: Parameters that may change while the node runs (besides the table it writes itself).
+_RUNTIME = ('learning_enabled',)
 
 
 def _descriptor(name, text, bounds, default):
     # The table parameters are written by the node itself; the rest are fixed at start.
-    descriptor = ParameterDescriptor(description=text, read_only=not name.startswith('table.'))
+    descriptor = ParameterDescriptor(
+        description=text, read_only=not (name.startswith('table.') or name in _RUNTIME))
     if bounds is not None and isinstance(default, int):
         descriptor.integer_range = [IntegerRange(from_value=bounds[0], to_value=bounds[1],
                                                  step=1)]
@@ -112,6 +115,8 @@ class Ilc(Node):
         self.outcomes = []
         #: Tables pushed to the controller, and accepted by it.
         self.pushed = self.accepted = 0
+        #: Records ignored while ``learning_enabled`` was false.
+        self.ignored = 0
         self._controller = AsyncParameterClient(self, v['controller_node'])
         self.create_subscription(Float64MultiArray, 'controller/trial', self.trial_callback,
                                  qos_depth)
@@ -140,6 +145,10 @@ class Ilc(Node):
 
     def trial_callback(self, msg):
         """Learn from one trial record; push and save the table if it changed."""
+        if not self.get_parameter('learning_enabled').value:
+            self.ignored += 1
+            self.get_logger().debug('trial record ignored: learning_enabled is false')
+            return
         try:
             record = _messages.unpack_trial(msg)
             if self.learner is None:
@@ -195,31 +204,7 @@ USAGE = ('usage: ilc [--ros-args --params-file config/ilc.yaml -p name:=value ..
 
 def main(args=None):
     """Run the ilc node (``--ros-args --params-file config/ilc.yaml``)."""
-    argv = sys.argv if args is None else args
-    if {'-h', '--help'} & set(rclpy.utilities.remove_ros_args(argv)[1:]):
-        print(USAGE)
-        return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Ilc()
-        try:
-            from rclpy.experimental import EventsExecutor
-            executor = EventsExecutor()
-        except ImportError:  # pragma: no cover - rclpy without the events executor
-            executor = rclpy.executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
-        # at 100 % CPU and ignores SIGINT; spin_once in a loop blocks and stops on shutdown.
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(Ilc, args, USAGE, 'ilc')
 
 
 if __name__ == '__main__':

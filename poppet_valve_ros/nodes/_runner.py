@@ -1,0 +1,91 @@
+"""
+The ``main()`` of every node: the Jazzy demo skeleton, written once.
+
+``rclpy.init`` -> construct -> spin -> on ``KeyboardInterrupt`` or
+``ExternalShutdownException`` stop quietly -> ``finally`` destroy the node and
+``rclpy.try_shutdown()`` (demo_nodes_py/topics/talker.py on Jazzy).
+"""
+
+import sys
+
+import rclpy
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.utilities import remove_ros_args
+
+#: Command-line flag that selects the SingleThreadedExecutor.
+SINGLE_THREADED_FLAG = '--single-threaded-executor'
+
+
+def make_executor(single_threaded=False, context=None):
+    """
+    Return an EventsExecutor (DESIGN section 4) or, if asked or unavailable, a single one.
+
+    Parameters
+    ----------
+    single_threaded : bool
+        Force ``SingleThreadedExecutor``.
+    context : rclpy.context.Context, optional
+        Context of the executor.
+
+    Returns
+    -------
+    rclpy.executors.Executor
+        The executor.
+
+    """
+    if not single_threaded:
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except (ImportError, RuntimeError):  # not built in this rclpy: fall back
+            pass
+    return SingleThreadedExecutor(context=context)
+
+
+def run_node(node_factory, args, usage, name):
+    """
+    Run one node until SIGINT or shutdown; ``--help`` prints ``usage``.
+
+    Parameters
+    ----------
+    node_factory : callable
+        Builds the node (called after ``rclpy.init``).
+    args : list of str or None
+        Command line including the program name; ``None`` reads ``sys.argv``.
+    usage : str
+        Usage line.
+    name : str
+        Program name for error messages.
+
+    Returns
+    -------
+    int
+        Exit status: 0, or 1 when a parameter value is refused at start.
+
+    """
+    argv = remove_ros_args(sys.argv if args is None else args)[1:]
+    if '-h' in argv or '--help' in argv:
+        print(usage)
+        return 0
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_factory()
+        executor = make_executor(SINGLE_THREADED_FLAG in argv)
+        executor.add_node(node)
+        # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
+        # at 100 % CPU and ignores SIGINT; spin_once in a loop blocks and stops on shutdown.
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except InvalidParameterValueException as exc:
+        print(f'{name}: {exc}', file=sys.stderr)
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
