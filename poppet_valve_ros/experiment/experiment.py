@@ -3,8 +3,14 @@ The ``experiment`` command: reproduce the paper's Tables II and III.
 
 ``experiment --offline --output DIR`` runs the offline reproduction (simulated valve
 and control loop in one process, no ROS, no CAN) and writes ``DIR/results.json``,
-``DIR/report.md`` and the figures. Without ``--offline`` the run through the full ROS
-and CAN stack (issue 6) is meant; it is not implemented yet and says so.
+``DIR/report.md`` and the figures. Without ``--offline`` it runs the same plan through
+the full ROS and CAN stack (issue 6): emulator, CAN bus, can_bridge, controller and ilc,
+the ilc node learning the table; by default all in one process over python-can
+``virtual`` (``--interface socketcan --channel vcan0``, or ``udp_multicast`` in a private
+network namespace, runs each part as a process), in lockstep at ``--rate`` (2 kHz by
+default). It also runs the offline reproduction at the same rate and seed and reports
+both beside the paper, records the run's topics to ``DIR/run.mcap`` and prints the wall
+time of each phase.
 """
 
 import argparse
@@ -25,6 +31,9 @@ def build_parser():
                         help='output directory (default: %(default)s)')
     parser.add_argument('--eval-pressures', type=float, nargs='*', default=[],
                         metavar='MPA', help='extra evaluation pressures [MPa]')
+    parser.add_argument('--table-pressures', type=float, nargs='+', default=None,
+                        metavar='MPA', help='table pressures learned [MPa] (default: the '
+                        'paper\'s seven, 0.00 ... 0.30)')
     parser.add_argument('--seed', type=int, default=1, help='seed (default: %(default)s)')
     parser.add_argument('--iterations', type=int, default=8,
                         help='ILC updates per table pressure (default: %(default)s)')
@@ -33,7 +42,29 @@ def build_parser():
     parser.add_argument('--config', default=None,
                         help='valve parameter YAML (default: the calibrated values)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
+    parser.add_argument('--rate', type=float, default=None, metavar='HZ',
+                        help='control (lockstep) rate [Hz] (default: 16000 offline, 2000 '
+                        'through ROS)')
+    parser.add_argument('--interface', default='virtual',
+                        choices=('virtual', 'socketcan', 'udp_multicast'),
+                        help='CAN through ROS: virtual = everything in this process '
+                        '(default); socketcan or udp_multicast = one process per part '
+                        '(udp_multicast only in a private network namespace, made if needed)')
+    parser.add_argument('--channel', default=None,
+                        help='CAN channel (default: vcan0 for socketcan, 239.74.163.2 for '
+                        'udp_multicast)')
+    parser.add_argument('--no-record', action='store_true', help='do not write run.mcap')
+    parser.add_argument('--no-offline', action='store_true',
+                        help='through ROS: skip the offline run beside it')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     return parser
+
+
+def table_pressures(args):
+    """Return ``{'table_pressures_mpa': ...}`` when ``--table-pressures`` was given."""
+    if args.table_pressures is None:
+        return {}
+    return {'table_pressures_mpa': tuple(sorted(set(args.table_pressures)))}
 
 
 def main(argv=None):
@@ -51,11 +82,11 @@ def main(argv=None):
         0 on success, 1 on an error of the run, 2 on a usage error.
 
     """
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
     if not args.offline:
-        print('experiment: the run through ROS and CAN is not implemented yet: see issue 6; '
-              'use --offline', file=sys.stderr)
-        return 2
+        from poppet_valve_ros.experiment.ros_main import main_ros
+        return main_ros(args, argv)
     from poppet_valve_ros.experiment.figures import write_figures
     from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
     from poppet_valve_ros.experiment.report import render_markdown, write_json
@@ -65,7 +96,9 @@ def main(argv=None):
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
         config = ExperimentConfig(iterations=args.iterations, eval_trials=args.eval_trials,
                                   eval_pressures_mpa=tuple(args.eval_pressures),
-                                  seed=args.seed, params=params)
+                                  seed=args.seed, params=params,
+                                  sample_rate_hz=args.rate or 16_000.0,
+                                  **table_pressures(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)
         return 2
@@ -86,7 +119,7 @@ def main(argv=None):
     results['elapsed_s'] = elapsed
     write_json(os.path.join(args.output, 'results.json'), results)
     figures = [] if args.no_figures else write_figures(run, args.output)
-    command = 'experiment ' + ' '.join(sys.argv[1:] if argv is None else argv)
+    command = 'experiment ' + ' '.join(argv)
     with open(os.path.join(args.output, 'report.md'), 'w', encoding='utf-8') as stream:
         stream.write(render_markdown(results, command, elapsed, figures))
     print(f'experiment: done in {elapsed:.1f} s; results in {os.path.abspath(args.output)}/ '

@@ -6,6 +6,12 @@ each table pressure in turn and the table is learned there trial by trial (the f
 trial of each pressure runs with the table as learned so far, which is zero for a new
 row: feedback only), then every condition of Tables II and III (and any extra
 pressures) is evaluated as the mean RMSE of ``eval_trials`` trials. No ROS, no CAN.
+
+The procedure (:func:`learn_table`, :func:`evaluate`) talks to a *bench* with two methods,
+``set_supply(dp_pa)`` and ``run_trial(table=None, feedforward=None)`` (``feedforward`` a
+fixed row [A] used at every pressure, or ``None`` for the table), and to a *learning*
+strategy, :class:`LocalLearning` here (the learner in this process); the run through ROS
+(:mod:`poppet_valve_ros.experiment.stack`) plugs in its bench and lets the ilc node learn.
 """
 
 from dataclasses import dataclass, field
@@ -74,6 +80,9 @@ class ExperimentConfig:
         if self.iterations < 0 or self.eval_trials < 1:
             raise ValveConfigError(f'iterations must be >= 0 and eval_trials >= 1, got '
                                    f'{self.iterations} and {self.eval_trials}')
+        if not (math.isfinite(self.sample_rate_hz) and 500.0 <= self.sample_rate_hz <= 1e5):
+            raise ValveConfigError(f'sample_rate_hz must be within [500, 100000] Hz, got '
+                                   f'{self.sample_rate_hz!r}')
         for p in tuple(self.table_pressures_mpa) + tuple(self.eval_pressures_mpa):
             if not (math.isfinite(p) and 0.0 <= p <= 0.6):
                 raise ValveConfigError(f'pressures must be within [0, 0.6] MPa, got {p!r}')
@@ -140,8 +149,8 @@ class OfflineBench:
         ----------
         table : LookupTable, optional
             Table interpolated at the trial's measured ``dP_init``.
-        feedforward : callable, optional
-            ``f(dp_init_pa) -> row`` overriding the table (fixed rows, no FF).
+        feedforward : callable or array, optional
+            ``f(dp_init_pa) -> row``, or one fixed row [A], overriding the table.
 
         Raises
         ------
@@ -151,6 +160,9 @@ class OfflineBench:
         """
         loop = self.loop
         loop.set_table(table)
+        if feedforward is not None and not callable(feedforward):
+            row = np.asarray(feedforward, dtype=float)
+            feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
         loop.feedforward_override = feedforward
         loop.request_trial()
         flow = np.empty(len(self.reference))
@@ -166,14 +178,53 @@ class OfflineBench:
         raise ValveTimeoutError('no trial finished: the hold never settled')
 
 
-def learn_table(bench, config, progress=None):
+class LocalLearning:
+    """
+    The table learned in this process: :class:`TableLearner` on the bench's records.
+
+    Parameters
+    ----------
+    bench : OfflineBench or compatible
+        Bench with a ``reference`` (its length sets the rows).
+    config : ExperimentConfig
+        Run settings.
+
+    """
+
+    def __init__(self, bench, config):
+        pressures = [p * MPA for p in config.table_pressures_mpa]
+        table = LookupTable(pressures, np.zeros((len(pressures), len(bench.reference))),
+                            config.sample_rate_hz,
+                            current_limit=config.params.poppet.current_limit)
+        ilc = IlcUpdate(config.sample_rate_hz, learning_gain=config.learning_gain)
+        # Patience longer than the run: learning is stopped by the iteration count here,
+        # so the curve shows the whole learning behaviour.
+        self.learner = TableLearner(table, ilc, patience=config.iterations + 1)
+
+    @property
+    def table(self):
+        """LookupTable: the table as learned so far."""
+        return self.learner.table
+
+    def trial(self, bench, learn):
+        """Run one trial with the current table; learn from it if ``learn``."""
+        record = bench.run_trial(table=self.learner.table)
+        return record, (self.learner.learn(record) if learn else None)
+
+
+def learn_table(bench, config, progress=None, learning=None, curves=None, records=None):
     """
     Learn the table at every configured pressure on ``bench``.
 
+    ``learning`` (default :class:`LocalLearning`) runs each trial and learns from it:
+    ``learning.trial(bench, learn) -> (record, outcome)``, ``learning.table``. ``curves``
+    and ``records``, when given, are filled as the trials finish (an interrupted run keeps
+    what finished).
+
     Returns
     -------
-    learner : TableLearner
-        Holds the learned ``table`` and each row's history.
+    learning : LocalLearning or compatible
+        Holds the learned ``table`` (and, locally, the ``learner`` with each row's history).
     curves : dict
         ``'0.250' -> [rmse_mm, ...]``: the RMSE of every trial at that pressure [mm],
         the first being feedback only.
@@ -181,55 +232,61 @@ def learn_table(bench, config, progress=None):
         ``'0.250' -> [TrialRecord, ...]``.
 
     """
-    rate = config.sample_rate_hz
-    n = len(bench.reference)
-    pressures = [p * MPA for p in config.table_pressures_mpa]
-    table = LookupTable(pressures, np.zeros((len(pressures), n)), rate,
-                        current_limit=config.params.poppet.current_limit)
-    ilc = IlcUpdate(rate, learning_gain=config.learning_gain)
-    # Patience longer than the run: learning is stopped by the iteration count here,
-    # so the curve shows the whole learning behaviour.
-    learner = TableLearner(table, ilc, patience=config.iterations + 1)
-    curves, records = {}, {}
-    for p_mpa, p in zip(config.table_pressures_mpa, pressures):
-        bench.set_supply(p)
+    learning = learning if learning is not None else LocalLearning(bench, config)
+    curves = {} if curves is None else curves
+    records = {} if records is None else records
+    for p_mpa in config.table_pressures_mpa:
+        bench.set_supply(p_mpa * MPA)
         key = f'{p_mpa:.3f}'
         curves[key], records[key] = [], []
         for j in range(config.iterations + 1):
-            record = bench.run_trial(table=learner.table)
-            outcome = learner.learn(record) if j < config.iterations else None
+            record, outcome = learning.trial(bench, learn=j < config.iterations)
             curves[key].append(record.rmse_mm)
             records[key].append(record)
             if progress:
                 progress(f'learn {key} MPa', j, record.rmse_mm, outcome)
-    return learner, curves, records
+    return learning, curves, records
 
 
-def _feedforward_for(ff, table):
+def feedforward_row(ff, table):
+    """
+    Return the fixed feedforward row [A] of an evaluated ``ff`` mode, or ``None``.
+
+    ``'none'``: zeros; ``'ilc_no_air'``: the learned 0 MPa row; ``'row_0.250'``: the row
+    at that pressure; ``'table'``, ``'interpolated'``: ``None`` (the table, eq. 6).
+
+    Raises
+    ------
+    ValveConfigError
+        For an unknown mode.
+
+    """
     if ff == 'none':
-        zero = np.zeros(table.n_samples)
-        return lambda dp: zero
+        return np.zeros(table.n_samples)
     if ff == 'ilc_no_air':
-        row = table.interpolate(0.0)
-        return lambda dp: row
+        return table.interpolate(0.0)
     if ff.startswith('row_'):
-        row = table.interpolate(float(ff[4:]) * MPA)
-        return lambda dp: row
+        return table.interpolate(float(ff[4:]) * MPA)
     if ff in ('table', 'interpolated'):
         return None
     raise ValveConfigError(f'unknown feedforward {ff!r}')
 
 
-def evaluate(bench, table, conditions, config, progress=None):
-    """Evaluate ``conditions`` with ``table``; returns result rows and example records."""
-    rows, examples = [], {}
+def evaluate(bench, table, conditions, config, progress=None, rows=None, examples=None):
+    """
+    Evaluate ``conditions`` with ``table``; return result rows and example records.
+
+    ``rows`` (list) and ``examples`` (dict), when given, are filled as conditions finish.
+    """
+    rows = [] if rows is None else rows
+    examples = {} if examples is None else examples
     by_pressure = {}
     for c in conditions:
         by_pressure.setdefault(c.dp_init_mpa, []).append(c)
     for p_mpa in sorted(by_pressure):
         bench.set_supply(p_mpa * MPA)
         for c in by_pressure[p_mpa]:
-            ff = _feedforward_for(c.ff, table)
+            ff = feedforward_row(c.ff, table)
             rmses = []
             for _ in range(config.eval_trials):
                 record = bench.run_trial(table=table, feedforward=ff)
@@ -244,6 +301,13 @@ def evaluate(bench, table, conditions, config, progress=None):
     return rows, examples
 
 
+def results_dict(config, rows, curves):
+    """Return the ``results.json`` content of a run (rows and learning curves)."""
+    return {'sample_rate_hz': config.sample_rate_hz, 'seed': config.seed,
+            'iterations': config.iterations, 'eval_trials': config.eval_trials,
+            'rows': rows, 'learning': curves}
+
+
 def run_offline(config=ExperimentConfig(), progress=None):
     """
     Run the whole reproduction offline.
@@ -256,11 +320,9 @@ def run_offline(config=ExperimentConfig(), progress=None):
 
     """
     bench = OfflineBench(config)
-    learner, curves, records = learn_table(bench, config, progress)
+    learning, curves, records = learn_table(bench, config, progress)
     conditions = PAPER_CONDITIONS + eval_conditions(config.eval_pressures_mpa)
-    rows, examples = evaluate(bench, learner.table, conditions, config, progress)
-    results = {'sample_rate_hz': config.sample_rate_hz, 'seed': config.seed,
-               'iterations': config.iterations, 'eval_trials': config.eval_trials,
-               'rows': rows, 'learning': curves}
-    return {'results': results, 'table': learner.table, 'examples': examples,
+    rows, examples = evaluate(bench, learning.table, conditions, config, progress)
+    results = results_dict(config, rows, curves)
+    return {'results': results, 'table': learning.table, 'examples': examples,
             'learning_records': records}

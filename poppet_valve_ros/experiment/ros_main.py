@@ -1,0 +1,158 @@
+"""
+``experiment`` without ``--offline``: the run through ROS and CAN, its outputs and timing.
+
+Writes ``results.json`` (the offline schema plus ``transport``, ``rate``, ``phases_s``,
+``offline`` and ``completed``), ``report.md`` (the offline report's sections for this run,
+then this run beside the offline run at the same rate and seed and the paper, rows
+differing by more than 15 % flagged), the PNG figures (``offline/`` holds the offline
+run's), and ``run.mcap`` (the run's topics). Ctrl-C (or SIGTERM) stops the stack cleanly
+and writes what finished, marked ``"completed": false``.
+"""
+
+import os
+import signal
+import sys
+import time
+
+from poppet_valve_ros.errors import ValveError
+
+#: Default lockstep rate through ROS [Hz] (README "Through ROS and CAN").
+DEFAULT_ROS_RATE_HZ = 2_000.0
+DEFAULT_CHANNELS = {'socketcan': 'vcan0', 'udp_multicast': '239.74.163.2'}
+
+
+def _sigterm(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _reexec_in_netns(argv):
+    """Run this command again inside a private network namespace made for it."""
+    from poppet_valve_ros.launcher import NetNamespace
+    from poppet_valve_ros.launcher import ros_environment
+    reason = NetNamespace.unavailable_reason()
+    if reason:
+        print(f'experiment: udp_multicast needs a private network namespace: {reason}',
+              file=sys.stderr)
+        return 2
+    with NetNamespace() as ns:
+        proc = ns.popen([sys.executable, '-m', 'poppet_valve_ros.experiment.experiment']
+                        + list(argv), env=ros_environment(), start_new_session=False)
+        while True:
+            try:
+                return proc.wait()
+            except KeyboardInterrupt:  # the child got SIGINT too (same process group)
+                continue
+
+
+def _progress_bar(total, enabled):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is in requirements.txt
+        return None
+    return tqdm(total=total, unit='step', file=sys.stderr, dynamic_ncols=True)
+
+
+def main_ros(args, argv):
+    """Run the experiment through ROS (``args`` parsed, ``argv`` for the report)."""
+    from poppet_valve_ros.launcher import ros_environment
+    from poppet_valve_ros.experiment import stack as stack_mod
+    os.environ.update(ros_environment())  # LOCALHOST discovery, a domain id, for us too
+    interface = args.interface
+    if interface == 'udp_multicast' and not stack_mod.in_private_netns():
+        return _reexec_in_netns(argv)
+    from poppet_valve_ros.experiment.experiment import table_pressures
+    from poppet_valve_ros.experiment.figures import write_figures
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    from poppet_valve_ros.experiment.offline import run_offline
+    from poppet_valve_ros.experiment.report import render_markdown
+    from poppet_valve_ros.experiment.report import write_json
+    from poppet_valve_ros.experiment import ros_run
+    from poppet_valve_ros.valve_model.params import ValveParams
+    try:
+        params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
+        config = ExperimentConfig(iterations=args.iterations, eval_trials=args.eval_trials,
+                                  eval_pressures_mpa=tuple(args.eval_pressures),
+                                  seed=args.seed, params=params,
+                                  sample_rate_hz=args.rate or DEFAULT_ROS_RATE_HZ,
+                                  **table_pressures(args))
+    except ValveError as exc:
+        print(f'experiment: {exc}', file=sys.stderr)
+        return 2
+    if args.config and interface != 'virtual':
+        print('experiment: --config applies to the embedded run only (valve_sim processes '
+              'take their own --config)', file=sys.stderr)
+        return 2
+    channel = args.channel or DEFAULT_CHANNELS.get(interface)
+    out = args.output
+    os.makedirs(out, exist_ok=True)
+    command = 'experiment ' + ' '.join(argv)
+    previous = signal.signal(signal.SIGTERM, _sigterm)
+    phases, offline = {}, None
+    state = ros_run.new_state()
+    bar = _progress_bar(ros_run.n_progress_steps(config), not args.no_progress)
+
+    def progress(phase, j, rmse, outcome):
+        text = f'{phase} #{j} {rmse:.4f} mm'
+        if bar is not None:
+            bar.set_description(text, refresh=False)
+            bar.update(1)
+        else:
+            print(text, file=sys.stderr)
+
+    def make_stack():
+        if interface == 'virtual':
+            return stack_mod.EmbeddedStack(config)
+        return stack_mod.ProcessStack(config, interface, channel, log_dir=out)
+
+    started = time.perf_counter()
+    code, error = 0, None
+    try:
+        ros_run.run_through_stack(config, make_stack, state, progress)
+    except KeyboardInterrupt:
+        code, error = 130, 'interrupted (Ctrl-C): partial results'
+    except ValveError as exc:
+        code, error = 1, f'run failed: {exc}'
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if bar is not None:
+            bar.close()
+    phases.update(state['phases'])
+    if error:
+        print(f'experiment: {error}', file=sys.stderr)
+    if not args.no_offline and code == 0:
+        t = time.perf_counter()
+        off_run = run_offline(config)
+        offline = off_run['results']
+        phases['offline_s'] = time.perf_counter() - t
+        if not args.no_figures:
+            os.makedirs(os.path.join(out, 'offline'), exist_ok=True)
+            write_figures(off_run, os.path.join(out, 'offline'))
+    t = time.perf_counter()
+    run = ros_run.as_run(config, state)
+    results = run['results']
+    results.update({'transport': state['transport'], 'rate': config.sample_rate_hz,
+                    'interface': interface, 'channel': channel if interface != 'virtual'
+                    else None, 'completed': state['completed'], 'offline': offline,
+                    'comparison': ros_run.compare_rows(results, offline) if offline else []})
+    figures = []
+    if not args.no_figures and state['table'] is not None and state['examples']:
+        figures = write_figures(run, out)
+    phases['report_s'] = time.perf_counter() - t
+    elapsed = time.perf_counter() - started
+    phases['total_s'] = elapsed
+    results['phases_s'] = phases
+    results['elapsed_s'] = elapsed
+    write_json(os.path.join(out, 'results.json'), results)
+    text = render_markdown(results, command, elapsed, figures) if results['learning'] \
+        else f'# Reproduction through ROS\n\nMade by `{command}`: nothing finished.\n'
+    text += '\n' + ros_run.render_comparison(results, offline, phases, state['transport'])
+    with open(os.path.join(out, 'report.md'), 'w', encoding='utf-8') as stream:
+        stream.write(text)
+    bench = ', '.join(f'{k[:-2]} {v:.1f} s' for k, v in phases.items())
+    print(f'experiment: benchmark: {bench}', file=sys.stderr)
+    print(f'experiment: {"done" if code == 0 else "stopped"} in {elapsed:.1f} s; results in '
+          f'{os.path.abspath(out)}/ (results.json, report.md'
+          + (', fig*.png' if figures else '') + ')', file=sys.stderr)
+    return code

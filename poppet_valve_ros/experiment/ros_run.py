@@ -1,0 +1,153 @@
+"""
+Run the paper's plan through a stack and compare it with the offline run, row by row.
+
+:func:`run_through_stack` mirrors :func:`~poppet_valve_ros.experiment.offline.run_offline`
+with the bench and learning of :mod:`poppet_valve_ros.experiment.stack`; it fills a
+caller-owned ``state`` as trials finish, so an interrupted run (Ctrl-C) still reports what
+finished. :func:`render_comparison` is the report section of the ROS run beside the
+offline run at the same rate and seed, and the paper.
+"""
+
+import time
+
+from poppet_valve_ros.experiment.offline import evaluate
+from poppet_valve_ros.experiment.offline import learn_table
+from poppet_valve_ros.experiment.offline import results_dict
+from poppet_valve_ros.experiment.paper import eval_conditions
+from poppet_valve_ros.experiment.paper import PAPER_CONDITIONS
+
+#: Largest relative difference of a ROS row from its offline row before it is flagged.
+ROW_TOLERANCE = 0.15
+
+
+def new_state():
+    """Return an empty run state (filled by :func:`run_through_stack`)."""
+    return {'curves': {}, 'records': {}, 'rows': [], 'examples': {}, 'table': None,
+            'phases': {}, 'transport': None, 'completed': False}
+
+
+def run_through_stack(config, make_stack, state, progress=None):
+    """
+    Learn and evaluate the plan through a stack; fill ``state`` on the way.
+
+    Parameters
+    ----------
+    config : ExperimentConfig
+        Run settings (``sample_rate_hz`` is the lockstep rate of the whole stack).
+    make_stack : callable
+        ``make_stack() -> EmbeddedStack or ProcessStack`` (not yet open).
+    state : dict
+        From :func:`new_state`; ``phases`` gets the wall time of each phase [s].
+    progress : callable, optional
+        ``progress(phase, j, rmse_mm, outcome)`` after each trial or row.
+
+    """
+    from poppet_valve_ros.experiment.stack import RosLearning
+    phases = state['phases']
+    t = time.perf_counter()
+    stack = make_stack()
+    state['transport'] = stack.transport
+    try:
+        stack.open()
+        phases['startup_s'] = time.perf_counter() - t
+        t = time.perf_counter()
+        bench = stack.bench
+        learning = RosLearning(bench)
+        learn_table(bench, config, progress, learning, state['curves'], state['records'])
+        learning.enable(False)
+        state['table'] = bench.learned_table()
+        phases['learning_s'] = time.perf_counter() - t
+        t = time.perf_counter()
+        conditions = PAPER_CONDITIONS + eval_conditions(config.eval_pressures_mpa)
+        evaluate(bench, state['table'], conditions, config, progress, state['rows'],
+                 state['examples'])
+        phases['evaluation_s'] = time.perf_counter() - t
+        state['completed'] = True
+    finally:
+        t = time.perf_counter()
+        stack.close()
+        phases['shutdown_s'] = time.perf_counter() - t
+
+
+def as_run(config, state):
+    """Return the ``run`` mapping of the figures (and ``results``) from a state."""
+    return {'results': results_dict(config, state['rows'], state['curves']),
+            'table': state['table'], 'examples': state['examples'],
+            'learning_records': state['records']}
+
+
+def n_progress_steps(config):
+    """Return the number of progress callbacks of a full run (trials learned + rows)."""
+    conditions = PAPER_CONDITIONS + eval_conditions(config.eval_pressures_mpa)
+    return len(config.table_pressures_mpa) * (config.iterations + 1) + len(conditions)
+
+
+def _key(row):
+    return (row['table'], round(row['dp_init_mpa'], 6), row['ff'])
+
+
+def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
+    """
+    Pair the rows of two results by (table, pressure, ff).
+
+    Returns
+    -------
+    list of dict
+        ``table, dp_init_mpa, ff, case, ros_mm, offline_mm, paper_mm, diff`` (relative
+        difference ROS - offline over offline, ``None`` without an offline row) and
+        ``flagged`` (``|diff| > tolerance``).
+
+    """
+    off = {_key(r): r for r in (offline or {}).get('rows', [])}
+    out = []
+    for r in ros['rows']:
+        o = off.get(_key(r))
+        diff = None if o is None or not o['rmse_mm'] else \
+            (r['rmse_mm'] - o['rmse_mm']) / o['rmse_mm']
+        out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
+                    'case': r['case'], 'ros_mm': r['rmse_mm'],
+                    'offline_mm': None if o is None else o['rmse_mm'],
+                    'paper_mm': r['paper_rmse_mm'], 'diff': diff,
+                    'flagged': diff is not None and abs(diff) > tolerance})
+    return out
+
+
+def _fmt(x, digits=4):
+    return '-' if x is None else f'{x:.{digits}f}'
+
+
+def render_comparison(ros, offline, phases=None, transport=None):
+    """Return the markdown section: ROS beside the offline run and the paper."""
+    lines = ['## Through ROS beside the offline run and the paper', '']
+    if transport:
+        lines += [f'Transport: {transport}. Lockstep control rate '
+                  f'{ros["sample_rate_hz"]:.0f} Hz (the paper: 16 kHz; the method and the '
+                  'targets hold at this rate, see README), seed ' + str(ros['seed']) + '. '
+                  'The offline run uses the same rate, seed, iterations and trials.', '']
+    if phases:
+        lines += ['Benchmark (wall time): ' + ', '.join(
+            f'{k[:-2]} {v:.1f} s' for k, v in phases.items()) + '.', '']
+    pairs = compare_rows(ros, offline)
+    flagged = [p for p in pairs if p['flagged']]
+    lines += ['| Table | dP_init [MPa] | FF | case | ROS [mm] | offline [mm] | ROS vs offline '
+              '| paper [mm] |', '|---|---|---|---|---|---|---|---|']
+    for p in pairs:
+        diff = '-' if p['diff'] is None else f'{100 * p["diff"]:+.0f} %'
+        if p['flagged']:
+            diff = f'**{diff} (> {100 * ROW_TOLERANCE:.0f} %)**'
+        lines.append(f'| {p["table"]} | {p["dp_init_mpa"]:.3f} | {p["ff"]} | '
+                     f'{p["case"] if p["case"] is not None else ""} | {_fmt(p["ros_mm"])} | '
+                     f'{_fmt(p["offline_mm"])} | {diff} | {_fmt(p["paper_mm"])} |')
+    lines += ['', f'{len(pairs) - len(flagged)} of {len(pairs)} rows within '
+              f'{100 * ROW_TOLERANCE:.0f} % of the offline run'
+              + (': flagged ' + ', '.join(f'{p["table"]} {p["dp_init_mpa"]:.3f} {p["ff"]}'
+                                          for p in flagged) if flagged else '') + '.', '']
+    if offline and offline.get('learning'):
+        lines += ['Learning curves (RMSE per trial [mm], first feedback only), ROS / offline:',
+                  '']
+        for key, curve in ros['learning'].items():
+            other = offline['learning'].get(key, [])
+            lines.append(f'- {key} MPa: ' + ' '.join(f'{v:.4f}' for v in curve) + ' / '
+                         + ' '.join(f'{v:.4f}' for v in other))
+        lines.append('')
+    return '\n'.join(lines) + '\n'

@@ -1,0 +1,535 @@
+"""
+The paper's experiment through the full ROS and CAN stack (issue 6).
+
+The procedure is the offline one (:func:`~poppet_valve_ros.experiment.offline.learn_table`,
+:func:`~poppet_valve_ros.experiment.offline.evaluate`); this module supplies its bench and
+its learning through ROS:
+
+- :class:`RosBench`: a driver node sets the supply (``supply/setpoint``, absolute Pa) and
+  waits until ``supply/pressure`` settled (the offline tolerance for the offline time, counted
+  in 10 ms SUPPLY_STATE samples of simulated time); a trial is ``controller/start_trial``
+  and its record comes back on ``controller/trial``. A fixed feedforward row is set on the
+  controller as a one-row table (a one-row table clamps to that row at every pressure), the
+  table as the learned table (``set_parameters_atomically``).
+- :class:`RosLearning`: the ilc node learns; the driver switches its ``learning_enabled``
+  parameter per trial (the last trial at each pressure is not learned from, as offline)
+  and waits until the controller accepted the table the ilc node pushed.
+- :class:`EmbeddedStack`: emulator thread, can_bridge, controller, ilc and driver in one
+  process over python-can ``virtual`` (DDS between the nodes, one SingleThreadedExecutor);
+  :class:`ProcessStack`: valve_sim, can_bridge, controller and ilc each a process of its own
+  (:func:`~poppet_valve_ros.launcher.spawn_ros_process`), the driver in this one.
+"""
+
+import os
+import subprocess
+import sys
+import sysconfig
+import threading
+import time
+import types
+import uuid
+
+import numpy as np
+from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.controllers.table_file import table_from_parameters
+from poppet_valve_ros.controllers.table_file import table_to_parameters
+from poppet_valve_ros.errors import ValveError
+from poppet_valve_ros.errors import ValveTimeoutError
+from poppet_valve_ros.launcher import ros_environment
+from poppet_valve_ros.launcher import spawn_ros_process
+from poppet_valve_ros.references import paper_reference
+
+#: SUPPLY_STATE period of simulated time in lockstep (DBC cycle time) [s].
+SUPPLY_PERIOD_S = 0.01
+#: Longest wall time to wait for one answer of the graph (service, parameters) [s].
+CALL_TIMEOUT = 30.0
+#: Longest wall time for a table push of the ilc node to reach the controller [s].
+PUSH_TIMEOUT = 10.0
+_POLL = 0.002
+
+
+class StackError(ValveError):
+    """The stack did not come up or did not answer."""
+
+
+def wall_timeout(config):
+    """Return the wall-clock limit [s] of one supply wait or trial (the stack is slower)."""
+    # config.max_wait is simulated time; the stack runs >= ~300 lockstep ticks/s.
+    return max(60.0, config.max_wait * config.sample_rate_hz / 300.0)
+
+
+def _wait(predicate, timeout, what, alive=None):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if alive is not None:
+            alive()
+        if time.monotonic() > deadline:
+            raise ValveTimeoutError(f'{what}: nothing within {timeout:.0f} s')
+        time.sleep(_POLL)
+
+
+class RosBench:
+    """
+    The bench of the procedure through ROS: a driver node talking to the stack.
+
+    The node is spun by another thread (:class:`EmbeddedStack`, :class:`ProcessStack`);
+    the methods here block the calling thread only.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The driver node.
+    config : ExperimentConfig
+        Run settings (rate, tolerances, ambient pressure).
+    alive : callable, optional
+        Called while waiting; raises when a part of the stack died.
+
+    """
+
+    def __init__(self, node, config, alive=None):
+        from poppet_valve_ros.nodes import _messages
+        from rcl_interfaces.msg import ParameterEvent
+        from rclpy.parameter_client import AsyncParameterClient
+        from sensor_msgs.msg import FluidPressure
+        from std_msgs.msg import Float64MultiArray
+        from std_srvs.srv import SetBool
+        from std_srvs.srv import Trigger
+        self._messages, self._fluid, self._trigger, self._set_bool = \
+            _messages, FluidPressure, Trigger, SetBool
+        self.node, self.config, self._alive = node, config, alive
+        self.reference = paper_reference(config.sample_rate_hz)
+        self.ambient_pa = config.params.supply.ambient_pressure
+        self.timeout = wall_timeout(config)
+        #: No mass flow travels through ROS: NaN (the figures leave that panel empty).
+        self.last_mass_flow = np.full(len(self.reference), np.nan)
+        self._lock = threading.Lock()
+        self.records, self.table_events, self._supply = [], 0, []
+        self._table_key = None
+        node.create_subscription(Float64MultiArray, 'controller/trial', self._on_trial, 10)
+        node.create_subscription(FluidPressure, 'supply/pressure', self._on_supply, 100)
+        node.create_subscription(ParameterEvent, '/parameter_events', self._on_event, 100)
+        self._setpoint = node.create_publisher(FluidPressure, 'supply/setpoint', 10)
+        self._enable = node.create_client(SetBool, 'controller/enable')
+        self._start = node.create_client(Trigger, 'controller/start_trial')
+        self._valve_enable = node.create_client(SetBool, 'valve/enable')
+        self.controller_params = AsyncParameterClient(node, 'controller')
+        self.ilc_params = AsyncParameterClient(node, 'ilc')
+
+    # -- callbacks (executor thread) ------------------------------------------------------
+
+    def _on_trial(self, msg):
+        with self._lock:
+            self.records.append(msg)
+
+    def _on_supply(self, msg):
+        with self._lock:
+            self._supply.append(msg.fluid_pressure)
+
+    def _on_event(self, msg):
+        if msg.node.rstrip('/').split('/')[-1] == 'controller' and any(
+                p.name == 'table.rows' for p in msg.changed_parameters + msg.new_parameters):
+            with self._lock:
+                self.table_events += 1
+
+    # -- helpers --------------------------------------------------------------------------
+
+    def wait(self, predicate, timeout, what):
+        """Wait until ``predicate()`` (raises ValveTimeoutError, or when the stack died)."""
+        _wait(predicate, timeout, what, self._alive)
+
+    def result(self, future, what, timeout=CALL_TIMEOUT):
+        """Wait for ``future`` and return its result."""
+        self.wait(future.done, timeout, what)
+        if future.exception() is not None:
+            raise StackError(f'{what}: {future.exception()}')
+        return future.result()
+
+    def call(self, client, request, what):
+        """Call a service and return the response."""
+        self.wait(client.service_is_ready, CALL_TIMEOUT, f'service {client.srv_name}')
+        return self.result(client.call_async(request), what)
+
+    def set_parameters(self, client, parameters, what):
+        """Set parameters atomically on another node; raise StackError when refused."""
+        self.wait(client.services_are_ready, CALL_TIMEOUT, f'parameters of {what}')
+        response = self.result(client.set_parameters_atomically(parameters), what)
+        if not response.result.successful:
+            raise StackError(f'{what} refused: {response.result.reason}')
+
+    def get_parameters(self, client, names, what):
+        """Return the values of parameters of another node (rcl_interfaces values)."""
+        self.wait(client.services_are_ready, CALL_TIMEOUT, f'parameters of {what}')
+        return self.result(client.get_parameters(names), what).values
+
+    # -- the bench ------------------------------------------------------------------------
+
+    def prepare(self):
+        """Wait for the stack, enable the controller (and through it the valve)."""
+        self.wait(self._valve_enable.service_is_ready, 60.0, 'service valve/enable')
+        self.wait(self.controller_params.services_are_ready, 60.0, 'controller parameters')
+        time.sleep(0.5)  # the controller discovers valve/enable as well
+        response = self.call(self._enable, self._set_bool.Request(data=True), 'enable')
+        if not response.success or 'valve/enable requested' not in response.message:
+            raise StackError(f'controller/enable: {response.message}')
+        self.wait(lambda: self._supply, 60.0, 'first supply/pressure sample')
+
+    def set_supply(self, dp_pa):
+        """Set the supply to ``dp_pa`` gauge [Pa] and wait until it settled."""
+        cfg = self.config
+        target = self.ambient_pa + dp_pa
+        need = max(1, int(round(cfg.supply_settle_time / SUPPLY_PERIOD_S)))
+        with self._lock:
+            self._supply.clear()
+        self._setpoint.publish(self._fluid(fluid_pressure=float(target)))
+        state = {'ok': 0, 'seen': 0}
+
+        def settled():
+            with self._lock:
+                new, self._supply[:] = list(self._supply), []
+            for value in new:
+                state['ok'] = state['ok'] + 1 if abs(value - target) < cfg.supply_tolerance_pa \
+                    else 0
+            return state['ok'] >= need
+
+        self.wait(settled, self.timeout, f'supply settling at {dp_pa:.0f} Pa')
+
+    def _set_table(self, table):
+        key = (tuple(table.pressures_pa), table.rows.tobytes())
+        if key == self._table_key:
+            return
+        params = self._messages.table_parameters(table_to_parameters(table))
+        self.set_parameters(self.controller_params, params, 'controller table')
+        self._table_key = key
+
+    def run_trial(self, table=None, feedforward=None):
+        """
+        Run one trial and return its :class:`TrialRecord` (position = reference - error).
+
+        ``feedforward`` (a fixed row [A]) goes to the controller as a one-row table,
+        ``table`` as itself; with neither the controller keeps its table (the ilc's).
+        """
+        if feedforward is not None:
+            row = np.asarray(feedforward, dtype=float)
+            table = LookupTable([0.0], row[None, :], self.config.sample_rate_hz,
+                                current_limit=self.config.params.poppet.current_limit)
+        if table is not None:
+            self._set_table(table)
+        with self._lock:
+            n = len(self.records)
+        response = self.call(self._start, self._trigger.Request(), 'start_trial')
+        if not response.success:
+            raise StackError(f'controller/start_trial: {response.message}')
+        self.wait(lambda: len(self.records) > n, self.timeout, 'trial record')
+        with self._lock:
+            msg = self.records[n]
+        record = self._messages.unpack_trial(msg)
+        m = min(len(record.error), len(self.reference))
+        record.reference = np.asarray(self.reference.positions[:m], dtype=float)
+        record.position = record.reference - record.error[:m]
+        return record
+
+    def learned_table(self):
+        """Return the controller's table (what the ilc node pushed) as a LookupTable."""
+        names = ['table.pressures_pa', 'table.rows', 'table.sample_rate_hz']
+        p, rows, rate = self.get_parameters(self.controller_params, names, 'controller table')
+        return table_from_parameters(
+            list(p.double_array_value), list(rows.double_array_value), rate.double_value,
+            n_samples=len(self.reference),
+            current_limit=self.config.params.poppet.current_limit)
+
+
+class RosLearning:
+    """
+    Learning by the ilc node: ``learning_enabled`` per trial, wait for its table push.
+
+    Parameters
+    ----------
+    bench : RosBench
+        The bench through ROS.
+
+    """
+
+    def __init__(self, bench):
+        self.bench = bench
+        self._enabled = None
+
+    def enable(self, on):
+        """Switch the ilc node's learning (only when it changes)."""
+        if on != self._enabled:
+            from rclpy.parameter import Parameter
+            self.bench.set_parameters(self.bench.ilc_params,
+                                      [Parameter('learning_enabled', value=bool(on))],
+                                      'ilc learning_enabled')
+            self._enabled = on
+
+    @property
+    def table(self):
+        """LookupTable: the table learned so far, as the controller holds it."""
+        return self.bench.learned_table()
+
+    def trial(self, bench, learn):
+        """Run one trial with the controller's table; the ilc node learns if ``learn``."""
+        self.enable(learn)
+        events = bench.table_events
+        record = bench.run_trial()
+        if not learn:
+            return record, None
+        if not record.is_valid:
+            return record, types.SimpleNamespace(action='rejected (faulty trial)')
+        try:
+            bench.wait(lambda: bench.table_events > events, PUSH_TIMEOUT, 'ilc table push')
+        except ValveTimeoutError:
+            bench.node.get_logger().warn('no table push from the ilc node after a trial')
+            return record, types.SimpleNamespace(action='not pushed')
+        return record, types.SimpleNamespace(action='pushed')
+
+
+def _node_parameters(config):
+    """Return ``(controller, ilc, bridge)`` parameter dicts for the run's settings."""
+    rate = float(config.sample_rate_hz)
+    pressures = [float(p) * 1e6 for p in config.table_pressures_mpa]
+    controller = {'sample_rate_hz': rate, 'table.pressures_pa': pressures,
+                  'table.sample_rate_hz': rate,
+                  'current_limit': float(config.params.poppet.current_limit),
+                  'ambient_pressure_pa': float(config.params.supply.ambient_pressure)}
+    ilc = {'patience': int(config.iterations) + 1, 'learning_gain': float(config.learning_gain),
+           'table.pressures_pa': pressures, 'table.sample_rate_hz': rate,
+           'current_limit': float(config.params.poppet.current_limit)}
+    # Lockstep: a command is never late, whatever the wall clock says.
+    bridge = {'tick_rate': rate, 'command_deadline': 1.0}
+    return controller, ilc, bridge
+
+
+def _overrides(values):
+    from rclpy.parameter import Parameter
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+class EmbeddedStack:
+    """
+    Emulator thread, can_bridge, controller, ilc and the driver node in one process.
+
+    Over a python-can ``virtual`` channel of its own; the nodes talk DDS. One
+    SingleThreadedExecutor thread serves every node (EventsExecutor deadlocks here).
+    Use as a context manager; :meth:`close` stops everything and is safe to call twice.
+
+    Parameters
+    ----------
+    config : ExperimentConfig
+        Run settings.
+
+    """
+
+    transport = 'embedded (python-can virtual, one process, DDS between the nodes)'
+
+    def __init__(self, config):
+        self.config = config
+        self._closed = False
+        self.context = self.executor = self.bus = self.firmware = None
+        self.nodes, self._threads = [], []
+
+    def __enter__(self):
+        """Bring the stack up; see :meth:`open`."""
+        return self.open()
+
+    def __exit__(self, *exc):
+        """Stop the stack; see :meth:`close`."""
+        self.close()
+
+    def open(self):
+        """Start emulator and nodes; return this stack with ``bench`` ready."""
+        import can
+        from poppet_valve_ros.firmware.emulator import FirmwareConfig
+        from poppet_valve_ros.firmware.emulator import ValveFirmware
+        from poppet_valve_ros.nodes.can_bridge import CanBridge
+        from poppet_valve_ros.nodes.controller import Controller
+        from poppet_valve_ros.nodes.ilc import Ilc
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter import Parameter
+        from rclpy.signals import SignalHandlerOptions
+        cfg = self.config
+        try:
+            self.context = rclpy.Context()
+            rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+            channel = 'experiment_%s' % uuid.uuid4().hex[:8]
+            self.bus = can.Bus(interface='virtual', channel=channel)
+            self.firmware = ValveFirmware(self.bus, FirmwareConfig(
+                rate_hz=cfg.sample_rate_hz, seed=cfg.seed,
+                initial_position_m=paper_reference(cfg.sample_rate_hz).start), cfg.params)
+            controller, ilc, bridge = _node_parameters(cfg)
+            ctx = self.context
+            self.nodes.append(CanBridge(context=ctx, parameter_overrides=[
+                Parameter('can_channel', value=channel)] + _overrides(bridge)))
+            self.nodes.append(Controller(context=ctx, parameter_overrides=_overrides(controller)))
+            self.ilc = Ilc(context=ctx, parameter_overrides=_overrides(ilc))
+            self.nodes.append(self.ilc)
+            self.driver = rclpy.create_node('experiment', context=ctx)
+            self.nodes.append(self.driver)
+            self.bench = RosBench(self.driver, cfg, self._alive)
+            self.executor = SingleThreadedExecutor(context=ctx)
+            for node in self.nodes:
+                self.executor.add_node(node)
+            self._threads = [threading.Thread(target=self._spin, daemon=True, name='executor'),
+                             threading.Thread(target=self.firmware.run, daemon=True,
+                                              name='valve_sim')]
+            for thread in self._threads:
+                thread.start()
+            self.bench.prepare()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+        try:
+            while self.context.ok() and not self._closed:
+                self.executor.spin_once(timeout_sec=0.05)
+        except ExternalShutdownException:
+            pass
+
+    def _alive(self):
+        for thread in self._threads:
+            if not thread.is_alive():
+                raise StackError(f'the {thread.name} thread stopped')
+
+    def close(self):
+        """Stop the emulator, the executor and the nodes; shut rclpy's context down."""
+        if self._closed:
+            return
+        self._closed = True
+        import rclpy
+        if self.firmware is not None:
+            self.firmware.stop()
+        for thread in self._threads:
+            thread.join(5.0)
+        if self.executor is not None:
+            self.executor.shutdown(timeout_sec=2.0)
+        for node in self.nodes:
+            node.destroy_node()
+        if self.bus is not None:
+            self.bus.shutdown()
+        if self.context is not None:
+            rclpy.try_shutdown(context=self.context)
+
+
+def in_private_netns():
+    """Tell whether this process runs in another network namespace than PID 1."""
+    try:
+        return os.readlink('/proc/self/ns/net') != os.readlink('/proc/1/ns/net')
+    except OSError:
+        return False
+
+
+def _script(name):
+    return os.path.join(sysconfig.get_path('scripts'), name)
+
+
+def _ros_args(values):
+    out = ['--ros-args']
+    for k, v in values.items():
+        if isinstance(v, list):
+            v = '[' + ','.join(repr(float(x)) for x in v) + ']'
+        elif isinstance(v, bool):
+            v = 'true' if v else 'false'
+        out += ['-p', f'{k}:={v}']
+    return out
+
+
+class ProcessStack(EmbeddedStack):
+    """
+    valve_sim, can_bridge, controller and ilc as processes; the driver node here.
+
+    On ``interface``/``channel`` (``socketcan``/``vcan0``, or ``udp_multicast`` only inside a
+    private network namespace: this process must already run in one, see
+    :func:`in_private_netns`). Every process gets :func:`ros_environment` (LOCALHOST
+    discovery, this process's ROS_DOMAIN_ID).
+
+    Parameters
+    ----------
+    config : ExperimentConfig
+        Run settings.
+    interface, channel : str
+        python-can interface and channel of the bus.
+    log_dir : str, optional
+        Folder for each process's log (``<name>.log``); ``None``: discard.
+
+    """
+
+    def __init__(self, config, interface, channel, log_dir=None):
+        super().__init__(config)
+        if interface == 'udp_multicast' and not in_private_netns():
+            raise StackError('udp_multicast only inside a private network namespace')
+        self.interface, self.channel, self.log_dir = interface, channel, log_dir
+        self.transport = f'processes ({interface} {channel}, one process per part, DDS)'
+        self.processes = {}
+
+    def open(self):
+        """Start the processes and the driver node; return this stack with ``bench``."""
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        cfg = self.config
+        env = ros_environment()
+        controller, ilc, bridge = _node_parameters(cfg)
+        bridge.update({'can_interface': self.interface, 'can_channel': self.channel})
+        commands = {
+            'valve_sim': [_script('valve_sim'), '--interface', self.interface, '--channel',
+                          self.channel, '--rate', repr(float(cfg.sample_rate_hz)), '--seed',
+                          str(cfg.seed)],
+            'can_bridge': [_script('can_bridge')] + _ros_args(bridge),
+            'controller': [_script('controller')] + _ros_args(controller),
+            'ilc': [_script('ilc')] + _ros_args(ilc)}
+        try:
+            for name, cmd in commands.items():
+                log = subprocess.DEVNULL
+                if self.log_dir:
+                    log = open(os.path.join(self.log_dir, f'{name}.log'), 'w')
+                self.processes[name] = spawn_ros_process(
+                    cmd, env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                    start_new_session=True)
+                if log is not subprocess.DEVNULL:
+                    log.close()
+            self.context = rclpy.Context()
+            rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+            self.driver = rclpy.create_node('experiment', context=self.context)
+            self.nodes.append(self.driver)
+            self.bench = RosBench(self.driver, cfg, self._alive)
+            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor.add_node(self.driver)
+            self._threads = [threading.Thread(target=self._spin, daemon=True, name='executor')]
+            self._threads[0].start()
+            self.bench.prepare()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _alive(self):
+        super()._alive()
+        for name, proc in self.processes.items():
+            if proc.poll() is not None:
+                raise StackError(f'{name} exited with {proc.returncode}')
+
+    def close(self):
+        """Stop the driver, then every process (SIGINT, SIGKILL after 10 s)."""
+        if self._closed:
+            return
+        super().close()
+        import signal
+        for proc in self.processes.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 10.0
+        for proc in self.processes.values():
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def python_command(module, *args):
+    """Return the command line running ``python -m module args`` with this interpreter."""
+    return [sys.executable, '-m', module] + list(args)
