@@ -165,13 +165,15 @@ class _Checker:
             raise TimeoutError('valve/enable not available')
         self.spin_until(lambda: False, 0.5)  # let the controller discover it too
         assert self.call(self.enable, set_bool.Request(data=True)).success
+        # Also directly, in case the controller had not discovered valve/enable yet.
+        assert self.call(self.valve_enable, set_bool.Request(data=True)).success
         target = self.args.supply_pa
         self.setpoint_pub.publish(pressure(fluid_pressure=target))
         if not self.spin_until(lambda: self.supply is not None
                                and abs(self.supply - target) < 1_500.0, 30.0):
             raise TimeoutError('supply %r Pa did not reach %r Pa' % (self.supply, target))
 
-    def trial(self, timeout=60.0):
+    def trial(self, timeout=40.0):
         """Start one trial and return its RMSE [mm]."""
         _, trigger, _, _ = self._types
         n = len(self.rmse_mm)
@@ -206,9 +208,9 @@ def _sniff_watchdog(args, checker, timeout, on_open):
     """
     Watch the bus (and ``/diagnostics``) until the valve reports SAFE.
 
-    ``on_open()`` is called once the sniffing bus is open. Returns the epoch times of the
-    last VALVE_COMMAND seen, the EMCY WATCHDOG frame and the first SAFE heartbeat, and the
-    firmware state the bridge's diagnostics reported.
+    ``on_open()`` is called once the sniffing bus saw a VALVE_COMMAND. Returns the epoch
+    times of the last VALVE_COMMAND seen, the EMCY WATCHDOG frame and the first SAFE
+    heartbeat, and the firmware state the bridge's diagnostics reported.
     """
     import can
     from poppet_valve_ros.can_codec import Emergency
@@ -222,13 +224,14 @@ def _sniff_watchdog(args, checker, timeout, on_open):
            'diag_state': None}
     bus = can.Bus(interface=args.interface, channel=args.channel)
     try:
-        on_open()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and out['safe_heartbeat'] is None:
             msg = bus.recv(0.01)
             if msg is None:
                 continue
             if msg.arbitration_id == command_id:
+                if out['last_command'] is None:
+                    on_open()  # the sniffer sees the loop: the controller may be killed
                 out['last_command'] = msg.timestamp or time.time()
                 continue
             try:

@@ -177,6 +177,28 @@ def test_core_enable_after_watchdog_trip_arms_with_disable():
     assert command.mode is ValveMode.ENABLE and command.current_a == pytest.approx(0.2)
 
 
+def test_core_rearms_disable_while_trip_persists_after_enable():
+    # A lockstep DISABLE answering a tick the firmware already idled past is stale and lost:
+    # while the states still report the trip, each command carries DISABLE again.
+    core, peer = _core()
+    _feed(core, peer.encode_state(0.0, 0.0, 1, watchdog_tripped=True), 0.0, 1)
+    modes = []
+    for tick in (2, 3):
+        sample = _feed(core, peer.encode_state(0.0, 0.0, tick, watchdog_tripped=True),
+                       0.001 * tick, tick)
+        if tick == 2:
+            core.request_mode(ValveMode.ENABLE)
+        frame = core.command(sample.stamp_ns, 0.2, 0.001 * tick)
+        modes.append(ValveProtocol(1).decode(frame[0], frame[1]).mode)
+    sample = _feed(core, peer.encode_state(0.0, 0.0, 4), 0.004, 4)    # trip cleared: READY
+    frame = core.command(sample.stamp_ns, 0.2, 0.004)
+    modes.append(ValveProtocol(1).decode(frame[0], frame[1]).mode)
+    sample = _feed(core, peer.encode_state(0.0, 0.0, 5, watchdog_tripped=True), 0.005, 5)
+    frame = core.command(sample.stamp_ns, 0.2, 0.005)                 # a new trip: no re-arm
+    modes.append(ValveProtocol(1).decode(frame[0], frame[1]).mode)
+    assert modes == [ValveMode.DISABLE, ValveMode.DISABLE, ValveMode.ENABLE, ValveMode.ENABLE]
+
+
 def test_core_supply_setpoint_validation():
     core, _ = _core()
     frame = core.supply_frame(300_000.0)

@@ -182,6 +182,8 @@ class BridgeCore:
         self.last_state = None
         self.mode = ValveMode.DISABLE
         self._pending_mode = None
+        # An explicit ENABLE after a watchdog trip: re-arm DISABLE until the trip clears.
+        self._rearming = False
         self._answered_tick = None
         self._state_tick = None
         self._pressure_tick = None
@@ -267,6 +269,13 @@ class BridgeCore:
                 return None
         self._state_tick = frame.tick
         self.last_state = frame
+        if self._rearming:
+            if not frame.watchdog_tripped:
+                self._rearming = False
+            elif self._pending_mode is None and self.mode is ValveMode.ENABLE:
+                # The DISABLE sent did not reach the firmware in time (a lockstep answer
+                # that came after an idle tick is stale): send it again.
+                self._pending_mode = ValveMode.DISABLE
         velocity = self.velocity.update(frame.position_m, step)
         stamp_ns = self.stamps.add(stamp_ns, frame.tick, now)
         return ValveSample(stamp_ns, frame.tick, frame.position_m, velocity, frame.current_a,
@@ -376,8 +385,10 @@ class BridgeCore:
         """
         Set the mode of the commands: ENABLE or DISABLE (kept), RESET_FAULT (one frame).
 
-        ENABLE after a watchdog trip (last VALVE_STATE ``watchdog_tripped``) first sends one
-        DISABLE frame: the firmware re-enables only on an ENABLE that follows a DISABLE.
+        ENABLE after a watchdog trip (last VALVE_STATE ``watchdog_tripped``) first sends a
+        DISABLE frame: the firmware re-enables only on an ENABLE that follows a DISABLE. It
+        is sent again with each command while the valve's states still report the trip (a
+        DISABLE that arrived stale was lost), and never without such a request.
         One-shot modes (DISABLE arming, RESET_FAULT) go with a current of 0 A on the next
         frame, sent by :meth:`mode_frame` or riding on the next command.
 
@@ -393,8 +404,10 @@ class BridgeCore:
             return
         self.mode = mode
         state = self.last_state
+        self._rearming = False
         if mode is ValveMode.ENABLE and state is not None and state.watchdog_tripped:
             self._pending_mode = ValveMode.DISABLE
+            self._rearming = True
         elif mode is ValveMode.DISABLE:
             self._pending_mode = ValveMode.DISABLE
 
