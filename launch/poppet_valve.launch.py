@@ -6,7 +6,10 @@ tests never import this file)::
 
     ros2 launch poppet_valve_ros poppet_valve.launch.py interface:=socketcan channel:=vcan0
 
-Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that file exists.
+Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that file exists;
+the launch arguments override the bus (``can_interface``, ``can_channel``, ``node_id`` of
+can_bridge) and the lockstep rate (valve_sim ``--rate``, can_bridge ``tick_rate``,
+controller ``sample_rate_hz``). valve_sim is no ROS node: it runs as a plain process.
 """
 
 import os
@@ -14,8 +17,11 @@ import os
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
+from launch.actions import ExecuteProcess
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
+from launch_ros.substitutions import ExecutableInPackage
 
 PACKAGE = 'poppet_valve_ros'
 
@@ -46,24 +52,34 @@ def generate_launch_description():
     Returns
     -------
     launch.LaunchDescription
-        The launch arguments ``interface``, ``channel`` and ``node_id`` and the four nodes.
+        The launch arguments ``interface``, ``channel``, ``node_id`` and ``rate``, the
+        emulator process and the three nodes.
 
     """
     interface = LaunchConfiguration('interface')
     channel = LaunchConfiguration('channel')
     node_id = LaunchConfiguration('node_id')
-    can_params = {'interface': interface, 'channel': channel, 'node_id': node_id}
+    rate = LaunchConfiguration('rate')
+    # The node's parameter names (README "Nodes"); typed, so that e.g. channel 1 or rate
+    # 2000 do not reach a string or double parameter as an integer.
+    can_params = {'can_interface': ParameterValue(interface, value_type=str),
+                  'can_channel': ParameterValue(channel, value_type=str),
+                  'node_id': ParameterValue(node_id, value_type=int),
+                  'tick_rate': ParameterValue(rate, value_type=float)}
 
-    valve_sim = Node(
-        package=PACKAGE, executable='valve_sim', name='valve_sim', output='screen',
-        arguments=['--interface', interface, '--channel', channel, '--node-id', node_id]
-        + sum((['--params', p] for p in _params_files('valve_sim')), []))
+    valve_sim = ExecuteProcess(
+        cmd=[ExecutableInPackage(executable='valve_sim', package=PACKAGE),
+             '--interface', interface, '--channel', channel, '--node-id', node_id,
+             '--rate', rate]
+        + sum((['--params', p] for p in _params_files('valve_sim')), []),
+        name='valve_sim', output='screen')
     can_bridge = Node(
         package=PACKAGE, executable='can_bridge', name='can_bridge', output='screen',
         parameters=_params_files('can_bridge') + [can_params])
     controller = Node(
         package=PACKAGE, executable='controller', name='controller', output='screen',
-        parameters=_params_files('controller'))
+        parameters=_params_files('controller')
+        + [{'sample_rate_hz': ParameterValue(rate, value_type=float)}])
     ilc = Node(
         package=PACKAGE, executable='ilc', name='ilc', output='screen',
         parameters=_params_files('ilc'))
@@ -75,7 +91,10 @@ def generate_launch_description():
         DeclareLaunchArgument(
             'channel', default_value='vcan0', description='python-can channel'),
         DeclareLaunchArgument(
-            'node_id', default_value='1', description='CAN node id of the valve (1..127)'),
+            'node_id', default_value='1', description='CAN node id of the valve (1..15, DBC)'),
+        DeclareLaunchArgument(
+            'rate', default_value='16000.0',
+            description='lockstep control tick rate [Hz] of emulator, bridge and controller'),
         valve_sim,
         can_bridge,
         controller,
