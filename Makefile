@@ -31,8 +31,11 @@ test: setup
 lint: setup
 	$(VENV)/bin/python -m pytest -m linter $(PYTEST_ARGS)
 
+# The paper's experiment through emulator, CAN (python-can virtual), can_bridge, controller
+# and ilc in one process, lockstep at 2 kHz, beside the offline run at the same rate and seed.
 demo: setup
-	$(VENV)/bin/experiment --offline --output results/offline
+	$(VENV)/bin/experiment --output results/ros
+	@echo "demo: results in results/ros/ (report.md, results.json, fig*.png, run.mcap)"
 
 clean:
 	rm -rf $(VENV) build install log .pytest_cache *.egg-info

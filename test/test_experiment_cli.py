@@ -54,6 +54,12 @@ def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):
     assert not (tmp_path / 'x' / 'results.json').exists()
 
 
-def test_without_offline_says_issue_6(tmp_path):
-    proc = run_experiment('--output', str(tmp_path), timeout=60)
-    assert proc.returncode == 2 and 'issue 6' in proc.stderr
+def test_without_offline_runs_through_ros_and_rejects_bad_settings(tmp_path):
+    """Without --offline the run goes through ROS (test_experiment_stack); bad values stop it."""
+    proc = run_experiment('--output', str(tmp_path), '--rate', '10', timeout=60)
+    assert proc.returncode == 2 and 'sample_rate_hz must be within' in proc.stderr
+    config = os.path.join(os.path.dirname(__file__), '..', 'config', 'valve_sim.yaml')
+    proc = run_experiment('--output', str(tmp_path), '--interface', 'socketcan', '--config',
+                          config, timeout=60)
+    assert proc.returncode == 2 and 'embedded run only' in proc.stderr
+    assert not os.path.exists(os.path.join(str(tmp_path), 'results.json'))

@@ -34,6 +34,8 @@ def build_parser():
     parser.add_argument('--table-pressures', type=float, nargs='+', default=None,
                         metavar='MPA', help='table pressures learned [MPa] (default: the '
                         'paper\'s seven, 0.00 ... 0.30)')
+    parser.add_argument('--eval-only', action='store_true',
+                        help='evaluate only --eval-pressures, not Tables II and III')
     parser.add_argument('--seed', type=int, default=1, help='seed (default: %(default)s)')
     parser.add_argument('--iterations', type=int, default=8,
                         help='ILC updates per table pressure (default: %(default)s)')
@@ -61,10 +63,12 @@ def build_parser():
 
 
 def table_pressures(args):
-    """Return ``{'table_pressures_mpa': ...}`` when ``--table-pressures`` was given."""
+    """Return the ExperimentConfig keywords of ``--table-pressures`` and ``--eval-only``."""
+    out = {'paper_tables': not args.eval_only}
     if args.table_pressures is None:
-        return {}
-    return {'table_pressures_mpa': tuple(sorted(set(args.table_pressures)))}
+        return out
+    out['table_pressures_mpa'] = tuple(sorted(set(args.table_pressures)))
+    return out
 
 
 def main(argv=None):

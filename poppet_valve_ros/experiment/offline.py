@@ -61,6 +61,8 @@ class ExperimentConfig:
         ... for this long [s].
     max_wait : float
         Longest wait for the supply or a trial start [s] before giving up.
+    paper_tables : bool
+        Evaluate the conditions of Tables II and III (``False``: only the extra pressures).
 
     """
 
@@ -74,6 +76,7 @@ class ExperimentConfig:
     supply_tolerance_pa: float = 1_500.0
     supply_settle_time: float = 0.3
     max_wait: float = 20.0
+    paper_tables: bool = True
     params: ValveParams = field(default_factory=ValveParams)
 
     def __post_init__(self):
@@ -301,6 +304,12 @@ def evaluate(bench, table, conditions, config, progress=None, rows=None, example
     return rows, examples
 
 
+def conditions_of(config):
+    """Return the evaluated conditions: Tables II and III (unless off), extra pressures."""
+    paper = PAPER_CONDITIONS if config.paper_tables else ()
+    return paper + eval_conditions(config.eval_pressures_mpa)
+
+
 def results_dict(config, rows, curves):
     """Return the ``results.json`` content of a run (rows and learning curves)."""
     return {'sample_rate_hz': config.sample_rate_hz, 'seed': config.seed,
@@ -321,8 +330,7 @@ def run_offline(config=ExperimentConfig(), progress=None):
     """
     bench = OfflineBench(config)
     learning, curves, records = learn_table(bench, config, progress)
-    conditions = PAPER_CONDITIONS + eval_conditions(config.eval_pressures_mpa)
-    rows, examples = evaluate(bench, learning.table, conditions, config, progress)
+    rows, examples = evaluate(bench, learning.table, conditions_of(config), config, progress)
     results = results_dict(config, rows, curves)
     return {'results': results, 'table': learning.table, 'examples': examples,
             'learning_records': records}

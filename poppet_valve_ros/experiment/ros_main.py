@@ -44,6 +44,49 @@ def _reexec_in_netns(argv):
                 continue
 
 
+def _start_recorder(path):
+    """Start the MCAP recorder process; return it once it subscribed (or None)."""
+    import select
+    import subprocess
+    from poppet_valve_ros.launcher import ros_environment
+    from poppet_valve_ros.launcher import spawn_ros_process
+    proc = spawn_ros_process(
+        [sys.executable, '-m', 'poppet_valve_ros.experiment.recording', path],
+        ros_environment(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        if select.select([proc.stdout], [], [], 0.1)[0]:
+            if proc.stdout.readline().startswith('RECORDING'):
+                return proc
+        if proc.poll() is not None:
+            break
+    print('experiment: the MCAP recorder did not start; no run.mcap', file=sys.stderr)
+    proc.kill()
+    proc.wait()
+    return None
+
+
+def _stop_recorder(proc):
+    """Stop the recorder (SIGINT) and return its message counts per topic."""
+    import subprocess
+    if proc is None:
+        return None
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=30.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    counts = {}
+    for line in (out or '').splitlines():
+        if line.startswith('RECORDED'):
+            for item in line.split()[1:]:
+                topic, _, n = item.rpartition('=')
+                counts[topic] = int(n)
+    return counts
+
+
 def _progress_bar(total, enabled):
     if not enabled:
         return None
@@ -107,14 +150,18 @@ def main_ros(args, argv):
         return stack_mod.ProcessStack(config, interface, channel, log_dir=out)
 
     started = time.perf_counter()
-    code, error = 0, None
+    code, error, recorder = 0, None, None
+    mcap_path = os.path.join(out, 'run.mcap')
     try:
+        if not args.no_record:
+            recorder = _start_recorder(mcap_path)
         ros_run.run_through_stack(config, make_stack, state, progress)
     except KeyboardInterrupt:
         code, error = 130, 'interrupted (Ctrl-C): partial results'
     except ValveError as exc:
         code, error = 1, f'run failed: {exc}'
     finally:
+        counts = _stop_recorder(recorder)
         signal.signal(signal.SIGTERM, previous)
         if bar is not None:
             bar.close()
@@ -135,7 +182,9 @@ def main_ros(args, argv):
     results.update({'transport': state['transport'], 'rate': config.sample_rate_hz,
                     'interface': interface, 'channel': channel if interface != 'virtual'
                     else None, 'completed': state['completed'], 'offline': offline,
-                    'comparison': ros_run.compare_rows(results, offline) if offline else []})
+                    'comparison': ros_run.compare_rows(results, offline) if offline else [],
+                    'mcap': None if counts is None else {'path': mcap_path,
+                                                         'messages': counts}})
     figures = []
     if not args.no_figures and state['table'] is not None and state['examples']:
         figures = write_figures(run, out)
@@ -154,5 +203,6 @@ def main_ros(args, argv):
     print(f'experiment: benchmark: {bench}', file=sys.stderr)
     print(f'experiment: {"done" if code == 0 else "stopped"} in {elapsed:.1f} s; results in '
           f'{os.path.abspath(out)}/ (results.json, report.md'
-          + (', fig*.png' if figures else '') + ')', file=sys.stderr)
+          + (', fig*.png' if figures else '') + (', run.mcap' if counts is not None else '')
+          + ')', file=sys.stderr)
     return code

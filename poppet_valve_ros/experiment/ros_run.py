@@ -10,11 +10,10 @@ offline run at the same rate and seed, and the paper.
 
 import time
 
+from poppet_valve_ros.experiment.offline import conditions_of
 from poppet_valve_ros.experiment.offline import evaluate
 from poppet_valve_ros.experiment.offline import learn_table
 from poppet_valve_ros.experiment.offline import results_dict
-from poppet_valve_ros.experiment.paper import eval_conditions
-from poppet_valve_ros.experiment.paper import PAPER_CONDITIONS
 
 #: Largest relative difference of a ROS row from its offline row before it is flagged.
 ROW_TOLERANCE = 0.15
@@ -58,8 +57,7 @@ def run_through_stack(config, make_stack, state, progress=None):
         state['table'] = bench.learned_table()
         phases['learning_s'] = time.perf_counter() - t
         t = time.perf_counter()
-        conditions = PAPER_CONDITIONS + eval_conditions(config.eval_pressures_mpa)
-        evaluate(bench, state['table'], conditions, config, progress, state['rows'],
+        evaluate(bench, state['table'], conditions_of(config), config, progress, state['rows'],
                  state['examples'])
         phases['evaluation_s'] = time.perf_counter() - t
         state['completed'] = True
@@ -78,8 +76,8 @@ def as_run(config, state):
 
 def n_progress_steps(config):
     """Return the number of progress callbacks of a full run (trials learned + rows)."""
-    conditions = PAPER_CONDITIONS + eval_conditions(config.eval_pressures_mpa)
-    return len(config.table_pressures_mpa) * (config.iterations + 1) + len(conditions)
+    return (len(config.table_pressures_mpa) * (config.iterations + 1)
+            + len(conditions_of(config)) * config.eval_trials)
 
 
 def _key(row):

@@ -346,6 +346,7 @@ class EmbeddedStack:
         from poppet_valve_ros.nodes.ilc import Ilc
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
+        from rclpy.logging import LoggingSeverity
         from rclpy.parameter import Parameter
         from rclpy.signals import SignalHandlerOptions
         cfg = self.config
@@ -366,6 +367,8 @@ class EmbeddedStack:
             self.nodes.append(self.ilc)
             self.driver = rclpy.create_node('experiment', context=ctx)
             self.nodes.append(self.driver)
+            for node in self.nodes:  # the per-trial INFO lines would bury the progress bar
+                node.get_logger().set_level(LoggingSeverity.WARN)
             self.bench = RosBench(self.driver, cfg, self._alive)
             self.executor = SingleThreadedExecutor(context=ctx)
             for node in self.nodes:
@@ -427,7 +430,7 @@ def _script(name):
 
 
 def _ros_args(values):
-    out = ['--ros-args']
+    out = ['--ros-args', '--log-level', 'warn']
     for k, v in values.items():
         if isinstance(v, list):
             v = '[' + ','.join(repr(float(x)) for x in v) + ']'

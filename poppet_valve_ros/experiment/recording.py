@@ -1,0 +1,202 @@
+"""
+Record the run's topics to an MCAP file that Foxglove and PlotJuggler open.
+
+The recorder is a ROS process of its own (``python -m poppet_valve_ros.experiment.recording
+FILE``), so the per-tick topics cost the stack no time in its process: it subscribes with
+``raw=True`` and writes each message's CDR bytes as they came (no deserialisation), on the
+``ros2`` profile with ``ros2msg`` schemas, the layout ``mcap_ros2.writer.Writer`` produces
+(that writer serialises Python objects itself, which the raw bytes make unnecessary).
+
+Schemas come from the ``.msg`` files the ``ros-jazzy-*`` wheels install under
+``<prefix>/share/<package>/msg/`` (e.g. ``sensor_msgs/msg/JointState.msg``), with their
+dependencies appended in the ros2msg form (a line of 80 ``=``, ``MSG: pkg/Type``, the
+definition), as rosbag2 writes them.
+"""
+
+import os
+import re
+import signal
+import sys
+import time
+
+#: Topic -> ROS type of everything the run records.
+TOPICS = {
+    'valve/state': 'sensor_msgs/msg/JointState',
+    'valve/current_command': 'sensor_msgs/msg/JointState',
+    'valve/upstream_pressure': 'sensor_msgs/msg/FluidPressure',
+    'supply/pressure': 'sensor_msgs/msg/FluidPressure',
+    'supply/setpoint': 'sensor_msgs/msg/FluidPressure',
+    'controller/reference': 'sensor_msgs/msg/JointState',
+    'controller/tracking_error': 'sensor_msgs/msg/JointState',
+    'controller/trial': 'std_msgs/msg/Float64MultiArray',
+    'controller/trial_rmse': 'std_msgs/msg/Float64',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+}
+_PRIMITIVES = {'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16',
+               'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'}
+
+
+def _share_dirs():
+    dirs = [os.path.join(sys.prefix, 'share')]
+    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        if prefix:
+            dirs.append(os.path.join(prefix, 'share'))
+    return dirs
+
+
+def msg_file_text(type_name):
+    """
+    Return the text of the ``.msg`` file of ``pkg/msg/Type`` (or ``pkg/Type``).
+
+    Raises
+    ------
+    FileNotFoundError
+        When no installed package holds it.
+
+    """
+    pkg, _, name = _split(type_name)
+    for share in _share_dirs():
+        path = os.path.join(share, pkg, 'msg', name + '.msg')
+        if os.path.isfile(path):
+            with open(path, encoding='utf-8') as stream:
+                return stream.read()
+    raise FileNotFoundError(f'no {pkg}/msg/{name}.msg under {", ".join(_share_dirs())}')
+
+
+def _split(type_name):
+    parts = type_name.split('/')
+    if len(parts) == 3:
+        return parts[0], parts[1], parts[2]
+    if len(parts) == 2:
+        return parts[0], 'msg', parts[1]
+    raise ValueError(f'not a message type: {type_name!r}')
+
+
+def _dependencies(text, pkg):
+    deps = []
+    for line in text.splitlines():
+        line = line.split('#', 1)[0].strip()
+        if not line:
+            continue
+        base = re.split(r'[\[<]', line.split()[0], 1)[0]
+        if base in _PRIMITIVES or '=' in line.split()[0]:
+            continue
+        deps.append(base if '/' in base else f'{pkg}/{base}')
+    return deps
+
+
+def message_definition(type_name):
+    """Return the ros2msg schema text of a type: its definition, then each dependency."""
+    pkg, _, name = _split(type_name)
+    text = msg_file_text(type_name)
+    out, seen, todo = [text.rstrip('\n')], set(), _dependencies(text, pkg)
+    while todo:
+        dep = todo.pop(0)
+        if dep in seen:
+            continue
+        seen.add(dep)
+        dep_pkg, _, dep_name = _split(dep)
+        dep_text = msg_file_text(dep)
+        out += ['=' * 80, f'MSG: {dep_pkg}/{dep_name}', dep_text.rstrip('\n')]
+        todo += _dependencies(dep_text, dep_pkg)
+    return '\n'.join(out) + '\n'
+
+
+class McapRecorder:
+    """
+    An MCAP file of raw CDR messages on ros2msg schemas.
+
+    Parameters
+    ----------
+    path : str
+        File to write.
+    topics : dict
+        Topic -> type (``pkg/msg/Type``).
+
+    """
+
+    def __init__(self, path, topics):
+        from mcap.writer import CompressionType
+        from mcap.writer import Writer
+        self._stream = open(path, 'wb')
+        self._writer = Writer(self._stream, compression=CompressionType.ZSTD)
+        self._writer.start(profile='ros2', library='poppet_valve_ros recorder')
+        schemas, self.channels, self.counts = {}, {}, {}
+        for topic, type_name in topics.items():
+            if type_name not in schemas:
+                schemas[type_name] = self._writer.register_schema(
+                    name=type_name, encoding='ros2msg',
+                    data=message_definition(type_name).encode())
+            self.channels[topic] = self._writer.register_channel(
+                topic=topic if topic.startswith('/') else '/' + topic,
+                message_encoding='cdr', schema_id=schemas[type_name])
+            self.counts[topic] = 0
+
+    def write(self, topic, data, log_time_ns=None):
+        """Write one serialised (CDR) message of ``topic``."""
+        now = time.time_ns() if log_time_ns is None else log_time_ns
+        self._writer.add_message(channel_id=self.channels[topic], log_time=now, data=data,
+                                 publish_time=now, sequence=self.counts[topic])
+        self.counts[topic] += 1
+
+    def close(self):
+        """Finish the file (summary, index) and close it; safe to call twice."""
+        if self._stream is not None:
+            self._writer.finish()
+            self._stream.close()
+            self._stream = None
+
+
+def _type_class(type_name):
+    import importlib
+    pkg, sub, name = _split(type_name)
+    return getattr(importlib.import_module(f'{pkg}.{sub}'), name)
+
+
+def _sigterm(signum, frame):
+    raise KeyboardInterrupt
+
+
+def record(path, topics=None):
+    """Subscribe to ``topics`` (raw) and write them to ``path`` until SIGINT/SIGTERM."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    topics = dict(TOPICS if topics is None else topics)
+    rclpy.init()
+    recorder = McapRecorder(path, topics)
+    node = rclpy.create_node('recorder')
+    qos = QoSProfile(depth=1000)
+    for topic, type_name in topics.items():
+        node.create_subscription(_type_class(type_name), topic,
+                                 lambda data, t=topic: recorder.write(t, data), qos, raw=True)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    signal.signal(signal.SIGTERM, _sigterm)
+    print('RECORDING', path, flush=True)
+    try:
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        recorder.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print('RECORDED ' + ' '.join(f'{t}={n}' for t, n in recorder.counts.items()), flush=True)
+    return 0
+
+
+def main(argv=None):
+    """Run the recorder: ``python -m poppet_valve_ros.experiment.recording FILE``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1 or argv[0].startswith('-'):
+        print('usage: python -m poppet_valve_ros.experiment.recording FILE.mcap',
+              file=sys.stderr)
+        return 2
+    return record(argv[0])
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,177 @@
+"""
+The experiment through ROS and CAN (issue 6): ROS-free pieces, MCAP, short runs.
+
+The short runs learn two table pressures (0.00 and 0.25 MPa, two ILC updates each) and
+evaluate only the extra pressures 0.25 and 0.275 MPa (one trial per row), through the
+whole stack: emulator, CAN, can_bridge, controller and the ilc node learning, at 2 kHz
+lockstep. They check the ordering of the cases, not timing.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.experiment.offline import conditions_of
+from poppet_valve_ros.experiment.offline import ExperimentConfig
+from poppet_valve_ros.experiment.offline import feedforward_row
+from poppet_valve_ros.experiment.recording import message_definition
+from poppet_valve_ros.experiment.recording import McapRecorder
+from poppet_valve_ros.experiment.recording import TOPICS
+from poppet_valve_ros.experiment.ros_run import compare_rows
+from poppet_valve_ros.experiment.ros_run import n_progress_steps
+from poppet_valve_ros.experiment.ros_run import render_comparison
+from poppet_valve_ros.experiment.stack import _ros_args
+from poppet_valve_ros.launcher import ros_environment
+import pytest
+
+SHORT = ['--table-pressures', '0', '0.25', '--iterations', '2', '--eval-trials', '1',
+         '--eval-pressures', '0.25', '0.275', '--eval-only', '--no-progress']
+PER_TICK = ('/valve/state', '/valve/current_command', '/controller/reference')
+
+
+def _row(table, p, ff, rmse):
+    return {'table': table, 'dp_init_mpa': p, 'ff': ff, 'case': None, 'rmse_mm': rmse,
+            'paper_rmse_mm': None}
+
+
+def test_compare_rows_flags_rows_beyond_15_percent():
+    ros = {'rows': [_row('II', 0.25, 'none', 0.060), _row('II', 0.25, 'table', 0.0050),
+                    _row('eval', 0.1, 'none', 0.04)], 'sample_rate_hz': 2000.0, 'seed': 1,
+           'learning': {}}
+    offline = {'rows': [_row('II', 0.25, 'none', 0.055), _row('II', 0.25, 'table', 0.0040)]}
+    pairs = compare_rows(ros, offline)
+    assert [p['flagged'] for p in pairs] == [False, True, False]
+    assert pairs[1]['diff'] == pytest.approx(0.25)
+    assert pairs[2]['offline_mm'] is None and pairs[2]['diff'] is None
+    text = render_comparison(ros, offline, {'learning_s': 1.0}, 'embedded')
+    assert '2 of 3 rows within 15 %' in text and 'II 0.250 table' in text
+    assert 'learning 1.0 s' in text
+
+
+def test_feedforward_rows_of_each_mode():
+    rows = np.vstack([np.full(4, 0.1), np.full(4, 0.3)])
+    table = LookupTable([0.0, 0.2e6], rows, 2000.0)
+    assert np.array_equal(feedforward_row('none', table), np.zeros(4))
+    assert np.allclose(feedforward_row('ilc_no_air', table), 0.1)
+    assert np.allclose(feedforward_row('row_0.100', table), 0.2)   # eq. (6) midpoint
+    assert feedforward_row('interpolated', table) is None
+    with pytest.raises(Exception, match='unknown feedforward'):
+        feedforward_row('bogus', table)
+
+
+def test_conditions_and_progress_steps():
+    config = ExperimentConfig(table_pressures_mpa=(0.0, 0.25), iterations=2, eval_trials=1,
+                              eval_pressures_mpa=(0.25, 0.275), paper_tables=False)
+    assert [(c.dp_init_mpa, c.ff) for c in conditions_of(config)][:3] == [
+        (0.25, 'none'), (0.25, 'ilc_no_air'), (0.25, 'interpolated')]
+    assert n_progress_steps(config) == 2 * 3 + 6
+    assert len(conditions_of(ExperimentConfig())) == 12
+
+
+def test_ros_args_of_node_parameters():
+    args = _ros_args({'sample_rate_hz': 2000.0, 'table.pressures_pa': [0.0, 2.5e5],
+                      'learning_enabled': False})
+    assert args[:3] == ['--ros-args', '--log-level', 'warn']
+    assert 'table.pressures_pa:=[0.0,250000.0]' in args and 'learning_enabled:=false' in args
+
+
+def test_message_definitions_carry_their_dependencies():
+    text = message_definition('sensor_msgs/msg/JointState')
+    assert 'MSG: std_msgs/Header' in text and 'MSG: builtin_interfaces/Time' in text
+    text = message_definition('std_msgs/msg/Float64MultiArray')
+    assert 'MSG: std_msgs/MultiArrayLayout' in text
+    assert 'MSG: std_msgs/MultiArrayDimension' in text
+
+
+@pytest.mark.ros
+def test_mcap_raw_messages_decode_with_mcap_ros2_reader(tmp_path):
+    """What the recorder writes (raw CDR on ros2msg schemas) decodes as Foxglove does."""
+    pytest.importorskip('rclpy')
+    from mcap_ros2.reader import read_ros2_messages
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from std_msgs.msg import MultiArrayDimension
+    state = JointState(name=['poppet'], position=[1.5e-4], effort=[0.25])
+    state.header.stamp.sec = 7
+    trial = Float64MultiArray(data=[1.0, 2.0, 3.0])
+    trial.layout.dim = [MultiArrayDimension(label='samples', size=3, stride=3)]
+    path = str(tmp_path / 'run.mcap')
+    recorder = McapRecorder(path, TOPICS)
+    recorder.write('valve/state', serialize_message(state))
+    recorder.write('controller/trial', serialize_message(trial))
+    recorder.close()
+    got = {m.channel.topic: m.ros_msg for m in read_ros2_messages(path)}
+    assert got['/valve/state'].position == [1.5e-4] and got['/valve/state'].name == ['poppet']
+    assert got['/valve/state'].header.stamp.sec == 7
+    assert list(got['/controller/trial'].data) == [1.0, 2.0, 3.0]
+    assert got['/controller/trial'].layout.dim[0].label == 'samples'
+
+
+def _check_short_run(out):
+    """Check the ordering of the cases and the outputs of a short run in ``out``."""
+    with open(os.path.join(out, 'results.json')) as stream:
+        results = json.load(stream)
+    assert results['completed'] and results['rate'] == 2000.0 and results['transport']
+    curves = results['learning']
+    assert set(curves) == {'0.000', '0.250'}
+    for key, curve in curves.items():
+        assert len(curve) == 3
+        assert curve[-1] < 0.5 * curve[0], (key, curve)   # the ilc node learned
+    rmse = {(r['dp_init_mpa'], r['ff']): r['rmse_mm'] for r in results['rows']}
+    for p in (0.25, 0.275):
+        assert rmse[(p, 'interpolated')] < 0.5 * rmse[(p, 'none')], rmse
+        assert rmse[(p, 'interpolated')] < rmse[(p, 'ilc_no_air')], rmse
+    assert results['offline']['rows'] and len(results['comparison']) == len(results['rows'])
+    from mcap.reader import make_reader
+    with open(os.path.join(out, 'run.mcap'), 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+    counts = {summary.channels[c].topic: n
+              for c, n in summary.statistics.channel_message_counts.items()}
+    for topic in PER_TICK + ('/controller/trial', '/supply/pressure'):
+        assert counts.get(topic, 0) > 0, counts
+    assert counts['/controller/trial'] >= 3 * 2 + 6
+    with open(os.path.join(out, 'report.md')) as stream:
+        assert 'Through ROS beside the offline run' in stream.read()
+    return results
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_short_embedded_run_orders_the_cases(tmp_path):
+    """Whole stack in one process over virtual: ILC learns, interpolation beats none."""
+    out = str(tmp_path / 'ros')
+    proc = subprocess.run(
+        [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
+         '--no-figures'] + SHORT, env=ros_environment(), capture_output=True, text=True,
+        timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 'benchmark: startup' in proc.stderr
+    results = _check_short_run(out)
+    assert results['interface'] == 'virtual'
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.netns
+def test_short_run_across_processes_over_udp_multicast(netns, tmp_path):
+    """Each part its own process over udp_multicast, inside the test's namespace."""
+    out = str(tmp_path / 'ros')
+    proc = netns.popen(
+        [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
+         '--no-figures', '--interface', 'udp_multicast'] + SHORT, env=ros_environment(),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=280)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err[-3000:]
+    results = _check_short_run(out)
+    assert results['interface'] == 'udp_multicast' and 'processes' in results['transport']
+    for name in ('valve_sim', 'can_bridge', 'controller', 'ilc'):
+        assert os.path.exists(os.path.join(out, f'{name}.log'))
