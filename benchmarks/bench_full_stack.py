@@ -1,25 +1,42 @@
 """
-Lockstep speed of the controller over ROS, beside a bare rclpy round trip (issue 5).
+Speed of the full stack over ROS and CAN, beside a bare rclpy round trip (issue 5).
 
-Run: ``.venv/bin/python benchmarks/bench_full_stack.py [--samples N]``. It sets
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a ``ROS_DOMAIN_ID`` (launcher) before
-rclpy is imported, and starts the cross-process controller only through
-``spawn_ros_process``. Figures printed:
+Run: ``.venv/bin/python benchmarks/bench_full_stack.py [--samples N] [--seconds S]``. It
+sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a ``ROS_DOMAIN_ID`` (launcher) before
+rclpy is imported, and starts every ROS process only through ``spawn_ros_process``.
+Figures printed:
 
 1. bare rclpy round trip (JointState out, JointState echoed back), one process;
 2. lockstep control steps/s, one process: ``SimulatedValve`` (16 kHz physics) -> DDS ->
    controller node -> DDS -> valve, the controller enabled and trialling (auto_repeat);
-3. the same with the controller in another process.
+3. the same with the controller in another process;
+4. lockstep control steps/s through the full stack in one process: the ``ValveFirmware``
+   emulator on a thread -> python-can ``virtual`` -> can_bridge -> DDS -> controller ->
+   DDS -> can_bridge -> CAN -> emulator (SingleThreadedExecutor: the EventsExecutor
+   deadlocks when the bridge's reader thread publishes into its own process);
+5. the same across processes (valve_sim, can_bridge, controller and a probe) over
+   ``udp_multicast`` inside a private network namespace this script makes with
+   ``NetNamespace`` (skipped where it cannot: nothing is multicast outside one);
+6. realtime mode across processes (``valve_sim --mode realtime --rate 1000`` and 2000,
+   controller and bridge at that rate): the share of late commands (emulator: rejected as
+   older than ``--max-age`` 5 ticks; bridge: older than its ``command_deadline``), the
+   share of ticks answered, and the latency state frame in -> command frame out at the
+   bridge (median, p99 of its last 4096 commands, from ``/diagnostics``).
 
-Not covered yet: the CAN bridge and emulator in the loop, and realtime mode at 1 / 2 kHz
-(late-command share, p99 latency): they need the can_bridge node (issue 4).
+The probe (this file run with ``--probe``) enables the controller and the valve, starts a
+trial (auto_repeat) and reads the bridge's ``/diagnostics`` over the measuring window.
 """
 
 import argparse
+import json
 import os
+import re
 import statistics
+import subprocess
 import sys
+import threading
 import time
+import uuid
 
 from poppet_valve_ros import launcher
 
@@ -35,6 +52,9 @@ from std_srvs.srv import SetBool  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 RATE = 16_000.0
+#: Multicast group of the udp_multicast bus inside the benchmark's namespace.
+GROUP = '239.74.163.2'
+SCRIPTS = os.path.dirname(sys.executable)
 
 
 class Echo(Node):
@@ -179,19 +199,218 @@ def bench_across_processes(samples):
         executor.shutdown()
 
 
+def _enable_and_start(node, executor, timeout=30.0):
+    """Enable the controller and the valve and request a trial (auto_repeat continues)."""
+    def call(srv, name, request):
+        client = node.create_client(srv, name)
+        deadline = time.monotonic() + timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{name} not available')
+            executor.spin_once(timeout_sec=0.05)
+        future = client.call_async(request)
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'no answer from {name}')
+            executor.spin_once(timeout_sec=0.05)
+        return future.result()
+    call(SetBool, 'valve/enable', SetBool.Request(data=True))   # discovered: now the loop
+    call(SetBool, 'controller/enable', SetBool.Request(data=True))
+    call(SetBool, 'valve/enable', SetBool.Request(data=True))
+    call(Trigger, 'controller/start_trial', Trigger.Request())
+
+
+def bench_stack_in_process(seconds):
+    """Lockstep steps/s of emulator + virtual bus + bridge + controller in one process."""
+    import can
+    from poppet_valve_ros.firmware.emulator import FirmwareConfig
+    from poppet_valve_ros.firmware.emulator import ValveFirmware
+    from poppet_valve_ros.nodes.can_bridge import CanBridge
+    from poppet_valve_ros.nodes.controller import Controller
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    channel = 'bench_%s' % uuid.uuid4().hex[:8]
+    bus = can.Bus(interface='virtual', channel=channel)
+    firmware = ValveFirmware(bus, FirmwareConfig(seed=1))
+    emulator = threading.Thread(target=firmware.run, daemon=True)
+    bridge = CanBridge(parameter_overrides=[Parameter('can_channel', value=channel),
+                                            Parameter('command_deadline', value=1.0)])
+    controller = Controller(parameter_overrides=[Parameter('auto_repeat', value=True)])
+    helper = rclpy.create_node('bench_helper')
+    executor = SingleThreadedExecutor()
+    for node in (bridge, controller, helper):
+        executor.add_node(node)
+    emulator.start()
+    try:
+        _enable_and_start(helper, executor)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:        # warm up
+            executor.spin_once(timeout_sec=0.01)
+        ticks, start = firmware.tick, time.monotonic()
+        end = start + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+        rate = (firmware.tick - ticks) / (time.monotonic() - start)
+        lat = bridge.core.latency.summary()
+        print(f'{"full stack lockstep 16 kHz, one process (virtual bus)":58s} {rate:8.0f} '
+              f'steps/s   bridge state in -> command out median {lat["median_s"] * 1e6:.0f} us'
+              f'  p99 {lat["p99_s"] * 1e6:.0f} us; trials {controller.loop.trial_id}, '
+              f'watchdog trips {firmware.watchdog_trips}')
+    finally:
+        firmware.stop()
+        emulator.join(5.0)
+        for node in (bridge, controller, helper):
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        bus.shutdown()
+
+
+_STATUS = re.compile(r'tick (\d+) state (\w+).* rx (\d+) valid (\d+) rejects \{([^}]*)\}.*'
+                     r'overruns (\d+)')
+
+
+def _parse_status(line):
+    match = _STATUS.search(line)
+    if match is None:
+        return None
+    rejects = dict((k, int(v)) for k, v in (item.split('=') for item in
+                                            match.group(5).split(', ') if '=' in item))
+    return {'tick': int(match.group(1)), 'state': match.group(2),
+            'valid': int(match.group(4)), 'stale': rejects.get('rx_stale', 0),
+            'overruns': int(match.group(6))}
+
+
+def bench_stack_processes(mode, rate, seconds, warmup=2.0):
+    """Full stack as valve_sim, can_bridge, controller and a probe in a private netns."""
+    from poppet_valve_ros.launcher import NetNamespace
+    reason = NetNamespace.unavailable_reason()
+    name = f'full stack {mode} {rate / 1e3:g} kHz, 4 processes (udp_multicast, netns)'
+    if reason is not None:
+        print(f'{name:58s} skipped: no private network namespace ({reason})')
+        return
+    env = launcher.ros_environment()
+    lockstep = mode == 'lockstep'
+    status = []
+    with NetNamespace() as ns:
+        sim = ns.popen([os.path.join(SCRIPTS, 'valve_sim'), '--interface', 'udp_multicast',
+                        '--channel', GROUP, '--mode', mode, '--rate', str(rate), '--seed',
+                        '1', '--status-period', '0.5'], stdout=subprocess.DEVNULL,
+                       stderr=subprocess.PIPE, text=True)
+
+        def read_status():
+            for line in sim.stderr:
+                status.append((time.time(), line))
+        reader = threading.Thread(target=read_status, daemon=True)
+        reader.start()
+        ros = dict(env=env, netns=ns, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        launcher.spawn_ros_process(
+            [os.path.join(SCRIPTS, 'can_bridge'), '--ros-args', '-p',
+             'can_interface:=udp_multicast', '-p', f'can_channel:={GROUP}', '-p',
+             f'tick_rate:={float(rate)}', '-p', 'diagnostics_period:=0.25']
+            + (['-p', 'command_deadline:=1.0'] if lockstep else []), **ros)
+        launcher.spawn_ros_process(
+            [os.path.join(SCRIPTS, 'controller'), '--ros-args', '-p', 'auto_repeat:=true',
+             '-p', f'sample_rate_hz:={float(rate)}'], **ros)
+        probe = launcher.spawn_ros_process(
+            [sys.executable, os.path.abspath(__file__), '--probe', '--seconds', str(seconds),
+             '--warmup', str(warmup)], env=env, netns=ns, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True)
+        out, err = probe.communicate(timeout=seconds + warmup + 90)
+        lines = [line for line in out.splitlines() if line.startswith('{')]
+        if probe.returncode != 0 or not lines:
+            print(f'{name:58s} probe failed: {err.strip()[-500:]}')
+            return
+        result = json.loads(lines[-1])
+    # NetNamespace.close stopped every process; the emulator's counters over the window.
+    reader.join(2.0)
+    window = [(t, _parse_status(line)) for t, line in status if _parse_status(line)]
+    before = [s for t, s in window if t <= result['t0']]
+    after = [s for t, s in window if t <= result['t1']]
+    sim_text = ''
+    if before and after:
+        a, b = before[-1], after[-1]
+        commands = (b['valid'] - a['valid']) + (b['stale'] - a['stale'])
+        stale = (b['stale'] - a['stale']) / commands if commands else float('nan')
+        sim_text = (f'; emulator: {b["tick"] - a["tick"]} ticks, late (stale) commands '
+                    f'{100 * stale:.2f} %, overruns {b["overruns"] - a["overruns"]}, '
+                    f'state {b["state"]}')
+    print(f'{name:58s} {result["commands_per_s"]:8.0f} steps/s   bridge state in -> command '
+          f'out median {result["median_us"]:.0f} us  p99 {result["p99_us"]:.0f} us  max '
+          f'{result["max_us"]:.0f} us; ticks answered {100 * result["answered"]:.1f} %, '
+          f'bridge late rejects {100 * result["bridge_late"]:.2f} %{sim_text}')
+
+
+def probe_main(seconds, warmup):
+    """Inside the namespace: enable, start trials, read the bridge's diagnostics."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    rclpy.init()
+    node = rclpy.create_node('bench_probe')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    latest = {}
+
+    def on_diag(msg):
+        values = {kv.key: kv.value for status in msg.status for kv in status.values}
+        if 'frames/out VALVE_COMMAND' in values or 'latency/count' in values:
+            values['t'] = time.time()
+            latest.clear()
+            latest.update(values)
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    try:
+        _enable_and_start(node, executor)
+
+        def spin_for(duration):
+            end = time.monotonic() + duration
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+        spin_for(warmup)
+        a = dict(latest)
+        spin_for(seconds)
+        b = dict(latest)
+
+        def delta(key):
+            return float(b.get(key, 0)) - float(a.get(key, 0))
+        span = b['t'] - a['t']
+        commands = delta('frames/out VALVE_COMMAND')
+        late = delta('commands/rejected late')
+        result = {'t0': a['t'], 't1': b['t'], 'commands_per_s': commands / span,
+                  'answered': commands / max(delta('frames/in VALVE_STATE'), 1.0),
+                  'bridge_late': late / max(commands + late, 1.0),
+                  'median_us': float(b['latency/median_us']),
+                  'p99_us': float(b['latency/p99_us']), 'max_us': float(b['latency/max_us'])}
+        print(json.dumps(result), flush=True)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
 def main(argv=None):
     """Run the benchmarks and print the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument('--samples', type=int, default=8000, help='steps per figure')
+    parser.add_argument('--seconds', type=float, default=5.0,
+                        help='measuring window of the full-stack figures [s]')
+    parser.add_argument('--probe', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--warmup', type=float, default=2.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.probe:
+        return probe_main(args.seconds, args.warmup)
     rclpy.init()
     try:
-        print(f'ROS_DOMAIN_ID={os.environ[launcher.DOMAIN_ID_VAR]}, {args.samples} steps each')
+        print(f'ROS_DOMAIN_ID={os.environ[launcher.DOMAIN_ID_VAR]}, {args.samples} steps each, '
+              f'full-stack windows {args.seconds:g} s')
         bench_round_trip(args.samples)
         bench_in_process(args.samples)
         bench_across_processes(args.samples)
+        bench_stack_in_process(args.seconds)
     finally:
         rclpy.try_shutdown()
+    bench_stack_processes('lockstep', 16_000.0, args.seconds)
+    for rate in (1_000.0, 2_000.0):
+        bench_stack_processes('realtime', rate, args.seconds)
     return 0
 
 
