@@ -21,6 +21,7 @@ its learning through ROS:
 """
 
 import os
+import socket
 import subprocess
 import sys
 import sysconfig
@@ -418,9 +419,16 @@ class EmbeddedStack:
 
 
 def in_private_netns():
-    """Tell whether this process runs in another network namespace than PID 1."""
+    """
+    Tell whether this process sees no network interface but loopback.
+
+    That is the property that matters for ``udp_multicast``: with ``lo`` alone nothing can
+    leave the machine. ``socket.if_nameindex`` asks the kernel for the interfaces of the
+    calling process's network namespace (``/sys/class/net`` would show the namespace of the
+    sysfs mount, and ``/proc/1/ns/net`` may be unreadable or differ in a container).
+    """
     try:
-        return os.readlink('/proc/self/ns/net') != os.readlink('/proc/1/ns/net')
+        return [name for _, name in socket.if_nameindex()] == ['lo']
     except OSError:
         return False
 
