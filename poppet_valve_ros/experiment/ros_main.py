@@ -21,6 +21,10 @@ DEFAULT_ROS_RATE_HZ = 2_000.0
 DEFAULT_CHANNELS = {'socketcan': 'vcan0', 'udp_multicast': '239.74.163.2'}
 
 
+#: Environment variable set on the copy of the command re-executed inside a namespace.
+_REEXEC_MARK = 'POPPET_VALVE_EXPERIMENT_IN_NETNS'
+
+
 def _sigterm(signum, frame):
     raise KeyboardInterrupt
 
@@ -29,14 +33,20 @@ def _reexec_in_netns(argv):
     """Run this command again inside a private network namespace made for it."""
     from poppet_valve_ros.launcher import NetNamespace
     from poppet_valve_ros.launcher import ros_environment
+    if os.environ.get(_REEXEC_MARK):
+        # Already re-executed once and still not in a loopback-only namespace: never loop.
+        print('experiment: the private network namespace made for udp_multicast shows '
+              'interfaces other than lo; refusing to run', file=sys.stderr)
+        return 2
     reason = NetNamespace.unavailable_reason()
     if reason:
         print(f'experiment: udp_multicast needs a private network namespace: {reason}',
               file=sys.stderr)
         return 2
     with NetNamespace() as ns:
+        env = dict(ros_environment(), **{_REEXEC_MARK: '1'})
         proc = ns.popen([sys.executable, '-m', 'poppet_valve_ros.experiment.experiment']
-                        + list(argv), env=ros_environment(), start_new_session=False)
+                        + list(argv), env=env, start_new_session=False)
         while True:
             try:
                 return proc.wait()
