@@ -149,6 +149,8 @@ def test_core_command_gate_causes():
     for stamp, current, now, cause in ((sample.stamp_ns, math.nan, 0.0, 'not_finite'),
                                        (sample.stamp_ns, math.inf, 0.0, 'not_finite'),
                                        (sample.stamp_ns, 5.0, 0.0, 'out_of_range'),
+                                       # out of range however late: the value is judged first
+                                       (sample.stamp_ns, -3.3, 0.5, 'out_of_range'),
                                        (999, 0.1, 0.0, 'unknown_stamp'),
                                        (sample.stamp_ns, 0.1, 0.02, 'late')):
         with pytest.raises(CommandRejected) as info:
@@ -161,7 +163,7 @@ def test_core_command_gate_causes():
     with pytest.raises(CommandRejected) as info:
         core.command(sample.stamp_ns, 0.1, 0.001)
     assert info.value.cause == 'superseded'
-    assert core.cmd_rejected.total() == 6
+    assert core.cmd_rejected.total() == 7
 
 
 def test_core_enable_after_watchdog_trip_arms_with_disable():

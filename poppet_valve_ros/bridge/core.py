@@ -165,6 +165,10 @@ class BridgeCore:
                                  supply_node_id=config.supply_node_id, e2e_timeouts_s=timeouts)
         self._tx = ValveProtocol(config.node_id, config.dbc_path,
                                  supply_node_id=config.supply_node_id)
+        signal = self._tx.database.get_message_by_name('VALVE_COMMAND').get_signal_by_name(
+            'current_setpoint')
+        #: Range of the current setpoint in the DBC [A].
+        self._current_range = (float(signal.minimum), float(signal.maximum))
         self.command_deadline = config.command_deadline
         self.rx_frames = Counters()
         self.tx_frames = Counters()
@@ -362,6 +366,12 @@ class BridgeCore:
             raise
 
     def _frame_for(self, tick, received, current_a, now):
+        # The value first: a current outside the DBC range is out_of_range however fresh
+        # (encode_command would say so too, but only after the age check below).
+        low, high = self._current_range
+        if not low <= current_a <= high:
+            raise CommandRejected('out_of_range', 'current %.6g A is outside the DBC range '
+                                  '[%.6g, %.6g] A' % (current_a, low, high))
         age = now - received
         if age > self.command_deadline:
             raise CommandRejected('late', 'sample of tick %d is %.3g ms old, deadline %.3g ms'
