@@ -9,6 +9,7 @@ lockstep. They check the ordering of the cases, not timing.
 
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -175,3 +176,34 @@ def test_short_run_across_processes_over_udp_multicast(netns, tmp_path):
     assert results['interface'] == 'udp_multicast' and 'processes' in results['transport']
     for name in ('valve_sim', 'can_bridge', 'controller', 'ilc'):
         assert os.path.exists(os.path.join(out, f'{name}.log'))
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
+    """SIGINT during learning: exit 130, results marked incomplete, finished trials kept."""
+    out = str(tmp_path / 'ros')
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
+         '--no-figures', '--no-record'] + SHORT, env=ros_environment(),
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        learned = 0
+        for line in proc.stderr:           # progress lines: 'learn 0.000 MPa #k ...'
+            if line.startswith('learn'):
+                learned += 1
+                if learned == 2:
+                    proc.send_signal(signal.SIGINT)
+                    break
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert learned == 2
+    assert proc.returncode == 130, err[-2000:]
+    with open(os.path.join(out, 'results.json')) as stream:
+        results = json.load(stream)
+    assert results['completed'] is False
+    assert len(results['learning']['0.000']) >= 2
+    assert os.path.exists(os.path.join(out, 'report.md'))

@@ -37,10 +37,12 @@ def build_parser():
     parser.add_argument('--eval-only', action='store_true',
                         help='evaluate only --eval-pressures, not Tables II and III')
     parser.add_argument('--seed', type=int, default=1, help='seed (default: %(default)s)')
-    parser.add_argument('--iterations', type=int, default=8,
-                        help='ILC updates per table pressure (default: %(default)s)')
-    parser.add_argument('--eval-trials', type=int, default=3,
-                        help='trials averaged per evaluated row (default: %(default)s)')
+    parser.add_argument('--iterations', type=int, default=None,
+                        help='ILC updates per table pressure (default: 8 offline, 4 through '
+                        'ROS, where learning converges within 2-4 and time counts)')
+    parser.add_argument('--eval-trials', type=int, default=None,
+                        help='trials averaged per evaluated row (default: 3 offline, 2 '
+                        'through ROS)')
     parser.add_argument('--config', default=None,
                         help='valve parameter YAML (default: the calibrated values)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
@@ -98,7 +100,9 @@ def main(argv=None):
 
     try:
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
-        config = ExperimentConfig(iterations=args.iterations, eval_trials=args.eval_trials,
+        config = ExperimentConfig(iterations=8 if args.iterations is None else args.iterations,
+                                  eval_trials=3 if args.eval_trials is None
+                                  else args.eval_trials,
                                   eval_pressures_mpa=tuple(args.eval_pressures),
                                   seed=args.seed, params=params,
                                   sample_rate_hz=args.rate or 16_000.0,

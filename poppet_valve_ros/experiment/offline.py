@@ -286,7 +286,10 @@ def evaluate(bench, table, conditions, config, progress=None, rows=None, example
     by_pressure = {}
     for c in conditions:
         by_pressure.setdefault(c.dp_init_mpa, []).append(c)
-    for p_mpa in sorted(by_pressure):
+    # From the highest pressure down: learning ends at the top of the table, so the supply
+    # then only steps down between neighbours (refilling or venting the 38 L tank across
+    # the whole range costs seconds of simulated time per change).
+    for p_mpa in sorted(by_pressure, reverse=True):
         bench.set_supply(p_mpa * MPA)
         for c in by_pressure[p_mpa]:
             ff = feedforward_row(c.ff, table)
@@ -301,6 +304,8 @@ def evaluate(bench, table, conditions, config, progress=None, rows=None, example
                          'paper_rmse_mm': c.paper_rmse_mm})
             if progress:
                 progress(f'eval {p_mpa:.3f} MPa {c.ff}', 0, rows[-1]['rmse_mm'], None)
+    order = {(c.table, c.dp_init_mpa, c.ff): k for k, c in enumerate(conditions)}
+    rows.sort(key=lambda r: order.get((r['table'], r['dp_init_mpa'], r['ff']), len(order)))
     return rows, examples
 
 

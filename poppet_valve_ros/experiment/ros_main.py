@@ -18,6 +18,10 @@ from poppet_valve_ros.errors import ValveError
 
 #: Default lockstep rate through ROS [Hz] (README "Through ROS and CAN").
 DEFAULT_ROS_RATE_HZ = 2_000.0
+#: ILC updates per table pressure through ROS (learning converges in 2-4; see README).
+DEFAULT_ROS_ITERATIONS = 4
+#: Trials averaged per evaluated row through ROS.
+DEFAULT_ROS_EVAL_TRIALS = 2
 DEFAULT_CHANNELS = {'socketcan': 'vcan0', 'udp_multicast': '239.74.163.2'}
 
 
@@ -125,7 +129,10 @@ def main_ros(args, argv):
     from poppet_valve_ros.valve_model.params import ValveParams
     try:
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
-        config = ExperimentConfig(iterations=args.iterations, eval_trials=args.eval_trials,
+        config = ExperimentConfig(iterations=DEFAULT_ROS_ITERATIONS if args.iterations is None
+                                  else args.iterations,
+                                  eval_trials=DEFAULT_ROS_EVAL_TRIALS if args.eval_trials is None
+                                  else args.eval_trials,
                                   eval_pressures_mpa=tuple(args.eval_pressures),
                                   seed=args.seed, params=params,
                                   sample_rate_hz=args.rate or DEFAULT_ROS_RATE_HZ,
