@@ -38,6 +38,7 @@ def check_targets(results):
     def add(name, ok, detail):
         out.append((name, bool(ok), detail))
 
+    learning = {k: v for k, v in learning.items() if v}   # an interrupted run may have none
     fb = {float(k): v[0] for k, v in learning.items()}
     final = {float(k): v[-1] for k, v in learning.items()}
     bands = {0.0: (0.021, 0.032), 0.25: (0.040, 0.070), 0.3: (0.080, 0.130)}

@@ -357,7 +357,7 @@ class EmbeddedStack:
             channel = 'experiment_%s' % uuid.uuid4().hex[:8]
             self.bus = can.Bus(interface='virtual', channel=channel)
             self.firmware = ValveFirmware(self.bus, FirmwareConfig(
-                rate_hz=cfg.sample_rate_hz, seed=cfg.seed,
+                rate_hz=cfg.sample_rate_hz, seed=cfg.seed, watchdog_s=EXPERIMENT_WATCHDOG_S,
                 initial_position_m=paper_reference(cfg.sample_rate_hz).start), cfg.params)
             controller, ilc, bridge = _node_parameters(cfg)
             ctx = self.context
@@ -416,6 +416,13 @@ class EmbeddedStack:
             self.bus.shutdown()
         if self.context is not None:
             rclpy.try_shutdown(context=self.context)
+
+
+#: Watchdog of the emulated valve during an experiment [s]. In lockstep the simulation waits
+#: for every command, so a stall of the host (a loaded 2-core machine, a process starting)
+#: is no danger to a simulated poppet; the firmware default of 0.2 s tripped the valve into
+#: SAFE in such stalls and ended runs. The watchdog itself is tested with its defaults.
+EXPERIMENT_WATCHDOG_S = 2.0
 
 
 def in_private_netns():
@@ -488,7 +495,7 @@ class ProcessStack(EmbeddedStack):
         commands = {
             'valve_sim': [_script('valve_sim'), '--interface', self.interface, '--channel',
                           self.channel, '--rate', repr(float(cfg.sample_rate_hz)), '--seed',
-                          str(cfg.seed)],
+                          str(cfg.seed), '--watchdog', repr(EXPERIMENT_WATCHDOG_S)],
             'can_bridge': [_script('can_bridge')] + _ros_args(bridge),
             'controller': [_script('controller')] + _ros_args(controller),
             'ilc': [_script('ilc')] + _ros_args(ilc)}
