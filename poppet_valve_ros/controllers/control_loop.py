@@ -170,6 +170,11 @@ class ControlLoop:
         """Return the table in use (a queued one replaces it at the next trial)."""
         return self._table
 
+    @property
+    def trial_sample(self):
+        """Return the index of the next trial sample, or -1 outside a trial."""
+        return self._k if self.phase is Phase.TRIAL else -1
+
     def request_trial(self):
         """Start a trial as soon as the hold has lasted ``hold_time``."""
         self._requested = True

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from poppet_valve_ros.controllers.control_loop import ControlLoop, Phase
+from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
@@ -170,7 +170,7 @@ class OfflineBench:
         loop.request_trial()
         flow = np.empty(len(self.reference))
         for _ in range(int(self.config.max_wait * self.config.sample_rate_hz)):
-            k = loop._k if loop.phase is Phase.TRIAL else -1
+            k = loop.trial_sample
             self._step()
             if k >= 0:
                 flow[k] = self.valve.mass_flow_kg_s

@@ -18,6 +18,9 @@ faults that made the trial invalid travel with it in the label of ``dim[1]``.
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import TrialRecord
 from poppet_valve_ros.errors import ValveConfigError
+from rcl_interfaces.msg import FloatingPointRange
+from rcl_interfaces.msg import IntegerRange
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -82,6 +85,37 @@ def unpack_trial(msg):
     return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
                        dims[0].label[len(_REFERENCE):], empty, empty.copy(), err, ff,
                        empty.copy(), empty.copy(), faults)
+
+
+def parameter_descriptor(description, bounds=None, read_only=False, integer=False):
+    """
+    Return the ``ParameterDescriptor`` of a node parameter (one builder for every node).
+
+    Parameters
+    ----------
+    description : str
+        Text, with the unit in brackets.
+    bounds : tuple of (low, high), optional
+        Inclusive range; a ``FloatingPointRange``, or an ``IntegerRange`` if ``integer``.
+    read_only : bool
+        Refuse changes after start.
+    integer : bool
+        The parameter is an integer.
+
+    Returns
+    -------
+    rcl_interfaces.msg.ParameterDescriptor
+        The descriptor.
+
+    """
+    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if bounds is not None and integer:
+        descriptor.integer_range = [IntegerRange(from_value=int(bounds[0]),
+                                                 to_value=int(bounds[1]), step=1)]
+    elif bounds is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(bounds[0]), to_value=float(bounds[1]), step=0.0)]
+    return descriptor
 
 
 def joint_state(stamp, position, effort=None):

@@ -30,10 +30,9 @@ from poppet_valve_ros.bridge import SupplySample
 from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
 from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.nodes._messages import parameter_descriptor
 from poppet_valve_ros.nodes._runner import run_node
 from rclpy.node import Node
-from rcl_interfaces.msg import FloatingPointRange
-from rcl_interfaces.msg import IntegerRange
 from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import FluidPressure
@@ -52,13 +51,11 @@ SUPPLY_PERIOD = 0.1
 
 
 def _float(text, low, high, default):
-    return (default, ParameterDescriptor(description=text, floating_point_range=[
-        FloatingPointRange(from_value=low, to_value=high, step=0.0)]))
+    return (default, parameter_descriptor(text, (low, high)))
 
 
 def _int(text, low, high, default):
-    return (default, ParameterDescriptor(description=text, integer_range=[
-        IntegerRange(from_value=low, to_value=high, step=1)]))
+    return (default, parameter_descriptor(text, (low, high), integer=True))
 
 
 #: name -> (default, descriptor, changeable at runtime).

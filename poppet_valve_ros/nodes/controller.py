@@ -28,8 +28,6 @@ from poppet_valve_ros.references import PAPER_REFERENCE
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rcl_interfaces.msg import FloatingPointRange
-from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
@@ -89,14 +87,6 @@ _GAINS = ('kp', 'ki', 'kd', 'td')
 _LOOP_LIVE = _GAINS + ('current_limit', 'dither_amplitude', 'dither_frequency_hz')
 
 
-def _descriptor(description, bounds, read_only):
-    descriptor = ParameterDescriptor(description=description, read_only=read_only)
-    if bounds is not None:
-        descriptor.floating_point_range = [
-            FloatingPointRange(from_value=bounds[0], to_value=bounds[1], step=0.0)]
-    return descriptor
-
-
 class Controller(Node):
     """
     The controller node.
@@ -108,7 +98,8 @@ class Controller(Node):
     def __init__(self, qos_depth=10, **node_kwargs):
         super().__init__('controller', **node_kwargs)
         for name, (default, text, bounds, live) in PARAMETERS.items():
-            self.declare_parameter(name, default, _descriptor(text, bounds, not live))
+            self.declare_parameter(
+                name, default, _messages.parameter_descriptor(text, bounds, not live))
         values = {name: self._value(name) for name in PARAMETERS}
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
         self.loop = ControlLoop(

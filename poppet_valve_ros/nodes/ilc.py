@@ -38,9 +38,6 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from rcl_interfaces.msg import FloatingPointRange
-from rcl_interfaces.msg import IntegerRange
-from rcl_interfaces.msg import ParameterDescriptor
 from std_msgs.msg import Float64MultiArray
 
 _INF = 1.0e12
@@ -78,21 +75,9 @@ PARAMETERS = {
     'learning_enabled': (True, 'learn from trial records; false: records are ignored (e.g. '
                          'while a table is evaluated); changeable at run time', None),
 }
-#: Parameters that may change while the node runs (besides the table it writes itself).
+#: Parameters that may change while the node runs (besides the table it writes itself; the
+#: other parameters are fixed at start).
 _RUNTIME = ('learning_enabled',)
-
-
-def _descriptor(name, text, bounds, default):
-    # The table parameters are written by the node itself; the rest are fixed at start.
-    descriptor = ParameterDescriptor(
-        description=text, read_only=not (name.startswith('table.') or name in _RUNTIME))
-    if bounds is not None and isinstance(default, int):
-        descriptor.integer_range = [IntegerRange(from_value=bounds[0], to_value=bounds[1],
-                                                 step=1)]
-    elif bounds is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=bounds[0], to_value=bounds[1], step=0.0)]
-    return descriptor
 
 
 class Ilc(Node):
@@ -106,7 +91,9 @@ class Ilc(Node):
     def __init__(self, qos_depth=10, **node_kwargs):
         super().__init__('ilc', **node_kwargs)
         for name, (default, text, bounds) in PARAMETERS.items():
-            self.declare_parameter(name, default, _descriptor(name, text, bounds, default))
+            self.declare_parameter(name, default, _messages.parameter_descriptor(
+                text, bounds, read_only=not (name.startswith('table.') or name in _RUNTIME),
+                integer=isinstance(default, int) and not isinstance(default, bool)))
         self.values = {name: self._value(name) for name in PARAMETERS}
         v = self.values
         self.gains = PidGains(v['kp'], v['ki'], v['kd'], v['td'])
