@@ -150,7 +150,6 @@ class Ilc(Node):
         except (ValveConfigError, RuntimeError, KeyError) as exc:
             self.get_logger().error(f'trial record not learned: {exc}')
             return
-        self.outcomes.append(outcome)
         log = self.get_logger()
         text = (f'trial {record.trial_id} at {record.dp_init_pa * 1e-6:.4f} MPa, RMSE '
                 f'{outcome.rmse_mm:.4f} mm: {outcome.action}: {outcome.message}')
@@ -162,6 +161,9 @@ class Ilc(Node):
             log.info(text)
         if self.learner.table is not before:
             self._publish_table(self.learner.table)
+        # Recorded last, so that an observer who sees this outcome also sees its push in
+        # ``pushed`` (an executor thread may run this while another thread reads both).
+        self.outcomes.append(outcome)
 
     def _publish_table(self, table):
         parameters = _messages.table_parameters(table_to_parameters(table))
