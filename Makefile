@@ -14,7 +14,7 @@ VENV := .venv
 STAMP := $(VENV)/.stamp
 PYTEST_ARGS ?=
 
-.PHONY: setup test lint demo clean
+.PHONY: setup test lint demo reliability clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,10 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 
 test: setup
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+# The fault, hostile-input and recovery tests of issue 7, their figures in one table.
+reliability: setup
+	$(VENV)/bin/python -m pytest -m reliability $(PYTEST_ARGS)
 
 lint: setup
 	$(VENV)/bin/python -m pytest -m linter $(PYTEST_ARGS)

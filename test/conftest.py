@@ -74,3 +74,63 @@ def vcan():
         if not int(flags.read().strip(), 16) & _IFF_UP:
             pytest.skip('%s is down (ip link set up %s)' % (VCAN_CHANNEL, VCAN_CHANNEL))
     return VCAN_CHANNEL
+
+
+# -- reliability figures (issue 7): every reliability test records the figure it measured --
+
+#: Stash key of the figures recorded in this session.
+_FIGURES = pytest.StashKey[list]()
+#: Stash key of each test's outcome (node id -> 'passed' | 'failed' | 'skipped').
+_OUTCOMES = pytest.StashKey[dict]()
+
+
+def pytest_configure(config):
+    """Make the stores of the reliability table."""
+    config.stash[_FIGURES] = []
+    config.stash[_OUTCOMES] = {}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Keep each test's outcome for the reliability table (a failure in any phase wins)."""
+    outcome = yield
+    report = outcome.get_result()
+    outcomes = item.config.stash[_OUTCOMES]
+    if report.failed or report.skipped or (report.when == 'call' and report.passed):
+        if outcomes.get(item.nodeid) != 'failed':
+            outcomes[item.nodeid] = report.outcome
+
+
+@pytest.fixture
+def reliability_figure(request, capsys):
+    """
+    Return ``record(number, what, measured, limit)`` for the reliability table.
+
+    ``number`` is the test's number in issue 7 (1..11), ``what`` the case, ``measured``
+    the figure (text with units) and ``limit`` what it must satisfy. The row is printed at
+    once (outside the capture) and again in the table at the end of the run.
+    """
+    def record(number, what, measured, limit):
+        row = {'number': int(number), 'what': str(what), 'measured': str(measured),
+               'limit': str(limit), 'nodeid': request.node.nodeid}
+        request.config.stash[_FIGURES].append(row)
+        with capsys.disabled():
+            print('\n[reliability %d] %s: %s (limit: %s)' % (row['number'], row['what'],
+                                                             row['measured'], row['limit']))
+    return record
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Print the reliability figures of this run as one Markdown table."""
+    rows = config.stash[_FIGURES]
+    if not rows:
+        return
+    outcomes = config.stash[_OUTCOMES]
+    write = terminalreporter.write_line
+    terminalreporter.section('reliability figures (issue 7)')
+    write('| # | case | measured | limit | test |')
+    write('|---|---|---|---|---|')
+    for row in sorted(rows, key=lambda r: r['number']):
+        write('| %d | %s | %s | %s | %s |' % (
+            row['number'], row['what'], row['measured'], row['limit'],
+            outcomes.get(row['nodeid'], 'running')))
