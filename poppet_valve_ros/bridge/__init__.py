@@ -7,11 +7,13 @@ ROS adapter around :class:`BridgeCore` and :class:`BusSupervisor`.
 """
 
 from poppet_valve_ros.bridge.core import BridgeConfig
+from poppet_valve_ros.bridge.bus_state import BusStateMonitor
 from poppet_valve_ros.bridge.core import BridgeCore
 from poppet_valve_ros.bridge.core import CommandRejected
 from poppet_valve_ros.bridge.core import PressureSample
 from poppet_valve_ros.bridge.core import SupplySample
 from poppet_valve_ros.bridge.core import ValveSample
+from poppet_valve_ros.bridge.core import ValveStatus
 from poppet_valve_ros.bridge.stats import Counters
 from poppet_valve_ros.bridge.stats import LatencyStats
 from poppet_valve_ros.bridge.stamps import StampTickMap
@@ -21,7 +23,8 @@ from poppet_valve_ros.bridge.supervisor import BusSupervisor
 from poppet_valve_ros.bridge.velocity import VelocityFilter
 
 __all__ = [
-    'BridgeConfig', 'BridgeCore', 'BusGone', 'BusSupervisor', 'CommandRejected', 'Counters',
+    'BridgeConfig', 'BridgeCore', 'BusGone', 'BusStateMonitor', 'BusSupervisor',
+    'CommandRejected', 'Counters',
     'frame_stamp_ns', 'LatencyStats', 'PressureSample', 'StampTickMap', 'SupplySample',
-    'ValveSample', 'VelocityFilter',
+    'ValveSample', 'ValveStatus', 'VelocityFilter',
 ]

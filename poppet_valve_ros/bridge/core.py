@@ -14,14 +14,21 @@ stamp. It is rejected (never sent), with a cause counted in :attr:`BridgeCore.cm
 (not the stamp of one of the last ``stamp_map_size`` samples), ``late`` (the sample was
 received more than ``command_deadline`` ago), ``superseded`` (a command for this tick or a
 newer one was already sent: the newest command wins, one command per tick),
-``out_of_range`` (outside the DBC range of ``current_setpoint``), ``bus_gone`` and
-``send_error`` (counted by the caller when the bus refuses it).
+``out_of_range`` (outside the DBC range of ``current_setpoint``), ``inactive`` (the node
+is not active: lifecycle), ``bus_gone`` and ``send_error`` (counted by the caller when the
+bus refuses it).
+
+Valve status. :meth:`BridgeCore.status` sums up what a controller must act on (liveness,
+firmware state and fault, bus state) and the cumulative counts that make a trial invalid:
+samples lost on the bus (VALVE_STATE tick steps beyond one) and commands too late to send
+(``late``) or rejected as stale by the firmware (heartbeat counter ``rx_stale``).
 """
 
 import dataclasses
 import math
 import typing
 
+from poppet_valve_ros.bridge.bus_state import BusStateMonitor
 from poppet_valve_ros.bridge.liveness import NodeLiveness
 from poppet_valve_ros.bridge.stamps import StampTickMap
 from poppet_valve_ros.bridge.stats import Counters
@@ -47,9 +54,10 @@ from poppet_valve_ros.can_codec.errors import DECODE_CAUSES
 RX_CAUSES = DECODE_CAUSES + ('not_newer', 'remote_frame', 'error_frame', 'internal_error')
 #: Causes of a rejected command (see the module docstring).
 COMMAND_CAUSES = ('bad_message', 'not_finite', 'unknown_stamp', 'late', 'superseded',
-                  'out_of_range', 'bus_gone', 'send_error')
+                  'out_of_range', 'inactive', 'bus_gone', 'send_error')
 #: Causes of a rejected supply setpoint.
-SETPOINT_CAUSES = ('not_finite', 'out_of_range', 'no_regulator', 'bus_gone', 'send_error')
+SETPOINT_CAUSES = ('not_finite', 'out_of_range', 'no_regulator', 'inactive', 'bus_gone',
+                   'send_error')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +85,10 @@ class BridgeConfig:
         Recent samples whose stamps commands may name.
     dbc_path : str or None
         Protocol DBC (None: the package's).
+    error_hold, bus_off_timeout : float > 0
+        Bus-state timing [s] (:class:`~poppet_valve_ros.bridge.bus_state.BusStateMonitor`).
+    send_failure_limit : int >= 1
+        Failed sends in a row that declare the bus gone.
 
     """
 
@@ -89,6 +101,64 @@ class BridgeConfig:
     velocity_cutoff: float = 1_000.0
     stamp_map_size: int = 64
     dbc_path: typing.Optional[str] = None
+    error_hold: float = 1.0
+    bus_off_timeout: float = 0.5
+    send_failure_limit: int = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class ValveStatus:
+    """
+    What a controller must know of the valve and the bus (``valve/status``).
+
+    Attributes
+    ----------
+    level : str
+        ``'ok'``, ``'warn'`` (not heard yet, bus degraded) or ``'error'`` (lost, fault,
+        watchdog safe state, bus off or gone).
+    message : str
+        One line saying why.
+    liveness : str
+        ``'unknown'``, ``'alive'`` or ``'lost'`` (heartbeats).
+    firmware_state : str
+        Last heartbeat's state name (``'UNKNOWN'`` before the first).
+    fault_code : str
+        Last heartbeat's fault code name.
+    boot_id : int
+        Last heartbeat's boot id (-1 before the first).
+    reboots : int
+        Changes of boot id seen.
+    bus_state : str
+        :data:`~poppet_valve_ros.bridge.bus_state.STATES`.
+    lost_samples : int
+        VALVE_STATE samples missing in the tick sequence since start.
+    late_commands : int
+        Commands not sent because their sample was older than the deadline.
+    stale_commands : int
+        Commands the firmware rejected as stale (its heartbeat counter).
+    watchdog_trips : int
+        Firmware watchdog trips (its heartbeat counter).
+
+    """
+
+    level: str
+    message: str
+    liveness: str
+    firmware_state: str
+    fault_code: str
+    boot_id: int
+    reboots: int
+    bus_state: str
+    lost_samples: int
+    late_commands: int
+    stale_commands: int
+    watchdog_trips: int
+
+    def key(self):
+        """Return the fields whose change is published at once (tuple)."""
+        return (self.level, self.liveness, self.firmware_state, self.fault_code, self.boot_id,
+                self.bus_state, self.lost_samples, self.late_commands, self.stale_commands,
+                self.watchdog_trips)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -176,6 +246,10 @@ class BridgeCore:
         self.cmd_rejected = Counters(COMMAND_CAUSES)
         self.setpoint_rejected = Counters(SETPOINT_CAUSES)
         self.bus_errors = Counters(('recv', 'send', 'error_frame'))
+        self.bus_state = BusStateMonitor(config.error_hold, config.bus_off_timeout,
+                                         config.send_failure_limit)
+        #: VALVE_STATE samples missing in the tick sequence (reader thread).
+        self.lost_samples = 0
         self.latency = LatencyStats()
         self.stamps = StampTickMap(config.stamp_map_size)
         self.velocity = VelocityFilter(config.tick_rate, config.velocity_cutoff)
@@ -229,6 +303,7 @@ class BridgeCore:
         if is_error_frame:
             self.rx_rejected.inc('error_frame')
             self.bus_errors.inc('error_frame')
+            self.bus_state.on_error_frame(arbitration_id, data, now)
             return None
         if is_remote_frame:
             self.rx_rejected.inc('remote_frame')
@@ -271,6 +346,7 @@ class BridgeCore:
             if step <= 0:
                 self.rx_rejected.inc('not_newer')
                 return None
+            self.lost_samples += step - 1
         self._state_tick = frame.tick
         self.last_state = frame
         if self._rearming:
@@ -325,6 +401,46 @@ class BridgeCore:
                 events.append(Event('error', '%s lost: no heartbeat for %.3g s (limit %.3g s)'
                                     % (name, monitor.age(now), monitor.timeout)))
         return events
+
+    def status(self, now):
+        """
+        Sum up the valve and the bus for a controller.
+
+        Parameters
+        ----------
+        now : float
+            Monotonic time [s].
+
+        Returns
+        -------
+        ValveStatus
+            Level, reason and counts (class docstring).
+
+        """
+        valve, bus = self.valve, self.bus_state.state
+        beat, last = valve.heartbeat, self.last_state
+        state = 'UNKNOWN' if beat is None else _name(FirmwareState, beat.state)
+        fault = 'NO_ERROR' if beat is None else getattr(beat.fault_code, 'name',
+                                                         str(beat.fault_code))
+        errors, warnings = [], []
+        if valve.status == 'lost':
+            errors.append('valve lost: no heartbeat for %.3g s' % valve.age(now))
+        elif valve.status == 'unknown':
+            warnings.append('no valve heartbeat yet')
+        if state == 'FAULT' or (last is not None and last.fault):
+            errors.append('valve fault %s' % fault)
+        if state == 'SAFE' or (last is not None and last.watchdog_tripped):
+            errors.append('valve in watchdog safe state')
+        if bus in ('bus_off', 'gone'):
+            errors.append('CAN bus %s' % bus)
+        elif bus != 'active':
+            warnings.append('CAN bus error %s' % bus)
+        level = 'error' if errors else 'warn' if warnings else 'ok'
+        return ValveStatus(
+            level, '; '.join(errors + warnings) or 'valve alive, bus active', valve.status,
+            state, fault, -1 if beat is None else beat.boot_id, valve.reboots, bus,
+            self.lost_samples, self.cmd_rejected['late'],
+            valve.diag.get('rx_stale', 0), valve.diag.get('watchdog_trips', 0))
 
     # -- executor thread ---------------------------------------------------------------
 
@@ -493,8 +609,9 @@ class BridgeCore:
         Returns
         -------
         dict of str to dict
-            Sections ``frames``, ``rejected``, ``commands``, ``e2e``, ``latency``,
-            ``valve``, ``regulator``: each a dict of str to a plain value.
+            Sections ``frames``, ``rejected``, ``commands``, ``bus errors``, ``bus state``,
+            ``e2e``, ``latency``, ``valve``, ``regulator``: each a dict of str to a plain
+            value.
 
         """
         e2e = {}
@@ -514,6 +631,7 @@ class BridgeCore:
             valve.update(tick=state.tick, enabled=state.enabled, saturated=state.saturated,
                          watchdog_tripped=state.watchdog_tripped, fault=state.fault)
         valve['command mode'] = self.mode.name
+        valve['lost samples'] = self.lost_samples
         emcy = self.last_emergency.get(self.config.node_id)
         if emcy is not None:
             valve['last emcy'] = getattr(emcy.error_code, 'name', emcy.error_code)
@@ -526,6 +644,7 @@ class BridgeCore:
                              **{'setpoint rejected %s' % k: v
                                 for k, v in self.setpoint_rejected.snapshot().items()}),
             'bus errors': self.bus_errors.snapshot(),
+            'bus state': self.bus_state.snapshot(),
             'e2e': e2e,
             'latency': {'count': latency['count'],
                         'median_us': _us(latency['median_s']),
@@ -548,6 +667,13 @@ class BridgeCore:
                             'heartbeat age_s': round(monitor.age(now), 4)})
             section.update({'firmware %s' % k: v for k, v in sorted(monitor.diag.items())})
         return section
+
+
+def _name(enum_type, value):
+    try:
+        return enum_type(value).name
+    except ValueError:
+        return str(value)
 
 
 def _us(seconds):

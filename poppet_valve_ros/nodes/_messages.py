@@ -15,6 +15,9 @@ so ``data[4:]`` is the 2 x n row-major array (feedforward, error) of the trial, 
 faults that made the trial invalid travel with it in the label of ``dim[1]``.
 """
 
+from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import KeyValue
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import TrialRecord
 from poppet_valve_ros.errors import ValveConfigError
@@ -138,3 +141,64 @@ def table_parameters(values):
         else:
             out.append(Parameter(name, Parameter.Type.DOUBLE, float(value)))
     return out
+
+
+#: ``valve/status`` level names -> diagnostic_msgs/DiagnosticStatus levels.
+STATUS_LEVELS = {'ok': DiagnosticStatus.OK, 'warn': DiagnosticStatus.WARN,
+                 'error': DiagnosticStatus.ERROR}
+#: Integer fields of ``valve/status`` (KeyValue pairs).
+STATUS_COUNTS = ('boot_id', 'reboots', 'lost_samples', 'late_commands', 'stale_commands',
+                 'watchdog_trips')
+#: Text fields of ``valve/status`` (KeyValue pairs).
+STATUS_TEXTS = ('liveness', 'firmware_state', 'fault_code', 'bus_state')
+
+
+def pack_valve_status(status, stamp_ns, hardware_id):
+    """
+    Pack a :class:`~poppet_valve_ros.bridge.ValveStatus` as a ``valve/status`` message.
+
+    One ``DiagnosticStatus`` named ``valve`` in a ``DiagnosticArray`` whose header stamp
+    [ns, ROS system clock] says when the counts were taken.
+    """
+    values = [KeyValue(key=name, value=str(getattr(status, name)))
+              for name in STATUS_TEXTS + STATUS_COUNTS]
+    msg = DiagnosticArray(status=[DiagnosticStatus(
+        level=STATUS_LEVELS[status.level], name='valve', message=status.message,
+        hardware_id=hardware_id, values=values)])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return msg
+
+
+def unpack_valve_status(msg):
+    """
+    Read a ``valve/status`` message.
+
+    Returns
+    -------
+    tuple of (int, str, str, dict)
+        Stamp [ns], level (``'ok'``, ``'warn'``, ``'error'``), message, and the fields of
+        :data:`STATUS_TEXTS` (str) and :data:`STATUS_COUNTS` (int).
+
+    Raises
+    ------
+    ValueError
+        If the message is not a valve status (no ``valve`` entry, a missing or
+        non-integer count).
+
+    """
+    entry = next((s for s in msg.status if s.name == 'valve'), None)
+    if entry is None:
+        raise ValueError('valve/status without a "valve" entry')
+    values = {kv.key: kv.value for kv in entry.values}
+    fields = {}
+    for name in STATUS_TEXTS:
+        fields[name] = values.get(name, '')
+    for name in STATUS_COUNTS:
+        try:
+            fields[name] = int(values[name])
+        except (KeyError, ValueError):
+            raise ValueError(f'valve/status field {name!r} missing or not an integer: '
+                             f'{values.get(name)!r}') from None
+    level = {v: k for k, v in STATUS_LEVELS.items()}.get(entry.level, 'error')
+    stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    return stamp, level, entry.message, fields

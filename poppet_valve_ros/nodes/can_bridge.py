@@ -30,13 +30,19 @@ from poppet_valve_ros.bridge import SupplySample
 from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
 from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._messages import parameter_descriptor
 from poppet_valve_ros.nodes._runner import run_node
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy
+from rclpy.qos import QoSProfile
+from rclpy.qos import ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
@@ -90,6 +96,17 @@ PARAMETERS = {
                               0.1, 100_000.0, 1_000.0) + (False,),
     'stamp_map_size': _int('recent valve/state stamps a command may answer', 1, 4096, 64)
     + (False,),
+    'status_period': _float('largest period of valve/status (also sent on every change) '
+                            '[s]', 0.001, 60.0, 0.02) + (False,),
+    'error_hold': _float('a bus error or send failure keeps the bus state at least '
+                         'warning this long [s]', 0.001, 600.0, 1.0) + (False,),
+    'bus_off_timeout': _float('bus-off lasting this long without a controller restart '
+                              'reopens the bus [s]', 0.001, 600.0, 0.5) + (False,),
+    'send_failure_limit': _int('failed sends in a row that declare the bus gone (reopen)',
+                               1, 1_000_000, 10) + (False,),
+    'autostart': (True, ParameterDescriptor(description='configure and activate at start '
+                                            '(false: wait for lifecycle transitions)'),
+                  False),
 }
 
 
@@ -127,8 +144,16 @@ def check_parameters(values):
     return None
 
 
-class CanBridge(Node):
-    """Bridge of one valve (and its supply regulator) on one CAN bus; see the module."""
+class CanBridge(LifecycleNode):
+    """
+    Bridge of one valve (and its supply regulator) on one CAN bus; see the module.
+
+    A lifecycle node: ``configure`` opens the bus and starts the reader thread (it fails,
+    leaving the node unconfigured, if the bus cannot be opened), ``activate`` lets samples
+    out and commands in, ``deactivate`` sends one DISABLE frame and stops both, ``cleanup``
+    stops the reader and closes the bus. With ``autostart`` (default) the node configures
+    and activates itself at construction, as ``ros2 run`` users expect.
+    """
 
     def __init__(self, **kwargs):
         super().__init__('can_bridge', **kwargs)
@@ -139,36 +164,126 @@ class CanBridge(Node):
             self._params[name] = self.declare_parameter(name, default, descriptor).value
         self.add_post_set_parameters_callback(self._apply_callback)
         p = self._params
-        self.core = BridgeCore(BridgeConfig(
-            node_id=p['node_id'], supply_node_id=p['supply_node_id'] or None,
-            state_timeout=p['state_timeout'], valve_lost_timeout=p['valve_lost_timeout'],
-            command_deadline=p['command_deadline'], tick_rate=p['tick_rate'],
-            velocity_cutoff=p['velocity_cutoff'], stamp_map_size=p['stamp_map_size']))
-        bus_kwargs = {'interface': p['can_interface'], 'channel': p['can_channel']}
-        bus_kwargs.update({'bitrate': p['bitrate']} if p['bitrate'] else {})
-        bus_kwargs.update({'fd': True} if p['fd'] else {})
-        self.supervisor = BusSupervisor(lambda: can.Bus(**bus_kwargs),
-                                        p['reconnect_backoff_initial'],
-                                        p['reconnect_backoff_max'], log=self._log)
-        self._state_pub = self.create_publisher(JointState, 'valve/state', 10)
-        self._pressure_pub = self.create_publisher(FluidPressure, 'valve/upstream_pressure', 10)
-        self._supply_pub = self.create_publisher(FluidPressure, 'supply/pressure', 10)
+        self.core = None
+        self.supervisor = None
+        self._reader = None
+        self._active = False
+        self._stop = threading.Event()
+        self._setpoint = None
+        self._open_bus = None
+        self._status_key = None
+        self._status_due = 0.0
+        self._bus_state_sent = None
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._state_pub = self.create_lifecycle_publisher(JointState, 'valve/state', 10)
+        self._pressure_pub = self.create_lifecycle_publisher(FluidPressure,
+                                                             'valve/upstream_pressure', 10)
+        self._supply_pub = self.create_lifecycle_publisher(FluidPressure, 'supply/pressure',
+                                                           10)
+        # Visible in every state, so that a controller and an operator see an inactive or
+        # lost bridge: diagnostics, valve status and bus state.
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._status_pub = self.create_publisher(DiagnosticArray, 'valve/status', latched)
+        self._bus_state_pub = self.create_publisher(String, 'can/bus_state', latched)
         self.create_subscription(JointState, 'valve/current_command', self.command_callback, 10)
         self.create_subscription(FluidPressure, 'supply/setpoint', self.setpoint_callback, 10)
         self.create_service(SetBool, 'valve/enable', self.enable_callback)
         self.create_service(Trigger, 'valve/reset_fault', self.reset_fault_callback)
         self.create_timer(p['diagnostics_period'], self.diagnostics_callback)
-        self._setpoint = None
-        if self.core.config.supply_node_id is not None:
-            self.create_timer(SUPPLY_PERIOD, self.supply_timer_callback)
+        self.create_timer(SUPPLY_PERIOD, self.supply_timer_callback)
         self._hardware_id = 'valve %d on %s:%s' % (p['node_id'], p['can_interface'],
                                                    p['can_channel'])
-        self._stop = threading.Event()
-        self.supervisor.ensure_open()
+        #: Commands, setpoints refused while not active (all states).
+        self.rejected_inactive = 0
+        self.transitions = {'configure': 0, 'activate': 0, 'deactivate': 0, 'cleanup': 0}
+        if p['autostart']:
+            self.trigger_configure()
+            if self.core is not None:
+                self.trigger_activate()
+
+    @property
+    def is_active(self):
+        """Tell whether the node is in the lifecycle state ``active`` (bool)."""
+        return self._active
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def on_configure(self, state):
+        """Open the bus and start the reader thread; FAILURE if the bus cannot be opened."""
+        p = self._params
+        core = BridgeCore(BridgeConfig(
+            node_id=p['node_id'], supply_node_id=p['supply_node_id'] or None,
+            state_timeout=p['state_timeout'], valve_lost_timeout=p['valve_lost_timeout'],
+            command_deadline=p['command_deadline'], tick_rate=p['tick_rate'],
+            velocity_cutoff=p['velocity_cutoff'], stamp_map_size=p['stamp_map_size'],
+            error_hold=p['error_hold'], bus_off_timeout=p['bus_off_timeout'],
+            send_failure_limit=p['send_failure_limit']))
+        bus_kwargs = {'interface': p['can_interface'], 'channel': p['can_channel']}
+        bus_kwargs.update({'bitrate': p['bitrate']} if p['bitrate'] else {})
+        bus_kwargs.update({'fd': True} if p['fd'] else {})
+        supervisor = BusSupervisor(lambda: can.Bus(**bus_kwargs),
+                                   p['reconnect_backoff_initial'],
+                                   p['reconnect_backoff_max'], log=self._log)
+        bus = supervisor.ensure_open()
+        if bus is None:
+            self.get_logger().error('configure failed: %s' % supervisor.last_error)
+            return TransitionCallbackReturn.FAILURE
+        core.bus_state.opened(time.monotonic())
+        self.core, self.supervisor, self._open_bus = core, supervisor, bus
+        self._setpoint = None
+        self._status_key = None
+        self._stop.clear()
         self._reader = threading.Thread(target=self._reader_loop, name='can_bridge_reader',
                                         daemon=True)
         self._reader.start()
+        self.transitions['configure'] += 1
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state):
+        """Let samples out (lifecycle publishers) and commands in."""
+        result = super().on_activate(state)
+        self._active = True
+        self.transitions['activate'] += 1
+        return result
+
+    def on_deactivate(self, state):
+        """Send one DISABLE frame (coil to its safe current), then refuse commands."""
+        if self.core is not None:
+            self._mode_request(ValveMode.DISABLE)
+        self._active = False
+        self.transitions['deactivate'] += 1
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state):
+        """Stop the reader thread and close the bus."""
+        self._teardown()
+        self.transitions['cleanup'] += 1
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state):
+        """Release the bus whatever the state."""
+        self._active = False
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state):
+        """Release the bus; the node returns to unconfigured."""
+        self._active = False
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _teardown(self):
+        self._stop.set()
+        reader, self._reader = self._reader, None
+        if reader is not None and reader.is_alive() and reader is not threading.current_thread():
+            reader.join(timeout=2.0)
+        if self.supervisor is not None:
+            self.supervisor.close()
+        if self.core is not None:
+            self.core.bus_state.gone()
+            self._publish_status(time.monotonic(), force=True)
+        self.core = self.supervisor = self._open_bus = None
 
     # -- parameters --------------------------------------------------------------------
 
@@ -180,7 +295,7 @@ class CanBridge(Node):
     def _apply_callback(self, parameters):
         for param in parameters:
             self._params[param.name] = param.value
-        if hasattr(self, 'core'):
+        if self.core is not None:
             self.core.command_deadline = self._params['command_deadline']
             self.core.valve.timeout = self._params['valve_lost_timeout']
             if self.core.supply is not None:
@@ -203,20 +318,31 @@ class CanBridge(Node):
     def _reader_step(self, next_poll):
         """Receive (or reopen) once, publish what is new, run the timeouts."""
         core, supervisor, clock = self.core, self.supervisor, self.get_clock()
+        if core is None:
+            self._stop.wait(POLL_PERIOD)
+            return next_poll
         bus = supervisor.ensure_open()
         msg = None
         if bus is None:
+            core.bus_state.gone()
             self._stop.wait(min(max(supervisor.seconds_to_next_attempt(), 0.001),
                                 self._params['receive_timeout']))
         else:
+            if bus is not self._open_bus:      # reopened after a failure
+                self._open_bus = bus
+                core.bus_state.opened(time.monotonic())
             try:
                 msg = bus.recv(self._params['receive_timeout'])
             except BUS_FAILURES as exc:
                 core.bus_errors.inc('recv')
+                core.bus_state.on_recv_failure(time.monotonic())
                 supervisor.lost('%s: %s' % (type(exc).__name__, exc))
+                core.bus_state.gone()
         now = time.monotonic()
-        if msg is not None:
+        if msg is not None and not msg.is_error_frame:
             supervisor.mark_healthy()
+            core.bus_state.on_traffic(now)
+        if msg is not None:
             stamp = frame_stamp_ns(msg.timestamp, clock.now().nanoseconds)
             out = core.on_frame(msg.arbitration_id, msg.data, now, stamp,
                                 is_extended_id=msg.is_extended_id,
@@ -228,7 +354,28 @@ class CanBridge(Node):
             next_poll = now + POLL_PERIOD
             for event in core.poll(now):
                 self._publish(event)
+            if core.bus_state.poll(now):
+                supervisor.lost('bus-off for more than %g s without a controller restart'
+                                % core.bus_state.bus_off_timeout)
+                core.bus_state.gone()
+            self._publish_status(now)
         return next_poll
+
+    def _publish_status(self, now, force=False):
+        """Publish ``valve/status`` when it changed or every ``status_period``."""
+        core = self.core
+        status = core.status(now)
+        key = status.key()
+        if not force and key == self._status_key and now < self._status_due:
+            return
+        self._status_key, self._status_due = key, now + self._params['status_period']
+        self._status_pub.publish(_messages.pack_valve_status(
+            status, self.get_clock().now().nanoseconds, self._hardware_id))
+        if status.bus_state != self._bus_state_sent:
+            self._bus_state_sent = status.bus_state
+            self._bus_state_pub.publish(String(data=status.bus_state))
+            self._log('warn' if status.bus_state != 'active' else 'info',
+                      'CAN bus state %s' % status.bus_state)
 
     def _publish(self, out):
         if isinstance(out, ValveSample):
@@ -257,20 +404,39 @@ class CanBridge(Node):
     # -- executor thread (hot path out) ------------------------------------------------
 
     def _send(self, arbitration_id, data, counters):
+        core, supervisor = self.core, self.supervisor
         try:
-            self.supervisor.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                             is_extended_id=False))
+            supervisor.send(can.Message(arbitration_id=arbitration_id, data=data,
+                                        is_extended_id=False))
+            core.bus_state.on_send(True, time.monotonic())
             return True
         except BusGone:
             counters.inc('bus_gone')
-        except BUS_FAILURES:
-            self.core.bus_errors.inc('send')
+        except BUS_FAILURES as exc:
+            core.bus_errors.inc('send')
             counters.inc('send_error')
+            if core.bus_state.on_send(False, time.monotonic()):
+                supervisor.lost('%d sends failed in a row, last: %s: %s' % (
+                    core.bus_state.send_failure_limit, type(exc).__name__, exc))
+                core.bus_state.gone()
         return False
+
+    def _inactive(self, counters, what):
+        """Count and refuse something that arrived while the node is not active."""
+        if self._active and self.core is not None:
+            return False
+        if self.core is not None:
+            counters.inc('inactive')
+        self.rejected_inactive += 1
+        self._reject('%s refused: node not active (lifecycle state %s)'
+                     % (what, self._state_machine.current_state[1]))
+        return True
 
     def command_callback(self, msg):
         """Send the coil current ``effort[0]`` [A] answering the sample ``header.stamp``."""
         core = self.core
+        if self._inactive(core.cmd_rejected if core else None, 'command'):
+            return
         if len(msg.effort) < 1:
             core.cmd_rejected.inc('bad_message')
             return self._reject('command without effort[0] (coil current [A])')
@@ -289,6 +455,8 @@ class CanBridge(Node):
 
     def setpoint_callback(self, msg):
         """Send the absolute supply pressure setpoint ``fluid_pressure`` [Pa]."""
+        if self._inactive(self.core.setpoint_rejected if self.core else None, 'setpoint'):
+            return
         try:
             frame = self.core.supply_frame(msg.fluid_pressure)
         except CommandRejected as exc:
@@ -299,7 +467,8 @@ class CanBridge(Node):
 
     def supply_timer_callback(self):
         """Repeat the last valid supply setpoint (DBC cycle time 100 ms)."""
-        if self._setpoint is not None and self.supervisor.bus is not None:
+        if self._active and self._setpoint is not None and self.supervisor is not None \
+                and self.supervisor.bus is not None:
             if self._send(*self.core.supply_frame(self._setpoint), self.core.setpoint_rejected):
                 self.core.tx_frames.inc('SUPPLY_COMMAND')
 
@@ -314,23 +483,36 @@ class CanBridge(Node):
     def enable_callback(self, request, response):
         """Set the mode of the commands: ENABLE (true) or DISABLE (false)."""
         mode = ValveMode.ENABLE if request.data else ValveMode.DISABLE
-        response.success, response.message = self._mode_request(mode)
+        if not self._active:
+            response.success = False
+            response.message = 'node not active (lifecycle): nothing sent'
+        else:
+            response.success, response.message = self._mode_request(mode)
         return response
 
     def reset_fault_callback(self, request, response):
         """Send one RESET_FAULT frame (coil off) to clear a latched fault."""
-        response.success, response.message = self._mode_request(ValveMode.RESET_FAULT)
+        if not self._active:
+            response.success = False
+            response.message = 'node not active (lifecycle): nothing sent'
+        else:
+            response.success, response.message = self._mode_request(ValveMode.RESET_FAULT)
         return response
 
     def diagnostics_callback(self):
         """Publish the counters, E2E states, latency, bus and valve state."""
+        if self.core is None:
+            return
         sections = self.core.diagnostics(time.monotonic())
         supervisor = self.supervisor
         bus = {'state': supervisor.state, 'reconnects': supervisor.reconnects,
                'open failures': supervisor.open_failures,
                'bus failures': supervisor.bus_failures,
                'backoff_s': supervisor.backoff, 'last error': supervisor.last_error}
-        bus_level = DiagnosticStatus.OK if supervisor.state == 'open' else DiagnosticStatus.ERROR
+        bus['lifecycle'] = self._state_machine.current_state[1]
+        bus_level = {'active': DiagnosticStatus.OK, 'warning': DiagnosticStatus.WARN,
+                     'passive': DiagnosticStatus.WARN}.get(self.core.bus_state.state,
+                                                           DiagnosticStatus.ERROR)
         valve = sections['valve']
         valve_level = {'alive': DiagnosticStatus.OK, 'unknown': DiagnosticStatus.WARN}.get(
             valve['liveness'], DiagnosticStatus.ERROR)
@@ -339,9 +521,11 @@ class CanBridge(Node):
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [
-            _status('%s: CAN bus' % self.get_name(), bus_level, 'bus %s' % supervisor.state,
-                    self._hardware_id, dict(bus=bus, **{k: sections[k] for k in (
-                        'frames', 'rejected', 'commands', 'bus errors', 'e2e', 'latency')})),
+            _status('%s: CAN bus' % self.get_name(), bus_level,
+                    'bus %s' % self.core.bus_state.state, self._hardware_id,
+                    dict(bus=bus, **{k: sections[k] for k in (
+                        'bus state', 'frames', 'rejected', 'commands', 'bus errors', 'e2e',
+                        'latency')})),
             _status('%s: valve' % self.get_name(), valve_level, 'valve %s' % valve['liveness'],
                     self._hardware_id, {'valve': valve, 'regulator': sections['regulator']}),
         ]
@@ -349,10 +533,8 @@ class CanBridge(Node):
 
     def destroy_node(self):
         """Stop the reader thread and close the bus, then destroy the node."""
-        self._stop.set()
-        if self._reader.is_alive() and self._reader is not threading.current_thread():
-            self._reader.join(timeout=2.0)
-        self.supervisor.close()
+        self._active = False
+        self._teardown()
         return super().destroy_node()
 
 
