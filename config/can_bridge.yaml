@@ -18,3 +18,8 @@ can_bridge:
     tick_rate: 16000.0              # [Hz] firmware tick rate (velocity finite difference)
     velocity_cutoff: 1000.0         # [Hz] first-order low-pass of the velocity
     stamp_map_size: 64              # recent valve/state stamps a command may answer
+    status_period: 0.02             # [s] largest period of valve/status (also sent on change)
+    error_hold: 1.0                 # [s] a bus error keeps the bus state at least "warning"
+    bus_off_timeout: 0.5            # [s] bus-off without controller restart -> reopen the bus
+    send_failure_limit: 10          # failed sends in a row that declare the bus gone (reopen)
+    autostart: true                 # configure + activate at start; false: lifecycle manager

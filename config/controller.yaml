@@ -25,7 +25,9 @@ controller:
     hold_tolerance: 0.000012    # [m]
     ambient_pressure_pa: 101325.0
     auto_repeat: false
-    start_enabled: false
+    start_enabled: false        # enable the loop at activation
+    autostart: true             # configure + activate at start; false: lifecycle manager
+    status_timeout: 0.5         # [s] wait for a valve/status newer than a finished trial
     max_sample_gap: 0.0         # [s]; 0 off (lockstep stamps are wall clock)
     command_deadline: 0.0       # [s]; 0 off (lockstep waits for every command)
     table:

@@ -13,6 +13,7 @@ import math
 import sys
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
@@ -26,13 +27,18 @@ from poppet_valve_ros.nodes._runner import run_node
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy
+from rclpy.qos import QoSProfile
+from rclpy.qos import ReliabilityPolicy
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import String
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
@@ -68,8 +74,13 @@ PARAMETERS = {
     'ambient_pressure_pa': (101_325.0, 'downstream (atmospheric) absolute pressure [Pa]',
                             (0.0, 1.0e7), False),
     'auto_repeat': (False, 'start the next trial as soon as the hold settles', None, True),
-    'start_enabled': (False, 'enable the loop at start (else call controller/enable)', None,
-                      False),
+    'start_enabled': (False, 'enable the loop at activation (else call controller/enable)',
+                      None, False),
+    'autostart': (True, 'configure and activate at start (false: wait for lifecycle '
+                  'transitions)', None, False),
+    'status_timeout': (0.5, 'longest wait for a valve/status newer than a finished trial '
+                       'before its record is published as invalid [s] (no wait if no '
+                       'valve/status was ever received)', (0.0, 60.0), True),
     'max_sample_gap': (0.0, 'largest stamp gap between state samples in a trial [s] before '
                        'the trial is marked faulty; 0 disables (lockstep: stamps are wall '
                        'clock)', (0.0, 10.0), True),
@@ -87,12 +98,23 @@ _GAINS = ('kp', 'ki', 'kd', 'td')
 _LOOP_LIVE = _GAINS + ('current_limit', 'dither_amplitude', 'dither_frequency_hz')
 
 
-class Controller(Node):
+class Controller(LifecycleNode):
     """
     The controller node.
 
+    A lifecycle node: ``configure`` builds the loop from the parameters, ``activate`` starts
+    answering ``valve/state`` (nothing is commanded while inactive), ``deactivate`` aborts a
+    running trial (published as invalid) and stops answering, ``cleanup`` drops the loop.
+    With ``autostart`` (default) it configures and activates itself at construction.
+
+    Safe state. While the loop is enabled, the valve leaving ACTIVE for SAFE or FAULT, the
+    valve declared lost (no heartbeat), or a valve reboot (all seen on ``valve/status``)
+    latch the safe state: the loop is disabled (a running trial is invalid), every sample
+    is answered with 0 A, the bridge is asked to disable the valve, and ``controller/enable``
+    is refused until ``controller/reset_fault`` clears the latch.
+
     ``qos_depth`` is the history depth of every topic; further keyword arguments go to
-    :class:`rclpy.node.Node` (e.g. ``parameter_overrides``, ``namespace``).
+    :class:`rclpy.lifecycle.LifecycleNode` (e.g. ``parameter_overrides``, ``namespace``).
     """
 
     def __init__(self, qos_depth=10, **node_kwargs):
@@ -102,39 +124,143 @@ class Controller(Node):
                 name, default, _messages.parameter_descriptor(text, bounds, not live))
         values = {name: self._value(name) for name in PARAMETERS}
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
-        self.loop = ControlLoop(
-            self.reference, table=self._table(values), gains=self._gains(values),
-            current_limit=values['current_limit'],
-            dither_amplitude=values['dither_amplitude'],
-            dither_frequency_hz=values['dither_frequency_hz'], hold_time=values['hold_time'],
-            pressure_window=values['pressure_window'], settle_time=values['settle_time'],
-            ambient_pressure_pa=values['ambient_pressure_pa'],
-            hold_tolerance=values['hold_tolerance'])
-        self.loop.auto_repeat = values['auto_repeat']
+        self._table(values)        # a bad table at start is an error at start
         self._values = values
+        self.loop = None
+        self._active = False
         self._pending_live = None
         #: Tables accepted since start (tests and the ilc node wait on it).
         self.table_updates = 0
+        #: Samples not answered because the node was not active.
+        self.dropped_inactive = 0
+        #: Why the safe state is latched, or None.
+        self.safe_reason = None
+        #: Times the safe state was latched.
+        self.safe_latches = 0
+        #: valve/status messages that could not be read.
+        self.bad_status = 0
+        self._status = None             # (stamp_ns, level, message, fields) of the last
+        self._held = []                 # [record, end stamp [ns], wall deadline [s]]
+        self._mode_sent = None
         self._pressure = values['ambient_pressure_pa']
         self._last_stamp = None
         self._last_command = 0.0
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(FluidPressure, 'valve/upstream_pressure',
                                  self.pressure_callback, qos_depth)
         self.create_subscription(JointState, 'valve/state', self.state_callback, qos_depth)
-        self._command_pub = self.create_publisher(JointState, 'valve/current_command',
-                                                  qos_depth)
+        self.create_subscription(DiagnosticArray, 'valve/status', self.status_callback,
+                                 QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self._command_pub = self.create_lifecycle_publisher(JointState, 'valve/current_command',
+                                                            qos_depth)
         self._reference_pub = self.create_publisher(JointState, 'controller/reference',
                                                     qos_depth)
         self._error_pub = self.create_publisher(JointState, 'controller/tracking_error',
                                                 qos_depth)
         self._trial_pub = self.create_publisher(Float64MultiArray, 'controller/trial', qos_depth)
         self._rmse_pub = self.create_publisher(Float64, 'controller/trial_rmse', qos_depth)
+        self._mode_pub = self.create_publisher(String, 'controller/mode', latched)
         self.create_service(Trigger, 'controller/start_trial', self.start_trial_callback)
         self.create_service(SetBool, 'controller/enable', self.enable_callback)
+        self.create_service(Trigger, 'controller/reset_fault', self.reset_fault_callback)
         self._valve_enable = self.create_client(SetBool, 'valve/enable')
+        self._valve_reset = self.create_client(Trigger, 'valve/reset_fault')
+        self.create_timer(0.05, self._release_held)
         self.add_on_set_parameters_callback(self.parameters_callback)
-        if values['start_enabled']:
+        self._publish_mode()
+        if values['autostart']:
+            self.trigger_configure()
+            if self.loop is not None:
+                self.trigger_activate()
+
+    @property
+    def is_active(self):
+        """Tell whether the node is in the lifecycle state ``active`` (bool)."""
+        return self._active
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def on_configure(self, state):
+        """Build the loop from the parameters; FAILURE with the reason if they are bad."""
+        values = self._values
+        try:
+            loop = ControlLoop(
+                self.reference, table=self._table(values), gains=self._gains(values),
+                current_limit=values['current_limit'],
+                dither_amplitude=values['dither_amplitude'],
+                dither_frequency_hz=values['dither_frequency_hz'],
+                hold_time=values['hold_time'], pressure_window=values['pressure_window'],
+                settle_time=values['settle_time'],
+                ambient_pressure_pa=values['ambient_pressure_pa'],
+                hold_tolerance=values['hold_tolerance'])
+        except (ValveConfigError, ValueError) as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        loop.auto_repeat = values['auto_repeat']
+        self.loop = loop
+        self._pending_live = None
+        self._last_stamp, self._last_command = None, 0.0
+        self._publish_mode()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state):
+        """Start answering samples; enable the loop if ``start_enabled``."""
+        result = super().on_activate(state)
+        self._active = True
+        if self._values['start_enabled'] and self.safe_reason is None:
             self.loop.enable(True)
+        self._publish_mode()
+        return result
+
+    def on_deactivate(self, state):
+        """Abort a running trial (published invalid) and stop answering samples."""
+        self._stop_loop('controller deactivated')
+        self._active = False
+        self._publish_mode()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state):
+        """Drop the loop (parameters stay)."""
+        self.loop = None
+        self._held.clear()
+        self._publish_mode()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state):
+        """Stop whatever the state."""
+        if self.loop is not None:
+            self._stop_loop('controller shut down')
+        self._active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop_loop(self, reason):
+        loop = self.loop
+        if loop is None:
+            return
+        loop.mark_fault(reason)
+        loop.enable(False)
+        for record in loop.pop_completed():
+            self._publish_trial(record)
+        for held in self._held:
+            self._publish_trial(held[0])
+        self._held.clear()
+
+    def _mode_name(self):
+        if self.loop is None:
+            return 'unconfigured'
+        if not self._active:
+            return 'inactive'
+        if self.safe_reason is not None:
+            return 'safe'
+        return self.loop.phase.name.lower()
+
+    def _publish_mode(self):
+        mode = self._mode_name()
+        if mode != self._mode_sent:
+            self._mode_sent = mode
+            self._mode_pub.publish(String(data=mode))
 
     # -- parameters ---------------------------------------------------------------------
 
@@ -177,11 +303,17 @@ class Controller(Node):
         values = dict(self._values)
         values.update({p.name: p.value for p in parameters})
         names = {p.name for p in parameters}
+        loop = self.loop
         try:
             gains = self._gains(values)
-            table = self._table(values) if names & {'table.pressures_pa', 'table.rows',
-                                                    'table.sample_rate_hz',
-                                                    'current_limit'} else self.loop.table
+            table_names = {'table.pressures_pa', 'table.rows', 'table.sample_rate_hz',
+                           'current_limit'}
+            if loop is None:            # unconfigured: validate; configure builds the loop
+                if names & table_names:
+                    self._table(values)
+                table = None
+            else:
+                table = self._table(values) if names & table_names else loop.table
             if names & set(_LOOP_LIVE):
                 Dither(values['dither_amplitude'], values['dither_frequency_hz'],
                        values['sample_rate_hz'])
@@ -189,13 +321,17 @@ class Controller(Node):
             self.get_logger().warn(f'parameters rejected: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
         self._values = values
-        if table is not self.loop.table:
-            self.loop.set_table(table)
+        if loop is None:
+            if names & table_names:
+                self.table_updates += 1
+            return SetParametersResult(successful=True)
+        if table is not loop.table:
+            loop.set_table(table)
             self.table_updates += 1
             self.get_logger().info('new table queued: takes effect at the next trial')
         if names & set(_LOOP_LIVE):
             self._pending_live = (gains, values)
-        self.loop.auto_repeat = values['auto_repeat']
+        loop.auto_repeat = values['auto_repeat']
         return SetParametersResult(successful=True)
 
     def _apply_live(self):
@@ -214,7 +350,10 @@ class Controller(Node):
         self._pressure = msg.fluid_pressure
 
     def state_callback(self, msg):
-        """Answer one state sample with one command stamped like it."""
+        """Answer one state sample with one command stamped like it (only while active)."""
+        if not self._active:
+            self.dropped_inactive += 1
+            return
         stamp = msg.header.stamp
         stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
         y = msg.position[0] if msg.position else math.nan
@@ -242,9 +381,111 @@ class Controller(Node):
         self._error_pub.publish(_messages.joint_state(stamp, y_ref - y))
         if loop.completed:
             for record in loop.pop_completed():
-                self._publish_trial(record)
+                self._finish(record, stamp_ns)
+        if self._held:
+            self._release_held()
+        self._publish_mode()
         if self._pending_live is not None and loop.phase is not Phase.TRIAL:
             self._apply_live()
+
+    # -- valve status: safe state and trial faults ------------------------------------
+
+    def status_callback(self, msg):
+        """Latch the safe state on a valve fault, loss or reboot; mark trial faults."""
+        try:
+            status = _messages.unpack_valve_status(msg)
+        except ValueError as exc:
+            self.bad_status += 1
+            self.get_logger().warn(f'valve/status ignored: {exc}', throttle_duration_sec=1.0)
+            return
+        stamp, level, message, fields = status
+        previous, self._status = self._status, status
+        if previous is None or self.loop is None:
+            return
+        p_stamp, _, _, before = previous
+        faults = []
+        for name, text in (('lost_samples', 'state samples lost on the bus'),
+                           ('late_commands', 'commands too late to send'),
+                           ('stale_commands', 'commands rejected as stale by the valve'),
+                           ('watchdog_trips', 'valve watchdog trips')):
+            grew = fields[name] - before[name]
+            if grew > 0 and fields['boot_id'] == before['boot_id']:
+                faults.append(f'{grew} {text}')
+        if fields['bus_state'] in ('bus_off', 'gone') and before['bus_state'] != \
+                fields['bus_state']:
+            faults.append(f'CAN bus {fields["bus_state"]}')
+        for fault in faults:
+            self.loop.mark_fault(fault)
+            for held in self._held:
+                if p_stamp <= held[1] and fault not in held[0].faults:
+                    held[0].faults.append(fault)
+        enabled = self.loop.phase is not Phase.DISABLED
+        reason = None
+        if fields['liveness'] == 'lost' and before['liveness'] != 'lost':
+            reason = message
+        elif fields['firmware_state'] in ('SAFE', 'FAULT') and \
+                before['firmware_state'] == 'ACTIVE':
+            reason = f'valve left ACTIVE for {fields["firmware_state"]} ' \
+                     f'(fault {fields["fault_code"]})'
+        elif fields['reboots'] > before['reboots']:
+            reason = f'valve rebooted (boot_id {fields["boot_id"]})'
+        if reason is not None and enabled and self.safe_reason is None:
+            self._enter_safe(reason)
+        self._release_held(stamp)
+
+    def _enter_safe(self, reason):
+        self.safe_reason = reason
+        self.safe_latches += 1
+        self.get_logger().error(f'safe state latched: {reason}; commanding 0 A until '
+                                f'controller/reset_fault')
+        self._stop_loop(f'safe state: {reason}')
+        if self._valve_enable.service_is_ready():
+            self._valve_enable.call_async(SetBool.Request(data=False))
+        self._publish_mode()
+
+    def _finish(self, record, end_stamp_ns):
+        """Publish a finished trial, or hold it until the valve status covers its end."""
+        if self._status is None:
+            self._publish_trial(record)
+        else:
+            self._held.append([record, end_stamp_ns,
+                               time.monotonic() + self._values['status_timeout']])
+
+    def _release_held(self, status_stamp_ns=None):
+        """Publish held trials that a valve/status now covers, or that waited too long."""
+        if not self._held:
+            return
+        now, keep = time.monotonic(), []
+        for held in self._held:
+            record, end, deadline = held
+            if status_stamp_ns is not None and status_stamp_ns >= end:
+                self._publish_trial(record)
+            elif now >= deadline:
+                record.faults.append(f'no valve/status newer than the trial within '
+                                     f'{self._values["status_timeout"]} s')
+                self._publish_trial(record)
+            else:
+                keep.append(held)
+        self._held = keep
+
+    def reset_fault_callback(self, request, response):
+        """Clear the safe state (refused while the valve is lost); ask the bridge to reset."""
+        status = self._status
+        if status is not None and status[3]['liveness'] == 'lost':
+            response.success = False
+            response.message = f'valve still lost ({status[2]}): safe state kept'
+            return response
+        was = self.safe_reason
+        self.safe_reason = None
+        note = ''
+        if self._valve_reset.service_is_ready():
+            self._valve_reset.call_async(Trigger.Request())
+            note = '; valve/reset_fault requested'
+        response.success = True
+        response.message = (f'safe state cleared (was: {was})' if was else 'no safe state') \
+            + note + '; enable to resume'
+        self._publish_mode()
+        return response
 
     def _publish_trial(self, record):
         self._trial_pub.publish(_messages.pack_trial(record))
@@ -258,7 +499,9 @@ class Controller(Node):
 
     def start_trial_callback(self, request, response):
         """Request a trial; it starts once the hold has settled."""
-        if self.loop.phase is Phase.DISABLED:
+        if not self._active:
+            response.success, response.message = False, 'controller not active (lifecycle)'
+        elif self.loop.phase is Phase.DISABLED:
             response.success, response.message = False, 'controller disabled: enable it first'
         else:
             self.loop.request_trial()
@@ -268,7 +511,20 @@ class Controller(Node):
 
     def enable_callback(self, request, response):
         """Enable or disable the loop, and ask the bridge (``valve/enable``) to follow."""
-        self.loop.enable(request.data)
+        if request.data and not self._active:
+            response.success, response.message = False, 'controller not active (lifecycle)'
+            return response
+        if request.data and self.safe_reason is not None:
+            response.success = False
+            response.message = (f'safe state latched ({self.safe_reason}): call '
+                                f'controller/reset_fault first')
+            return response
+        if self.loop is not None:
+            if request.data:
+                self.loop.enable(True)
+            else:
+                self._stop_loop('disabled during the trial')
+            self._publish_mode()
         if self._valve_enable.service_is_ready():
             future = self._valve_enable.call_async(SetBool.Request(data=request.data))
             future.add_done_callback(self._valve_enable_done)
