@@ -33,6 +33,8 @@ from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 from stack_helpers import wait_for  # noqa: F401,I100 (shared test helper, also imported from here)
 
+import hostile_frames  # noqa: I100 (test helper)
+
 pytestmark = pytest.mark.ros
 
 
@@ -213,36 +215,71 @@ def test_bad_commands_never_reach_the_bus_and_are_counted(harness):
     assert counts['bad_message'] == 1 and counts['unknown_stamp'] == 1
 
 
-def test_hostile_frames_flood_counted_and_node_stays_up(harness):
+@pytest.mark.reliability
+def test_hostile_frames_flood_counted_and_node_stays_up(harness, reliability_figure):
+    """
+    Reliability test 1 at the CanBridge node: a wire-rate hostile flood, then genuine data.
+
+    20,000 hostile frames (test/hostile_frames.py; error frames without the bus-off bit,
+    which would make the node reopen its bus) paced to a 1 Mbit/s classic bus reach the
+    node's reader thread over python-can ``virtual``. Every one is counted once: by cause,
+    or as valid (a random payload passes the CRC and the counter by chance); the stateless
+    causes equal an independent oracle (hostile_frames.bridge_bucket) and reach
+    ``/diagnostics``. The reader thread is alive, the bus open, no internal error, and
+    genuine states are published afterwards. Their ticks start after the last state the
+    node published during the flood (a forged one: only the attacker talked), as the
+    bridge publishes only newer ticks (BridgeCore test 1 measures that).
+    """
     h = harness()
     rng = random.Random(4)
-    sent = 0
-    for _ in range(3000):
-        arbitration_id = rng.randrange(0x800)
-        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
-        h.peer.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                is_extended_id=False))
-        sent += 1
-    for _ in range(200):  # valid ids with corrupt payloads
-        arbitration_id, data = h.valve.encode_state(1e-4, 0.0, 5)
-        h.peer.send(can.Message(arbitration_id=arbitration_id,
-                                data=bytes([data[0] ^ 0x5A]) + data[1:], is_extended_id=False))
-        sent += 1
-    h.peer.send(can.Message(arbitration_id=0x181, is_remote_frame=True, is_extended_id=False))
-    h.peer.send(can.Message(arbitration_id=0x1234567, data=b'\x00', is_extended_id=True))
-    sent += 2
-    rejected = h.bridge.core.rx_rejected
-    assert wait_for(lambda: rejected.total() + h.bridge.core.rx_frames.total() >= sent, 20.0)
-    for tick in (1000, 1001):
-        h.send(h.valve.encode_state(2e-4, 0.0, tick))
-    assert wait_for(lambda: any(m.position[0] == pytest.approx(2e-4) for m in h.states))
+    count = 20_000
+    hostile = hostile_frames.hostile_messages(rng, count, bus_off=False)
+    oracle = hostile_frames.tally(hostile_frames.bridge_bucket(m, h.valve) for m in hostile)
+    wire_s, elapsed_s = hostile_frames.send_paced(h.peer, hostile)
+    core = h.bridge.core
+    rejected = core.rx_rejected
+
+    def accounted():
+        return rejected.total() + core.rx_frames.total() - rejected['not_newer']
+
+    assert wait_for(lambda: accounted() >= count, 30.0), accounted()
+    time.sleep(0.2)
+    total = accounted()
     counts = rejected.snapshot()
-    print('hostile frames sent: %d, rejected by cause: %s' % (sent, counts))
-    assert counts['bad_crc'] >= 200 and counts['remote_frame'] == 1
-    assert counts['unknown_id'] > 2000 and counts['internal_error'] == 0
-    assert h.bridge.supervisor.state == 'open'
+    accepted = core.rx_frames.snapshot()
+    forged = list(h.states)
+    reader_alive = h.bridge._reader.is_alive()
+    reconnects = h.bridge.supervisor.reconnects
+    start = core.last_state.tick + 1 if forged else 1000
+    for tick in range(start, start + 20):
+        h.send(h.valve.encode_state(2e-4, 0.0, tick % 65536))
+    # The first is E2E INITIAL, unless the last forged frame left the counter just behind.
+    assert wait_for(lambda: len(h.states) >= len(forged) + 19, 5.0)
+    time.sleep(0.1)
+    genuine = [round(m.position[0], 7) for m in h.states[len(forged):]]
+    causes = {k: v for k, v in counts.items() if v}
+    stateless = {k: v for k, v in oracle.items() if k != 'crc_ok'}
+    print('\nCanBridge node: %d hostile frames, %.2f s of wire time at 1 Mbit/s (%.0f '
+          'frames/s), sent in %.2f s; rejected by cause %s; valid %s (%d states published '
+          'during the flood); oracle %s; genuine states published after: %d of 20'
+          % (count, wire_s, count / wire_s, elapsed_s, causes, accepted, len(forged),
+             oracle, len(genuine)))
+    reliability_figure(
+        1, 'hostile frames at the CanBridge node (reader thread, virtual bus)',
+        '%d frames paced to 1 Mbit/s (%.0f frames/s, wire %.2f s); 0 crashes (reader '
+        'alive, bus open, %d reopens, 0 internal errors, %d/20 genuine states published '
+        'after, the first E2E INITIAL); rejects by cause %s + %d valid = %d; stateless '
+        'causes = oracle'
+        % (count, count / wire_s, wire_s, reconnects, len(genuine), causes,
+           sum(accepted.values()) - counts['not_newer'], total),
+        '0 crashes; every frame counted once, by cause')
+    assert total == count
+    assert {k: counts[k] for k in stateless} == stateless
+    assert counts['internal_error'] == 0 and reader_alive
+    assert h.bridge.supervisor.state == 'open' and reconnects == 0
+    assert len(genuine) in (19, 20) and set(genuine) == {2e-4}
     assert wait_for(lambda: h.diags and any(
-        kv.key == 'rejected/bad_crc' and int(kv.value) >= 200
+        kv.key == 'rejected/bad_crc' and int(kv.value) == counts['bad_crc']
         for s in h.diags[-1].status for kv in s.values), 3.0)
 
 

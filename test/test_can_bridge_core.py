@@ -1,6 +1,7 @@
 """ROS-free logic of the can_bridge node (poppet_valve_ros.bridge), with plain pytest."""
 
 import math
+import random
 
 import can
 from poppet_valve_ros.bridge import BridgeConfig
@@ -15,9 +16,12 @@ from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge import VelocityFilter
 from poppet_valve_ros.bridge.liveness import NodeLiveness
 from poppet_valve_ros.can_codec import FirmwareState
+from poppet_valve_ros.can_codec import tick_delta
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
 import pytest
+
+import hostile_frames  # noqa: I100 (test helper)
 
 
 def test_stamp_map_unique_increasing_and_bounded():
@@ -213,3 +217,159 @@ def test_core_supply_setpoint_validation():
     none, _ = _core(supply_node_id=None)
     with pytest.raises(CommandRejected):
         none.supply_frame(1e5)
+
+
+# -- reliability test 1 at the core: hostile frames at the bus's rate --------------------
+
+
+class _GenuineValve:
+    """The frames a valve node 1 and regulator 15 send, at their periods, on a wire clock."""
+
+    def __init__(self):
+        self.protocol = ValveProtocol(1, supply_node_id=15)
+        self.tick = 0
+        self.next_sample = 0.0
+        self.next_supply = 0.0
+        self.next_heartbeat = 0.0
+        self.state_id = self.protocol.arbitration_id('VALVE_STATE')
+
+    def due(self, now):
+        """Return the frames due at wire time ``now`` [s] (1 kHz samples, 10 ms, 100 ms)."""
+        frames = []
+        if now >= self.next_heartbeat:
+            self.next_heartbeat += 0.1
+            frames.append(self.protocol.encode_heartbeat(FirmwareState.ACTIVE, 7))
+            frames.append(self.protocol.encode_heartbeat(FirmwareState.READY, 7, node_id=15))
+        if now >= self.next_supply:
+            self.next_supply += 0.01
+            frames.append(self.protocol.encode_supply_state(300_000.0, 300_000.0))
+        if now >= self.next_sample:
+            self.next_sample += 0.001
+            self.tick += 1
+            frames.append(self.protocol.encode_state(1e-4, 0.1, self.tick % 65536))
+            frames.append(self.protocol.encode_pressure(200_000.0, self.tick % 65536))
+        return [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in frames]
+
+
+def _feed_message(core, message, now):
+    return core.on_frame(message.arbitration_id, message.data, now, int(now * 1e9) + 1,
+                         is_extended_id=message.is_extended_id,
+                         is_remote_frame=message.is_remote_frame,
+                         is_error_frame=message.is_error_frame)
+
+
+@pytest.mark.reliability
+def test_core_hostile_frames_at_wire_rate_counted_by_cause(reliability_figure):
+    """
+    Reliability test 1 at BridgeCore: a bus full of hostile frames beside a genuine valve.
+
+    30,000 hostile frames (test/hostile_frames.py, aimed at every identifier of nodes 1 and
+    15) fill a simulated 1 Mbit/s classic bus between the frames of a genuine valve (1 kHz
+    VALVE_STATE and VALVE_PRESSURE, 10 ms SUPPLY_STATE, 100 ms heartbeats): each frame is
+    judged at the summed wire time of the frames before it, the bus's maximum rate. No
+    exception escapes ``on_frame``; the stateless causes equal an independent oracle of the
+    documented rules (hostile_frames.bridge_bucket); the rest (CRC right: E2E, range, tick)
+    plus the valid frames add up to the CRC-right hostile frames and the genuine ones.
+
+    A random payload passes the 8-bit CRC with probability 1/256 and the 4-bit counter
+    with 1/16: such hostile frames are accepted as valid, and counted here. A forged
+    VALVE_STATE accepted with a tick ahead of the valve's makes the bridge refuse the
+    genuine states as ``not_newer`` until the valve's tick passes it (documented rule: only
+    ticks newer than the last published one). After the flood the genuine valve goes on
+    until 200 consecutive states are published: every genuine state refused before that
+    must be explained by a forged tick ahead of it.
+    """
+    rng = random.Random(777)
+    count = 30_000
+    hostile = hostile_frames.hostile_messages(rng, count)
+    core = BridgeCore(BridgeConfig(tick_rate=1000.0))
+    oracle_protocol = ValveProtocol(1, supply_node_id=15)
+    oracle = hostile_frames.tally(hostile_frames.bridge_bucket(m, oracle_protocol)
+                                  for m in hostile)
+    valve = _GenuineValve()
+    now = 0.0
+    genuine = 0
+    published_during = 0
+    accepted = {}              # hostile frames accepted as valid, by message
+    forged_ticks = []          # ticks of the forged VALVE_STATE samples published
+
+    def judge(message):
+        nonlocal now
+        out = _feed_message(core, message, now)
+        now += hostile_frames.wire_bits(message) / hostile_frames.BITRATE
+        return out
+
+    for message in hostile:
+        for frame in valve.due(now):
+            genuine += 1
+            published_during += isinstance(judge(frame), ValveSample)
+        before = core.rx_frames.snapshot()
+        out = judge(message)
+        for name, value in core.rx_frames.snapshot().items():
+            if value != before.get(name, 0):
+                accepted[name] = accepted.get(name, 0) + 1
+        if isinstance(out, ValveSample):
+            forged_ticks.append(out.tick)
+        if rng.random() < 0.01:
+            core.poll(now)
+    flood_s = now
+    flood_frames = count + genuine
+    states_during = valve.tick
+    published_after = []       # genuine ticks published after the flood
+    blinded = []               # genuine ticks refused after the flood
+    while len(published_after) < 200 and now < flood_s + 40.0:
+        for frame in valve.due(now):
+            genuine += 1
+            refused = core.rx_rejected['not_newer']
+            out = judge(frame)
+            if isinstance(out, ValveSample):
+                published_after.append(out.tick)
+            elif frame.arbitration_id != valve.state_id:
+                continue
+            elif core.rx_rejected['not_newer'] > refused:
+                blinded.append(valve.tick % 65536)
+            elif published_after:
+                published_after = []      # not consecutive: start again
+        now = max(now, valve.next_sample)
+        core.poll(now)
+    rejected = core.rx_rejected.snapshot()
+    valid = core.rx_frames.total()
+    accounted = sum(rejected.values()) + valid - rejected['not_newer']
+    stateless = {k: v for k, v in oracle.items() if k != 'crc_ok'}
+    crc_ok_causes = ('initial', 'sync', 'repeated', 'wrong_sequence', 'out_of_range',
+                     'decode_error')
+    crc_ok = sum(rejected[k] for k in crc_ok_causes) + valid
+    causes = {k: v for k, v in rejected.items() if v}
+    print('\nBridgeCore: %d hostile + %d genuine frames in %.2f s of 1 Mbit/s wire time '
+          '(%.0f frames/s), then %d genuine in %.2f s; rejected by cause %s; valid %d (%s); '
+          'oracle of the hostile '
+          'frames %s; hostile frames accepted as valid %s, forged state ticks %s; genuine '
+          'states published %d/%d during the flood; after it %d genuine states refused as '
+          'not newer (ticks %s..%s), then %d consecutive published'
+          % (count, flood_frames - count, flood_s, flood_frames / flood_s,
+             count + genuine - flood_frames, now - flood_s, causes, valid,
+             core.rx_frames.snapshot(), oracle, accepted, forged_ticks, published_during,
+             states_during, len(blinded), blinded[:1], blinded[-1:], len(published_after)))
+    reliability_figure(
+        1, 'hostile frames at BridgeCore.on_frame (simulated 1 Mbit/s bus, genuine valve '
+        'beside)',
+        '%d hostile + %d genuine frames at %.0f frames/s of wire time (then %d genuine); '
+        '0 exceptions; '
+        'rejects by cause %s + %d valid = %d = all frames; stateless causes = oracle; '
+        '%d hostile accepted as valid (CRC and counter right by chance) %s; genuine states '
+        'published %d/%d during the flood; after it %d refused behind a forged tick, then '
+        '%d consecutive published'
+        % (count, flood_frames - count, flood_frames / flood_s, genuine - flood_frames + count,
+           causes, valid - rejected['not_newer'],
+           accounted, sum(accepted.values()), accepted, published_during, states_during,
+           len(blinded), len(published_after)),
+        '0 crashes; every frame counted once, by cause')
+    assert accounted == count + genuine
+    assert {k: rejected[k] for k in stateless} == stateless
+    assert crc_ok == oracle.get('crc_ok', 0) + genuine
+    assert rejected['internal_error'] == 0
+    assert sum(accepted.values()) <= oracle.get('crc_ok', 0)
+    assert len(published_after) == 200, 'genuine traffic served after the flood'
+    assert published_after == list(range(published_after[0], published_after[0] + 200))
+    for tick in blinded:       # every refusal is explained by a forged tick ahead of it
+        assert any(tick_delta(forged, tick) >= 0 for forged in forged_ticks), tick

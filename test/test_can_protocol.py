@@ -618,20 +618,68 @@ def test_frame_errors_carry_context(proto):
 # -- single bit flips ----------------------------------------------------------------------
 
 
-def test_every_single_bit_flip_is_detected(proto, database):
-    frames_count = 5000
+def _receiver_of(arbitration_id):
+    """Return a protocol object that serves ``arbitration_id`` (any node), or None."""
+    node = arbitration_id & 0x7F
+    names = [name for name, base in BASE_IDS.items() if base == arbitration_id & ~0x7F]
+    if not names or not 1 <= node <= 15 or arbitration_id > 0x7FF:
+        return None
+    if names[0] in SUPPLY_NAMES:
+        return ValveProtocol(node % 15 + 1, supply_node_id=node)
+    return ValveProtocol(node, supply_node_id=node % 15 + 1)
+
+
+@pytest.mark.reliability
+def test_every_single_bit_flip_is_detected(proto, database, reliability_figure):
+    """
+    Reliability test 2: one flipped bit in each of N valid frames is always detected.
+
+    7,000 valid frames, 1,000 of each E2E-protected frame type (all seven), random values.
+    A data bit (CRC byte included) flipped at random: ``decode`` rejects it as bad_crc, and
+    a stateful receiver that gets the corrupt copy just before the genuine frame rejects the
+    copy and still takes the genuine one as VALID (the corrupt frame changed nothing). An
+    identifier bit flipped at random (which classic CAN's own CRC-15 would catch first):
+    no receiver of any node accepts the frame at its new identifier. Exhaustively, too,
+    every data bit of one frame per type.
+    """
+    frames_count = 7000
     rng = random.Random(99)
     detected = 0
     as_bad_crc = 0
+    by_type = {}
+    receiver = ValveProtocol(VALVE_NODE, supply_node_id=SUPPLY_NODE)
+    stream_detected = 0
+    genuine_valid = 0
+    genuine_initial = 0
+    id_rejected = 0
+    id_causes = {}
     for frame, arbitration_id, data in _valid_frames(proto, database, frames_count, 3):
         corrupt = bytearray(data)
         bit = rng.randrange(len(data) * 8)
         corrupt[bit // 8] ^= 1 << (bit % 8)
+        name = type(frame).__name__
         try:
             proto.decode(arbitration_id, bytes(corrupt))
         except FrameDecodeError as error:
             detected += 1
             as_bad_crc += error.cause == 'bad_crc'
+            by_type[name] = by_type.get(name, 0) + 1
+        try:
+            receiver.receive(arbitration_id, bytes(corrupt), now=0.0)
+        except FrameDecodeError as error:
+            stream_detected += error.cause == 'bad_crc'
+        try:
+            receiver.receive(arbitration_id, data, now=0.0)
+            genuine_valid += 1
+        except FrameDecodeError as error:
+            genuine_initial += error.cause == 'initial'
+        flipped_id = arbitration_id ^ (1 << rng.randrange(11))
+        other = _receiver_of(flipped_id)
+        try:
+            (other or proto).decode(flipped_id, data)
+        except FrameDecodeError as error:
+            id_rejected += 1
+            id_causes[error.cause] = id_causes.get(error.cause, 0) + 1
     # Exhaustively, too: every bit of one frame of each message.
     exhaustive = 0
     exhaustive_detected = 0
@@ -644,11 +692,27 @@ def test_every_single_bit_flip_is_detected(proto, database):
                 proto.decode(arbitration_id, bytes(corrupt))
             except FrameDecodeError:
                 exhaustive_detected += 1
-    print('\none flipped bit in each of %d valid frames: %d detected (%.2f %%), %d as bad_crc; '
-          'every bit of one frame per message: %d/%d detected'
-          % (frames_count, detected, 100.0 * detected / frames_count, as_bad_crc,
+    streams = len(frames_module.FRAME_TYPES)
+    print('\none flipped bit in each of %d valid frames: %d detected (%.2f %%), %d as bad_crc, '
+          'by type %s; stateful receiver: %d corrupt copies rejected as bad_crc, genuine after '
+          'them %d VALID (+%d INITIAL, the first of each stream); identifier bit flipped: '
+          '%d rejected by cause %s; every bit of one frame per message: %d/%d detected'
+          % (frames_count, detected, 100.0 * detected / frames_count, as_bad_crc, by_type,
+             stream_detected, genuine_valid, genuine_initial, id_rejected, id_causes,
              exhaustive_detected, exhaustive))
+    reliability_figure(
+        2, 'one flipped bit in each of N valid frames (all 7 E2E-protected frame types)',
+        'data bit: %d/%d detected (%.2f %%; decode and the stateful receiver, which still '
+        'takes the genuine frame after the corrupt one); identifier bit: %d/%d rejected; '
+        'every data bit of one frame per type: %d/%d'
+        % (detected, frames_count, 100.0 * detected / frames_count, id_rejected,
+           frames_count, exhaustive_detected, exhaustive),
+        '100 % detected')
     assert detected == frames_count and as_bad_crc == frames_count
+    assert len(by_type) == streams
+    assert stream_detected == frames_count
+    assert genuine_valid == frames_count - streams and genuine_initial == streams
+    assert id_rejected == frames_count
     assert exhaustive_detected == exhaustive
 
 

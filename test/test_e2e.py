@@ -2,6 +2,10 @@
 
 import random
 
+import can
+from poppet_valve_ros.bridge import BridgeConfig
+from poppet_valve_ros.bridge import BridgeCore
+from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.can_codec.e2e import COUNTER_MODULUS
 from poppet_valve_ros.can_codec.e2e import CRC8_CHECK
 from poppet_valve_ros.can_codec.e2e import crc8_sae_j1850
@@ -10,9 +14,12 @@ from poppet_valve_ros.can_codec.e2e import E2EChecker
 from poppet_valve_ros.can_codec.e2e import E2ECounter
 from poppet_valve_ros.can_codec.e2e import E2EStatus
 from poppet_valve_ros.can_codec.errors import FrameDecodeError
+from poppet_valve_ros.can_codec.frames import DiagCounter
 from poppet_valve_ros.can_codec.frames import ValveMode
 from poppet_valve_ros.can_codec.protocol import ValveProtocol
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.firmware.emulator import FirmwareConfig
+from poppet_valve_ros.firmware.emulator import ValveFirmware
 import pytest
 
 VALID = E2EStatus.VALID
@@ -169,39 +176,53 @@ def test_checker_basics():
 
 
 class _Link:
-    """A sender and a receiver of node 1's VALVE_STATE stream, and classification of frames."""
+    """A sender and a receiver of one stream of node 1 (VALVE_STATE or VALVE_COMMAND)."""
 
-    def __init__(self, max_delta=1, resync_frames=1):
+    #: A valid frame of another message of the same length, sent at the stream's identifier.
+    SAME_LENGTH = {'VALVE_STATE': 'NODE_EMCY', 'VALVE_COMMAND': 'VALVE_PRESSURE'}
+
+    def __init__(self, max_delta=1, resync_frames=1, message='VALVE_STATE'):
+        self.message = message
         self.sender = ValveProtocol(1, supply_node_id=15)
         self.other_node = ValveProtocol(2, supply_node_id=15)
         self.receiver = ValveProtocol(1, supply_node_id=15, e2e_max_delta=max_delta,
                                       e2e_resync_frames=resync_frames,
                                       e2e_timeouts_s={'VALVE_STATE': TIMEOUT_S,
                                                       'VALVE_COMMAND': TIMEOUT_S})
-        self.state_id = self.receiver.arbitration_id('VALVE_STATE')
+        self.stream_id = self.receiver.arbitration_id(message)
 
-    def frame(self, kind, counter):
-        """Return (arbitration_id, data) of a frame of the given kind."""
+    def _encode(self, protocol, counter, tick):
+        if self.message == 'VALVE_STATE':
+            return protocol.encode_state(1e-3, 0.5, tick, counter=counter)
+        return protocol.encode_command(0.1, ValveMode.ENABLE, 0, counter=counter)
+
+    def frame(self, kind, counter, tick=None):
+        """
+        Return (arbitration_id, data) of a frame of the given kind.
+
+        ``tick`` (default: the counter) is the VALVE_STATE tick; commands name tick 0.
+        """
         counter %= COUNTER_MODULUS
+        tick = counter if tick is None else tick
         if kind == 'good':
-            return self.sender.encode_state(1e-3, 0.5, counter, counter=counter)
+            return self._encode(self.sender, counter, tick)
         if kind == 'other_node':         # valid frame of node 2, seen at node 1's identifier
-            _, data = self.other_node.encode_state(1e-3, 0.5, counter, counter=counter)
-            return self.state_id, data
-        if kind == 'other_message':      # valid VALVE_PRESSURE (7 bytes) at the command id
-            _, data = self.sender.encode_pressure(2e5, counter, counter=counter)
-            return self.receiver.arbitration_id('VALVE_COMMAND'), data
+            return self.stream_id, self._encode(self.other_node, counter, tick)[1]
+        if kind == 'other_message':      # valid frame of a message of the same length
+            if self.message == 'VALVE_STATE':
+                data = self.sender.encode_emcy(0x1000, counter=counter)[1]
+            else:
+                data = self.sender.encode_pressure(2e5, counter, counter=counter)[1]
+            return self.stream_id, data
         if kind == 'other_version':      # same layout, data id of a protocol version 2
-            _, data = self.sender.encode_state(1e-3, 0.5, counter, counter=counter)
-            data = bytearray(data)
-            version_2_id = 0x200 | (self.receiver.data_id('VALVE_STATE') & 0xFF)
+            data = bytearray(self._encode(self.sender, counter, tick)[1])
+            version_2_id = 0x200 | (self.receiver.data_id(self.message) & 0xFF)
             data[0] = e2e_crc(version_2_id, data)
-            return self.state_id, bytes(data)
+            return self.stream_id, bytes(data)
         if kind == 'bit_flip':
-            _, data = self.sender.encode_state(1e-3, 0.5, counter, counter=counter)
-            data = bytearray(data)
-            data[3 + counter % 5] ^= 1 << (counter % 8)
-            return self.state_id, bytes(data)
+            data = bytearray(self._encode(self.sender, counter, tick)[1])
+            data[2 + counter % (len(data) - 2)] ^= 1 << (counter % 8)
+            return self.stream_id, bytes(data)
         raise AssertionError(kind)
 
     def classify(self, arbitration_id, data, now):
@@ -215,6 +236,74 @@ class _Link:
         assert frame.e2e_counter == data[1] & 0x0F
         return VALID
 
+    def poll(self, now):
+        """Return NO_DATA if check_timeouts() declares the stream timed out, else None."""
+        lost = self.receiver.check_timeouts(now)
+        assert lost in ([], [(self.message, 1)]), lost
+        return NO_DATA if lost else None
+
+
+#: Bridge causes of a rejected VALVE_STATE -> the E2E status they stand for.
+_BRIDGE_CAUSE_STATUS = {'initial': INITIAL, 'sync': SYNC, 'repeated': REPEATED,
+                        'wrong_sequence': WRONG_SEQUENCE, 'bad_crc': WRONG_CRC}
+#: Emulator reject counters of a VALVE_COMMAND -> the E2E statuses they stand for (the
+#: firmware counts INITIAL and SYNC together as a resynchronisation).
+_FIRMWARE_COUNTER_STATUS = {DiagCounter.RX_RESYNC: (INITIAL, SYNC),
+                            DiagCounter.RX_REPEATED: (REPEATED,),
+                            DiagCounter.RX_WRONG_SEQUENCE: (WRONG_SEQUENCE,),
+                            DiagCounter.RX_BAD_CRC: (WRONG_CRC,)}
+
+
+class _BridgeLink(_Link):
+    """The VALVE_STATE stream judged by BridgeCore.on_frame (valid = a sample published)."""
+
+    def __init__(self):
+        super().__init__(message='VALVE_STATE')
+        self.core = BridgeCore(BridgeConfig(state_timeout=TIMEOUT_S))
+
+    def classify(self, arbitration_id, data, now):
+        before = self.core.rx_rejected.snapshot()
+        out = self.core.on_frame(arbitration_id, data, now, int(now * 1e9) + 1)
+        if isinstance(out, ValveSample):
+            return VALID
+        changed = [k for k, v in self.core.rx_rejected.snapshot().items() if v != before[k]]
+        assert len(changed) == 1, changed
+        return _BRIDGE_CAUSE_STATUS.get(changed[0], changed[0])
+
+    def poll(self, now):
+        self.core.poll(now)
+        return NO_DATA if self.core.rx_protocol.checker('VALVE_STATE').timed_out else None
+
+
+class _FirmwareLink(_Link):
+    """
+    The VALVE_COMMAND stream judged by the emulator's frame judge, on a simulated clock.
+
+    ``ValveFirmware._on_message`` is what ``run()`` calls for every received frame; it is
+    called directly here (no bus, no thread), in realtime mode, where a command naming tick
+    0 before the first tick is fresh: every E2E-VALID command counts as ``rx_valid``.
+    """
+
+    def __init__(self):
+        super().__init__(message='VALVE_COMMAND')
+        self.firmware = ValveFirmware(None, FirmwareConfig(mode='realtime',
+                                                           watchdog_s=TIMEOUT_S))
+
+    def classify(self, arbitration_id, data, now):
+        counts = dict(self.firmware.rx_counts[1])
+        valid = self.firmware.stats['rx_valid']
+        self.firmware._on_message(can.Message(arbitration_id=arbitration_id, data=data,
+                                              is_extended_id=False), now)
+        if self.firmware.stats['rx_valid'] == valid + 1:
+            return VALID
+        changed = [c for c, n in self.firmware.rx_counts[1].items() if n != counts[c]]
+        assert len(changed) == 1, changed
+        return _FIRMWARE_COUNTER_STATUS.get(changed[0], (changed[0].name,))
+
+    def poll(self, now):
+        lost = self.firmware.protocol.check_timeouts(now)
+        return NO_DATA if ('VALVE_COMMAND', 1) in lost else None
+
 
 def _good(counters, start=0.0):
     return [('good', c, start + k * PERIOD_S) for k, c in enumerate(counters)]
@@ -227,17 +316,32 @@ SCENARIOS = [
     ('counter wrap', {}, _good([12, 13, 14, 15, 0, 1, 2, 3]), [INITIAL] + [VALID] * 7),
     ('duplicated', {}, _good([0, 1, 1, 2, 3, 3, 3, 4]),
      [INITIAL, VALID, REPEATED, VALID, VALID, REPEATED, REPEATED, VALID]),
+    ('duplicated at the wrap', {}, _good([14, 15, 15, 0, 0, 1]),
+     [INITIAL, VALID, REPEATED, VALID, REPEATED, VALID]),
+    ('duplicated after a corrupt frame', {},
+     _good([0, 1]) + [('bit_flip', 2, 0.002)] + _good([2, 2, 3], start=0.003),
+     [INITIAL, VALID, WRONG_CRC, VALID, REPEATED, VALID]),
     ('stuck counter', {}, _good([5] * 8) + [('poll', None, 0.0075 + TIMEOUT_S)]
      + _good([5, 5, 6], start=0.02),
      [INITIAL] + [REPEATED] * 7 + [NO_DATA, INITIAL, REPEATED, VALID]),
+    ('stuck counter, max_delta=3', dict(max_delta=3), _good([0, 1] + [2] * 5),
+     [INITIAL, VALID, VALID] + [REPEATED] * 4),
     ('jump', {}, _good([0, 1, 2, 6, 7, 8]),
      [INITIAL, VALID, VALID, WRONG_SEQUENCE, VALID, VALID]),
+    ('jump across the wrap', {}, _good([13, 14, 15, 3, 4]),
+     [INITIAL, VALID, VALID, WRONG_SEQUENCE, VALID]),
     ('jump of -1 (old frame)', {}, _good([0, 1, 2, 1, 2, 3]),
      [INITIAL, VALID, VALID, WRONG_SEQUENCE, VALID, VALID]),
     ('losses within max_delta=3', dict(max_delta=3), _good([0, 1, 3, 6, 7, 11, 12]),
      [INITIAL, VALID, VALID, VALID, VALID, WRONG_SEQUENCE, VALID]),
+    ('losses across the wrap, max_delta=3', dict(max_delta=3), _good([12, 15, 2, 3, 7]),
+     [INITIAL, VALID, VALID, VALID, WRONG_SEQUENCE]),
+    ('largest window, max_delta=14', dict(max_delta=14), _good([0, 14, 15, 14, 12]),
+     [INITIAL, VALID, VALID, WRONG_SEQUENCE, VALID]),
     ('reordered', {}, _good([0, 1, 2, 4, 3, 5, 6]),
      [INITIAL, VALID, VALID, WRONG_SEQUENCE, WRONG_SEQUENCE, WRONG_SEQUENCE, VALID]),
+    ('reordered across the wrap', {}, _good([14, 15, 1, 0, 2, 3]),
+     [INITIAL, VALID, WRONG_SEQUENCE, WRONG_SEQUENCE, WRONG_SEQUENCE, VALID]),
     ('reordered, max_delta=2', dict(max_delta=2), _good([0, 1, 2, 4, 3, 5, 6]),
      [INITIAL, VALID, VALID, VALID, WRONG_SEQUENCE, VALID, VALID]),
     ('sender reboot', {}, _good(list(range(10)) + [0, 1, 2]),
@@ -246,8 +350,9 @@ SCENARIOS = [
      [('good', 0, 0.0), ('good', 1, 0.001), ('other_node', 2, 0.002), ('good', 2, 0.003),
       ('other_node', 3, 0.004), ('good', 3, 0.005)],
      [INITIAL, VALID, WRONG_CRC, VALID, WRONG_CRC, VALID]),
-    ('valid frame of another message', {},
-     [('other_message', 0, 0.0), ('other_message', 1, 0.001)], [WRONG_CRC, WRONG_CRC]),
+    ('valid frame of another message, same length', {},
+     _good([0, 1]) + [('other_message', 2, 0.002), ('other_message', 3, 0.0025)]
+     + _good([2], start=0.003), [INITIAL, VALID, WRONG_CRC, WRONG_CRC, VALID]),
     ('valid frame of another protocol version', {},
      _good([0, 1]) + [('other_version', 2, 0.002)] + _good([2], start=0.003),
      [INITIAL, VALID, WRONG_CRC, VALID]),
@@ -262,37 +367,78 @@ SCENARIOS = [
     ('resync_frames=2', dict(resync_frames=2), _good([0, 1, 2, 3, 9, 10, 10, 11, 12]),
      [INITIAL, SYNC, VALID, VALID, WRONG_SEQUENCE, SYNC, REPEATED, VALID, VALID]),
 ]
+#: The receivers judged: codec streams with any options, the bridge and the emulator with
+#: the options they are built with (the defaults).
+RECEIVERS = [
+    ('ValveProtocol.receive VALVE_STATE', lambda options: _Link(**options), True),
+    ('ValveProtocol.receive VALVE_COMMAND',
+     lambda options: _Link(message='VALVE_COMMAND', **options), True),
+    ('BridgeCore.on_frame VALVE_STATE', lambda options: _BridgeLink(), False),
+    ('ValveFirmware frame judge VALVE_COMMAND', lambda options: _FirmwareLink(), False),
+]
 
 
-def test_classification_matrix():
+@pytest.mark.reliability
+def test_classification_matrix(reliability_figure):
+    """
+    Reliability test 3: counter faults and foreign frames, classified without a mistake.
+
+    Each scenario (stuck, jumping, wrapping, duplicated, reordered counters; valid frames of
+    another node, message or protocol version, i.e. under another data id; bit flips;
+    timeouts) runs through the codec's receiver for a state and a command stream, and the
+    default-option ones also through BridgeCore.on_frame (valid = a sample published) and
+    the emulator's frame judge (valid = ``rx_valid``; its INITIAL and SYNC are one
+    ``rx_resync``). A VALVE_STATE frame's tick is its event's index, always newer, so the
+    bridge's tick rule never decides.
+    """
     order = [VALID, INITIAL, SYNC, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_DATA, None]
-    confusion = {(e, o): 0 for e in order for o in order}
+    confusion = {(e, o): 0 for e in order for o in order + ['other']}
     lines = []
     misclassified = 0
-    for name, options, events, expected in SCENARIOS:
-        assert len(events) == len(expected), name
-        link = _Link(**options)
-        observed = []
-        for kind, counter, now in events:
-            if kind == 'poll':
-                lost = link.receiver.check_timeouts(now)
-                observed.append(NO_DATA if lost else None)
-                assert lost in ([], [('VALVE_STATE', 1)]), lost
-            else:
-                observed.append(link.classify(*link.frame(kind, counter), now))
-        wrong = sum(e is not o for e, o in zip(expected, observed))
-        misclassified += wrong
-        for e, o in zip(expected, observed):
-            confusion[(e, o)] += 1
-        lines.append('  %-40s %3d events, %d misclassified: %s' % (
-            name, len(events), wrong, ' '.join('-' if o is None else o.name for o in observed)))
-    label = {s: ('none' if s is None else s.name)[:8] for s in order}
-    header = '  %-14s' % 'expected\\got' + ''.join('%9s' % label[s] for s in order)
-    rows = ['  %-14s' % label[e] + ''.join('%9d' % confusion[(e, o)] for o in order)
-            for e in order]
-    print('\nE2E classification of %d scenarios (frames on the wire through '
-          'ValveProtocol.receive):\n%s\nconfusion matrix:\n%s\n%s\nmisclassified: %d'
-          % (len(SCENARIOS), '\n'.join(lines), header, '\n'.join(rows), misclassified))
+    events_judged = 0
+    for receiver, make, any_options in RECEIVERS:
+        for name, options, events, expected in SCENARIOS:
+            if options and not any_options:
+                continue
+            assert len(events) == len(expected), name
+            link = make(options)
+            observed = []
+            for index, (kind, counter, now) in enumerate(events):
+                if kind == 'poll':
+                    observed.append(link.poll(now))
+                else:
+                    observed.append(link.classify(*link.frame(kind, counter, tick=index + 1),
+                                                  now))
+            wrong = 0
+            for e, o in zip(expected, observed):
+                match = e in o if isinstance(o, tuple) else e is o
+                wrong += not match
+                confusion[(e, e if match else (o if o in order else 'other'))] += 1
+            misclassified += wrong
+            events_judged += len(events)
+            lines.append('  %-40s %-40s %3d events, %d misclassified: %s' % (
+                receiver, name, len(events), wrong,
+                ' '.join('-' if o is None else o.name if isinstance(o, E2EStatus)
+                         else '/'.join(getattr(x, 'name', str(x)) for x in o)
+                         for o in observed)))
+    label = {s: ('none' if s is None else s if isinstance(s, str) else s.name)[:8]
+             for s in order + ['other']}
+    header = '  %-14s' % 'expected\\got' + ''.join('%9s' % label[s] for s in order + ['other'])
+    rows = ['  %-14s' % label[e] + ''.join('%9d' % confusion[(e, o)]
+                                           for o in order + ['other']) for e in order]
+    print('\nE2E classification of %d scenarios through %d receivers (%d events):\n%s\n'
+          'confusion matrix:\n%s\n%s\nmisclassified: %d'
+          % (len(SCENARIOS), len(RECEIVERS), events_judged, '\n'.join(lines), header,
+             '\n'.join(rows), misclassified))
+    per_status = ', '.join('%s %d' % (e.name, sum(confusion[(e, o)] for o in order + ['other']))
+                           for e in order[:-1])
+    reliability_figure(
+        3, 'counter stuck/jumping/wrapping/duplicated/reordered, valid frame under another '
+        'data id: classification matrix',
+        '%d events (%d scenarios; codec state and command streams, BridgeCore, emulator): '
+        '%d misclassified; expected %s' % (events_judged, len(SCENARIOS), misclassified,
+                                           per_status),
+        '0 misclassified')
     assert misclassified == 0
 
 

@@ -30,6 +30,8 @@ from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 import pytest
 
+import hostile_frames  # noqa: I100 (test helper)
+
 _channels = itertools.count()
 #: Margin allowed beyond the watchdog timeout on this shared 2-core machine [s].
 WATCHDOG_MARGIN_S = 0.05
@@ -43,7 +45,8 @@ def rig(**config):
     host_bus = can.Bus(interface='virtual', channel=channel)
     try:
         firmware = ValveFirmware(fw_bus, FirmwareConfig(**config))
-        thread = threading.Thread(target=firmware.run, daemon=True)
+        thread = threading.Thread(target=firmware.run, daemon=True,
+                                  name='valve_sim_rig_%d' % id(firmware))
         thread.start()
         try:
             yield firmware, EchoHost(host_bus)
@@ -251,61 +254,131 @@ def test_every_reject_counted_by_cause_and_reported_in_heartbeats():
         assert reported == dict(expected, watchdog_trips=0)
 
 
-def test_hostile_flood_keeps_emulator_up_and_ticking():
+def _firmware_thread(firmware):
+    return next(t for t in threading.enumerate() if t.name == 'valve_sim_rig_%d'
+                % id(firmware))
+
+
+def _settle(firmware, expected, timeout=20.0):
+    """Wait until the firmware has received ``expected`` frames and no more arrive."""
+    deadline = time.monotonic() + timeout
+    while firmware.stats['rx_frames'] < expected and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.1)
+    return firmware.stats['rx_frames']
+
+
+def _buckets(firmware):
+    """Every frame received, by the counter it went to (both nodes summed)."""
+    counts = {'error_frame': firmware.stats['rx_error_frames'],
+              'ignored': firmware.stats['rx_ignored'], 'valid': firmware.stats['rx_valid']}
+    for node in (1, 15):
+        for name, count in firmware.rejects(node).items():
+            counts[name] = counts.get(name, 0) + count
+    return counts
+
+
+#: Where a frame whose E2E CRC is right can end at the emulator.
+_CRC_OK_BUCKETS = ('rx_resync', 'rx_repeated', 'rx_wrong_sequence', 'rx_out_of_range',
+                   'rx_stale', 'valid')
+
+
+@pytest.mark.reliability
+def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure):
+    """
+    Reliability test 1 at the emulator: hostile frames at the bus's rate, each counted.
+
+    Phase 1: 20,000 hostile frames (test/hostile_frames.py; the aimed kinds hit the two
+    identifiers the firmware receives and three it sends) paced to a 1 Mbit/s classic bus
+    while the firmware idles in READY: every frame lands in the counter that an independent
+    oracle of the documented receive rules names (hostile_frames.emulator_bucket). Phase 2:
+    20,000 more while a host runs the lockstep loop (2 s watchdog: the flood shares two
+    cores with the host thread): the frames received are exactly the hostile ones plus the
+    host's commands, each counted once, the stateless causes still match the oracle and the
+    loop keeps every tick. Afterwards the firmware thread is alive and serves 200 more ticks.
+    """
     rng = random.Random(12345)
-    # A 2 s watchdog: the flood shares two cores with the host thread and may starve it for
-    # longer than the default 0.2 s; this test is about rejects, the watchdog has its own.
+    count = 20_000
+    protocol = ValveProtocol(1, supply_node_id=15)
+    # Not VALVE_STATE: the test's host trusts E2E too, and a forged state that passes its
+    # CRC by chance (1/256) would enter the lockstep trace with a random tick.
+    targets = [protocol.arbitration_id(name, node) for name, node in protocol.streams
+               if name in ('VALVE_COMMAND', 'SUPPLY_COMMAND', 'VALVE_PRESSURE',
+                           'NODE_HEARTBEAT')]
+    targets += [protocol.arbitration_id('VALVE_COMMAND')] * 4 \
+        + [protocol.arbitration_id('SUPPLY_COMMAND', 15)] * 2
+    floods = [hostile_frames.hostile_messages(rng, count, targets) for _ in range(2)]
+    oracle = [hostile_frames.tally(hostile_frames.emulator_bucket(m, protocol)
+                                   for m in flood) for flood in floods]
     with rig(seed=5, watchdog_s=2.0) as (firmware, host):
-        stop = threading.Event()
-        sent = [0]
         attacker = can.Bus(interface='virtual', channel=host.bus.channel_id)
-
-        def flood():
-            ids = [0x201, 0x30F, 0x101, 0x181, 0x202, 0x000, 0x7FF, 0x701]
-            while not stop.is_set() and sent[0] < 30_000:
-                if rng.random() < 0.5:
-                    arbitration_id = rng.choice(ids)
-                else:
-                    arbitration_id = rng.randrange(0x800)
-                extended = rng.random() < 0.05
-                if extended:
-                    arbitration_id = rng.randrange(1 << 29)
-                data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
-                attacker.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                          is_extended_id=extended))
-                sent[0] += 1
-                if sent[0] % 50 == 0:
-                    time.sleep(0.0005)
-
-        thread = threading.Thread(target=flood)
-        thread.start()
         try:
-            start = time.monotonic()
-            trace = host.run_lockstep(1500, timeout=30.0)
-            elapsed = time.monotonic() - start
+            # Phase 1: the firmware idles (READY), only the attacker talks.
+            assert host.wait_for(_is_state, 2.0) is not None
+            wire_1, elapsed_1 = hostile_frames.send_paced(attacker, floods[0])
+            received = _settle(firmware, count)
+            phase_1 = _buckets(firmware)
+            # Phase 2: the same while the host runs the lockstep loop.
+            while host.bus.recv(0) is not None:
+                pass
+            host_sent = [0]
+            host_send = host.bus.send
+
+            def counting_send(message, timeout=None):
+                host_sent[0] += 1
+                host_send(message, timeout)
+
+            host.bus.send = counting_send
+            result = {}
+            loop = threading.Thread(target=lambda: result.update(
+                trace=host.run_lockstep(1500, timeout=60.0)))
+            loop.start()
+            wire_2, elapsed_2 = hostile_frames.send_paced(attacker, floods[1])
+            loop.join()
         finally:
-            stop.set()
-            thread.join()
             attacker.shutdown()
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:   # let it drain the queue
-            n = firmware.stats['rx_frames']
-            time.sleep(0.1)
-            if firmware.stats['rx_frames'] == n:
-                break
-        rejects = {k: v for k, v in firmware.rejects(1).items() if v}
-        regulator = {k: v for k, v in firmware.rejects(15).items() if v}
-        print('\nflood: %d hostile frames sent, %d frames received by the firmware, '
-              '%d ignored (other nodes, own ids, extended); lockstep kept %d ticks in %.2f s; '
-              'rejects valve %s, regulator %s; 0 crashes'
-              % (sent[0], firmware.stats['rx_frames'], firmware.stats['rx_ignored'],
-                 len(trace), elapsed, rejects, regulator))
-        assert len(trace) == 1500
-        assert trace[-1][0] - trace[0][0] == 1499
-        assert firmware.state is FirmwareState.ACTIVE
-        assert sum(rejects.values()) + sum(regulator.values()) > 1000
-        assert rejects['rx_unknown_id'] > 0 and rejects['rx_wrong_length'] > 0
-        assert rejects['rx_bad_crc'] > 0
+        trace = result['trace']
+        received_2 = _settle(firmware, received + count + host_sent[0]) - received
+        host_commands = host_sent[0]
+        phase_2 = {k: v - phase_1.get(k, 0) for k, v in _buckets(firmware).items()}
+        alive = _firmware_thread(firmware).is_alive()
+        after = host.run_lockstep(200, timeout=10.0)
+        state_after = firmware.state
+    sent = 2 * count
+    wire_s = wire_1 + wire_2
+    rate = sent / wire_s
+    rejects_1 = {k: v for k, v in phase_1.items()
+                 if v and k not in ('ignored', 'error_frame', 'valid')}
+    print('\nflood at the emulator: %d hostile frames, wire time %.2f s at 1 Mbit/s (%.0f '
+          'frames/s, the most the bus carries for these frames), sent in %.2f s; phase 1 '
+          'received %d, by cause %s (oracle %s); phase 2 received %d (the host sent %d '
+          'commands), by cause %s (oracle of the hostile ones %s); lockstep kept %d ticks '
+          'during the flood and %d after'
+          % (sent, wire_s, rate, elapsed_1 + elapsed_2, received,
+             {k: v for k, v in phase_1.items() if v}, oracle[0], received_2, host_commands,
+             {k: v for k, v in phase_2.items() if v}, oracle[1], len(trace), len(after)))
+    reliability_figure(
+        1, 'hostile frames at the emulator (ValveFirmware.run thread, virtual bus)',
+        '%d frames paced to 1 Mbit/s classic CAN (%.0f frames/s, wire %.2f s); 0 crashes '
+        '(thread alive, lockstep %d/1500 ticks during the flood, %d/200 after); idle '
+        'flood of %d: %d rejected by cause %s + %d ignored by design (extended, other '
+        'nodes, own ids) + %d error frames + %d accepted = %d; flood during lockstep: '
+        '%d hostile + %d host commands = %d counted; stateless causes = oracle'
+        % (sent, rate, wire_s, len(trace), len(after), count, sum(rejects_1.values()),
+           rejects_1, phase_1['ignored'], phase_1['error_frame'], phase_1['valid'],
+           sum(phase_1.values()), count, host_commands, sum(phase_2.values())),
+        '0 crashes; every frame counted once, by cause')
+    assert alive and len(after) == 200 and state_after is FirmwareState.ACTIVE
+    assert received == count and received_2 == count + host_commands
+    assert sum(phase_1.values()) == received and sum(phase_2.values()) == received_2
+    stateless = [{k: v for k, v in counts.items() if k != 'crc_ok'} for counts in oracle]
+    crc_ok = [counts.get('crc_ok', 0) for counts in oracle]
+    for phase, expected, ok, extra in ((phase_1, stateless[0], crc_ok[0], 0),
+                                       (phase_2, stateless[1], crc_ok[1], host_commands)):
+        assert {k: phase.get(k, 0) for k in expected} == expected
+        assert sum(phase.get(k, 0) for k in _CRC_OK_BUCKETS) == ok + extra
+    assert len(trace) == 1500 and trace[-1][0] - trace[0][0] == 1499
+    assert after[-1][0] - after[0][0] == 199
 
 
 def test_supply_command_moves_tank_pressure_and_supply_state_reports_it():
