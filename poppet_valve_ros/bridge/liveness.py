@@ -28,6 +28,8 @@ class NodeLiveness:
         Times the node was declared lost.
     reboots : int
         Changes of ``boot_id`` seen.
+    lost_at : float or None
+        Monotonic time of the latest loss declaration [s].
 
     """
 
@@ -37,6 +39,7 @@ class NodeLiveness:
         self.diag = {}
         self.losses = 0
         self.reboots = 0
+        self.lost_at = None
         self._last = None
         self._lost = False
 
@@ -101,4 +104,5 @@ class NodeLiveness:
             return False
         self._lost = True
         self.losses += 1
+        self.lost_at = now
         return True

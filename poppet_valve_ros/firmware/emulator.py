@@ -269,6 +269,11 @@ class ValveFirmware:
         Resolved timing [Hz] / [s].
     last_watchdog_latency_s : float or None
         Wall-clock time from the last valid command to the latest watchdog trip [s].
+    heartbeats_enabled : bool
+        Fault injection: False stops the heartbeats of both nodes (a firmware whose
+        heartbeat task died) while samples go on; may be set from another thread.
+    last_heartbeat_s : float or None
+        ``time.monotonic()`` of the last valve heartbeat sent [s].
 
     Raises
     ------
@@ -328,6 +333,8 @@ class ValveFirmware:
         self.state = FirmwareState.BOOT
         self.fault_code = ErrorCode.NO_ERROR
         self.last_watchdog_latency_s = None
+        self.heartbeats_enabled = True
+        self.last_heartbeat_s = None
         self._stop = threading.Event()
         self._sample = None
         self._saturated = False
@@ -696,6 +703,8 @@ class ValveFirmware:
             self.stats['supply_states_sent'] += 1
 
     def _send_heartbeats(self):
+        if not self.heartbeats_enabled:
+            return
         for node in sorted(self._node_ids):
             counts = self.rx_counts[node]
             select = DiagCounter(self._diag_index[node])
@@ -710,6 +719,8 @@ class ValveFirmware:
                                      fault, select, min(counts[select], COUNTER_MAX),
                                      node_id=node):
                 self.stats['heartbeats_sent'] += 1
+                if node == self.config.node_id:
+                    self.last_heartbeat_s = time.monotonic()
 
     def _send_emcy(self, code, register):
         if self._encode_and_send(self.protocol.encode_emcy, code, register,

@@ -282,7 +282,8 @@ class CanBridge(LifecycleNode):
             self.supervisor.close()
         if self.core is not None:
             self.core.bus_state.gone()
-            self._publish_status(time.monotonic(), force=True)
+            if self.context.ok():       # not after SIGINT: the context is already shut down
+                self._publish_status(time.monotonic(), force=True)
         self.core = self.supervisor = self._open_bus = None
 
     # -- parameters --------------------------------------------------------------------
@@ -307,11 +308,15 @@ class CanBridge(LifecycleNode):
 
     def _reader_loop(self):
         next_poll = 0.0
-        while not self._stop.is_set():
+        while not self._stop.is_set() and self.context.ok():
             try:
                 next_poll = self._reader_step(next_poll)
             except Exception as exc:  # the reader must never die; count and go on
-                self.core.rx_rejected.inc('internal_error')
+                if not self.context.ok():
+                    break               # shut down (SIGINT) while publishing: just stop
+                core = self.core
+                if core is not None:
+                    core.rx_rejected.inc('internal_error')
                 self.get_logger().error('reader: %s: %s' % (type(exc).__name__, exc),
                                         throttle_duration_sec=1.0)
 

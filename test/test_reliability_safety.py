@@ -1,0 +1,269 @@
+"""
+Issue 7, tests 4 and 10: heartbeat loss drives the controller to its safe state; lifecycle.
+
+Test 4 runs the whole stack in one process (emulator thread, can_bridge, controller over a
+python-can ``virtual`` channel, lockstep at 2 kHz, :class:`test_stack_inprocess.Stack`),
+stops the emulator's heartbeats while its samples go on, and times the valve's loss and the
+controller's safe state from the last heartbeat sent. Test 10 cycles the bridge and the
+controller through their lifecycle 100 times over the real ``change_state`` services and
+counts threads, file descriptors and command frames; a twin sends SIGINT to active node
+processes.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import can
+from poppet_valve_ros.can_codec import ValveProtocol
+from poppet_valve_ros.firmware.emulator import FirmwareConfig
+from poppet_valve_ros.firmware.emulator import ValveFirmware
+from poppet_valve_ros.launcher import ros_environment
+from poppet_valve_ros.launcher import spawn_ros_process
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from lifecycle_msgs.msg import Transition  # noqa: E402,I100 (needs rclpy)
+from lifecycle_msgs.srv import ChangeState  # noqa: E402
+from poppet_valve_ros.nodes.can_bridge import CanBridge  # noqa: E402
+from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from stack_helpers import wait_for  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+from std_srvs.srv import SetBool  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+from test_stack_inprocess import Stack  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.reliability]
+
+#: Heartbeat silence after which the bridge declares the valve lost [s] (its default).
+LOST_TIMEOUT = 0.35
+#: Margin for detection beyond the timeout: the bridge's poll period plus scheduling [s].
+DETECT_MARGIN = 0.1
+#: Margin from the loss declaration to the controller's safe state (one valve/status) [s].
+SAFE_MARGIN = 0.25
+
+
+@pytest.fixture
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliability_figure):
+    """Heartbeats stop (samples go on): valve lost, controller safe at 0 A, reset resumes."""
+    stack = Stack(context, 2_000.0)
+    modes = []
+    stack.checker.create_subscription(
+        String, 'controller/mode', lambda m: modes.append((time.monotonic(), m.data)),
+        QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    commands = []
+    stack.checker.create_subscription(
+        JointState, 'valve/current_command',
+        lambda m: commands.append((time.monotonic(), m.effort[0])), 100)
+    lost, safe, valve_safe, refused = [], [], [], []
+    try:
+        stack.enable()
+        for _ in range(3):
+            assert wait_for(lambda: modes and modes[-1][1] == 'hold', 10.0), modes[-3:]
+            assert wait_for(lambda: stack.firmware.state.name == 'ACTIVE', 10.0)
+            # Nothing is declared lost before the first heartbeat: wait for one.
+            assert wait_for(lambda: stack.bridge.core.valve.status == 'alive', 5.0)
+            losses = stack.bridge.core.valve.losses
+            n_modes = len(modes)
+            stack.firmware.heartbeats_enabled = False
+            assert wait_for(lambda: stack.bridge.core.valve.losses > losses, 5.0), 'not lost'
+            assert wait_for(lambda: any(m == 'safe' for _, m in modes[n_modes:]), 5.0), \
+                modes[n_modes:]
+            last_beat = stack.firmware.last_heartbeat_s
+            lost.append(stack.bridge.core.valve.lost_at - last_beat)
+            t_safe = next(t for t, m in modes[n_modes:] if m == 'safe')
+            safe.append(t_safe - last_beat)
+            # The controller answers with 0 A and the bridge disables the valve.
+            assert wait_for(lambda: stack.firmware.state.name == 'READY', 5.0), \
+                stack.firmware.state
+            valve_safe.append(time.monotonic() - last_beat)
+            assert wait_for(lambda: any(t > t_safe + 0.05 for t, _ in commands), 5.0)
+            after = [u for t, u in commands if t > t_safe + 0.05]
+            assert after and all(u == 0.0 for u in after), after[:5]
+            # Latched: enable is refused until reset, even once heartbeats are back.
+            stack.firmware.heartbeats_enabled = True
+            assert wait_for(lambda: stack.bridge.core.valve.status == 'alive', 5.0)
+            answer = stack.call(SetBool, 'controller/enable', SetBool.Request(data=True))
+            refused.append(not answer.success and 'reset_fault' in answer.message)
+            assert stack.call(Trigger, 'controller/reset_fault', Trigger.Request()).success
+            assert stack.call(SetBool, 'controller/enable', SetBool.Request(data=True)).success
+            assert wait_for(lambda: stack.firmware.state.name == 'ACTIVE', 10.0)
+    finally:
+        stack.close()
+    limit = LOST_TIMEOUT + DETECT_MARGIN
+    reliability_figure(4, 'heartbeat stops (3 times): valve lost after / controller safe '
+                       'after the last heartbeat',
+                       'worst %.0f ms / %.0f ms; valve out of ACTIVE after %.0f ms; enable '
+                       'refused until reset %d/3' % (max(lost) * 1e3, max(safe) * 1e3,
+                                                     max(valve_safe) * 1e3, sum(refused)),
+                       'lost <= %.0f ms (valve_lost_timeout %.0f ms + %.0f ms), safe <= '
+                       'lost + %.0f ms' % (limit * 1e3, LOST_TIMEOUT * 1e3,
+                                           DETECT_MARGIN * 1e3, SAFE_MARGIN * 1e3))
+    assert all(LOST_TIMEOUT < t <= limit for t in lost), lost
+    assert all(s - t <= SAFE_MARGIN for s, t in zip(safe, lost)), (safe, lost)
+    assert all(refused)
+    assert stack.controller.safe_latches == 3
+
+
+# -- lifecycle ---------------------------------------------------------------------------
+
+
+def _fds():
+    return len(os.listdir('/proc/self/fd'))
+
+
+def _threads():
+    return len(os.listdir('/proc/self/task'))
+
+
+class LifecycleRig:
+    """Bridge and controller (autostart off), an emulator thread and a frame listener."""
+
+    def __init__(self, context):
+        self.channel = 'life_%s' % uuid.uuid4().hex[:8]
+        self.valve_bus = can.Bus(interface='virtual', channel=self.channel)
+        self.firmware = ValveFirmware(self.valve_bus, FirmwareConfig(rate_hz=2_000.0))
+        self.listener = can.Bus(interface='virtual', channel=self.channel)
+        self.bridge = CanBridge(context=context, parameter_overrides=[
+            Parameter('can_channel', value=self.channel), Parameter('autostart', value=False),
+            Parameter('tick_rate', value=2_000.0), Parameter('command_deadline', value=1.0)])
+        self.controller = Controller(context=context, parameter_overrides=[
+            Parameter('autostart', value=False), Parameter('sample_rate_hz', value=2_000.0)])
+        self.checker = rclpy.create_node('life_checker', context=context)
+        self.commands = self.checker.create_publisher(JointState, 'valve/current_command', 10)
+        self.stamps = []
+        self.checker.create_subscription(JointState, 'valve/state', self._on_state, 10)
+        self.executor = SingleThreadedExecutor(context=context)
+        for node in (self.bridge, self.controller, self.checker):
+            self.executor.add_node(node)
+        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self.spinner.start()
+        self.emulator = threading.Thread(target=self.firmware.run, daemon=True)
+        self.emulator.start()
+        self.protocol = ValveProtocol(1)
+        self._command_id = self.protocol.arbitration_id('VALVE_COMMAND')
+        self.clients = {name: self.checker.create_client(ChangeState, '%s/change_state' % name)
+                        for name in ('can_bridge', 'controller')}
+
+    def _on_state(self, msg):
+        self.stamps.append(msg.header.stamp)
+
+    def change(self, node, transition):
+        client = self.clients[node]
+        assert client.wait_for_service(timeout_sec=10.0)
+        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        assert wait_for(future.done, 10.0), 'no answer from %s/change_state' % node
+        return future.result().success
+
+    def drain_commands(self):
+        """Return the VALVE_COMMAND frames received since the last call."""
+        frames = []
+        while True:
+            msg = self.listener.recv(0.0)
+            if msg is None:
+                return frames
+            if msg.arbitration_id == self._command_id:
+                frames.append(msg)
+
+    def close(self):
+        self.firmware.stop()
+        self.emulator.join(5.0)
+        self.executor.shutdown(timeout_sec=2.0)
+        for node in (self.bridge, self.controller, self.checker):
+            node.destroy_node()
+        self.valve_bus.shutdown()
+        self.listener.shutdown()
+
+
+def test_100_lifecycle_cycles_leave_threads_and_fds_flat(context, reliability_figure):
+    """configure/activate/deactivate/cleanup x 100: no leak, no command while inactive."""
+    rig = LifecycleRig(context)
+    sent_inactive = cycles = 0
+    try:
+        def cycle(probe_inactive):
+            nonlocal sent_inactive
+            for node in ('can_bridge', 'controller'):
+                assert rig.change(node, Transition.TRANSITION_CONFIGURE)
+            # Configured but inactive: a command naming a live sample must not leave.
+            if probe_inactive:
+                assert wait_for(lambda: rig.bridge.core.stamps.newest() is not None, 5.0)
+                rig.drain_commands()
+                n = rig.bridge.rejected_inactive
+                stamp = rig.bridge.core.stamps.newest()[0]
+                msg = JointState(effort=[0.1])
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
+                rig.commands.publish(msg)
+                assert wait_for(lambda: rig.bridge.rejected_inactive > n, 5.0)
+                sent_inactive += len(rig.drain_commands())
+            for node in ('can_bridge', 'controller'):
+                assert rig.change(node, Transition.TRANSITION_ACTIVATE)
+            assert rig.bridge.is_active and rig.controller.is_active
+            for node in ('controller', 'can_bridge'):
+                assert rig.change(node, Transition.TRANSITION_DEACTIVATE)
+            rig.drain_commands()                  # the bridge's DISABLE on deactivate
+            for node in ('controller', 'can_bridge'):
+                assert rig.change(node, Transition.TRANSITION_CLEANUP)
+            assert rig.bridge.core is None and rig.controller.loop is None
+        cycle(True)                               # warm up: first-use allocations
+        fds, threads = _fds(), _threads()
+        for j in range(100):
+            cycle(j % 10 == 0)
+            cycles += 1
+        fds_after, threads_after = _fds(), _threads()
+        commands_unconfigured = rig.bridge.rejected_inactive
+    finally:
+        rig.close()
+    reliability_figure(10, '100 lifecycle cycles of can_bridge and controller (change_state '
+                       'services)', 'threads %d -> %d, fds %d -> %d; command frames while '
+                       'inactive %d (of 11 probes; %d refused in all)'
+                       % (threads, threads_after, fds, fds_after, sent_inactive,
+                          commands_unconfigured), 'flat; 0 frames')
+    assert cycles == 100
+    assert threads_after == threads and fds_after == fds
+    assert sent_inactive == 0
+
+
+@pytest.mark.parametrize('node', ['can_bridge', 'controller'])
+def test_sigint_while_active_exits_cleanly(node, reliability_figure):
+    """An active node process stops on SIGINT with status 0 and no traceback."""
+    env = ros_environment()
+    env['PYTHONUNBUFFERED'] = '1'
+    script = os.path.join(os.path.dirname(sys.executable), node)
+    args = [script, '--ros-args', '-p', 'can_channel:=sigint_%s' % uuid.uuid4().hex[:6]] \
+        if node == 'can_bridge' else [script]
+    proc = spawn_ros_process(args, env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+    try:
+        time.sleep(3.0)                          # up, configured and active
+        assert proc.poll() is None, proc.stdout.read()
+        started = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15.0)
+        elapsed = time.monotonic() - started
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reliability_figure(10, 'SIGINT to an active %s process' % node,
+                       'exit %d after %.2f s, traceback %s' % (
+                           proc.returncode, elapsed, 'Traceback' in out), 'exit 0, none')
+    assert proc.returncode == 0, out
+    assert 'Traceback' not in out, out
+
