@@ -14,6 +14,7 @@ from poppet_valve_ros.bridge import LatencyStats
 from poppet_valve_ros.bridge import StampTickMap
 from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge import VelocityFilter
+from poppet_valve_ros.bridge.core import RESYNC_FRAMES
 from poppet_valve_ros.bridge.liveness import NodeLiveness
 from poppet_valve_ros.can_codec import FirmwareState
 from poppet_valve_ros.can_codec import tick_delta
@@ -274,10 +275,11 @@ def test_core_hostile_frames_at_wire_rate_counted_by_cause(reliability_figure):
     A random payload passes the 8-bit CRC with probability 1/256 and the 4-bit counter
     with 1/16: such hostile frames are accepted as valid, and counted here. A forged
     VALVE_STATE accepted with a tick ahead of the valve's makes the bridge refuse the
-    genuine states as ``not_newer`` until the valve's tick passes it (documented rule: only
-    ticks newer than the last published one). After the flood the genuine valve goes on
-    until 200 consecutive states are published: every genuine state refused before that
-    must be explained by a forged tick ahead of it.
+    genuine states as ``not_newer`` until ``RESYNC_FRAMES`` of them in a row continue each
+    other (then it follows the valve again, ``tick_resyncs``). After the flood the genuine
+    valve goes on until 200 consecutive states are published: every genuine state refused
+    before that must be explained by a forged tick ahead of it, and at most
+    ``RESYNC_FRAMES - 1`` genuine states are refused per forged tick.
     """
     rng = random.Random(777)
     count = 30_000
@@ -373,3 +375,23 @@ def test_core_hostile_frames_at_wire_rate_counted_by_cause(reliability_figure):
     assert published_after == list(range(published_after[0], published_after[0] + 200))
     for tick in blinded:       # every refusal is explained by a forged tick ahead of it
         assert any(tick_delta(forged, tick) >= 0 for forged in forged_ticks), tick
+    assert rejected['not_newer'] <= (RESYNC_FRAMES - 1) * len(forged_ticks)
+
+
+def test_a_forged_tick_ahead_mutes_the_valve_for_three_samples_only():
+    """A VALID-looking state far ahead is followed; three genuine ones in a row win back."""
+    core = BridgeCore(BridgeConfig())
+    valve = ValveProtocol(1)
+    published = []
+    for tick in range(1, 6):
+        published.append(core.on_frame(*valve.encode_state(1e-4, 0.0, tick), 0.001 * tick,
+                                       tick))
+    # A frame with the stream's next counter and a right CRC, as a random one is by chance.
+    forged = core.on_frame(*valve.encode_state(9e-4, 0.0, 30_000), 0.006, 6)
+    assert forged is not None and forged.tick == 30_000
+    after = [core.on_frame(*valve.encode_state(1e-4, 0.0, tick), 0.001 * tick, tick)
+             for tick in range(6, 12)]
+    assert [a is None for a in after] == [True] * (RESYNC_FRAMES - 1) + [False] * (
+        len(after) - RESYNC_FRAMES + 1)
+    assert core.tick_resyncs == 1
+    assert [a.tick for a in after if a is not None] == list(range(5 + RESYNC_FRAMES, 12))

@@ -52,6 +52,11 @@ from poppet_valve_ros.can_codec.errors import DECODE_CAUSES
 #: ``remote_frame`` a remote (RTR) frame; ``error_frame`` a CAN error frame;
 #: ``internal_error`` a frame whose handling raised (a bug; logged, the reader goes on).
 RX_CAUSES = DECODE_CAUSES + ('not_newer', 'remote_frame', 'error_frame', 'internal_error')
+#: VALID frames in a row, each one tick after the other but behind the tick held, that make
+#: the bridge follow them again (counted in ``BridgeCore.tick_resyncs``): the held tick was
+#: not the valve's but a forged or glitched frame's (1 in 4096 random frames passes CRC and
+#: counter), which would otherwise mute the valve until its tick caught up.
+RESYNC_FRAMES = 3
 #: Causes of a rejected command (see the module docstring).
 COMMAND_CAUSES = ('bad_message', 'not_finite', 'unknown_stamp', 'late', 'superseded',
                   'out_of_range', 'inactive', 'bus_gone', 'send_error')
@@ -267,6 +272,10 @@ class BridgeCore:
         self._pressure_tick = None
         self._pressure_stamp = None
         self._no_data = []
+        #: Times a stream followed the valve again after a forged tick (reader thread).
+        self.tick_resyncs = 0
+        self._behind = _TickResync()
+        self._pressure_behind = _TickResync()
 
     @property
     def rx_protocol(self):
@@ -319,8 +328,11 @@ class BridgeCore:
         if isinstance(frame, ValvePressure):
             if self._pressure_tick is not None and \
                     tick_delta(frame.tick, self._pressure_tick) <= 0:
-                self.rx_rejected.inc('not_newer')
-                return None
+                if not self._pressure_behind.resync(frame.tick):
+                    self.rx_rejected.inc('not_newer')
+                    return None
+                self.tick_resyncs += 1
+            self._pressure_behind.reset()
             self._pressure_tick = frame.tick
             if self._pressure_stamp is not None and stamp_ns <= self._pressure_stamp:
                 stamp_ns = self._pressure_stamp + 1
@@ -343,9 +355,14 @@ class BridgeCore:
         step = None
         if self._state_tick is not None:
             step = tick_delta(frame.tick, self._state_tick)
-            if step <= 0:
+            if step <= 0 and not self._behind.resync(frame.tick):
                 self.rx_rejected.inc('not_newer')
                 return None
+            if step <= 0:          # the tick held was a forgery or a glitch: back in line
+                self.tick_resyncs += 1
+                step = 1
+                self.stamps.clear()
+            self._behind.reset()
             self.lost_samples += step - 1
         self._state_tick = frame.tick
         self.last_state = frame
@@ -420,8 +437,8 @@ class BridgeCore:
         valve, bus = self.valve, self.bus_state.state
         beat, last = valve.heartbeat, self.last_state
         state = 'UNKNOWN' if beat is None else _name(FirmwareState, beat.state)
-        fault = 'NO_ERROR' if beat is None else getattr(beat.fault_code, 'name',
-                                                         str(beat.fault_code))
+        fault = 'NO_ERROR' if beat is None \
+            else getattr(beat.fault_code, 'name', str(beat.fault_code))
         errors, warnings = [], []
         if valve.status == 'lost':
             errors.append('valve lost: no heartbeat for %.3g s' % valve.age(now))
@@ -632,6 +649,7 @@ class BridgeCore:
                          watchdog_tripped=state.watchdog_tripped, fault=state.fault)
         valve['command mode'] = self.mode.name
         valve['lost samples'] = self.lost_samples
+        valve['tick resyncs'] = self.tick_resyncs
         emcy = self.last_emergency.get(self.config.node_id)
         if emcy is not None:
             valve['last emcy'] = getattr(emcy.error_code, 'name', emcy.error_code)
@@ -667,6 +685,25 @@ class BridgeCore:
                             'heartbeat age_s': round(monitor.age(now), 4)})
             section.update({'firmware %s' % k: v for k, v in sorted(monitor.diag.items())})
         return section
+
+
+class _TickResync:
+    """Counts VALID frames behind the held tick that continue each other (one stream)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self):
+        self._run, self._last = 0, None
+
+    def resync(self, tick):
+        """Record a frame behind the held tick; True once RESYNC_FRAMES continue."""
+        if self._last is not None and tick_delta(tick, self._last) == 1:
+            self._run += 1
+        else:
+            self._run = 1
+        self._last = tick
+        return self._run >= RESYNC_FRAMES
 
 
 def _name(enum_type, value):

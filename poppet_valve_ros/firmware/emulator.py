@@ -31,8 +31,10 @@ Timing rules.
   counters (a receiver does not use the first frame after start or timeout, E2E INITIAL).
   While not ACTIVE the firmware does not wait forever: it advances with the safe current
   after ``1 / idle_rate_hz`` of wall clock (default min(rate, 1 kHz)), or at once when the
-  host answers, so pressures keep evolving and the host sees fresh states. ACTIVE ticks
-  advance only when answered. A command naming any other tick is rejected as stale.
+  host answers, so pressures keep evolving and the host sees fresh states; a command then
+  may name one of the last ``max_age_ticks`` ticks (a host slower than the idle pace still
+  gets its DISABLE, ENABLE or RESET_FAULT through). ACTIVE ticks advance only when
+  answered, and a command naming any other tick than the newest is rejected as stale.
 - Realtime: the physics advances one tick every ``1 / rate_hz`` of wall clock, whatever the
   host does; the newest valid command is held. A command is accepted if it names a tick
   at most ``max_age_ticks`` older than the newest sample sent and not older than the command
@@ -623,8 +625,13 @@ class ValveFirmware:
 
     def _on_command(self, command, counts, now):
         tick = wrap_tick(self.tick)
-        if self.config.mode == LOCKSTEP:
+        if self.config.mode == LOCKSTEP and self.state is FirmwareState.ACTIVE:
             fresh = command.tick == tick and self._answer is None
+        elif self.config.mode == LOCKSTEP:
+            # Idle pace: the firmware did not wait for this answer, so a host slower than
+            # the idle pace answers an older tick; within max_age_ticks it still counts.
+            age = tick_delta(tick, command.tick)
+            fresh = 0 <= age <= self.config.max_age_ticks and self._answer is None
         else:
             age = tick_delta(tick, command.tick)
             fresh = 0 <= age <= self.config.max_age_ticks and (
