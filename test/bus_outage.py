@@ -1,4 +1,4 @@
-"""
+r"""
 Issue 7, test 6, run as a script: the CAN bus vanishes for a while under a running stack.
 
 One process holds the emulator (a thread), the can_bridge and controller nodes, a checker

@@ -266,4 +266,3 @@ def test_sigint_while_active_exits_cleanly(node, reliability_figure):
                            proc.returncode, elapsed, 'Traceback' in out), 'exit 0, none')
     assert proc.returncode == 0, out
     assert 'Traceback' not in out, out
-
