@@ -7,7 +7,8 @@ threads: a reader thread that blocks in ``bus.recv`` and publishes each new samp
 (no python-can Notifier: DESIGN section 7), and the executor thread whose command callback
 encodes and sends at once. Header stamps are the frames' python-can receive timestamps
 (epoch seconds, as the ROS system clock) when within 1 s of the node clock, else the node
-clock at receive.
+clock at receive; a sample's age at the command deadline counts from that stamp too, so
+time a frame spent queued (behind a flood, or a slow reader) counts.
 """
 
 import math
@@ -348,8 +349,12 @@ class CanBridge(LifecycleNode):
             supervisor.mark_healthy()
             core.bus_state.on_traffic(now)
         if msg is not None:
-            stamp = frame_stamp_ns(msg.timestamp, clock.now().nanoseconds)
-            out = core.on_frame(msg.arbitration_id, msg.data, now, stamp,
+            clock_ns = clock.now().nanoseconds
+            stamp = frame_stamp_ns(msg.timestamp, clock_ns)
+            # The frame's age counts from its receive stamp: time queued behind other frames
+            # (a flood, a slow reader) is part of a sample's age at the command deadline.
+            received = now - min(max(clock_ns - stamp, 0) * 1e-9, 1.0)
+            out = core.on_frame(msg.arbitration_id, msg.data, received, stamp,
                                 is_extended_id=msg.is_extended_id,
                                 is_remote_frame=msg.is_remote_frame,
                                 is_error_frame=msg.is_error_frame)
