@@ -19,6 +19,8 @@ import time
 SCRIPTS = sysconfig.get_path('scripts')
 #: Time a process gets to stop after SIGINT/SIGTERM before SIGKILL [s].
 STOP_TIMEOUT = 10.0
+#: Longest wait of the checker's ``--reset-fault`` for the controller to leave a trial [s].
+MODE_TIMEOUT = 30.0
 
 
 def wait_for(predicate, timeout=5.0, period=0.005):
@@ -98,8 +100,11 @@ class _Checker:
         from rcl_interfaces.srv import GetParameters
         from rclpy.executors import SingleThreadedExecutor
         from sensor_msgs.msg import FluidPressure
-        from sensor_msgs.msg import JointState
+        from rclpy.qos import DurabilityPolicy
+        from rclpy.qos import QoSProfile
+        from rclpy.qos import ReliabilityPolicy
         from std_msgs.msg import Float64
+        from std_msgs.msg import String
         from std_srvs.srv import SetBool
         from std_srvs.srv import Trigger
         from diagnostic_msgs.msg import DiagnosticArray
@@ -108,17 +113,20 @@ class _Checker:
         self.node = rclpy.create_node('stack_checker')
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
-        self.rmse_mm, self.table_events, self.supply, self.reference = [], 0, None, None
-        self.diag_state = None
+        self.rmse_mm, self.table_events, self.supply = [], 0, None
+        self.diag_state = self.mode = None
         node = self.node
         node.create_subscription(Float64, 'controller/trial_rmse',
                                  lambda m: self.rmse_mm.append(m.data * 1e3), 10)
         node.create_subscription(ParameterEvent, '/parameter_events', self._on_event, 10)
         node.create_subscription(FluidPressure, 'supply/pressure', self._on_supply, 10)
-        node.create_subscription(JointState, 'controller/reference', self._on_reference, 10)
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node.create_subscription(String, 'controller/mode', self._on_mode, latched)
         self.setpoint_pub = node.create_publisher(FluidPressure, 'supply/setpoint', 10)
         self.enable = node.create_client(SetBool, 'controller/enable')
+        self.reset_fault = node.create_client(Trigger, 'controller/reset_fault')
         self.start = node.create_client(Trigger, 'controller/start_trial')
         self.valve_enable = node.create_client(SetBool, 'valve/enable')
         self.get_params = node.create_client(GetParameters, 'controller/get_parameters')
@@ -132,8 +140,8 @@ class _Checker:
     def _on_supply(self, msg):
         self.supply = msg.fluid_pressure
 
-    def _on_reference(self, msg):
-        self.reference = msg.position[0] if msg.position else None
+    def _on_mode(self, msg):
+        self.mode = msg.data
 
     def _on_diag(self, msg):
         for status in msg.status:
@@ -164,7 +172,10 @@ class _Checker:
         if not self.spin_until(self.valve_enable.service_is_ready, 30.0):
             raise TimeoutError('valve/enable not available')
         self.spin_until(lambda: False, 0.5)  # let the controller discover it too
-        assert self.call(self.enable, set_bool.Request(data=True)).success
+        if self.args.reset_fault:
+            self._reset_after_restart()
+        response = self.call(self.enable, set_bool.Request(data=True))
+        assert response.success, response.message
         # Also directly, in case the controller had not discovered valve/enable yet.
         assert self.call(self.valve_enable, set_bool.Request(data=True)).success
         target = self.args.supply_pa
@@ -172,6 +183,21 @@ class _Checker:
         if not self.spin_until(lambda: self.supply is not None
                                and abs(self.supply - target) < 1_500.0, 30.0):
             raise TimeoutError('supply %r Pa did not reach %r Pa' % (self.supply, target))
+
+    def _reset_after_restart(self):
+        """
+        Clear a safe state latched while a node was down, as an operator would.
+
+        A trial interrupted by a bridge kill ends when the restarted bridge's valve/status
+        or samples reach the controller (DDS discovery: seconds): wait until the controller
+        is out of that trial, then reset if it latched its safe state.
+        """
+        if not self.spin_until(lambda: self.mode not in (None, 'trial'), MODE_TIMEOUT):
+            raise TimeoutError('controller/mode still %r after %g s'
+                               % (self.mode, MODE_TIMEOUT))
+        if self.mode == 'safe':
+            response = self.call(self.reset_fault, self._types[1].Request())
+            assert response.success, response.message
 
     def trial(self, timeout=40.0):
         """Start one trial and return its RMSE [mm]."""
@@ -204,50 +230,63 @@ class _Checker:
         rclpy.try_shutdown()
 
 
-def _sniff_watchdog(args, checker, timeout, on_open):
-    """
-    Watch the bus (and ``/diagnostics``) until the valve reports SAFE.
+#: Poppet travel beyond the hold reference that tells the sniffer a trial's step is under way
+#: (the paper reference opens from 0.04 to 0.32 mm) [m].
+TRIGGER_M = 5e-5
 
-    ``on_open()`` is called once the sniffing bus saw a VALVE_COMMAND. Returns the epoch
-    times of the last VALVE_COMMAND seen, the EMCY WATCHDOG frame and the first SAFE
-    heartbeat, and the firmware state the bridge's diagnostics reported.
+
+def _sniff_watchdog(args, checker, bus, on_trigger, trigger_timeout=60.0, timeout=10.0):
     """
-    import can
+    Watch the bus (and ``/diagnostics``) from the step of a trial until the valve is SAFE.
+
+    ``bus`` was opened before the trial was started, so the sniffer sees the loop from the
+    start. ``on_trigger()`` is called at the first VALVE_STATE whose position is more than
+    :data:`TRIGGER_M` beyond ``args.start`` (the trial's step is under way: the test kills a
+    node then). Returns the epoch times of the last VALVE_COMMAND seen and of the first
+    EMCY WATCHDOG frame and SAFE heartbeat after the trigger, ``ticks_after_trigger`` (ticks
+    from the trigger to the last tick a command answered: how far the trial got) and the
+    firmware state the bridge's diagnostics reported.
+    """
     from poppet_valve_ros.can_codec import Emergency
     from poppet_valve_ros.can_codec import ErrorCode
     from poppet_valve_ros.can_codec import FirmwareState
     from poppet_valve_ros.can_codec import Heartbeat
+    from poppet_valve_ros.can_codec import tick_delta
+    from poppet_valve_ros.can_codec import ValveCommand
     from poppet_valve_ros.can_codec import ValveProtocol
+    from poppet_valve_ros.can_codec import ValveState
     protocol = ValveProtocol(1)
-    command_id = protocol.arbitration_id('VALVE_COMMAND')
     out = {'last_command': None, 'emcy_watchdog': None, 'safe_heartbeat': None,
-           'diag_state': None}
-    bus = can.Bus(interface=args.interface, channel=args.channel)
-    try:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and out['safe_heartbeat'] is None:
-            msg = bus.recv(0.01)
-            if msg is None:
-                continue
-            if msg.arbitration_id == command_id:
-                if out['last_command'] is None:
-                    on_open()  # the sniffer sees the loop: the controller may be killed
-                out['last_command'] = msg.timestamp or time.time()
-                continue
-            try:
-                frame = protocol.decode(msg.arbitration_id, msg.data)
-            except Exception:
-                continue
-            stamp = msg.timestamp or time.time()
-            if isinstance(frame, Emergency) and frame.error_code == ErrorCode.WATCHDOG:
-                out['emcy_watchdog'] = out['emcy_watchdog'] or stamp
-            if isinstance(frame, Heartbeat) and frame.node_id == 1 and \
-                    frame.state == FirmwareState.SAFE:
-                out['safe_heartbeat'] = stamp
-        checker.spin_until(lambda: checker.diag_state == 'SAFE', 3.0)
-        out['diag_state'] = checker.diag_state
-    finally:
-        bus.shutdown()
+           'diag_state': None, 'ticks_after_trigger': None}
+    trigger_tick = last_tick = None
+    deadline = time.monotonic() + trigger_timeout
+    while time.monotonic() < deadline and out['safe_heartbeat'] is None:
+        msg = bus.recv(0.01)
+        if msg is None:
+            continue
+        try:
+            frame = protocol.decode(msg.arbitration_id, msg.data)
+        except Exception:
+            continue
+        stamp = msg.timestamp or time.time()
+        if isinstance(frame, ValveCommand):
+            out['last_command'], last_tick = stamp, frame.tick
+        elif trigger_tick is None:
+            if isinstance(frame, ValveState) and frame.position_m > args.start + TRIGGER_M:
+                trigger_tick = frame.tick
+                deadline = time.monotonic() + timeout
+                on_trigger()
+        elif isinstance(frame, Emergency) and frame.error_code == ErrorCode.WATCHDOG:
+            out['emcy_watchdog'] = out['emcy_watchdog'] or stamp
+        elif isinstance(frame, Heartbeat) and frame.node_id == 1 and \
+                frame.state == FirmwareState.SAFE:
+            out['safe_heartbeat'] = stamp
+    if trigger_tick is None:
+        raise TimeoutError('the trial did not start (no step seen on the bus)')
+    if last_tick is not None:
+        out['ticks_after_trigger'] = tick_delta(last_tick, trigger_tick)
+    checker.spin_until(lambda: checker.diag_state == 'SAFE', args.diag_timeout)
+    out['diag_state'] = checker.diag_state
     return out
 
 
@@ -256,9 +295,15 @@ def checker_main(argv=None):
     Run the checker: ``learn`` trials, ``watchdog`` (mid-trial kill) or ``resume``.
 
     ``learn N``: enable, set the supply, N trials, print ``{"rmse_mm": [...]}``.
-    ``watchdog``: enable, set the supply, start a trial, print ``MIDTRIAL <epoch>`` once the
-    reference moved, then sniff the bus for the watchdog trip (the test kills the controller
-    meanwhile) and print the times. ``resume``: the controller's ``table.rows`` and one trial.
+    ``watchdog``: enable, set the supply, open a sniffing bus, start a trial, print
+    ``MIDTRIAL <epoch>`` once the poppet's step shows on the bus, then sniff the bus for the
+    watchdog trip (the test kills the controller or the bridge meanwhile) and print the
+    times and the controller's ``table.rows`` read before the trial. ``resume``: the
+    controller's ``table.rows`` and one trial. ``--reset-fault`` waits until
+    ``controller/mode`` is out of a trial interrupted by a kill and calls
+    ``controller/reset_fault`` if it is ``safe``; ``--diag-timeout`` bounds the wait for
+    ``/diagnostics`` to report SAFE after the trip (0 when the bridge, its publisher, was
+    killed).
     """
     import argparse
     parser = argparse.ArgumentParser(prog='stack_checker')
@@ -268,6 +313,10 @@ def checker_main(argv=None):
     parser.add_argument('--interface', default='udp_multicast')
     parser.add_argument('--channel', default='239.74.163.2')
     parser.add_argument('--start', type=float, default=4e-5, help='hold reference [m]')
+    parser.add_argument('--reset-fault', action='store_true',
+                        help='call controller/reset_fault before controller/enable')
+    parser.add_argument('--diag-timeout', type=float, default=3.0,
+                        help='longest wait for /diagnostics to report SAFE [s]')
     args = parser.parse_args(argv)
     checker = _Checker(args)
     try:
@@ -276,14 +325,17 @@ def checker_main(argv=None):
         if args.action == 'learn':
             result['rmse_mm'] = checker.learn(args.trials)
         elif args.action == 'watchdog':
+            import can
             _, trigger, _, _ = checker._types
-            assert checker.call(checker.start, trigger.Request()).success
-            moved = checker.spin_until(lambda: checker.reference is not None
-                                       and checker.reference > args.start + 2e-6, 60.0)
-            if not moved:
-                raise TimeoutError('the trial did not start')
-            result.update(_sniff_watchdog(
-                args, checker, 10.0, lambda: print('MIDTRIAL %.6f' % time.time(), flush=True)))
+            result['table_rows'] = checker.table_rows()
+            bus = can.Bus(interface=args.interface, channel=args.channel)
+            try:
+                assert checker.call(checker.start, trigger.Request()).success
+                result.update(_sniff_watchdog(
+                    args, checker, bus,
+                    lambda: print('MIDTRIAL %.6f' % time.time(), flush=True)))
+            finally:
+                bus.shutdown()
         else:
             result['table_rows'] = checker.table_rows()
             result['rmse_mm'] = [checker.trial()]
