@@ -22,6 +22,7 @@ rclpy = pytest.importorskip('rclpy')
 
 from rclpy.parameter import Parameter  # noqa: E402,I100 (needs rclpy)
 from stack_helpers import wait_for  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
 from test_stack_inprocess import Stack  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.reliability, pytest.mark.slow]
@@ -77,8 +78,8 @@ def test_flood_during_a_trial_marks_it_invalid_and_ilc_refuses(context, tmp_path
     bridge = stack.bridge
     flood = None
     try:
-        assert bridge.set_parameters([Parameter('command_deadline', value=DEADLINE_S)])[0] \
-            .successful
+        result = bridge.set_parameters([Parameter('command_deadline', value=DEADLINE_S)])
+        assert result[0].successful
         stack.enable(101_325.0 + p_mpa * 1e6)
         ilc = stack.ilc
         late_before = bridge.core.cmd_rejected['late']
@@ -91,7 +92,6 @@ def test_flood_during_a_trial_marks_it_invalid_and_ilc_refuses(context, tmp_path
         unknown_before = bridge.core.rx_rejected['unknown_id']
         late_before = bridge.core.cmd_rejected['late']
         n = len(stack.rmse_mm)
-        from std_srvs.srv import Trigger
         assert stack.call(Trigger, 'controller/start_trial', Trigger.Request()).success
         assert wait_for(lambda: stack.controller.loop.trial_sample >= 0, 30.0), 'no trial'
         flood.start()

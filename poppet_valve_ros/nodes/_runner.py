@@ -8,6 +8,7 @@ The ``main()`` of every node: the Jazzy demo skeleton, written once.
 
 import sys
 
+from poppet_valve_ros.errors import ValveConfigError
 import rclpy
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
@@ -62,7 +63,8 @@ def run_node(node_factory, args, usage, name):
     Returns
     -------
     int
-        Exit status: 0, or 1 when a parameter value is refused at start.
+        Exit status: 0, or 1 when a parameter value is refused at start (out of its
+        descriptor, or inconsistent: ``ValveConfigError``), with the reason on stderr.
 
     """
     argv = remove_ros_args(sys.argv if args is None else args)[1:]
@@ -81,7 +83,7 @@ def run_node(node_factory, args, usage, name):
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except InvalidParameterValueException as exc:
+    except (InvalidParameterValueException, ValveConfigError) as exc:
         print(f'{name}: {exc}', file=sys.stderr)
         return 1
     finally:

@@ -124,8 +124,8 @@ class Controller(LifecycleNode):
                 name, default, _messages.parameter_descriptor(text, bounds, not live))
         values = {name: self._value(name) for name in PARAMETERS}
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
-        self._table(values)        # a bad table at start is an error at start
         self._values = values
+        self._build_loop()          # inconsistent parameters are an error at start
         self.loop = None
         self._active = False
         self._pending_live = None
@@ -139,6 +139,8 @@ class Controller(LifecycleNode):
         self.safe_latches = 0
         #: valve/status messages that could not be read.
         self.bad_status = 0
+        #: Upstream pressures refused (non-finite or negative).
+        self.bad_pressure = 0
         self._status = None             # (stamp_ns, level, message, fields) of the last
         self._held = []                 # [record, end stamp [ns], wall deadline [s]]
         self._mode_sent = None
@@ -186,15 +188,7 @@ class Controller(LifecycleNode):
         """Build the loop from the parameters; FAILURE with the reason if they are bad."""
         values = self._values
         try:
-            loop = ControlLoop(
-                self.reference, table=self._table(values), gains=self._gains(values),
-                current_limit=values['current_limit'],
-                dither_amplitude=values['dither_amplitude'],
-                dither_frequency_hz=values['dither_frequency_hz'],
-                hold_time=values['hold_time'], pressure_window=values['pressure_window'],
-                settle_time=values['settle_time'],
-                ambient_pressure_pa=values['ambient_pressure_pa'],
-                hold_tolerance=values['hold_tolerance'])
+            loop = self._build_loop()
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().error(f'configure failed: {exc}')
             return TransitionCallbackReturn.FAILURE
@@ -204,6 +198,18 @@ class Controller(LifecycleNode):
         self._last_stamp, self._last_command = None, 0.0
         self._publish_mode()
         return TransitionCallbackReturn.SUCCESS
+
+    def _build_loop(self):
+        """Return a ControlLoop of the parameter values (raises ValveConfigError)."""
+        values = self._values
+        return ControlLoop(
+            self.reference, table=self._table(values), gains=self._gains(values),
+            current_limit=values['current_limit'],
+            dither_amplitude=values['dither_amplitude'],
+            dither_frequency_hz=values['dither_frequency_hz'],
+            hold_time=values['hold_time'], pressure_window=values['pressure_window'],
+            settle_time=values['settle_time'], ambient_pressure_pa=values['ambient_pressure_pa'],
+            hold_tolerance=values['hold_tolerance'])
 
     def on_activate(self, state):
         """Start answering samples; enable the loop if ``start_enabled``."""
@@ -346,8 +352,17 @@ class Controller(LifecycleNode):
     # -- the sample ---------------------------------------------------------------------
 
     def pressure_callback(self, msg):
-        """Keep the newest upstream absolute pressure [Pa]."""
-        self._pressure = msg.fluid_pressure
+        """Keep the newest upstream absolute pressure [Pa]; refuse non-finite or negative."""
+        value = msg.fluid_pressure
+        if not (math.isfinite(value) and value >= 0.0):
+            self.bad_pressure += 1
+            if self.loop is not None:
+                self.loop.mark_fault(f'upstream pressure {value!r} Pa refused')
+            self.get_logger().warn(f'upstream pressure {value!r} Pa refused (not finite or '
+                                   f'negative); keeping {self._pressure} Pa',
+                                   throttle_duration_sec=1.0)
+            return
+        self._pressure = value
 
     def state_callback(self, msg):
         """Answer one state sample with one command stamped like it (only while active)."""

@@ -38,6 +38,7 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
+from rcl_interfaces.msg import SetParametersResult
 from std_msgs.msg import Float64MultiArray
 
 _INF = 1.0e12
@@ -96,6 +97,7 @@ class Ilc(Node):
                 integer=isinstance(default, int) and not isinstance(default, bool)))
         self.values = {name: self._value(name) for name in PARAMETERS}
         v = self.values
+        self._check_table(v)        # raises ValveConfigError: a broken table fails at start
         self.gains = PidGains(v['kp'], v['ki'], v['kd'], v['td'])
         self.learner = None
         #: LearnOutcome of every record, in order (tests read it).
@@ -104,9 +106,38 @@ class Ilc(Node):
         self.pushed = self.accepted = 0
         #: Records ignored while ``learning_enabled`` was false.
         self.ignored = 0
+        #: Table saves that failed (the table stays in memory and on the controller).
+        self.save_failures = 0
+        self._own_change = False
+        self.add_on_set_parameters_callback(self._parameters_callback)
         self._controller = AsyncParameterClient(self, v['controller_node'])
         self.create_subscription(Float64MultiArray, 'controller/trial', self.trial_callback,
                                  qos_depth)
+
+    @staticmethod
+    def _check_table(v):
+        """Raise ValveConfigError if the ``table.*`` values do not make a table."""
+        rows, pressures = v['table.rows'], v['table.pressures_pa']
+        n = len(rows) // len(pressures) if rows and pressures else 1
+        table_from_parameters(pressures, rows, v['table.sample_rate_hz'], n_samples=n,
+                              current_limit=v['current_limit'])
+
+    def _parameters_callback(self, parameters):
+        """Refuse a table that is broken, or set by hand once learning has begun."""
+        names = {p.name for p in parameters}
+        if not any(name.startswith('table.') for name in names) or self._own_change:
+            return SetParametersResult(successful=True)
+        if self.learner is not None:
+            return SetParametersResult(successful=False, reason=(
+                'the table is being learned: it is set by this node only (start the node '
+                'with table.* or table_file to begin from another table)'))
+        values = dict(self.values, **{p.name: p.value for p in parameters})
+        try:
+            self._check_table(values)
+        except ValveConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.values = values
+        return SetParametersResult(successful=True)
 
     def _value(self, name):
         try:
@@ -167,7 +198,11 @@ class Ilc(Node):
 
     def _publish_table(self, table):
         parameters = _messages.table_parameters(table_to_parameters(table))
-        self.set_parameters(parameters)
+        self._own_change = True
+        try:
+            self.set_parameters(parameters)
+        finally:
+            self._own_change = False
         if self._controller.services_are_ready():
             self.pushed += 1
             self._controller.set_parameters_atomically(parameters, self._pushed_callback)
@@ -176,7 +211,12 @@ class Ilc(Node):
                                    f'available: table not pushed (kept for the next one)')
         path = self.values['table_file']
         if path:
-            write_table_file(path, table, self.values['controller_node'])
+            try:
+                write_table_file(path, table, self.values['controller_node'])
+            except OSError as exc:  # keep learning; the last good file stays as it was
+                self.save_failures += 1
+                self.get_logger().error(f'table not saved to {path}: {exc} (the last good '
+                                        f'file is unchanged)')
 
     def _pushed_callback(self, future):
         result = future.result()
