@@ -2,6 +2,7 @@
 
 import os
 import sys
+import time
 
 from poppet_valve_ros import launcher
 import pytest
@@ -134,3 +135,25 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         write('| %d | %s | %s | %s | %s |' % (
             row['number'], row['what'], row['measured'], row['limit'],
             outcomes.get(row['nodeid'], 'running')))
+
+
+@pytest.fixture(autouse=True)
+def check_no_leaked_bridge_reader():
+    """
+    Fail a test that leaves a can_bridge reader thread running (a node never destroyed).
+
+    A leaked reader spins on its closed bus for the rest of the session, and a forked child
+    (subprocess) of a process with busy threads can deadlock before its exec.
+    """
+    import threading
+    before = {t.ident for t in threading.enumerate() if t.name == 'can_bridge_reader'}
+    yield
+    deadline = time.monotonic() + 2.0
+    while True:
+        leaked = [t for t in threading.enumerate()
+                  if t.name == 'can_bridge_reader' and t.ident not in before and t.is_alive()]
+        if not leaked or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    assert not leaked, ('%d can_bridge reader thread(s) still running: destroy the node '
+                        '(node.destroy_node())' % len(leaked))

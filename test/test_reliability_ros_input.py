@@ -29,9 +29,10 @@ same channel records every host frame (VALVE_COMMAND, SUPPLY_COMMAND by arbitrat
 then checks that the nodes still work (a valid command and setpoint reach the bus, the
 controller answers a sample, the ilc learns from a record) and records the figure.
 
-Node defects found while writing this test are separate tests marked
-``xfail(strict=True)`` whose reason starts with ``DEFECT``; they turn into failures
-(XPASS strict) once the node is fixed, so that the marker is removed then.
+Five node defects found while writing this test (ilc: broken table accepted at run time
+and at construction, an unwritable table file killed it; controller: inconsistent
+overrides constructed, a NaN upstream pressure made a valid trial) are fixed; their
+regression tests are at the end of this file.
 """
 
 import math
@@ -85,8 +86,8 @@ N_SAMPLES = 3200
 #: Valid current of the one good command [A] and valid absolute supply setpoint [Pa].
 GOOD_CURRENT_A = 0.5
 GOOD_SETPOINT_PA = 300_000.0
-#: Node defects found by this test: the ``test_defect_*`` xfail tests below (in the figure).
-KNOWN_DEFECTS = 5
+#: Node defects this test found, since fixed (regression tests at the end; in the figure).
+FIXED_DEFECTS = 5
 
 
 def _signal_range(message, signal):
@@ -798,13 +799,13 @@ def test_bad_ros_input_never_reaches_the_bus(rig, reliability_figure):
         '%d commands, %d setpoints, %d runtime parameter sets (can_bridge %d, controller '
         '%d, ilc %d), %d bad overrides at construction; frames from bad input on the bus '
         '%d; rejected with a reason %d/%d; afterwards 1 valid command -> %d frame, valid '
-        'setpoint held, controller answered %s, ilc learned %s; %d known node defects in '
-        'xfail tests of this file'
+        'setpoint held, controller answered %s, ilc learned %s; %d node defects it found '
+        'fixed (regression tests)'
         % (commands, setpoints, parameters, ledger.count('parameter', 'can_bridge'),
            ledger.count('parameter', 'controller'), ledger.count('parameter', 'ilc'),
            overrides, bad_frames, with_reason, total, len(good_commands),
            'yes' if controller_answers else 'NO', 'yes' if ilc_learns else 'NO',
-           KNOWN_DEFECTS),
+           FIXED_DEFECTS),
         '0 frames from bad input; every one refused with a reason; nodes keep working')
     assert not ledger.bad(), 'accepted, refused without a reason, or for another ' \
         'reason:\n' + '\n'.join(str(c) for c in ledger.bad())
@@ -823,16 +824,13 @@ def test_bad_ros_input_never_reaches_the_bus(rig, reliability_figure):
     assert bridge.core.rx_rejected['internal_error'] == 0
 
 
-# -- node defects found by this test (xfail strict: they fail once the node is fixed) ----
+# -- node defects found by this test, fixed: their regression tests ----------------------
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'DEFECT nodes/ilc.py: table.pressures_pa [3, 1] and table.rows [nan, 1] are accepted '
-    'at run time (no validation callback)'))
-def test_defect_ilc_accepts_bad_table_parameters_at_runtime(context):
+def test_ilc_refuses_bad_table_parameters_at_runtime(context):
     """
     The ilc must refuse a broken ``table.*`` at run time, as the controller does.
 
-    Defect: the ilc node has no on-set-parameters callback. ``table.pressures_pa = [3.0,
+    Was a defect (fixed): the ilc node has no on-set-parameters callback. ``table.pressures_pa = [3.0,
     1.0]`` (not increasing) and ``table.rows = [nan, 1.0]`` set through its parameter
     service answer ``successful=True`` and the parameters then read the bad values, while
     the learner keeps the table it built (the parameters no longer say what it uses).
@@ -865,18 +863,15 @@ def test_defect_ilc_accepts_bad_table_parameters_at_runtime(context):
         checker.destroy_node()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'DEFECT nodes/ilc.py: a bad table.* override constructs without an error; every '
-    'trial record then fails to learn'))
 @pytest.mark.parametrize('what, overrides', [
     ('pressures [2, 1]', [_doubles('table.pressures_pa', [2.0, 1.0])]),
     ('rows 7 x NaN', [_doubles('table.rows', [math.nan] * 7)]),
 ])
-def test_defect_ilc_constructed_with_bad_table_does_not_fail(context, what, overrides):
+def test_ilc_constructed_with_bad_table_fails(context, what, overrides):
     """
     A bad table override must fail the ilc's construction.
 
-    Defect: ``Ilc(parameter_overrides=[table.pressures_pa = [2.0, 1.0]])`` (or ``table.rows
+    Was a defect (fixed): ``Ilc(parameter_overrides=[table.pressures_pa = [2.0, 1.0]])`` (or ``table.rows
     = 7 x NaN``) constructs without an error; the table is built only at the first trial
     record, which logs ``trial record not learned: pressures must be strictly increasing``
     (every record: nothing is ever learned). Expected: a clear exception at construction,
@@ -894,14 +889,11 @@ def test_defect_ilc_constructed_with_bad_table_does_not_fail(context, what, over
     assert raised is not None, 'ilc constructed with table %s' % what
 
 
-@pytest.mark.xfail(strict=True, raises=OSError, reason=(
-    'DEFECT nodes/ilc.py: table_file in a missing directory: FileNotFoundError out of '
-    'trial_callback kills the executor'))
-def test_defect_ilc_unwritable_table_file_crashes_the_executor(context, tmp_path):
+def test_ilc_survives_an_unwritable_table_file(context, tmp_path):
     """
     A ``table_file`` that cannot be written must not kill the ilc node.
 
-    Defect: ``table_file`` = a path in a missing directory is accepted at construction;
+    Was a defect (fixed): ``table_file`` = a path in a missing directory is accepted at construction;
     the first learned record raises FileNotFoundError out of ``trial_callback``
     (``_publish_table`` -> ``write_table_file`` is outside its ``try``), so the executor's
     spin raises and the ilc process dies, after having set and pushed the table and
@@ -931,19 +923,16 @@ def test_defect_ilc_unwritable_table_file_crashes_the_executor(context, tmp_path
         checker.destroy_node()
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'DEFECT nodes/controller.py: an inconsistent override constructs without an exception '
-    '(configure fails, the node stays unconfigured)'))
 @pytest.mark.parametrize('what, overrides', [
     ('pressure_window 0.2 s > hold_time 0.1 s', [_double('pressure_window', 0.2)]),
     ('dither_frequency_hz 9000 Hz >= Nyquist 8000 Hz',
      [_double('dither_frequency_hz', 9000.0)]),
 ])
-def test_defect_controller_constructed_inconsistent_does_not_fail(context, what, overrides):
+def test_controller_constructed_inconsistent_fails(context, what, overrides):
     """
     An inconsistent combination of controller overrides must fail the construction.
 
-    Defect: ``Controller(parameter_overrides=[pressure_window = 0.2 s])`` (> ``hold_time``
+    Was a defect (fixed): ``Controller(parameter_overrides=[pressure_window = 0.2 s])`` (> ``hold_time``
     0.1 s) or ``[dither_frequency_hz = 9000 Hz]`` (above Nyquist at 16 kHz) constructs
     without an exception: the autostart configure fails (``configure failed: ...``
     logged) and leaves an unconfigured node that answers nothing. Safe (no command is
@@ -963,14 +952,11 @@ def test_defect_controller_constructed_inconsistent_does_not_fail(context, what,
     assert raised is not None, 'controller constructed (%s) with %s' % (state, what)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'DEFECT nodes/controller.py: NaN valve/upstream_pressure gives a VALID trial at '
-    'dP_init 0 Pa'))
-def test_defect_controller_nan_upstream_pressure_gives_a_valid_trial(context):
+def test_controller_nan_upstream_pressure_makes_the_trial_invalid(context):
     """
     A trial whose upstream pressure was NaN throughout must not be a valid record.
 
-    Defect: ``pressure_callback`` keeps a NaN ``valve/upstream_pressure`` as is and
+    Was a defect (fixed): ``pressure_callback`` keeps a NaN ``valve/upstream_pressure`` as is and
     ``ControlLoop._start_trial`` computes ``dP_init = max(0.0, nan) = 0.0``: a trial whose
     pressure was never measured is recorded VALID at dP_init 0 Pa, and the ilc would learn
     it into the 0 Pa row. Expected: the non-finite pressure refused (counted, logged) and

@@ -126,11 +126,19 @@ def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliabi
 
 
 def _fds():
-    return len(os.listdir('/proc/self/fd'))
+    """Return the open file descriptors of this process as (number, target) pairs."""
+    fds = set()
+    for name in os.listdir('/proc/self/fd'):
+        try:
+            fds.add((name, os.readlink('/proc/self/fd/' + name)))
+        except OSError:     # the listing's own descriptor, closed meanwhile
+            pass
+    return fds
 
 
 def _threads():
-    return len(os.listdir('/proc/self/task'))
+    """Return the thread ids of this process (native threads: Python's and DDS's)."""
+    return set(os.listdir('/proc/self/task'))
 
 
 class LifecycleRig:
@@ -222,21 +230,26 @@ def test_100_lifecycle_cycles_leave_threads_and_fds_flat(context, reliability_fi
                 assert rig.change(node, Transition.TRANSITION_CLEANUP)
             assert rig.bridge.core is None and rig.controller.loop is None
         cycle(True)                               # warm up: first-use allocations
+        # What the cycles leave behind: threads and descriptors alive after them that were
+        # not before (earlier tests' threads may end meanwhile: not counted either way).
         fds, threads = _fds(), _threads()
         for j in range(100):
             cycle(j % 10 == 0)
             cycles += 1
+        time.sleep(0.2)
         fds_after, threads_after = _fds(), _threads()
+        new_threads, new_fds = threads_after - threads, fds_after - fds
         commands_unconfigured = rig.bridge.rejected_inactive
     finally:
         rig.close()
     reliability_figure(10, '100 lifecycle cycles of can_bridge and controller (change_state '
-                       'services)', 'threads %d -> %d, fds %d -> %d; command frames while '
-                       'inactive %d (of 11 probes; %d refused in all)'
-                       % (threads, threads_after, fds, fds_after, sent_inactive,
-                          commands_unconfigured), 'flat; 0 frames')
+                       'services)', 'threads %d -> %d (%d new left), fds %d -> %d (%d new '
+                       'left); command frames while inactive %d (of 11 probes; %d refused in '
+                       'all)' % (len(threads), len(threads_after), len(new_threads), len(fds),
+                                 len(fds_after), len(new_fds), sent_inactive,
+                                 commands_unconfigured), 'flat (0 new left); 0 frames')
     assert cycles == 100
-    assert threads_after == threads and fds_after == fds
+    assert not new_threads and not new_fds, (new_threads, new_fds)
     assert sent_inactive == 0
 
 

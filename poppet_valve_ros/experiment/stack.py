@@ -168,10 +168,16 @@ class RosBench:
         """Wait for the stack, enable the controller (and through it the valve)."""
         self.wait(self._valve_enable.service_is_ready, 60.0, 'service valve/enable')
         self.wait(self.controller_params.services_are_ready, 60.0, 'controller parameters')
-        time.sleep(0.5)  # the controller discovers valve/enable as well
-        response = self.call(self._enable, self._set_bool.Request(data=True), 'enable')
-        if not response.success or 'valve/enable requested' not in response.message:
-            raise StackError(f'controller/enable: {response.message}')
+        # The controller discovers valve/enable on its own (another process may take a
+        # while under load): until it has, its answer says so, and the call is repeated.
+        deadline = time.monotonic() + 60.0
+        while True:
+            response = self.call(self._enable, self._set_bool.Request(data=True), 'enable')
+            if response.success and 'valve/enable requested' in response.message:
+                break
+            if not response.success or time.monotonic() > deadline:
+                raise StackError(f'controller/enable: {response.message}')
+            time.sleep(0.2)
         self.wait(lambda: self._supply, 60.0, 'first supply/pressure sample')
 
     def set_supply(self, dp_pa):
@@ -296,8 +302,11 @@ def _node_parameters(config):
     ilc = {'patience': int(config.iterations) + 1, 'learning_gain': float(config.learning_gain),
            'table.pressures_pa': pressures, 'table.sample_rate_hz': rate,
            'current_limit': float(config.params.poppet.current_limit)}
-    # Lockstep: a command is never late, whatever the wall clock says.
-    bridge = {'tick_rate': rate, 'command_deadline': 1.0}
+    # Lockstep: a command is never late, whatever the wall clock says; and a host stall is
+    # no danger to a simulated poppet, so heartbeat loss (which latches the controller's
+    # safe state) waits as long as the valve's watchdog (EXPERIMENT_WATCHDOG_S).
+    bridge = {'tick_rate': rate, 'command_deadline': 1.0,
+              'valve_lost_timeout': EXPERIMENT_WATCHDOG_S}
     return controller, ilc, bridge
 
 

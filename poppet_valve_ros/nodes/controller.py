@@ -141,6 +141,8 @@ class Controller(LifecycleNode):
         self.bad_status = 0
         #: Upstream pressures refused (non-finite or negative).
         self.bad_pressure = 0
+        self._pressure_fault = None
+        self._good_pressures = 0
         self._status = None             # (stamp_ns, level, message, fields) of the last
         self._held = []                 # [record, end stamp [ns], wall deadline [s]]
         self._mode_sent = None
@@ -355,14 +357,18 @@ class Controller(LifecycleNode):
         """Keep the newest upstream absolute pressure [Pa]; refuse non-finite or negative."""
         value = msg.fluid_pressure
         if not (math.isfinite(value) and value >= 0.0):
+            # Refused; the trial now running, or the next one (whose dP_init averages this
+            # window), is invalid until a pressure window of good values has arrived.
             self.bad_pressure += 1
-            if self.loop is not None:
-                self.loop.mark_fault(f'upstream pressure {value!r} Pa refused')
+            self._pressure_fault = f'upstream pressure {value!r} Pa refused'
+            self._good_pressures = 0
             self.get_logger().warn(f'upstream pressure {value!r} Pa refused (not finite or '
                                    f'negative); keeping {self._pressure} Pa',
                                    throttle_duration_sec=1.0)
             return
         self._pressure = value
+        if self._pressure_fault is not None:
+            self._good_pressures += 1
 
     def state_callback(self, msg):
         """Answer one state sample with one command stamped like it (only while active)."""
@@ -376,6 +382,12 @@ class Controller(LifecycleNode):
             self._command_pub.publish(_messages.joint_state(stamp, 0.0, self._last_command))
             return
         loop = self.loop
+        if self._pressure_fault is not None:
+            if loop.phase is Phase.TRIAL:
+                loop.mark_fault(self._pressure_fault)
+            elif self._good_pressures >= self._values['pressure_window'] * \
+                    self._values['sample_rate_hz']:
+                self._pressure_fault = None
         if not math.isfinite(y):
             loop.mark_fault('non-finite position sample')
             u = 0.0 if loop.phase is Phase.DISABLED else self._last_command
