@@ -19,6 +19,10 @@ import signal
 import sys
 import time
 
+#: On SIGINT/SIGTERM the recorder keeps writing until no message came for this long [s]
+#: (what was in flight when the run ended), at most DRAIN_LIMIT_S.
+DRAIN_QUIET_S = 0.5
+DRAIN_LIMIT_S = 10.0
 #: Topic -> ROS type of everything the run records.
 TOPICS = {
     'valve/state': 'sensor_msgs/msg/JointState',
@@ -163,8 +167,10 @@ def record(path, topics=None):
     from rclpy.executors import ExternalShutdownException
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile
+    from rclpy.signals import SignalHandlerOptions
     topics = dict(TOPICS if topics is None else topics)
-    rclpy.init()
+    # No rclpy signal handler: SIGINT must not shut the context down before the drain.
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     recorder = McapRecorder(path, topics)
     node = rclpy.create_node('recorder')
     qos = QoSProfile(depth=1000)
@@ -179,13 +185,29 @@ def record(path, topics=None):
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        _drain(executor, recorder)
     finally:
         recorder.close()
         node.destroy_node()
         rclpy.try_shutdown()
     print('RECORDED ' + ' '.join(f'{t}={n}' for t, n in recorder.counts.items()), flush=True)
     return 0
+
+
+def _drain(executor, recorder, quiet_s=DRAIN_QUIET_S, limit_s=DRAIN_LIMIT_S):
+    """Write what is still in flight: spin until no message came for ``quiet_s``."""
+    deadline = time.monotonic() + limit_s
+    last, quiet_since = sum(recorder.counts.values()), time.monotonic()
+    while time.monotonic() < deadline:
+        try:
+            executor.spin_once(timeout_sec=0.02)
+        except Exception:       # the context went away: nothing more to write
+            return
+        total = sum(recorder.counts.values())
+        if total != last:
+            last, quiet_since = total, time.monotonic()
+        elif time.monotonic() - quiet_since >= quiet_s:
+            return
 
 
 def main(argv=None):
