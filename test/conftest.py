@@ -99,7 +99,10 @@ def pytest_runtest_makereport(item, call):
     outcomes = item.config.stash[_OUTCOMES]
     if report.failed or report.skipped or (report.when == 'call' and report.passed):
         if outcomes.get(item.nodeid) != 'failed':
-            outcomes[item.nodeid] = report.outcome
+            outcome_name = report.outcome
+            if hasattr(report, 'wasxfail'):
+                outcome_name = 'xfailed' if report.skipped else 'XPASS'
+            outcomes[item.nodeid] = outcome_name
 
 
 @pytest.fixture

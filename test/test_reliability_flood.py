@@ -69,8 +69,7 @@ class Flood:
         self.bus.shutdown()
 
 
-def test_flood_during_a_trial_marks_it_invalid_and_ilc_refuses(context, tmp_path,
-                                                                reliability_figure):
+def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_figure):
     """Baseline trial learned from; the flooded one has late commands and is refused."""
     p_mpa = 0.25
     stack = Stack(context, 2_000.0, supply_gauge_pa=p_mpa * 1e6, ilc=True, ilc_params=[

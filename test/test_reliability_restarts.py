@@ -349,14 +349,16 @@ def test_reboot_resynchronises(reboot, reliability_figure):
         detect_ms = first_ms - 1e3 * (run['t_detect'] - run['t_boot'])
     if run['t_active'] is not None:
         active_ms = 1e3 * (run['t_active'] - run['t_reset'])
-    unsafe = [c for c in before if c['frame'].mode.name == 'ENABLE' or c['frame'].current_a]
+    # ENABLE is what could drive the coil; in DISABLE the firmware applies its safe current
+    # whatever current the frame carries (the controller's last one, until its latch).
+    unsafe = [c for c in before if c['frame'].mode.name == 'ENABLE']
     enabled = [c for c in after if c['frame'].mode.name == 'ENABLE']
     text = (lambda ms: 'never' if ms is None else '%.0f ms' % ms)
     reliability_figure(
         ISSUE_TEST, 'emulator reboots mid-run: resynchronised',
         '%d new samples published after detection; first command applied by the new firmware '
-        'sent %s after its boot (%s after detection); %d applied before the reset (%d ENABLE or '
-        'not 0 A), valve %s until controller/reset_fault; ACTIVE %s after reset + enable, '
+        'sent %s after its boot (%s after detection); %d applied before the reset (%d ENABLE), '
+        'valve %s until controller/reset_fault; ACTIVE %s after reset + enable, '
         '%d ENABLE commands applied, %d watchdog trips (%d of %d ticks overran)'
         % (len(published), text(first_ms), text(detect_ms), len(before), len(unsafe),
            run['state_before_reset'].name, text(active_ms), len(enabled), run['new_trips'],
@@ -371,10 +373,6 @@ def test_reboot_resynchronises(reboot, reliability_figure):
     assert run['new_state'] is FirmwareState.ACTIVE and run['new_trips'] == 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'bridge bug: BridgeCore keeps _answered_tick of the old boot across a reboot, so every '
-    'command answering a new sample is rejected as superseded until the new ticks overtake '
-    'the old boot\'s (poppet_valve_ros/bridge/core.py, not ours to edit)'))
 def test_reboot_is_answered_at_once(reboot, reliability_figure):
     """The first command the new firmware applies answers one of its first new samples."""
     run = reboot

@@ -830,7 +830,8 @@ def test_ilc_refuses_bad_table_parameters_at_runtime(context):
     """
     The ilc must refuse a broken ``table.*`` at run time, as the controller does.
 
-    Was a defect (fixed): the ilc node has no on-set-parameters callback. ``table.pressures_pa = [3.0,
+    Fixed defect, it was:
+    the ilc node has no on-set-parameters callback. ``table.pressures_pa = [3.0,
     1.0]`` (not increasing) and ``table.rows = [nan, 1.0]`` set through its parameter
     service answer ``successful=True`` and the parameters then read the bad values, while
     the learner keeps the table it built (the parameters no longer say what it uses).
@@ -871,7 +872,8 @@ def test_ilc_constructed_with_bad_table_fails(context, what, overrides):
     """
     A bad table override must fail the ilc's construction.
 
-    Was a defect (fixed): ``Ilc(parameter_overrides=[table.pressures_pa = [2.0, 1.0]])`` (or ``table.rows
+    Fixed defect, it was:
+    ``Ilc(parameter_overrides=[table.pressures_pa = [2.0, 1.0]])`` (or ``table.rows
     = 7 x NaN``) constructs without an error; the table is built only at the first trial
     record, which logs ``trial record not learned: pressures must be strictly increasing``
     (every record: nothing is ever learned). Expected: a clear exception at construction,
@@ -893,7 +895,8 @@ def test_ilc_survives_an_unwritable_table_file(context, tmp_path):
     """
     A ``table_file`` that cannot be written must not kill the ilc node.
 
-    Was a defect (fixed): ``table_file`` = a path in a missing directory is accepted at construction;
+    Fixed defect, it was:
+    ``table_file`` = a path in a missing directory is accepted at construction;
     the first learned record raises FileNotFoundError out of ``trial_callback``
     (``_publish_table`` -> ``write_table_file`` is outside its ``try``), so the executor's
     spin raises and the ilc process dies, after having set and pushed the table and
@@ -932,7 +935,8 @@ def test_controller_constructed_inconsistent_fails(context, what, overrides):
     """
     An inconsistent combination of controller overrides must fail the construction.
 
-    Was a defect (fixed): ``Controller(parameter_overrides=[pressure_window = 0.2 s])`` (> ``hold_time``
+    Fixed defect, it was:
+    ``Controller(parameter_overrides=[pressure_window = 0.2 s])`` (> ``hold_time``
     0.1 s) or ``[dither_frequency_hz = 9000 Hz]`` (above Nyquist at 16 kHz) constructs
     without an exception: the autostart configure fails (``configure failed: ...``
     logged) and leaves an unconfigured node that answers nothing. Safe (no command is
@@ -956,7 +960,8 @@ def test_controller_nan_upstream_pressure_makes_the_trial_invalid(context):
     """
     A trial whose upstream pressure was NaN throughout must not be a valid record.
 
-    Was a defect (fixed): ``pressure_callback`` keeps a NaN ``valve/upstream_pressure`` as is and
+    Fixed defect, it was:
+    ``pressure_callback`` keeps a NaN ``valve/upstream_pressure`` as is and
     ``ControlLoop._start_trial`` computes ``dP_init = max(0.0, nan) = 0.0``: a trial whose
     pressure was never measured is recorded VALID at dP_init 0 Pa, and the ilc would learn
     it into the 0 Pa row. Expected: the non-finite pressure refused (counted, logged) and

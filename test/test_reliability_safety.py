@@ -80,6 +80,7 @@ def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliabi
             assert wait_for(lambda: stack.firmware.state.name == 'ACTIVE', 10.0)
             # Nothing is declared lost before the first heartbeat: wait for one.
             assert wait_for(lambda: stack.bridge.core.valve.status == 'alive', 5.0)
+            assert wait_for(lambda: stack.controller._status[3]['liveness'] == 'alive', 5.0)
             losses = stack.bridge.core.valve.losses
             n_modes = len(modes)
             stack.firmware.heartbeats_enabled = False
@@ -100,6 +101,7 @@ def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliabi
             # Latched: enable is refused until reset, even once heartbeats are back.
             stack.firmware.heartbeats_enabled = True
             assert wait_for(lambda: stack.bridge.core.valve.status == 'alive', 5.0)
+            assert wait_for(lambda: stack.controller._status[3]['liveness'] == 'alive', 5.0)
             answer = stack.call(SetBool, 'controller/enable', SetBool.Request(data=True))
             refused.append(not answer.success and 'reset_fault' in answer.message)
             assert stack.call(Trigger, 'controller/reset_fault', Trigger.Request()).success

@@ -267,7 +267,8 @@ class BridgeCore:
         self._pending_mode = None
         # An explicit ENABLE after a watchdog trip: re-arm DISABLE until the trip clears.
         self._rearming = False
-        self._answered_tick = None
+        self._answered_tick = None      # (boot generation, tick) of the newest command sent
+        self._generation = 0            # + 1 at each valve reboot (reader thread)
         self._state_tick = None
         self._pressure_tick = None
         self._pressure_stamp = None
@@ -384,17 +385,25 @@ class BridgeCore:
         name = 'valve %d' % frame.node_id if monitor is self.valve \
             else 'regulator %d' % frame.node_id
         if what == 'rebooted' and monitor is self.valve:
-            # Ticks restart with the firmware: forget them, so new samples are not "old".
+            # Ticks restart with the firmware: forget them, so new samples are not "old"
+            # and the newest answered tick of the old boot does not supersede new ones; and
+            # a rebooted valve is never re-enabled by commands that were meant for the old
+            # boot: DISABLE until the next explicit ENABLE (valve/enable).
+            self._generation += 1
             self._state_tick = None
             self._pressure_tick = None
             self.stamps.clear()
             self.velocity.reset()
+            self.mode = ValveMode.DISABLE
+            self._rearming = False
         if what is None:
             return None
         state = FirmwareState(frame.state).name
         level = 'warn' if what == 'rebooted' else 'info'
-        return Event(level, '%s heartbeat %s: state %s, boot_id %d'
-                     % (name, what, state, frame.boot_id))
+        note = '; commands DISABLE until valve/enable' \
+            if what == 'rebooted' and monitor is self.valve else ''
+        return Event(level, '%s heartbeat %s: state %s, boot_id %d%s'
+                     % (name, what, state, frame.boot_id, note))
 
     def poll(self, now):
         """
@@ -509,9 +518,12 @@ class BridgeCore:
         if age > self.command_deadline:
             raise CommandRejected('late', 'sample of tick %d is %.3g ms old, deadline %.3g ms'
                                   % (tick, age * 1e3, self.command_deadline * 1e3))
-        if self._answered_tick is not None and tick_delta(tick, self._answered_tick) <= 0:
+        generation = self._generation
+        answered = self._answered_tick
+        if answered is not None and answered[0] == generation and \
+                tick_delta(tick, answered[1]) <= 0:
             raise CommandRejected('superseded', 'tick %d already answered (newest answered '
-                                  '%d)' % (tick, self._answered_tick))
+                                  '%d)' % (tick, answered[1]))
         mode = self.mode
         if self._pending_mode is not None:
             mode, current_a = self._pending_mode, 0.0
@@ -521,7 +533,7 @@ class BridgeCore:
             raise CommandRejected('out_of_range' if exc.cause == 'out_of_range'
                                   else 'not_finite', str(exc)) from None
         self._pending_mode = None
-        self._answered_tick = tick
+        self._answered_tick = (generation, tick)
         return arbitration_id, data, tick, age
 
     def request_mode(self, mode):

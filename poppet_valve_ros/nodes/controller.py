@@ -145,6 +145,7 @@ class Controller(LifecycleNode):
         self._good_pressures = 0
         self._status = None             # (stamp_ns, level, message, fields) of the last
         self._held = []                 # [record, end stamp [ns], wall deadline [s]]
+        self._futures = set()           # service calls in flight
         self._mode_sent = None
         self._pressure = values['ambient_pressure_pa']
         self._last_stamp = None
@@ -441,6 +442,9 @@ class Controller(LifecycleNode):
         if fields['bus_state'] in ('bus_off', 'gone') and before['bus_state'] != \
                 fields['bus_state']:
             faults.append(f'CAN bus {fields["bus_state"]}')
+        if fields['boot_id'] != before['boot_id']:     # -1: a bridge that has not heard it
+            faults.append(f'valve status restarted (boot_id {before["boot_id"]} -> '
+                          f'{fields["boot_id"]}: valve or bridge restarted)')
         for fault in faults:
             self.loop.mark_fault(fault)
             for held in self._held:
@@ -451,9 +455,11 @@ class Controller(LifecycleNode):
         if fields['liveness'] == 'lost' and before['liveness'] != 'lost':
             reason = message
         elif fields['firmware_state'] in ('SAFE', 'FAULT') and \
-                before['firmware_state'] == 'ACTIVE':
-            reason = f'valve left ACTIVE for {fields["firmware_state"]} ' \
-                     f'(fault {fields["fault_code"]})'
+                before['firmware_state'] not in ('SAFE', 'FAULT'):
+            # From ACTIVE, or from UNKNOWN (a restarted bridge's first heartbeat); enabling
+            # a valve already in SAFE is the bridge's re-arm, no transition here.
+            reason = f'valve in {fields["firmware_state"]} (fault {fields["fault_code"]}, ' \
+                     f'was {before["firmware_state"]})'
         elif fields['reboots'] > before['reboots']:
             reason = f'valve rebooted (boot_id {fields["boot_id"]})'
         if reason is not None and enabled and self.safe_reason is None:
@@ -467,8 +473,13 @@ class Controller(LifecycleNode):
                                 f'controller/reset_fault')
         self._stop_loop(f'safe state: {reason}')
         if self._valve_enable.service_is_ready():
-            self._valve_enable.call_async(SetBool.Request(data=False))
+            self._keep(self._valve_enable.call_async(SetBool.Request(data=False)))
         self._publish_mode()
+
+    def _keep(self, future):
+        """Hold a service future until it is done (its response must find it alive)."""
+        self._futures.add(future)
+        future.add_done_callback(self._futures.discard)
 
     def _finish(self, record, end_stamp_ns):
         """Publish a finished trial, or hold it until the valve status covers its end."""
@@ -506,7 +517,7 @@ class Controller(LifecycleNode):
         self.safe_reason = None
         note = ''
         if self._valve_reset.service_is_ready():
-            self._valve_reset.call_async(Trigger.Request())
+            self._keep(self._valve_reset.call_async(Trigger.Request()))
             note = '; valve/reset_fault requested'
         response.success = True
         response.message = (f'safe state cleared (was: {was})' if was else 'no safe state') \
@@ -555,6 +566,7 @@ class Controller(LifecycleNode):
         if self._valve_enable.service_is_ready():
             future = self._valve_enable.call_async(SetBool.Request(data=request.data))
             future.add_done_callback(self._valve_enable_done)
+            self._keep(future)
             note = '; valve/enable requested'
         else:
             note = '; no valve/enable service'
