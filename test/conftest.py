@@ -24,6 +24,17 @@ VCAN_CHANNEL = 'vcan0'
 _IFF_UP = 0x1
 
 
+def pytest_collection_modifyitems(config, items):
+    """
+    Run the linter tests first, the rest in their order.
+
+    flake8 checks files in a pool of forked worker processes; a fork of a process whose
+    DDS and reader threads run (after the first rclpy test) can deadlock in the child, and
+    it did (a hung test_flake8). Before any rclpy test the process has one thread.
+    """
+    items.sort(key=lambda item: item.get_closest_marker('linter') is None)
+
+
 @pytest.fixture(autouse=True)
 def _linters_run_in_package_root(request, monkeypatch):
     """Run the ament linter tests from the package root, wherever pytest was started."""
