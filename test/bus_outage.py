@@ -102,8 +102,11 @@ def run(args):
     valve_bus = can.Bus(interface=args.interface, channel=args.channel)
     listener = can.Bus(interface=args.interface, channel=args.channel)
     recorder = Recorder(listener)
+    # Watchdog 1 s: it trips within the outage, and no host stall of a loaded machine trips
+    # it after the recovery (the default 0.2 s did once, in a full test run).
     firmware = ValveFirmware(valve_bus, FirmwareConfig(
-        rate_hz=RATE_HZ, seed=3, initial_position_m=paper_reference(RATE_HZ).start))
+        rate_hz=RATE_HZ, seed=3, watchdog_s=1.0,
+        initial_position_m=paper_reference(RATE_HZ).start))
     bridge = CanBridge(context=context, parameter_overrides=[
         Parameter('can_interface', value=args.interface),
         Parameter('can_channel', value=args.channel), Parameter('tick_rate', value=RATE_HZ),

@@ -40,8 +40,12 @@ def test_lockstep_loop_closed_by_an_echo_subscriber(context):
         future = client.call_async(SetBool.Request(data=True))
         assert wait_for(future.done, 3.0) and future.result().success
         assert wait_for(lambda: h.states and h.bridge.core.last_state.enabled, 5.0)
+        # Answers in flight at the enable transition (the idle pace accepted an older tick,
+        # the answer to the newer one then comes late) and idle ticks may go stale: not
+        # counted; from here on, in lockstep, none may.
+        time.sleep(0.1)
         start = len(h.states)
-        rejects_before = firmware.rejects()  # idle ticks (1 kHz clock) may go stale: not counted
+        rejects_before = firmware.rejects()
         started = time.monotonic()
         assert wait_for(lambda: len(h.states) >= start + TICKS, 60.0), len(h.states) - start
         elapsed = time.monotonic() - started

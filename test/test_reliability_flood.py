@@ -92,7 +92,8 @@ def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_fi
         late_before = bridge.core.cmd_rejected['late']
         n = len(stack.rmse_mm)
         assert stack.call(Trigger, 'controller/start_trial', Trigger.Request()).success
-        assert wait_for(lambda: stack.controller.loop.trial_sample >= 0, 30.0), 'no trial'
+        assert wait_for(lambda: stack.controller.loop.trial_sample >= 0, 30.0), (
+            'no trial; safe state: %s' % stack.controller.safe_reason)
         flood.start()
         assert wait_for(lambda: len(stack.rmse_mm) > n, 120.0, 0.02), 'no trial finished'
         flood.stop()
@@ -104,6 +105,8 @@ def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_fi
     finally:
         if flood is not None and flood.thread.is_alive():
             flood.stop()
+        elif flood is not None:
+            flood.bus.shutdown()
         stack.close()
     reliability_figure(
         11, 'flood of higher-priority frames during a trial (virtual bus, deadline %.0f ms)'

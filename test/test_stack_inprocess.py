@@ -49,11 +49,14 @@ class Stack:
     """Emulator thread, bridge, controller, ilc and a checker node in one process."""
 
     def __init__(self, context, rate_hz, seed=SEED, supply_gauge_pa=0.0, ilc=False,
-                 controller_params=(), ilc_params=()):
+                 controller_params=(), ilc_params=(), watchdog_s=1.0):
         self.channel = 'stack_%s' % uuid.uuid4().hex[:8]
         self.bus = can.Bus(interface='virtual', channel=self.channel)
+        # watchdog_s: lockstep waits for every command, and a stall of a loaded machine
+        # must not trip the valve into SAFE (which latches the controller's safe state).
         self.firmware = ValveFirmware(self.bus, FirmwareConfig(
             rate_hz=rate_hz, seed=seed, initial_supply_pa=AMBIENT_PA + supply_gauge_pa,
+            watchdog_s=watchdog_s,
             initial_position_m=paper_reference(rate_hz).start))
         self.nodes = [CanBridge(context=context, parameter_overrides=[
             Parameter('can_channel', value=self.channel),
