@@ -61,6 +61,16 @@ def check_unclosed_virtual_channel():
 
 
 @pytest.fixture
+def context():
+    """Yield an rclpy context of one test (initialised, shut down afterwards)."""
+    import rclpy   # here, not at the top: the ROS environment above comes first
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
 def netns():
     """
     Yield an open :class:`~poppet_valve_ros.launcher.NetNamespace`, closed afterwards.

@@ -7,7 +7,6 @@ import can
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 import pytest
-import rclpy
 
 from std_srvs.srv import SetBool  # noqa: I100 (ROS messages last)
 from test_can_bridge import Harness  # noqa: I100 (test helper)
@@ -16,14 +15,6 @@ from test_can_bridge import wait_for
 pytestmark = pytest.mark.ros
 #: Ticks the lockstep loop is closed for.
 TICKS = 300
-
-
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 def test_lockstep_loop_closed_by_an_echo_subscriber(context):

@@ -33,14 +33,6 @@ DEADLINE_S = 0.02
 FLOOD_IDS = tuple(base + 0x10 for base in (0x000, 0x080, 0x100))
 
 
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 class Flood:
     """A thread sending 8-byte frames at :data:`FLOOD_IDS` as fast as it can."""
 

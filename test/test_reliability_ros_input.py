@@ -327,15 +327,6 @@ class Rig:
 
 
 @pytest.fixture
-def context():
-    """Yield an rclpy context of one test."""
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
-@pytest.fixture
 def rig(context):
     """Yield a started :class:`Rig`, closed afterwards."""
     made = Rig(context)

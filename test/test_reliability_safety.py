@@ -53,14 +53,6 @@ DETECT_MARGIN = 0.1
 SAFE_MARGIN = 0.25
 
 
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliability_figure):
     """Heartbeats stop (samples go on): valve lost, controller safe at 0 A, reset resumes."""
     stack = Stack(context, 2_000.0)

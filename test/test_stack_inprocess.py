@@ -125,14 +125,6 @@ class Stack:
         self.bus.shutdown()
 
 
-@pytest.fixture
-def context():
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 @pytest.mark.slow
 def test_trial_through_bridge_at_16khz_matches_offline(context):
     """One feedback-only trial at 16 kHz through emulator, CAN, bridge and DDS."""

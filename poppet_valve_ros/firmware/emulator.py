@@ -32,9 +32,11 @@ Timing rules.
   While not ACTIVE the firmware does not wait forever: it advances with the safe current
   after ``1 / idle_rate_hz`` of wall clock (default min(rate, 1 kHz)), or at once when the
   host answers, so pressures keep evolving and the host sees fresh states; a command then
-  may name one of the last ``max_age_ticks`` ticks (a host slower than the idle pace still
-  gets its DISABLE, ENABLE or RESET_FAULT through). ACTIVE ticks advance only when
-  answered, and a command naming any other tick than the newest is rejected as stale.
+  may name a tick of the last ``IDLE_ACCEPT_S`` (0.1 s) of idle pace, so that a host slower
+  than the idle pace still gets its DISABLE, ENABLE or RESET_FAULT through (a command for
+  an older tick than the newest sets the mode only; the next tick gets the safe current).
+  ACTIVE ticks advance only when answered, and a command naming any other tick than the
+  newest is rejected as stale.
 - Realtime: the physics advances one tick every ``1 / rate_hz`` of wall clock, whatever the
   host does; the newest valid command is held. A command is accepted if it names a tick
   at most ``max_age_ticks`` older than the newest sample sent and not older than the command
@@ -96,6 +98,9 @@ DEFAULT_RATE_HZ = {LOCKSTEP: 16_000.0, REALTIME: 1_000.0}
 DEFAULT_WATCHDOG_S = {LOCKSTEP: 0.2, REALTIME: 0.05}
 #: Upper bound of the default lockstep pace while not ACTIVE [ticks per wall-clock s].
 DEFAULT_IDLE_RATE_HZ = 1_000.0
+#: Lockstep while not ACTIVE: oldest answered sample still taken for its mode [s of idle
+#: pace] (a host slower than the idle pace must still get DISABLE/ENABLE/RESET through).
+IDLE_ACCEPT_S = 0.1
 #: Default lockstep resend interval of an unanswered sample [s].
 DEFAULT_RETRY_S = 0.005
 #: Default largest age of an accepted realtime command [ticks].
@@ -292,6 +297,8 @@ class ValveFirmware:
         self.rate_hz = float(cfg.rate_hz or DEFAULT_RATE_HZ[cfg.mode])
         self.watchdog_s = float(cfg.watchdog_s or DEFAULT_WATCHDOG_S[cfg.mode])
         self.idle_rate_hz = float(cfg.idle_rate_hz or min(self.rate_hz, DEFAULT_IDLE_RATE_HZ))
+        self._idle_accept_ticks = max(cfg.max_age_ticks,
+                                      int(round(IDLE_ACCEPT_S * self.idle_rate_hz)))
         self.protocol = ValveProtocol(cfg.node_id, cfg.dbc_path,
                                       supply_node_id=cfg.supply_node_id,
                                       e2e_timeouts_s={'VALVE_COMMAND': self.watchdog_s})
@@ -629,9 +636,10 @@ class ValveFirmware:
             fresh = command.tick == tick and self._answer is None
         elif self.config.mode == LOCKSTEP:
             # Idle pace: the firmware did not wait for this answer, so a host slower than
-            # the idle pace answers an older tick; within max_age_ticks it still counts.
+            # the idle pace answers an older tick; within IDLE_ACCEPT_S it still counts for
+            # its mode (an older one's current is not applied: the safe current instead).
             age = tick_delta(tick, command.tick)
-            fresh = 0 <= age <= self.config.max_age_ticks and self._answer is None
+            fresh = 0 <= age <= self._idle_accept_ticks and self._answer is None
         else:
             age = tick_delta(tick, command.tick)
             fresh = 0 <= age <= self.config.max_age_ticks and (
@@ -643,7 +651,7 @@ class ValveFirmware:
         self._t_last_valid = now
         current = self._apply_mode(command, now)
         if self.config.mode == LOCKSTEP:
-            self._answer = current
+            self._answer = current if command.tick == tick else self.safe_current_a
         else:
             self._held_current = current
             self._held_tick = command.tick
