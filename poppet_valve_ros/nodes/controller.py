@@ -432,10 +432,11 @@ class Controller(LifecycleNode):
             return
         p_stamp, _, _, before = previous
         faults = []
+        # The bridge's own counts, exact and at once. The firmware's (stale commands,
+        # watchdog trips) come through the multiplexed heartbeat about a second late, so
+        # they would judge the wrong trial; a trip shows at once as the SAFE state anyway.
         for name, text in (('lost_samples', 'state samples lost on the bus'),
-                           ('late_commands', 'commands too late to send'),
-                           ('stale_commands', 'commands rejected as stale by the valve'),
-                           ('watchdog_trips', 'valve watchdog trips')):
+                           ('late_commands', 'commands too late to send')):
             grew = fields[name] - before[name]
             if grew > 0 and fields['boot_id'] == before['boot_id']:
                 faults.append(f'{grew} {text}')
