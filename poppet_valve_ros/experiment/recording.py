@@ -19,8 +19,8 @@ import signal
 import sys
 import time
 
-#: On SIGINT/SIGTERM the recorder keeps writing until no message came for this long [s]
-#: (what was in flight when the run ended), at most DRAIN_LIMIT_S.
+#: On SIGTERM the recorder keeps writing until no message came for this long [s] (what was
+#: in flight when the run ended), at most DRAIN_LIMIT_S; SIGINT stops it at once.
 DRAIN_QUIET_S = 0.5
 DRAIN_LIMIT_S = 10.0
 #: Topic -> ROS type of everything the run records.
@@ -167,10 +167,8 @@ def record(path, topics=None):
     from rclpy.executors import ExternalShutdownException
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile
-    from rclpy.signals import SignalHandlerOptions
     topics = dict(TOPICS if topics is None else topics)
-    # No rclpy signal handler: SIGINT must not shut the context down before the drain.
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init()
     recorder = McapRecorder(path, topics)
     node = rclpy.create_node('recorder')
     qos = QoSProfile(depth=1000)
@@ -184,8 +182,10 @@ def record(path, topics=None):
     try:
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:       # SIGTERM (the experiment's stop): context still up
         _drain(executor, recorder)
+    except ExternalShutdownException:   # SIGINT: rclpy shut the context down
+        pass
     finally:
         recorder.close()
         node.destroy_node()

@@ -82,11 +82,11 @@ def _start_recorder(path):
 
 
 def _stop_recorder(proc):
-    """Stop the recorder (SIGINT) and return its message counts per topic."""
+    """Stop the recorder (SIGTERM: it drains what is in flight) and return its counts."""
     import subprocess
     if proc is None:
         return None
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)
     try:
         out, _ = proc.communicate(timeout=30.0)
     except subprocess.TimeoutExpired:
