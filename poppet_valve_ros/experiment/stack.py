@@ -168,6 +168,13 @@ class RosBench:
         """Wait for the stack, enable the controller (and through it the valve)."""
         self.wait(self._valve_enable.service_is_ready, 60.0, 'service valve/enable')
         self.wait(self.controller_params.services_are_ready, 60.0, 'controller parameters')
+        # An MCAP recorder (a node named 'recorder') must hear the first trial too: wait
+        # until its subscription shows in the graph, then let matching settle.
+        if 'recorder' in self.node.get_node_names():
+            self.wait(lambda: any(info.node_name == 'recorder' for info in
+                                  self.node.get_subscriptions_info_by_topic(
+                                      '/controller/trial')), 30.0, 'recorder subscription')
+        time.sleep(0.5)
         # The controller discovers valve/enable on its own (another process may take a
         # while under load): until it has, its answer says so, and the call is repeated.
         deadline = time.monotonic() + 60.0
