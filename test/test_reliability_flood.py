@@ -5,11 +5,11 @@ The whole stack runs in one process (:class:`test_stack_inprocess.Stack`: emulat
 can_bridge, controller and ilc over a python-can ``virtual`` channel, lockstep at 2 kHz),
 with a bridge command deadline of 20 ms. A baseline trial runs undisturbed; during the next
 trial a thread floods the channel with frames at identifiers below every valve frame's
-(higher CAN priority; node 0x10, which nobody serves) as fast as it can send. A ``virtual``
-bus has no arbitration, so the flood delays the valve's frames the way it can here: they
-queue behind it in every receiver. The bridge counts the commands whose sample was older
-than the deadline (``late``), the controller marks the trial invalid from ``valve/status``,
-and the ilc node refuses to learn from it.
+(higher CAN priority; node 0x10, which nobody serves) as fast as it can send, for at most
+1 s. A ``virtual`` bus has no arbitration, so the flood delays the valve's frames the way
+it can here: they queue behind it in every receiver. The bridge counts the commands whose
+sample was older than the deadline (``late``), the controller marks the trial invalid from
+``valve/status``, and the ilc node refuses to learn from it.
 """
 
 import threading
@@ -29,6 +29,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.reliability, pytest.mark.slow]
 
 #: Bridge command deadline of this test [s].
 DEADLINE_S = 0.02
+#: Longest flood [s] (it stops earlier if the trial ends).
+FLOOD_S = 1.0
 #: Identifiers of the flood: function codes 0x000..0x100 of node 0x10 (all below 0x181).
 FLOOD_IDS = tuple(base + 0x10 for base in (0x000, 0x080, 0x100))
 
@@ -87,8 +89,10 @@ def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_fi
         assert wait_for(lambda: stack.controller.loop.trial_sample >= 0, 30.0), (
             'no trial; safe state: %s' % stack.controller.safe_reason)
         flood.start()
-        assert wait_for(lambda: len(stack.rmse_mm) > n, 120.0, 0.02), 'no trial finished'
+        # At most FLOOD_S of flood: an endless one can starve the lockstep loop for good.
+        wait_for(lambda: len(stack.rmse_mm) > n, FLOOD_S, 0.02)
         flood.stop()
+        assert wait_for(lambda: len(stack.rmse_mm) > n, 120.0, 0.02), 'no trial finished'
         assert wait_for(lambda: len(ilc.outcomes) == 2, 10.0)
         flooded = ilc.outcomes[1]
         late = bridge.core.cmd_rejected['late'] - late_before
