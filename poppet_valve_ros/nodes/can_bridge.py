@@ -346,8 +346,7 @@ class CanBridge(LifecycleNode):
                 core.bus_state.gone()
         now = time.monotonic()
         if msg is not None and not msg.is_error_frame:
-            supervisor.mark_healthy()
-            core.bus_state.on_traffic(now)
+            supervisor.mark_healthy()       # bus-state timing: core.bus_state.poll below
         if msg is not None:
             clock_ns = clock.now().nanoseconds
             stamp = frame_stamp_ns(msg.timestamp, clock_ns)
