@@ -226,8 +226,8 @@ def bench_stack_in_process(seconds):
     from poppet_valve_ros.firmware.emulator import FirmwareConfig
     from poppet_valve_ros.firmware.emulator import ValveFirmware
     from poppet_valve_ros.nodes.can_bridge import CanBridge
+    from poppet_valve_ros.nodes._runner import make_executor
     from poppet_valve_ros.nodes.controller import Controller
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     channel = 'bench_%s' % uuid.uuid4().hex[:8]
     bus = can.Bus(interface='virtual', channel=channel)
@@ -237,7 +237,7 @@ def bench_stack_in_process(seconds):
                                             Parameter('command_deadline', value=1.0)])
     controller = Controller(parameter_overrides=[Parameter('auto_repeat', value=True)])
     helper = rclpy.create_node('bench_helper')
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     for node in (bridge, controller, helper):
         executor.add_node(node)
     emulator.start()

@@ -1,5 +1,6 @@
 """Hermetic test harness: ROS network hygiene, network namespaces, vcan, leak checks."""
 
+import gc
 import os
 import sys
 import time
@@ -67,6 +68,10 @@ def context():
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     yield ctx
+    # rclpy objects the test left in reference cycles (a traceback holding a node) are
+    # finalised now, while their context lives; a node finalised by a later collection,
+    # after the shutdown, made Fast DDS spin with the GIL held.
+    gc.collect()
     rclpy.try_shutdown(context=ctx)
 
 

@@ -46,6 +46,7 @@ from poppet_valve_ros.can_codec import ValvePressure
 from poppet_valve_ros.can_codec import ValveProtocol
 from poppet_valve_ros.can_codec import ValveState
 from poppet_valve_ros.can_codec.errors import DECODE_CAUSES
+from poppet_valve_ros.tick_timing import TickGaps
 
 #: Causes of a rejected received frame beyond the codec's :data:`DECODE_CAUSES`:
 #: ``not_newer`` a VALID sample whose tick is not newer than the last published one;
@@ -256,6 +257,10 @@ class BridgeCore:
         #: VALVE_STATE samples missing in the tick sequence (reader thread).
         self.lost_samples = 0
         self.latency = LatencyStats()
+        #: Gaps between consecutive VALVE_STATE samples received (reader thread) and
+        #: between consecutive commands sent (executor thread) [s]: the host's stalls.
+        self.state_gaps = TickGaps()
+        self.command_gaps = TickGaps()
         self.stamps = StampTickMap(config.stamp_map_size)
         self.velocity = VelocityFilter(config.tick_rate, config.velocity_cutoff)
         self.valve = NodeLiveness(config.valve_lost_timeout)
@@ -367,6 +372,7 @@ class BridgeCore:
             self.lost_samples += step - 1
         self._state_tick = frame.tick
         self.last_state = frame
+        self.state_gaps.tick(now)
         if self._rearming:
             if not frame.watchdog_tripped:
                 self._rearming = False
@@ -534,6 +540,7 @@ class BridgeCore:
                                   else 'not_finite', str(exc)) from None
         self._pending_mode = None
         self._answered_tick = (generation, tick)
+        self.command_gaps.tick(now)
         return arbitration_id, data, tick, age
 
     def request_mode(self, mode):
@@ -639,8 +646,8 @@ class BridgeCore:
         -------
         dict of str to dict
             Sections ``frames``, ``rejected``, ``commands``, ``bus errors``, ``bus state``,
-            ``e2e``, ``latency``, ``valve``, ``regulator``: each a dict of str to a plain
-            value.
+            ``e2e``, ``latency``, ``tick gaps``, ``valve``, ``regulator``: each a dict of
+            str to a plain value.
 
         """
         e2e = {}
@@ -679,6 +686,9 @@ class BridgeCore:
             'latency': {'count': latency['count'],
                         'median_us': _us(latency['median_s']),
                         'p99_us': _us(latency['p99_s']), 'max_us': _us(latency['max_s'])},
+            'tick gaps': dict(
+                {'state %s' % k: v for k, v in self.state_gaps.summary().items()},
+                **{'command %s' % k: v for k, v in self.command_gaps.summary().items()}),
             'valve': valve,
             'regulator': self._liveness_section(self.supply, now),
         }

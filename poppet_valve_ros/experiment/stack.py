@@ -15,7 +15,8 @@ its learning through ROS:
   parameter per trial (the last trial at each pressure is not learned from, as offline)
   and waits until the controller accepted the table the ilc node pushed.
 - :class:`EmbeddedStack`: emulator thread, can_bridge, controller, ilc and driver in one
-  process over python-can ``virtual`` (DDS between the nodes, one SingleThreadedExecutor);
+  process over python-can ``virtual`` (DDS between the nodes; the loop's nodes on an
+  EventsExecutor, the driver on a SingleThreadedExecutor of its own);
   :class:`ProcessStack`: valve_sim, can_bridge, controller and ilc each a process of its own
   (:func:`~poppet_valve_ros.launcher.spawn_ros_process`), the driver in this one.
 """
@@ -327,7 +328,8 @@ class EmbeddedStack:
     Emulator thread, can_bridge, controller, ilc and the driver node in one process.
 
     Over a python-can ``virtual`` channel of its own; the nodes talk DDS. One
-    SingleThreadedExecutor thread serves every node (EventsExecutor deadlocks here).
+    EventsExecutor thread serves can_bridge, controller and ilc, a SingleThreadedExecutor
+    thread the driver node.
     Use as a context manager; :meth:`close` stops everything and is safe to call twice.
 
     Parameters
@@ -342,7 +344,8 @@ class EmbeddedStack:
     def __init__(self, config):
         self.config = config
         self._closed = False
-        self.context = self.executor = self.bus = self.firmware = None
+        self.context = self.executor = self._driver_executor = self.bus = None
+        self.firmware = None
         self.nodes, self._threads = [], []
 
     def __enter__(self):
@@ -360,6 +363,7 @@ class EmbeddedStack:
         from poppet_valve_ros.firmware.emulator import ValveFirmware
         from poppet_valve_ros.nodes.can_bridge import CanBridge
         from poppet_valve_ros.nodes.controller import Controller
+        from poppet_valve_ros.nodes._runner import make_executor
         from poppet_valve_ros.nodes.ilc import Ilc
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
@@ -387,12 +391,21 @@ class EmbeddedStack:
             for node in self.nodes:  # the per-trial INFO lines would bury the progress bar
                 node.get_logger().set_level(LoggingSeverity.WARN)
             self.bench = RosBench(self.driver, cfg, self._alive)
-            self.executor = SingleThreadedExecutor(context=ctx)
+            # The loop's nodes on an EventsExecutor (one dispatch costs ~20 us, the
+            # SingleThreadedExecutor's rebuilt wait set of four nodes ~1 ms); the driver,
+            # whose waits and parameter clients are no part of the loop, on its own.
+            self.executor = make_executor(context=ctx)
             for node in self.nodes:
-                self.executor.add_node(node)
-            self._threads = [threading.Thread(target=self._spin, daemon=True, name='executor'),
-                             threading.Thread(target=self.firmware.run, daemon=True,
-                                              name='valve_sim')]
+                if node is not self.driver:
+                    self.executor.add_node(node)
+            self._driver_executor = SingleThreadedExecutor(context=ctx)
+            self._driver_executor.add_node(self.driver)
+            self._threads = [
+                threading.Thread(target=self._spin, args=(self.executor,), daemon=True,
+                                 name='executor'),
+                threading.Thread(target=self._spin, args=(self._driver_executor,),
+                                 daemon=True, name='driver executor'),
+                threading.Thread(target=self.firmware.run, daemon=True, name='valve_sim')]
             for thread in self._threads:
                 thread.start()
             self.bench.prepare()
@@ -401,11 +414,11 @@ class EmbeddedStack:
             raise
         return self
 
-    def _spin(self):
+    def _spin(self, executor):
         from rclpy.executors import ExternalShutdownException
         try:
             while self.context.ok() and not self._closed:
-                self.executor.spin_once(timeout_sec=0.05)
+                executor.spin_once(timeout_sec=0.05)
         except ExternalShutdownException:
             pass
 
@@ -424,8 +437,9 @@ class EmbeddedStack:
             self.firmware.stop()
         for thread in self._threads:
             thread.join(5.0)
-        if self.executor is not None:
-            self.executor.shutdown(timeout_sec=2.0)
+        for executor in (self.executor, self._driver_executor):
+            if executor is not None:
+                executor.shutdown(timeout_sec=2.0)
         for node in self.nodes:
             node.destroy_node()
         if self.bus is not None:
@@ -530,9 +544,10 @@ class ProcessStack(EmbeddedStack):
             self.driver = rclpy.create_node('experiment', context=self.context)
             self.nodes.append(self.driver)
             self.bench = RosBench(self.driver, cfg, self._alive)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.driver)
-            self._threads = [threading.Thread(target=self._spin, daemon=True, name='executor')]
+            self._driver_executor = SingleThreadedExecutor(context=self.context)
+            self._driver_executor.add_node(self.driver)
+            self._threads = [threading.Thread(target=self._spin, args=(self._driver_executor,),
+                                              daemon=True, name='driver executor')]
             self._threads[0].start()
             self.bench.prepare()
         except BaseException:

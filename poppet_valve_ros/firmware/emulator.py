@@ -25,7 +25,7 @@ the coil gets ``safe_current_a`` (0 A by default).
 
 Timing rules.
 
-- Lockstep: the sample of tick k (VALVE_STATE + VALVE_PRESSURE) is sent, the firmware waits
+- Lockstep: the sample of tick k (VALVE_PRESSURE, then VALVE_STATE) is sent, the firmware waits
   for the VALVE_COMMAND naming tick k, applies it for one tick (zero-order hold) and
   advances the physics. A sample left unanswered for ``retry_s`` is sent again with new E2E
   counters (a receiver does not use the first frame after start or timeout, E2E INITIAL).
@@ -83,6 +83,7 @@ from poppet_valve_ros.can_codec import wrap_tick
 from poppet_valve_ros.can_codec.frames import DIAG_COUNTER_OF_CAUSE
 from poppet_valve_ros.can_codec.protocol import DEFAULT_SUPPLY_NODE_ID
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.tick_timing import TickGaps
 from poppet_valve_ros.valve_model.params import ValveParams
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 
@@ -281,6 +282,9 @@ class ValveFirmware:
         heartbeat task died) while samples go on; may be set from another thread.
     last_heartbeat_s : float or None
         ``time.monotonic()`` of the last valve heartbeat sent [s].
+    command_gaps : poppet_valve_ros.tick_timing.TickGaps
+        Wall-clock gaps between consecutive valid commands while ACTIVE [s]: what the
+        watchdog watches (a gap that tripped it is recorded too).
 
     Raises
     ------
@@ -352,6 +356,7 @@ class ValveFirmware:
         self._answer = None
         self._t_last_valid = None
         self._diag_index = {node: 0 for node in self._node_ids}
+        self.command_gaps = TickGaps()
 
     # -- public ------------------------------------------------------------------------
 
@@ -420,13 +425,16 @@ class ValveFirmware:
                     rejects[name] = rejects.get(name, 0) + count
         text = ', '.join('%s=%d' % item for item in sorted(rejects.items())) or 'none'
         stats = self.stats
+        gaps = self.command_gaps.summary()
         return ('valve_sim node %d %s: tick %d state %s fault %s wd_trips %d rx %d valid %d '
-                'rejects {%s} tx %d tx_err %d resends %d overruns %d'
+                'rejects {%s} tx %d tx_err %d resends %d overruns %d command_gaps %d max_ms '
+                '%s p999_ms %s over_100ms %d'
                 % (self.config.node_id, self.config.mode, self.tick, self.state.name,
                    getattr(self.fault_code, 'name', self.fault_code), self.watchdog_trips,
                    stats['rx_frames'], stats['rx_valid'], text, stats['tx_frames'],
                    stats['tx_errors'] + stats['rx_bus_errors'], stats['resends'],
-                   stats['overruns']))
+                   stats['overruns'], gaps['count'], gaps['max_ms'], gaps['p999_ms'],
+                   gaps['over_100ms']))
 
     def run(self, duration_s=None, status_callback=None, status_period_s=2.0):
         """
@@ -555,6 +563,8 @@ class ValveFirmware:
 
     def _trip_watchdog(self, now):
         self.last_watchdog_latency_s = now - self._t_last_valid
+        self.command_gaps.tick(now)      # the gap that tripped it
+        self.command_gaps.pause()
         self.state = FirmwareState.SAFE
         self._held_current = self.safe_current_a
         self._held_tick = None
@@ -564,6 +574,7 @@ class ValveFirmware:
 
     def _enter_fault(self, code, register):
         self.state = FirmwareState.FAULT
+        self.command_gaps.pause()
         self.fault_code = code
         self._held_current = self.safe_current_a
         self._held_tick = None
@@ -650,6 +661,10 @@ class ValveFirmware:
         self.stats['rx_valid'] += 1
         self._t_last_valid = now
         current = self._apply_mode(command, now)
+        if self.state is FirmwareState.ACTIVE:
+            self.command_gaps.tick(now)
+        else:
+            self.command_gaps.pause()
         if self.config.mode == LOCKSTEP:
             self._answer = current if command.tick == tick else self.safe_current_a
         else:
@@ -691,16 +706,18 @@ class ValveFirmware:
         return self._send(encoded)
 
     def _send_sample(self, now):
+        # VALVE_PRESSURE first: a host that answers each VALVE_STATE at once then has the
+        # upstream pressure of the same tick (and reads both frames in one wake-up).
         sample, ranges, state = self._sample, self._ranges, self.state
         tick = wrap_tick(sample.tick)
+        self._encode_and_send(
+            self.protocol.encode_pressure,
+            _bound(sample.upstream_pressure_pa, ranges['upstream_pressure']), tick)
         self._encode_and_send(
             self.protocol.encode_state, _bound(sample.position_m, ranges['position']),
             _bound(sample.coil_current_a, ranges['current']), tick,
             enabled=state is FirmwareState.ACTIVE, saturated=self._saturated,
             watchdog_tripped=state is FirmwareState.SAFE, fault=state is FirmwareState.FAULT)
-        self._encode_and_send(
-            self.protocol.encode_pressure,
-            _bound(sample.upstream_pressure_pa, ranges['upstream_pressure']), tick)
         self._t_sent = now
 
     def _send_supply_state(self):

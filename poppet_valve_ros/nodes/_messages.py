@@ -122,9 +122,10 @@ def parameter_descriptor(description, bounds=None, read_only=False, integer=Fals
 
 
 def joint_state(stamp, position, effort=None):
-    """Return a one-joint ``JointState`` (joint ``poppet``) with ``stamp``."""
+    """Return a one-joint ``JointState`` (joint ``poppet``) with ``stamp`` (None: zero)."""
     msg = JointState()
-    msg.header.stamp = stamp
+    if stamp is not None:
+        msg.header.stamp = stamp
     msg.name = [JOINT]
     msg.position = [float(position)]
     if effort is not None:

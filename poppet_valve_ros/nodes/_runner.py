@@ -6,6 +6,7 @@ The ``main()`` of every node: the Jazzy demo skeleton, written once.
 ``rclpy.try_shutdown()`` (demo_nodes_py/topics/talker.py on Jazzy).
 """
 
+import gc
 import sys
 
 from poppet_valve_ros.errors import ValveConfigError
@@ -77,6 +78,9 @@ def run_node(node_factory, args, usage, name):
         node = node_factory()
         executor = make_executor(SINGLE_THREADED_FLAG in argv)
         executor.add_node(node)
+        # What start-up built lives as long as the node: out of the collector's sight, so
+        # that a full collection in the loop scans only what the loop made.
+        gc.freeze()
         # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
         # at 100 % CPU and ignores SIGINT; spin_once in a loop blocks and stops on shutdown.
         while rclpy.ok():

@@ -55,6 +55,8 @@ JOINT = 'poppet'
 POLL_PERIOD = 0.01
 #: Re-send period of the supply setpoint (DBC GenMsgCycleTime of SUPPLY_COMMAND) [s].
 SUPPLY_PERIOD = 0.1
+#: Command rejections logged at info, not warn, while the valve is not enabled.
+QUIET_CAUSES = ('late', 'superseded', 'unknown_stamp')
 
 
 def _float(text, low, high, default):
@@ -158,6 +160,17 @@ class CanBridge(LifecycleNode):
 
     def __init__(self, **kwargs):
         super().__init__('can_bridge', **kwargs)
+        try:
+            self._build()
+        except BaseException:
+            # A node whose construction failed is destroyed here, while its context lives: left
+            # to the garbage collector, rcl_node_fini ran at a random later time, after the
+            # context's shutdown, and Fast DDS spun in DomainParticipant::set_listener with the
+            # GIL held (a test run hung there for minutes).
+            super().destroy_node()
+            raise
+
+    def _build(self):
         self._params = {}
         self.add_on_set_parameters_callback(self._validate_callback)
         for name, (default, descriptor, changeable) in PARAMETERS.items():
@@ -177,6 +190,9 @@ class CanBridge(LifecycleNode):
         self._bus_state_sent = None
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._state_msg = JointState(name=[JOINT], position=[0.0], velocity=[0.0],
+                                     effort=[0.0])
+        self._pressure_msg = FluidPressure(fluid_pressure=0.0, variance=0.0)
         self._state_pub = self.create_lifecycle_publisher(JointState, 'valve/state', 10)
         self._pressure_pub = self.create_lifecycle_publisher(FluidPressure,
                                                              'valve/upstream_pressure', 10)
@@ -387,16 +403,20 @@ class CanBridge(LifecycleNode):
                       'CAN bus state %s' % status.bus_state)
 
     def _publish(self, out):
-        if isinstance(out, ValveSample):
-            msg = JointState(name=[JOINT], position=[out.position_m],
-                             velocity=[out.velocity_mps], effort=[out.current_a])
+        # The messages of the reader thread are built once and refilled (publish serializes
+        # them at once); only the reader thread publishes samples.
+        kind = type(out)
+        if kind is ValveSample:
+            msg = self._state_msg
+            msg.position[0], msg.velocity[0], msg.effort[0] = \
+                out.position_m, out.velocity_mps, out.current_a
             _stamp(msg, out.stamp_ns)
             self._state_pub.publish(msg)
-        elif isinstance(out, (PressureSample, SupplySample)):
-            msg = FluidPressure(fluid_pressure=out.pressure_pa, variance=0.0)
+        elif kind is PressureSample or kind is SupplySample:
+            msg = self._pressure_msg
+            msg.fluid_pressure = out.pressure_pa
             _stamp(msg, out.stamp_ns)
-            (self._pressure_pub if isinstance(out, PressureSample) else self._supply_pub) \
-                .publish(msg)
+            (self._pressure_pub if kind is PressureSample else self._supply_pub).publish(msg)
         else:
             self._log(out.level, out.text)
 
@@ -454,13 +474,20 @@ class CanBridge(LifecycleNode):
         try:
             arbitration_id, data, _, age = core.command(stamp, msg.effort[0], start)
         except CommandRejected as exc:
-            return self._reject('command rejected (%s): %s' % (exc.cause, exc))
+            return self._reject('command rejected (%s): %s' % (exc.cause, exc), exc.cause)
         if self._send(arbitration_id, data, core.cmd_rejected):
             core.latency.add(age + time.monotonic() - start)  # state frame in -> command out
             core.tx_frames.inc('VALVE_COMMAND')
 
-    def _reject(self, text):
-        self.get_logger().warning(text, throttle_duration_sec=1.0)
+    def _reject(self, text, cause=None):
+        # A late or superseded command while the valve is not enabled (lockstep idle pace,
+        # a controller catching up) harms nothing: counted in valve/status, logged at info
+        # now and then. While the valve is enabled it spoils a trial: a warning.
+        state = self.core.last_state if self.core is not None else None
+        if cause in QUIET_CAUSES and (state is None or not state.enabled):
+            self.get_logger().info(text, throttle_duration_sec=10.0)
+        else:
+            self.get_logger().warning(text, throttle_duration_sec=1.0)
 
     def setpoint_callback(self, msg):
         """Send the absolute supply pressure setpoint ``fluid_pressure`` [Pa]."""
@@ -534,7 +561,7 @@ class CanBridge(LifecycleNode):
                     'bus %s' % self.core.bus_state.state, self._hardware_id,
                     dict(bus=bus, **{k: sections[k] for k in (
                         'bus state', 'frames', 'rejected', 'commands', 'bus errors', 'e2e',
-                        'latency')})),
+                        'latency', 'tick gaps')})),
             _status('%s: valve' % self.get_name(), valve_level, 'valve %s' % valve['liveness'],
                     self._hardware_id, {'valve': valve, 'regulator': sections['regulator']}),
         ]

@@ -93,7 +93,14 @@ PARAMETERS = {
                    '(n_pressures x n_samples); unset: all zero', None, True),
     'table.sample_rate_hz': (16_000.0, 'rate of the rows [Hz]; resampled to sample_rate_hz '
                              'if different', (1.0, 1.0e6), True),
+    'monitor_decimation': (1, 'publish controller/reference and controller/tracking_error '
+                           'every N-th sample, and only while they have a subscriber (0: '
+                           'never); the trial record on controller/trial has every sample',
+                           (0, 1_000_000), True),
 }
+#: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
+#: comes is served within this).
+MONITOR_CHECK_PERIOD = 0.2
 _GAINS = ('kp', 'ki', 'kd', 'td')
 _LOOP_LIVE = _GAINS + ('current_limit', 'dither_amplitude', 'dither_frequency_hz')
 
@@ -119,9 +126,21 @@ class Controller(LifecycleNode):
 
     def __init__(self, qos_depth=10, **node_kwargs):
         super().__init__('controller', **node_kwargs)
+        try:
+            self._build(qos_depth)
+        except BaseException:
+            # A node whose construction failed is destroyed here, while its context lives: left
+            # to the garbage collector, rcl_node_fini ran at a random later time, after the
+            # context's shutdown, and Fast DDS spun in DomainParticipant::set_listener with the
+            # GIL held (a test run hung there for minutes).
+            super().destroy_node()
+            raise
+
+    def _build(self, qos_depth):
         for name, (default, text, bounds, live) in PARAMETERS.items():
+            integer = type(default) is int
             self.declare_parameter(
-                name, default, _messages.parameter_descriptor(text, bounds, not live))
+                name, default, _messages.parameter_descriptor(text, bounds, not live, integer))
         values = {name: self._value(name) for name in PARAMETERS}
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
         self._values = values
@@ -150,6 +169,14 @@ class Controller(LifecycleNode):
         self._pressure = values['ambient_pressure_pa']
         self._last_stamp = None
         self._last_command = 0.0
+        # Messages of the hot path, built once and filled per sample (publish serializes
+        # them at once, so refilling the same object is safe).
+        self._command_msg = _messages.joint_state(None, 0.0, 0.0)
+        self._reference_msg = _messages.joint_state(None, 0.0)
+        self._error_msg = _messages.joint_state(None, 0.0)
+        self._monitor_count = 0
+        self._monitor_check = 0.0
+        self._monitor_subscribed = False
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(FluidPressure, 'valve/upstream_pressure',
@@ -378,9 +405,13 @@ class Controller(LifecycleNode):
             return
         stamp = msg.header.stamp
         stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
-        y = msg.position[0] if msg.position else math.nan
+        position = msg.position
+        y = position[0] if len(position) else math.nan
+        command = self._command_msg
+        command.header.stamp = stamp
         if stamp_ns == self._last_stamp:        # a repeated sample: answer it again
-            self._command_pub.publish(_messages.joint_state(stamp, 0.0, self._last_command))
+            command.effort[0] = self._last_command
+            self._command_pub.publish(command)
             return
         loop = self.loop
         if self._pressure_fault is not None:
@@ -400,13 +431,19 @@ class Controller(LifecycleNode):
                                 f' s (> {gap} s)')
             u = loop.step(y, self._pressure)
         self._last_stamp, self._last_command = stamp_ns, u
-        self._command_pub.publish(_messages.joint_state(stamp, 0.0, u))
+        command.effort[0] = u
+        self._command_pub.publish(command)
         deadline = self._values['command_deadline']
         if deadline > 0.0 and time.time_ns() - stamp_ns > deadline * 1e9:
             loop.mark_fault(f'late command (> {deadline} s after its sample)')
-        y_ref = loop.last_reference_m
-        self._reference_pub.publish(_messages.joint_state(stamp, y_ref))
-        self._error_pub.publish(_messages.joint_state(stamp, y_ref - y))
+        if self._monitor_due():
+            y_ref = loop.last_reference_m
+            reference, error = self._reference_msg, self._error_msg
+            reference.header.stamp = error.header.stamp = stamp
+            reference.position[0] = y_ref
+            error.position[0] = y_ref - y
+            self._reference_pub.publish(reference)
+            self._error_pub.publish(error)
         if loop.completed:
             for record in loop.pop_completed():
                 self._finish(record, stamp_ns)
@@ -415,6 +452,23 @@ class Controller(LifecycleNode):
         self._publish_mode()
         if self._pending_live is not None and loop.phase is not Phase.TRIAL:
             self._apply_live()
+
+    def _monitor_due(self):
+        """Tell whether this sample goes to the monitor topics (decimation, subscribers)."""
+        every = self._values['monitor_decimation']
+        if every <= 0:
+            return False
+        count = self._monitor_count + 1
+        if count < every:
+            self._monitor_count = count
+            return False
+        self._monitor_count = 0
+        now = time.monotonic()
+        if now >= self._monitor_check:
+            self._monitor_check = now + MONITOR_CHECK_PERIOD
+            self._monitor_subscribed = (self._reference_pub.get_subscription_count()
+                                        + self._error_pub.get_subscription_count()) > 0
+        return self._monitor_subscribed
 
     # -- valve status: safe state and trial faults ------------------------------------
 

@@ -91,6 +91,17 @@ class Ilc(Node):
 
     def __init__(self, qos_depth=10, **node_kwargs):
         super().__init__('ilc', **node_kwargs)
+        try:
+            self._build(qos_depth)
+        except BaseException:
+            # A node whose construction failed is destroyed here, while its context lives: left
+            # to the garbage collector, rcl_node_fini ran at a random later time, after the
+            # context's shutdown, and Fast DDS spun in DomainParticipant::set_listener with the
+            # GIL held (a test run hung there for minutes).
+            super().destroy_node()
+            raise
+
+    def _build(self, qos_depth):
         for name, (default, text, bounds) in PARAMETERS.items():
             self.declare_parameter(name, default, _messages.parameter_descriptor(
                 text, bounds, read_only=not (name.startswith('table.') or name in _RUNTIME),
