@@ -32,6 +32,7 @@ setup(
             'can_bridge = poppet_valve_ros.nodes.can_bridge:main',
             'controller = poppet_valve_ros.nodes.controller:main',
             'ilc = poppet_valve_ros.nodes.ilc:main',
+            'valve_host = poppet_valve_ros.nodes.valve_host:main',
             'experiment = poppet_valve_ros.experiment.experiment:main',
         ],
     },

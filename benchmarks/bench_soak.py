@@ -55,13 +55,19 @@ def main(argv=None):
     parser.add_argument('--rate', type=float, default=None,
                         help='tick rate [Hz] (2000 lockstep, 1000 realtime)')
     parser.add_argument('--seconds', type=float, default=60.0, help='measured window [s]')
+    parser.add_argument('--composed', action='store_true',
+                        help='can_bridge, controller and ilc in one valve_host process')
+    parser.add_argument('--log-dir', help='write each ROS process log there')
     args = parser.parse_args(argv)
     rate = args.rate or (2000.0 if args.mode == 'lockstep' else 1000.0)
     watchdog_ms = 200.0 if args.mode == 'lockstep' else 50.0
     with tempfile.TemporaryDirectory() as tmp:
         table = os.path.join(tmp, 'learned_table.yaml')
-        with FourProcessStack(rate, args.mode, table_file=table) as stack:
+        with FourProcessStack(rate, args.mode, table_file=table, composed=args.composed,
+                              log_dir=args.log_dir) as stack:
             time.sleep(1.0)
+            while not stack.status:
+                time.sleep(0.1)
             first = parse_status(stack.status[-1])
             t0 = time.time()
             while time.time() - t0 < args.seconds:

@@ -117,6 +117,7 @@ class Ticks:
 
     def __init__(self):
         self.points = []
+        self.last_line = ''
         self._lock = threading.Lock()
 
     def add(self, tick):
@@ -170,7 +171,10 @@ def profile(pids, seconds, ticks, out_dir, spy=True):
     for proc in spies.values():
         proc.wait(30)
     n = ticks.between(t0, t1)
-    result = {'ticks': n, 'seconds': t1 - t0, 'processes': {}}
+    state = re.search(r' state (\w+) .*wd_trips (\d+)', ticks.last_line)
+    result = {'ticks': n, 'seconds': t1 - t0, 'processes': {},
+              'valve': f'{state.group(1)}, {state.group(2)} watchdog trips' if state
+              else 'no status'}
     for name in pids:
         total_us = (cpu1[name] - cpu0[name]) * 1e6 / max(n, 1)
         counts = parse_raw(os.path.join(out_dir, f'{name}.txt')) if spy else {}
@@ -187,7 +191,7 @@ def profile(pids, seconds, ticks, out_dir, spy=True):
 def print_budget(title, result):
     """Print one stack's budget: a line per process, then its components."""
     print(f'\n{title}: {result["ticks"]:.0f} ticks in {result["seconds"]:.1f} s = '
-          f'{result["ticks"] / result["seconds"]:.0f} ticks/s')
+          f'{result["ticks"] / result["seconds"]:.0f} ticks/s (valve {result["valve"]})')
     for name, row in result['processes'].items():
         print(f'  {name:12s} {row["us_per_tick"]:7.1f} us CPU per tick')
         for component, us in row['components'].items():
@@ -215,11 +219,15 @@ class FourProcessStack:
         Extra ``-p name:=value`` arguments of can_bridge, extra valve_sim arguments.
     table_file : str or None
         Table file of the ilc node (None: not saved).
+    composed : bool
+        can_bridge, controller and ilc in one ``valve_host`` process instead of three.
 
     """
 
-    def __init__(self, rate, mode='lockstep', bridge_args=(), sim_args=(), table_file=None):
-        self.rate, self.mode = float(rate), mode
+    def __init__(self, rate, mode='lockstep', bridge_args=(), sim_args=(), table_file=None,
+                 composed=False, log_dir=None):
+        self.log_dir = log_dir
+        self.rate, self.mode, self.composed = float(rate), mode, composed
         self.bridge_args, self.sim_args, self.table_file = list(bridge_args), \
             list(sim_args), table_file
         self.ticks = Ticks()
@@ -243,22 +251,32 @@ class FourProcessStack:
                 match = re.search(r' tick (\d+) ', line)
                 if match:
                     self.ticks.add(int(match.group(1)))
+                    self.ticks.last_line = line.strip()
                     self.status.append(line.strip())
         threading.Thread(target=read_status, daemon=True).start()
-        ros = dict(env=env, netns=ns, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         self.procs['valve_sim'] = sim
-        self.procs['can_bridge'] = launcher.spawn_ros_process(
-            [os.path.join(SCRIPTS, 'can_bridge'), '--ros-args', '-p',
-             'can_interface:=udp_multicast', '-p', f'can_channel:={GROUP}', '-p',
-             f'tick_rate:={rate}'] + self.bridge_args, **ros)
-        self.procs['controller'] = launcher.spawn_ros_process(
-            [os.path.join(SCRIPTS, 'controller'), '--ros-args', '-p', 'auto_repeat:=true',
-             '-p', f'sample_rate_hz:={rate}', '-p', f'table.sample_rate_hz:={rate}'], **ros)
-        ilc = [os.path.join(SCRIPTS, 'ilc'), '--ros-args', '-p',
-               f'table.sample_rate_hz:={rate}']
+
+        def ros(name):
+            out = subprocess.DEVNULL
+            if self.log_dir:
+                out = open(os.path.join(self.log_dir, f'{name}.log'), 'w')
+            return dict(env=env, netns=ns, stdout=out, stderr=subprocess.STDOUT)
+        bridge = ['-p', 'can_interface:=udp_multicast', '-p', f'can_channel:={GROUP}', '-p',
+                  f'tick_rate:={rate}'] + self.bridge_args
+        controller = ['-p', 'auto_repeat:=true', '-p', f'sample_rate_hz:={rate}', '-p',
+                      f'table.sample_rate_hz:={rate}']
+        ilc = ['-p', f'table.sample_rate_hz:={rate}']
         if self.table_file:
             ilc += ['-p', f'table_file:={self.table_file}']
-        self.procs['ilc'] = launcher.spawn_ros_process(ilc, **ros)
+        if self.composed:
+            self.procs['valve_host'] = launcher.spawn_ros_process(
+                [os.path.join(SCRIPTS, 'valve_host'), '--ros-args'] + bridge + controller
+                + ilc, **ros('valve_host'))
+        else:
+            parts = (('can_bridge', bridge), ('controller', controller), ('ilc', ilc))
+            for name, args in parts[:2 if os.environ.get('BENCH_NO_ILC') else 3]:
+                self.procs[name] = launcher.spawn_ros_process(
+                    [os.path.join(SCRIPTS, name), '--ros-args'] + args, **ros(name))
         self._probe = launcher.spawn_ros_process(
             [sys.executable, os.path.abspath(__file__), '--probe'], env=env, netns=ns,
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -281,14 +299,15 @@ class FourProcessStack:
             self._ns = None
 
 
-def run_processes(seconds, rate, out_dir, spy=True):
-    """Budget of the four-process stack in a private network namespace."""
+def run_processes(seconds, rate, out_dir, spy=True, composed=False):
+    """Budget of the four-process (or composed) stack in a private network namespace."""
     from poppet_valve_ros.launcher import NetNamespace
     reason = NetNamespace.unavailable_reason()
     if reason is not None:
         print(f'four-process stack skipped: no private network namespace ({reason})')
         return None
-    with FourProcessStack(rate, bridge_args=['-p', 'command_deadline:=1.0']) as stack:
+    with FourProcessStack(rate, bridge_args=['-p', 'command_deadline:=1.0'],
+                          composed=composed) as stack:
         time.sleep(2.0)                       # warm up: the first trials, the first pushes
         result = profile({name: p.pid for name, p in stack.procs.items()}, seconds,
                          stack.ticks, out_dir, spy)
@@ -357,7 +376,9 @@ def embedded_main(rate):
         stack.bench.call(stack.bench._start, stack.bench._trigger.Request(), 'start_trial')
         print('enabled', flush=True)
         while True:
-            print(json.dumps({'tick': stack.firmware.tick}), flush=True)
+            firmware = stack.firmware
+            print(json.dumps({'tick': firmware.tick, 'line': f' state {firmware.state.name} '
+                              f'wd_trips {firmware.watchdog_trips}'}), flush=True)
             time.sleep(0.25)
 
 
@@ -374,7 +395,9 @@ def run_embedded(seconds, rate, out_dir, spy=True):
         def read():
             for line in child.stdout:
                 if line.startswith('{'):
-                    ticks.add(json.loads(line)['tick'])
+                    point = json.loads(line)
+                    ticks.add(point['tick'])
+                    ticks.last_line = point['line']
         threading.Thread(target=read, daemon=True).start()
         time.sleep(2.0)
         return profile({'stack': child.pid}, seconds, ticks, out_dir, spy)
@@ -390,7 +413,9 @@ def main(argv=None):
     parser.add_argument('--rate', type=float, default=16_000.0, help='lockstep rate [Hz]')
     parser.add_argument('--json', help='also write the budgets to this JSON file')
     parser.add_argument('--keep', help='keep the py-spy raw files in this folder')
-    parser.add_argument('--only', choices=('processes', 'embedded'), help='one stack only')
+    parser.add_argument('--only', choices=('processes', 'composed', 'embedded'),
+                        help='one stack only (composed: can_bridge, controller and ilc in '
+                        'one valve_host process)')
     parser.add_argument('--no-spy', action='store_true',
                         help='CPU per tick only, without py-spy (no sampling overhead)')
     parser.add_argument('--probe', action='store_true', help=argparse.SUPPRESS)
@@ -410,6 +435,12 @@ def main(argv=None):
             if result is not None:
                 print_budget('four processes (udp_multicast, netns), lockstep', result)
                 out['processes'] = result
+        if args.only in (None, 'composed'):
+            result = run_processes(args.seconds, args.rate, tmp, not args.no_spy, True)
+            if result is not None:
+                print_budget('valve_sim + valve_host (composed; udp_multicast, netns), '
+                             'lockstep', result)
+                out['composed'] = result
         if args.only in (None, 'embedded'):
             result = run_embedded(args.seconds, args.rate, tmp, not args.no_spy)
             print_budget('one process (python-can virtual), lockstep', result)

@@ -79,6 +79,12 @@ class Harness:
         self.peer.send(can.Message(arbitration_id=encoded[0], data=encoded[1],
                                    is_extended_id=False))
 
+    def send_paced(self, encoded, received, timeout=2.0):
+        """Send one frame and wait until ``received()`` grew (the bridge handled it)."""
+        before = len(received())
+        self.send(encoded)
+        return wait_for(lambda: len(received()) > before, timeout)
+
     def received(self, timeout=0.3, duration=2.0):
         """Decode the frames the bridge sent, until ``timeout`` [s] of silence or ``duration``."""
         frames = []
@@ -115,9 +121,17 @@ def test_state_pressure_supply_published_with_units_and_stamps(harness):
     h.send(h.valve.encode_heartbeat(FirmwareState.READY, 1))
     before = time.time()
     for tick in range(6):
-        h.send(h.valve.encode_state(1e-4 + tick * 1e-6, 0.5, tick))
-        h.send(h.valve.encode_pressure(200_000.0 + tick, tick))
-        h.send(h.valve.encode_supply_state(300_000.0, 310_000.0))
+        # One sample at a time: a burst would be published newest-first (test below).
+        for frame, published in ((h.valve.encode_pressure(200_000.0 + tick, tick),
+                                  lambda: h.pressures),
+                                 (h.valve.encode_state(1e-4 + tick * 1e-6, 0.5, tick),
+                                  lambda: h.states),
+                                 (h.valve.encode_supply_state(300_000.0, 310_000.0),
+                                  lambda: h.supplies)):
+            if tick == 0:
+                h.send(frame)           # E2E INITIAL: judged, not published
+            else:
+                assert h.send_paced(frame, published), 'sample %d not published' % tick
     after = time.time()
     assert wait_for(lambda: len(h.states) == 5 and len(h.pressures) == 5
                     and len(h.supplies) == 5)
@@ -165,6 +179,28 @@ def test_reset_fault_sends_one_frame_for_the_newest_tick(harness):
     assert wait_for(future.done) and future.result().success, future.result()
     frames = h.received()
     assert [(f.tick, f.mode, f.current_a) for f in frames] == [(8, ValveMode.RESET_FAULT, 0.0)]
+
+
+def test_backlog_publishes_the_newest_sample_and_counts_the_skipped(harness):
+    # A reader that fell behind (here: frames queued before it looks) judges every frame
+    # but publishes only the newest sample; the skipped ones count as lost for a trial.
+    h = harness()
+    h.send(h.valve.encode_state(1e-4, 0.0, 1))          # E2E INITIAL
+    assert wait_for(lambda: h.bridge.core.rx_rejected['initial'] == 1)
+    assert h.send_paced(h.valve.encode_state(1e-4 + 2e-6, 0.0, 2), lambda: h.states)
+    core = h.bridge.core
+    with core.stamps._lock:     # hold the reader in BridgeCore while the backlog queues
+        for tick in range(3, 13):
+            h.send(h.valve.encode_state(1e-4 + tick * 1e-6, 0.0, tick))
+        time.sleep(0.1)
+    assert wait_for(lambda: core.last_state is not None and core.last_state.tick == 12)
+    time.sleep(0.1)
+    ticks = [round((m.position[0] - 1e-4) / 1e-6) for m in h.states]
+    print('published ticks', ticks, 'skipped', core.skipped_samples)
+    assert ticks[0] == 2 and ticks[-1] == 12 and len(ticks) < 11
+    assert core.skipped_samples == 11 - len(ticks)
+    assert core.lost_samples == 0
+    assert core.status(time.monotonic()).lost_samples == core.skipped_samples
 
 
 def test_bad_commands_never_reach_the_bus_and_are_counted(harness):
@@ -243,8 +279,8 @@ def test_hostile_frames_flood_counted_and_node_stays_up(harness, reliability_fig
     reader_alive = h.bridge._reader.is_alive()
     reconnects = h.bridge.supervisor.reconnects
     start = core.last_state.tick + 1 if forged else 1000
-    for tick in range(start, start + 20):
-        h.send(h.valve.encode_state(2e-4, 0.0, tick % 65536))
+    for tick in range(start, start + 20):   # paced: a burst is published newest only
+        h.send_paced(h.valve.encode_state(2e-4, 0.0, tick % 65536), lambda: h.states, 0.1)
     # The first is E2E INITIAL, unless the last forged frame left the counter just behind.
     assert wait_for(lambda: len(h.states) >= len(forged) + 19, 5.0)
     time.sleep(0.1)

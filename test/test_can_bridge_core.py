@@ -131,9 +131,30 @@ def test_core_publishes_only_newer_valid_samples():
     assert _feed(core, peer.encode_state(1e-4, 0.1, 5), 0.0, 1) is None  # INITIAL
     sample = _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.001, 2)
     assert isinstance(sample, ValveSample) and sample.tick == 6
+    core.command(sample.stamp_ns, 0.5, 0.0015)                          # tick 6 answered
     assert _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.002, 3) is None  # same tick
     assert _feed(core, peer.encode_state(2e-4, 0.1, 4), 0.003, 4) is None  # older tick
     assert core.rx_rejected['not_newer'] == 2 and core.rx_rejected['initial'] == 1
+
+
+def test_core_republishes_a_resent_unanswered_sample_under_its_stamp():
+    # A lockstep firmware re-sends the sample it waits for; if no command answered it (a
+    # late one was refused), it goes out again under its first stamp with a fresh age, so
+    # the controller answers it again and the loop goes on.
+    core, peer = _core(command_deadline=0.01)
+    _feed(core, peer.encode_state(1e-4, 0.1, 5), 0.0, 1)                # INITIAL
+    sample = _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.001, 2)
+    with pytest.raises(CommandRejected) as info:
+        core.command(sample.stamp_ns, 0.5, 0.05)                        # 49 ms: late
+    assert info.value.cause == 'late'
+    assert _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.005, 3) is None  # too young
+    again = _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.055, 3)      # re-sent
+    assert isinstance(again, ValveSample) and again.stamp_ns == sample.stamp_ns
+    assert again.tick == 6 and core.resent_samples == 1
+    _, _, tick, age = core.command(again.stamp_ns, 0.5, 0.056)          # now in time
+    assert tick == 6 and age == pytest.approx(0.001)
+    assert _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.06, 4) is None  # answered now
+    assert core.rx_rejected['not_newer'] == 2
 
 
 def test_core_reboot_accepts_restarted_ticks():

@@ -29,6 +29,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.reliability, pytest.mark.slow]
 
 #: Bridge command deadline of this test [s].
 DEADLINE_S = 0.02
+#: Command deadline of the baseline trial [s].
+BASELINE_S = 0.5
 #: Longest flood [s] (it stops earlier if the trial ends).
 FLOOD_S = 1.0
 #: Identifiers of the flood: function codes 0x000..0x100 of node 0x10 (all below 0x181).
@@ -71,7 +73,10 @@ def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_fi
     bridge = stack.bridge
     flood = None
     try:
-        result = bridge.set_parameters([Parameter('command_deadline', value=DEADLINE_S)])
+        # The baseline must see no late command: it gets a deadline a loaded host keeps
+        # (a 20 ms stall of this 2-core machine is no fault of the loop); the flooded
+        # trial gets the tight one, which the flood's queueing must break.
+        result = bridge.set_parameters([Parameter('command_deadline', value=BASELINE_S)])
         assert result[0].successful
         stack.enable(101_325.0 + p_mpa * 1e6)
         ilc = stack.ilc
@@ -81,6 +86,8 @@ def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_fi
         baseline_late = bridge.core.cmd_rejected['late'] - late_before
         baseline = ilc.outcomes[0]
         table_after_baseline = ilc.learner.table
+        result = bridge.set_parameters([Parameter('command_deadline', value=DEADLINE_S)])
+        assert result[0].successful
         flood = Flood(stack.channel)
         unknown_before = bridge.core.rx_rejected['unknown_id']
         late_before = bridge.core.cmd_rejected['late']

@@ -137,7 +137,9 @@ class ValveStatus:
     bus_state : str
         :data:`~poppet_valve_ros.bridge.bus_state.STATES`.
     lost_samples : int
-        VALVE_STATE samples missing in the tick sequence since start.
+        VALVE_STATE samples missing in the tick sequence since start, plus those received
+        but skipped for a newer one (:attr:`BridgeCore.skipped_samples`): samples the
+        controller never saw.
     late_commands : int
         Commands not sent because their sample was older than the deadline.
     stale_commands : int
@@ -256,6 +258,11 @@ class BridgeCore:
                                          config.send_failure_limit)
         #: VALVE_STATE samples missing in the tick sequence (reader thread).
         self.lost_samples = 0
+        #: Re-sent VALVE_STATE samples of an unanswered tick published again (reader thread).
+        self.resent_samples = 0
+        #: VALVE_STATE samples received but not published because a newer one was already
+        #: queued behind them (the reader caught up after a stall; reader thread).
+        self.skipped_samples = 0
         self.latency = LatencyStats()
         #: Gaps between consecutive VALVE_STATE samples received (reader thread) and
         #: between consecutive commands sent (executor thread) [s]: the host's stalls.
@@ -361,6 +368,10 @@ class BridgeCore:
         step = None
         if self._state_tick is not None:
             step = tick_delta(frame.tick, self._state_tick)
+            if step == 0:
+                resent = self._resent(frame, now)
+                if resent is not None:
+                    return resent
             if step <= 0 and not self._behind.resync(frame.tick):
                 self.rx_rejected.inc('not_newer')
                 return None
@@ -384,6 +395,29 @@ class BridgeCore:
         stamp_ns = self.stamps.add(stamp_ns, frame.tick, now)
         return ValveSample(stamp_ns, frame.tick, frame.position_m, velocity, frame.current_a,
                            frame)
+
+    def _resent(self, frame, now):
+        """
+        Handle a VALVE_STATE of the tick held that no command answered yet: a re-send.
+
+        A lockstep firmware re-sends a sample it waits for (every ``retry_s``): the answer
+        was lost, or refused here as late. Once the first copy is past the command deadline
+        (any answer to it still on its way would be refused as late), the sample goes out
+        again under its first stamp with a fresh receive time, so the controller answers it
+        again (a repeated stamp: the same command) and a command in time is sent. Returns
+        None (no re-send: ``not_newer``) if the tick was answered, is not the newest
+        sample's, or its first copy is younger than the deadline.
+        """
+        answered = self._answered_tick
+        if answered is not None and answered == (self._generation, frame.tick):
+            return None
+        stamp = self.stamps.refresh(frame.tick, now, self.command_deadline)
+        if stamp is None:
+            return None
+        self.resent_samples += 1
+        self.last_state = frame
+        return ValveSample(stamp, frame.tick, frame.position_m, self.velocity.value,
+                           frame.current_a, frame)
 
     def _on_heartbeat(self, frame, now):
         monitor = self.valve if frame.node_id == self.config.node_id else self.supply
@@ -471,7 +505,7 @@ class BridgeCore:
         return ValveStatus(
             level, '; '.join(errors + warnings) or 'valve alive, bus active', valve.status,
             state, fault, -1 if beat is None else beat.boot_id, valve.reboots, bus,
-            self.lost_samples, self.cmd_rejected['late'],
+            self.lost_samples + self.skipped_samples, self.cmd_rejected['late'],
             valve.diag.get('rx_stale', 0), valve.diag.get('watchdog_trips', 0))
 
     # -- executor thread ---------------------------------------------------------------
@@ -668,6 +702,8 @@ class BridgeCore:
                          watchdog_tripped=state.watchdog_tripped, fault=state.fault)
         valve['command mode'] = self.mode.name
         valve['lost samples'] = self.lost_samples
+        valve['skipped samples'] = self.skipped_samples
+        valve['resent samples'] = self.resent_samples
         valve['tick resyncs'] = self.tick_resyncs
         emcy = self.last_emergency.get(self.config.node_id)
         if emcy is not None:

@@ -116,6 +116,35 @@ class StampTickMap:
             stamp, (tick, received) = next(reversed(self._entries.items()))
             return stamp, tick, received
 
+    def refresh(self, tick, received, min_age):
+        """
+        Renew the receive time of the newest sample if it is of ``tick`` and old enough.
+
+        Parameters
+        ----------
+        tick : int within [0, 65535]
+            Tick of the re-sent sample.
+        received : float
+            Monotonic receive time of the re-sent frame [s].
+        min_age : float
+            Renew only if the sample was received more than this before ``received`` [s].
+
+        Returns
+        -------
+        int or None
+            The stamp of that sample [ns], None if the newest sample is of another tick or
+            younger than ``min_age``.
+
+        """
+        with self._lock:
+            if not self._entries:
+                return None
+            stamp, (newest_tick, first) = next(reversed(self._entries.items()))
+            if newest_tick != tick or received - first <= min_age:
+                return None
+            self._entries[stamp] = (tick, received)
+            return stamp
+
     def clear(self):
         """Forget every sample (e.g. after the valve rebooted: old ticks mean nothing)."""
         with self._lock:

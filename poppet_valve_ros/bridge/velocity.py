@@ -48,6 +48,11 @@ class VelocityFilter:
         self._position = None
         self._velocity = None
 
+    @property
+    def value(self):
+        """Return the last filtered velocity [m/s] (NaN without one)."""
+        return math.nan if self._velocity is None else self._velocity
+
     def update(self, position_m, tick_step):
         """
         Add the position of the next sample and return the filtered velocity.

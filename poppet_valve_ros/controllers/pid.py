@@ -13,6 +13,9 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
+# At import, not in filter_error: a first import inside a trial's learning took ~0.3 s of
+# the process's executor thread.
+from scipy.signal import lfilter
 
 from poppet_valve_ros.errors import ValveConfigError
 
@@ -159,8 +162,6 @@ class PidController:
             ``C(z) e`` [A], the same length; used by the ILC learning filter.
 
         """
-        from scipy.signal import lfilter
-
         e = np.asarray(error, dtype=float)
         integ = lfilter([self._ki_half_t, self._ki_half_t], [1.0, -1.0], e)
         deriv = lfilter([self._d_gain, -self._d_gain], [1.0, -self._d_pole], e)

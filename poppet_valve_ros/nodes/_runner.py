@@ -68,17 +68,39 @@ def run_node(node_factory, args, usage, name):
         descriptor, or inconsistent: ``ValveConfigError``), with the reason on stderr.
 
     """
+    return run_nodes((node_factory,), args, usage, name)
+
+
+def run_nodes(node_factories, args, usage, name):
+    """
+    Run several nodes in this process on one executor, as a component container does.
+
+    Parameters
+    ----------
+    node_factories : sequence of callable
+        Build the nodes, in this order (called after ``rclpy.init``).
+    args, usage, name
+        As for :func:`run_node`.
+
+    Returns
+    -------
+    int
+        As for :func:`run_node`.
+
+    """
     argv = remove_ros_args(sys.argv if args is None else args)[1:]
     if '-h' in argv or '--help' in argv:
         print(usage)
         return 0
     rclpy.init(args=args)
-    node = None
+    nodes = []
     try:
-        node = node_factory()
+        for factory in node_factories:
+            nodes.append(factory())
         executor = make_executor(SINGLE_THREADED_FLAG in argv)
-        executor.add_node(node)
-        # What start-up built lives as long as the node: out of the collector's sight, so
+        for node in nodes:
+            executor.add_node(node)
+        # What start-up built lives as long as the nodes: out of the collector's sight, so
         # that a full collection in the loop scans only what the loop made.
         gc.freeze()
         # Not executor.spin(): with the rclpy 7.1.6 wheels, EventsExecutor.spin() busy-waits
@@ -91,7 +113,7 @@ def run_node(node_factory, args, usage, name):
         print(f'{name}: {exc}', file=sys.stderr)
         return 1
     finally:
-        if node is not None:
+        for node in reversed(nodes):
             node.destroy_node()
         rclpy.try_shutdown()
     return 0

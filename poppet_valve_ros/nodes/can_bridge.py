@@ -32,6 +32,7 @@ from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.nodes import _messages
+from poppet_valve_ros.nodes._logging import Throttle
 from poppet_valve_ros.nodes._messages import parameter_descriptor
 from poppet_valve_ros.nodes._runner import run_node
 from rclpy.lifecycle import LifecycleNode
@@ -55,6 +56,8 @@ JOINT = 'poppet'
 POLL_PERIOD = 0.01
 #: Re-send period of the supply setpoint (DBC GenMsgCycleTime of SUPPLY_COMMAND) [s].
 SUPPLY_PERIOD = 0.1
+#: Most frames the reader handles in one go before it publishes and polls again.
+DRAIN_LIMIT = 256
 #: Command rejections logged at info, not warn, while the valve is not enabled.
 QUIET_CAUSES = ('late', 'superseded', 'unknown_stamp')
 
@@ -171,6 +174,8 @@ class CanBridge(LifecycleNode):
             raise
 
     def _build(self):
+        self._reject_throttle, self._quiet_throttle = Throttle(1.0), Throttle(10.0)
+        self._reader_throttle = Throttle(1.0)
         self._params = {}
         self.add_on_set_parameters_callback(self._validate_callback)
         for name, (default, descriptor, changeable) in PARAMETERS.items():
@@ -214,6 +219,8 @@ class CanBridge(LifecycleNode):
         #: Commands, setpoints refused while not active (all states).
         self.rejected_inactive = 0
         self.transitions = {'configure': 0, 'activate': 0, 'deactivate': 0, 'cleanup': 0}
+        # The first log call of a process costs ~100 ms (_logging): paid here, not in the loop.
+        self.get_logger().info('%s, tick rate %g Hz' % (self._hardware_id, p['tick_rate']))
         if p['autostart']:
             self.trigger_configure()
             if self.core is not None:
@@ -325,7 +332,8 @@ class CanBridge(LifecycleNode):
 
     def _reader_loop(self):
         next_poll = 0.0
-        while not self._stop.is_set() and self.context.ok():
+        while not self._stop.is_set():
+            polled = next_poll
             try:
                 next_poll = self._reader_step(next_poll)
             except Exception as exc:  # the reader must never die; count and go on
@@ -334,12 +342,29 @@ class CanBridge(LifecycleNode):
                 core = self.core
                 if core is not None:
                     core.rx_rejected.inc('internal_error')
-                self.get_logger().error('reader: %s: %s' % (type(exc).__name__, exc),
-                                        throttle_duration_sec=1.0)
+                if self._reader_throttle.due():
+                    self.get_logger().error('reader: %s: %s%s' % (
+                        type(exc).__name__, exc, self._reader_throttle.note()))
+            if next_poll != polled and not self.context.ok():
+                break                   # checked once per poll period (it takes a lock)
+
+    def _clock_ns(self):
+        """Return the node clock [ns]: the system clock unless ROS time (sim time) is on."""
+        clock = self.get_clock()
+        if getattr(clock, 'ros_time_is_active', False):
+            return clock.now().nanoseconds
+        return time.time_ns()
 
     def _reader_step(self, next_poll):
-        """Receive (or reopen) once, publish what is new, run the timeouts."""
-        core, supervisor, clock = self.core, self.supervisor, self.get_clock()
+        """
+        Receive (or reopen), handle every frame already queued, publish the newest samples.
+
+        A host that fell behind (a stall, a flood) catches up at once: every queued frame
+        is judged (E2E counters, lost-sample counts, heartbeats), but of the valve samples
+        only the newest VALVE_STATE and VALVE_PRESSURE are published, so the controller
+        answers the valve's present tick and not a backlog. Returns the next poll time.
+        """
+        core, supervisor = self.core, self.supervisor
         if core is None:
             self._stop.wait(POLL_PERIOD)
             return next_poll
@@ -353,18 +378,14 @@ class CanBridge(LifecycleNode):
             if bus is not self._open_bus:      # reopened after a failure
                 self._open_bus = bus
                 core.bus_state.opened(time.monotonic())
-            try:
-                msg = bus.recv(self._params['receive_timeout'])
-            except BUS_FAILURES as exc:
-                core.bus_errors.inc('recv')
-                core.bus_state.on_recv_failure(time.monotonic())
-                supervisor.lost('%s: %s' % (type(exc).__name__, exc))
-                core.bus_state.gone()
-        now = time.monotonic()
-        if msg is not None and not msg.is_error_frame:
-            supervisor.mark_healthy()       # bus-state timing: core.bus_state.poll below
-        if msg is not None:
-            clock_ns = clock.now().nanoseconds
+            msg = self._recv(bus, self._params['receive_timeout'])
+        state = pressure = None
+        drained = 0
+        while msg is not None:
+            now = time.monotonic()
+            if not msg.is_error_frame:
+                supervisor.mark_healthy()   # bus-state timing: core.bus_state.poll below
+            clock_ns = self._clock_ns()
             stamp = frame_stamp_ns(msg.timestamp, clock_ns)
             # The frame's age counts from its receive stamp: time queued behind other frames
             # (a flood, a slow reader) is part of a sample's age at the command deadline.
@@ -373,10 +394,23 @@ class CanBridge(LifecycleNode):
                                 is_extended_id=msg.is_extended_id,
                                 is_remote_frame=msg.is_remote_frame,
                                 is_error_frame=msg.is_error_frame)
-            if out is not None:
+            kind = type(out)
+            if kind is ValveSample:
+                if state is not None and state.tick != out.tick:    # not a re-send
+                    core.skipped_samples += 1
+                state = out
+            elif kind is PressureSample:
+                pressure = out
+            elif out is not None:
                 self._publish(out)
+            drained += 1
+            msg = self._recv(bus, 0.0) if drained < DRAIN_LIMIT else None
+        if pressure is not None:        # first: the controller answers the state at once
+            self._publish(pressure)
+        if state is not None:
+            self._publish(state)
+        now = time.monotonic()
         if now >= next_poll:
-            next_poll = now + POLL_PERIOD
             for event in core.poll(now):
                 self._publish(event)
             if core.bus_state.poll(now):
@@ -384,7 +418,20 @@ class CanBridge(LifecycleNode):
                                 % core.bus_state.bus_off_timeout)
                 core.bus_state.gone()
             self._publish_status(now)
+            return now + POLL_PERIOD
         return next_poll
+
+    def _recv(self, bus, timeout):
+        """Return the next frame within ``timeout`` [s], or None (a failure is counted)."""
+        try:
+            return bus.recv(timeout)
+        except BUS_FAILURES as exc:
+            core = self.core
+            core.bus_errors.inc('recv')
+            core.bus_state.on_recv_failure(time.monotonic())
+            self.supervisor.lost('%s: %s' % (type(exc).__name__, exc))
+            core.bus_state.gone()
+            return None
 
     def _publish_status(self, now, force=False):
         """Publish ``valve/status`` when it changed or every ``status_period``."""
@@ -482,12 +529,14 @@ class CanBridge(LifecycleNode):
     def _reject(self, text, cause=None):
         # A late or superseded command while the valve is not enabled (lockstep idle pace,
         # a controller catching up) harms nothing: counted in valve/status, logged at info
-        # now and then. While the valve is enabled it spoils a trial: a warning.
+        # now and then. While the valve is enabled it spoils a trial: a warning. Throttled
+        # here, not by rclpy (see _logging: a call rclpy throttles still costs ~0.4 ms).
         state = self.core.last_state if self.core is not None else None
         if cause in QUIET_CAUSES and (state is None or not state.enabled):
-            self.get_logger().info(text, throttle_duration_sec=10.0)
-        else:
-            self.get_logger().warning(text, throttle_duration_sec=1.0)
+            if self._quiet_throttle.due():
+                self.get_logger().info(text + self._quiet_throttle.note())
+        elif self._reject_throttle.due():
+            self.get_logger().warning(text + self._reject_throttle.note())
 
     def setpoint_callback(self, msg):
         """Send the absolute supply pressure setpoint ``fluid_pressure`` [Pa]."""

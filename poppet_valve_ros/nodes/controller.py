@@ -23,6 +23,7 @@ from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
+from poppet_valve_ros.nodes._logging import Throttle
 from poppet_valve_ros.nodes._runner import run_node
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
@@ -98,6 +99,8 @@ PARAMETERS = {
                            'never); the trial record on controller/trial has every sample',
                            (0, 1_000_000), True),
 }
+#: History depth of the loop's input subscriptions: only the newest sample counts.
+SAMPLE_QOS_DEPTH = 10
 #: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
 #: comes is served within this).
 MONITOR_CHECK_PERIOD = 0.2
@@ -120,7 +123,9 @@ class Controller(LifecycleNode):
     is answered with 0 A, the bridge is asked to disable the valve, and ``controller/enable``
     is refused until ``controller/reset_fault`` clears the latch.
 
-    ``qos_depth`` is the history depth of every topic; further keyword arguments go to
+    ``qos_depth`` is the history depth of every topic but the loop's inputs
+    (``valve/state``, ``valve/upstream_pressure``: :data:`SAMPLE_QOS_DEPTH`, the newest
+    sample); further keyword arguments go to
     :class:`rclpy.lifecycle.LifecycleNode` (e.g. ``parameter_overrides``, ``namespace``).
     """
 
@@ -177,11 +182,15 @@ class Controller(LifecycleNode):
         self._monitor_count = 0
         self._monitor_check = 0.0
         self._monitor_subscribed = False
+        self._pressure_throttle, self._status_throttle = Throttle(1.0), Throttle(1.0)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        # The loop's inputs keep only the newest sample: a controller that fell behind
+        # answers the valve's present tick, not a backlog the bridge would refuse as late.
         self.create_subscription(FluidPressure, 'valve/upstream_pressure',
-                                 self.pressure_callback, qos_depth)
-        self.create_subscription(JointState, 'valve/state', self.state_callback, qos_depth)
+                                 self.pressure_callback, SAMPLE_QOS_DEPTH)
+        self.create_subscription(JointState, 'valve/state', self.state_callback,
+                                 SAMPLE_QOS_DEPTH)
         self.create_subscription(DiagnosticArray, 'valve/status', self.status_callback,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -202,6 +211,9 @@ class Controller(LifecycleNode):
         self.create_timer(0.05, self._release_held)
         self.add_on_set_parameters_callback(self.parameters_callback)
         self._publish_mode()
+        # The first log call of a process costs ~100 ms (_logging): paid here, not in the loop.
+        self.get_logger().info(f'{values["sample_rate_hz"]:g} Hz, reference '
+                               f'{self.reference.name}, {len(self.reference)} samples')
         if values['autostart']:
             self.trigger_configure()
             if self.loop is not None:
@@ -390,9 +402,10 @@ class Controller(LifecycleNode):
             self.bad_pressure += 1
             self._pressure_fault = f'upstream pressure {value!r} Pa refused'
             self._good_pressures = 0
-            self.get_logger().warn(f'upstream pressure {value!r} Pa refused (not finite or '
-                                   f'negative); keeping {self._pressure} Pa',
-                                   throttle_duration_sec=1.0)
+            if self._pressure_throttle.due():   # throttled here: see _logging
+                self.get_logger().warn(f'upstream pressure {value!r} Pa refused (not finite '
+                                       f'or negative); keeping {self._pressure} Pa'
+                                       + self._pressure_throttle.note())
             return
         self._pressure = value
         if self._pressure_fault is not None:
@@ -478,7 +491,9 @@ class Controller(LifecycleNode):
             status = _messages.unpack_valve_status(msg)
         except ValueError as exc:
             self.bad_status += 1
-            self.get_logger().warn(f'valve/status ignored: {exc}', throttle_duration_sec=1.0)
+            if self._status_throttle.due():
+                self.get_logger().warn(f'valve/status ignored: {exc}'
+                                       + self._status_throttle.note())
             return
         stamp, level, message, fields = status
         previous, self._status = self._status, status

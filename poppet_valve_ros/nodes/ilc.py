@@ -124,6 +124,9 @@ class Ilc(Node):
         self._controller = AsyncParameterClient(self, v['controller_node'])
         self.create_subscription(Float64MultiArray, 'controller/trial', self.trial_callback,
                                  qos_depth)
+        # The first log call of a process costs ~100 ms (_logging): paid here, at start.
+        self.get_logger().info(f'learning the table of {v["controller_node"]} '
+                               f'({len(v["table.pressures_pa"])} rows)')
 
     @staticmethod
     def _check_table(v):
