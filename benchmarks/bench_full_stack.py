@@ -12,11 +12,11 @@ Figures printed:
 3. the same with the controller in another process;
 4. lockstep control steps/s through the full stack in one process: the ``ValveFirmware``
    emulator on a thread -> python-can ``virtual`` -> can_bridge -> DDS -> controller ->
-   DDS -> can_bridge -> CAN -> emulator (SingleThreadedExecutor: the EventsExecutor
-   deadlocks when the bridge's reader thread publishes into its own process);
+   DDS -> can_bridge -> CAN -> emulator (one EventsExecutor);
 5. the same across processes (valve_sim, can_bridge, controller and a probe) over
    ``udp_multicast`` inside a private network namespace this script makes with
-   ``NetNamespace`` (skipped where it cannot: nothing is multicast outside one);
+   ``NetNamespace`` (skipped where it cannot: nothing is multicast outside one), and with
+   can_bridge and controller composed in one ``valve_host`` process;
 6. realtime mode across processes (``valve_sim --mode realtime --rate 1000`` and 2000,
    controller and bridge at that rate): the share of late commands (emulator: rejected as
    older than ``--max-age`` 5 ticks; bridge: older than its ``command_deadline``), the
@@ -25,6 +25,8 @@ Figures printed:
 
 The probe (this file run with ``--probe``) enables the controller and the valve, starts a
 trial (auto_repeat) and reads the bridge's ``/diagnostics`` over the measuring window.
+Each lockstep figure is printed with its ratio to the bare round trip of the same run and
+its target.
 """
 
 import argparse
@@ -135,10 +137,25 @@ class Valve(Node):
         return lat, samples / (time.perf_counter() - start)
 
 
+#: Steps/s of the bare rclpy round trip of this run: the other figures' yardstick.
+BARE = {}
+#: Targets of the lockstep figures [steps/s] (a 1 Mbit/s classic bus carries ~4,000 ticks/s
+#: of this protocol for one valve).
+TARGETS = {'one process': 3000.0, '4 processes': 2000.0}
+
+
+def _versus(rate, target=None):
+    text = f' ({rate / BARE["rate"]:.2f} x bare)' if BARE else ''
+    if target is not None:
+        text += f' target >= {target:.0f}: {"yes" if rate >= target else "NO"}'
+    return text
+
+
 def _report(name, result):
     lat, rate = sorted(result[0]), result[1]
     print(f'{name:58s} {rate:8.0f} steps/s   median {statistics.median(lat) * 1e6:6.0f} us'
-          f'   p99 {lat[int(0.99 * (len(lat) - 1))] * 1e6:6.0f} us')
+          f'   p99 {lat[int(0.99 * (len(lat) - 1))] * 1e6:6.0f} us{_versus(rate)}')
+    return rate
 
 
 def bench_round_trip(samples):
@@ -147,7 +164,8 @@ def bench_round_trip(samples):
     for node in (echo, valve):
         executor.add_node(node)
     valve.run(200)
-    _report('bare rclpy round trip, one process (EventsExecutor)', valve.run(samples))
+    BARE['rate'] = _report('bare rclpy round trip, one process (EventsExecutor)',
+                           valve.run(samples))
     for node in (echo, valve):
         executor.remove_node(node)
         node.destroy_node()
@@ -255,7 +273,8 @@ def bench_stack_in_process(seconds):
         print(f'{"full stack lockstep 16 kHz, one process (virtual bus)":58s} {rate:8.0f} '
               f'steps/s   bridge state in -> command out median {lat["median_s"] * 1e6:.0f} us'
               f'  p99 {lat["p99_s"] * 1e6:.0f} us; trials {controller.loop.trial_id}, '
-              f'watchdog trips {firmware.watchdog_trips}')
+              f'watchdog trips {firmware.watchdog_trips}, valve {firmware.state.name}'
+              f'{_versus(rate, TARGETS["one process"])}')
     finally:
         firmware.stop()
         emulator.join(5.0)
@@ -266,8 +285,8 @@ def bench_stack_in_process(seconds):
         bus.shutdown()
 
 
-_STATUS = re.compile(r'tick (\d+) state (\w+).* rx (\d+) valid (\d+) rejects \{([^}]*)\}.*'
-                     r'overruns (\d+)')
+_STATUS = re.compile(r'tick (\d+) state (\w+).* wd_trips (\d+) rx (\d+) valid (\d+) '
+                     r'rejects \{([^}]*)\}.*overruns (\d+)')
 
 
 def _parse_status(line):
@@ -275,17 +294,19 @@ def _parse_status(line):
     if match is None:
         return None
     rejects = dict((k, int(v)) for k, v in (item.split('=') for item in
-                                            match.group(5).split(', ') if '=' in item))
+                                            match.group(6).split(', ') if '=' in item))
     return {'tick': int(match.group(1)), 'state': match.group(2),
-            'valid': int(match.group(4)), 'stale': rejects.get('rx_stale', 0),
-            'overruns': int(match.group(6))}
+            'trips': int(match.group(3)), 'valid': int(match.group(5)),
+            'stale': rejects.get('rx_stale', 0), 'overruns': int(match.group(7))}
 
 
-def bench_stack_processes(mode, rate, seconds, warmup=2.0):
+def bench_stack_processes(mode, rate, seconds, warmup=2.0, composed=False):
     """Full stack as valve_sim, can_bridge, controller and a probe in a private netns."""
     from poppet_valve_ros.launcher import NetNamespace
     reason = NetNamespace.unavailable_reason()
-    name = f'full stack {mode} {rate / 1e3:g} kHz, 4 processes (udp_multicast, netns)'
+    name = f'full stack {mode} {rate / 1e3:g} kHz, ' + (
+        'valve_host composed (udp_multicast)' if composed
+        else '4 processes (udp_multicast, netns)')
     if reason is not None:
         print(f'{name:58s} skipped: no private network namespace ({reason})')
         return
@@ -304,14 +325,18 @@ def bench_stack_processes(mode, rate, seconds, warmup=2.0):
         reader = threading.Thread(target=read_status, daemon=True)
         reader.start()
         ros = dict(env=env, netns=ns, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        launcher.spawn_ros_process(
-            [os.path.join(SCRIPTS, 'can_bridge'), '--ros-args', '-p',
-             'can_interface:=udp_multicast', '-p', f'can_channel:={GROUP}', '-p',
-             f'tick_rate:={float(rate)}', '-p', 'diagnostics_period:=0.25']
-            + (['-p', 'command_deadline:=1.0'] if lockstep else []), **ros)
-        launcher.spawn_ros_process(
-            [os.path.join(SCRIPTS, 'controller'), '--ros-args', '-p', 'auto_repeat:=true',
-             '-p', f'sample_rate_hz:={float(rate)}'], **ros)
+        bridge = ['-p', 'can_interface:=udp_multicast', '-p', f'can_channel:={GROUP}', '-p',
+                  f'tick_rate:={float(rate)}', '-p', 'diagnostics_period:=0.25'] + (
+                      ['-p', 'command_deadline:=1.0'] if lockstep else [])
+        controller = ['-p', 'auto_repeat:=true', '-p', f'sample_rate_hz:={float(rate)}']
+        if composed:
+            launcher.spawn_ros_process([os.path.join(SCRIPTS, 'valve_host'), '--ros-args']
+                                       + bridge + controller, **ros)
+        else:
+            launcher.spawn_ros_process([os.path.join(SCRIPTS, 'can_bridge'), '--ros-args']
+                                       + bridge, **ros)
+            launcher.spawn_ros_process([os.path.join(SCRIPTS, 'controller'), '--ros-args']
+                                       + controller, **ros)
         probe = launcher.spawn_ros_process(
             [sys.executable, os.path.abspath(__file__), '--probe', '--seconds', str(seconds),
              '--warmup', str(warmup)], env=env, netns=ns, stdout=subprocess.PIPE,
@@ -334,11 +359,13 @@ def bench_stack_processes(mode, rate, seconds, warmup=2.0):
         stale = (b['stale'] - a['stale']) / commands if commands else float('nan')
         sim_text = (f'; emulator: {b["tick"] - a["tick"]} ticks, late (stale) commands '
                     f'{100 * stale:.2f} %, overruns {b["overruns"] - a["overruns"]}, '
-                    f'state {b["state"]}')
+                    f'watchdog trips {b["trips"] - a["trips"]}, state {b["state"]}')
+    target = TARGETS['4 processes'] if lockstep and not composed else None
     print(f'{name:58s} {result["commands_per_s"]:8.0f} steps/s   bridge state in -> command '
           f'out median {result["median_us"]:.0f} us  p99 {result["p99_us"]:.0f} us  max '
           f'{result["max_us"]:.0f} us; ticks answered {100 * result["answered"]:.1f} %, '
-          f'bridge late rejects {100 * result["bridge_late"]:.2f} %{sim_text}')
+          f'bridge late rejects {100 * result["bridge_late"]:.2f} %{sim_text}'
+          f'{_versus(result["commands_per_s"], target)}')
 
 
 def probe_main(seconds, warmup):
@@ -409,8 +436,12 @@ def main(argv=None):
     finally:
         rclpy.try_shutdown()
     bench_stack_processes('lockstep', 16_000.0, args.seconds)
+    bench_stack_processes('lockstep', 16_000.0, args.seconds, composed=True)
     for rate in (1_000.0, 2_000.0):
         bench_stack_processes('realtime', rate, args.seconds)
+        bench_stack_processes('realtime', rate, args.seconds, composed=True)
+    print('(realtime over 60 s, the 10-minute lockstep soak and their targets: '
+          'benchmarks/bench_soak.py)')
     return 0
 
 

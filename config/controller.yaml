@@ -30,6 +30,7 @@ controller:
     status_timeout: 0.5         # [s] wait for a valve/status newer than a finished trial
     max_sample_gap: 0.0         # [s]; 0 off (lockstep stamps are wall clock)
     command_deadline: 0.0       # [s]; 0 off (lockstep waits for every command)
+    monitor_decimation: 1       # reference/tracking_error every N-th sample, if subscribed
     table:
       # Row pressures dP_init [Pa] (paper Sec. V-B). `rows` unset: all-zero rows (feedback
       # only); the ilc node writes a learned file of the same form (table_file).

@@ -29,7 +29,6 @@ from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.references import paper_reference
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
@@ -37,6 +36,7 @@ from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
 from poppet_valve_ros.nodes.can_bridge import CanBridge  # noqa: I100 (after rclpy)
+from poppet_valve_ros.nodes._runner import make_executor
 from poppet_valve_ros.nodes.controller import Controller
 
 RATE_HZ = 2_000.0
@@ -125,10 +125,19 @@ def run(args):
             stale['sent'] += 1
     checker.create_timer(0.005, keep_publishing)
     setpoint = checker.create_publisher(FluidPressure, 'supply/setpoint', 10)
-    executor = SingleThreadedExecutor(context=context)
+    # One EventsExecutor, as the nodes' own mains use: a SingleThreadedExecutor rebuilding the
+    # wait set of three nodes held the GIL so much that the emulator thread of this process
+    # missed heartbeats (valve lost at start, in a full test run).
+    executor = make_executor(context=context)
     for node in (bridge, controller, checker):
         executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinning = threading.Event()
+    spinning.set()
+
+    def spin():
+        while spinning.is_set() and context.ok():
+            executor.spin_once(timeout_sec=0.05)
+    spinner = threading.Thread(target=spin, daemon=True)
     spinner.start()
     emulator = threading.Thread(target=firmware.run, daemon=True)
     emulator.start()
@@ -207,6 +216,8 @@ def run(args):
         firmware.stop()
         emulator.join(5.0)
         recorder.stop()
+        spinning.clear()
+        spinner.join(2.0)
         executor.shutdown(timeout_sec=2.0)
         for node in (bridge, controller, checker):
             node.destroy_node()
