@@ -7,13 +7,18 @@ needed (py-spy attaches with ptrace; the four-process stack runs in a private ne
 namespace). The script sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
 ``ROS_DOMAIN_ID`` before anything starts rclpy.
 
-Two stacks, both lockstep at ``--rate`` (default 16 kHz) with the controller trialling
+Three stacks, all lockstep at ``--rate`` (default 16 kHz) with the controller trialling
 (``auto_repeat``) and the ilc node learning from every trial:
 
 1. four processes over python-can ``udp_multicast`` inside a private network namespace
    (valve_sim, can_bridge, controller, ilc) and a probe that enables them;
-2. one process (``EmbeddedStack`` of the experiment: emulator thread, python-can
-   ``virtual``, can_bridge, controller, ilc, one executor).
+2. the same with can_bridge, controller and ilc composed in one ``valve_host`` process;
+3. one process (``EmbeddedStack`` of the experiment: emulator thread, python-can
+   ``virtual``, can_bridge, controller, ilc on one EventsExecutor).
+
+``--no-spy`` prints the CPU per tick alone (no sampling overhead); ``--only`` runs one
+stack. The line of each stack says whether the valve stayed ACTIVE (lockstep) and how often
+its watchdog tripped.
 
 For each process: the CPU time of all its threads over the window (``/proc/PID/stat``)
 divided by the ticks the emulator made in it, and that figure split by component in the
