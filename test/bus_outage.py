@@ -181,6 +181,13 @@ def run(args):
         reset = call(Trigger, 'controller/reset_fault', Trigger.Request())
         enable = call(SetBool, 'controller/enable', SetBool.Request(data=True))
         resumed = wait_for(lambda: firmware.state.name == 'ACTIVE', 10.0)
+        out['after_resume'] = {
+            'firmware': firmware.state.name, 'fault': str(firmware.fault_code),
+            'firmware_rejects': {k: v for k, v in firmware.rejects().items() if v},
+            'bridge_mode': core.mode.name, 'pending': str(core._pending_mode),
+            'rearming': core._rearming, 'controller': controller._mode_name(),
+            'safe_reason': controller.safe_reason,
+            'last_state': str(core.last_state)}
         time.sleep(0.3)
         stale['stamp'] = None
         # Judge every command frame after the outage began.

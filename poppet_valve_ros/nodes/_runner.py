@@ -46,6 +46,35 @@ def make_executor(single_threaded=False, context=None):
     return SingleThreadedExecutor(context=context)
 
 
+def build_or_destroy(node, base, build, *args):
+    """
+    Run the build step of a node's constructor; if it raises, destroy the node, re-raise.
+
+    A node whose construction failed is destroyed here, while its context lives: left to
+    the garbage collector, ``rcl_node_fini`` ran at a random later time, after the
+    context's shutdown, and Fast DDS spun in ``DomainParticipant::set_listener`` with the
+    GIL held (a test run hung there for minutes).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node, its ``super().__init__`` done.
+    base : type
+        The node's base class (``rclpy.node.Node`` or ``rclpy.lifecycle.LifecycleNode``),
+        whose ``destroy_node`` is called: the node's own may need what the build never made.
+    build : callable
+        The rest of the construction, called as ``build(*args)``.
+    *args
+        Its arguments.
+
+    """
+    try:
+        build(*args)
+    except BaseException:
+        base.destroy_node(node)
+        raise
+
+
 def run_node(node_factory, args, usage, name):
     """
     Run one node until SIGINT or shutdown; ``--help`` prints ``usage``.

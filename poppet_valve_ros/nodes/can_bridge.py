@@ -34,6 +34,7 @@ from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._logging import Throttle
 from poppet_valve_ros.nodes._messages import parameter_descriptor
+from poppet_valve_ros.nodes._runner import build_or_destroy
 from poppet_valve_ros.nodes._runner import run_node
 from rclpy.lifecycle import LifecycleNode
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -163,15 +164,7 @@ class CanBridge(LifecycleNode):
 
     def __init__(self, **kwargs):
         super().__init__('can_bridge', **kwargs)
-        try:
-            self._build()
-        except BaseException:
-            # A node whose construction failed is destroyed here, while its context lives: left
-            # to the garbage collector, rcl_node_fini ran at a random later time, after the
-            # context's shutdown, and Fast DDS spun in DomainParticipant::set_listener with the
-            # GIL held (a test run hung there for minutes).
-            super().destroy_node()
-            raise
+        build_or_destroy(self, LifecycleNode, self._build)
 
     def _build(self):
         self._reject_throttle, self._quiet_throttle = Throttle(1.0), Throttle(10.0)

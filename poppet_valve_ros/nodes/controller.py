@@ -24,6 +24,7 @@ from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._logging import Throttle
+from poppet_valve_ros.nodes._runner import build_or_destroy
 from poppet_valve_ros.nodes._runner import run_node
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
@@ -131,15 +132,7 @@ class Controller(LifecycleNode):
 
     def __init__(self, qos_depth=10, **node_kwargs):
         super().__init__('controller', **node_kwargs)
-        try:
-            self._build(qos_depth)
-        except BaseException:
-            # A node whose construction failed is destroyed here, while its context lives: left
-            # to the garbage collector, rcl_node_fini ran at a random later time, after the
-            # context's shutdown, and Fast DDS spun in DomainParticipant::set_listener with the
-            # GIL held (a test run hung there for minutes).
-            super().destroy_node()
-            raise
+        build_or_destroy(self, LifecycleNode, self._build, qos_depth)
 
     def _build(self, qos_depth):
         for name, (default, text, bounds, live) in PARAMETERS.items():
