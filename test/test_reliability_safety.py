@@ -258,7 +258,12 @@ def test_sigint_while_active_exits_cleanly(node, reliability_figure):
     proc = spawn_ros_process(args, env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True)
     try:
-        time.sleep(3.0)                          # up, configured and active
+        # Up once it says so: its first log line comes when it is built (imports done, which
+        # a loaded machine may take seconds for); autostart configures and activates it
+        # right after, in the same constructor. A fixed wait sent SIGINT into an import.
+        first = proc.stdout.readline()
+        assert first and proc.poll() is None, first + proc.stdout.read()
+        time.sleep(1.0)
         assert proc.poll() is None, proc.stdout.read()
         started = time.monotonic()
         proc.send_signal(signal.SIGINT)
