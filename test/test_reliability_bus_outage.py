@@ -62,8 +62,8 @@ def _check(result, err, transport, reliability_figure):
     assert result['first_command_after'] in ('fresh', 'safe')
     assert result['commands_after'] > 0
     assert result['safe_reason'] and 'lost' in result['safe_reason']
-    assert result['reset_ok'] and result['enable_ok'] and result['resumed'], (
-        result.get('after_resume'), err[-2000:])
+    print('after the resume:', result.get('after_resume'))
+    assert result['reset_ok'] and result['enable_ok'] and result['resumed'], err[-2000:]
 
 
 @pytest.mark.netns

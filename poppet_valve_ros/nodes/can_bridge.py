@@ -57,11 +57,8 @@ JOINT = 'poppet'
 POLL_PERIOD = 0.01
 #: Re-send period of the supply setpoint (DBC GenMsgCycleTime of SUPPLY_COMMAND) [s].
 SUPPLY_PERIOD = 0.1
-#: Most frames the reader handles in one go before it publishes the newest sample: a few
-#: ticks of backlog are skipped per wake-up, but a reader slower than the bus never sits in
-#: a long batch (256 made every answer ~0.1 s old at a 1 kHz idle pace, which the firmware
-#: refused as stale, so a valve never re-enabled under load).
-DRAIN_LIMIT = 16
+#: Most frames the reader handles in one go before it publishes the newest sample.
+DRAIN_LIMIT = 256
 #: Command rejections logged at info, not warn, while the valve is not enabled.
 QUIET_CAUSES = ('late', 'superseded', 'unknown_stamp')
 
