@@ -104,8 +104,13 @@ def run(args):
     recorder = Recorder(listener)
     # Watchdog 1 s: it trips within the outage, and no host stall of a loaded machine trips
     # it after the recovery (the default 0.2 s did once, in a full test run).
+    # Idle pace 200 Hz: after the outage the valve waits in READY for the host, which runs
+    # emulator, bridge, controller, checker and recorder in this one process. At the default
+    # 1 kHz idle pace that host fell ever further behind and the firmware refused its answers
+    # as stale (older than its 0.1 s idle window): the valve never re-enabled. The test is of
+    # the bus outage, not of a one-process host's speed; this gives the host that slack.
     firmware = ValveFirmware(valve_bus, FirmwareConfig(
-        rate_hz=RATE_HZ, seed=3, watchdog_s=1.0,
+        rate_hz=RATE_HZ, seed=3, watchdog_s=1.0, idle_rate_hz=200.0,
         initial_position_m=paper_reference(RATE_HZ).start))
     bridge = CanBridge(context=context, parameter_overrides=[
         Parameter('can_interface', value=args.interface),
