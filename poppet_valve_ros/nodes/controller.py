@@ -100,8 +100,6 @@ PARAMETERS = {
                            'never); the trial record on controller/trial has every sample',
                            (0, 1_000_000), True),
 }
-#: History depth of the loop's input subscriptions: only the newest sample counts.
-SAMPLE_QOS_DEPTH = 10
 #: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
 #: comes is served within this).
 MONITOR_CHECK_PERIOD = 0.2
@@ -124,9 +122,7 @@ class Controller(LifecycleNode):
     is answered with 0 A, the bridge is asked to disable the valve, and ``controller/enable``
     is refused until ``controller/reset_fault`` clears the latch.
 
-    ``qos_depth`` is the history depth of every topic but the loop's inputs
-    (``valve/state``, ``valve/upstream_pressure``: :data:`SAMPLE_QOS_DEPTH`, the newest
-    sample); further keyword arguments go to
+    ``qos_depth`` is the history depth of every topic; further keyword arguments go to
     :class:`rclpy.lifecycle.LifecycleNode` (e.g. ``parameter_overrides``, ``namespace``).
     """
 
@@ -178,12 +174,9 @@ class Controller(LifecycleNode):
         self._pressure_throttle, self._status_throttle = Throttle(1.0), Throttle(1.0)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        # The loop's inputs keep only the newest sample: a controller that fell behind
-        # answers the valve's present tick, not a backlog the bridge would refuse as late.
         self.create_subscription(FluidPressure, 'valve/upstream_pressure',
-                                 self.pressure_callback, SAMPLE_QOS_DEPTH)
-        self.create_subscription(JointState, 'valve/state', self.state_callback,
-                                 SAMPLE_QOS_DEPTH)
+                                 self.pressure_callback, qos_depth)
+        self.create_subscription(JointState, 'valve/state', self.state_callback, qos_depth)
         self.create_subscription(DiagnosticArray, 'valve/status', self.status_callback,
                                  QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.TRANSIENT_LOCAL))
