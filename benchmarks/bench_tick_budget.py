@@ -278,8 +278,8 @@ class FourProcessStack:
                 [os.path.join(SCRIPTS, 'valve_host'), '--ros-args'] + bridge + controller
                 + ilc, **ros('valve_host'))
         else:
-            parts = (('can_bridge', bridge), ('controller', controller), ('ilc', ilc))
-            for name, args in parts[:2 if os.environ.get('BENCH_NO_ILC') else 3]:
+            for name, args in (('can_bridge', bridge), ('controller', controller),
+                               ('ilc', ilc)):
                 self.procs[name] = launcher.spawn_ros_process(
                     [os.path.join(SCRIPTS, name), '--ros-args'] + args, **ros(name))
         self._probe = launcher.spawn_ros_process(
@@ -322,11 +322,10 @@ def run_processes(seconds, rate, out_dir, spy=True, composed=False):
 
 def probe_main():
     """Inside the namespace: enable valve and controller, start trials; report at EOF."""
-    import rclpy
+    from bench_full_stack import _enable_and_start
     from diagnostic_msgs.msg import DiagnosticArray
+    import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from std_srvs.srv import SetBool
-    from std_srvs.srv import Trigger
     rclpy.init()
     node = rclpy.create_node('budget_probe')
     executor = SingleThreadedExecutor()
@@ -339,22 +338,9 @@ def probe_main():
             latest.update(values)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
 
-    def call(srv, name, request, timeout=30.0):
-        client = node.create_client(srv, name)
-        deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'{name} not available')
-            executor.spin_once(timeout_sec=0.05)
-        future = client.call_async(request)
-        while not future.done():
-            executor.spin_once(timeout_sec=0.05)
-        return future.result()
     done = threading.Event()
     try:
-        call(SetBool, 'valve/enable', SetBool.Request(data=True))
-        call(SetBool, 'controller/enable', SetBool.Request(data=True))
-        call(Trigger, 'controller/start_trial', Trigger.Request())
+        _enable_and_start(node, executor)
         print('enabled', flush=True)
         threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
         while not done.is_set():

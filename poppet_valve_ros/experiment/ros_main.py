@@ -163,8 +163,9 @@ def main_ros(args, argv):
 
     def make_stack():
         if interface == 'virtual':
-            return stack_mod.EmbeddedStack(config)
-        return stack_mod.ProcessStack(config, interface, channel, log_dir=out)
+            return stack_mod.EmbeddedStack(config, recorder=recorder is not None)
+        return stack_mod.ProcessStack(config, interface, channel, log_dir=out,
+                                      recorder=recorder is not None)
 
     started = time.perf_counter()
     code, error, recorder = 0, None, None

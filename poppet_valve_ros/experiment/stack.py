@@ -85,10 +85,12 @@ class RosBench:
         Run settings (rate, tolerances, ambient pressure).
     alive : callable, optional
         Called while waiting; raises when a part of the stack died.
+    recorder : bool, optional
+        An MCAP recorder runs: :meth:`prepare` waits until it subscribed to the trials.
 
     """
 
-    def __init__(self, node, config, alive=None):
+    def __init__(self, node, config, alive=None, recorder=False):
         from poppet_valve_ros.nodes import _messages
         from rcl_interfaces.msg import ParameterEvent
         from rclpy.parameter_client import AsyncParameterClient
@@ -99,6 +101,7 @@ class RosBench:
         self._messages, self._fluid, self._trigger, self._set_bool = \
             _messages, FluidPressure, Trigger, SetBool
         self.node, self.config, self._alive = node, config, alive
+        self.recorder = recorder
         self.reference = paper_reference(config.sample_rate_hz)
         self.ambient_pa = config.params.supply.ambient_pressure
         self.timeout = wall_timeout(config)
@@ -170,8 +173,10 @@ class RosBench:
         self.wait(self._valve_enable.service_is_ready, 60.0, 'service valve/enable')
         self.wait(self.controller_params.services_are_ready, 60.0, 'controller parameters')
         # An MCAP recorder (a node named 'recorder') must hear the first trial too: wait
-        # until its subscription shows in the graph, then let matching settle.
-        if 'recorder' in self.node.get_node_names():
+        # until its subscription shows in the graph, then let matching settle. Told, not
+        # looked up: a recorder not discovered yet when the graph was asked was skipped, and
+        # the run's file then lacked a trial (a full test run).
+        if self.recorder:
             self.wait(lambda: any(info.node_name == 'recorder' for info in
                                   self.node.get_subscriptions_info_by_topic(
                                       '/controller/trial')), 30.0, 'recorder subscription')
@@ -336,13 +341,16 @@ class EmbeddedStack:
     ----------
     config : ExperimentConfig
         Run settings.
+    recorder : bool, optional
+        An MCAP recorder runs (see :class:`RosBench`).
 
     """
 
     transport = 'embedded (python-can virtual, one process, DDS between the nodes)'
 
-    def __init__(self, config):
+    def __init__(self, config, recorder=False):
         self.config = config
+        self.recorder = recorder
         self._closed = False
         self.context = self.executor = self._driver_executor = self.bus = None
         self.firmware = None
@@ -390,7 +398,7 @@ class EmbeddedStack:
             self.nodes.append(self.driver)
             for node in self.nodes:  # the per-trial INFO lines would bury the progress bar
                 node.get_logger().set_level(LoggingSeverity.WARN)
-            self.bench = RosBench(self.driver, cfg, self._alive)
+            self.bench = RosBench(self.driver, cfg, self._alive, self.recorder)
             # The loop's nodes on an EventsExecutor (one dispatch costs ~20 us, the
             # SingleThreadedExecutor's rebuilt wait set of four nodes ~1 ms); the driver,
             # whose waits and parameter clients are no part of the loop, on its own.
@@ -502,11 +510,13 @@ class ProcessStack(EmbeddedStack):
         python-can interface and channel of the bus.
     log_dir : str, optional
         Folder for each process's log (``<name>.log``); ``None``: discard.
+    recorder : bool, optional
+        An MCAP recorder runs (see :class:`RosBench`).
 
     """
 
-    def __init__(self, config, interface, channel, log_dir=None):
-        super().__init__(config)
+    def __init__(self, config, interface, channel, log_dir=None, recorder=False):
+        super().__init__(config, recorder)
         if interface == 'udp_multicast' and not in_private_netns():
             raise StackError('udp_multicast only inside a private network namespace')
         self.interface, self.channel, self.log_dir = interface, channel, log_dir
@@ -543,7 +553,7 @@ class ProcessStack(EmbeddedStack):
             rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
             self.driver = rclpy.create_node('experiment', context=self.context)
             self.nodes.append(self.driver)
-            self.bench = RosBench(self.driver, cfg, self._alive)
+            self.bench = RosBench(self.driver, cfg, self._alive, self.recorder)
             self._driver_executor = SingleThreadedExecutor(context=self.context)
             self._driver_executor.add_node(self.driver)
             self._threads = [threading.Thread(target=self._spin, args=(self._driver_executor,),

@@ -3,8 +3,9 @@
 
 Topics, services and parameters are tabled in the README section "Nodes". The logic lives
 in :mod:`poppet_valve_ros.bridge` (no ROS); this file only converts messages and owns the
-threads: a reader thread that blocks in ``bus.recv`` and publishes each new sample at once
-(no python-can Notifier: DESIGN section 7), and the executor thread whose command callback
+threads: a reader thread that blocks in ``bus.recv``, judges every queued frame and
+publishes the newest sample at once (no python-can Notifier: its hand-off to another thread
+costs ~90 us), and the executor thread whose command callback
 encodes and sends at once. Header stamps are the frames' python-can receive timestamps
 (epoch seconds, as the ROS system clock) when within 1 s of the node clock, else the node
 clock at receive; a sample's age at the command deadline counts from that stamp too, so
