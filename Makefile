@@ -28,7 +28,7 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 test: setup
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
 
-# The fault, hostile-input and recovery tests of issue 7, their figures in one table.
+# The fault, hostile-input and recovery tests (doc/reliability.md), their figures in one table.
 reliability: setup
 	$(VENV)/bin/python -m pytest -m reliability $(PYTEST_ARGS)
 

@@ -1,5 +1,5 @@
 """
-Speed of the can_bridge node: CAN round trip through ROS, throughput, CPU (issue 4).
+Speed of the can_bridge node: CAN round trip through ROS, throughput, CPU.
 
 Run: ``.venv/bin/python benchmarks/bench_can_bridge.py [--samples N] [--frames M]``. It sets
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a ``ROS_DOMAIN_ID`` (launcher) before rclpy

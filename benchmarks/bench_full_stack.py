@@ -1,5 +1,5 @@
 """
-Speed of the full stack over ROS and CAN, beside a bare rclpy round trip (issue 5).
+Speed of the full stack over ROS and CAN, beside a bare rclpy round trip.
 
 Run: ``.venv/bin/python benchmarks/bench_full_stack.py [--samples N] [--seconds S]``. It
 sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a ``ROS_DOMAIN_ID`` (launcher) before
@@ -38,17 +38,18 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 
 from poppet_valve_ros import launcher
 
 os.environ.update({k: v for k, v in launcher.ros_environment().items()
                    if k in (launcher.DISCOVERY_RANGE_VAR, launcher.DOMAIN_ID_VAR)})
 
+from poppet_valve_ros.testing.rig import call_service  # noqa: E402
+from poppet_valve_ros.testing.rig import InProcessStack  # noqa: E402
+from poppet_valve_ros.testing.rig import LockstepValve  # noqa: E402
 import rclpy  # noqa: E402  (after the environment is set)
 from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from sensor_msgs.msg import FluidPressure  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
@@ -66,75 +67,6 @@ class Echo(Node):
         super().__init__('echo')
         self.pub = self.create_publisher(JointState, 'valve/current_command', 10)
         self.create_subscription(JointState, 'valve/state', self.pub.publish, 10)
-
-
-class Valve(Node):
-    """Lockstep valve: publish a sample, spin until its command, step the physics."""
-
-    def __init__(self, executor, physics=True):
-        super().__init__('bench_valve')
-        from poppet_valve_ros.references import paper_reference
-        from poppet_valve_ros.valve_model.valve import SimulatedValve
-        self.executor = executor
-        self.sim = SimulatedValve(sample_rate_hz=RATE, seed=1) if physics else None
-        if self.sim is not None:
-            self.sim.reset(position_m=paper_reference(RATE).start)
-            self.m = self.sim.step(0.0)
-        self.state_pub = self.create_publisher(JointState, 'valve/state', 10)
-        self.pressure_pub = self.create_publisher(FluidPressure, 'valve/upstream_pressure', 10)
-        self.create_subscription(JointState, 'valve/current_command', self._answer, 10)
-        self.answer = None
-
-    def _answer(self, msg):
-        self.answer = msg
-
-    def call(self, srv, name, request, timeout=10.0):
-        client = self.create_client(srv, name)
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise TimeoutError(f'{name} not available')
-        future = client.call_async(request)
-        deadline = time.monotonic() + timeout
-        while not future.done() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.05)
-        return future.result()
-
-    def wait_matched(self, timeout=20.0):
-        """Wait until the controller's subscription and publisher are matched."""
-        deadline = time.monotonic() + timeout
-        while (self.state_pub.get_subscription_count() == 0
-               or self.count_publishers('valve/current_command') < 1):
-            if time.monotonic() > deadline:
-                raise TimeoutError('controller topics not matched')
-            self.executor.spin_once(timeout_sec=0.05)
-        time.sleep(0.5)  # let the remote endpoints finish matching in both directions
-
-    def run(self, samples):
-        """Return per-step latencies [s] of ``samples`` lockstep steps, and steps/s."""
-        lat = []
-        start = time.perf_counter()
-        msg = JointState(name=['poppet'], position=[4e-5], velocity=[0.0], effort=[0.0])
-        pressure = FluidPressure(fluid_pressure=101_325.0)
-        for k in range(samples):
-            if self.sim is not None:
-                msg.position[0] = self.m.position_m
-                pressure.fluid_pressure = self.m.upstream_pressure_pa
-            msg.header.stamp.sec = 1 + k // 16_000
-            msg.header.stamp.nanosec = (k % 16_000) * 62_500
-            stamp = msg.header.stamp
-            self.answer = None
-            t0 = time.perf_counter()
-            self.pressure_pub.publish(pressure)
-            self.state_pub.publish(msg)
-            deadline = t0 + 5.0
-            while self.answer is None or self.answer.header.stamp != stamp:
-                self.executor.spin_once(timeout_sec=0.05)
-                if time.perf_counter() > deadline:
-                    raise TimeoutError(f'no answer to sample {k}')
-            lat.append(time.perf_counter() - t0)
-            if self.sim is not None:
-                effort = self.answer.effort[0] if self.answer.effort else 0.0
-                self.m = self.sim.step(effort)
-        return lat, samples / (time.perf_counter() - start)
 
 
 #: Steps/s of the bare rclpy round trip of this run: the other figures' yardstick.
@@ -160,15 +92,15 @@ def _report(name, result):
 
 def bench_round_trip(samples):
     executor = EventsExecutor()
-    echo, valve = Echo(), Valve(executor, physics=False)
-    for node in (echo, valve):
-        executor.add_node(node)
+    echo = Echo()
+    executor.add_node(echo)
+    valve = LockstepValve(executor, physics=False, seed=1, name='bench_valve')
     valve.run(200)
     BARE['rate'] = _report('bare rclpy round trip, one process (EventsExecutor)',
                            valve.run(samples))
-    for node in (echo, valve):
-        executor.remove_node(node)
-        node.destroy_node()
+    valve.destroy()
+    executor.remove_node(echo)
+    echo.destroy_node()
     executor.shutdown()
 
 
@@ -179,16 +111,15 @@ def bench_in_process(samples):
     controller = Controller(parameter_overrides=[
         Parameter('auto_repeat', Parameter.Type.BOOL, True),
         Parameter('start_enabled', Parameter.Type.BOOL, True)])
-    valve = Valve(executor)
-    for node in (controller, valve):
-        executor.add_node(node)
+    executor.add_node(controller)
+    valve = LockstepValve(executor, seed=1, name='bench_valve')
     valve.run(200)
     lat = valve.run(samples)
     _report('lockstep controller + valve physics, one process', lat)
     print(f'{"":58s} trials completed: {controller.loop.trial_id}')
-    for node in (controller, valve):
-        executor.remove_node(node)
-        node.destroy_node()
+    valve.destroy()
+    executor.remove_node(controller)
+    controller.destroy_node()
     executor.shutdown()
 
 
@@ -198,76 +129,51 @@ def bench_across_processes(samples):
     proc = launcher.spawn_ros_process(
         [exe, '--ros-args', '-p', 'auto_repeat:=true', '-p', 'start_enabled:=true'], env=env)
     executor = EventsExecutor()
-    valve = Valve(executor)
-    executor.add_node(valve)
+    valve = LockstepValve(executor, seed=1, name='bench_valve')
     try:
-        valve.call(Trigger, 'controller/start_trial', Trigger.Request(), timeout=20.0)
+        valve.call_service(Trigger, 'controller/start_trial', Trigger.Request(), timeout=20.0)
         valve.wait_matched()
         valve.run(200)
         _report('lockstep controller in another process + valve physics', valve.run(samples))
-        valve.call(SetBool, 'controller/enable', SetBool.Request(data=False))
+        valve.call_service(SetBool, 'controller/enable', SetBool.Request(data=False))
     finally:
         proc.terminate()
         try:
             proc.wait(5.0)
         except Exception:
             proc.kill()
-        executor.remove_node(valve)
-        valve.destroy_node()
+        valve.destroy()
         executor.shutdown()
 
 
+#: Calls that enable the controller and the valve and request a trial (auto_repeat goes on):
+#: valve/enable first (once discovered the controller forwards enable), then again.
+_ENABLE_AND_START = (
+    (SetBool, 'valve/enable', SetBool.Request(data=True)),
+    (SetBool, 'controller/enable', SetBool.Request(data=True)),
+    (SetBool, 'valve/enable', SetBool.Request(data=True)),
+    (Trigger, 'controller/start_trial', Trigger.Request()))
+
+
 def _enable_and_start(node, executor, timeout=30.0):
-    """Enable the controller and the valve and request a trial (auto_repeat continues)."""
-    def call(srv, name, request):
-        client = node.create_client(srv, name)
-        deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'{name} not available')
-            executor.spin_once(timeout_sec=0.05)
-        future = client.call_async(request)
-        while not future.done():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'no answer from {name}')
-            executor.spin_once(timeout_sec=0.05)
-        return future.result()
-    call(SetBool, 'valve/enable', SetBool.Request(data=True))   # discovered: now the loop
-    call(SetBool, 'controller/enable', SetBool.Request(data=True))
-    call(SetBool, 'valve/enable', SetBool.Request(data=True))
-    call(Trigger, 'controller/start_trial', Trigger.Request())
+    """Make the calls of ``_ENABLE_AND_START`` from ``node``, spinning ``executor``."""
+    for srv, name, request in _ENABLE_AND_START:
+        call_service(node, srv, name, request, timeout, executor)
 
 
 def bench_stack_in_process(seconds):
     """Lockstep steps/s of emulator + virtual bus + bridge + controller in one process."""
-    import can
-    from poppet_valve_ros.firmware.emulator import FirmwareConfig
-    from poppet_valve_ros.firmware.emulator import ValveFirmware
-    from poppet_valve_ros.nodes.can_bridge import CanBridge
-    from poppet_valve_ros.nodes._runner import make_executor
-    from poppet_valve_ros.nodes.controller import Controller
-    from rclpy.parameter import Parameter
-    channel = 'bench_%s' % uuid.uuid4().hex[:8]
-    bus = can.Bus(interface='virtual', channel=channel)
-    firmware = ValveFirmware(bus, FirmwareConfig(seed=1))
-    emulator = threading.Thread(target=firmware.run, daemon=True)
-    bridge = CanBridge(parameter_overrides=[Parameter('can_channel', value=channel),
-                                            Parameter('command_deadline', value=1.0)])
-    controller = Controller(parameter_overrides=[Parameter('auto_repeat', value=True)])
-    helper = rclpy.create_node('bench_helper')
-    executor = make_executor()
-    for node in (bridge, controller, helper):
-        executor.add_node(node)
-    emulator.start()
+    stack = InProcessStack(RATE, seed=1, controller_params={'auto_repeat': True},
+                           firmware_config={'initial_position_m': 0.0, 'watchdog_s': None,
+                                            'initial_supply_pa': None},
+                           events_executor=True).open()
+    firmware, bridge, controller = stack.firmware, stack.bridge, stack.controller
     try:
-        _enable_and_start(helper, executor)
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:        # warm up
-            executor.spin_once(timeout_sec=0.01)
+        for srv, name, request in _ENABLE_AND_START:
+            stack.call(srv, name, request, timeout=30.0)
+        time.sleep(1.0)                      # warm up
         ticks, start = firmware.tick, time.monotonic()
-        end = start + seconds
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.01)
+        time.sleep(seconds)
         rate = (firmware.tick - ticks) / (time.monotonic() - start)
         lat = bridge.core.latency.summary()
         print(f'{"full stack lockstep 16 kHz, one process (virtual bus)":58s} {rate:8.0f} '
@@ -276,13 +182,7 @@ def bench_stack_in_process(seconds):
               f'watchdog trips {firmware.watchdog_trips}, valve {firmware.state.name}'
               f'{_versus(rate, TARGETS["one process"])}')
     finally:
-        firmware.stop()
-        emulator.join(5.0)
-        for node in (bridge, controller, helper):
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        bus.shutdown()
+        stack.close()
 
 
 _STATUS = re.compile(r'tick (\d+) state (\w+).* wd_trips (\d+) rx (\d+) valid (\d+) '
@@ -368,23 +268,46 @@ def bench_stack_processes(mode, rate, seconds, warmup=2.0, composed=False):
           f'{_versus(result["commands_per_s"], target)}')
 
 
-def probe_main(seconds, warmup):
-    """Inside the namespace: enable, start trials, read the bridge's diagnostics."""
+def diagnostics_probe(name, on_values):
+    """
+    Start rclpy and a node that passes every ``/diagnostics`` message on as a dict.
+
+    Parameters
+    ----------
+    name : str
+        Node name.
+    on_values : callable
+        Called with ``{key: value}`` of all the statuses of each message.
+
+    Returns
+    -------
+    tuple of (rclpy.node.Node, rclpy.executors.SingleThreadedExecutor)
+        The node and the executor that spins it (in the caller's thread).
+
+    """
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     rclpy.init()
-    node = rclpy.create_node('bench_probe')
+    node = rclpy.create_node(name)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    node.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda msg: on_values({kv.key: kv.value for status in msg.status
+                               for kv in status.values}), 10)
+    return node, executor
+
+
+def probe_main(seconds, warmup):
+    """Inside the namespace: enable, start trials, read the bridge's diagnostics."""
     latest = {}
 
-    def on_diag(msg):
-        values = {kv.key: kv.value for status in msg.status for kv in status.values}
+    def on_values(values):
         if 'frames/out VALVE_COMMAND' in values or 'latency/count' in values:
             values['t'] = time.time()
             latest.clear()
             latest.update(values)
-    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    node, executor = diagnostics_probe('bench_probe', on_values)
     try:
         _enable_and_start(node, executor)
 

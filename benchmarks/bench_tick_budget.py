@@ -274,9 +274,12 @@ class FourProcessStack:
         if self.table_file:
             ilc += ['-p', f'table_file:={self.table_file}']
         if self.composed:
+            # One process, three nodes: each -p names its node (a node refuses the others').
+            def own(node, args):
+                return [f'{node}:{a}' if a != '-p' else a for a in args]
             self.procs['valve_host'] = launcher.spawn_ros_process(
-                [os.path.join(SCRIPTS, 'valve_host'), '--ros-args'] + bridge + controller
-                + ilc, **ros('valve_host'))
+                [os.path.join(SCRIPTS, 'valve_host'), '--ros-args'] + own('can_bridge', bridge)
+                + own('controller', controller) + own('ilc', ilc), **ros('valve_host'))
         else:
             for name, args in (('can_bridge', bridge), ('controller', controller),
                                ('ilc', ilc)):
@@ -323,20 +326,14 @@ def run_processes(seconds, rate, out_dir, spy=True, composed=False):
 def probe_main():
     """Inside the namespace: enable valve and controller, start trials; report at EOF."""
     from bench_full_stack import _enable_and_start
-    from diagnostic_msgs.msg import DiagnosticArray
+    from bench_full_stack import diagnostics_probe
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    rclpy.init()
-    node = rclpy.create_node('budget_probe')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
     latest = {}
 
-    def on_diag(msg):
-        values = {kv.key: kv.value for status in msg.status for kv in status.values}
+    def on_values(values):
         if 'latency/count' in values:
             latest.update(values)
-    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    node, executor = diagnostics_probe('budget_probe', on_values)
 
     done = threading.Event()
     try:

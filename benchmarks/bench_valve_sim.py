@@ -2,7 +2,7 @@
 Benchmark of the firmware emulator: lockstep ticks per second with a minimal echo host.
 
 In one process over python-can's ``virtual`` interface: the emulator in a thread, the
-:class:`~poppet_valve_ros.firmware.echo_host.EchoHost` in the main thread answering every
+:class:`~poppet_valve_ros.testing.echo_host.EchoHost` in the main thread answering every
 state. Also times the pieces of one tick in isolation (physics step, encoding, decoding)
 to show where the time goes. Run::
 
@@ -17,10 +17,10 @@ import can
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
-from poppet_valve_ros.firmware.echo_host import EchoHost
-from poppet_valve_ros.firmware.echo_host import sine_policy
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
+from poppet_valve_ros.testing.echo_host import EchoHost
+from poppet_valve_ros.testing.echo_host import sine_policy
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 
 
@@ -106,20 +106,7 @@ def bench_lockstep(ticks, rate_hz):
 
 
 def main(argv=None):
-    """
-    Print the benchmark figures.
-
-    Parameters
-    ----------
-    argv : list of str, optional
-        Command-line arguments without the program name.
-
-    Returns
-    -------
-    int
-        0.
-
-    """
+    """Print the benchmark figures for ``argv`` (without the program name); return 0."""
     parser = argparse.ArgumentParser(description='lockstep ticks/s of valve_sim')
     parser.add_argument('--ticks', type=int, default=5000)
     parser.add_argument('--rate', type=float, default=16_000.0, help='simulated rate [Hz]')

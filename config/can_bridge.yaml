@@ -1,4 +1,4 @@
-# Parameters of the can_bridge node (README "Nodes"); SI units. Unknown keys are rejected.
+# Parameters of the can_bridge node (doc/nodes.md); SI units. Unknown keys are rejected.
 # Run: can_bridge --ros-args --params-file config/can_bridge.yaml
 can_bridge:
   ros__parameters:

@@ -1,6 +1,7 @@
-# Parameters of the controller node (README "Nodes"): `controller --ros-args --params-file
+# Parameters of the controller node (doc/nodes.md): `controller --ros-args --params-file
 # config/controller.yaml`. SI units (m, A, s, Pa). Values are the paper's (Sec. VI-C) and
-# the defaults of poppet_valve_ros.controllers.control_loop.ControlLoop.
+# the node's defaults (gains: controllers.pid.PidGains; loop: control_loop.ControlLoop).
+# Unknown keys are rejected (the node does not start).
 controller:
   ros__parameters:
     # PID of eq. (8): C(s) = kp + ki/s + kd s/(td s + 1), input error [m], output [A].
@@ -32,7 +33,7 @@ controller:
     command_deadline: 0.0       # [s]; 0 off (lockstep waits for every command)
     monitor_decimation: 1       # reference/tracking_error every N-th sample, if subscribed
     table:
-      # Row pressures dP_init [Pa] (paper Sec. V-B). `rows` unset: all-zero rows (feedback
-      # only); the ilc node writes a learned file of the same form (table_file).
+      # Row pressures dP_init [Pa] (paper Sec. V-B). `rows` left out (default []): all-zero
+      # rows (feedback only); the ilc node writes a learned file of the same form (table_file).
       pressures_pa: [0.0, 50000.0, 100000.0, 150000.0, 200000.0, 250000.0, 300000.0]
       sample_rate_hz: 16000.0

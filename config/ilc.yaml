@@ -1,6 +1,7 @@
-# Parameters of the ilc node (README "Nodes"): `ilc --ros-args --params-file config/ilc.yaml`.
-# Learning defaults are the core's (TableLearner, IlcUpdate); gains must be the
-# controller's (they enter the learning filter L of eq. 10).
+# Parameters of the ilc node (doc/nodes.md): `ilc --ros-args --params-file config/ilc.yaml`.
+# Learning defaults are the core's (TableLearner, IlcUpdate). No PID gains here: each
+# trial record carries the controller's gains, and L of eq. (10) is built from them.
+# Unknown keys are rejected (the node does not start).
 ilc:
   ros__parameters:
     tolerance_pa: 12500.0       # a trial within this of a row pressure is learned there [Pa]
@@ -9,13 +10,10 @@ ilc:
     rollback_margin: 0.5        # relative RMSE increase over the best that rolls a row back
     learning_gain: 1.0          # scale of L e in eq. (5), (0, 2); 1 = the paper's law
     q_cutoff_hz: 300.0          # Q of eq. (9) [Hz]
-    kp: 442.0                   # [A/m]
-    ki: 10000.0                 # [A/(m s)]
-    kd: 0.819                   # [A s/m]
-    td: 0.00066                 # [s]
-    current_limit: 2.0          # largest |feedforward| of a learned row [A]
+    current_limit: 2.0          # largest |feedforward| of a learned row [A]: the controller's
     table:
       pressures_pa: [0.0, 50000.0, 100000.0, 150000.0, 200000.0, 250000.0, 300000.0]
       sample_rate_hz: 16000.0
-    table_file: learned_table.yaml   # written atomically; controller --params-file loads it
+    table_file: learned_table.yaml   # default '' (not saved); here saved, atomically, for
+                                     # controller --params-file
     controller_node: controller

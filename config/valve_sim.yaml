@@ -1,7 +1,7 @@
 # Parameters of the simulated valve (valve_sim and experiment --offline), SI units.
 # Each value: unit, source (paper | assumption | calibration) and note.
 # Calibrated values were tuned so that the feedback-only RMSE matches the paper
-# (DESIGN section 5); nothing else was tuned. Load with ValveParams.from_yaml().
+# (doc/method.md); nothing else was tuned. Load with ValveParams.from_yaml().
 # Generated from poppet_valve_ros/valve_model/params.py; a test keeps the two equal.
 
 poppet:

@@ -60,7 +60,7 @@ def generate_launch_description():
     channel = LaunchConfiguration('channel')
     node_id = LaunchConfiguration('node_id')
     rate = LaunchConfiguration('rate')
-    # The node's parameter names (README "Nodes"); typed, so that e.g. channel 1 or rate
+    # The node's parameter names (doc/nodes.md); typed, so that e.g. channel 1 or rate
     # 2000 do not reach a string or double parameter as an integer.
     can_params = {'can_interface': ParameterValue(interface, value_type=str),
                   'can_channel': ParameterValue(channel, value_type=str),

@@ -11,6 +11,12 @@ interface. :class:`NetNamespace` makes a private network namespace that holds on
 loopback device, with multicast enabled and the route ``224.0.0.0/4 dev lo``, so that such
 traffic never leaves the namespace.
 
+:class:`NetNamespace` is product code, not a development tool: the ``experiment`` command
+over ``udp_multicast`` re-executes itself inside one
+(:mod:`poppet_valve_ros.experiment.ros_main`), so it stays here beside
+:func:`spawn_ros_process`; tests and benchmarks use the same class. The development tools
+proper live in :mod:`poppet_valve_ros.testing`, which no node imports.
+
 Examples
 --------
 >>> env = ros_environment(domain_id=42)
@@ -516,10 +522,8 @@ class NetNamespace:
 
         Parameters
         ----------
-        cmd : sequence of str
-            Command line.
-        env : mapping of str to str, optional
-            Its environment; ``None`` inherits this process's.
+        cmd, env
+            As for :meth:`popen`.
         **run_kwargs
             Further keyword arguments of :func:`subprocess.run` (e.g. ``timeout`` in s,
             ``capture_output``, ``check``).

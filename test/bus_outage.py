@@ -1,12 +1,13 @@
 r"""
-Issue 7, test 6, run as a script: the CAN bus vanishes for a while under a running stack.
+Reliability case 6, run as a script: the CAN bus vanishes for a while under a running stack.
 
 One process holds the emulator (a thread), the can_bridge and controller nodes, a checker
-node that keeps publishing commands naming the last sample seen before the outage, and a
-listener bus that records every frame. The bus is the real python-can interface of the
-command line (``udp_multicast`` inside a private network namespace, or ``socketcan`` on
-vcan); the outage is made by the real network device going down (``--down``) for
-``--outage`` seconds and coming back (``--up``). Prints one JSON object with the figures.
+node (:class:`~poppet_valve_ros.testing.rig.InProcessStack`) that keeps publishing commands
+naming the last sample seen before the outage, and a listener bus that records every frame.
+The bus is the real python-can interface of the command line (``udp_multicast`` inside a
+private network namespace, or ``socketcan`` on vcan); the outage is made by the real network
+device going down (``--down``) for ``--outage`` seconds and coming back (``--up``). Prints
+one JSON object with the figures.
 
 Run by test/test_reliability_bus_outage.py; usable by hand inside a namespace::
 
@@ -25,33 +26,17 @@ import can
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
-from poppet_valve_ros.firmware.emulator import FirmwareConfig
-from poppet_valve_ros.firmware.emulator import ValveFirmware
-from poppet_valve_ros.references import paper_reference
-import rclpy
-from rclpy.parameter import Parameter
+from poppet_valve_ros.testing.rig import AMBIENT_PA
+from poppet_valve_ros.testing.rig import InProcessStack
+from poppet_valve_ros.testing.rig import wait_for
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
-from poppet_valve_ros.nodes.can_bridge import CanBridge  # noqa: I100 (after rclpy)
-from poppet_valve_ros.nodes._runner import make_executor
-from poppet_valve_ros.nodes.controller import Controller
-
 RATE_HZ = 2_000.0
 #: Command deadline of the bridge in this run [s] (lockstep in one process: generous).
 DEADLINE_S = 0.2
-AMBIENT_PA = 101_325.0
-
-
-def wait_for(predicate, timeout, period=0.005):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(period)
-    return True
 
 
 class Recorder:
@@ -97,11 +82,19 @@ class Recorder:
 
 
 def run(args):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    valve_bus = can.Bus(interface=args.interface, channel=args.channel)
-    listener = can.Bus(interface=args.interface, channel=args.channel)
-    recorder = Recorder(listener)
+    stale = {'stamp': None, 'sent': 0}
+
+    def make_checker(checker):
+        publisher = checker.create_publisher(JointState, 'valve/current_command', 10)
+
+        def keep_publishing():
+            if stale['stamp'] is not None:
+                msg = JointState(effort=[0.3])
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stale['stamp'], 10**9)
+                publisher.publish(msg)
+                stale['sent'] += 1
+        checker.create_timer(0.005, keep_publishing)
+
     # Watchdog 1 s: it trips within the outage, and no host stall of a loaded machine trips
     # it after the recovery (the default 0.2 s did once, in a full test run).
     # Idle pace 200 Hz: after the outage the valve waits in READY for the host, which runs
@@ -109,50 +102,19 @@ def run(args):
     # 1 kHz idle pace that host fell ever further behind and the firmware refused its answers
     # as stale (older than its 0.1 s idle window): the valve never re-enabled. The test is of
     # the bus outage, not of a one-process host's speed; this gives the host that slack.
-    firmware = ValveFirmware(valve_bus, FirmwareConfig(
-        rate_hz=RATE_HZ, seed=3, watchdog_s=1.0, idle_rate_hz=200.0,
-        initial_position_m=paper_reference(RATE_HZ).start))
-    bridge = CanBridge(context=context, parameter_overrides=[
-        Parameter('can_interface', value=args.interface),
-        Parameter('can_channel', value=args.channel), Parameter('tick_rate', value=RATE_HZ),
-        Parameter('command_deadline', value=DEADLINE_S)])
-    controller = Controller(context=context, parameter_overrides=[
-        Parameter('sample_rate_hz', value=RATE_HZ)])
-    checker = rclpy.create_node('outage_checker', context=context)
-    stale = {'stamp': None, 'sent': 0}
-    publisher = checker.create_publisher(JointState, 'valve/current_command', 10)
-
-    def keep_publishing():
-        if stale['stamp'] is not None:
-            msg = JointState(effort=[0.3])
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stale['stamp'], 10**9)
-            publisher.publish(msg)
-            stale['sent'] += 1
-    checker.create_timer(0.005, keep_publishing)
-    setpoint = checker.create_publisher(FluidPressure, 'supply/setpoint', 10)
     # One EventsExecutor, as the nodes' own mains use: a SingleThreadedExecutor rebuilding the
     # wait set of three nodes held the GIL so much that the emulator thread of this process
     # missed heartbeats (valve lost at start, in a full test run).
-    executor = make_executor(context=context)
-    for node in (bridge, controller, checker):
-        executor.add_node(node)
-    spinning = threading.Event()
-    spinning.set()
-
-    def spin():
-        while spinning.is_set() and context.ok():
-            executor.spin_once(timeout_sec=0.05)
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    emulator = threading.Thread(target=firmware.run, daemon=True)
-    emulator.start()
-
-    def call(srv, name, request):
-        client = checker.create_client(srv, name)
-        assert client.wait_for_service(timeout_sec=10.0), name
-        future = client.call_async(request)
-        assert wait_for(future.done, 10.0), name
-        return future.result()
+    stack = InProcessStack(RATE_HZ, interface=args.interface, channel=args.channel,
+                           firmware_config={'watchdog_s': 1.0, 'idle_rate_hz': 200.0},
+                           bridge_params={'command_deadline': DEADLINE_S},
+                           events_executor=True, checker_setup=make_checker)
+    listener = can.Bus(interface=args.interface, channel=args.channel)
+    recorder = Recorder(listener)
+    stack.open()
+    firmware, bridge, controller = stack.firmware, stack.bridge, stack.controller
+    call = stack.call
+    setpoint = stack.setpoint
 
     out = {}
     try:
@@ -225,17 +187,9 @@ def run(args):
             'reset_ok': reset.success, 'enable_ok': enable.success, 'resumed': resumed,
         })
     finally:
-        firmware.stop()
-        emulator.join(5.0)
+        stack.close()
         recorder.stop()
-        spinning.clear()
-        spinner.join(2.0)
-        executor.shutdown(timeout_sec=2.0)
-        for node in (bridge, controller, checker):
-            node.destroy_node()
-        valve_bus.shutdown()
         listener.shutdown()
-        rclpy.try_shutdown(context=context)
     print(json.dumps(out))
     return 0
 

@@ -103,7 +103,7 @@ def vcan():
     return VCAN_CHANNEL
 
 
-# -- reliability figures (issue 7): every reliability test records the figure it measured --
+# -- reliability figures: every reliability test records the figure it measured ---------
 
 #: Stash key of the figures recorded in this session.
 _FIGURES = pytest.StashKey[list]()
@@ -136,7 +136,7 @@ def reliability_figure(request, capsys):
     """
     Return ``record(number, what, measured, limit)`` for the reliability table.
 
-    ``number`` is the test's number in issue 7 (1..11), ``what`` the case, ``measured``
+    ``number`` is the case's row in doc/reliability.md (1..11), ``what`` the case, ``measured``
     the figure (text with units) and ``limit`` what it must satisfy. The row is printed at
     once (outside the capture) and again in the table at the end of the run.
     """
@@ -157,7 +157,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         return
     outcomes = config.stash[_OUTCOMES]
     write = terminalreporter.write_line
-    terminalreporter.section('reliability figures (issue 7)')
+    terminalreporter.section('reliability figures')
     write('| # | case | measured | limit | test |')
     write('|---|---|---|---|---|')
     for row in sorted(rows, key=lambda r: r['number']):

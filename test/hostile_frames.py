@@ -1,5 +1,5 @@
 """
-Hostile CAN traffic for reliability test 1 of issue 7, and the wire time it takes.
+Hostile CAN traffic for reliability case 1 (doc/reliability.md), and the wire time it takes.
 
 :func:`hostile_messages` builds a seeded list of ``can.Message``: random identifiers
 (11-bit, extended, and values no real bus carries), random lengths (0..8, and the 9..64

@@ -1,92 +1,20 @@
 """
-Shared helpers of the stack tests (issue 5): polling, the offline reference, processes.
+The checker process of ``test_stack_processes``, run as a script.
 
-Imports no rclpy at module level, so ROS-free tests may use it too. Run as a script it is
-the checker process of ``test_stack_processes`` (see :func:`checker_main`): a ROS node in
-the test's namespace that drives the controller and prints one JSON line.
+A ROS node in the test's namespace that drives the controller and prints one JSON line
+(see :func:`checker_main`); its waits and calls are those of
+:mod:`poppet_valve_ros.testing.rig`. Imports no rclpy at module level.
 """
 
 import json
-import os
-import select
-import signal
-import subprocess
 import sys
-import sysconfig
 import time
 
-#: Folder of the installed console scripts (valve_sim, can_bridge, controller, ilc).
-SCRIPTS = sysconfig.get_path('scripts')
-#: Time a process gets to stop after SIGINT/SIGTERM before SIGKILL [s].
-STOP_TIMEOUT = 10.0
+from poppet_valve_ros.testing.rig import call_client
+from poppet_valve_ros.testing.rig import spin_until
+
 #: Longest wait of the checker's ``--reset-fault`` for the controller to leave a trial [s].
 MODE_TIMEOUT = 30.0
-
-
-def wait_for(predicate, timeout=5.0, period=0.005):
-    """Poll ``predicate`` until true or ``timeout`` [s]; return its last value."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value or time.monotonic() > deadline:
-            return value
-        time.sleep(period)
-
-
-def offline_trial(seed, dp_pa=0.0, sample_rate_hz=16_000.0):
-    """Return the RMSE [mm] of the first feedback-only trial on the offline bench."""
-    from poppet_valve_ros.experiment.offline import ExperimentConfig
-    from poppet_valve_ros.experiment.offline import OfflineBench
-    bench = OfflineBench(ExperimentConfig(seed=seed, sample_rate_hz=sample_rate_hz))
-    bench.set_supply(dp_pa)
-    return bench.run_trial().rmse_mm
-
-
-def offline_curve(seed, p_mpa, iterations, sample_rate_hz):
-    """Return the offline learning curve (RMSE [mm] per trial) of one row, same seed."""
-    from poppet_valve_ros.experiment.offline import ExperimentConfig
-    from poppet_valve_ros.experiment.offline import learn_table
-    from poppet_valve_ros.experiment.offline import OfflineBench
-    config = ExperimentConfig(seed=seed, table_pressures_mpa=(p_mpa,), iterations=iterations,
-                              sample_rate_hz=sample_rate_hz)
-    _, curves, _ = learn_table(OfflineBench(config), config)
-    return list(curves[f'{p_mpa:.3f}'])
-
-
-def script(name):
-    """Return the path of an installed console script."""
-    return os.path.join(SCRIPTS, name)
-
-
-def stop_process(proc, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
-    """Stop a process with ``sig``, SIGKILL after ``timeout`` [s]; return its output."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-    return (out or '') + (err or '')
-
-
-def read_line(proc, prefix, timeout):
-    """Return the first stdout line of ``proc`` that starts with ``prefix`` (or raise)."""
-    deadline = time.monotonic() + timeout
-    seen = []
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([proc.stdout], [], [], 0.1)
-        if not ready:
-            if proc.poll() is not None:
-                break
-            continue
-        line = proc.stdout.readline()
-        if not line:
-            break
-        seen.append(line)
-        if line.startswith(prefix):
-            return line
-    raise TimeoutError('no %r line within %g s; got %r' % (prefix, timeout, seen[-20:]))
 
 
 # -- the checker process ----------------------------------------------------------------
@@ -150,20 +78,10 @@ class _Checker:
                     self.diag_state = kv.value
 
     def spin_until(self, predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.02)
-        return True
+        return bool(spin_until(self.executor, predicate, timeout, 0.02))
 
     def call(self, client, request, timeout=20.0):
-        if not self.spin_until(client.service_is_ready, timeout):
-            raise TimeoutError('service %s not available' % client.srv_name)
-        future = client.call_async(request)
-        if not self.spin_until(future.done, timeout):
-            raise TimeoutError('no answer from %s' % client.srv_name)
-        return future.result()
+        return call_client(client, request, timeout, self.executor)
 
     def prepare(self):
         """Enable the controller (and with it the valve) and set the supply."""

@@ -17,7 +17,9 @@ import can
 from poppet_valve_ros.can_codec import FirmwareState
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
+from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes.can_bridge import CanBridge
+from poppet_valve_ros.testing.rig import wait_for  # noqa: F401 (also imported from here)
 import pytest
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException
@@ -31,7 +33,6 @@ from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
-from stack_helpers import wait_for  # noqa: F401,I100 (shared test helper, also imported from here)
 
 import hostile_frames  # noqa: I100 (test helper)
 
@@ -365,8 +366,8 @@ def test_bad_parameter_rejected_at_start_with_reason(context, name, value, reaso
     overrides = [Parameter(name, value=value)]
     if name == 'reconnect_backoff_initial':
         overrides.append(Parameter('reconnect_backoff_max', value=1.0))
-    with pytest.raises((InvalidParameterValueException, InvalidParameterTypeException)) \
-            as info:
+    with pytest.raises((InvalidParameterValueException, InvalidParameterTypeException,
+                        ValveConfigError)) as info:
         CanBridge(context=context, parameter_overrides=overrides)
     print('%s=%r rejected: %s' % (name, value, info.value))
     assert reason in str(info.value).lower(), str(info.value)

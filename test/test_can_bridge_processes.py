@@ -9,18 +9,18 @@ valve, answers every ``valve/state`` for N ticks and prints a JSON summary.
 """
 
 import json
-import os
 import signal
 import subprocess
 import sys
-import sysconfig
 import time
 
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
+from poppet_valve_ros.testing.rig import call_service
+from poppet_valve_ros.testing.rig import script
+from poppet_valve_ros.testing.rig import spin_until
 import pytest
 
-SCRIPTS = sysconfig.get_path('scripts')
 #: IPv4 multicast group of the udp_multicast bus (routed to lo inside the namespace).
 GROUP = '239.74.163.2'
 #: Ticks the checker closes the loop for.
@@ -48,19 +48,18 @@ def run_checker(ticks):
     node.create_subscription(JointState, 'valve/state', on_state, 10)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    client = node.create_client(SetBool, 'valve/enable')
     deadline = time.monotonic() + CHECK_TIMEOUT
-    while not client.service_is_ready() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.1)
-    future = client.call_async(SetBool.Request(data=True))
-    executor.spin_until_future_complete(future, timeout_sec=10.0)
+    try:            # discovery, then the answer: 30 s each at most
+        enabled = call_service(node, SetBool, 'valve/enable', SetBool.Request(data=True),
+                               30.0, executor).success
+    except TimeoutError:
+        enabled = False
     start = len(seen)
     started = time.monotonic()
-    while len(seen) < start + ticks and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.1)
+    spin_until(executor, lambda: len(seen) >= start + ticks, deadline - started, 0.1)
     elapsed = time.monotonic() - started
     stamps = [s * 10**9 + ns for s, ns, _ in seen[start:]]
-    print(json.dumps({'enabled': bool(future.done() and future.result().success),
+    print(json.dumps({'enabled': bool(enabled),
                       'samples': len(seen) - start, 'seconds': elapsed,
                       'increasing': stamps == sorted(stamps)}))
     node.destroy_node()
@@ -69,10 +68,10 @@ def run_checker(ticks):
 
 def _loop(popen, interface, channel):
     env = ros_environment()
-    sim = popen([os.path.join(SCRIPTS, 'valve_sim'), '--interface', interface, '--channel',
+    sim = popen([script('valve_sim'), '--interface', interface, '--channel',
                  channel, '--seed', '5'], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                 text=True)
-    bridge = popen([os.path.join(SCRIPTS, 'can_bridge'), '--ros-args', '-p',
+    bridge = popen([script('can_bridge'), '--ros-args', '-p',
                     'can_interface:=%s' % interface, '-p', 'can_channel:=%s' % channel,
                     '-p', 'command_deadline:=1.0'], env=env, stdout=subprocess.PIPE,
                    stderr=subprocess.STDOUT, text=True)

@@ -500,24 +500,29 @@ def _frame_with_crc(proto, message_name, node_id, raw_signals):
     return proto.arbitration_id(message_name, node_id), bytes(data)
 
 
-def test_decode_rejects_out_of_range_raw_values_with_a_valid_crc(proto):
-    base = dict(e2e_crc=0, e2e_counter=1, tick=0)
-    cases = [
-        ('VALVE_COMMAND', dict(base, mode=7, current_setpoint=0)),
-        ('VALVE_COMMAND', dict(base, mode=1, current_setpoint=-3_276_800)),
-        ('VALVE_COMMAND', dict(base, mode=1, current_setpoint=8_000_000)),
-        ('VALVE_STATE', dict(base, enabled=0, saturated=0, watchdog_tripped=0, fault=0,
-                             position=0, current=-32768)),
-        ('VALVE_PRESSURE', dict(base, upstream_pressure=16_000_001)),
-        ('NODE_HEARTBEAT', dict(e2e_crc=0, e2e_counter=0, state=9, boot_id=0, fault_code=0,
-                                diag_select=0, watchdog_trips=0)),
-    ]
-    for message_name, raw in cases:
-        arbitration_id, data = _frame_with_crc(proto, message_name, VALVE_NODE, raw)
-        with pytest.raises(FrameDecodeError) as info:
-            proto.decode(arbitration_id, data)
-        assert info.value.cause == 'out_of_range', (message_name, raw, info.value)
-    # A multiplexer value without a signal cannot be decoded at all.
+_RAW_BASE = dict(e2e_crc=0, e2e_counter=1, tick=0)
+
+
+@pytest.mark.parametrize('message_name, raw', [
+    ('VALVE_COMMAND', dict(_RAW_BASE, mode=7, current_setpoint=0)),
+    ('VALVE_COMMAND', dict(_RAW_BASE, mode=1, current_setpoint=-3_276_800)),
+    ('VALVE_COMMAND', dict(_RAW_BASE, mode=1, current_setpoint=8_000_000)),
+    ('VALVE_STATE', dict(_RAW_BASE, enabled=0, saturated=0, watchdog_tripped=0, fault=0,
+                         position=0, current=-32768)),
+    ('VALVE_PRESSURE', dict(_RAW_BASE, upstream_pressure=16_000_001)),
+    ('NODE_HEARTBEAT', dict(e2e_crc=0, e2e_counter=0, state=9, boot_id=0, fault_code=0,
+                            diag_select=0, watchdog_trips=0)),
+], ids=['command mode 7', 'command current low', 'command current high', 'state current',
+        'pressure high', 'heartbeat state 9'])
+def test_decode_rejects_out_of_range_raw_values_with_a_valid_crc(proto, message_name, raw):
+    arbitration_id, data = _frame_with_crc(proto, message_name, VALVE_NODE, raw)
+    with pytest.raises(FrameDecodeError) as info:
+        proto.decode(arbitration_id, data)
+    assert info.value.cause == 'out_of_range', (message_name, raw, info.value)
+
+
+def test_decode_rejects_a_multiplexer_value_without_a_signal(proto):
+    """A multiplexer value without a signal cannot be decoded at all."""
     arbitration_id, data = _frame_with_crc(proto, 'NODE_HEARTBEAT', VALVE_NODE, dict(
         e2e_crc=0, e2e_counter=0, state=1, boot_id=0, fault_code=0, diag_select=0,
         watchdog_trips=0))
@@ -653,17 +658,22 @@ def test_every_single_bit_flip_is_detected(proto, database, reliability_figure):
     genuine_initial = 0
     id_rejected = 0
     id_causes = {}
-    for frame, arbitration_id, data in _valid_frames(proto, database, frames_count, 3):
+    missed = []     # every frame whose flipped bit went through: (case, type, bit, cause)
+    for index, (frame, arbitration_id, data) in enumerate(
+            _valid_frames(proto, database, frames_count, 3)):
         corrupt = bytearray(data)
         bit = rng.randrange(len(data) * 8)
         corrupt[bit // 8] ^= 1 << (bit % 8)
         name = type(frame).__name__
         try:
             proto.decode(arbitration_id, bytes(corrupt))
+            missed.append((index, name, 'data bit %d' % bit, 'accepted'))
         except FrameDecodeError as error:
             detected += 1
             as_bad_crc += error.cause == 'bad_crc'
             by_type[name] = by_type.get(name, 0) + 1
+            if error.cause != 'bad_crc':
+                missed.append((index, name, 'data bit %d' % bit, error.cause))
         try:
             receiver.receive(arbitration_id, bytes(corrupt), now=0.0)
         except FrameDecodeError as error:
@@ -677,6 +687,8 @@ def test_every_single_bit_flip_is_detected(proto, database, reliability_figure):
         other = _receiver_of(flipped_id)
         try:
             (other or proto).decode(flipped_id, data)
+            missed.append((index, name, 'identifier 0x%03x -> 0x%03x'
+                           % (arbitration_id, flipped_id), 'accepted'))
         except FrameDecodeError as error:
             id_rejected += 1
             id_causes[error.cause] = id_causes.get(error.cause, 0) + 1
@@ -690,6 +702,8 @@ def test_every_single_bit_flip_is_detected(proto, database, reliability_figure):
             exhaustive += 1
             try:
                 proto.decode(arbitration_id, bytes(corrupt))
+                missed.append(('exhaustive', type(frame).__name__, 'data bit %d' % bit,
+                               'accepted'))
             except FrameDecodeError:
                 exhaustive_detected += 1
     streams = len(frames_module.FRAME_TYPES)
@@ -708,6 +722,8 @@ def test_every_single_bit_flip_is_detected(proto, database, reliability_figure):
         % (detected, frames_count, 100.0 * detected / frames_count, id_rejected,
            frames_count, exhaustive_detected, exhaustive),
         '100 % detected')
+    assert not missed, '%d flipped frames not rejected as expected (case, type, flip, ' \
+        'outcome): %r' % (len(missed), missed[:20])
     assert detected == frames_count and as_bad_crc == frames_count
     assert len(by_type) == streams
     assert stream_detected == frames_count

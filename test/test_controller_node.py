@@ -1,12 +1,12 @@
 """
 Controller node with real rclpy in one process, closing the loop in lockstep at 16 kHz.
 
-:class:`LockstepValve` is an in-test valve node around ``SimulatedValve``: it publishes a
-state sample (and the upstream pressure), spins until the command answering that sample
-arrives, then steps the valve with it, exactly as ``OfflineBench`` steps the loop. It
-stands in for can_bridge + emulator in these tests; it drives the same sequence as the
-offline bench (supply settling, trial requests between samples), so the RMSE over ROS
-matches the offline one.
+:class:`~poppet_valve_ros.testing.rig.LockstepValve` is a valve node around
+``SimulatedValve``: it publishes a state sample (and the upstream pressure), spins until the
+command answering that sample arrives, then steps the valve with it, exactly as
+``OfflineBench`` steps the loop. It stands in for can_bridge + emulator in these tests; it
+drives the same sequence as the offline bench (supply settling, trial requests between
+samples), so the RMSE over ROS matches the offline one.
 """
 
 import math
@@ -14,121 +14,22 @@ import time
 
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import Phase
-from poppet_valve_ros.experiment.offline import ExperimentConfig
-from poppet_valve_ros.experiment.offline import OfflineBench
 from poppet_valve_ros.references import paper_reference
-from poppet_valve_ros.valve_model.valve import SimulatedValve
+from poppet_valve_ros.testing.rig import LockstepValve
+from poppet_valve_ros.testing.rig import offline_trial
+from poppet_valve_ros.testing.rig import SEED  # noqa: F401 (also imported from here)
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
-from poppet_valve_ros.nodes import _messages  # noqa: E402,I100 (needs rclpy)
-from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
-from rclpy.node import Node  # noqa: E402
+from poppet_valve_ros.nodes.controller import Controller  # noqa: E402,I100 (needs rclpy)
 from rclpy.parameter import Parameter  # noqa: E402
-from sensor_msgs.msg import FluidPressure  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
 RATE = 16_000.0
-SEED = 3
-#: Longest wall time a single answer may take in one process [s].
-ANSWER_TIMEOUT = 5.0
-
-
-class LockstepValve(Node):
-    """In-test valve: one state sample out, wait for its command, step the simulation."""
-
-    def __init__(self, executor, controller, seed=SEED, config=ExperimentConfig()):
-        super().__init__('lockstep_valve')
-        self.executor, self.controller, self.config = executor, controller, config
-        self.reference = paper_reference(RATE)
-        self.valve = SimulatedValve(config.params, RATE, seed=seed)
-        self.valve.reset(supply_gauge_pa=0.0, position_m=self.reference.start)
-        self._state_pub = self.create_publisher(JointState, 'valve/state', 10)
-        self._pressure_pub = self.create_publisher(FluidPressure, 'valve/upstream_pressure', 10)
-        self.create_subscription(JointState, 'valve/current_command', self._command_cb, 10)
-        self.create_subscription(Float64MultiArray, 'controller/trial', self._trial_cb, 10)
-        self.create_subscription(Float64, 'controller/trial_rmse', self._rmse_cb, 10)
-        self.start_client = self.create_client(Trigger, 'controller/start_trial')
-        self.enable_client = self.create_client(SetBool, 'controller/enable')
-        self._answer = None
-        self.records, self.rmse_m = [], []
-        self.ticks = 0
-        self._m = self.valve.step(0.0)
-
-    def _command_cb(self, msg):
-        self._answer = msg
-
-    def _trial_cb(self, msg):
-        self.records.append(_messages.unpack_trial(msg))
-
-    def _rmse_cb(self, msg):
-        self.rmse_m.append(msg.data)
-
-    def spin_until(self, predicate, timeout=ANSWER_TIMEOUT):
-        """Spin the shared executor until ``predicate()`` holds."""
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                raise TimeoutError('no answer within %.1f s' % timeout)
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def call(self, client, request):
-        """Call a service and wait for the answer (no tick passes meanwhile)."""
-        assert client.wait_for_service(timeout_sec=ANSWER_TIMEOUT)
-        future = client.call_async(request)
-        self.spin_until(future.done)
-        return future.result()
-
-    def tick(self):
-        """Publish one sample, wait for the command answering it, step the valve."""
-        m = self._m
-        stamp = rclpy.time.Time(nanoseconds=1_000_000_000 + round(m.tick * 1e9 / RATE))
-        stamp = stamp.to_msg()
-        self._pressure_pub.publish(FluidPressure(fluid_pressure=m.upstream_pressure_pa))
-        state = _messages.joint_state(stamp, m.position_m, m.coil_current_a)
-        state.velocity = [m.velocity_m_s]
-        self._answer = None
-        self._state_pub.publish(state)
-        self.spin_until(lambda: self._answer is not None
-                        and self._answer.header.stamp == stamp)
-        loop = self.controller.loop
-        done = loop.trial_id - (1 if loop.phase is Phase.TRIAL else 0)
-        if done > len(self.records):              # a record was published: take it now
-            self.spin_until(lambda: len(self.records) >= done and len(self.rmse_m) >= done)
-        self.ticks += 1
-        self._m = self.valve.step(self._answer.effort[0])
-        return self._m
-
-    def set_supply(self, dp_pa):
-        """Set the supply and hold until settled, as ``OfflineBench.set_supply``."""
-        cfg = self.config
-        self.valve.set_supply_setpoint(dp_pa)
-        ambient = cfg.params.supply.ambient_pressure
-        need, ok = int(cfg.supply_settle_time * RATE), 0
-        for _ in range(int(cfg.max_wait * RATE)):
-            m = self.tick()
-            ok = ok + 1 if abs(m.supply_pressure_pa - ambient - dp_pa) < \
-                cfg.supply_tolerance_pa else 0
-            if ok >= need:
-                return
-        raise TimeoutError('supply did not settle')
-
-    def run_trial(self):
-        """Request a trial over the service and tick until its record arrived."""
-        n = len(self.records)
-        assert self.call(self.start_client, Trigger.Request()).success
-        for _ in range(int(self.config.max_wait * RATE)):
-            self.tick()
-            if len(self.records) > n:
-                return self.records[-1]
-        raise TimeoutError('no trial finished')
 
 
 @pytest.fixture
@@ -146,9 +47,8 @@ def make_stack(overrides=()):
     controller = Controller()
     if overrides:
         assert all(r.successful for r in controller.set_parameters(list(overrides)))
-    valve = LockstepValve(executor, controller)
     executor.add_node(controller)
-    executor.add_node(valve)
+    valve = LockstepValve(executor, controller)
     assert valve.call(valve.enable_client, SetBool.Request(data=True)).success
     return executor, controller, valve
 
@@ -161,13 +61,6 @@ def teardown_stack(executor, *nodes):
     executor.shutdown()
 
 
-def offline_trial(seed=SEED, dp_pa=0.0):
-    """RMSE [mm] of the first feedback-only trial on the offline bench."""
-    bench = OfflineBench(ExperimentConfig(seed=seed))
-    bench.set_supply(dp_pa)
-    return bench.run_trial().rmse_mm
-
-
 def test_trial_closes_loop_and_matches_offline(ros):
     executor, controller, valve = make_stack()
     try:
@@ -176,7 +69,7 @@ def test_trial_closes_loop_and_matches_offline(ros):
         record = valve.run_trial()
         elapsed = time.perf_counter() - start
     finally:
-        teardown_stack(executor, controller, valve)
+        teardown_stack(executor, controller, valve.node)
     offline = offline_trial()
     print(f'\nROS lockstep: {valve.ticks} samples in {elapsed:.2f} s '
           f'({valve.ticks / elapsed:.0f} steps/s); trial RMSE over ROS {record.rmse_mm:.5f} mm,'
@@ -256,7 +149,7 @@ def test_table_set_during_trial_applies_at_next(ros):
         first = valve.records[0]
         second = valve.run_trial()
     finally:
-        teardown_stack(executor, controller, valve)
+        teardown_stack(executor, controller, valve.node)
     print(f'\nfeedforward of the running trial {np.max(np.abs(first.feedforward)):.3f} A, '
           f'of the next {np.max(np.abs(second.feedforward)):.3f} A')
     assert np.all(first.feedforward == 0.0)

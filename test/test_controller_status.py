@@ -11,6 +11,8 @@ import dataclasses
 import time
 
 from poppet_valve_ros.bridge import ValveStatus
+from poppet_valve_ros.controllers.supervision import STATUS_FIELDS
+from poppet_valve_ros.controllers.supervision import StatusSnapshot
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
@@ -222,3 +224,32 @@ def test_a_malformed_status_is_counted_and_ignored(rig):
     rig.spin_until(lambda: rig.controller.bad_status == 2)
     rig.enable()
     rig.sample(2)
+
+
+def test_refusals_while_latched_name_the_latch_and_the_way_out(rig):
+    rig.publish_status()
+    rig.enable()
+    rig.sample(5)
+    rig.publish_status(firmware_state='SAFE', fault_code='WATCHDOG', level='error')
+    rig.spin_until(lambda: rig.controller.safe_reason is not None)
+    for srv, name, request in ((Trigger, 'controller/start_trial', Trigger.Request()),
+                               (SetBool, 'controller/enable', SetBool.Request(data=True))):
+        answer = rig.call(srv, name, request)
+        assert not answer.success, name
+        assert 'latched safe' in answer.message and 'SAFE' in answer.message, answer.message
+        assert 'controller/reset_fault' in answer.message, answer.message
+    rig.publish_status(**dataclasses.asdict(OK))
+    rig.spin(0.05)
+    assert rig.call(Trigger, 'controller/reset_fault', Trigger.Request()).success
+    refused = rig.call(Trigger, 'controller/start_trial', Trigger.Request())
+    assert not refused.success and 'controller/enable' in refused.message
+    rig.enable()
+    assert rig.call(Trigger, 'controller/start_trial', Trigger.Request()).success
+
+
+def test_status_snapshot_fields_are_the_bridge_status_fields():
+    """The controller's status snapshot is the bridge's ValveStatus plus its stamp."""
+    names = [f.name for f in dataclasses.fields(StatusSnapshot)]
+    assert names[0] == 'stamp_ns'
+    assert [(f.name, f.type) for f in dataclasses.fields(ValveStatus)] == list(STATUS_FIELDS)
+    assert names[1:] == [name for name, _ in STATUS_FIELDS]

@@ -102,7 +102,7 @@ class NominalLoop:
     controller is the package's ``PidController`` with its limit out of the way.
     """
 
-    DELAY = 14                                  # tau fs = 8.75e-4 * 16e3 (DESIGN sec. 2)
+    DELAY = 14                                  # tau fs = 8.75e-4 * 16e3 (the paper's tau)
 
     def __init__(self, reference, disturbance):
         num, den, _ = cont2discrete(([1.0], [2.7e-3, 1.0, 0.0]), 1.0 / FS, method='zoh')

@@ -1,4 +1,4 @@
-"""A short offline reproduction: results schema of issue 3, orderings, atomic JSON."""
+"""A short offline reproduction: the results.json schema, orderings, atomic JSON."""
 
 import json
 import os
@@ -8,11 +8,11 @@ from poppet_valve_ros.experiment.report import check_targets, write_json
 from poppet_valve_ros.errors import ValveConfigError
 import pytest
 
-#: Keys and values of a row of results.json (issue 3, "results.json holds").
+#: Keys and values of a row of results.json (the rows of doc/results.md).
 ROW_KEYS = {'table', 'dp_init_mpa', 'ff', 'case', 'rmse_mm', 'paper_rmse_mm'}
 FF_VALUES = {'none', 'ilc_no_air', 'row_0.250', 'row_0.300', 'table', 'interpolated'}
 
-#: The paper's RMSE [mm] (DESIGN section 2: Tables II and III).
+#: The paper's RMSE [mm] (its Tables II and III; doc/results.md shows them beside ours).
 PAPER = {('II', 0.250, 'none'): 0.0546, ('II', 0.250, 'table'): 0.0080,
          ('II', 0.300, 'none'): 0.1048, ('II', 0.300, 'table'): 0.0072,
          ('II', 0.275, 'row_0.250'): 0.0075, ('II', 0.275, 'row_0.300'): 0.0157,
@@ -49,7 +49,7 @@ def test_results_schema(results):
     assert len(rows) == len(PAPER)
     seen = set()
     for row in rows:
-        # Issue 3 lists these keys; the core adds 'rmse_trials_mm' (reported, allowed).
+        # The keys of a row; the core adds 'rmse_trials_mm' (reported, allowed).
         assert ROW_KEYS <= set(row), row
         assert set(row) - ROW_KEYS <= {'rmse_trials_mm'}, row
         assert row['table'] in {'II', 'III', 'eval'}
@@ -93,7 +93,7 @@ def test_ilc_reduces_rmse_at_each_learned_pressure(results):
     for key, curve in results['learning'].items():
         assert curve[-1] < 0.5 * curve[0], key
         assert all(v < curve[0] for v in curve[1:]), key     # every learned trial beats FB
-    # Feedback only grows with pressure (DESIGN section 5 calibration).
+    # Feedback only grows with pressure, as in the paper the valve is calibrated to.
     fb = [curve[0] for curve in results['learning'].values()]
     assert fb[0] < fb[1] < fb[2]
 

@@ -1,4 +1,4 @@
-"""Nominal plant (eq. 7), loop figures (DESIGN section 2), Tustin PID (eq. 8) and dither."""
+"""Nominal plant (eq. 7), loop figures (Sec. VI-C), Tustin PID (eq. 8) and dither."""
 
 import math
 
@@ -14,8 +14,10 @@ from scipy.signal import cont2discrete, freqz
 FS = 16_000.0
 T = 1.0 / FS
 
-#: DESIGN section 2 (computed there for the continuous loop with SI units).
-DESIGN_FIGURES = {
+#: Figures of the paper's loop (PID of Sec. VI-C on the nominal plant of eq. 7), computed
+#: for the continuous loop in SI units and rounded; doc/method.md lists what
+#: ``loop_figures`` gives, continuous and at 16 kHz.
+LOOP_FIGURES = {
     'sensitivity_bandwidth_hz': 41.5,
     'gain_crossover_hz': 64.0,
     'phase_margin_deg': 51.0,
@@ -28,12 +30,12 @@ DESIGN_FIGURES = {
 # -- nominal plant ----------------------------------------------------------------------
 
 @pytest.mark.parametrize('rate', [None, FS], ids=['continuous', '16kHz'])
-def test_loop_figures_match_design(rate):
+def test_loop_figures_match_the_paper_loop(rate):
     figures = loop_figures(sample_rate_hz=rate)
     print(rate, figures)
-    for name, expected in DESIGN_FIGURES.items():
+    for name, expected in LOOP_FIGURES.items():
         got = getattr(figures, name)
-        # DESIGN section 2 asks for the figures within 5 % (issue 3, "Targets").
+        # Within 5 %: the figures are rounded, and the 16 kHz loop differs by up to 2.4 %.
         assert got == pytest.approx(expected, rel=0.05), name
 
 
@@ -46,7 +48,7 @@ def test_discretised_loop_close_to_continuous():
 
 
 def test_plant_delay_is_14_samples_at_16khz():
-    # DESIGN section 2: tau = 8.75e-4 s is exactly 14 samples at 16 kHz.
+    # The paper's dead time tau = 8.75e-4 s is exactly 14 samples at 16 kHz.
     plant = NominalPlant()
     assert plant.delay_samples(FS) == 14
     assert plant.delay_samples(1_000.0) == 1  # 0.875 samples rounds to 1

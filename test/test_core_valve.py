@@ -1,4 +1,4 @@
-"""SimulatedValve physics (DESIGN section 5), pneumatics helpers and the parameter set."""
+"""SimulatedValve physics (doc/method.md), pneumatics helpers and the parameter set."""
 
 import math
 import os
@@ -149,7 +149,7 @@ def test_fast_opening_at_03mpa_drops_and_rings_the_upstream_pressure():
     changes = int(np.count_nonzero(np.diff(signs)))
     print(f'0.3 MPa opening: drop {drop / 1e3:.1f} kPa, derivative sign changes {changes}')
     print('p_in - p_before [kPa] every 5 ms:', np.round((p[::80] - before) / 1e3, 2))
-    assert drop > 5_000.0                       # several kPa (DESIGN section 5)
+    assert drop > 5_000.0                       # several kPa (the paper, Fig. 3 (b))
     assert changes >= 2                         # rings: falls, recovers, falls again
 
 

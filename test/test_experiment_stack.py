@@ -1,5 +1,5 @@
 """
-The experiment through ROS and CAN (issue 6): ROS-free pieces, MCAP, short runs.
+The experiment through ROS and CAN: ROS-free pieces, MCAP, short runs, shutdown.
 
 The short runs learn two table pressures (0.00 and 0.25 MPa, two ILC updates each) and
 evaluate only the extra pressures 0.25 and 0.275 MPa (one trial per row), through the
@@ -70,6 +70,19 @@ def test_conditions_and_progress_steps():
         (0.25, 'none'), (0.25, 'ilc_no_air'), (0.25, 'interpolated')]
     assert n_progress_steps(config) == 2 * 3 + 6
     assert len(conditions_of(ExperimentConfig())) == 12
+
+
+def test_progress_steps_are_the_callbacks_of_a_run():
+    """The progress bar's total is what a run reports: every trial learned, every row once."""
+    from poppet_valve_ros.experiment.offline import run_offline
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=1, eval_trials=2,
+                              eval_pressures_mpa=(0.25,), paper_tables=False,
+                              sample_rate_hz=2000.0)
+    calls = []
+    run_offline(config, lambda phase, j, rmse, outcome: calls.append(phase))
+    print(calls)
+    assert len(calls) == n_progress_steps(config)
+    assert sum(phase.startswith('eval') for phase in calls) == len(conditions_of(config))
 
 
 def test_ros_args_of_node_parameters():
@@ -151,8 +164,33 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
         timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert 'benchmark: startup' in proc.stderr
+    assert 'CAN bus state gone' not in proc.stderr   # the stack closed the bus itself
     results = _check_short_run(out)
     assert results['interface'] == 'virtual'
+
+
+#: Opens the embedded stack, runs one trial and closes it: a normal shutdown.
+_OPEN_AND_CLOSE = """
+from poppet_valve_ros.experiment.offline import ExperimentConfig
+from poppet_valve_ros.experiment.stack import EmbeddedStack
+config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=1, eval_trials=1,
+                          paper_tables=False, sample_rate_hz=2000.0)
+with EmbeddedStack(config) as stack:
+    print('RMSE', stack.bench.run_trial().rmse_mm, flush=True)
+print('CLOSED', flush=True)
+"""
+
+
+@pytest.mark.ros
+def test_normal_shutdown_of_the_embedded_stack_warns_nothing():
+    """Closing the stack (the end of every run) logs no warning: no bus gone, no valve lost."""
+    proc = subprocess.run([sys.executable, '-c', _OPEN_AND_CLOSE], env=ros_environment(),
+                          capture_output=True, text=True, timeout=120)
+    print(proc.stdout, proc.stderr[-3000:])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 'RMSE' in proc.stdout and 'CLOSED' in proc.stdout
+    # The nodes log at WARN and above during a run (EmbeddedStack.open).
+    assert '[WARN]' not in proc.stderr and '[ERROR]' not in proc.stderr, proc.stderr
 
 
 @pytest.mark.ros

@@ -1,7 +1,7 @@
 """
 ilc node with real rclpy in one process: learning a row through ROS, refusals, table files.
 
-The closed loop is the in-test lockstep valve of ``test_controller_node`` (16 kHz); the
+The closed loop is the lockstep valve of :mod:`poppet_valve_ros.testing.rig` (16 kHz); the
 learning curve over ROS is compared per iteration with ``learn_table`` offline, same seed.
 """
 
@@ -9,12 +9,16 @@ import os
 
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import TrialRecord
+from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.controllers.table_file import write_table_file
 from poppet_valve_ros.experiment.offline import ExperimentConfig
 from poppet_valve_ros.experiment.offline import learn_table
 from poppet_valve_ros.experiment.offline import OfflineBench
+from poppet_valve_ros.testing.rig import LockstepValve
+from poppet_valve_ros.testing.rig import SEED
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
@@ -22,11 +26,12 @@ rclpy = pytest.importorskip('rclpy')
 from poppet_valve_ros.nodes import _messages  # noqa: E402,I100 (needs rclpy)
 from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
 from poppet_valve_ros.nodes.ilc import Ilc  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter import parameter_dict_from_yaml_file  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
-from test_controller_node import LockstepValve  # noqa: E402
-from test_controller_node import SEED  # noqa: E402
 from test_controller_node import teardown_stack  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -53,7 +58,9 @@ def _record(dp_pa, faults=(), n=3200):
 
 def test_trial_message_round_trip():
     record = _record(250_000.0, faults=['late command', 'gap'])
+    record.gains = PidGains(512.0, 2.0e4, 1.5, 1.0e-3)
     back = _messages.unpack_trial(_messages.pack_trial(record))
+    assert back.gains == record.gains
     assert back.trial_id == 7 and back.dp_init_pa == 250_000.0
     assert back.sample_rate_hz == 16_000.0 and back.reference_name == 'paper'
     assert back.faults == ['late command', 'gap'] and not back.is_valid
@@ -125,9 +132,9 @@ def test_ilc_through_ros_follows_offline_curve(ros, tmp_path):
     ilc = Ilc(parameter_overrides=[
         pressures, Parameter('patience', Parameter.Type.INTEGER, iterations + 1),
         Parameter('table_file', Parameter.Type.STRING, table_file)])
-    valve = LockstepValve(executor, controller, config=config)
-    for node in (controller, ilc, valve):
+    for node in (controller, ilc):
         executor.add_node(node)
+    valve = LockstepValve(executor, controller, config=config)
     curve = []
     try:
         assert valve.call(valve.enable_client, SetBool.Request(data=True)).success
@@ -137,7 +144,7 @@ def test_ilc_through_ros_follows_offline_curve(ros, tmp_path):
             # As offline: the next trial runs with the table learned from this one.
             valve.spin_until(lambda: len(ilc.outcomes) == j + 1 and ilc.accepted == ilc.pushed)
     finally:
-        teardown_stack(executor, controller, ilc, valve)
+        teardown_stack(executor, controller, ilc, valve.node)
     print('\niteration  offline RMSE [mm]  ROS RMSE [mm]')
     for j, (a, b) in enumerate(zip(offline, curve)):
         print(f'{j:9d}  {a:17.5f}  {b:13.5f}')
@@ -147,3 +154,77 @@ def test_ilc_through_ros_follows_offline_curve(ros, tmp_path):
         assert abs(b - a) <= 0.1 * a
     assert curve[-1] < 0.25 * curve[0]
     assert np.array_equal(read_table_file(table_file).rows, ilc.learner.table.rows)
+
+
+#: A short trial for the retuning test: 2 kHz, a 50 ms step, one table row at 0 Pa.
+SHORT = {'table.sample_rate_hz': 2_000.0, 'table.pressures_pa': [0.0]}
+SHORT_CONTROLLER = dict(SHORT, **{
+    'sample_rate_hz': 2_000.0, 'reference.type': 'step', 'reference.duration': 0.05,
+    'reference.delay': 0.01,
+    'hold_time': 0.01, 'pressure_window': 0.005, 'settle_time': 0.005,
+    'dither_amplitude': 0.0, 'start_enabled': True})
+
+
+#: Most samples a hold and trial of SHORT_CONTROLLER take (a hang guard).
+MAX_SAMPLES = 10_000
+
+
+def _overrides(values):
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def test_ilc_learns_with_the_gains_of_a_retuned_controller(context):
+    """The controller's kp set between trials: the ilc's next update is L of the new gains."""
+    controller = Controller(context=context, parameter_overrides=_overrides(SHORT_CONTROLLER))
+    ilc = Ilc(context=context, parameter_overrides=_overrides(dict(
+        SHORT, patience=100, rollback_margin=1.0e3)))
+    probe = rclpy.create_node('probe', context=context)
+    records = []
+    probe.create_subscription(Float64MultiArray, 'controller/trial',
+                              lambda m: records.append(_messages.unpack_trial(m)), 10)
+    executor = SingleThreadedExecutor(context=context)
+    for node in (controller, ilc, probe):
+        executor.add_node(node)
+    state = JointState(name=['poppet'], position=[0.0])
+    k = 0
+
+    def run_trial():
+        nonlocal k
+        n = len(records)
+        controller.loop.request_trial()
+        for _ in range(MAX_SAMPLES):
+            if controller.loop.trial_id > n and controller.loop.trial_sample < 0:
+                break
+            # The poppet lags the reference by 10 %: the trial has an error to learn from.
+            state.position[0] = 0.9 * controller.loop.last_reference_m
+            state.header.stamp.sec, state.header.stamp.nanosec = divmod(
+                1_000_000_000 + 500_000 * k, 1_000_000_000)
+            controller.state_callback(state)      # the sample as valve/state delivers it
+            k += 1
+        assert controller.loop.trial_id == n + 1 and controller.loop.trial_sample < 0
+        deadline_spins = 2000
+        while (len(records) <= n or len(ilc.outcomes) <= n) and deadline_spins:
+            executor.spin_once(timeout_sec=0.05)
+            deadline_spins -= 1
+        assert len(records) == n + 1 and len(ilc.outcomes) == n + 1
+        return records[-1]
+
+    try:
+        first = run_trial()
+        before = ilc.learner.table.rows[0].copy()
+        retuned = PidGains(kp=900.0)
+        assert controller.set_parameters([Parameter('kp', value=900.0)])[0].successful
+        second = run_trial()
+        after = ilc.learner.table.rows[0].copy()
+    finally:
+        teardown_stack(executor, controller, ilc, probe)
+    assert first.gains == PidGains() and second.gains == retuned
+    assert [o.action for o in ilc.outcomes] == ['updated', 'updated']
+    law = ilc.laws[(2_000.0, retuned)]
+    assert ilc.learner.ilc is law and len(ilc.laws) == 2
+    expected = IlcUpdate(2_000.0, retuned).update(second.feedforward, second.error)
+    stale = IlcUpdate(2_000.0, PidGains()).update(second.feedforward, second.error)
+    assert np.array_equal(after, expected)
+    assert not np.allclose(after, stale)
+    learned_first = IlcUpdate(2_000.0, PidGains()).update(first.feedforward, first.error)
+    assert np.array_equal(before, learned_first)

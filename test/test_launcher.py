@@ -56,29 +56,18 @@ def test_ros_environment_rejects_bad_domain_id(domain_id):
         ros_environment(domain_id=domain_id)
 
 
-@pytest.mark.parametrize('discovery', [None, 'SUBNET', 'SYSTEM_DEFAULT', 'OFF', 'localhost'])
-def test_spawn_refuses_without_localhost_discovery(tmp_path, discovery):
+@pytest.mark.parametrize('name, value', [
+    ('ROS_AUTOMATIC_DISCOVERY_RANGE', value) for value in
+    (None, 'SUBNET', 'SYSTEM_DEFAULT', 'OFF', 'localhost')] + [
+    ('ROS_DOMAIN_ID', value) for value in (None, '0', '', '999')])
+def test_spawn_refuses_without_localhost_discovery_or_valid_domain_id(tmp_path, name, value):
     env = ros_environment(domain_id=7)
-    if discovery is None:
-        del env['ROS_AUTOMATIC_DISCOVERY_RANGE']
+    if value is None:
+        del env[name]
     else:
-        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery
+        env[name] = value
     marker = tmp_path / 'started'
-    with pytest.raises(RosEnvironmentError, match='ROS_AUTOMATIC_DISCOVERY_RANGE'):
-        spawn_ros_process(_touch_cmd(marker), env)
-    time.sleep(0.2)
-    assert not marker.exists(), 'the process was started although refused'
-
-
-@pytest.mark.parametrize('domain', [None, '0', '', '999'])
-def test_spawn_refuses_without_valid_domain_id(tmp_path, domain):
-    env = ros_environment(domain_id=7)
-    if domain is None:
-        del env['ROS_DOMAIN_ID']
-    else:
-        env['ROS_DOMAIN_ID'] = domain
-    marker = tmp_path / 'started'
-    with pytest.raises(RosEnvironmentError, match='ROS_DOMAIN_ID'):
+    with pytest.raises(RosEnvironmentError, match=name):
         spawn_ros_process(_touch_cmd(marker), env)
     time.sleep(0.2)
     assert not marker.exists(), 'the process was started although refused'

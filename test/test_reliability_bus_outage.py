@@ -1,5 +1,5 @@
 """
-Issue 7, test 6: the CAN bus vanishes for 2 s under a running stack, then comes back.
+Reliability case 6: the CAN bus vanishes for 2 s under a running stack, then comes back.
 
 The stack (emulator thread, can_bridge, controller, a checker that keeps publishing a
 command naming the last sample before the outage, and a listener bus) runs in one process,

@@ -1,8 +1,9 @@
 """
-Issue 7, test 11: a flood of higher-priority traffic during a trial.
+Reliability case 11: a flood of higher-priority traffic during a trial.
 
-The whole stack runs in one process (:class:`test_stack_inprocess.Stack`: emulator thread,
-can_bridge, controller and ilc over a python-can ``virtual`` channel, lockstep at 2 kHz),
+The whole stack runs in one process (:class:`~poppet_valve_ros.testing.rig.InProcessStack`:
+emulator thread, can_bridge, controller and ilc over a python-can ``virtual`` channel,
+lockstep at 2 kHz),
 with a bridge command deadline of 20 ms. A baseline trial runs undisturbed; during the next
 trial a thread floods the channel with frames at identifiers below every valve frame's
 (higher CAN priority; node 0x10, which nobody serves) as fast as it can send, for at most
@@ -16,14 +17,14 @@ import threading
 import time
 
 import can
+from poppet_valve_ros.testing.rig import InProcessStack
+from poppet_valve_ros.testing.rig import wait_for
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
 from rclpy.parameter import Parameter  # noqa: E402,I100 (needs rclpy)
-from stack_helpers import wait_for  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
-from test_stack_inprocess import Stack  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.reliability, pytest.mark.slow]
 
@@ -65,11 +66,11 @@ class Flood:
         self.bus.shutdown()
 
 
-def test_flood_during_a_trial_marks_it_invalid(context, tmp_path, reliability_figure):
+def test_flood_during_a_trial_marks_it_invalid(tmp_path, reliability_figure):
     """Baseline trial learned from; the flooded one has late commands and is refused."""
     p_mpa = 0.25
-    stack = Stack(context, 2_000.0, supply_gauge_pa=p_mpa * 1e6, ilc=True, ilc_params=[
-        Parameter('table_file', value=str(tmp_path / 'learned.yaml'))])
+    stack = InProcessStack(2_000.0, supply_gauge_pa=p_mpa * 1e6, ilc=True, ilc_params={
+        'table_file': str(tmp_path / 'learned.yaml')}).open()
     bridge = stack.bridge
     flood = None
     try:

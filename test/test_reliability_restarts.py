@@ -1,9 +1,10 @@
 """
-Reliability of restarts (issue 7, test 5): the emulated valve reboots in the middle of a run.
+Reliability of restarts (case 5): the emulated valve reboots in the middle of a run.
 
 One process, one rclpy context: the firmware emulator (:class:`ValveFirmware` in realtime
 mode, 200 Hz) on a thread over a python-can ``virtual`` channel, the can_bridge and
-controller nodes on a SingleThreadedExecutor thread, a checker node, and an independent
+controller nodes and a checker node on a SingleThreadedExecutor thread
+(:class:`~poppet_valve_ros.testing.rig.InProcessStack` without its emulator), and an independent
 listener on its own bus of the same channel that records every frame. The controller holds
 the poppet at the reference start under feedback. Once the old firmware has
 run ``OLD_BOOT_TICKS`` ticks ACTIVE, the bus of the new firmware is opened (its CAN controller
@@ -49,23 +50,20 @@ from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import REALTIME
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.testing.rig import InProcessStack
+from poppet_valve_ros.testing.rig import wait_for
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
-from poppet_valve_ros.nodes.can_bridge import CanBridge  # noqa: E402,I100 (needs rclpy)
-from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from stack_helpers import wait_for  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402,I100 (needs rclpy)
 from std_srvs.srv import SetBool  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.reliability]
 
-#: Issue 7 number of these tests.
-ISSUE_TEST = 5
+#: Row of these tests in the reliability table of doc/reliability.md.
+RELIABILITY_ROW = 5
 #: Realtime tick rate [Hz] (see the module docstring for why not 1 kHz).
 RATE_HZ = 200.0
 #: PID for 200 Hz: the paper's gains (16 kHz, crossover 64 Hz) are unstable with the ~8 ms
@@ -175,45 +173,27 @@ def _firmware(channel, boot_id, seed):
     return firmware, verdicts
 
 
-def _call(node, srv, name, request, timeout=10.0):
-    """Call a service from ``node`` (spun by another thread); return the response."""
-    client = node.create_client(srv, name)
-    assert client.wait_for_service(timeout_sec=timeout), name
-    future = client.call_async(request)
-    assert wait_for(future.done, timeout), 'no answer from %s' % name
-    return future.result()
-
-
 def _run_reboot():
     """Run the stack through one reboot, the operator's reset and re-enable; return figures."""
     channel = 'reboot_%s' % uuid.uuid4().hex[:8]
-    context = rclpy.Context()
-    rclpy.init(context=context)
     listener = _Listener(channel)
     old, old_bus = _firmware(channel, OLD_BOOT_ID, seed=1)
-    new = new_bus = executor = spinner = None
-    threads, buses, nodes = [], [old_bus], []
+    new = new_bus = None
+    threads, buses = [], [old_bus]
     out = {'published': []}
+    stack = InProcessStack(RATE_HZ, firmware=False, channel=channel,
+                           controller_params=CONTROLLER_PARAMS,
+                           bridge_params={'command_deadline': COMMAND_DEADLINE_S},
+                           checker_setup=lambda checker: checker.create_subscription(
+                               JointState, 'valve/state',
+                               lambda m: out['published'].append(time.time()), 100))
     try:
         threads.append(threading.Thread(target=old.run, daemon=True))
         threads[-1].start()
-        bridge = CanBridge(context=context, parameter_overrides=[
-            Parameter('can_channel', value=channel), Parameter('tick_rate', value=RATE_HZ),
-            Parameter('command_deadline', value=COMMAND_DEADLINE_S)])
-        controller = Controller(context=context, parameter_overrides=[
-            Parameter('sample_rate_hz', value=RATE_HZ)] + [
-            Parameter(name, value=value) for name, value in CONTROLLER_PARAMS.items()])
-        checker = rclpy.create_node('checker_%s' % uuid.uuid4().hex[:8], context=context)
-        nodes += [bridge, controller, checker]
-        checker.create_subscription(JointState, 'valve/state',
-                                    lambda m: out['published'].append(time.time()), 100)
-        executor = SingleThreadedExecutor(context=context)
-        for node in nodes:
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
+        stack.open()
+        bridge, controller = stack.bridge, stack.controller
         assert wait_for(controller._valve_enable.service_is_ready, 10.0)
-        assert _call(checker, SetBool, 'controller/enable', SetBool.Request(data=True)).success
+        assert stack.call(SetBool, 'controller/enable', SetBool.Request(data=True)).success
         assert wait_for(lambda: old.state is FirmwareState.ACTIVE
                         and old.tick >= OLD_BOOT_TICKS, 60.0), old.status_line()
 
@@ -241,8 +221,8 @@ def _run_reboot():
 
         # The operator: controller/reset_fault, then controller/enable.
         out['t_reset'] = time.time()
-        out['reset'] = _call(checker, Trigger, 'controller/reset_fault', Trigger.Request())
-        out['enable'] = _call(checker, SetBool, 'controller/enable', SetBool.Request(data=True))
+        out['reset'] = stack.call(Trigger, 'controller/reset_fault', Trigger.Request())
+        out['enable'] = stack.call(SetBool, 'controller/enable', SetBool.Request(data=True))
         active = wait_for(lambda: new.state is FirmwareState.ACTIVE, 10.0, 0.001)
         out['t_active'] = time.time() if active else None
         applied = new.stats['rx_valid']
@@ -259,16 +239,10 @@ def _run_reboot():
                 firmware.stop()
         for thread in threads:
             thread.join(5.0)
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)
-        if spinner is not None:
-            spinner.join(5.0)
-        for node in nodes:
-            node.destroy_node()
+        stack.close()
         for bus in buses:
             bus.shutdown()
         listener.close()
-        rclpy.try_shutdown(context=context)
     new_bus.settle()
     out['received'] = new_bus.commands
     out['frames'] = sorted(listener.frames, key=lambda f: f[0])
@@ -317,7 +291,7 @@ def test_reboot_is_detected(reboot, reliability_figure):
     detect_ms = None if run['t_detect'] is None else \
         1e3 * (run['t_detect'] - run['t_new_heartbeat'])
     reliability_figure(
-        ISSUE_TEST, 'emulator reboots mid-run (realtime %.0f Hz, in-process): reboot detected'
+        RELIABILITY_ROW, 'emulator reboots mid-run (realtime %.0f Hz, in-process): reboot detected'
         % RATE_HZ, 'bridge valve liveness reboots %d (boot_id 0x%02x -> 0x%02x), detected %s '
         'after the first new heartbeat (period 100 ms); controller safe state latched %d x '
         '(%s)' % (run['reboots'], OLD_BOOT_ID, run['boot_id'],
@@ -355,7 +329,7 @@ def test_reboot_resynchronises(reboot, reliability_figure):
     enabled = [c for c in after if c['frame'].mode.name == 'ENABLE']
     text = (lambda ms: 'never' if ms is None else '%.0f ms' % ms)
     reliability_figure(
-        ISSUE_TEST, 'emulator reboots mid-run: resynchronised',
+        RELIABILITY_ROW, 'emulator reboots mid-run: resynchronised',
         '%d new samples published after detection; first command applied by the new firmware '
         'sent %s after its boot (%s after detection); %d applied before the reset (%d ENABLE), '
         'valve %s until controller/reset_fault; ACTIVE %s after reset + enable, '
@@ -381,7 +355,7 @@ def test_reboot_is_answered_at_once(reboot, reliability_figure):
     applied = [c for c in run['received'] if c['verdict'] == _APPLIED]
     first_tick = applied[0]['frame'].tick if applied else None
     reliability_figure(
-        ISSUE_TEST, 'emulator reboots mid-run: new boot answered at once',
+        RELIABILITY_ROW, 'emulator reboots mid-run: new boot answered at once',
         'first command applied by the new firmware names tick %s, its tick at detection %d '
         '(the old boot ended at tick %d); %d commands rejected by the bridge as superseded '
         'between detection and the reset'
@@ -401,7 +375,7 @@ def test_reboot_applies_no_stale_command(reboot, reliability_figure):
     unseen = [c for c in received if c['answers'] in ('unseen', 'none')]
     unclassified = [c for c in received if c['verdict'].startswith('unclassified')]
     reliability_figure(
-        ISSUE_TEST, 'emulator reboots mid-run: stale commands applied',
+        RELIABILITY_ROW, 'emulator reboots mid-run: stale commands applied',
         '%d stale of %d applied (each checked against the listener\'s VALVE_STATE of the new '
         'boot); %d commands of the old boot reached the new firmware, classified %s'
         % (len(stale), len(applied), len(old_boot),

@@ -1,5 +1,5 @@
 """
-Reliability test 8 of issue 7: bad ROS input never reaches the bus, each refused with a reason.
+Reliability, case 8: bad ROS input never reaches the bus, each refused with a reason.
 
 One process, one rclpy context, real rclpy and a python-can ``virtual`` channel: the
 can_bridge, controller and ilc nodes (each in its own namespace, so that the controller
@@ -53,6 +53,8 @@ from poppet_valve_ros.nodes import ilc as ilc_module
 from poppet_valve_ros.nodes.can_bridge import CanBridge
 from poppet_valve_ros.nodes.controller import Controller
 from poppet_valve_ros.nodes.ilc import Ilc
+from poppet_valve_ros.testing.rig import set_parameters
+from poppet_valve_ros.testing.rig import wait_for
 import pytest
 import rclpy
 from rclpy.exceptions import ParameterUninitializedException
@@ -65,12 +67,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
-from stack_helpers import wait_for  # noqa: I100 (shared test helper)
 
 pytestmark = pytest.mark.ros
 
-#: Issue 7 number of this test.
-ISSUE_TEST = 8
+#: Row of this test in the reliability table of doc/reliability.md.
+RELIABILITY_ROW = 8
 NODE_ID, SUPPLY_NODE_ID = 1, 15
 #: Bridge command deadline [s]: generous, so that a valid command on a shared 2-core
 #: machine is fresh; the stale-stamp case waits longer than this.
@@ -318,12 +319,7 @@ class Rig:
 
     def set_remote(self, node, parameters, atomically=False):
         """Set parameters through the node's real parameter service; return the results."""
-        client = self.clients[node]
-        future = (client.set_parameters_atomically if atomically
-                  else client.set_parameters)(parameters)
-        assert wait_for(future.done, TIMEOUT_S), 'no answer of %s' % client.remote_node_name
-        response = future.result()
-        return [response.result] if atomically else list(response.results)
+        return set_parameters(self.clients[node], parameters, atomically, TIMEOUT_S)
 
 
 @pytest.fixture
@@ -574,9 +570,6 @@ def _ilc_parameters(rig, ledger):
     names = list(ilc_module.PARAMETERS)
     before = _snapshot(ilc, names)
     one_by_one = [
-        ('kp = NaN (read-only)', _double('kp', math.nan), 'read-only'),
-        ('ki = -1 (read-only)', _double('ki', -1.0), 'read-only'),
-        ('td = inf (read-only)', _double('td', math.inf), 'read-only'),
         ('current_limit = 0 A (read-only)', _double('current_limit', 0.0), 'read-only'),
         ('learning_gain = 2.5 (read-only)', _double('learning_gain', 2.5), 'read-only'),
         ('q_cutoff_hz = 0 (read-only)', _double('q_cutoff_hz', 0.0), 'read-only'),
@@ -609,6 +602,22 @@ def _ilc_parameters(rig, ledger):
     after = _snapshot(ilc, names)
     return before == after and ilc.learner is None, {
         k: (before[k], after[k]) for k in names if before[k] != after[k]}
+
+
+def _construction_error(factory, context, overrides, inspect=None):
+    """
+    Build a node in a namespace of its own; return ``(exception, None)`` or ``(None, seen)``.
+
+    ``seen`` is ``inspect(node)`` of a node built without an exception (then destroyed).
+    """
+    try:
+        node = factory(context=context, namespace='/rel8_%s' % uuid.uuid4().hex[:8],
+                       parameter_overrides=overrides)
+    except Exception as exc:    # any clear exception
+        return exc, None
+    seen = inspect(node) if inspect is not None else None
+    node.destroy_node()
+    return None, seen
 
 
 def _construct(ledger, node, what, factory, kwargs, expected):
@@ -671,7 +680,7 @@ def _bad_overrides(rig, ledger):
         ('current_limit = inf', [_double('current_limit', math.inf)], 'out of range'),
         ('kp = "x" (wrong type)', [Parameter('kp', value='x')], 'type'),
         ('reference.type = "bogus"', [Parameter('reference.type', value='bogus')],
-         'unknown reference type'),
+         'not one of'),
         ('sample_rate_hz = 0', [_double('sample_rate_hz', 0.0)], 'out of range'),
         ('table pressures [1e5, 0]', _table([100_000.0, 0.0], zeros), 'strictly increasing'),
         ('table rows 2 x 3199', _table([0.0, 100_000.0], np.zeros((2, N_SAMPLES - 1))),
@@ -691,7 +700,8 @@ def _bad_overrides(rig, ledger):
         ('q_cutoff_hz = 0', [_double('q_cutoff_hz', 0.0)], 'out of range'),
         ('patience = 0', [Parameter('patience', value=0)], 'out of range'),
         ('tolerance_pa = -1', [_double('tolerance_pa', -1.0)], 'out of range'),
-        ('kp = NaN', [_double('kp', math.nan)], 'out of range'),
+        ('kp (not an ilc parameter: the gains come with the records)',
+         [_double('kp', 442.0)], 'unknown parameter'),
         ('current_limit = 0 A', [_double('current_limit', 0.0)], 'out of range'),
         ('convergence_tol = 1', [_double('convergence_tol', 1.0)], 'out of range'),
         ('table.sample_rate_hz = 0', [_double('table.sample_rate_hz', 0.0)], 'out of range'),
@@ -785,7 +795,7 @@ def test_bad_ros_input_never_reaches_the_bus(rig, reliability_figure):
              {k: v for k, v in bridge.core.setpoint_rejected.snapshot().items() if v},
              elapsed))
     reliability_figure(
-        ISSUE_TEST, 'bad ROS inputs (NaN/inf/out-of-range commands and setpoints, bad '
+        RELIABILITY_ROW, 'bad ROS inputs (NaN/inf/out-of-range commands and setpoints, bad '
         'parameters on can_bridge, controller, ilc)',
         '%d commands, %d setpoints, %d runtime parameter sets (can_bridge %d, controller '
         '%d, ilc %d), %d bad overrides at construction; frames from bad input on the bus '
@@ -837,13 +847,9 @@ def test_ilc_refuses_bad_table_parameters_at_runtime(context):
     try:
         assert client.wait_for_services(timeout_sec=TIMEOUT_S)
         before = _snapshot(ilc, ['table.pressures_pa', 'table.rows'])
-        results = []
-        for parameter in (_doubles('table.pressures_pa', [3.0, 1.0]),
-                          _doubles('table.rows', [math.nan, 1.0])):
-            future = client.set_parameters([parameter])
-            executor.spin_until_future_complete(future, timeout_sec=TIMEOUT_S)
-            assert future.done()
-            results.append(future.result().results[0])
+        results = [set_parameters(client, [parameter], timeout=TIMEOUT_S, executor=executor)[0]
+                   for parameter in (_doubles('table.pressures_pa', [3.0, 1.0]),
+                                     _doubles('table.rows', [math.nan, 1.0]))]
         after = _snapshot(ilc, ['table.pressures_pa', 'table.rows'])
         print('\nilc table.* at run time:', [(r.successful, r.reason) for r in results],
               'before', before, 'after', {k: str(v)[:40] for k, v in after.items()})
@@ -870,14 +876,7 @@ def test_ilc_constructed_with_bad_table_fails(context, what, overrides):
     (every record: nothing is ever learned). Expected: a clear exception at construction,
     as the controller raises for the same override.
     """
-    raised = None
-    try:
-        node = Ilc(context=context, namespace='/rel8_%s' % uuid.uuid4().hex[:8],
-                   parameter_overrides=overrides)
-    except Exception as exc:    # any clear exception
-        raised = exc
-    else:
-        node.destroy_node()
+    raised, _ = _construction_error(Ilc, context, overrides)
     print('\nilc with table %s: %r' % (what, raised))
     assert raised is not None, 'ilc constructed with table %s' % what
 
@@ -934,15 +933,8 @@ def test_controller_constructed_inconsistent_fails(context, what, overrides):
     published), but unlike a bad table, which raises at construction. Expected: a clear
     exception at construction.
     """
-    raised, state = None, None
-    try:
-        node = Controller(context=context, namespace='/rel8_%s' % uuid.uuid4().hex[:8],
-                          parameter_overrides=overrides)
-    except Exception as exc:    # any clear exception
-        raised = exc
-    else:
-        state = node._state_machine.current_state[1]
-        node.destroy_node()
+    raised, state = _construction_error(Controller, context, overrides,
+                                        lambda n: n._state_machine.current_state[1])
     print('\ncontroller with %s: raised %r, lifecycle state %s' % (what, raised, state))
     assert raised is not None, 'controller constructed (%s) with %s' % (state, what)
 

@@ -1,8 +1,9 @@
 """
-Issue 7, tests 4 and 10: heartbeat loss drives the controller to its safe state; lifecycle.
+Reliability cases 4 and 10: heartbeat loss drives the controller to its safe state; lifecycle.
 
 Test 4 runs the whole stack in one process (emulator thread, can_bridge, controller over a
-python-can ``virtual`` channel, lockstep at 2 kHz, :class:`test_stack_inprocess.Stack`),
+python-can ``virtual`` channel, lockstep at 2 kHz,
+:class:`~poppet_valve_ros.testing.rig.InProcessStack`),
 stops the emulator's heartbeats while its samples go on, and times the valve's loss and the
 controller's safe state from the last heartbeat sent. Test 10 cycles the bridge and the
 controller through their lifecycle 100 times over the real ``change_state`` services and
@@ -14,34 +15,27 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 import uuid
 
 import can
 from poppet_valve_ros.can_codec import ValveProtocol
-from poppet_valve_ros.firmware.emulator import FirmwareConfig
-from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
+from poppet_valve_ros.testing.rig import InProcessStack
+from poppet_valve_ros.testing.rig import wait_for
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
 from lifecycle_msgs.msg import Transition  # noqa: E402,I100 (needs rclpy)
 from lifecycle_msgs.srv import ChangeState  # noqa: E402
-from poppet_valve_ros.nodes.can_bridge import CanBridge  # noqa: E402
-from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from stack_helpers import wait_for  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
-from test_stack_inprocess import Stack  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.reliability]
 
@@ -53,9 +47,9 @@ DETECT_MARGIN = 0.1
 SAFE_MARGIN = 0.25
 
 
-def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliability_figure):
+def test_heartbeat_loss_latches_the_controller_safe_until_reset(reliability_figure):
     """Heartbeats stop (samples go on): valve lost, controller safe at 0 A, reset resumes."""
-    stack = Stack(context, 2_000.0)
+    stack = InProcessStack(2_000.0).open()
     modes = []
     stack.checker.create_subscription(
         String, 'controller/mode', lambda m: modes.append((time.monotonic(), m.data)),
@@ -72,7 +66,7 @@ def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliabi
             assert wait_for(lambda: stack.firmware.state.name == 'ACTIVE', 10.0)
             # Nothing is declared lost before the first heartbeat: wait for one.
             assert wait_for(lambda: stack.bridge.core.valve.status == 'alive', 5.0)
-            assert wait_for(lambda: stack.controller._status[3]['liveness'] == 'alive', 5.0)
+            assert wait_for(lambda: stack.controller.supervisor.status.liveness == 'alive', 5.0)
             losses = stack.bridge.core.valve.losses
             n_modes = len(modes)
             stack.firmware.heartbeats_enabled = False
@@ -93,7 +87,7 @@ def test_heartbeat_loss_latches_the_controller_safe_until_reset(context, reliabi
             # Latched: enable is refused until reset, even once heartbeats are back.
             stack.firmware.heartbeats_enabled = True
             assert wait_for(lambda: stack.bridge.core.valve.status == 'alive', 5.0)
-            assert wait_for(lambda: stack.controller._status[3]['liveness'] == 'alive', 5.0)
+            assert wait_for(lambda: stack.controller.supervisor.status.liveness == 'alive', 5.0)
             answer = stack.call(SetBool, 'controller/enable', SetBool.Request(data=True))
             refused.append(not answer.success and 'reset_fault' in answer.message)
             assert stack.call(Trigger, 'controller/reset_fault', Trigger.Request()).success
@@ -138,41 +132,24 @@ def _threads():
 class LifecycleRig:
     """Bridge and controller (autostart off), an emulator thread and a frame listener."""
 
-    def __init__(self, context):
-        self.channel = 'life_%s' % uuid.uuid4().hex[:8]
-        self.valve_bus = can.Bus(interface='virtual', channel=self.channel)
-        self.firmware = ValveFirmware(self.valve_bus, FirmwareConfig(rate_hz=2_000.0))
-        self.listener = can.Bus(interface='virtual', channel=self.channel)
-        self.bridge = CanBridge(context=context, parameter_overrides=[
-            Parameter('can_channel', value=self.channel), Parameter('autostart', value=False),
-            Parameter('tick_rate', value=2_000.0), Parameter('command_deadline', value=1.0)])
-        self.controller = Controller(context=context, parameter_overrides=[
-            Parameter('autostart', value=False), Parameter('sample_rate_hz', value=2_000.0)])
-        self.checker = rclpy.create_node('life_checker', context=context)
+    def __init__(self):
+        self.stack = InProcessStack(2_000.0, bridge_params={'autostart': False},
+                                    controller_params={'autostart': False}).open()
+        self.bridge, self.controller = self.stack.bridge, self.stack.controller
+        self.checker = self.stack.checker
+        self.listener = can.Bus(interface='virtual', channel=self.stack.channel)
         self.commands = self.checker.create_publisher(JointState, 'valve/current_command', 10)
         self.stamps = []
         self.checker.create_subscription(JointState, 'valve/state', self._on_state, 10)
-        self.executor = SingleThreadedExecutor(context=context)
-        for node in (self.bridge, self.controller, self.checker):
-            self.executor.add_node(node)
-        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self.spinner.start()
-        self.emulator = threading.Thread(target=self.firmware.run, daemon=True)
-        self.emulator.start()
         self.protocol = ValveProtocol(1)
         self._command_id = self.protocol.arbitration_id('VALVE_COMMAND')
-        self.clients = {name: self.checker.create_client(ChangeState, '%s/change_state' % name)
-                        for name in ('can_bridge', 'controller')}
 
     def _on_state(self, msg):
         self.stamps.append(msg.header.stamp)
 
     def change(self, node, transition):
-        client = self.clients[node]
-        assert client.wait_for_service(timeout_sec=10.0)
-        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
-        assert wait_for(future.done, 10.0), 'no answer from %s/change_state' % node
-        return future.result().success
+        request = ChangeState.Request(transition=Transition(id=transition))
+        return self.stack.call(ChangeState, '%s/change_state' % node, request).success
 
     def drain_commands(self):
         """Return the VALVE_COMMAND frames received since the last call."""
@@ -185,18 +162,13 @@ class LifecycleRig:
                 frames.append(msg)
 
     def close(self):
-        self.firmware.stop()
-        self.emulator.join(5.0)
-        self.executor.shutdown(timeout_sec=2.0)
-        for node in (self.bridge, self.controller, self.checker):
-            node.destroy_node()
-        self.valve_bus.shutdown()
+        self.stack.close()
         self.listener.shutdown()
 
 
-def test_100_lifecycle_cycles_leave_threads_and_fds_flat(context, reliability_figure):
+def test_100_lifecycle_cycles_leave_threads_and_fds_flat(reliability_figure):
     """configure/activate/deactivate/cleanup x 100: no leak, no command while inactive."""
-    rig = LifecycleRig(context)
+    rig = LifecycleRig()
     sent_inactive = cycles = 0
     try:
         def cycle(probe_inactive):

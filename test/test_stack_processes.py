@@ -14,7 +14,7 @@ controller ``sample_rate_hz``; the PID is stable there, phase margin 42 deg): se
 at 16 kHz would take minutes across processes (``test_stack_inprocess`` closes a 16 kHz
 trial through the real bridge). valve_sim boots with its supply at the trial pressure.
 
-After the ilc learned the row (issue 5), issue 7's test 7: ``REPETITIONS`` times the
+After the ilc learned the row, reliability case 7 (doc/reliability.md): ``REPETITIONS`` times the
 controller is SIGKILLed in the middle of a trial and restarted with ``--params-file`` of the
 saved table, then the bridge is SIGKILLed in the middle of a trial and restarted. The
 checker opens its sniffing bus before the trial and prints ``MIDTRIAL`` when the poppet's
@@ -40,11 +40,12 @@ from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
 from poppet_valve_ros.references import PAPER_REFERENCE
+from poppet_valve_ros.testing.rig import read_line
+from poppet_valve_ros.testing.rig import script
+from poppet_valve_ros.testing.rig import stop_process
+from poppet_valve_ros.testing.rig import wait_for
 import pytest
 import stack_helpers
-from stack_helpers import read_line
-from stack_helpers import script
-from stack_helpers import stop_process
 
 #: IPv4 multicast group of the udp_multicast bus (routed to lo inside the namespace).
 GROUP = '239.74.163.2'
@@ -57,7 +58,7 @@ TRIALS = 4
 WATCHDOG_S = 0.5
 #: Heartbeat silence before the bridge declares the valve lost [s]: 3 rather than the 0.35
 #: default, for the same reason (a loss latches the controller's safe state and ends the
-#: learning; heartbeat loss is issue 7's test 4, not this one). With 1 s, a run on this
+#: learning; heartbeat loss is reliability case 4, not this one). With 1 s, a run on this
 #: machine under 75 % CPU pressure (/proc/pressure/cpu) still saw 1 s without a heartbeat
 #: mid-learning (a stall of valve_sim, or of the bridge: it dates a heartbeat when it reads
 #: it, not by its receive stamp).
@@ -66,7 +67,7 @@ VALVE_LOST_TIMEOUT_S = 3.0
 WATCHDOG_MARGIN_S = 0.1
 #: Longest checker run [s].
 CHECK_TIMEOUT = 120.0
-#: Times the controller, then the bridge, is killed mid-trial and restarted (issue 7, test 7).
+#: Times the controller, then the bridge, is killed mid-trial and restarted (reliability case 7).
 REPETITIONS = 5
 #: Ticks of a trial after the step of the paper reference starts (a kill before the last of
 #: them is mid-trial).
@@ -145,7 +146,13 @@ def _kill_mid_trial(p, victim, checker_args):
     if victim == 'can_bridge':  # the publisher of /diagnostics is dead: do not wait for it
         args += ['--diag-timeout', '0']
     proc = p.checker(*args, stream=True)
-    read_line(proc, 'MIDTRIAL', CHECK_TIMEOUT)
+    try:
+        read_line(proc, 'MIDTRIAL', CHECK_TIMEOUT)
+    except TimeoutError as exc:     # say why: the checker's output and every log
+        proc.kill()
+        out, _ = proc.communicate()
+        raise AssertionError('checker (%s kill) printed no MIDTRIAL: %s, exit %s:\n%s\n%s'
+                             % (victim, exc, proc.returncode, out, p.logs())) from exc
     os.kill(p.procs[victim].pid, signal.SIGKILL)
     killed = time.time()
     p.procs[victim].wait(10.0)
@@ -270,7 +277,7 @@ def _stack(tmp_path, netns, interface, channel, reliability_figure):
         #    learn from any of them.
         stop_process(p.procs['controller'])
         records = _matches(logs['controller'], marks['controller'], CONTROLLER_RECORD)
-        stack_helpers.wait_for(  # the ilc logs its outcome of each record
+        wait_for(  # the ilc logs its outcome of each record
             lambda: len(_matches(logs['ilc'], marks['ilc'], ILC_OUTCOME)) >= len(records), 5.0)
         outcomes = _matches(logs['ilc'], marks['ilc'], ILC_OUTCOME)
 

@@ -1,5 +1,5 @@
 """
-Reliability test 9 of issue 7: ``kill -9`` during learned-table saves, 100 times.
+Reliability, case 9 of doc/reliability.md: ``kill -9`` during learned-table saves, 100 times.
 
 A child Python process saves tables with ``write_table_file`` (temporary file, fsync,
 rename, fsync of the directory) in a tight loop, each save a new version, and reports each

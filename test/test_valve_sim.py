@@ -2,7 +2,7 @@
 Tests of the firmware emulator ``valve_sim`` over python-can's ``virtual`` bus, in process.
 
 The emulator runs in a thread on one virtual bus; a small host built on the codec
-(:class:`~poppet_valve_ros.firmware.echo_host.EchoHost`) talks to it on another bus of the
+(:class:`~poppet_valve_ros.testing.echo_host.EchoHost`) talks to it on another bus of the
 same channel. Figures (times, counts) are printed; run with ``-s`` to see them.
 """
 
@@ -24,10 +24,10 @@ from poppet_valve_ros.can_codec import ValveProtocol
 from poppet_valve_ros.can_codec import ValveState
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.firmware import valve_sim
-from poppet_valve_ros.firmware.echo_host import EchoHost
-from poppet_valve_ros.firmware.echo_host import sine_policy
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
+from poppet_valve_ros.testing.echo_host import EchoHost
+from poppet_valve_ros.testing.echo_host import sine_policy
 import pytest
 
 import hostile_frames  # noqa: I100 (test helper)

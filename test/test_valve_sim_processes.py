@@ -46,7 +46,7 @@ def _stop_sim(sim):
 
 
 def _host(run, interface, channel, *extra):
-    cmd = [sys.executable, '-m', 'poppet_valve_ros.firmware.echo_host', '--interface',
+    cmd = [sys.executable, '-m', 'poppet_valve_ros.testing.echo_host', '--interface',
            interface, '--channel', channel] + list(extra)
     result = run(cmd, capture_output=True, text=True, timeout=SESSION_TIMEOUT)
     assert result.returncode == 0, result.stdout + result.stderr

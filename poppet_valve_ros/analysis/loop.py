@@ -1,8 +1,8 @@
 """
 Frequency-domain figures of the feedback loop ``C G`` (paper Sec. VI-C).
 
-Works in rad/s internally and reports Hz, as python-control does. The figures
-checked against DESIGN section 2: the -3 dB crossing of |S| (the paper's "42 Hz
+Works in rad/s internally and reports Hz, as python-control does. The figures (listed
+in ``doc/method.md``): the -3 dB crossing of |S| (the paper's "42 Hz
 bandwidth" in the sense of its ref. [18]), gain crossover, phase and gain margins and
 the peak of the process sensitivity ``G / (1 + C G)``.
 """

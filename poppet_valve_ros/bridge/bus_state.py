@@ -239,10 +239,7 @@ class BusStateMonitor:
         """
         Re-evaluate the timed rules.
 
-        Parameters
-        ----------
-        now : float
-            Monotonic time [s].
+        ``now`` is the monotonic time [s].
 
         Returns
         -------

@@ -304,10 +304,8 @@ class BridgeCore:
 
         Parameters
         ----------
-        arbitration_id : int
-            CAN identifier.
-        data : bytes-like
-            Frame data.
+        arbitration_id, data
+            As for :meth:`~poppet_valve_ros.can_codec.protocol.ValveProtocol.decode`.
         now : float
             Monotonic receive time [s].
         stamp_ns : int
@@ -449,10 +447,7 @@ class BridgeCore:
         """
         Run the timeouts: E2E NO_DATA and heartbeat loss.
 
-        Parameters
-        ----------
-        now : float
-            Monotonic time [s].
+        ``now`` is the monotonic time [s].
 
         Returns
         -------
@@ -472,10 +467,7 @@ class BridgeCore:
         """
         Sum up the valve and the bus for a controller.
 
-        Parameters
-        ----------
-        now : float
-            Monotonic time [s].
+        ``now`` is the monotonic time [s].
 
         Returns
         -------
@@ -611,10 +603,7 @@ class BridgeCore:
         """
         Send a pending one-shot mode now, answering the newest sample if still unanswered.
 
-        Parameters
-        ----------
-        now : float
-            Monotonic time [s].
+        ``now`` is the monotonic time [s].
 
         Returns
         -------
@@ -671,10 +660,7 @@ class BridgeCore:
         """
         Collect the figures of the bridge.
 
-        Parameters
-        ----------
-        now : float
-            Monotonic time [s].
+        ``now`` is the monotonic time [s].
 
         Returns
         -------

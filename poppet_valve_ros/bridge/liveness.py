@@ -89,10 +89,7 @@ class NodeLiveness:
         """
         Declare the node lost if its heartbeats stopped.
 
-        Parameters
-        ----------
-        now : float
-            Monotonic time [s].
+        ``now`` is the monotonic time [s].
 
         Returns
         -------

@@ -7,8 +7,10 @@ class attribute) with physical values; the codec
 bytes through cantools only. The enums mirror the DBC ``VAL_`` tables; the codec checks at
 load time that names and values agree exactly, so the DBC stays the single source of truth.
 
-``e2e_counter`` is the E2E rolling counter on the wire: decoded frames carry the received
-one; on encode, None means "the next value of this protocol object's counter".
+Every frame has, besides the attributes its class lists, ``node_id`` (int within [1, 15]:
+the node id of the sender, or for a command, of the node addressed) and ``e2e_counter`` (int
+within [0, 15] or None): the E2E rolling counter on the wire; decoded frames carry the
+received one; on encode, None means "the next value of this protocol object's counter".
 """
 
 import dataclasses
@@ -171,16 +173,12 @@ class ValveCommand:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Valve node id.
     current_a : float within [-3.2767, 3.2767]
         Coil current setpoint [A] (1 uA resolution).
     mode : ValveMode
         Requested mode.
     tick : int within [0, 65535]
         Tick of the VALVE_STATE this command answers (see :func:`wrap_tick`).
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 
@@ -199,8 +197,6 @@ class ValveState:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Valve node id.
     position_m : float within [-0.001, 0.0055535]
         Measured poppet position, 0 at the seat, positive opening [m] (0.1 um resolution).
     current_a : float within [-3.2767, 3.2767]
@@ -215,8 +211,6 @@ class ValveState:
         Command watchdog tripped; coil off until DISABLE then ENABLE.
     fault : bool
         Fault latched; cleared only by RESET_FAULT.
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 
@@ -239,14 +233,10 @@ class ValvePressure:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Valve node id.
     pressure_pa : float within [0, 1.6e6]
         Absolute pressure upstream of the poppet [Pa] (0.1 Pa resolution).
     tick : int within [0, 65535]
         Control tick of this sample (same as the VALVE_STATE of the sample).
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 
@@ -264,8 +254,6 @@ class Heartbeat:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Node id of the sender (valve or regulator).
     state : FirmwareState
         Firmware state.
     boot_id : int within [0, 255]
@@ -276,8 +264,6 @@ class Heartbeat:
         Which counter ``diag_value`` is.
     diag_value : int within [0, 65535]
         Value of that counter (saturating).
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 
@@ -298,8 +284,6 @@ class Emergency:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Node id of the sender.
     error_code : ErrorCode or int within [0, 65535]
         Error code; NO_ERROR announces the reset of the error. An int if not in the table.
     error_register : int within [0, 255]
@@ -309,8 +293,6 @@ class Emergency:
         Control tick at which the error was detected.
     error_info : int within [0, 255]
         Error-specific detail (0 if unused).
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 
@@ -330,12 +312,8 @@ class SupplyCommand:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Regulator node id.
     setpoint_pa : float within [0, 1.6e6]
         Absolute supply pressure setpoint [Pa] (0.1 Pa resolution); below ambient vents.
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 
@@ -352,14 +330,10 @@ class SupplyState:
 
     Attributes
     ----------
-    node_id : int within [1, 15]
-        Regulator node id.
     pressure_pa : float within [0, 1.6e6]
         Measured absolute supply (buffer tank) pressure [Pa] (0.1 Pa resolution).
     setpoint_pa : float within [0, 1.6e6]
         Echo of the absolute setpoint being applied [Pa].
-    e2e_counter : int within [0, 15] or None
-        E2E rolling counter.
 
     """
 

@@ -217,22 +217,12 @@ class ValveProtocol:
         """
         E2E data id of a message of a node: DBC attribute E2EDataId + node id.
 
-        Parameters
-        ----------
-        message_name : str
-            DBC message name.
-        node_id : int, optional
-            Node id (default: the valve's).
+        Parameters and errors as :meth:`arbitration_id`.
 
         Returns
         -------
         int within [0, 65535]
             The data id the CRC covers.
-
-        Raises
-        ------
-        poppet_valve_ros.errors.ValveConfigError
-            If this object does not serve that (message, node).
 
         """
         return self._stream(message_name, node_id).data_id
@@ -241,22 +231,12 @@ class ValveProtocol:
         """
         Receive-side E2E checker of a message of a node (for its counts and status).
 
-        Parameters
-        ----------
-        message_name : str
-            DBC message name.
-        node_id : int, optional
-            Node id (default: the valve's).
+        Parameters and errors as :meth:`arbitration_id`.
 
         Returns
         -------
         poppet_valve_ros.can_codec.e2e.E2EChecker
             The checker :meth:`receive` uses for that stream.
-
-        Raises
-        ------
-        poppet_valve_ros.errors.ValveConfigError
-            If this object does not serve that (message, node).
 
         """
         return self._stream(message_name, node_id).checker
@@ -287,6 +267,13 @@ class ValveProtocol:
             ``out_of_range`` if a value lies outside its DBC [min, max] (never clipped);
             ``bad_value`` for a wrong type, NaN, infinity or an unknown enum value;
             ``unknown_node`` if the frame's node id is not served for its message.
+
+        Notes
+        -----
+        The ``encode_*`` methods build the frame class their docstring names from their
+        arguments and encode it with this method: each argument is the field of the same
+        name (range and unit in the frame class), ``counter`` is ``e2e_counter`` and
+        ``node_id`` None is the valve's; they return what this method returns.
 
         """
         spec = self._definition.specs.get(getattr(type(frame), 'MESSAGE', None))
@@ -331,76 +318,34 @@ class ValveProtocol:
         """
         Encode a VALVE_COMMAND of the valve node.
 
-        Parameters
-        ----------
-        current_a : float within [-3.2767, 3.2767]
-            Coil current setpoint [A].
-        mode : ValveMode or int
-            Requested mode.
-        tick : int within [0, 65535]
-            Tick of the VALVE_STATE answered (see :func:`~frames.wrap_tick`).
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.ValveCommand`, see :meth:`encode`.
 
         """
-        return self.encode(frames.ValveCommand(node_id=self._node_id, current_a=current_a,
-                                               mode=mode, tick=tick, e2e_counter=counter))
+        return self._encode_fields(frames.ValveCommand, None, counter, current_a=current_a,
+                                   mode=mode, tick=tick)
 
     def encode_state(self, position_m, current_a, tick, *, enabled=False, saturated=False,
                      watchdog_tripped=False, fault=False, counter=None):
         """
         Encode a VALVE_STATE of the valve node.
 
-        Parameters
-        ----------
-        position_m : float within [-0.001, 0.0055535]
-            Poppet position [m].
-        current_a : float within [-3.2767, 3.2767]
-            Measured coil current [A].
-        tick : int within [0, 65535]
-            Control tick of the sample.
-        enabled, saturated, watchdog_tripped, fault : bool, optional
-            Status bits (default False).
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.ValveState`, see :meth:`encode`.
 
         """
-        return self.encode(frames.ValveState(
-            node_id=self._node_id, position_m=position_m, current_a=current_a, tick=tick,
-            enabled=enabled, saturated=saturated, watchdog_tripped=watchdog_tripped,
-            fault=fault, e2e_counter=counter))
+        return self._encode_fields(frames.ValveState, None, counter, position_m=position_m,
+                                   current_a=current_a, tick=tick, enabled=enabled,
+                                   saturated=saturated, watchdog_tripped=watchdog_tripped,
+                                   fault=fault)
 
     def encode_pressure(self, pressure_pa, tick, *, counter=None):
         """
         Encode a VALVE_PRESSURE of the valve node.
 
-        Parameters
-        ----------
-        pressure_pa : float within [0, 1.6e6]
-            Absolute upstream pressure [Pa].
-        tick : int within [0, 65535]
-            Control tick of the sample.
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.ValvePressure`, see :meth:`encode`.
 
         """
-        return self.encode(frames.ValvePressure(node_id=self._node_id, pressure_pa=pressure_pa,
-                                                tick=tick, e2e_counter=counter))
+        return self._encode_fields(frames.ValvePressure, None, counter,
+                                   pressure_pa=pressure_pa, tick=tick)
 
     def encode_heartbeat(self, state, boot_id, fault_code=frames.ErrorCode.NO_ERROR,
                          diag_select=frames.DiagCounter.WATCHDOG_TRIPS, diag_value=0, *,
@@ -408,107 +353,48 @@ class ValveProtocol:
         """
         Encode a NODE_HEARTBEAT of the valve (default) or of the regulator node.
 
-        Parameters
-        ----------
-        state : FirmwareState or int
-            Firmware state.
-        boot_id : int within [0, 255]
-            Boot counter.
-        fault_code : ErrorCode or int within [0, 65535], optional
-            Latched fault (default NO_ERROR).
-        diag_select : DiagCounter or int, optional
-            Counter carried (default WATCHDOG_TRIPS).
-        diag_value : int within [0, 65535], optional
-            Its value, already saturated by the caller (default 0).
-        node_id : int, optional
-            Sending node (default: the valve's).
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.Heartbeat`, see :meth:`encode`.
 
         """
-        return self.encode(frames.Heartbeat(
-            node_id=self._node_id if node_id is None else node_id, state=state,
-            boot_id=boot_id, fault_code=fault_code, diag_select=diag_select,
-            diag_value=diag_value, e2e_counter=counter))
+        return self._encode_fields(frames.Heartbeat, node_id, counter, state=state,
+                                   boot_id=boot_id, fault_code=fault_code,
+                                   diag_select=diag_select, diag_value=diag_value)
 
     def encode_emcy(self, error_code, error_register=0, error_tick=0, error_info=0, *,
                     node_id=None, counter=None):
         """
         Encode a NODE_EMCY of the valve (default) or of the regulator node.
 
-        Parameters
-        ----------
-        error_code : ErrorCode or int within [0, 65535]
-            Error code (NO_ERROR announces an error reset).
-        error_register : int within [0, 255], optional
-            CANopen error register bits (default 0).
-        error_tick : int within [0, 65535], optional
-            Control tick of detection (default 0).
-        error_info : int within [0, 255], optional
-            Error-specific detail (default 0).
-        node_id : int, optional
-            Sending node (default: the valve's).
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.Emergency`, see :meth:`encode`.
 
         """
-        return self.encode(frames.Emergency(
-            node_id=self._node_id if node_id is None else node_id, error_code=error_code,
-            error_register=error_register, error_tick=error_tick, error_info=error_info,
-            e2e_counter=counter))
+        return self._encode_fields(frames.Emergency, node_id, counter, error_code=error_code,
+                                   error_register=error_register, error_tick=error_tick,
+                                   error_info=error_info)
 
     def encode_supply_command(self, setpoint_pa, *, counter=None):
         """
         Encode a SUPPLY_COMMAND to the regulator node.
 
-        Parameters
-        ----------
-        setpoint_pa : float within [0, 1.6e6]
-            Absolute supply pressure setpoint [Pa].
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.SupplyCommand`, see :meth:`encode`.
 
         """
-        return self.encode(frames.SupplyCommand(node_id=self._supply_node_id,
-                                                setpoint_pa=setpoint_pa, e2e_counter=counter))
+        return self._encode_fields(frames.SupplyCommand, self._supply_node_id, counter,
+                                   setpoint_pa=setpoint_pa)
 
     def encode_supply_state(self, pressure_pa, setpoint_pa, *, counter=None):
         """
         Encode a SUPPLY_STATE of the regulator node.
 
-        Parameters
-        ----------
-        pressure_pa : float within [0, 1.6e6]
-            Measured absolute supply pressure [Pa].
-        setpoint_pa : float within [0, 1.6e6]
-            Absolute setpoint being applied [Pa].
-        counter : int within [0, 15], optional
-            E2E counter; default: this object's rolling counter.
-
-        Returns
-        -------
-        tuple of (int, bytes)
-            Arbitration id and data, as :meth:`encode`.
+        A :class:`~frames.SupplyState`, see :meth:`encode`.
 
         """
-        return self.encode(frames.SupplyState(node_id=self._supply_node_id,
-                                              pressure_pa=pressure_pa, setpoint_pa=setpoint_pa,
-                                              e2e_counter=counter))
+        return self._encode_fields(frames.SupplyState, self._supply_node_id, counter,
+                                   pressure_pa=pressure_pa, setpoint_pa=setpoint_pa)
+
+    def _encode_fields(self, frame_type, node_id, counter, **fields):
+        node_id = self._node_id if node_id is None else node_id
+        return self.encode(frame_type(node_id=node_id, e2e_counter=counter, **fields))
 
     # -- decoding ----------------------------------------------------------------------
 
@@ -541,9 +427,7 @@ class ValveProtocol:
         """
         stream, data = self._lookup(arbitration_id, data, is_extended_id)
         if not self._crc_ok(stream, data):
-            raise _decode_error('bad_crc', stream, 'E2E CRC 0x%02x does not match data id '
-                                '0x%04x' % (data[stream.spec.crc_index], stream.data_id),
-                                E2EStatus.WRONG_CRC)
+            raise _bad_crc_error(stream, data)
         return self._build(stream, self._signals(stream, data))
 
     def receive(self, arbitration_id, data, now, *, is_extended_id=False):
@@ -556,14 +440,10 @@ class ValveProtocol:
 
         Parameters
         ----------
-        arbitration_id : int
-            CAN identifier.
-        data : bytes-like
-            Frame data.
+        arbitration_id, data, is_extended_id
+            As for :meth:`decode`.
         now : float
             Receive time [s] (e.g. the frame's timestamp, monotonic).
-        is_extended_id : bool, optional
-            True for a 29-bit identifier (never one of ours).
 
         Returns
         -------
@@ -582,9 +462,7 @@ class ValveProtocol:
         stream, data = self._lookup(arbitration_id, data, is_extended_id)
         if not self._crc_ok(stream, data):
             stream.checker.check(False, None, now)
-            raise _decode_error('bad_crc', stream, 'E2E CRC 0x%02x does not match data id '
-                                '0x%04x' % (data[stream.spec.crc_index], stream.data_id),
-                                E2EStatus.WRONG_CRC)
+            raise _bad_crc_error(stream, data)
         signals = self._signals(stream, data)
         status = stream.checker.check(True, signals[E2E_COUNTER_SIGNAL], now)
         if status is not E2EStatus.VALID:
@@ -667,6 +545,11 @@ def _decode_error(cause, stream, text, e2e_status=None):
                             % (stream.spec.name, stream.node_id, stream.arbitration_id, text),
                             e2e_status=e2e_status, arbitration_id=stream.arbitration_id,
                             message_name=stream.spec.name, node_id=stream.node_id)
+
+
+def _bad_crc_error(stream, data):
+    return _decode_error('bad_crc', stream, 'E2E CRC 0x%02x does not match data id 0x%04x'
+                         % (data[stream.spec.crc_index], stream.data_id), E2EStatus.WRONG_CRC)
 
 
 def _to_wire(spec, field, value, stream):

@@ -56,6 +56,8 @@ class TrialRecord:
         Measured upstream absolute pressure [Pa] per sample.
     faults : list of str
         Why the trial must not be learned from (empty when valid).
+    gains : PidGains
+        Feedback gains of eq. (8) the trial ran with (they enter the ILC's L, eq. 10).
 
     """
 
@@ -70,6 +72,7 @@ class TrialRecord:
     current: np.ndarray
     upstream_pressure: np.ndarray
     faults: list = field(default_factory=list)
+    gains: PidGains = PidGains()
 
     @property
     def is_valid(self):
@@ -296,7 +299,7 @@ class ControlLoop:
         self.completed.append(TrialRecord(
             self.trial_id, self._dp_init, self.sample_rate_hz, self.reference.name,
             ref.copy(), y.copy(), ref - y, self._ff[:k].copy(), self._rec_u[:k].copy(),
-            self._rec_p[:k].copy(), list(self._faults)))
+            self._rec_p[:k].copy(), list(self._faults), self.pid.gains))
         self._settle_from = float(ref[-1]) if k else self.reference.start
         self._settle_ff = float(self._ff[k - 1]) if k else 0.0
         self.phase = Phase.SETTLE

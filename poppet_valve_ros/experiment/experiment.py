@@ -4,7 +4,7 @@ The ``experiment`` command: reproduce the paper's Tables II and III.
 ``experiment --offline --output DIR`` runs the offline reproduction (simulated valve
 and control loop in one process, no ROS, no CAN) and writes ``DIR/results.json``,
 ``DIR/report.md`` and the figures. Without ``--offline`` it runs the same plan through
-the full ROS and CAN stack (issue 6): emulator, CAN bus, can_bridge, controller and ilc,
+the full ROS and CAN stack: emulator, CAN bus, can_bridge, controller and ilc,
 the ilc node learning the table; by default all in one process over python-can
 ``virtual`` (``--interface socketcan --channel vcan0``, or ``udp_multicast`` in a private
 network namespace, runs each part as a process), in lockstep at ``--rate`` (2 kHz by

@@ -1,9 +1,9 @@
 """
 Write ``results.json`` and ``report.md``: our figures beside the paper's, in its units.
 
-The report also checks the targets of the reproduction (DESIGN section 5 and the
-science issue) against the figures and says which hold, so a reader sees at once what
-the run shows and what it does not.
+The report also checks the targets of the reproduction (the figures of the paper the run
+must reach, listed in the report's Targets section) against the figures and says which
+hold, so a reader sees at once what the run shows and what it does not.
 """
 
 import json

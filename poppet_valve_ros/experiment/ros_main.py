@@ -16,9 +16,9 @@ import time
 
 from poppet_valve_ros.errors import ValveError
 
-#: Default lockstep rate through ROS [Hz] (README "Through ROS and CAN").
+#: Default lockstep rate through ROS [Hz] (doc/results.md: why 2 kHz fits the time budget).
 DEFAULT_ROS_RATE_HZ = 2_000.0
-#: ILC updates per table pressure through ROS (learning converges in 2-4; see README).
+#: ILC updates per table pressure through ROS (learning converges in 2-4; doc/results.md).
 DEFAULT_ROS_ITERATIONS = 4
 #: Trials averaged per evaluated row through ROS.
 DEFAULT_ROS_EVAL_TRIALS = 2

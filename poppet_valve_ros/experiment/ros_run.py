@@ -75,9 +75,15 @@ def as_run(config, state):
 
 
 def n_progress_steps(config):
-    """Return the number of progress callbacks of a full run (trials learned + rows)."""
+    """
+    Return the number of progress callbacks of a full run (trials learned + rows).
+
+    :func:`~poppet_valve_ros.experiment.offline.learn_table` reports every trial,
+    :func:`~poppet_valve_ros.experiment.offline.evaluate` every row once (the mean of its
+    ``eval_trials`` trials), so the rows count once whatever ``eval_trials``.
+    """
     return (len(config.table_pressures_mpa) * (config.iterations + 1)
-            + len(conditions_of(config)) * config.eval_trials)
+            + len(conditions_of(config)))
 
 
 def _key(row):
@@ -120,7 +126,7 @@ def render_comparison(ros, offline, phases=None, transport=None):
     if transport:
         lines += [f'Transport: {transport}. Lockstep control rate '
                   f'{ros["sample_rate_hz"]:.0f} Hz (the paper: 16 kHz; the method and the '
-                  'targets hold at this rate, see README), seed ' + str(ros['seed']) + '. '
+                  'targets hold at this rate, see doc/results.md), seed ' + str(ros['seed']) + '. '
                   'The offline run uses the same rate, seed, iterations and trials.', '']
     if phases:
         lines += ['Benchmark (wall time): ' + ', '.join(

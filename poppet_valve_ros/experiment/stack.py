@@ -1,5 +1,5 @@
 """
-The paper's experiment through the full ROS and CAN stack (issue 6).
+The paper's experiment through the full ROS and CAN stack.
 
 The procedure is the offline one (:func:`~poppet_valve_ros.experiment.offline.learn_table`,
 :func:`~poppet_valve_ros.experiment.offline.evaluate`); this module supplies its bench and
@@ -436,20 +436,25 @@ class EmbeddedStack:
                 raise StackError(f'the {thread.name} thread stopped')
 
     def close(self):
-        """Stop the emulator, the executor and the nodes; shut rclpy's context down."""
+        """Stop the executors and the nodes, then the emulator; shut rclpy's context down."""
         if self._closed:
             return
         self._closed = True
         import rclpy
-        if self.firmware is not None:
-            self.firmware.stop()
+        # The nodes go first: a bridge still reading a stopped emulator would declare the
+        # valve lost (and the controller latch safe) on a normal shutdown of a slow host.
         for thread in self._threads:
-            thread.join(5.0)
+            if thread.name != 'valve_sim':
+                thread.join(5.0)
         for executor in (self.executor, self._driver_executor):
             if executor is not None:
                 executor.shutdown(timeout_sec=2.0)
         for node in self.nodes:
             node.destroy_node()
+        if self.firmware is not None:
+            self.firmware.stop()
+        for thread in self._threads:
+            thread.join(5.0)
         if self.bus is not None:
             self.bus.shutdown()
         if self.context is not None:

@@ -6,7 +6,7 @@ Firmware of the emulated valve: state machine, tick loop and protocol behind one
 :class:`~poppet_valve_ros.can_codec.protocol.ValveProtocol`, and takes its ``can.BusABC``
 from the caller (the one hardware seam; ``valve_sim`` builds it with ``can.Bus``). It knows
 no ROS. Everything runs in the caller's thread: ``bus.recv(timeout)`` is the only wait, no
-python-can ``Notifier`` is used (DESIGN section 7: a Notifier hand-off costs ~90 us).
+python-can ``Notifier`` is used (a Notifier hand-off to another thread costs ~90 us here).
 
 State machine (NODE_HEARTBEAT ``state``)::
 

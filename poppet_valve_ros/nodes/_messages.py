@@ -2,17 +2,24 @@
 Message conversions shared by the controller and ilc nodes (no node, no maths).
 
 Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one message per trial
-(rclpy has no intra-process path or loaned messages: DESIGN section 7)::
+(rclpy has no intra-process path or loaned messages)::
 
-    data[0]  trial id                      layout.data_offset = 4 (these header values)
+    data[0]  trial id                      layout.data_offset = 8 (these header values)
     data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 2,
     data[2]  sample period [s]                            stride 2 n   (rows: f, e)
     data[3]  valid flag (1.0 valid, 0.0)   layout.dim[1]: label 'samples' or
-    data[4 : 4 + n]       feedforward f [A]               'samples;faults:<r1>; <r2>',
-    data[4 + n : 4 + 2n]  error e = y_ref - y [m]         size n, stride n
+    data[4]  kp [A/m]                                     'samples;faults:<r1>; <r2>',
+    data[5]  ki [A/(m s)]                                 size n, stride n
+    data[6]  kd [A s/m]
+    data[7]  td [s]
+    data[8 : 8 + n]       feedforward f [A]
+    data[8 + n : 8 + 2n]  error e = y_ref - y [m]
 
-so ``data[4:]`` is the 2 x n row-major array (feedforward, error) of the trial, and the
-faults that made the trial invalid travel with it in the label of ``dim[1]``.
+so ``data[8:]`` is the 2 x n row-major array (feedforward, error) of the trial, the faults
+that made the trial invalid travel with it in the label of ``dim[1]``, and the PID gains
+of eq. (8) the trial ran with (``data[4:8]``) tell the ilc node which ``C_FB`` enters its
+learning filter L of eq. (10). A message of another header length (an older layout) is
+refused.
 """
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -20,10 +27,8 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from diagnostic_msgs.msg import KeyValue
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import TrialRecord
+from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.errors import ValveConfigError
-from rcl_interfaces.msg import FloatingPointRange
-from rcl_interfaces.msg import IntegerRange
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -32,7 +37,7 @@ from std_msgs.msg import MultiArrayDimension
 #: Joint name of the poppet, as in ``valve/state``.
 JOINT = 'poppet'
 #: Header values before the arrays of a trial message.
-HEADER_VALUES = 4
+HEADER_VALUES = 8
 _REFERENCE = 'reference:'
 _SAMPLES = 'samples'
 _FAULTS = ';faults:'
@@ -48,8 +53,10 @@ def pack_trial(record):
         MultiArrayDimension(label=_REFERENCE + record.reference_name, size=2, stride=2 * n),
         MultiArrayDimension(label=_SAMPLES + faults, size=n, stride=n)]
     data = np.empty(HEADER_VALUES + 2 * n)
+    gains = record.gains
     data[:HEADER_VALUES] = (record.trial_id, record.dp_init_pa,
-                            1.0 / record.sample_rate_hz, 1.0 if record.is_valid else 0.0)
+                            1.0 / record.sample_rate_hz, 1.0 if record.is_valid else 0.0,
+                            gains.kp, gains.ki, gains.kd, gains.td)
     data[HEADER_VALUES:HEADER_VALUES + n] = record.feedforward
     data[HEADER_VALUES + n:] = record.error
     msg.data = data.tolist()
@@ -63,7 +70,7 @@ def unpack_trial(msg):
     Raises
     ------
     ValveConfigError
-        When the layout is not the one above.
+        When the layout is not the one above, or the gains are not valid gains.
 
     """
     dims = msg.layout.dim
@@ -76,7 +83,8 @@ def unpack_trial(msg):
     if data.size != HEADER_VALUES + 2 * n or n == 0:
         raise ValveConfigError(f'trial message holds {data.size} values, expected '
                                f'{HEADER_VALUES} + 2 * {n}')
-    trial_id, dp_init, period, valid = data[:HEADER_VALUES]
+    trial_id, dp_init, period, valid, kp, ki, kd, td = data[:HEADER_VALUES]
+    gains = PidGains(float(kp), float(ki), float(kd), float(td))
     label = dims[1].label
     faults = label[label.index(_FAULTS) + len(_FAULTS):].split('; ') if _FAULTS in label \
         else []
@@ -87,38 +95,7 @@ def unpack_trial(msg):
     empty = np.full(n, np.nan)
     return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
                        dims[0].label[len(_REFERENCE):], empty, empty.copy(), err, ff,
-                       empty.copy(), empty.copy(), faults)
-
-
-def parameter_descriptor(description, bounds=None, read_only=False, integer=False):
-    """
-    Return the ``ParameterDescriptor`` of a node parameter (one builder for every node).
-
-    Parameters
-    ----------
-    description : str
-        Text, with the unit in brackets.
-    bounds : tuple of (low, high), optional
-        Inclusive range; a ``FloatingPointRange``, or an ``IntegerRange`` if ``integer``.
-    read_only : bool
-        Refuse changes after start.
-    integer : bool
-        The parameter is an integer.
-
-    Returns
-    -------
-    rcl_interfaces.msg.ParameterDescriptor
-        The descriptor.
-
-    """
-    descriptor = ParameterDescriptor(description=description, read_only=read_only)
-    if bounds is not None and integer:
-        descriptor.integer_range = [IntegerRange(from_value=int(bounds[0]),
-                                                 to_value=int(bounds[1]), step=1)]
-    elif bounds is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float(bounds[0]), to_value=float(bounds[1]), step=0.0)]
-    return descriptor
+                       empty.copy(), empty.copy(), faults, gains)
 
 
 def joint_state(stamp, position, effort=None):

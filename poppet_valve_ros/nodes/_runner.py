@@ -22,7 +22,7 @@ SINGLE_THREADED_FLAG = '--single-threaded-executor'
 
 def make_executor(single_threaded=False, context=None):
     """
-    Return an EventsExecutor (DESIGN section 4) or, if asked or unavailable, a single one.
+    Return an EventsExecutor (doc/performance.md) or, if asked or unavailable, a single one.
 
     Parameters
     ----------

@@ -1,7 +1,7 @@
 """
-``can_bridge``: ROS 2 node between the valve CAN bus and the ROS graph (issue 4).
+``can_bridge``: ROS 2 node between the valve CAN bus and the ROS graph.
 
-Topics, services and parameters are tabled in the README section "Nodes". The logic lives
+Topics, services and parameters are tabled in ``doc/nodes.md``. The logic lives
 in :mod:`poppet_valve_ros.bridge` (no ROS); this file only converts messages and owns the
 threads: a reader thread that blocks in ``bus.recv``, judges every queued frame and
 publishes the newest sample at once (no python-can Notifier: its hand-off to another thread
@@ -12,7 +12,6 @@ clock at receive; a sample's age at the command deadline counts from that stamp 
 time a frame spent queued (behind a flood, or a slow reader) counts.
 """
 
-import math
 import sys
 import threading
 import time
@@ -34,16 +33,15 @@ from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._logging import Throttle
-from poppet_valve_ros.nodes._messages import parameter_descriptor
 from poppet_valve_ros.nodes._runner import build_or_destroy
 from poppet_valve_ros.nodes._runner import run_node
+from poppet_valve_ros.nodes.parameters import Param
+from poppet_valve_ros.nodes.parameters import ParameterSpec
 from rclpy.lifecycle import LifecycleNode
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy
 from rclpy.qos import QoSProfile
 from rclpy.qos import ReliabilityPolicy
-from rcl_interfaces.msg import ParameterDescriptor
-from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -64,68 +62,16 @@ DRAIN_LIMIT = 256
 QUIET_CAUSES = ('late', 'superseded', 'unknown_stamp')
 
 
-def _float(text, low, high, default):
-    return (default, parameter_descriptor(text, (low, high)))
-
-
-def _int(text, low, high, default):
-    return (default, parameter_descriptor(text, (low, high), integer=True))
-
-
-#: name -> (default, descriptor, changeable at runtime).
-PARAMETERS = {
-    'can_interface': ('virtual', ParameterDescriptor(
-        description='python-can interface (socketcan, udp_multicast, virtual, pcan, ...)'),
-        False),
-    'can_channel': ('vcan0', ParameterDescriptor(description='python-can channel'), False),
-    'node_id': _int('CAN node id of the valve', 1, 15, 1) + (False,),
-    'supply_node_id': _int('CAN node id of the supply regulator; 0: none', 0, 15, 15)
-    + (False,),
-    'bitrate': _int('CAN bitrate [bit/s]; 0: leave the interface as configured',
-                    0, 8_000_000, 0) + (False,),
-    'fd': (False, ParameterDescriptor(description='open the bus in CAN FD mode (frames '
-                                      'stay classic)'), False),
-    'receive_timeout': _float('bus.recv timeout of the reader thread [s]',
-                              0.001, 1.0, 0.05) + (True,),
-    'valve_lost_timeout': _float('heartbeat silence after which a node is lost [s]',
-                                 0.01, 60.0, 0.35) + (True,),
-    'state_timeout': _float('E2E NO_DATA timeout of VALVE_STATE/PRESSURE [s]',
-                            0.001, 60.0, 0.5) + (False,),
-    'reconnect_backoff_initial': _float('first delay before reopening a vanished bus [s]',
-                                        0.001, 60.0, 0.1) + (True,),
-    'reconnect_backoff_max': _float('largest reopen delay (doubling backoff) [s]',
-                                    0.001, 600.0, 5.0) + (True,),
-    'command_deadline': _float('largest age of the answered sample when a command is '
-                               'sent [s]', 0.0001, 10.0, 0.05) + (True,),
-    'diagnostics_period': _float('period of /diagnostics [s]', 0.05, 60.0, 1.0) + (False,),
-    'tick_rate': _float('firmware control tick rate, for the velocity [Hz]',
-                        1.0, 100_000.0, 16_000.0) + (False,),
-    'velocity_cutoff': _float('cutoff of the velocity low-pass [Hz]',
-                              0.1, 100_000.0, 1_000.0) + (False,),
-    'stamp_map_size': _int('recent valve/state stamps a command may answer', 1, 4096, 64)
-    + (False,),
-    'status_period': _float('largest period of valve/status (also sent on every change) '
-                            '[s]', 0.001, 60.0, 0.02) + (False,),
-    'error_hold': _float('a bus error or send failure keeps the bus state at least '
-                         'warning this long [s]', 0.001, 600.0, 1.0) + (False,),
-    'bus_off_timeout': _float('bus-off lasting this long without a controller restart '
-                              'reopens the bus [s]', 0.001, 600.0, 0.5) + (False,),
-    'send_failure_limit': _int('failed sends in a row that declare the bus gone (reopen)',
-                               1, 1_000_000, 10) + (False,),
-    'autostart': (True, ParameterDescriptor(description='configure and activate at start '
-                                            '(false: wait for lifecycle transitions)'),
-                  False),
-}
-
-
 def check_parameters(values):
     """
-    Return why a set of parameter values is invalid, or None (ranges beyond descriptors).
+    Return why a set of parameter values is inconsistent, or None.
+
+    The cross-check of :data:`PARAMETERS` (types, finiteness and ranges are the spec's).
 
     Parameters
     ----------
     values : dict of str to object
-        Parameter values (those declared so far).
+        Parameter values.
 
     Returns
     -------
@@ -133,9 +79,6 @@ def check_parameters(values):
         Reason quoting the bad value, None if valid.
 
     """
-    for name, value in values.items():
-        if isinstance(value, float) and not math.isfinite(value):
-            return '%s=%r is not finite' % (name, value)
     interface = values.get('can_interface')
     if interface is not None and interface not in can.VALID_INTERFACES:
         return 'can_interface=%r is not a python-can interface: %s' % (
@@ -150,6 +93,50 @@ def check_parameters(values):
         return 'reconnect_backoff_initial=%r s exceeds reconnect_backoff_max=%r s' % (
             initial, high)
     return None
+
+
+#: The parameters (doc/nodes.md; ``PARAMETERS.markdown_table()``).
+PARAMETERS = ParameterSpec([
+    Param('can_interface', 'string', 'virtual',
+          'python-can interface (socketcan, udp_multicast, virtual, pcan, ...)'),
+    Param('can_channel', 'string', 'vcan0',
+          'python-can channel (vcan0, can0, a multicast group, ...)'),
+    Param('node_id', 'int', 1, 'CAN node id of the valve', range=(1, 15)),
+    Param('supply_node_id', 'int', 15, 'CAN node id of the supply regulator; 0: none',
+          range=(0, 15)),
+    Param('bitrate', 'int', 0, 'CAN bitrate; 0: leave the interface as configured', 'bit/s',
+          (0, 8_000_000)),
+    Param('fd', 'bool', False, 'open the bus in CAN FD mode (protocol frames stay classic)'),
+    Param('receive_timeout', 'double', 0.05, 'bus.recv timeout of the reader thread', 's',
+          (0.001, 1.0), runtime=True),
+    Param('valve_lost_timeout', 'double', 0.35, 'heartbeat silence (period 0.1 s) after '
+          'which a node is lost', 's', (0.01, 60.0), runtime=True),
+    Param('state_timeout', 'double', 0.5, 'E2E NO_DATA timeout of VALVE_STATE and '
+          'VALVE_PRESSURE', 's', (0.001, 60.0)),
+    Param('reconnect_backoff_initial', 'double', 0.1, 'first delay before reopening a '
+          'vanished bus', 's', (0.001, 60.0), runtime=True),
+    Param('reconnect_backoff_max', 'double', 5.0, 'largest reopen delay (the delay doubles '
+          'per failure)', 's', (0.001, 600.0), runtime=True),
+    Param('command_deadline', 'double', 0.05, 'largest age of the answered sample when a '
+          'command is sent', 's', (0.0001, 10.0), runtime=True),
+    Param('diagnostics_period', 'double', 1.0, 'period of /diagnostics', 's', (0.05, 60.0)),
+    Param('tick_rate', 'double', 16_000.0, 'firmware control tick rate (velocity finite '
+          'difference)', 'Hz', (1.0, 100_000.0)),
+    Param('velocity_cutoff', 'double', 1_000.0, 'cut-off of the first-order velocity '
+          'low-pass', 'Hz', (0.1, 100_000.0)),
+    Param('stamp_map_size', 'int', 64, 'recent valve/state stamps a command may answer',
+          range=(1, 4096)),
+    Param('status_period', 'double', 0.02, 'largest period of valve/status (also sent on '
+          'every change)', 's', (0.001, 60.0)),
+    Param('error_hold', 'double', 1.0, 'a bus error or send failure keeps the bus state at '
+          'least warning this long', 's', (0.001, 600.0)),
+    Param('bus_off_timeout', 'double', 0.5, 'bus-off lasting this long without a controller '
+          'restart reopens the bus', 's', (0.001, 600.0)),
+    Param('send_failure_limit', 'int', 10, 'failed sends in a row that declare the bus gone '
+          '(reopen)', range=(1, 1_000_000)),
+    Param('autostart', 'bool', True, 'configure and activate at start (false: wait for '
+          'lifecycle transitions)'),
+], check=check_parameters)
 
 
 class CanBridge(LifecycleNode):
@@ -170,12 +157,9 @@ class CanBridge(LifecycleNode):
     def _build(self):
         self._reject_throttle, self._quiet_throttle = Throttle(1.0), Throttle(10.0)
         self._reader_throttle = Throttle(1.0)
-        self._params = {}
-        self.add_on_set_parameters_callback(self._validate_callback)
-        for name, (default, descriptor, changeable) in PARAMETERS.items():
-            descriptor.read_only = not changeable
-            self._params[name] = self.declare_parameter(name, default, descriptor).value
-        self.add_post_set_parameters_callback(self._apply_callback)
+        # Unknown overrides, bad values and inconsistent sets raise here: the node is not built.
+        self._params = PARAMETERS.declare(self)
+        PARAMETERS.attach(self, self._params, apply=self._apply_callback)
         p = self._params
         self.core = None
         self.supervisor = None
@@ -301,19 +285,13 @@ class CanBridge(LifecycleNode):
         if self.core is not None:
             self.core.bus_state.gone()
             if self.context.ok():       # not after SIGINT: the context is already shut down
-                self._publish_status(time.monotonic(), force=True)
+                self._publish_status(time.monotonic(), force=True, closed=True)
         self.core = self.supervisor = self._open_bus = None
 
     # -- parameters --------------------------------------------------------------------
 
-    def _validate_callback(self, parameters):
-        values = dict(self._params, **{param.name: param.value for param in parameters})
-        reason = check_parameters(values)
-        return SetParametersResult(successful=reason is None, reason=reason or '')
-
-    def _apply_callback(self, parameters):
-        for param in parameters:
-            self._params[param.name] = param.value
+    def _apply_callback(self, names):
+        """Take accepted changes into use (post-set; ``self._params`` already holds them)."""
         if self.core is not None:
             self.core.command_deadline = self._params['command_deadline']
             self.core.valve.timeout = self._params['valve_lost_timeout']
@@ -427,8 +405,13 @@ class CanBridge(LifecycleNode):
             core.bus_state.gone()
             return None
 
-    def _publish_status(self, now, force=False):
-        """Publish ``valve/status`` when it changed or every ``status_period``."""
+    def _publish_status(self, now, force=False, closed=False):
+        """
+        Publish ``valve/status`` when it changed or every ``status_period``.
+
+        ``closed``: the node closed the bus itself (cleanup, shutdown), so ``gone`` is
+        published but logged at info: a deliberate close is no fault.
+        """
         core = self.core
         status = core.status(now)
         key = status.key()
@@ -440,8 +423,8 @@ class CanBridge(LifecycleNode):
         if status.bus_state != self._bus_state_sent:
             self._bus_state_sent = status.bus_state
             self._bus_state_pub.publish(String(data=status.bus_state))
-            self._log('warn' if status.bus_state != 'active' else 'info',
-                      'CAN bus state %s' % status.bus_state)
+            self._log('warn' if status.bus_state != 'active' and not closed else 'info',
+                      'CAN bus state %s' % status.bus_state + (' (closed)' if closed else ''))
 
     def _publish(self, out):
         # The messages of the reader thread are built once and refilled (publish serializes

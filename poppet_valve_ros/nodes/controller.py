@@ -1,14 +1,15 @@
 """
-``controller``: PID + interpolated lookup-table feedforward over ROS (issue 5).
+``controller``: PID + interpolated lookup-table feedforward over ROS.
 
 Answers every ``valve/state`` sample with one ``valve/current_command`` whose stamp is the
 sample's, computed by :class:`~poppet_valve_ros.controllers.control_loop.ControlLoop`
 (hold, trial, settle) with the newest ``valve/upstream_pressure``. Topics, services and
-parameters are tabled in the README section "Nodes"; the trial message layout is in
+parameters are tabled in ``doc/nodes.md``; the trial message layout is in
 :mod:`poppet_valve_ros.nodes._messages`. A new table, gains, current limit or dither take
 effect between trials, never inside one.
 """
 
+import inspect
 import math
 import sys
 import time
@@ -20,22 +21,24 @@ from poppet_valve_ros.controllers.dither import Dither
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.pid import PidController
 from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.controllers.supervision import StatusSnapshot
+from poppet_valve_ros.controllers.supervision import Supervisor
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._logging import Throttle
 from poppet_valve_ros.nodes._runner import build_or_destroy
 from poppet_valve_ros.nodes._runner import run_node
+from poppet_valve_ros.nodes.parameters import Param
+from poppet_valve_ros.nodes.parameters import ParameterSpec
+from poppet_valve_ros.nodes.parameters import UNBOUNDED
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.lifecycle import LifecycleNode
 from rclpy.lifecycle import TransitionCallbackReturn
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy
 from rclpy.qos import QoSProfile
 from rclpy.qos import ReliabilityPolicy
-from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -44,67 +47,81 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
-_INF = 1.0e12
-#: name -> (default or Parameter.Type, description, (low, high) or None, runtime changeable).
-PARAMETERS = {
-    'kp': (442.0, 'proportional gain [A/m] (eq. 8)', (0.0, _INF), True),
-    'ki': (1.0e4, 'integral gain [A/(m s)]', (0.0, _INF), True),
-    'kd': (0.819, 'derivative gain [A s/m]', (0.0, _INF), True),
-    'td': (6.6e-4, 'derivative filter time constant [s]', (0.0, 1.0), True),
-    'current_limit': (2.0, 'symmetric coil current limit [A]', (1.0e-3, 100.0), True),
-    'dither_amplitude': (0.04, 'dither amplitude [A]; 0 disables', (0.0, 10.0), True),
-    'dither_frequency_hz': (400.0, 'dither frequency [Hz]', (0.0, 1.0e5), True),
-    'reference.type': ('paper', "trial reference: 'paper' (start..duration ignored), "
-                       "'step' (minimum jerk) or 'ramp' (rise_time = ramp time)", None, False),
-    'reference.start': (PAPER_REFERENCE['start'], 'start (hold) position [m]',
-                        (0.0, 0.01), False),
-    'reference.end': (PAPER_REFERENCE['end'], 'end position [m]', (0.0, 0.01), False),
-    'reference.rise_time': (PAPER_REFERENCE['rise_time'], 'rise (or ramp) time [s]',
-                            (1.0e-5, 10.0), False),
-    'reference.delay': (PAPER_REFERENCE['delay'], 'step start within the trial [s]',
-                        (0.0, 10.0), False),
-    'reference.duration': (PAPER_REFERENCE['duration'], 'trial length [s]', (1.0e-3, 60.0),
-                           False),
-    'sample_rate_hz': (16_000.0, 'rate of the valve/state stream [Hz] (16000 in lockstep)',
-                       (1.0, 1.0e6), False),
-    'hold_time': (0.1, 'minimum hold before a trial [s]', (1.0e-4, 60.0), False),
-    'pressure_window': (0.05, 'averaging window of the upstream pressure for dP_init [s] '
-                        '(<= hold_time)', (1.0e-4, 60.0), False),
-    'settle_time': (0.05, 'return time after a trial [s]', (1.0e-4, 60.0), False),
-    'hold_tolerance': (1.2e-5, 'a trial starts once |y_ref - y| stayed below this over the '
-                       'pressure window [m]', (1.0e-9, 0.01), False),
-    'ambient_pressure_pa': (101_325.0, 'downstream (atmospheric) absolute pressure [Pa]',
-                            (0.0, 1.0e7), False),
-    'auto_repeat': (False, 'start the next trial as soon as the hold settles', None, True),
-    'start_enabled': (False, 'enable the loop at activation (else call controller/enable)',
-                      None, False),
-    'autostart': (True, 'configure and activate at start (false: wait for lifecycle '
-                  'transitions)', None, False),
-    'status_timeout': (0.5, 'longest wait for a valve/status newer than a finished trial '
-                       'before its record is published as invalid [s] (no wait if no '
-                       'valve/status was ever received)', (0.0, 60.0), True),
-    'max_sample_gap': (0.0, 'largest stamp gap between state samples in a trial [s] before '
-                       'the trial is marked faulty; 0 disables (lockstep: stamps are wall '
-                       'clock)', (0.0, 10.0), True),
-    'command_deadline': (0.0, 'largest age of the answered sample when the command is '
-                         'published [s] before the trial is marked faulty; 0 disables',
-                         (0.0, 10.0), True),
-    'table.pressures_pa': (list(PAPER_PRESSURES_PA), 'row pressures dP_init [Pa], strictly '
-                           'increasing; [] would be no table', None, True),
-    'table.rows': (Parameter.Type.DOUBLE_ARRAY, 'feedforward rows [A], row-major '
-                   '(n_pressures x n_samples); unset: all zero', None, True),
-    'table.sample_rate_hz': (16_000.0, 'rate of the rows [Hz]; resampled to sample_rate_hz '
-                             'if different', (1.0, 1.0e6), True),
-    'monitor_decimation': (1, 'publish controller/reference and controller/tracking_error '
-                           'every N-th sample, and only while they have a subscriber (0: '
-                           'never); the trial record on controller/trial has every sample',
-                           (0, 1_000_000), True),
-}
+_PID = PidGains()
+# The loop's defaults are the core's (ControlLoop), so the node runs as the offline bench.
+_LOOP = {k: p.default for k, p in inspect.signature(ControlLoop).parameters.items()}
+#: The parameters (doc/nodes.md; ``PARAMETERS.markdown_table()``).
+PARAMETERS = ParameterSpec([
+    Param('kp', 'double', _PID.kp, 'proportional gain of eq. (8)', 'A/m', (0.0, UNBOUNDED),
+          runtime=True),
+    Param('ki', 'double', _PID.ki, 'integral gain', 'A/(m s)', (0.0, UNBOUNDED), runtime=True),
+    Param('kd', 'double', _PID.kd, 'derivative gain', 'A s/m', (0.0, UNBOUNDED), runtime=True),
+    Param('td', 'double', _PID.td, 'derivative filter time constant', 's', (0.0, 1.0),
+          runtime=True),
+    Param('current_limit', 'double', float(_LOOP['current_limit']), 'symmetric coil current '
+          'limit', 'A', (1.0e-3, 100.0), runtime=True),
+    Param('dither_amplitude', 'double', float(_LOOP['dither_amplitude']), 'dither amplitude; '
+          '0 disables', 'A', (0.0, 10.0), runtime=True),
+    Param('dither_frequency_hz', 'double', float(_LOOP['dither_frequency_hz']),
+          'dither frequency (below half of sample_rate_hz)', 'Hz', (0.0, 1.0e5), runtime=True),
+    Param('reference.type', 'string', 'paper', "trial reference: 'paper' (start..duration "
+          "ignored), 'step' (minimum jerk) or 'ramp' (rise_time = ramp time)",
+          choices=('paper', 'step', 'ramp')),
+    Param('reference.start', 'double', PAPER_REFERENCE['start'], 'start (hold) position', 'm',
+          (0.0, 0.01)),
+    Param('reference.end', 'double', PAPER_REFERENCE['end'], 'end position', 'm', (0.0, 0.01)),
+    Param('reference.rise_time', 'double', PAPER_REFERENCE['rise_time'], 'rise (or ramp) '
+          'time', 's', (1.0e-5, 10.0)),
+    Param('reference.delay', 'double', PAPER_REFERENCE['delay'], 'step start within the '
+          'trial', 's', (0.0, 10.0)),
+    Param('reference.duration', 'double', PAPER_REFERENCE['duration'], 'trial length', 's',
+          (1.0e-3, 60.0)),
+    Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
+          'lockstep)', 'Hz', (1.0, 1.0e6)),
+    Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
+          's', (1.0e-4, 60.0)),
+    Param('pressure_window', 'double', float(_LOOP['pressure_window']), 'averaging window of '
+          'the upstream pressure for dP_init (<= hold_time)', 's', (1.0e-4, 60.0)),
+    Param('settle_time', 'double', float(_LOOP['settle_time']), 'return time after a trial',
+          's', (1.0e-4, 60.0)),
+    Param('hold_tolerance', 'double', float(_LOOP['hold_tolerance']), 'a trial starts once '
+          '|y_ref - y| stayed below this over the pressure window', 'm', (1.0e-9, 0.01)),
+    Param('ambient_pressure_pa', 'double', float(_LOOP['ambient_pressure_pa']), 'downstream '
+          '(atmospheric) absolute pressure', 'Pa', (0.0, 1.0e7)),
+    Param('auto_repeat', 'bool', False, 'start the next trial as soon as the hold settles',
+          runtime=True),
+    Param('start_enabled', 'bool', False, 'enable the loop at activation (else call '
+          'controller/enable)'),
+    Param('autostart', 'bool', True, 'configure and activate at start (false: wait for '
+          'lifecycle transitions)'),
+    Param('status_timeout', 'double', 0.5, 'longest wait for a valve/status newer than a '
+          'finished trial before its record is published as invalid (no wait if no '
+          'valve/status was ever received)', 's', (0.0, 60.0), runtime=True),
+    Param('max_sample_gap', 'double', 0.0, 'largest stamp gap between state samples in a '
+          'trial before the trial is marked faulty; 0 disables (lockstep: stamps are wall '
+          'clock)', 's', (0.0, 10.0), runtime=True),
+    Param('command_deadline', 'double', 0.0, 'largest age of the answered sample when the '
+          'command is published before the trial is marked faulty; 0 disables', 's',
+          (0.0, 10.0), runtime=True),
+    Param('table.pressures_pa', 'double_array', list(PAPER_PRESSURES_PA), 'row pressures '
+          'dP_init, >= 0 and strictly increasing; [] would be no table', 'Pa', runtime=True),
+    Param('table.rows', 'double_array', [], 'feedforward rows, row-major (n_pressures x '
+          'n_samples); [] means all-zero rows (feedback only)', 'A', runtime=True),
+    Param('table.sample_rate_hz', 'double', 16_000.0, 'rate of the rows; resampled to '
+          'sample_rate_hz if different', 'Hz', (1.0, 1.0e6), runtime=True),
+    Param('monitor_decimation', 'int', 1, 'publish controller/reference and '
+          'controller/tracking_error every N-th sample, and only while they have a subscriber '
+          '(0: never); the trial record on controller/trial has every sample',
+          range=(0, 1_000_000), runtime=True),
+])
 #: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
 #: comes is served within this).
 MONITOR_CHECK_PERIOD = 0.2
 _GAINS = ('kp', 'ki', 'kd', 'td')
-_LOOP_LIVE = _GAINS + ('current_limit', 'dither_amplitude', 'dither_frequency_hz')
+_LOOP_LIVE = frozenset(_GAINS + ('current_limit', 'dither_amplitude', 'dither_frequency_hz'))
+#: Parameters that make a new table (the current limit bounds its values).
+_TABLE_NAMES = frozenset(('table.pressures_pa', 'table.rows', 'table.sample_rate_hz',
+                          'current_limit'))
 
 
 class Controller(LifecycleNode):
@@ -120,7 +137,10 @@ class Controller(LifecycleNode):
     valve declared lost (no heartbeat), or a valve reboot (all seen on ``valve/status``)
     latch the safe state: the loop is disabled (a running trial is invalid), every sample
     is answered with 0 A, the bridge is asked to disable the valve, and ``controller/enable``
-    is refused until ``controller/reset_fault`` clears the latch.
+    and ``controller/start_trial`` are refused, with the reason, until
+    ``controller/reset_fault`` clears the latch. These rules, the trial faults and the held
+    trial records are :class:`~poppet_valve_ros.controllers.supervision.Supervisor`'s; this
+    node converts messages to its inputs and its decisions to publishes and responses.
 
     ``qos_depth`` is the history depth of every topic; further keyword arguments go to
     :class:`rclpy.lifecycle.LifecycleNode` (e.g. ``parameter_overrides``, ``namespace``).
@@ -131,33 +151,30 @@ class Controller(LifecycleNode):
         build_or_destroy(self, LifecycleNode, self._build, qos_depth)
 
     def _build(self, qos_depth):
-        for name, (default, text, bounds, live) in PARAMETERS.items():
-            integer = type(default) is int
-            self.declare_parameter(
-                name, default, _messages.parameter_descriptor(text, bounds, not live, integer))
-        values = {name: self._value(name) for name in PARAMETERS}
+        # Unknown overrides and bad values raise here (ValveConfigError: exit status 1).
+        values = PARAMETERS.declare(self)
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
         self._values = values
         self._build_loop()          # inconsistent parameters are an error at start
         self.loop = None
         self._active = False
         self._pending_live = None
+        self._checked = None            # (values, table) of the last change checked
         #: Tables accepted since start (tests and the ilc node wait on it).
         self.table_updates = 0
         #: Samples not answered because the node was not active.
         self.dropped_inactive = 0
-        #: Why the safe state is latched, or None.
-        self.safe_reason = None
-        #: Times the safe state was latched.
-        self.safe_latches = 0
+        #: Safe-state latch, trial faults from valve/status, held records (the rules).
+        self.supervisor = Supervisor()
         #: valve/status messages that could not be read.
         self.bad_status = 0
         #: Upstream pressures refused (non-finite or negative).
         self.bad_pressure = 0
         self._pressure_fault = None
         self._good_pressures = 0
-        self._status = None             # (stamp_ns, level, message, fields) of the last
-        self._held = []                 # [record, end stamp [ns], wall deadline [s]]
+        # The supervisor's held records (a list mutated in place, never rebound): the hot
+        # path tests it for emptiness without a call.
+        self._held = self.supervisor.held
         self._futures = set()           # service calls in flight
         self._mode_sent = None
         self._pressure = values['ambient_pressure_pa']
@@ -195,7 +212,8 @@ class Controller(LifecycleNode):
         self._valve_enable = self.create_client(SetBool, 'valve/enable')
         self._valve_reset = self.create_client(Trigger, 'valve/reset_fault')
         self.create_timer(0.05, self._release_held)
-        self.add_on_set_parameters_callback(self.parameters_callback)
+        PARAMETERS.attach(self, self._values, check=self.parameters_callback,
+                          apply=self._apply_parameters)
         self._publish_mode()
         # The first log call of a process costs ~100 ms (_logging): paid here, not in the loop.
         self.get_logger().info(f'{values["sample_rate_hz"]:g} Hz, reference '
@@ -209,6 +227,16 @@ class Controller(LifecycleNode):
     def is_active(self):
         """Tell whether the node is in the lifecycle state ``active`` (bool)."""
         return self._active
+
+    @property
+    def safe_reason(self):
+        """Tell why the safe state is latched (str), or None."""
+        return self.supervisor.safe_reason
+
+    @property
+    def safe_latches(self):
+        """Count the times the safe state was latched (int)."""
+        return self.supervisor.safe_latches
 
     # -- lifecycle -----------------------------------------------------------------------
 
@@ -270,16 +298,8 @@ class Controller(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _stop_loop(self, reason):
-        loop = self.loop
-        if loop is None:
-            return
-        loop.mark_fault(reason)
-        loop.enable(False)
-        for record in loop.pop_completed():
+        for record in self.supervisor.stop(self.loop, reason):
             self._publish_trial(record)
-        for held in self._held:
-            self._publish_trial(held[0])
-        self._held.clear()
 
     def _mode_name(self):
         if self.loop is None:
@@ -297,12 +317,6 @@ class Controller(LifecycleNode):
             self._mode_pub.publish(String(data=mode))
 
     # -- parameters ---------------------------------------------------------------------
-
-    def _value(self, name):
-        try:
-            return self.get_parameter(name).value
-        except ParameterUninitializedException:
-            return []
 
     @staticmethod
     def _reference_spec(v):
@@ -332,41 +346,42 @@ class Controller(LifecycleNode):
             table.check_compatible(n, rate)
         return table
 
-    def parameters_callback(self, parameters):
-        """Validate a change; queue a good table or loop settings for the next trial."""
-        values = dict(self._values)
-        values.update({p.name: p.value for p in parameters})
-        names = {p.name for p in parameters}
-        loop = self.loop
+    def parameters_callback(self, values, names):
+        """
+        Check a change (on-set callback): return why it is refused, or None.
+
+        ``values`` are the values the change would give, ``names`` the changed ones. It
+        builds the table and dither the change makes, and changes nothing: the post-set
+        :meth:`_apply_parameters` takes an accepted change into use.
+        """
         try:
-            gains = self._gains(values)
-            table_names = {'table.pressures_pa', 'table.rows', 'table.sample_rate_hz',
-                           'current_limit'}
-            if loop is None:            # unconfigured: validate; configure builds the loop
-                if names & table_names:
-                    self._table(values)
-                table = None
-            else:
-                table = self._table(values) if names & table_names else loop.table
-            if names & set(_LOOP_LIVE):
+            self._gains(values)
+            table = self._table(values) if names & _TABLE_NAMES else None
+            if names & _LOOP_LIVE:
                 Dither(values['dither_amplitude'], values['dither_frequency_hz'],
                        values['sample_rate_hz'])
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().warn(f'parameters rejected: {exc}')
-            return SetParametersResult(successful=False, reason=str(exc))
-        self._values = values
-        if loop is None:
-            if names & table_names:
-                self.table_updates += 1
-            return SetParametersResult(successful=True)
-        if table is not loop.table:
-            loop.set_table(table)
+            return str(exc)
+        self._checked = (values, table)
+        return None
+
+    def _apply_parameters(self, names):
+        """Take an accepted change into use (post-set): queue the table, the loop settings."""
+        values, loop = self._values, self.loop
+        checked, self._checked = self._checked, None
+        if names & _TABLE_NAMES:
+            if loop is not None:        # unconfigured: configure builds the loop from values
+                table = checked[1] if checked is not None and all(
+                    checked[0][n] is values[n] for n in _TABLE_NAMES) else self._table(values)
+                loop.set_table(table)
+                self.get_logger().info('new table queued: takes effect at the next trial')
             self.table_updates += 1
-            self.get_logger().info('new table queued: takes effect at the next trial')
-        if names & set(_LOOP_LIVE):
-            self._pending_live = (gains, values)
+        if loop is None:
+            return
+        if names & _LOOP_LIVE:
+            self._pending_live = (self._gains(values), dict(values))
         loop.auto_repeat = values['auto_repeat']
-        return SetParametersResult(successful=True)
 
     def _apply_live(self):
         gains, v = self._pending_live
@@ -424,17 +439,19 @@ class Controller(LifecycleNode):
             u = 0.0 if loop.phase is Phase.DISABLED else self._last_command
         else:
             gap = self._values['max_sample_gap']
-            if gap > 0.0 and self._last_stamp is not None and \
-                    stamp_ns - self._last_stamp > gap * 1e9:
-                loop.mark_fault(f'state sample gap of {(stamp_ns - self._last_stamp) * 1e-9:.6f}'
-                                f' s (> {gap} s)')
+            if gap > 0.0:       # 0: off (Supervisor's rule; tested here to spare the call)
+                fault = self.supervisor.sample_gap_fault(self._last_stamp, stamp_ns, gap)
+                if fault is not None:
+                    loop.mark_fault(fault)
             u = loop.step(y, self._pressure)
         self._last_stamp, self._last_command = stamp_ns, u
         command.effort[0] = u
         self._command_pub.publish(command)
         deadline = self._values['command_deadline']
-        if deadline > 0.0 and time.time_ns() - stamp_ns > deadline * 1e9:
-            loop.mark_fault(f'late command (> {deadline} s after its sample)')
+        if deadline > 0.0:      # 0: off (as above)
+            fault = self.supervisor.command_deadline_fault(stamp_ns, time.time_ns(), deadline)
+            if fault is not None:
+                loop.mark_fault(fault)
         if self._monitor_due():
             y_ref = loop.last_reference_m
             reference, error = self._reference_msg, self._error_msg
@@ -472,65 +489,30 @@ class Controller(LifecycleNode):
     # -- valve status: safe state and trial faults ------------------------------------
 
     def status_callback(self, msg):
-        """Latch the safe state on a valve fault, loss or reboot; mark trial faults."""
+        """Hand a ``valve/status`` to the supervisor; act on a latch, publish released trials."""
         try:
-            status = _messages.unpack_valve_status(msg)
+            stamp, level, message, fields = _messages.unpack_valve_status(msg)
         except ValueError as exc:
             self.bad_status += 1
             if self._status_throttle.due():
                 self.get_logger().warn(f'valve/status ignored: {exc}'
                                        + self._status_throttle.note())
             return
-        stamp, level, message, fields = status
-        previous, self._status = self._status, status
-        if previous is None or self.loop is None:
-            return
-        p_stamp, _, _, before = previous
-        faults = []
-        # The bridge's own counts, exact and at once. The firmware's (stale commands,
-        # watchdog trips) come through the multiplexed heartbeat about a second late, so
-        # they would judge the wrong trial; a trip shows at once as the SAFE state anyway.
-        for name, text in (('lost_samples', 'state samples lost on the bus'),
-                           ('late_commands', 'commands too late to send')):
-            grew = fields[name] - before[name]
-            if grew > 0 and fields['boot_id'] == before['boot_id']:
-                faults.append(f'{grew} {text}')
-        if fields['bus_state'] in ('bus_off', 'gone') and before['bus_state'] != \
-                fields['bus_state']:
-            faults.append(f'CAN bus {fields["bus_state"]}')
-        if fields['boot_id'] != before['boot_id']:     # -1: a bridge that has not heard it
-            faults.append(f'valve status restarted (boot_id {before["boot_id"]} -> '
-                          f'{fields["boot_id"]}: valve or bridge restarted)')
-        for fault in faults:
-            self.loop.mark_fault(fault)
-            for held in self._held:
-                if p_stamp <= held[1] and fault not in held[0].faults:
-                    held[0].faults.append(fault)
-        enabled = self.loop.phase is not Phase.DISABLED
-        reason = None
-        if fields['liveness'] == 'lost' and before['liveness'] != 'lost':
-            reason = message
-        elif fields['firmware_state'] in ('SAFE', 'FAULT') and \
-                before['firmware_state'] not in ('SAFE', 'FAULT'):
-            # From ACTIVE, or from UNKNOWN (a restarted bridge's first heartbeat); enabling
-            # a valve already in SAFE is the bridge's re-arm, no transition here.
-            reason = f'valve in {fields["firmware_state"]} (fault {fields["fault_code"]}, ' \
-                     f'was {before["firmware_state"]})'
-        elif fields['reboots'] > before['reboots']:
-            reason = f'valve rebooted (boot_id {fields["boot_id"]})'
-        if reason is not None and enabled and self.safe_reason is None:
-            self._enter_safe(reason)
-        self._release_held(stamp)
+        outcome = self.supervisor.on_status(
+            StatusSnapshot(stamp, level, message, **fields), self.loop, time.monotonic())
+        if outcome.latched is not None:
+            self._enter_safe(outcome.latched)
+        for record in outcome.records:
+            self._publish_trial(record)
+        if outcome.latched is not None:
+            self._publish_mode()
 
     def _enter_safe(self, reason):
-        self.safe_reason = reason
-        self.safe_latches += 1
+        """Report a latched safe state and ask the bridge to disable the valve."""
         self.get_logger().error(f'safe state latched: {reason}; commanding 0 A until '
-                                f'controller/reset_fault')
-        self._stop_loop(f'safe state: {reason}')
+                                f'controller/reset_fault, then controller/enable')
         if self._valve_enable.service_is_ready():
             self._keep(self._valve_enable.call_async(SetBool.Request(data=False)))
-        self._publish_mode()
 
     def _keep(self, future):
         """Hold a service future until it is done (its response must find it alive)."""
@@ -539,45 +521,28 @@ class Controller(LifecycleNode):
 
     def _finish(self, record, end_stamp_ns):
         """Publish a finished trial, or hold it until the valve status covers its end."""
-        if self._status is None:
+        if self.supervisor.finish(record, end_stamp_ns, time.monotonic(),
+                                  self._values['status_timeout']):
             self._publish_trial(record)
-        else:
-            self._held.append([record, end_stamp_ns,
-                               time.monotonic() + self._values['status_timeout']])
 
-    def _release_held(self, status_stamp_ns=None):
-        """Publish held trials that a valve/status now covers, or that waited too long."""
-        if not self._held:
-            return
-        now, keep = time.monotonic(), []
-        for held in self._held:
-            record, end, deadline = held
-            if status_stamp_ns is not None and status_stamp_ns >= end:
+    def _release_held(self):
+        """Publish held trials whose wait for a covering valve/status is over (timer)."""
+        if self._held:
+            for record in self.supervisor.release(time.monotonic()):
                 self._publish_trial(record)
-            elif now >= deadline:
-                record.faults.append(f'no valve/status newer than the trial within '
-                                     f'{self._values["status_timeout"]} s')
-                self._publish_trial(record)
-            else:
-                keep.append(held)
-        self._held = keep
 
     def reset_fault_callback(self, request, response):
         """Clear the safe state (refused while the valve is lost); ask the bridge to reset."""
-        status = self._status
-        if status is not None and status[3]['liveness'] == 'lost':
-            response.success = False
-            response.message = f'valve still lost ({status[2]}): safe state kept'
+        decision = self.supervisor.reset_fault()
+        response.success = decision.accepted
+        if not decision.accepted:
+            response.message = decision.message
             return response
-        was = self.safe_reason
-        self.safe_reason = None
         note = ''
         if self._valve_reset.service_is_ready():
             self._keep(self._valve_reset.call_async(Trigger.Request()))
             note = '; valve/reset_fault requested'
-        response.success = True
-        response.message = (f'safe state cleared (was: {was})' if was else 'no safe state') \
-            + note + '; enable to resume'
+        response.message = decision.message + note + '; call controller/enable to resume'
         self._publish_mode()
         return response
 
@@ -593,25 +558,20 @@ class Controller(LifecycleNode):
 
     def start_trial_callback(self, request, response):
         """Request a trial; it starts once the hold has settled."""
-        if not self._active:
-            response.success, response.message = False, 'controller not active (lifecycle)'
-        elif self.loop.phase is Phase.DISABLED:
-            response.success, response.message = False, 'controller disabled: enable it first'
-        else:
+        decision = self.supervisor.start_trial_decision(self._active, self.loop)
+        response.success = decision.accepted
+        if decision.accepted:
             self.loop.request_trial()
-            response.success = True
             response.message = f'trial {self.loop.trial_id + 1} requested'
+        else:
+            response.message = decision.message
         return response
 
     def enable_callback(self, request, response):
         """Enable or disable the loop, and ask the bridge (``valve/enable``) to follow."""
-        if request.data and not self._active:
-            response.success, response.message = False, 'controller not active (lifecycle)'
-            return response
-        if request.data and self.safe_reason is not None:
-            response.success = False
-            response.message = (f'safe state latched ({self.safe_reason}): call '
-                                f'controller/reset_fault first')
+        decision = self.supervisor.enable_decision(request.data, self._active)
+        if not decision.accepted:
+            response.success, response.message = False, decision.message
             return response
         if self.loop is not None:
             if request.data:

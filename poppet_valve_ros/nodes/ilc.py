@@ -1,5 +1,5 @@
 """
-``ilc``: learns the lookup table from the controller's trial records (issue 5).
+``ilc``: learns the lookup table from the controller's trial records.
 
 Each ``controller/trial`` record goes to
 :meth:`~poppet_valve_ros.controllers.table_learning.TableLearner.learn` (eq. 5 on the row
@@ -12,20 +12,25 @@ of the trial's pressure):
 - a converged row is frozen at its best feedforward and no longer updated;
 - an update that made the row worse by more than ``rollback_margin`` is rolled back.
 
+The learning filter L of eq. (10) holds the controller's PID ``C_FB``: it is built from the
+gains each trial record carries (the gains that trial ran with), so a controller retuned
+at run time is learned for with its new gains from its next trial on; one law is built per
+(rate, gains) and kept.
+
 Whenever the table changed, the node sets it on itself (``table.*`` parameters), pushes it
 to the controller with one atomic ``set_parameters_atomically`` call through its
 parameter service (asynchronous: the executor never blocks) and saves it atomically as a
 ``<controller_node>: ros__parameters:`` file (``table_file``) that
-``controller --ros-args --params-file`` loads. Topics and parameters: README "Nodes".
+``controller --ros-args --params-file`` loads. Topics and parameters: ``doc/nodes.md``.
 """
 
 import inspect
 import os
 import sys
 
+from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
-from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.controllers.table_file import table_to_parameters
@@ -35,51 +40,48 @@ from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._runner import build_or_destroy
 from poppet_valve_ros.nodes._runner import run_node
-from rclpy.exceptions import ParameterUninitializedException
+from poppet_valve_ros.nodes.parameters import Param
+from poppet_valve_ros.nodes.parameters import ParameterSpec
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
-from rcl_interfaces.msg import SetParametersResult
 from std_msgs.msg import Float64MultiArray
 
-_INF = 1.0e12
 # Defaults are the core's, so the node learns as the offline reproduction does.
 _ILC = {k: p.default for k, p in inspect.signature(IlcUpdate).parameters.items()}
 _LEARNER = {k: p.default for k, p in inspect.signature(TableLearner).parameters.items()}
-_GAINS = PidGains()
-#: name -> (default or Parameter.Type, description, (low, high) or None).
-PARAMETERS = {
-    'tolerance_pa': (float(_LEARNER['tolerance_pa']), 'largest |dP_init - row pressure| of '
-                     'a trial learned into that row [Pa]', (0.0, 1.0e7)),
-    'convergence_tol': (float(_LEARNER['convergence_tol']), 'relative improvement of the '
-                        'best RMSE under which a row is converged', (0.0, 0.999)),
-    'patience': (int(_LEARNER['patience']), 'trials over which convergence is judged',
-                 (1, 1_000_000)),
-    'rollback_margin': (float(_LEARNER['rollback_margin']), 'relative RMSE increase over '
-                        'the best that rolls a row back', (1.0e-6, 1.0e3)),
-    'learning_gain': (float(_ILC['learning_gain']), 'scale of L e in eq. (5), within (0, 2)',
-                      (1.0e-6, 1.999)),
-    'q_cutoff_hz': (float(_ILC['q_cutoff_hz']), 'cut-off of the robustness filter Q, eq. (9) '
-                    '[Hz]', (1.0, 1.0e5)),
-    'kp': (_GAINS.kp, 'controller gain used in L, eq. (10) [A/m]', (0.0, _INF)),
-    'ki': (_GAINS.ki, 'controller gain used in L [A/(m s)]', (0.0, _INF)),
-    'kd': (_GAINS.kd, 'controller gain used in L [A s/m]', (0.0, _INF)),
-    'td': (_GAINS.td, 'derivative filter time constant used in L [s]', (0.0, 1.0)),
-    'current_limit': (2.0, 'largest |feedforward| a learned row may hold [A]', (1.0e-3, 100.0)),
-    'table.pressures_pa': (list(PAPER_PRESSURES_PA), 'row pressures dP_init [Pa]', None),
-    'table.rows': (Parameter.Type.DOUBLE_ARRAY, 'rows [A] row-major; unset: zeros (or the '
-                   'table_file when it exists)', None),
-    'table.sample_rate_hz': (16_000.0, 'rate of the rows [Hz]', (1.0, 1.0e6)),
-    'table_file': ('', "learned table file (controller parameter form); '' = not saved",
-                   None),
-    'controller_node': ('controller', 'controller node whose parameters are set (its name, '
-                        'or /namespace/name)', None),
-    'learning_enabled': (True, 'learn from trial records; false: records are ignored (e.g. '
-                         'while a table is evaluated); changeable at run time', None),
-}
-#: Parameters that may change while the node runs (besides the table it writes itself; the
-#: other parameters are fixed at start).
-_RUNTIME = ('learning_enabled',)
+_LOOP = {k: p.default for k, p in inspect.signature(ControlLoop).parameters.items()}
+#: The parameters (doc/nodes.md; ``PARAMETERS.markdown_table()``). No PID gains: L of
+#: eq. (10) is built from the gains each trial record carries (the controller's).
+PARAMETERS = ParameterSpec([
+    Param('tolerance_pa', 'double', float(_LEARNER['tolerance_pa']), 'largest |dP_init - '
+          'row pressure| of a trial learned into that row', 'Pa', (0.0, 1.0e7)),
+    Param('convergence_tol', 'double', float(_LEARNER['convergence_tol']), 'relative '
+          'improvement of the best RMSE under which a row is converged', range=(0.0, 0.999)),
+    Param('patience', 'int', int(_LEARNER['patience']), 'trials over which convergence is '
+          'judged', range=(1, 1_000_000)),
+    Param('rollback_margin', 'double', float(_LEARNER['rollback_margin']), 'relative RMSE '
+          'increase over the best that rolls a row back', range=(1.0e-6, 1.0e3)),
+    Param('learning_gain', 'double', float(_ILC['learning_gain']), 'scale of L e in eq. (5), '
+          'within (0, 2); 1 is the paper\'s law', range=(1.0e-6, 1.999)),
+    Param('q_cutoff_hz', 'double', float(_ILC['q_cutoff_hz']), 'cut-off of the robustness '
+          'filter Q, eq. (9)', 'Hz', (1.0, 1.0e5)),
+    Param('current_limit', 'double', float(_LOOP['current_limit']), 'largest |feedforward| '
+          'a learned row may hold (the controller\'s current_limit)', 'A', (1.0e-3, 100.0)),
+    Param('table.pressures_pa', 'double_array', list(PAPER_PRESSURES_PA), 'row pressures '
+          'dP_init, >= 0 and strictly increasing', 'Pa', runtime=True),
+    Param('table.rows', 'double_array', [], 'rows, row-major; [] means all-zero rows of the '
+          'first trial\'s length (or the table_file when it exists)', 'A', runtime=True),
+    Param('table.sample_rate_hz', 'double', 16_000.0, 'rate of the rows', 'Hz', (1.0, 1.0e6),
+          runtime=True),
+    Param('table_file', 'string', '', "learned table file (controller parameter form); '' = "
+          'not saved'),
+    Param('controller_node', 'string', 'controller', 'controller node whose parameters are '
+          'set (its name, or /namespace/name)'),
+    Param('learning_enabled', 'bool', True, 'learn from trial records; false: records are '
+          'ignored (e.g. while a table is evaluated)', runtime=True),
+])
+#: Learning laws kept, one per (rate, gains) (a controller retuned back and forth).
+LAW_CACHE_SIZE = 4
 
 
 class Ilc(Node):
@@ -95,15 +97,13 @@ class Ilc(Node):
         build_or_destroy(self, Node, self._build, qos_depth)
 
     def _build(self, qos_depth):
-        for name, (default, text, bounds) in PARAMETERS.items():
-            self.declare_parameter(name, default, _messages.parameter_descriptor(
-                text, bounds, read_only=not (name.startswith('table.') or name in _RUNTIME),
-                integer=isinstance(default, int) and not isinstance(default, bool)))
-        self.values = {name: self._value(name) for name in PARAMETERS}
+        # Unknown overrides and bad values raise here (ValveConfigError: exit status 1).
+        self.values = PARAMETERS.declare(self)
         v = self.values
         self._check_table(v)        # raises ValveConfigError: a broken table fails at start
-        self.gains = PidGains(v['kp'], v['ki'], v['kd'], v['td'])
         self.learner = None
+        #: (rate [Hz], PidGains) -> IlcUpdate: L of eq. (10) for the gains of the records.
+        self.laws = {}
         #: LearnOutcome of every record, in order (tests read it).
         self.outcomes = []
         #: Tables pushed to the controller, and accepted by it.
@@ -113,7 +113,7 @@ class Ilc(Node):
         #: Table saves that failed (the table stays in memory and on the controller).
         self.save_failures = 0
         self._own_change = False
-        self.add_on_set_parameters_callback(self._parameters_callback)
+        PARAMETERS.attach(self, self.values, check=self._parameters_callback)
         self._controller = AsyncParameterClient(self, v['controller_node'])
         self.create_subscription(Float64MultiArray, 'controller/trial', self.trial_callback,
                                  qos_depth)
@@ -129,28 +129,36 @@ class Ilc(Node):
         table_from_parameters(pressures, rows, v['table.sample_rate_hz'], n_samples=n,
                               current_limit=v['current_limit'])
 
-    def _parameters_callback(self, parameters):
-        """Refuse a table that is broken, or set by hand once learning has begun."""
-        names = {p.name for p in parameters}
+    def _parameters_callback(self, values, names):
+        """Return why a table change is refused (broken, or by hand while learning), or None."""
         if not any(name.startswith('table.') for name in names) or self._own_change:
-            return SetParametersResult(successful=True)
+            return None
         if self.learner is not None:
-            return SetParametersResult(successful=False, reason=(
-                'the table is being learned: it is set by this node only (start the node '
-                'with table.* or table_file to begin from another table)'))
-        values = dict(self.values, **{p.name: p.value for p in parameters})
+            return ('the table is being learned: it is set by this node only (start the node '
+                    'with table.* or table_file to begin from another table)')
         try:
             self._check_table(values)
         except ValveConfigError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self.values = values
-        return SetParametersResult(successful=True)
+            return str(exc)
+        return None
 
-    def _value(self, name):
-        try:
-            return self.get_parameter(name).value
-        except ParameterUninitializedException:
-            return []
+    def law(self, sample_rate_hz, gains):
+        """
+        Return the ILC update (L of eq. 10, Q of eq. 9) for a rate and controller gains.
+
+        Built once per (rate, gains) and kept: a record with the gains of the last one
+        costs a dictionary look-up.
+        """
+        key = (float(sample_rate_hz), gains)
+        law = self.laws.get(key)
+        if law is None:
+            v = self.values
+            law = IlcUpdate(sample_rate_hz, gains, q_cutoff_hz=v['q_cutoff_hz'],
+                            learning_gain=v['learning_gain'])
+            if len(self.laws) >= LAW_CACHE_SIZE:
+                self.laws.pop(next(iter(self.laws)))
+            self.laws[key] = law
+        return law
 
     def _initial_table(self, n_samples, rate):
         v, path = self.values, self.values['table_file']
@@ -176,13 +184,16 @@ class Ilc(Node):
             return
         try:
             record = _messages.unpack_trial(msg)
+            law = self.law(record.sample_rate_hz, record.gains)
             if self.learner is None:
                 v = self.values
                 table = self._initial_table(record.error.size, record.sample_rate_hz)
-                ilc = IlcUpdate(record.sample_rate_hz, self.gains, q_cutoff_hz=v['q_cutoff_hz'],
-                                learning_gain=v['learning_gain'])
-                self.learner = TableLearner(table, ilc, v['tolerance_pa'], v['convergence_tol'],
+                self.learner = TableLearner(table, law, v['tolerance_pa'], v['convergence_tol'],
                                             v['patience'], v['rollback_margin'])
+            elif self.learner.ilc is not law:
+                self.learner.ilc = law      # the controller was retuned: L of its new gains
+                self.get_logger().info(f'trial {record.trial_id}: learning filter L of the '
+                                       f'controller gains {record.gains}')
             before = self.learner.table
             outcome = self.learner.learn(record)
         except (ValveConfigError, RuntimeError, KeyError) as exc:

@@ -7,8 +7,8 @@ services and parameters are unchanged: a ``--params-file`` with ``can_bridge:``,
 would compose them. The loop then crosses no process boundary on the host: the bridge's
 reader thread publishes ``valve/state`` to the controller inside the process, and the
 command comes back on the same EventsExecutor thread, which sends the CAN frame. This saves
-the DDS transport hop and its thread wake-ups in both directions (the README's
-"Speed" section has the figures). valve_sim (or the real valve) stays on the bus.
+the DDS transport hop and its thread wake-ups in both directions (``doc/performance.md``
+has the figures). valve_sim (or the real valve) stays on the bus.
 """
 
 import sys
@@ -19,7 +19,7 @@ from poppet_valve_ros.nodes.controller import Controller
 from poppet_valve_ros.nodes.ilc import Ilc
 
 USAGE = ('usage: valve_host [--single-threaded-executor] [--ros-args --params-file '
-         'FILE (can_bridge:, controller:, ilc: sections) -p name:=value ...]')
+         'FILE (can_bridge:, controller:, ilc: sections) -p node:name:=value ...]')
 
 
 def main(args=None):

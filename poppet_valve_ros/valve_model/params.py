@@ -3,7 +3,7 @@ Every parameter of the simulated valve, in SI units, each with its source.
 
 Sources are one of ``paper`` (the seed paper, section or equation given),
 ``assumption`` (a stated engineering choice) or ``calibration`` (tuned so that the
-feedback-only RMSE matches the paper's, DESIGN section 5; tuned values are marked and
+feedback-only RMSE matches the paper's, see ``doc/method.md``; tuned values are marked and
 nothing else was tuned). The same values ship as ``config/valve_sim.yaml``; load it
 with :meth:`ValveParams.from_yaml`.
 """

@@ -1,13 +1,15 @@
 """
 A minimal host of the valve protocol, for tests, benchmarks and bring-up (imports no ROS).
 
+A development tool: no node imports it (see :mod:`poppet_valve_ros.testing`).
+
 :class:`EchoHost` answers every valid VALVE_STATE with a VALVE_COMMAND naming its tick, in
 the bus thread (``bus.recv``, no Notifier), and records heartbeats, emergencies and supply
 states. It is what the ``can_bridge`` node does without ROS, and no more. Run as a module
 it drives one scripted session and prints a JSON summary (used by the cross-process
 tests)::
 
-    python -m poppet_valve_ros.firmware.echo_host --interface socketcan --channel vcan0
+    python -m poppet_valve_ros.testing.echo_host --interface socketcan --channel vcan0
 """
 
 import argparse

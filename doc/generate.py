@@ -1,0 +1,332 @@
+"""
+Regenerate the tables of ``doc/*.md`` from their sources; ``--check`` lists stale ones.
+
+Run: ``.venv/bin/python doc/generate.py`` rewrites every region between
+``<!-- BEGIN GENERATED: NAME -->`` and ``<!-- END GENERATED: NAME -->``;
+``.venv/bin/python doc/generate.py --check`` rewrites nothing and exits 1 listing each
+table that is stale, each marker that is missing, unknown or unclosed, and each table
+whose source cannot be read (``test/test_docs.py`` runs it).
+
+Sources (one generator per name in :data:`GENERATORS`):
+
+- the protocol DBC, through the package's own loader
+  (``poppet_valve_ros.can_codec.dbc.load_definition(default_dbc_path())``);
+- the parameter spec of each node (``<node module>.PARAMETERS.markdown_table()``);
+- the committed output of measured runs in ``doc/data/``: ``demo.json`` is the
+  ``results.json`` that ``make demo`` writes to ``results/ros/``, ``offline.json`` the
+  ``results.json`` of ``experiment --offline``, ``tick_budget_before.json`` and
+  ``tick_budget_after.json`` what ``benchmarks/bench_tick_budget.py --no-spy --json PATH``
+  writes. Copy a new run's file over the old one, then run this script.
+"""
+
+import argparse
+import importlib
+import json
+import os
+import re
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DATA = os.path.join(HERE, 'data')
+
+MARKER = re.compile(r'<!-- (BEGIN|END) GENERATED: ([a-z][a-z0-9_.-]*) -->')
+
+
+class GenerationError(Exception):
+    """A table whose source is missing or unusable (the message says why)."""
+
+
+def _load(name):
+    path = os.path.join(DATA, name)
+    try:
+        with open(path, encoding='utf-8') as stream:
+            return json.load(stream)
+    except (OSError, ValueError) as exc:
+        raise GenerationError(f'cannot read doc/data/{name}: {exc}') from exc
+
+
+def _num(x):
+    return f'{x:g}'
+
+
+def _row(cells):
+    return '| ' + ' | '.join(str(c).replace('|', '\\|') for c in cells) + ' |'
+
+
+def _table(header, rows):
+    lines = [_row(header), '|' + '---|' * len(header)]
+    lines += [_row(r) for r in rows]
+    return '\n'.join(lines) + '\n'
+
+
+# -- the CAN protocol ------------------------------------------------------------------------
+
+def _signal_text(signal):
+    unit = f' [{signal.unit}]' if signal.unit and signal.unit != '1' else ''
+    if signal.length == 1 and signal.choices is None and signal.minimum == 0 \
+            and signal.maximum == 1:
+        return f'{signal.name} (bit)'
+    text = f'{signal.name}{unit}'
+    if signal.is_multiplexer:
+        text += ' (multiplexer)'
+    if signal.multiplexer_ids:
+        text += ' (mux ' + ', '.join(str(i) for i in signal.multiplexer_ids) + ')'
+    if signal.choices is not None and len(signal.choices) <= 6:
+        return text + ' ' + ' / '.join(f'{int(k)} {v}' for k, v in signal.choices.items())
+    text += f' {_num(signal.conversion.scale)}'
+    if signal.conversion.offset:
+        text += f', offset {_num(signal.conversion.offset)}'
+    text += f', {_num(signal.minimum)}..{_num(signal.maximum)}'
+    if signal.choices is not None:
+        text += f' ({len(signal.choices)} named values)'
+    return text
+
+
+def dbc_frames():
+    """Return the table of the DBC's frames (E2E fields left out: every frame has them)."""
+    from poppet_valve_ros.can_codec.dbc import default_dbc_path
+    from poppet_valve_ros.can_codec.dbc import load_definition
+    definition = load_definition(str(default_dbc_path()))
+    rows = []
+    for message in sorted(definition.database.messages, key=lambda m: m.frame_id):
+        spec = definition.specs[message.name]
+        signals = [s for s in message.signals if not s.name.startswith('e2e_')]
+        cycle = message.cycle_time
+        rows.append([message.name, f'0x{message.frame_id:03X}', message.length,
+                     ', '.join(message.senders) + ' -> ' + ', '.join(
+                         sorted({r for s in message.signals for r in s.receivers})),
+                     f'{cycle} ms' if cycle else '-', f'0x{spec.data_id_base:04X}',
+                     '; '.join(_signal_text(s) for s in signals)])
+    return _table(['Frame', 'Base id', 'DLC', 'Sender -> receiver', 'Cycle time',
+                   'E2E data id base', 'Signals: name [unit] scale, range'], rows)
+
+
+# -- node parameters -------------------------------------------------------------------------
+
+def node_parameters(node):
+    """Return a generator of the parameter table of ``poppet_valve_ros.nodes.<node>``."""
+    def generate():
+        module = importlib.import_module(f'poppet_valve_ros.nodes.{node}')
+        spec = getattr(module, 'PARAMETERS', None)
+        if not hasattr(spec, 'markdown_table'):
+            raise GenerationError(f'poppet_valve_ros.nodes.{node}.PARAMETERS has no '
+                                  'markdown_table() (the node has no parameter spec yet)')
+        return spec.markdown_table()
+    return generate
+
+
+# -- results of measured runs ----------------------------------------------------------------
+
+def _mm(x):
+    return '-' if x is None else f'{x:.4f}'
+
+
+def _case(row):
+    return '' if row.get('case') is None else row['case']
+
+
+def demo_rows():
+    """Return the table of ``make demo``: ROS beside the offline run and the paper."""
+    results = _load('demo.json')
+    rows = []
+    for p in results['comparison']:
+        diff = '-' if p['diff'] is None else f'{100 * p["diff"]:+.0f} %'
+        rows.append([p['table'], f'{p["dp_init_mpa"]:.3f}', p['ff'], _case(p),
+                     _mm(p['ros_mm']), _mm(p['offline_mm']),
+                     f'**{diff}**' if p['flagged'] else diff, _mm(p['paper_mm'])])
+    within = sum(not p['flagged'] for p in results['comparison'])
+    diffs = [abs(p['diff']) for p in results['comparison'] if p['diff'] is not None]
+    largest = f', largest difference {100 * max(diffs):.0f} %' if diffs else ''
+    return (_table(['Table', 'dP_init [MPa]', 'FF', 'case', 'ROS [mm]', 'offline [mm]',
+                    'ROS vs offline', 'paper [mm]'], rows)
+            + f'\n{within} of {len(results["comparison"])} rows within 15 % of the offline '
+            f'run{largest}.\n')
+
+
+def demo_phases():
+    """Return the table of the wall time of each phase of ``make demo`` [s]."""
+    results = _load('demo.json')
+    phases = results['phases_s']
+    return _table(['Phase', 'Wall time [s]'],
+                  [[k[:-2], f'{v:.1f}'] for k, v in phases.items()]) + (
+        f'\n{results["transport"]}; lockstep at {results["rate"]:.0f} Hz, seed '
+        f'{results["seed"]}, {results["iterations"]} ILC updates per table pressure, each '
+        f'row the mean of {results["eval_trials"]} trials; completed: '
+        f'{"yes" if results["completed"] else "no"}.\n')
+
+
+def _learning(curves, other=None):
+    rows = []
+    for key, curve in curves.items():
+        row = [key, ' '.join(f'{v:.4f}' for v in curve)]
+        if other is not None:
+            row.append(' '.join(f'{v:.4f}' for v in other.get(key, [])))
+        rows.append(row)
+    return rows
+
+
+def demo_learning():
+    """Return the learning curves of ``make demo`` (ROS and offline) [mm]."""
+    results = _load('demo.json')
+    offline = (results.get('offline') or {}).get('learning', {})
+    return _table(['Table pressure [MPa]', 'ROS: RMSE per trial [mm]',
+                   'offline: RMSE per trial [mm]'],
+                  _learning(results['learning'], offline))
+
+
+def offline_rows():
+    """Return the table of the offline reproduction beside the paper [mm]."""
+    results = _load('offline.json')
+    rows = [[r['table'], f'{r["dp_init_mpa"]:.3f}', r['ff'], _case(r), _mm(r['rmse_mm']),
+             _mm(r['paper_rmse_mm'])] for r in results['rows']]
+    return _table(['Table', 'dP_init [MPa]', 'FF', 'case', 'here [mm]', 'paper [mm]'],
+                  rows) + (
+        f'\nSeed {results["seed"]}, {results["sample_rate_hz"]:.0f} Hz, '
+        f'{results["iterations"]} ILC updates per table pressure, each row the mean of '
+        f'{results["eval_trials"]} trials; this run took {results["elapsed_s"]:.1f} s.\n')
+
+
+def offline_learning():
+    """Return the learning curves of the offline reproduction [mm]."""
+    results = _load('offline.json')
+    return _table(['Table pressure [MPa]', 'RMSE per trial [mm], the first feedback only'],
+                  _learning(results['learning']))
+
+
+#: Rows of the tick budget: the stack's key in the benchmark's JSON and its title.
+BUDGET_STACKS = (
+    ('processes', 'four processes (`udp_multicast` in a netns)'),
+    ('composed', 'can_bridge, controller, ilc composed in `valve_host`'),
+    ('embedded', 'one process (`virtual`; the stack of `make demo`)'))
+
+
+def _ticks_per_s(result):
+    return '-' if result is None else f'{result["ticks"] / result["seconds"]:.0f}'
+
+
+def tick_budget():
+    """Return the ticks/s and CPU per tick of each stack, before and after."""
+    before, after = _load('tick_budget_before.json'), _load('tick_budget_after.json')
+    rows = []
+    for key, title in BUDGET_STACKS:
+        b, a = before.get(key), after.get(key)
+        names = list((a or b or {}).get('processes', {}))
+        cpu = []
+        for name in names:
+            old = (b or {}).get('processes', {}).get(name)
+            new = (a or {}).get('processes', {}).get(name)
+            text = ' -> '.join(f'{x["us_per_tick"]:,.0f}' for x in (old, new) if x)
+            cpu.append(text if len(names) == 1 else f'{name} {text}')
+        rows.append([title, _ticks_per_s(b), _ticks_per_s(a), ', '.join(cpu),
+                     (a or {}).get('valve', '-')])
+    return _table(['Stack', 'ticks/s before', 'after', 'CPU per tick before -> after [us]',
+                   'valve (after)'], rows)
+
+
+#: Every generated table: its name in the markers -> the function that renders it.
+GENERATORS = {
+    'dbc-frames': dbc_frames,
+    'parameters-can_bridge': node_parameters('can_bridge'),
+    'parameters-controller': node_parameters('controller'),
+    'parameters-ilc': node_parameters('ilc'),
+    'demo-rows': demo_rows,
+    'demo-phases': demo_phases,
+    'demo-learning': demo_learning,
+    'offline-rows': offline_rows,
+    'offline-learning': offline_learning,
+    'tick-budget': tick_budget,
+}
+
+
+def _regions(text, path):
+    """Return ``[(name, start, end)]`` (the span between each BEGIN and its END), problems."""
+    regions, problems, open_name, open_end = [], [], None, 0
+    for match in MARKER.finditer(text):
+        kind, name = match.groups()
+        if kind == 'BEGIN':
+            if open_name is not None:
+                problems.append(f'{path}: BEGIN {open_name} without its END (before BEGIN '
+                                f'{name})')
+            open_name, open_end = name, match.end()
+        elif open_name != name:
+            problems.append(f'{path}: END {name} without its BEGIN')
+        else:
+            regions.append((name, open_end, match.start()))
+            open_name = None
+    if open_name is not None:
+        problems.append(f'{path}: BEGIN {open_name} without its END')
+    return regions, problems
+
+
+def run(doc_dir=HERE, check=False):
+    """
+    Regenerate (or check) every table in ``doc_dir/*.md``.
+
+    Returns
+    -------
+    list of str
+        The problems: stale tables (``check``), missing, unknown or unclosed markers,
+        tables whose source failed. Empty when every table is current.
+
+    """
+    problems, seen, cache, marked = [], {}, {}, set()
+    for name in sorted(os.listdir(doc_dir)):
+        if not name.endswith('.md'):
+            continue
+        path = os.path.join(doc_dir, name)
+        with open(path, encoding='utf-8') as stream:
+            text = stream.read()
+        regions, found = _regions(text, name)
+        problems += found
+        marked.update(MARKER.findall(text))
+        out, last = [], 0
+        for region, start, end in regions:
+            if region in seen:
+                problems.append(f'{name}: {region} is also generated in {seen[region]}')
+            seen[region] = name
+            if region not in GENERATORS:
+                problems.append(f'{name}: unknown generated table {region}')
+                continue
+            if region not in cache:
+                try:
+                    cache[region] = '\n' + GENERATORS[region]() + '\n'
+                except GenerationError as exc:
+                    cache[region] = None
+                    problems.append(f'{name}: {region}: {exc}')
+            if cache[region] is None:
+                continue
+            out += [text[last:start], cache[region]]
+            last = end
+            if check and text[start:end] != cache[region]:
+                problems.append(f'{name}: {region} is stale (run .venv/bin/python '
+                                'doc/generate.py)')
+        new = ''.join(out) + text[last:]
+        if not check and new != text:
+            with open(path, 'w', encoding='utf-8') as stream:
+                stream.write(new)
+    named = {name for _, name in marked}
+    for region in GENERATORS:
+        if region not in named:
+            problems.append(f'marker missing: <!-- BEGIN GENERATED: {region} --> in no '
+                            'doc page')
+    return problems
+
+
+def main(argv=None):
+    """Regenerate the tables (or check them); return 1 when a problem remains."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument('--check', action='store_true',
+                        help='rewrite nothing; exit 1 listing stale tables and bad markers')
+    parser.add_argument('--doc-dir', default=HERE, help='folder of the pages (default: doc/)')
+    args = parser.parse_args(argv)
+    problems = run(args.doc_dir, args.check)
+    for problem in problems:
+        print(problem, file=sys.stderr)
+    if not problems:
+        print('doc: every generated table is current' if args.check
+              else 'doc: tables regenerated')
+    return 1 if problems else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
