@@ -13,6 +13,8 @@ import time
 from poppet_valve_ros.bridge import ValveStatus
 from poppet_valve_ros.controllers.supervision import STATUS_FIELDS
 from poppet_valve_ros.controllers.supervision import StatusSnapshot
+from poppet_valve_ros.testing.rig import call_service
+from poppet_valve_ros.testing.rig import spin_until
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
@@ -88,10 +90,7 @@ class Rig:
             self.executor.spin_once(timeout_sec=0.005)
 
     def spin_until(self, predicate, timeout=5.0):
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            assert time.monotonic() < deadline, 'condition not met'
-            self.executor.spin_once(timeout_sec=0.005)
+        assert spin_until(self.executor, predicate, timeout, 0.005), 'condition not met'
 
     def publish_status(self, **changes):
         self.status = dataclasses.replace(self.status, **changes)
@@ -108,11 +107,7 @@ class Rig:
             self.spin_until(lambda: len(self.commands) > count)
 
     def call(self, srv, name, request):
-        client = self.node.create_client(srv, name)
-        assert client.wait_for_service(timeout_sec=5.0)
-        future = client.call_async(request)
-        self.spin_until(future.done)
-        return future.result()
+        return call_service(self.node, srv, name, request, 5.0, self.executor)
 
     def enable(self):
         assert self.call(SetBool, 'controller/enable', SetBool.Request(data=True)).success
@@ -121,6 +116,15 @@ class Rig:
         self.executor.shutdown(timeout_sec=1.0)
         self.controller.destroy_node()
         self.node.destroy_node()
+
+
+def _latch(rig, samples, **change):
+    """Enable with an ok status, answer ``samples`` samples, then wait for the latch."""
+    rig.publish_status()
+    rig.enable()
+    rig.sample(samples)
+    rig.publish_status(**change)
+    rig.spin_until(lambda: rig.controller.safe_reason is not None)
 
 
 def _run_trial(rig, during=None):
@@ -179,11 +183,7 @@ def test_without_a_newer_status_the_record_goes_out_invalid_after_the_timeout(ri
     (dict(reboots=1, boot_id=8), 'rebooted'),
 ])
 def test_valve_trouble_while_enabled_latches_safe_until_reset(rig, change, words):
-    rig.publish_status()
-    rig.enable()
-    rig.sample(5)
-    rig.publish_status(**change)
-    rig.spin_until(lambda: rig.controller.safe_reason is not None)
+    _latch(rig, 5, **change)
     assert words in rig.controller.safe_reason
     rig.sample(3)
     assert rig.commands[-3:] == [0.0, 0.0, 0.0]
@@ -198,11 +198,7 @@ def test_valve_trouble_while_enabled_latches_safe_until_reset(rig, change, words
 
 
 def test_reset_is_refused_while_the_valve_is_lost(rig):
-    rig.publish_status()
-    rig.enable()
-    rig.sample(2)
-    rig.publish_status(liveness='lost', level='error', message='valve lost')
-    rig.spin_until(lambda: rig.controller.safe_reason is not None)
+    _latch(rig, 2, liveness='lost', level='error', message='valve lost')
     answer = rig.call(Trigger, 'controller/reset_fault', Trigger.Request())
     assert not answer.success and 'lost' in answer.message
     assert rig.controller.safe_reason is not None
@@ -227,11 +223,7 @@ def test_a_malformed_status_is_counted_and_ignored(rig):
 
 
 def test_refusals_while_latched_name_the_latch_and_the_way_out(rig):
-    rig.publish_status()
-    rig.enable()
-    rig.sample(5)
-    rig.publish_status(firmware_state='SAFE', fault_code='WATCHDOG', level='error')
-    rig.spin_until(lambda: rig.controller.safe_reason is not None)
+    _latch(rig, 5, firmware_state='SAFE', fault_code='WATCHDOG', level='error')
     for srv, name, request in ((Trigger, 'controller/start_trial', Trigger.Request()),
                                (SetBool, 'controller/enable', SetBool.Request(data=True))):
         answer = rig.call(srv, name, request)

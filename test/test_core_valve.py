@@ -71,14 +71,20 @@ def test_bad_settings_raise():
             valve.set_supply_setpoint(gauge)
 
 
+def _trace(seed, gauge_pa, commands, read):
+    """Step a valve from mid-stroke; return it and ``read(valve)`` after every step."""
+    valve = SimulatedValve(seed=seed)
+    valve.reset(supply_gauge_pa=gauge_pa, position_m=5e-4)
+    values = []
+    for u in commands:
+        valve.step(u)
+        values.append(read(valve))
+    return valve, values
+
+
 def test_current_is_clipped_and_delayed_14_ticks():
-    valve = SimulatedValve(seed=0)
-    valve.reset(supply_gauge_pa=0.0, position_m=5e-4)
+    valve, currents = _trace(0, 0.0, [10.0] * 15 + [-10.0] * 15, lambda v: v.coil_current)
     limit = valve.params.poppet.current_limit
-    currents = []
-    for k in range(30):
-        valve.step(10.0 if k < 15 else -10.0)
-        currents.append(valve.coil_current)
     # Eq. (7): dead time 8.75e-4 s = 14 ticks; the driver clips at +-2 A (params.py).
     assert currents[:14] == [0.0] * 14
     assert currents[14:29] == [limit] * 15
@@ -86,13 +92,9 @@ def test_current_is_clipped_and_delayed_14_ticks():
 
 
 def test_poppet_stays_within_seat_and_stroke():
-    valve = SimulatedValve(seed=1)
-    valve.reset(supply_gauge_pa=0.3e6, position_m=5e-4)
+    bang_bang = [2.0 if (k // 1000) % 2 == 0 else -2.0 for k in range(6000)]   # 8 Hz
+    valve, ys = _trace(1, 0.3e6, bang_bang, lambda v: v.y)
     stroke = valve.params.poppet.stroke
-    ys = []
-    for k in range(6000):
-        valve.step(2.0 if (k // 1000) % 2 == 0 else -2.0)   # bang-bang, 8 Hz
-        ys.append(valve.y)
     ys = np.array(ys)
     assert ys.min() >= 0.0 and ys.max() <= stroke
     assert ys.max() == stroke and ys.min() == 0.0       # both stops were hit

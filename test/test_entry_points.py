@@ -2,11 +2,9 @@
 
 import importlib.metadata
 import os
-import subprocess
 import sysconfig
 
-from poppet_valve_ros.launcher import ros_environment
-from poppet_valve_ros.launcher import spawn_ros_process
+from poppet_valve_ros.testing.rig import run_ros_process
 import pytest
 
 #: The executables of the package (setup.py console_scripts), name -> module:function.
@@ -59,15 +57,10 @@ def run_help(path):
         Exit status, stdout and stderr.
 
     """
-    proc = spawn_ros_process([path, '--help'], ros_environment(), stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
     try:
-        out, err = proc.communicate(timeout=HELP_TIMEOUT)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail('%s --help did not exit within %g s:\n%s%s' % (path, HELP_TIMEOUT, out, err))
-    return proc.returncode, out, err
+        return run_ros_process([path, '--help'], HELP_TIMEOUT)
+    except TimeoutError as error:
+        pytest.fail('%s --help: %s' % (path, error))
 
 
 def test_entry_points_declared():

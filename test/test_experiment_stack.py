@@ -33,6 +33,12 @@ SHORT = ['--table-pressures', '0', '0.25', '--iterations', '2', '--eval-trials',
 PER_TICK = ('/valve/state', '/valve/current_command', '/controller/reference')
 
 
+def _experiment(out, *extra):
+    """Return the command line of a short experiment run into ``out``, no figures."""
+    return [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
+            '--no-figures'] + list(extra) + SHORT
+
+
 def _row(table, p, ff, rmse):
     return {'table': table, 'dp_init_mpa': p, 'ff': ff, 'case': None, 'rmse_mm': rmse,
             'paper_rmse_mm': None}
@@ -158,10 +164,8 @@ def _check_short_run(out):
 def test_short_embedded_run_orders_the_cases(tmp_path):
     """Whole stack in one process over virtual: ILC learns, interpolation beats none."""
     out = str(tmp_path / 'ros')
-    proc = subprocess.run(
-        [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
-         '--no-figures'] + SHORT, env=ros_environment(), capture_output=True, text=True,
-        timeout=280)
+    proc = subprocess.run(_experiment(out), env=ros_environment(), capture_output=True,
+                          text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert 'benchmark: startup' in proc.stderr
     assert 'CAN bus state gone' not in proc.stderr   # the stack closed the bus itself
@@ -199,10 +203,8 @@ def test_normal_shutdown_of_the_embedded_stack_warns_nothing():
 def test_short_run_across_processes_over_udp_multicast(netns, tmp_path):
     """Each part its own process over udp_multicast, inside the test's namespace."""
     out = str(tmp_path / 'ros')
-    proc = netns.popen(
-        [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
-         '--no-figures', '--interface', 'udp_multicast'] + SHORT, env=ros_environment(),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = netns.popen(_experiment(out, '--interface', 'udp_multicast'), env=ros_environment(),
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _, err = proc.communicate(timeout=280)
     finally:
@@ -221,10 +223,8 @@ def test_short_run_across_processes_over_udp_multicast(netns, tmp_path):
 def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tmp_path):
     """SIGINT during learning: exit 130, results marked incomplete, finished trials kept."""
     out = str(tmp_path / 'ros')
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
-         '--no-figures', '--no-record'] + SHORT, env=ros_environment(),
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(_experiment(out, '--no-record'), env=ros_environment(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         learned = 0
         for line in proc.stderr:           # progress lines: 'learn 0.000 MPa #k ...'

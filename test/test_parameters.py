@@ -8,14 +8,13 @@ a new node in a context of its own.
 """
 
 import os
-import subprocess
 import sysconfig
 
 import numpy as np
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.errors import ValveConfigError
-from poppet_valve_ros.launcher import ros_environment
-from poppet_valve_ros.launcher import spawn_ros_process
+from poppet_valve_ros.testing.rig import call_service
+from poppet_valve_ros.testing.rig import run_ros_process
 import pytest
 import yaml
 
@@ -138,15 +137,11 @@ def test_config_file_matches_the_spec(node):
 # -- overrides the node does not declare -------------------------------------------------
 
 def _run(argv):
-    proc = spawn_ros_process(argv, ros_environment(), stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
     try:
-        out, err = proc.communicate(timeout=EXIT_TIMEOUT)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        pytest.fail(f'{argv} still ran after {EXIT_TIMEOUT} s:\n{out}{err}')
-    return proc.returncode, out + err
+        status, out, err = run_ros_process(argv, EXIT_TIMEOUT)
+    except TimeoutError as error:
+        pytest.fail(str(error))
+    return status, out + err
 
 
 @pytest.mark.parametrize('node, typo, meant', [
@@ -202,12 +197,8 @@ def dump(context, node):
     executor.add_node(node)         # its parameter services answer on this executor
     try:
         def call(service_type, name, request):
-            client = client_node.create_client(service_type, name)
-            assert client.wait_for_service(timeout_sec=SERVICE_TIMEOUT), name
-            future = client.call_async(request)
-            executor.spin_until_future_complete(future, timeout_sec=SERVICE_TIMEOUT)
-            assert future.done(), name
-            return future.result()
+            return call_service(client_node, service_type, name, request, SERVICE_TIMEOUT,
+                                executor)
 
         names = sorted(call(ListParameters, f'/{node_name}/list_parameters',
                             ListParameters.Request()).result.names)

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import sysconfig
 
+from poppet_valve_ros.testing.rig import stop_process
 import pytest
 
 #: The installed console script.
@@ -23,6 +24,11 @@ GROUP = '239.74.163.2'
 SESSION_TIMEOUT = 90.0
 #: Ticks traced per lockstep session.
 TICKS = 1000
+#: Command watchdog of the lockstep sessions [s]. The traces of two sessions are compared bit
+#: for bit, so a watchdog trip inside one (a host stalled by a loaded machine: the firmware's
+#: watchdog runs on the wall clock) would spoil the comparison: the host gets 1 s of slack,
+#: and the trip at the end, when the host goes silent, is checked against it.
+SESSION_WATCHDOG_S = 1.0
 
 
 def _start_sim(popen, interface, channel, *extra):
@@ -32,14 +38,9 @@ def _start_sim(popen, interface, channel, *extra):
 
 
 def _stop_sim(sim):
-    sim.send_signal(signal.SIGTERM)
-    try:
-        _, err = sim.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        sim.kill()
-        _, err = sim.communicate()
-        pytest.fail('valve_sim did not stop on SIGTERM:\n%s' % err)
-    assert sim.returncode == 0, err
+    err = stop_process(sim, signal.SIGTERM, 10.0)   # stdout: DEVNULL
+    assert sim.returncode == 0, 'valve_sim exited %s on SIGTERM (-9: killed after 10 s):\n%s' \
+        % (sim.returncode, err)
     lines = [line for line in err.splitlines() if line.startswith('valve_sim node')]
     assert lines, err
     return lines[-1]
@@ -54,23 +55,27 @@ def _host(run, interface, channel, *extra):
 
 
 def _sessions(popen, run, interface, channel):
-    digests = []
+    digests, statuses = [], []
     for _ in range(2):
         # 5 Hz idle pace: before the ENABLE tick the host's answers, not the clock, pace.
-        sim = _start_sim(popen, interface, channel, '--idle-rate', '5')
+        sim = _start_sim(popen, interface, channel, '--idle-rate', '5',
+                         '--watchdog', str(SESSION_WATCHDOG_S))
         try:
             summary = _host(run, interface, channel, '--ticks', str(TICKS))
         finally:
             status = _stop_sim(sim)
+        statuses.append(status)
         print('\n%s lockstep across processes: %d ticks at %.0f ticks/s, SAFE %.0f ms after '
               'the host went silent (heartbeat %s)\n  %s'
               % (interface, summary['ticks'], summary['ticks_per_s'],
                  1e3 * summary['safe_after_s'], summary['heartbeat_state'], status))
         assert summary['ticks'] == TICKS
-        assert summary['safe_after_s'] is not None and summary['safe_after_s'] < 0.3
+        assert summary['safe_after_s'] is not None \
+            and summary['safe_after_s'] < SESSION_WATCHDOG_S + 0.1, summary
         assert summary['heartbeat_state'] == 'SAFE'
         digests.append(summary['digest'])
-    assert digests[0] == digests[1], 'same seed, same commands: the same trace'
+    assert digests[0] == digests[1], \
+        'same seed, same commands: the same trace; valve_sim said:\n%s' % '\n'.join(statuses)
     sim = _start_sim(popen, interface, channel, '--mode', 'realtime', '--rate', '1000')
     try:
         summary = _host(run, interface, channel, '--session', 'supply', '--supply-pa',

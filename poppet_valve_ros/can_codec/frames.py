@@ -229,14 +229,14 @@ class ValveState:
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
 class ValvePressure:
     """
-    VALVE_PRESSURE, valve -> host, every control tick.
+    VALVE_PRESSURE, valve -> host, sent with each VALVE_STATE.
 
     Attributes
     ----------
     pressure_pa : float within [0, 1.6e6]
         Absolute pressure upstream of the poppet [Pa] (0.1 Pa resolution).
     tick : int within [0, 65535]
-        Control tick of this sample (same as the VALVE_STATE of the sample).
+        Control tick of this sample: that of the VALVE_STATE it goes with.
 
     """
 

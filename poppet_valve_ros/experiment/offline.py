@@ -28,6 +28,7 @@ from poppet_valve_ros.errors import ValveConfigError, ValveTimeoutError
 from poppet_valve_ros.experiment.paper import (
     eval_conditions, PAPER_CONDITIONS, TABLE_PRESSURES_MPA)
 from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.valve_model.nominal import PAPER_SAMPLE_RATE_HZ
 from poppet_valve_ros.valve_model.params import ValveParams
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 
@@ -71,7 +72,7 @@ class ExperimentConfig:
     eval_trials: int = 3
     eval_pressures_mpa: tuple = ()
     seed: int = 1
-    sample_rate_hz: float = 16_000.0
+    sample_rate_hz: float = PAPER_SAMPLE_RATE_HZ
     learning_gain: float = 1.0
     supply_tolerance_pa: float = 1_500.0
     supply_settle_time: float = 0.3

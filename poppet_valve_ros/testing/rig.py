@@ -14,7 +14,8 @@ Imports no rclpy at module level, so ROS-free tests may use it too.
 - :class:`LockstepValve`: an in-process valve node around ``SimulatedValve`` that publishes
   one sample, spins until the command answering it arrives, then steps the valve.
 - :func:`offline_trial`, :func:`offline_curve`: the offline bench's figures to compare to.
-- :func:`script`, :func:`stop_process`, :func:`read_line`: processes of the stack.
+- :func:`script`, :func:`stop_process`, :func:`read_line`, :func:`run_ros_process`:
+  processes of the stack and of the tests.
 """
 
 import os
@@ -28,6 +29,8 @@ import uuid
 import weakref
 
 from poppet_valve_ros.experiment.stack import EmbeddedStack
+from poppet_valve_ros.launcher import ros_environment
+from poppet_valve_ros.launcher import spawn_ros_process
 from poppet_valve_ros.references import paper_reference
 
 #: Folder of the installed console scripts (valve_sim, can_bridge, controller, ilc).
@@ -212,20 +215,14 @@ def set_parameters(client, parameters, atomically=False, timeout=CALL_TIMEOUT, e
         Parameters to set.
     atomically : bool, optional
         Use ``set_parameters_atomically`` (one result) instead of ``set_parameters``.
-    timeout : float, optional
-        Longest wait for the services, then again for the answer [s].
-    executor : rclpy.executors.Executor, optional
-        Executor of the client's node to spin here; ``None``: another thread spins it.
+    timeout, executor
+        As for :func:`call_client`, the services of the node in place of one service.
 
     Returns
     -------
     list of rcl_interfaces.msg.SetParametersResult
-        One result per parameter, or the one result of an atomic set.
-
-    Raises
-    ------
-    TimeoutError
-        If the services are not discovered or do not answer within ``timeout``.
+        One result per parameter, or the one result of an atomic set; errors as for
+        :func:`call_client`.
 
     """
     what = 'parameters of %s' % client.remote_node_name
@@ -322,12 +319,50 @@ def stop_process(proc, sig=signal.SIGINT, timeout=STOP_TIMEOUT):
     """
     if proc.poll() is None:
         proc.send_signal(sig)
+    out, err, _ = _communicate(proc, timeout)
+    return out + err
+
+
+def run_ros_process(argv, timeout):
+    """
+    Run ``argv`` to its end with the ROS network hygiene of the launcher.
+
+    Parameters
+    ----------
+    argv : list of str
+        Command and its arguments.
+    timeout : float
+        Longest run [s]; then it is killed.
+
+    Returns
+    -------
+    tuple of (int, str, str)
+        Exit status, stdout and stderr.
+
+    Raises
+    ------
+    TimeoutError
+        If it still ran after ``timeout`` (the message carries its output).
+
+    """
+    proc = spawn_ros_process(argv, ros_environment(), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    out, err, killed = _communicate(proc, timeout)
+    if killed:
+        raise TimeoutError('%s still ran after %g s:\n%s%s' % (argv, timeout, out, err))
+    return proc.returncode, out, err
+
+
+def _communicate(proc, timeout):
+    """Return stdout, stderr ('' without a pipe) and whether ``proc`` had to be killed."""
     try:
         out, err = proc.communicate(timeout=timeout)
+        killed = False
     except subprocess.TimeoutExpired:
         proc.kill()
         out, err = proc.communicate()
-    return (out or '') + (err or '')
+        killed = True
+    return out or '', err or '', killed
 
 
 def read_line(proc, prefix, timeout):
