@@ -343,6 +343,9 @@ def main(argv=None):
     parser.add_argument('--samples', type=int, default=8000, help='steps per figure')
     parser.add_argument('--seconds', type=float, default=5.0,
                         help='measuring window of the full-stack figures [s]')
+    parser.add_argument('--only-floor', action='store_true',
+                        help='figures 1 and 2 only: the bare round trip, and the controller '
+                        'node with the valve physics and no CAN (the floor of figure 4)')
     parser.add_argument('--probe', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--warmup', type=float, default=2.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -354,6 +357,8 @@ def main(argv=None):
               f'full-stack windows {args.seconds:g} s')
         bench_round_trip(args.samples)
         bench_in_process(args.samples)
+        if args.only_floor:
+            return 0
         bench_across_processes(args.samples)
         bench_stack_in_process(args.seconds)
     finally:

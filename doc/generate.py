@@ -16,7 +16,9 @@ Sources (one generator per name in :data:`GENERATORS`):
   ``results.json`` that ``make demo`` writes to ``results/ros/``, ``offline.json`` the
   ``results.json`` of ``experiment --offline``, ``tick_budget_before.json`` and
   ``tick_budget_after.json`` what ``benchmarks/bench_tick_budget.py --no-spy --json PATH``
-  writes. Copy a new run's file over the old one, then run this script.
+  writes, ``reliability.json`` what ``pytest --reliability-json PATH`` writes (``make
+  reliability`` writes it and runs this script). Copy a new run's file over the old one,
+  then run this script.
 """
 
 import argparse
@@ -224,6 +226,14 @@ def tick_budget():
 
 
 #: Every generated table: its name in the markers -> the function that renders it.
+def reliability():
+    """Tabulate the reliability figures of the last run (``make reliability`` writes them)."""
+    rows = _load('reliability.json')['rows']
+    return _table(['#', 'case', 'measured', 'limit', 'test'],
+                  [[r['number'], r['what'], r['measured'], r['limit'], r['outcome']]
+                   for r in rows])
+
+
 GENERATORS = {
     'dbc-frames': dbc_frames,
     'parameters-can_bridge': node_parameters('can_bridge'),
@@ -235,6 +245,7 @@ GENERATORS = {
     'offline-rows': offline_rows,
     'offline-learning': offline_learning,
     'tick-budget': tick_budget,
+    'reliability': reliability,
 }
 
 

@@ -1,6 +1,7 @@
 """Hermetic test harness: ROS network hygiene, network namespaces, vcan, leak checks."""
 
 import gc
+import json
 import os
 import sys
 import time
@@ -111,6 +112,13 @@ _FIGURES = pytest.StashKey[list]()
 _OUTCOMES = pytest.StashKey[dict]()
 
 
+def pytest_addoption(parser):
+    """Add ``--reliability-json PATH``: write the run's reliability figures to a file."""
+    parser.addoption('--reliability-json', metavar='PATH', default=None,
+                     help='write the reliability figures of this run as JSON (the source '
+                     'of the table in doc/reliability.md: doc/generate.py)')
+
+
 def pytest_configure(config):
     """Make the stores of the reliability table."""
     config.stash[_FIGURES] = []
@@ -150,20 +158,39 @@ def reliability_figure(request, capsys):
     return record
 
 
+def _reliability_rows(config):
+    """Return the figures of this run, by case number, each with its test's outcome."""
+    outcomes = config.stash[_OUTCOMES]
+    return [dict(row, outcome=outcomes.get(row['nodeid'], 'running'))
+            for row in sorted(config.stash[_FIGURES], key=lambda r: r['number'])]
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Write the reliability figures to ``--reliability-json`` when it is given."""
+    path = session.config.getoption('--reliability-json')
+    rows = _reliability_rows(session.config)
+    if path is None or not rows:
+        return
+    data = {'_source': 'pytest --reliability-json (make reliability), run of %s, exit '
+                       'status %d' % (time.strftime('%Y-%m-%d'), exitstatus),
+            'rows': rows}
+    with open(path, 'w', encoding='utf-8') as stream:
+        json.dump(data, stream, indent=1)
+        stream.write('\n')
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     """Print the reliability figures of this run as one Markdown table."""
-    rows = config.stash[_FIGURES]
+    rows = _reliability_rows(config)
     if not rows:
         return
-    outcomes = config.stash[_OUTCOMES]
     write = terminalreporter.write_line
     terminalreporter.section('reliability figures')
     write('| # | case | measured | limit | test |')
     write('|---|---|---|---|---|')
-    for row in sorted(rows, key=lambda r: r['number']):
+    for row in rows:
         write('| %d | %s | %s | %s | %s |' % (
-            row['number'], row['what'], row['measured'], row['limit'],
-            outcomes.get(row['nodeid'], 'running')))
+            row['number'], row['what'], row['measured'], row['limit'], row['outcome']))
 
 
 @pytest.fixture(autouse=True)

@@ -15,6 +15,8 @@ from poppet_valve_ros.testing.rig import spin_until
 
 #: Longest wait of the checker's ``--reset-fault`` for the controller to leave a trial [s].
 MODE_TIMEOUT = 30.0
+#: Longest wait for the bridge to send the controller's answers (discovery after a restart) [s].
+LOOP_TIMEOUT = 60.0
 
 
 # -- the checker process ----------------------------------------------------------------
@@ -42,7 +44,7 @@ class _Checker:
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.rmse_mm, self.table_events, self.supply = [], 0, None
-        self.diag_state = self.mode = None
+        self.diag_state = self.mode = self.commands_out = None
         node = self.node
         node.create_subscription(Float64, 'controller/trial_rmse',
                                  lambda m: self.rmse_mm.append(m.data * 1e3), 10)
@@ -76,6 +78,8 @@ class _Checker:
             for kv in status.values:
                 if kv.key == 'valve/firmware state':
                     self.diag_state = kv.value
+                elif kv.key == 'frames/out VALVE_COMMAND':
+                    self.commands_out = int(kv.value)
 
     def spin_until(self, predicate, timeout):
         return bool(spin_until(self.executor, predicate, timeout, 0.02))
@@ -90,6 +94,7 @@ class _Checker:
         if not self.spin_until(self.valve_enable.service_is_ready, 30.0):
             raise TimeoutError('valve/enable not available')
         self.spin_until(lambda: False, 0.5)  # let the controller discover it too
+        self._wait_loop_closed()
         if self.args.reset_fault:
             self._reset_after_restart()
         response = self.call(self.enable, set_bool.Request(data=True))
@@ -101,6 +106,21 @@ class _Checker:
         if not self.spin_until(lambda: self.supply is not None
                                and abs(self.supply - target) < 1_500.0, 30.0):
             raise TimeoutError('supply %r Pa did not reach %r Pa' % (self.supply, target))
+
+    def _wait_loop_closed(self):
+        """
+        Wait until the bridge sends the controller's answers (its VALVE_COMMAND count grows).
+
+        A node restarted by the test is discovered by the others within seconds; enabled
+        before the controller's answers reach the bus, the valve (lockstep) waits for them
+        and its watchdog trips. An operator would look at the same count on /diagnostics.
+        """
+        if not self.spin_until(lambda: self.commands_out is not None, LOOP_TIMEOUT):
+            raise TimeoutError('no /diagnostics of the bridge within %g s' % LOOP_TIMEOUT)
+        first = self.commands_out
+        if not self.spin_until(lambda: self.commands_out > first, LOOP_TIMEOUT):
+            raise TimeoutError('the bridge sent no controller command within %g s (%d sent)'
+                               % (LOOP_TIMEOUT, first))
 
     def _reset_after_restart(self):
         """
