@@ -45,6 +45,7 @@ class _Checker:
         self.executor.add_node(self.node)
         self.rmse_mm, self.table_events, self.supply = [], 0, None
         self.diag_state = self.mode = self.commands_out = None
+        self.diag_values = {}           # the bridge's last /diagnostics, key -> value
         node = self.node
         node.create_subscription(Float64, 'controller/trial_rmse',
                                  lambda m: self.rmse_mm.append(m.data * 1e3), 10)
@@ -76,6 +77,7 @@ class _Checker:
     def _on_diag(self, msg):
         for status in msg.status:
             for kv in status.values:
+                self.diag_values[kv.key] = kv.value
                 if kv.key == 'valve/firmware state':
                     self.diag_state = kv.value
                 elif kv.key == 'frames/out VALVE_COMMAND':
@@ -119,8 +121,8 @@ class _Checker:
             raise TimeoutError('no /diagnostics of the bridge within %g s' % LOOP_TIMEOUT)
         first = self.commands_out
         if not self.spin_until(lambda: self.commands_out > first, LOOP_TIMEOUT):
-            raise TimeoutError('the bridge sent no controller command within %g s (%d sent)'
-                               % (LOOP_TIMEOUT, first))
+            raise TimeoutError('the bridge sent no controller command within %g s (%d sent); '
+                               'its /diagnostics: %s' % (LOOP_TIMEOUT, first, self.diag_values))
 
     def _reset_after_restart(self):
         """
