@@ -55,6 +55,10 @@ TERMINATE_TIMEOUT = 2.0
 _POLL_PERIOD = 0.01
 #: IPv4 multicast block routed to the loopback device inside a namespace.
 MULTICAST_ROUTE = '224.0.0.0/4'
+#: What the namespace holder runs inside its new network and mount namespaces: a fresh
+#: tmpfs on /dev/shm (see :class:`NetNamespace`), then sleep until it is killed.
+_HOLDER_SCRIPT = ('mount -t tmpfs -o mode=1777 poppet_valve_shm /dev/shm '
+                  '&& exec sleep infinity')
 
 
 class RosEnvironmentError(RuntimeError):
@@ -232,6 +236,28 @@ def spawn_ros_process(cmd, env, netns=None, **popen_kwargs):
     return subprocess.Popen(list(cmd), env=dict(env), **popen_kwargs)
 
 
+def _is_sleeping(pid):
+    """
+    Tell whether a namespace holder has exec'd its final ``sleep``.
+
+    Parameters
+    ----------
+    pid : int
+        Process id of the holder.
+
+    Returns
+    -------
+    bool
+        ``True`` once ``/proc/<pid>/comm`` reads ``sleep``.
+
+    """
+    try:
+        with open('/proc/%d/comm' % pid) as comm:
+            return comm.read().strip() == 'sleep'
+    except OSError:
+        return False
+
+
 def _net_namespace_inode(pid='self'):
     """
     Return the identity of the network namespace of a process.
@@ -315,11 +341,20 @@ class NetNamespace:
     """
     A private network namespace holding only loopback, with multicast on it.
 
-    The namespace is held by ``unshare -n -- sleep infinity``; processes enter it with
-    ``nsenter -t <holder pid> -n``. Inside, ``lo`` is up with multicast on and
+    The namespace is held by ``unshare -n -m -- sleep infinity``; processes enter it with
+    ``nsenter -t <holder pid> -n -m``. Inside, ``lo`` is up with multicast on and
     ``224.0.0.0/4`` is routed to it, so IPv4 multicast (python-can ``udp_multicast``)
     works between processes of the namespace and reaches nothing else. Making one needs
     root (``CAP_SYS_ADMIN``) and the ``unshare``, ``nsenter`` and ``ip`` tools.
+
+    The namespace also has a ``/dev/shm`` of its own (a private mount namespace with a fresh
+    tmpfs there), dropped with it. Fast DDS keeps its shared-memory transport ports in
+    ``/dev/shm`` (``fastrtps_*``), and rmw_fastrtps uses that transport whenever discovery
+    is ``LOCALHOST``; a process that is killed leaves its port segments behind, and a
+    participant started later in the same domain can open such a half-made segment and
+    spin in ``rcl_node_init`` for ever. Inside the namespace the stale segments of one run
+    cannot reach another, nor the host. Processes outside the namespace are not ROS peers
+    of those inside (neither UDP nor shared memory reaches across).
 
     Use it as a context manager; :meth:`close` kills every process in the namespace and
     the holder, and is safe to call twice.
@@ -359,7 +394,7 @@ class NetNamespace:
         """
         Probe whether namespaces can be made here.
 
-        Makes and drops a throw-away namespace (``unshare -n -- true``).
+        Makes and drops a throw-away namespace (``unshare -n -m -- true``).
 
         Returns
         -------
@@ -371,12 +406,12 @@ class NetNamespace:
         if missing:
             return 'tools not found on PATH: %s' % ', '.join(missing)
         try:
-            probe = subprocess.run(['unshare', '-n', '--', 'true'], capture_output=True,
-                                   text=True, timeout=10)
+            probe = subprocess.run(['unshare', '-n', '-m', '--', 'true'],
+                                   capture_output=True, text=True, timeout=10)
         except (OSError, subprocess.TimeoutExpired) as err:
-            return 'unshare -n failed: %s' % err
+            return 'unshare -n -m failed: %s' % err
         if probe.returncode != 0:
-            return ('unshare -n failed (needs root / CAP_SYS_ADMIN): %s'
+            return ('unshare -n -m failed (needs root / CAP_SYS_ADMIN): %s'
                     % probe.stderr.strip())
         return None
 
@@ -420,25 +455,26 @@ class NetNamespace:
         outer = _net_namespace_inode()
         try:
             self._holder = subprocess.Popen(
-                ['unshare', '-n', '--', 'sleep', 'infinity'], stdin=subprocess.DEVNULL,
+                ['unshare', '-n', '-m', '--propagation', 'private', '--', 'sh', '-c',
+                 _HOLDER_SCRIPT], stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
         except OSError as err:
             raise NetNamespaceError('cannot start unshare: %s' % err) from err
         self.holder_pid = self._holder.pid
         deadline = time.monotonic() + self._start_timeout
         try:
-            # unshare creates the namespace before it execs sleep: wait for the switch.
+            # The holder mounts its /dev/shm, then execs sleep: wait for both.
             while True:
                 inode = _net_namespace_inode(self.holder_pid)
-                if inode is not None and inode != outer:
+                if inode is not None and inode != outer and _is_sleeping(self.holder_pid):
                     self.inode = inode
                     break
                 if self._holder.poll() is not None:
-                    raise NetNamespaceError('unshare -n exited with %d: %s' % (
+                    raise NetNamespaceError('unshare -n -m exited with %d: %s' % (
                         self._holder.returncode, self._holder.stderr.read().decode().strip()))
                 if time.monotonic() >= deadline:
-                    raise NetNamespaceError('unshare -n did not make a namespace within %g s'
-                                            % self._start_timeout)
+                    raise NetNamespaceError('unshare -n -m did not make a namespace within '
+                                            '%g s' % self._start_timeout)
                 time.sleep(_POLL_PERIOD)
             for args in (['link', 'set', 'lo', 'up'],
                          ['link', 'set', 'lo', 'multicast', 'on'],
@@ -472,7 +508,7 @@ class NetNamespace:
         Returns
         -------
         list of str
-            ``['nsenter', '-t', <holder pid>, '-n', '--', *cmd]``.
+            ``['nsenter', '-t', <holder pid>, '-n', '-m', '--', *cmd]``.
 
         Raises
         ------
@@ -482,7 +518,7 @@ class NetNamespace:
         """
         if not self.is_open:
             raise RuntimeError('namespace is not open')
-        return ['nsenter', '-t', str(self.holder_pid), '-n', '--'] + list(cmd)
+        return ['nsenter', '-t', str(self.holder_pid), '-n', '-m', '--'] + list(cmd)
 
     def popen(self, cmd, env=None, **popen_kwargs):
         """

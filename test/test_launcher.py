@@ -140,6 +140,27 @@ def test_netns_has_only_loopback_with_multicast(netns):
 
 
 @pytest.mark.netns
+def test_netns_has_a_dev_shm_of_its_own():
+    """What a process leaves in /dev/shm inside (Fast DDS ports) stays there and goes."""
+    reason = NetNamespace.unavailable_reason()
+    if reason is not None:
+        pytest.skip('cannot make a private network namespace: %s' % reason)
+    name = 'poppet_valve_probe_%d' % os.getpid()
+    with NetNamespace() as ns:
+        inside = ns.run(['sh', '-c', 'touch /dev/shm/%s && ls -A /dev/shm' % name],
+                        capture_output=True, text=True, timeout=PROCESS_TIMEOUT, check=True)
+        assert inside.stdout.split() == [name]   # a fresh tmpfs: nothing of the host
+        assert not os.path.exists('/dev/shm/' + name)
+        again = ns.run(['ls', '-A', '/dev/shm'], capture_output=True, text=True,
+                       timeout=PROCESS_TIMEOUT, check=True)
+        assert again.stdout.split() == [name]   # one /dev/shm for the whole namespace
+    with NetNamespace() as ns:
+        fresh = ns.run(['ls', '-A', '/dev/shm'], capture_output=True, text=True,
+                       timeout=PROCESS_TIMEOUT, check=True)
+        assert fresh.stdout.split() == []
+
+
+@pytest.mark.netns
 def test_netns_multicast_between_two_processes(netns):
     receiver = netns.popen([sys.executable, '-c', _MCAST_RECV, MCAST_GROUP, str(MCAST_PORT)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
