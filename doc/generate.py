@@ -10,14 +10,16 @@ whose source cannot be read (``test/test_docs.py`` runs it).
 Sources (one generator per name in :data:`GENERATORS`):
 
 - the protocol DBC, through the package's own loader
-  (``poppet_valve_ros.can_codec.dbc.load_definition(default_dbc_path())``);
+  (``poppet_valve_ros.can_codec.dbc.load_definition(default_dbc_path())``), and the bus
+  budget calculator (``poppet_valve_ros.can_codec.bus_budget``) over it;
 - the parameter spec of each node (``<node module>.PARAMETERS.markdown_table()``);
 - the committed output of measured runs in ``doc/data/``: ``demo.json`` is the
   ``results.json`` that ``make demo`` writes to ``results/ros/``, ``offline.json`` the
   ``results.json`` of ``experiment --offline``, ``tick_budget_before.json`` and
   ``tick_budget_after.json`` what ``benchmarks/bench_tick_budget.py --no-spy --json PATH``
   writes, ``reliability.json`` what ``pytest --reliability-json PATH`` writes (``make
-  reliability`` writes it and runs this script). Copy a new run's file over the old one,
+  reliability`` writes it and runs this script), ``bus_budget.json`` what
+  ``benchmarks/bench_bus_budget.py --json PATH`` writes. Copy a new run's file over the old one,
   then run this script.
 """
 
@@ -225,7 +227,6 @@ def tick_budget():
                    'valve (after)'], rows)
 
 
-#: Every generated table: its name in the markers -> the function that renders it.
 def reliability():
     """Tabulate the reliability figures of the last run (``make reliability`` writes them)."""
     rows = _load('reliability.json')['rows']
@@ -234,8 +235,82 @@ def reliability():
                    for r in rows])
 
 
+# -- the bus budget --------------------------------------------------------------------------
+
+#: Valve counts of the host-loop budget table.
+BUDGET_VALVES = (1, 2, 3)
+#: Samples of one trial in valve-loop mode: the paper's 0.2 s at 16 kHz.
+TRIAL_SAMPLES = 3200
+TRIAL_S = 0.2
+
+
+def _rate(bitrate):
+    return f'{bitrate / 1e6:g} Mbit/s' if bitrate >= 1e6 else f'{bitrate / 1e3:g} kbit/s'
+
+
+def bus_budget_host():
+    """Tabulate the host loop's highest rate per bus and valve count (worst case)."""
+    from poppet_valve_ros.analysis.loop import loop_figures
+    from poppet_valve_ros.can_codec import bus_budget
+    crossover = loop_figures().gain_crossover_hz
+    rows = []
+    for fd in (False, True):
+        for bitrate in bus_budget.CLASSIC_BITRATES:
+            bus = _rate(bitrate) + (
+                f' FD, data {_rate(bus_budget.FD_DATA_BITRATES[bitrate])}' if fd
+                else ' classic')
+            cells = [bus]
+            for valves in BUDGET_VALVES:
+                budget = bus_budget.host_loop_budget(valves, bitrate, fd=fd)
+                lag = bus_budget.phase_lag_deg(budget.tick_time_s, crossover)
+                cells.append(f'{budget.max_rate_hz:,.0f} Hz; {budget.tick_time_s * 1e6:,.0f}'
+                             f' us, {lag:.1f} deg')
+                if valves == 1:
+                    periodic = f'{100 * budget.periodic_load:.1f} %'
+            rows.append(cells + [periodic])
+    return _table(['Bus'] + [f'{n} valve{"s" if n > 1 else ""}' for n in BUDGET_VALVES]
+                  + ['periodic frames (1 valve)'], rows)
+
+
+def bus_budget_valve_loop():
+    """Tabulate the block transfers of one valve-loop trial and the trials per minute."""
+    from poppet_valve_ros.can_codec import bus_budget
+    transfers = bus_budget.valve_loop_transfers(TRIAL_SAMPLES)
+    rows = [[t.name, f'{t.length:,}', f'{t.frames:,}', f'{t.bits:,}']
+            + [f'{t.seconds(r):.3f} s' for r in bus_budget.CLASSIC_BITRATES]
+            for t in transfers]
+    per_minute = [60.0 / (TRIAL_S + sum(t.seconds(r) for t in transfers))
+                  for r in bus_budget.CLASSIC_BITRATES]
+    rows.append(['trials per minute (transfers + the 0.2 s trial)', '', '', '']
+                + [f'{x:.0f}' for x in per_minute])
+    return _table(['Transfer', 'bytes', 'frames', 'bits (worst)']
+                  + [f'at {_rate(r)}' for r in bus_budget.CLASSIC_BITRATES], rows)
+
+
+def bus_measured():
+    """Tabulate the bus load ``benchmarks/bench_bus_budget.py`` measured, and the worst case."""
+    from poppet_valve_ros.can_codec import bus_budget
+    data = _load('bus_budget.json')
+    loop = data['host_loop']
+    worst = {item.name: bus_budget.classic_frame_bits_worst(item.length)
+             for item in bus_budget.valve_traffic() if item.period_s is None}
+    rows = [[f'{name} ({f["count"]:,} frames)', f'{f["mean_bits"]:.1f}', f['max_bits'],
+             worst[name]] for name, f in loop['frames'].items()]
+    rows.append([f'one tick of the host loop ({loop["ticks"]:,} lockstep ticks)',
+                 f'{loop["tick_mean_bits"]:.1f}', loop['tick_max_bits'], sum(worst.values())])
+    for t in data['transfers']:
+        rows.append([f'{t["name"]} ({t["length"]:,} bytes, {t["frames"]:,} frames; '
+                     f'calculated {t["calculated_frames"]:,})', '-', f'{t["bits"]:,}',
+                     f'{t["calculated_bits"]:,}'])
+    return _table(['What', 'bits, mean', 'bits, largest or total', 'worst case'], rows)
+
+
+#: Every generated table: its name in the markers -> the function that renders it.
 GENERATORS = {
     'dbc-frames': dbc_frames,
+    'bus-budget-host': bus_budget_host,
+    'bus-budget-valve-loop': bus_budget_valve_loop,
+    'bus-measured': bus_measured,
     'parameters-can_bridge': node_parameters('can_bridge'),
     'parameters-controller': node_parameters('controller'),
     'parameters-ilc': node_parameters('ilc'),
