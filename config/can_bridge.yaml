@@ -1,6 +1,6 @@
 # Parameters of the can_bridge node (doc/nodes.md); SI units. Unknown keys are rejected.
 # Run: can_bridge --ros-args --params-file config/can_bridge.yaml
-can_bridge:
+/**/can_bridge:   # any namespace: one valve, or each of several (launch valves:=N)
   ros__parameters:
     can_interface: virtual          # python-can interface: socketcan, udp_multicast, pcan, ...
     can_channel: vcan0              # python-can channel (vcan0, can0, a multicast group, ...)

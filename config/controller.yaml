@@ -2,7 +2,7 @@
 # config/controller.yaml`. SI units (m, A, s, Pa). Values are the paper's (Sec. VI-C) and
 # the node's defaults (gains: controllers.pid.PidGains; loop: control_loop.ControlLoop).
 # Unknown keys are rejected (the node does not start).
-controller:
+/**/controller:   # any namespace: one valve, or each of several (launch valves:=N)
   ros__parameters:
     # PID of eq. (8): C(s) = kp + ki/s + kd s/(td s + 1), input error [m], output [A].
     kp: 442.0                   # [A/m]

@@ -2,7 +2,7 @@
 # Learning defaults are the core's (TableLearner, IlcUpdate). No PID gains here: each
 # trial record carries the controller's gains, and L of eq. (10) is built from them.
 # Unknown keys are rejected (the node does not start).
-ilc:
+/**/ilc:   # any namespace: one valve, or each of several (launch valves:=N)
   ros__parameters:
     tolerance_pa: 12500.0       # a trial within this of a row pressure is learned there [Pa]
     convergence_tol: 0.03       # relative best-RMSE improvement under which a row converged

@@ -6,10 +6,18 @@ tests never import this file)::
 
     ros2 launch poppet_valve_ros poppet_valve.launch.py interface:=socketcan channel:=vcan0
 
-Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that file exists;
-the launch arguments override the bus (``can_interface``, ``can_channel``, ``node_id`` of
-can_bridge) and the lockstep rate (valve_sim ``--rate``, can_bridge ``tick_rate``,
-controller ``sample_rate_hz``). valve_sim is no ROS node: it runs as a plain process.
+Several valves on one bus (``valves:=2``, or a list of node ids ``valves:=1,3``): each
+gets its emulator, can_bridge, controller and ilc, the nodes in the namespace
+``valve<node id>`` (``/valve2/controller/start_trial``, ...), and a regulator of its own
+(node ids from :func:`poppet_valve_ros.bus_layout.bus_layout`)::
+
+    ros2 launch poppet_valve_ros poppet_valve.launch.py channel:=vcan0 valves:=2
+
+Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that file exists
+(keyed ``/**/<node>``, so it applies in any namespace); the launch arguments override the
+bus (``can_interface``, ``can_channel``, ``node_id`` and ``supply_node_id`` of can_bridge)
+and the lockstep rate (valve_sim ``--rate``, can_bridge ``tick_rate``, controller
+``sample_rate_hz``). valve_sim is no ROS node: it runs as a plain process.
 """
 
 import os
@@ -18,6 +26,7 @@ from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.actions import ExecuteProcess
+from launch.actions import OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
@@ -45,45 +54,54 @@ def _params_files(executable):
     return [path] if os.path.isfile(path) else []
 
 
+def _valve_nodes(context, *args, **kwargs):
+    """Return the emulator and the three nodes of every valve of ``valves`` (bus_layout)."""
+    from poppet_valve_ros.bus_layout import bus_layout
+    interface = LaunchConfiguration('interface')
+    channel = LaunchConfiguration('channel')
+    rate = LaunchConfiguration('rate')
+    actions = []
+    for slot in bus_layout(LaunchConfiguration('valves').perform(context),
+                           LaunchConfiguration('node_id').perform(context)):
+        # The node's parameter names (doc/nodes.md); typed, so that e.g. channel 1 or rate
+        # 2000 do not reach a string or double parameter as an integer.
+        can_params = {'can_interface': ParameterValue(interface, value_type=str),
+                      'can_channel': ParameterValue(channel, value_type=str),
+                      'node_id': slot.node_id, 'supply_node_id': slot.supply_node_id,
+                      'tick_rate': ParameterValue(rate, value_type=float)}
+        suffix = '_' + slot.namespace if slot.namespace else ''
+        actions += [
+            ExecuteProcess(
+                cmd=[ExecutableInPackage(executable='valve_sim', package=PACKAGE),
+                     '--interface', interface, '--channel', channel,
+                     '--node-id', str(slot.node_id),
+                     '--supply-node-id', str(slot.supply_node_id), '--rate', rate]
+                + sum((['--params', p] for p in _params_files('valve_sim')), []),
+                name='valve_sim' + suffix, output='screen'),
+            Node(package=PACKAGE, executable='can_bridge', name='can_bridge',
+                 namespace=slot.namespace, output='screen',
+                 parameters=_params_files('can_bridge') + [can_params]),
+            Node(package=PACKAGE, executable='controller', name='controller',
+                 namespace=slot.namespace, output='screen',
+                 parameters=_params_files('controller')
+                 + [{'sample_rate_hz': ParameterValue(rate, value_type=float)}]),
+            Node(package=PACKAGE, executable='ilc', name='ilc', namespace=slot.namespace,
+                 output='screen', parameters=_params_files('ilc')),
+        ]
+    return actions
+
+
 def generate_launch_description():
     """
-    Build the launch description of one valve on one CAN bus.
+    Build the launch description of one valve, or several, on one CAN bus.
 
     Returns
     -------
     launch.LaunchDescription
-        The launch arguments ``interface``, ``channel``, ``node_id`` and ``rate``, the
-        emulator process and the three nodes.
+        The launch arguments ``interface``, ``channel``, ``node_id``, ``valves`` and
+        ``rate``; per valve the emulator process and the three nodes.
 
     """
-    interface = LaunchConfiguration('interface')
-    channel = LaunchConfiguration('channel')
-    node_id = LaunchConfiguration('node_id')
-    rate = LaunchConfiguration('rate')
-    # The node's parameter names (doc/nodes.md); typed, so that e.g. channel 1 or rate
-    # 2000 do not reach a string or double parameter as an integer.
-    can_params = {'can_interface': ParameterValue(interface, value_type=str),
-                  'can_channel': ParameterValue(channel, value_type=str),
-                  'node_id': ParameterValue(node_id, value_type=int),
-                  'tick_rate': ParameterValue(rate, value_type=float)}
-
-    valve_sim = ExecuteProcess(
-        cmd=[ExecutableInPackage(executable='valve_sim', package=PACKAGE),
-             '--interface', interface, '--channel', channel, '--node-id', node_id,
-             '--rate', rate]
-        + sum((['--params', p] for p in _params_files('valve_sim')), []),
-        name='valve_sim', output='screen')
-    can_bridge = Node(
-        package=PACKAGE, executable='can_bridge', name='can_bridge', output='screen',
-        parameters=_params_files('can_bridge') + [can_params])
-    controller = Node(
-        package=PACKAGE, executable='controller', name='controller', output='screen',
-        parameters=_params_files('controller')
-        + [{'sample_rate_hz': ParameterValue(rate, value_type=float)}])
-    ilc = Node(
-        package=PACKAGE, executable='ilc', name='ilc', output='screen',
-        parameters=_params_files('ilc'))
-
     return LaunchDescription([
         DeclareLaunchArgument(
             'interface', default_value='socketcan',
@@ -91,12 +109,16 @@ def generate_launch_description():
         DeclareLaunchArgument(
             'channel', default_value='vcan0', description='python-can channel'),
         DeclareLaunchArgument(
-            'node_id', default_value='1', description='CAN node id of the valve (1..15, DBC)'),
+            'node_id', default_value='1',
+            description='CAN node id of the (first) valve (1..15, DBC)'),
+        DeclareLaunchArgument(
+            'valves', default_value='1',
+            description='a count (node ids node_id, node_id + 1, ...) or a list of valve '
+                        'node ids (e.g. 1,3); several valves run in namespaces valve<id>, '
+                        'their regulators at node ids 15, 14, ... in order '
+                        '(poppet_valve_ros.bus_layout)'),
         DeclareLaunchArgument(
             'rate', default_value='16000.0',
             description='lockstep control tick rate [Hz] of emulator, bridge and controller'),
-        valve_sim,
-        can_bridge,
-        controller,
-        ilc,
+        OpaqueFunction(function=_valve_nodes),
     ])

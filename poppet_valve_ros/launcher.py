@@ -55,9 +55,9 @@ TERMINATE_TIMEOUT = 2.0
 _POLL_PERIOD = 0.01
 #: IPv4 multicast block routed to the loopback device inside a namespace.
 MULTICAST_ROUTE = '224.0.0.0/4'
-#: What the namespace holder runs inside its new network and mount namespaces: a fresh
-#: tmpfs on /dev/shm (see :class:`NetNamespace`), then sleep until it is killed.
-_HOLDER_SCRIPT = ('mount -t tmpfs -o mode=1777 poppet_valve_shm /dev/shm '
+#: What the namespace holder runs inside its new network and mount namespaces: an empty,
+#: read-only tmpfs on /dev/shm (see :class:`NetNamespace`), then sleep until it is killed.
+_HOLDER_SCRIPT = ('mount -t tmpfs -o ro,size=4k,mode=755 poppet_valve_no_shm /dev/shm '
                   '&& exec sleep infinity')
 
 
@@ -347,14 +347,20 @@ class NetNamespace:
     works between processes of the namespace and reaches nothing else. Making one needs
     root (``CAP_SYS_ADMIN``) and the ``unshare``, ``nsenter`` and ``ip`` tools.
 
-    The namespace also has a ``/dev/shm`` of its own (a private mount namespace with a fresh
-    tmpfs there), dropped with it. Fast DDS keeps its shared-memory transport ports in
-    ``/dev/shm`` (``fastrtps_*``), and rmw_fastrtps uses that transport whenever discovery
-    is ``LOCALHOST``; a process that is killed leaves its port segments behind, and a
-    participant started later in the same domain can open such a half-made segment and
-    spin in ``rcl_node_init`` for ever. Inside the namespace the stale segments of one run
-    cannot reach another, nor the host. Processes outside the namespace are not ROS peers
-    of those inside (neither UDP nor shared memory reaches across).
+    The namespace also has a ``/dev/shm`` of its own, an empty read-only tmpfs (in a private
+    mount namespace), so that ROS 2 inside runs Fast DDS on UDP over loopback alone.
+    rmw_fastrtps adds Fast DDS's shared-memory transport whenever discovery is
+    ``LOCALHOST`` (it sets the transports itself: ``FASTDDS_BUILTIN_TRANSPORTS`` and XML
+    profiles do not remove it); that transport cannot open its ports there, says so once per
+    process (``RTPS_TRANSPORT_SHM Error ... Unable to Register SHM Transport``) and leaves
+    the traffic to UDP. Why: a process that is killed leaves its port segments in
+    ``/dev/shm`` behind, and a participant started later in the same domain can open such a
+    half-made segment and spin in ``rcl_node_init`` for ever (a hung test, py-spy:
+    ``SharedMemGlobal::open_port_internal`` in boost's ``spin_wait``); and with the
+    transport, stacks of several processes on this 2-core machine lost samples and stalled
+    (a subscriber that stopped receiving for tens of seconds) where on UDP they did not.
+    Processes outside the namespace are not ROS peers of those inside (neither UDP nor
+    shared memory reaches across).
 
     Use it as a context manager; :meth:`close` kills every process in the namespace and
     the holder, and is safe to call twice.

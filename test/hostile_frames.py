@@ -193,6 +193,15 @@ def _stream_of(protocol, arbitration_id):
     return None
 
 
+def _other_node(protocol, message):
+    """Tell whether a frame is a DBC message at a node id of the DBC's range not served."""
+    if message.is_extended_id:
+        return False
+    low, high = protocol.node_id_range
+    return any(message.arbitration_id - m.frame_id in range(low, high + 1)
+               for m in protocol.database.messages)
+
+
 def emulator_bucket(message, protocol):
     """
     Return where the emulator (valve node 1, regulator 15) must count a received frame.
@@ -228,8 +237,9 @@ def bridge_bucket(message, protocol):
     """
     Return where ``BridgeCore.on_frame`` must count a received frame.
 
-    From its documented causes: ``error_frame``; ``remote_frame``; ``unknown_id``
-    (extended, or not a frame of node 1 or 15); ``wrong_length``; ``bad_crc``; otherwise
+    From its documented causes: ``error_frame``; ``remote_frame``; ``other_node`` (a DBC
+    frame of another node id); ``unknown_id`` (extended, or no DBC frame); ``wrong_length``;
+    ``bad_crc``; otherwise
     ``crc_ok`` (then ``initial``, ``sync``, ``repeated``, ``wrong_sequence``,
     ``out_of_range``, ``decode_error``, ``not_newer``, or accepted as valid).
     """
@@ -239,7 +249,7 @@ def bridge_bucket(message, protocol):
         return 'remote_frame'
     stream = None if message.is_extended_id else _stream_of(protocol, message.arbitration_id)
     if stream is None:
-        return 'unknown_id'
+        return 'other_node' if _other_node(protocol, message) else 'unknown_id'
     if len(message.data) != protocol.database.get_message_by_name(stream[0]).length:
         return 'wrong_length'
     return 'crc_ok' if _crc_ok(protocol, stream[0], stream[1], bytes(message.data)) \

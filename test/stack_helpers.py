@@ -1,17 +1,97 @@
 """
-The checker process of ``test_stack_processes``, run as a script.
+The stack across processes: its harness, and the checker process, run as a script.
 
-A ROS node in the test's namespace that drives the controller and prints one JSON line
-(see :func:`checker_main`); its waits and calls are those of
-:mod:`poppet_valve_ros.testing.rig`. Imports no rclpy at module level.
+:func:`write_params` and :class:`Processes` start and stop the processes of one run (logs
+in the test's tmp dir) for ``test_stack_processes`` and ``test_multi_valve_processes``.
+The checker is a ROS node in the test's network namespace (and in a valve's ROS namespace,
+``--ros-args -r __ns:=/valve2``) that drives the controller and prints one JSON line (see
+:func:`checker_main`); its waits and calls are those of :mod:`poppet_valve_ros.testing.rig`.
+Imports no rclpy at module level.
 """
 
 import json
+import signal
+import subprocess
 import sys
 import time
 
+from poppet_valve_ros.launcher import ros_environment
+from poppet_valve_ros.launcher import spawn_ros_process
 from poppet_valve_ros.testing.rig import call_client
 from poppet_valve_ros.testing.rig import spin_until
+from poppet_valve_ros.testing.rig import stop_process
+
+
+# -- the harness ---------------------------------------------------------------------------
+
+def write_params(tmp_path, nodes, namespace=''):
+    """
+    Write one parameter file per node; return ``{node: path}``.
+
+    ``nodes`` maps a node name to its parameters; each file is keyed by the node's fully
+    qualified name in ``namespace`` (``/valve2/can_bridge``), or by the plain name.
+    """
+    paths = {}
+    for node, params in nodes.items():
+        key = '/%s/%s' % (namespace, node) if namespace else node
+        lines = ['%s:' % key, '  ros__parameters:']
+        lines += ['    %s: %s' % (k, json.dumps(v)) for k, v in params.items()]
+        paths[node] = str(tmp_path / ('%s%s.yaml' % (namespace + '_' if namespace else '',
+                                                     node)))
+        with open(paths[node], 'w') as handle:
+            handle.write('\n'.join(lines) + '\n')
+    return paths
+
+
+class Processes:
+    """Start and stop the processes of one run, logs in the tmp dir."""
+
+    def __init__(self, tmp_path, netns, check_timeout):
+        self.tmp_path, self.netns, self.env = tmp_path, netns, ros_environment()
+        self.check_timeout = check_timeout
+        self.procs = {}
+
+    def start(self, name, cmd, ros=True, **kwargs):
+        log = open(self.tmp_path / ('%s.log' % name), 'a')
+        kwargs.setdefault('stdout', log)
+        kwargs.setdefault('stderr', subprocess.STDOUT if kwargs['stdout'] is log else log)
+        if ros:
+            proc = spawn_ros_process(cmd, self.env, netns=self.netns, **kwargs)
+        elif self.netns is not None:
+            proc = self.netns.popen(cmd, **kwargs)
+        else:
+            proc = subprocess.Popen(cmd, **kwargs)
+        log.close()
+        self.procs[name] = proc
+        return proc
+
+    def checker(self, *args, stream=False, name='checker', namespace=''):
+        cmd = [sys.executable, __file__] + list(args)
+        if namespace:
+            cmd += ['--ros-args', '-r', '__ns:=/' + namespace]
+        proc = self.start(name, cmd, stdout=subprocess.PIPE, text=True)
+        if stream:
+            return proc
+        out, _ = proc.communicate(timeout=self.check_timeout)
+        return self.result(proc, out)
+
+    def result(self, proc, out):
+        lines = [line for line in out.splitlines() if line.startswith('RESULT ')]
+        assert proc.returncode == 0 and lines, 'checker failed (%s):\n%s\n%s' % (
+            proc.returncode, out, self.logs())
+        return json.loads(lines[-1][len('RESULT '):])
+
+    def logs(self):
+        text = []
+        for path in sorted(self.tmp_path.glob('*.log')):
+            text.append('--- %s\n%s' % (path.name, path.read_text()[-3000:]))
+        return '\n'.join(text)
+
+    def stop_all(self):
+        for name, proc in reversed(list(self.procs.items())):
+            stop_process(proc, signal.SIGTERM if name.startswith('valve_sim')
+                         else signal.SIGINT)
+
 
 #: Longest wait of the checker's ``--reset-fault`` for the controller to leave a trial [s].
 MODE_TIMEOUT = 30.0
@@ -76,6 +156,8 @@ class _Checker:
 
     def _on_diag(self, msg):
         for status in msg.status:
+            if not status.hardware_id.startswith('valve %d ' % self.args.node_id):
+                continue    # another valve's bridge on the same bus
             for kv in status.values:
                 self.diag_values[kv.key] = kv.value
                 if kv.key == 'valve/firmware state':
@@ -146,7 +228,8 @@ class _Checker:
         response = self.call(self.start, trigger.Request())
         assert response.success, response.message
         if not self.spin_until(lambda: len(self.rmse_mm) > n, timeout):
-            raise TimeoutError('no trial RMSE within %g s' % timeout)
+            raise TimeoutError('no trial RMSE within %g s; controller/mode %r, the bridge\'s '
+                               '/diagnostics: %s' % (timeout, self.mode, self.diag_values))
         return self.rmse_mm[-1]
 
     def learn(self, trials):
@@ -234,7 +317,9 @@ def checker_main(argv=None):
     """
     Run the checker: ``learn`` trials, ``watchdog`` (mid-trial kill) or ``resume``.
 
-    ``learn N``: enable, set the supply, N trials, print ``{"rmse_mm": [...]}``.
+    ``learn N``: enable, set the supply, N trials, print ``{"rmse_mm": [...],
+    "table_rows": [...], "diagnostics": {...}}`` (the controller's table, the last
+    /diagnostics of the bridge of ``--node-id``).
     ``watchdog``: enable, set the supply, open a sniffing bus, start a trial, print
     ``MIDTRIAL <epoch>`` once the poppet's step shows on the bus, then sniff the bus for the
     watchdog trip (the test kills the controller or the bridge meanwhile) and print the
@@ -257,6 +342,11 @@ def checker_main(argv=None):
                         help='call controller/reset_fault before controller/enable')
     parser.add_argument('--diag-timeout', type=float, default=3.0,
                         help='longest wait for /diagnostics to report SAFE [s]')
+    parser.add_argument('--node-id', type=int, default=1,
+                        help='valve whose bridge diagnostics count (1)')
+    if argv is None:
+        from rclpy.utilities import remove_ros_args
+        argv = remove_ros_args(sys.argv)[1:]
     args = parser.parse_args(argv)
     checker = _Checker(args)
     try:
@@ -264,6 +354,9 @@ def checker_main(argv=None):
         result = {}
         if args.action == 'learn':
             result['rmse_mm'] = checker.learn(args.trials)
+            result['table_rows'] = checker.table_rows()
+            checker.spin_until(lambda: False, 0.3)   # a fresh /diagnostics of its bridge
+            result['diagnostics'] = checker.diag_values
         elif args.action == 'watchdog':
             import can
             _, trigger, _, _ = checker._types

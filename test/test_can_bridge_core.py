@@ -157,6 +157,29 @@ def test_core_republishes_a_resent_unanswered_sample_under_its_stamp():
     assert core.rx_rejected['not_newer'] == 2
 
 
+def test_core_answers_again_a_sample_whose_command_was_lost():
+    # Answered, but the command never reached the firmware (a datagram bus dropped it): the
+    # firmware keeps re-sending the tick. The command deadline (10 ms) after the command
+    # the bridge republishes it under its stamp and takes one more answer to it; a second
+    # one is superseded again.
+    core, peer = _core(command_deadline=0.01)
+    _feed(core, peer.encode_state(1e-4, 0.1, 5), 0.0, 1)                # INITIAL
+    sample = _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.001, 2)
+    core.command(sample.stamp_ns, 0.5, 0.002)                           # answered, lost
+    assert _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.011, 3) is None  # on its way?
+    again = _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.025, 3)      # still waiting
+    assert isinstance(again, ValveSample) and again.stamp_ns == sample.stamp_ns
+    assert core.reanswered_samples == 1 and core.resent_samples == 1
+    arbitration_id, data, tick, _ = core.command(again.stamp_ns, 0.5, 0.026)
+    assert tick == 6 and peer.decode(arbitration_id, data).tick == 6
+    with pytest.raises(CommandRejected) as info:
+        core.command(again.stamp_ns, 0.5, 0.027)                        # once only
+    assert info.value.cause == 'superseded'
+    assert core.diagnostics(0.03)['valve']['re-answered samples'] == 1
+    # The next tick goes on as usual.
+    assert _feed(core, peer.encode_state(2e-4, 0.1, 7), 0.03, 4).tick == 7
+
+
 def test_core_reboot_accepts_restarted_ticks():
     core, peer = _core()
     for k, tick in enumerate((1000, 1001)):

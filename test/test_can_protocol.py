@@ -279,6 +279,12 @@ def test_valves_sharing_a_bus_do_not_decode_each_others_frames():
     arbitration_id, data = two.encode_state(1e-3, 0.5, 7)
     with pytest.raises(FrameDecodeError) as info:
         one.decode(arbitration_id, data)
+    assert info.value.cause == 'other_node'
+    with pytest.raises(FrameDecodeError) as info:     # the same base at no node of the DBC
+        one.decode(arbitration_id & ~0x7F, data)
+    assert info.value.cause == 'unknown_id'
+    with pytest.raises(FrameDecodeError) as info:     # no base id of the DBC
+        one.decode(0x101, data)
     assert info.value.cause == 'unknown_id'
     # Both valves do see the shared regulator.
     arbitration_id, data = two.encode_supply_state(400_000.0, 401_325.0)

@@ -118,6 +118,33 @@ def test_table_file_atomic_and_loads_with_params_file(tmp_path, monkeypatch):
         rclpy.try_shutdown()
 
 
+def test_table_file_of_a_namespaced_controller_loads_in_its_namespace(tmp_path):
+    """Several valves on one bus: each ilc saves under its controller's full name."""
+    path = str(tmp_path / 'learned.yaml')
+    rclpy.init()
+    try:
+        ilc = Ilc(namespace='valve2',
+                  parameter_overrides=[Parameter('table_file', value=path)])
+        ilc.trial_callback(_messages.pack_trial(_record(250_000.0)))
+        assert ilc.outcomes[-1].action == 'updated'
+        rows = ilc.learner.table.rows
+        ilc.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    with open(path) as stream:
+        assert stream.readline().strip() == "'/valve2/controller':"
+    assert np.array_equal(read_table_file(path, '/valve2/controller').rows, rows)
+    rclpy.init(args=['--ros-args', '--params-file', path])
+    try:
+        mine, other = Controller(namespace='valve2'), Controller(namespace='valve1')
+        assert np.array_equal(mine.loop.table.rows, rows) and np.any(rows != 0.0)
+        assert not np.any(other.loop.table.rows)     # not valve1's table
+        mine.destroy_node()
+        other.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
 @pytest.mark.slow
 def test_ilc_through_ros_follows_offline_curve(ros, tmp_path):
     iterations, p_mpa = 5, 0.25

@@ -140,24 +140,48 @@ def test_netns_has_only_loopback_with_multicast(netns):
 
 
 @pytest.mark.netns
-def test_netns_has_a_dev_shm_of_its_own():
-    """What a process leaves in /dev/shm inside (Fast DDS ports) stays there and goes."""
-    reason = NetNamespace.unavailable_reason()
-    if reason is not None:
-        pytest.skip('cannot make a private network namespace: %s' % reason)
-    name = 'poppet_valve_probe_%d' % os.getpid()
-    with NetNamespace() as ns:
-        inside = ns.run(['sh', '-c', 'touch /dev/shm/%s && ls -A /dev/shm' % name],
-                        capture_output=True, text=True, timeout=PROCESS_TIMEOUT, check=True)
-        assert inside.stdout.split() == [name]   # a fresh tmpfs: nothing of the host
-        assert not os.path.exists('/dev/shm/' + name)
-        again = ns.run(['ls', '-A', '/dev/shm'], capture_output=True, text=True,
-                       timeout=PROCESS_TIMEOUT, check=True)
-        assert again.stdout.split() == [name]   # one /dev/shm for the whole namespace
-    with NetNamespace() as ns:
-        fresh = ns.run(['ls', '-A', '/dev/shm'], capture_output=True, text=True,
-                       timeout=PROCESS_TIMEOUT, check=True)
-        assert fresh.stdout.split() == []
+def test_netns_has_no_shared_memory_and_ros_talks_over_udp(netns):
+    """Nothing of a killed process can stay in /dev/shm: Fast DDS can map none inside."""
+    inside = netns.run(['sh', '-c', 'ls -A /dev/shm; touch /dev/shm/x 2>&1; echo rc=$?'],
+                       capture_output=True, text=True, timeout=PROCESS_TIMEOUT)
+    assert inside.stdout.split()[-1] == 'rc=1' and 'Read-only' in inside.stdout
+    assert inside.stdout.split()[0].startswith('touch:')      # nothing listed: empty
+    env = ros_environment(domain_id=launcher.default_domain_id() % 100 + 1)
+    procs = [spawn_ros_process([sys.executable, '-c', _SHM_PROBE, name], env, netns=netns,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for name in ('a', 'b')]
+    results = [proc.communicate(timeout=PROCESS_TIMEOUT) for proc in procs]
+    assert [proc.returncode for proc in procs] == [0, 0], results
+    for out, err in results:
+        result = json.loads(out.splitlines()[-1])
+        assert result['heard'] >= 3, 'the two processes did not hear each other: %r' % results
+        assert result['shm'] == [], result
+        assert 'Unable to Register SHM Transport' in out + err  # Fast DDS says so, then UDP
+
+
+# Publishes on 'shm_probe' until it hears its partner there, then prints the shared-memory
+# files it has mapped (Fast DDS's would be /dev/shm/fastrtps_*) as JSON.
+_SHM_PROBE = textwrap.dedent('''
+    import json, sys, time
+    import rclpy
+    from std_msgs.msg import String
+    rclpy.init()
+    node = rclpy.create_node('shm_probe_' + sys.argv[1])
+    heard = []
+    node.create_subscription(
+        String, 'shm_probe', lambda m: m.data != sys.argv[1] and heard.append(m.data), 10)
+    pub = node.create_publisher(String, 'shm_probe', 10)
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline and len(heard) < 3:
+        pub.publish(String(data=sys.argv[1]))
+        rclpy.spin_once(node, timeout_sec=0.05)
+    for _ in range(20):   # keep talking a moment: the partner may hear us later
+        pub.publish(String(data=sys.argv[1]))
+        rclpy.spin_once(node, timeout_sec=0.05)
+    with open('/proc/self/maps') as maps:
+        shm = sorted({line.split()[-1] for line in maps if '/dev/shm/' in line})
+    print(json.dumps({'heard': len(heard), 'shm': shm}), flush=True)
+''')
 
 
 @pytest.mark.netns

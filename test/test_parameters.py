@@ -116,7 +116,7 @@ def test_config_file_matches_the_spec(node):
     path = os.path.join(CONFIG, file_name)
     with open(path, encoding='utf-8') as stream:
         text = stream.read()
-    values = _flatten(yaml.safe_load(text)[node]['ros__parameters'])
+    values = _flatten(yaml.safe_load(text)['/**/' + node]['ros__parameters'])
     unknown = spec.unknown_reason(values, node)
     assert unknown is None, unknown
     for name, value in values.items():
@@ -163,7 +163,7 @@ def test_unknown_key_in_params_file_refused(tmp_path, node, typo, meant):
     with open(os.path.join(CONFIG, SPECS[node][1]), encoding='utf-8') as stream:
         content = yaml.safe_load(stream)
     tree, *parents = typo.split('.')[::-1]
-    branch = content[node]['ros__parameters']
+    branch = content['/**/' + node]['ros__parameters']
     for part in reversed(parents):
         branch = branch.setdefault(part, {})
     branch[tree] = 5.0

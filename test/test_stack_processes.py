@@ -26,19 +26,14 @@ table: its first trial has the learned RMSE.
 """
 
 import collections
-import json
 import os
 import re
 import shutil
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
 from poppet_valve_ros.controllers.table_file import read_table_file
-from poppet_valve_ros.launcher import ros_environment
-from poppet_valve_ros.launcher import spawn_ros_process
 from poppet_valve_ros.references import PAPER_REFERENCE
 from poppet_valve_ros.testing.rig import read_line
 from poppet_valve_ros.testing.rig import script
@@ -65,6 +60,11 @@ WATCHDOG_S = 0.5
 VALVE_LOST_TIMEOUT_S = 3.0
 #: Allowance beyond the watchdog for scheduling on a loaded 2-core machine [s].
 WATCHDOG_MARGIN_S = 0.1
+#: Nice value change of valve_sim. It stands in for a valve, which runs its watchdog on a
+#: processor of its own; among five busy processes on 2 cores at the default priority it was
+#: starved for up to 0.3 s at the moment of a kill (trip 0.63 and 0.80 s after the last
+#: command, watchdog 0.5 s, with a second test run loading the machine).
+VALVE_SIM_NICE = -10
 #: Longest checker run [s].
 CHECK_TIMEOUT = 120.0
 #: Times the controller, then the bridge, is killed mid-trial and restarted (reliability case 7).
@@ -75,69 +75,17 @@ TICKS_AFTER_STEP = round((PAPER_REFERENCE['duration'] - PAPER_REFERENCE['delay']
 
 
 def _write_params(tmp_path, interface, channel):
-    files = {
-        'can_bridge.yaml': ('can_bridge', {
+    return stack_helpers.write_params(tmp_path, {
+        'can_bridge': {
             'can_interface': interface, 'can_channel': channel, 'tick_rate': RATE,
             'command_deadline': 1.0, 'diagnostics_period': 0.1,
-            'valve_lost_timeout': VALVE_LOST_TIMEOUT_S}),
-        'controller.yaml': ('controller', {'sample_rate_hz': RATE}),
-        'ilc.yaml': ('ilc', {'table_file': str(tmp_path / 'learned.yaml'),
-                             'patience': TRIALS + 2}),
-    }
-    paths = {}
-    for name, (node, params) in files.items():
-        lines = ['%s:' % node, '  ros__parameters:']
-        lines += ['    %s: %s' % (k, json.dumps(v)) for k, v in params.items()]
-        paths[node] = str(tmp_path / name)
-        with open(paths[node], 'w') as handle:
-            handle.write('\n'.join(lines) + '\n')
-    return paths
+            'valve_lost_timeout': VALVE_LOST_TIMEOUT_S},
+        'controller': {'sample_rate_hz': RATE},
+        'ilc': {'table_file': str(tmp_path / 'learned.yaml'), 'patience': TRIALS + 2}})
 
 
-class _Processes:
-    """Start and stop the processes of one run, logs in the tmp dir."""
-
-    def __init__(self, tmp_path, netns):
-        self.tmp_path, self.netns, self.env = tmp_path, netns, ros_environment()
-        self.procs = {}
-
-    def start(self, name, cmd, ros=True, **kwargs):
-        log = open(self.tmp_path / ('%s.log' % name), 'a')
-        kwargs.setdefault('stdout', log)
-        kwargs.setdefault('stderr', subprocess.STDOUT if kwargs['stdout'] is log else log)
-        if ros:
-            proc = spawn_ros_process(cmd, self.env, netns=self.netns, **kwargs)
-        elif self.netns is not None:
-            proc = self.netns.popen(cmd, **kwargs)
-        else:
-            proc = subprocess.Popen(cmd, **kwargs)
-        log.close()
-        self.procs[name] = proc
-        return proc
-
-    def checker(self, *args, stream=False):
-        cmd = [sys.executable, stack_helpers.__file__] + list(args)
-        proc = self.start('checker', cmd, stdout=subprocess.PIPE, text=True)
-        if stream:
-            return proc
-        out, _ = proc.communicate(timeout=CHECK_TIMEOUT)
-        return self.result(proc, out)
-
-    def result(self, proc, out):
-        lines = [line for line in out.splitlines() if line.startswith('RESULT ')]
-        assert proc.returncode == 0 and lines, 'checker failed (%s):\n%s\n%s' % (
-            proc.returncode, out, self.logs())
-        return json.loads(lines[-1][len('RESULT '):])
-
-    def logs(self):
-        text = []
-        for path in sorted(self.tmp_path.glob('*.log')):
-            text.append('--- %s\n%s' % (path.name, path.read_text()[-3000:]))
-        return '\n'.join(text)
-
-    def stop_all(self):
-        for name, proc in reversed(list(self.procs.items())):
-            stop_process(proc, signal.SIGTERM if name == 'valve_sim' else signal.SIGINT)
+def _Processes(tmp_path, netns):
+    return stack_helpers.Processes(tmp_path, netns, CHECK_TIMEOUT)
 
 
 def _kill_mid_trial(p, victim, checker_args):
@@ -233,7 +181,8 @@ def _stack(tmp_path, netns, interface, channel, reliability_figure):
         p.start('valve_sim', [script('valve_sim'), '--interface', interface, '--channel',
                               channel, '--rate', str(RATE), '--seed', '5', '--supply-pa',
                               str(SUPPLY_PA), '--watchdog', str(WATCHDOG_S),
-                              '--status-period', '1'], ros=False)
+                              '--status-period', '1', '--nice', str(VALVE_SIM_NICE)],
+                ros=False)
         p.start('can_bridge', [script('can_bridge'), '--ros-args', '--params-file',
                                params['can_bridge']])
         p.start('controller', [script('controller'), '--ros-args', '--params-file',

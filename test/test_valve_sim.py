@@ -8,7 +8,10 @@ same channel. Figures (times, counts) are printed; run with ``-s`` to see them.
 
 import contextlib
 import itertools
+import os
 import random
+import subprocess
+import sys
 import threading
 import time
 
@@ -455,3 +458,23 @@ def test_cli_help_and_bad_arguments(capsys):
     assert 'usage: valve_sim' in capsys.readouterr().out
     assert valve_sim.main(['--interface', 'virtual', '--channel', 'x', '--rate', '0']) == 2
     assert 'rate_hz' in capsys.readouterr().err
+
+
+def test_nice_option_changes_the_priority():
+    code = ('import os, sys; from poppet_valve_ros.firmware import valve_sim; '
+            'before = os.nice(0); valve_sim._renice(int(sys.argv[1])); '
+            'print(os.nice(0) - before)')
+    done = subprocess.run([sys.executable, '-c', code, '3'], capture_output=True, text=True,
+                          timeout=60, check=True)
+    assert done.stdout.strip() == '3' and 'nice value now' in done.stderr
+    assert valve_sim.build_parser().parse_args(
+        ['--interface', 'virtual', '--channel', 'x', '--nice', '-10']).nice == -10
+
+
+def test_nice_refused_is_said_and_not_fatal(monkeypatch, capsys):
+    def refuse(increment):
+        raise PermissionError(1, 'Operation not permitted')
+
+    monkeypatch.setattr(os, 'nice', refuse)
+    valve_sim._renice(-5)
+    assert 'nice -5 refused' in capsys.readouterr().err

@@ -280,6 +280,11 @@ class BridgeCore:
         # An explicit ENABLE after a watchdog trip: re-arm DISABLE until the trip clears.
         self._rearming = False
         self._answered_tick = None      # (boot generation, tick) of the newest command sent
+        self._reanswer = None           # (generation, tick) whose command was lost: answer again
+        self._answered_at = 0.0         # monotonic time the newest command was sent [s]
+        #: Answered samples re-sent because the firmware still waited for them
+        #: ``command_deadline`` after the command (it was lost), each answered once more.
+        self.reanswered_samples = 0
         self._generation = 0            # + 1 at each valve reboot (reader thread)
         self._state_tick = None
         self._pressure_tick = None
@@ -403,15 +408,27 @@ class BridgeCore:
         (any answer to it still on its way would be refused as late), the sample goes out
         again under its first stamp with a fresh receive time, so the controller answers it
         again (a repeated stamp: the same command) and a command in time is sent. Returns
-        None (no re-send: ``not_newer``) if the tick was answered, is not the newest
-        sample's, or its first copy is younger than the deadline.
+        None (no re-send: ``not_newer``) if the tick is not the newest sample's or its first
+        copy is younger than the deadline. A tick already answered is re-sent too once its
+        command went out more than ``command_deadline`` before (an answer that old is
+        useless anyway): that command was lost, and the controller's new answer may go out
+        (:attr:`reanswered_samples`). A command that was only slow then arrives twice; the
+        firmware refuses the second as stale (counted), which costs nothing.
         """
-        answered = self._answered_tick
-        if answered is not None and answered == (self._generation, frame.tick):
-            return None
-        stamp = self.stamps.refresh(frame.tick, now, self.command_deadline)
+        key = (self._generation, frame.tick)
+        answered = self._answered_tick is not None and self._answered_tick == key
+        if answered and now - self._answered_at <= self.command_deadline:
+            return None             # the command may still be on its way
+        stamp = self.stamps.refresh(frame.tick, now,
+                                    0.0 if answered else self.command_deadline)
         if stamp is None:
             return None
+        if answered:
+            # Answered, yet the firmware still waits for it: the command was lost on its
+            # way (a datagram bus drops frames under load, a receiver can overrun). Without
+            # a new answer the lockstep loop would stall for good.
+            self._reanswer = key
+            self.reanswered_samples += 1
         self.resent_samples += 1
         self.last_state = frame
         return ValveSample(stamp, frame.tick, frame.position_m, self.velocity.value,
@@ -554,8 +571,10 @@ class BridgeCore:
         answered = self._answered_tick
         if answered is not None and answered[0] == generation and \
                 tick_delta(tick, answered[1]) <= 0:
-            raise CommandRejected('superseded', 'tick %d already answered (newest answered '
-                                  '%d)' % (tick, answered[1]))
+            if self._reanswer != (generation, tick):
+                raise CommandRejected('superseded', 'tick %d already answered (newest '
+                                      'answered %d)' % (tick, answered[1]))
+            self._reanswer = None       # the one answer again that a lost command needs
         mode = self.mode
         if self._pending_mode is not None:
             mode, current_a = self._pending_mode, 0.0
@@ -566,6 +585,7 @@ class BridgeCore:
                                   else 'not_finite', str(exc)) from None
         self._pending_mode = None
         self._answered_tick = (generation, tick)
+        self._answered_at = now
         self.command_gaps.tick(now)
         return arbitration_id, data, tick, age
 
@@ -690,6 +710,7 @@ class BridgeCore:
         valve['lost samples'] = self.lost_samples
         valve['skipped samples'] = self.skipped_samples
         valve['resent samples'] = self.resent_samples
+        valve['re-answered samples'] = self.reanswered_samples
         valve['tick resyncs'] = self.tick_resyncs
         emcy = self.last_emergency.get(self.config.node_id)
         if emcy is not None:

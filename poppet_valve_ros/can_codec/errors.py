@@ -4,15 +4,17 @@ from poppet_valve_ros.errors import ValveCommError
 
 #: Causes of :class:`FrameDecodeError`, in the order the receive path checks them.
 #: ``unknown_id``: the identifier is not one of the frames of the nodes served (or it is an
-#: extended identifier); ``wrong_length``: the data length differs from the DBC message
-#: length; ``bad_crc``: the E2E CRC does not match (E2E status WRONG_CRC); ``decode_error``:
+#: extended identifier); ``other_node``: it is a DBC frame of a node id not served (another
+#: valve or regulator on a shared bus: counted, never used); ``wrong_length``: the data
+#: length differs from the DBC message length; ``bad_crc``: the E2E CRC does not match (E2E
+#: status WRONG_CRC); ``decode_error``:
 #: the data is not bytes-like or cantools cannot decode it; ``out_of_range``: a signal lies
 #: outside its DBC [min, max] or an enum signal has a value missing from its VAL_ table.
 #: Only :meth:`~poppet_valve_ros.can_codec.protocol.ValveProtocol.receive` (stateful) adds
 #: ``initial``, ``sync``, ``repeated`` and ``wrong_sequence`` (the E2E statuses of the same
 #: names, see :mod:`poppet_valve_ros.can_codec.e2e`).
-DECODE_CAUSES = ('unknown_id', 'wrong_length', 'bad_crc', 'decode_error', 'out_of_range',
-                 'initial', 'sync', 'repeated', 'wrong_sequence')
+DECODE_CAUSES = ('unknown_id', 'other_node', 'wrong_length', 'bad_crc', 'decode_error',
+                 'out_of_range', 'initial', 'sync', 'repeated', 'wrong_sequence')
 
 #: Causes of :class:`FrameEncodeError`. ``out_of_range``: a value outside its DBC
 #: [min, max] (values are never clipped); ``bad_value``: wrong type, NaN or infinite, or a

@@ -148,6 +148,11 @@ class ValveProtocol:
                 stream = _Stream(spec, nodes[kind], checker)
                 self._rx[stream.arbitration_id] = stream
                 self._tx[(spec.name, stream.node_id)] = stream
+        # Frames of the DBC at node ids this object does not serve: other nodes of a shared
+        # bus, told apart from identifiers that are no frame at all.
+        self._other_ids = frozenset(
+            spec.message.frame_id + node for spec in self._definition.specs.values()
+            for node in range(low, high + 1)) - set(self._rx)
 
     # -- description -------------------------------------------------------------------
 
@@ -421,7 +426,7 @@ class ValveProtocol:
         ------
         poppet_valve_ros.can_codec.errors.FrameDecodeError
             The only exception raised, whatever the input; ``cause`` is one of
-            ``unknown_id``, ``wrong_length``, ``bad_crc``, ``decode_error``,
+            ``unknown_id``, ``other_node``, ``wrong_length``, ``bad_crc``, ``decode_error``,
             ``out_of_range`` (see :data:`~poppet_valve_ros.can_codec.errors.DECODE_CAUSES`).
 
         """
@@ -494,6 +499,11 @@ class ValveProtocol:
         stream = None
         if not is_extended_id and isinstance(arbitration_id, numbers.Integral):
             stream = self._rx.get(arbitration_id)
+        if stream is None and not is_extended_id and arbitration_id in self._other_ids:
+            raise FrameDecodeError('other_node', 'identifier %#x is a frame of another node '
+                                   '(served: %s)' % (arbitration_id, sorted(
+                                       {s.node_id for s in self._rx.values()})),
+                                   arbitration_id=arbitration_id)
         if stream is None:
             raise FrameDecodeError('unknown_id', 'identifier %r%s is not a frame of node(s) %s'
                                    % (arbitration_id, ' (extended)' if is_extended_id else '',

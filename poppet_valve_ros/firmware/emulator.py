@@ -412,6 +412,8 @@ class ValveFirmware:
         """
         Return a one-line summary: tick, state, frames, rejects by cause, bus errors.
 
+        ``ignored`` counts the frames not for it: extended ids, other nodes', its own.
+
         Returns
         -------
         str
@@ -427,11 +429,12 @@ class ValveFirmware:
         stats = self.stats
         gaps = self.command_gaps.summary()
         return ('valve_sim node %d %s: tick %d state %s fault %s wd_trips %d rx %d valid %d '
-                'rejects {%s} tx %d tx_err %d resends %d overruns %d command_gaps %d max_ms '
-                '%s p999_ms %s over_100ms %d'
+                'ignored %d rejects {%s} tx %d tx_err %d resends %d overruns %d command_gaps '
+                '%d max_ms %s p999_ms %s over_100ms %d'
                 % (self.config.node_id, self.config.mode, self.tick, self.state.name,
                    getattr(self.fault_code, 'name', self.fault_code), self.watchdog_trips,
-                   stats['rx_frames'], stats['rx_valid'], text, stats['tx_frames'],
+                   stats['rx_frames'], stats['rx_valid'], stats['rx_ignored'], text,
+                   stats['tx_frames'],
                    stats['tx_errors'] + stats['rx_bus_errors'], stats['resends'],
                    stats['overruns'], gaps['count'], gaps['max_ms'], gaps['p999_ms'],
                    gaps['over_100ms']))

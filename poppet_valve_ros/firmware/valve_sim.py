@@ -10,6 +10,7 @@ the bus down and prints a one-line status to stderr every few seconds. Examples:
 """
 
 import argparse
+import os
 import signal
 import sys
 
@@ -91,7 +92,25 @@ def build_parser():
     parser.add_argument('--fd', action='store_true', help='open the bus with fd=True')
     parser.add_argument('--status-period', type=float, default=STATUS_PERIOD_S,
                         help='period of the status line on stderr [s] (%g)' % STATUS_PERIOD_S)
+    parser.add_argument('--nice', type=int, default=0,
+                        help='add this to the process\'s nice value (-20..19; below 0 needs '
+                             'root or CAP_SYS_NICE): a real valve runs on a processor of its '
+                             'own, and on a busy host a negative value keeps the emulated '
+                             'firmware on time (its watchdog, its heartbeat) (0)')
     return parser
+
+
+def _renice(increment):
+    """Change the nice value; say so (or why not) on stderr, never fail."""
+    if increment == 0:
+        return
+    try:
+        value = os.nice(increment)
+    except OSError as exc:
+        print('valve_sim: nice %+d refused (%s); running at the inherited priority'
+              % (increment, exc), file=sys.stderr, flush=True)
+    else:
+        print('valve_sim: nice value now %d' % value, file=sys.stderr, flush=True)
 
 
 def _print_status(firmware):
@@ -115,6 +134,7 @@ def main(argv=None):
 
     """
     args = build_parser().parse_args(argv)
+    _renice(args.nice)
     try:
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
         config = FirmwareConfig(

@@ -20,8 +20,10 @@ at run time is learned for with its new gains from its next trial on; one law is
 Whenever the table changed, the node sets it on itself (``table.*`` parameters), pushes it
 to the controller with one atomic ``set_parameters_atomically`` call through its
 parameter service (asynchronous: the executor never blocks) and saves it atomically as a
-``<controller_node>: ros__parameters:`` file (``table_file``) that
-``controller --ros-args --params-file`` loads. Topics and parameters: ``doc/nodes.md``.
+``'/<namespace>/<controller_node>': ros__parameters:`` file (``table_file``) that
+``controller --ros-args --params-file`` loads: keyed by the controller's fully qualified
+name, so a controller in a namespace (several valves on one bus) finds its table too.
+Topics and parameters: ``doc/nodes.md``.
 """
 
 import inspect
@@ -115,11 +117,28 @@ class Ilc(Node):
         self._own_change = False
         PARAMETERS.attach(self, self.values, check=self._parameters_callback)
         self._controller = AsyncParameterClient(self, v['controller_node'])
+        #: Key of the controller in the table file: its fully qualified name.
+        name = v['controller_node']
+        self.table_key = name if name.startswith('/') else \
+            self.get_namespace().rstrip('/') + '/' + name
         self.create_subscription(Float64MultiArray, 'controller/trial', self.trial_callback,
                                  qos_depth)
         # The first log call of a process costs ~100 ms (_logging): paid here, at start.
         self.get_logger().info(f'learning the table of {v["controller_node"]} '
                                f'({len(v["table.pressures_pa"])} rows)')
+
+    def _file_key(self, path):
+        """Return the key of the table in a file: the fully qualified name, or the bare one."""
+        import yaml
+        try:
+            with open(path, encoding='utf-8') as stream:
+                content = yaml.safe_load(stream)
+        except (OSError, yaml.YAMLError):
+            return self.table_key   # read_table_file says what is wrong with it
+        bare = self.values['controller_node']
+        if isinstance(content, dict) and self.table_key not in content and bare in content:
+            return bare         # a file written under the relative name
+        return self.table_key
 
     @staticmethod
     def _check_table(v):
@@ -166,7 +185,7 @@ class Ilc(Node):
             v['table.sample_rate_hz']
         table = None
         if not rows and path and os.path.exists(path):
-            table = read_table_file(path, v['controller_node'], v['current_limit'])
+            table = read_table_file(path, self._file_key(path), v['current_limit'])
             self.get_logger().info(f'resuming from the learned table {path}')
         if table is None:
             table = table_from_parameters(pressures, rows, rows_rate if rows else rate,
@@ -230,7 +249,7 @@ class Ilc(Node):
         path = self.values['table_file']
         if path:
             try:
-                write_table_file(path, table, self.values['controller_node'])
+                write_table_file(path, table, self.table_key)
             except OSError as exc:  # keep learning; the last good file stays as it was
                 self.save_failures += 1
                 self.get_logger().error(f'table not saved to {path}: {exc} (the last good '

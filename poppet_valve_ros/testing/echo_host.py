@@ -196,7 +196,7 @@ class EchoHost:
             frame = self.protocol.receive(message.arbitration_id, message.data,
                                           time.monotonic(), is_extended_id=message.is_extended_id)
         except FrameDecodeError as exc:
-            if exc.cause != 'unknown_id':
+            if exc.cause not in ('unknown_id', 'other_node'):
                 self.rejects[exc.cause] = self.rejects.get(exc.cause, 0) + 1
             return None
         if isinstance(frame, ValvePressure):
