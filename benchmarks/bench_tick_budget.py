@@ -45,6 +45,10 @@ from poppet_valve_ros import launcher
 os.environ.update({k: v for k, v in launcher.ros_environment().items()
                    if k in (launcher.DISCOVERY_RANGE_VAR, launcher.DOMAIN_ID_VAR)})
 
+from poppet_valve_ros.testing.rig import read_line  # noqa: E402
+
+#: Longest wait for the probe (or the embedded stack) to say it enabled the stack [s].
+PROBE_TIMEOUT = 120.0
 SCRIPTS = os.path.dirname(sys.executable)
 #: Multicast group of the udp_multicast bus inside the benchmark's namespace.
 GROUP = '239.74.163.3'
@@ -288,9 +292,11 @@ class FourProcessStack:
         self._probe = launcher.spawn_ros_process(
             [sys.executable, os.path.abspath(__file__), '--probe'], env=env, netns=ns,
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        if self._probe.stdout.readline().strip() != 'enabled':
+        try:    # Fast DDS may print first (no shared memory in the namespace)
+            read_line(self._probe, 'enabled', PROBE_TIMEOUT)
+        except TimeoutError:
             self.__exit__()
-            raise SystemExit('probe failed to enable the stack')
+            raise SystemExit('probe failed to enable the stack') from None
         return self
 
     def finish(self):
@@ -377,8 +383,10 @@ def run_embedded(seconds, rate, out_dir, spy=True):
                               '--rate', repr(float(rate))], stdout=subprocess.PIPE,
                              text=True, env=launcher.ros_environment())
     try:
-        if child.stdout.readline().strip() != 'enabled':
-            raise SystemExit('embedded stack failed to start')
+        try:
+            read_line(child, 'enabled', PROBE_TIMEOUT)
+        except TimeoutError:
+            raise SystemExit('embedded stack failed to start') from None
 
         def read():
             for line in child.stdout:

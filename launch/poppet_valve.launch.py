@@ -17,7 +17,8 @@ Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that fi
 (keyed ``/**/<node>``, so it applies in any namespace); the launch arguments override the
 bus (``can_interface``, ``can_channel``, ``node_id`` and ``supply_node_id`` of can_bridge)
 and the lockstep rate (valve_sim ``--rate``, can_bridge ``tick_rate``, controller
-``sample_rate_hz``). valve_sim is no ROS node: it runs as a plain process.
+``sample_rate_hz``); with several valves each ilc saves its table to
+``learned_table_valve<id>.yaml``. valve_sim is no ROS node: it runs as a plain process.
 """
 
 import os
@@ -86,7 +87,11 @@ def _valve_nodes(context, *args, **kwargs):
                  parameters=_params_files('controller')
                  + [{'sample_rate_hz': ParameterValue(rate, value_type=float)}]),
             Node(package=PACKAGE, executable='ilc', name='ilc', namespace=slot.namespace,
-                 output='screen', parameters=_params_files('ilc')),
+                 output='screen', parameters=_params_files('ilc') + (
+                     # One table file per valve: the files of two ilcs must not replace
+                     # each other.
+                     [{'table_file': 'learned_table_%s.yaml' % slot.namespace}]
+                     if slot.namespace else [])),
         ]
     return actions
 

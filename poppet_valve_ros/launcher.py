@@ -502,7 +502,7 @@ class NetNamespace:
         """Close the namespace; see :meth:`close`."""
         self.close()
 
-    def command(self, cmd):
+    def command(self, cmd, cwd=None):
         """
         Return a command line that runs `cmd` inside the namespace.
 
@@ -510,11 +510,14 @@ class NetNamespace:
         ----------
         cmd : sequence of str
             Command line.
+        cwd : str, optional
+            Working directory of `cmd`; ``None`` is this process's. (Entering a mount
+            namespace, nsenter would otherwise start it in ``/``.)
 
         Returns
         -------
         list of str
-            ``['nsenter', '-t', <holder pid>, '-n', '-m', '--', *cmd]``.
+            ``['nsenter', '-t', <holder pid>, '-n', '-m', '--wd=<cwd>', '--', *cmd]``.
 
         Raises
         ------
@@ -524,7 +527,9 @@ class NetNamespace:
         """
         if not self.is_open:
             raise RuntimeError('namespace is not open')
-        return ['nsenter', '-t', str(self.holder_pid), '-n', '-m', '--'] + list(cmd)
+        wd = os.path.abspath(os.getcwd() if cwd is None else cwd)
+        return ['nsenter', '-t', str(self.holder_pid), '-n', '-m', '--wd=' + wd,
+                '--'] + list(cmd)
 
     def popen(self, cmd, env=None, **popen_kwargs):
         """
@@ -554,7 +559,8 @@ class NetNamespace:
 
         """
         popen_kwargs.setdefault('start_new_session', True)
-        proc = subprocess.Popen(self.command(cmd), env=env, **popen_kwargs)
+        proc = subprocess.Popen(self.command(cmd, popen_kwargs.get('cwd')), env=env,
+                                **popen_kwargs)
         self._children.append(proc)
         return proc
 
@@ -583,7 +589,8 @@ class NetNamespace:
             If ``timeout`` passes first (the command is killed).
 
         """
-        return subprocess.run(self.command(cmd), env=env, **run_kwargs)
+        return subprocess.run(self.command(cmd, run_kwargs.get('cwd')), env=env,
+                              **run_kwargs)
 
     def processes(self):
         """

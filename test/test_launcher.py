@@ -185,6 +185,14 @@ _SHM_PROBE = textwrap.dedent('''
 
 
 @pytest.mark.netns
+def test_netns_processes_start_in_the_callers_working_directory(netns, tmp_path):
+    assert netns.run(['pwd'], capture_output=True, text=True, timeout=PROCESS_TIMEOUT,
+                     check=True).stdout.strip() == os.getcwd()
+    proc = netns.popen(['pwd'], cwd=str(tmp_path), stdout=subprocess.PIPE, text=True)
+    assert proc.communicate(timeout=PROCESS_TIMEOUT)[0].strip() == str(tmp_path)
+
+
+@pytest.mark.netns
 def test_netns_multicast_between_two_processes(netns):
     receiver = netns.popen([sys.executable, '-c', _MCAST_RECV, MCAST_GROUP, str(MCAST_PORT)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
