@@ -28,15 +28,12 @@ import argparse
 import json
 import random
 import statistics
-import threading
 import time
 
 import can
 from poppet_valve_ros.can_codec import bus_budget
 from poppet_valve_ros.can_codec import ValveProtocol
-from poppet_valve_ros.firmware.emulator import FirmwareConfig
-from poppet_valve_ros.firmware.emulator import ValveFirmware
-from poppet_valve_ros.testing.echo_host import EchoHost
+from poppet_valve_ros.testing.echo_host import emulated_valve
 from poppet_valve_ros.testing.echo_host import sine_policy
 
 #: Time a lockstep run or a transfer gets before the benchmark gives up [s].
@@ -72,16 +69,8 @@ def measure_host_loop(ticks, rate_hz):
 
     """
     channel = 'bench_bus_budget_loop'
-    fw_bus = can.Bus(interface='virtual', channel=channel)
-    host_bus = can.Bus(interface='virtual', channel=channel)
-    tap = can.Bus(interface='virtual', channel=channel)
-    try:
-        firmware = ValveFirmware(fw_bus, FirmwareConfig(seed=1, rate_hz=rate_hz))
-        thread = threading.Thread(target=firmware.run, daemon=True)
-        thread.start()
-        host = EchoHost(host_bus)
-        host.run_lockstep(20, sine_policy(0))          # warm up, sync the E2E streams
-        _drain(tap)
+    with emulated_valve(channel, rate_hz) as (host, _):
+        tap = can.Bus(interface='virtual', channel=channel)   # sees the frames from here on
         protocol = ValveProtocol(node_id=1)
         bits = {name: [] for name in TICK_IDS.values()}
         per_tick = {}
@@ -98,11 +87,7 @@ def measure_host_loop(ticks, rate_hz):
                 bits[name].append(frame_bits)
                 tick = protocol.decode(msg.arbitration_id, msg.data).tick
                 per_tick[tick] = per_tick.get(tick, 0) + frame_bits
-        firmware.stop()
-        thread.join()
-    finally:
-        for bus in (fw_bus, host_bus, tap):
-            bus.shutdown()
+        tap.shutdown()
     # A tick is complete when all three of its frames were seen (the first and last may
     # straddle a drain).
     full = sum(sorted(max(v) for v in bits.values()))

@@ -10,16 +10,12 @@ to show where the time goes. Run::
 """
 
 import argparse
-import threading
 import time
 
-import can
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
-from poppet_valve_ros.firmware.emulator import FirmwareConfig
-from poppet_valve_ros.firmware.emulator import ValveFirmware
-from poppet_valve_ros.testing.echo_host import EchoHost
+from poppet_valve_ros.testing.echo_host import emulated_valve
 from poppet_valve_ros.testing.echo_host import sine_policy
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 
@@ -86,23 +82,11 @@ def bench_lockstep(ticks, rate_hz):
         Ticks per wall-clock second, and the firmware's final status line.
 
     """
-    fw_bus = can.Bus(interface='virtual', channel='bench_valve_sim')
-    host_bus = can.Bus(interface='virtual', channel='bench_valve_sim')
-    try:
-        firmware = ValveFirmware(fw_bus, FirmwareConfig(seed=1, rate_hz=rate_hz))
-        thread = threading.Thread(target=firmware.run, daemon=True)
-        thread.start()
-        host = EchoHost(host_bus)
-        host.run_lockstep(20, sine_policy(0))          # warm up, sync the E2E streams
+    with emulated_valve('bench_valve_sim', rate_hz) as (host, firmware):
         start = time.perf_counter()
         trace = host.run_lockstep(ticks, sine_policy(0), timeout=120.0)
         elapsed = time.perf_counter() - start
-        firmware.stop()
-        thread.join()
-        return len(trace) / elapsed, firmware.status_line()
-    finally:
-        fw_bus.shutdown()
-        host_bus.shutdown()
+    return len(trace) / elapsed, firmware.status_line()
 
 
 def main(argv=None):

@@ -84,10 +84,6 @@ def _write_params(tmp_path, interface, channel):
         'ilc': {'table_file': str(tmp_path / 'learned.yaml'), 'patience': TRIALS + 2}})
 
 
-def _Processes(tmp_path, netns):
-    return stack_helpers.Processes(tmp_path, netns, CHECK_TIMEOUT)
-
-
 def _kill_mid_trial(p, victim, checker_args):
     """SIGKILL ``victim`` (a process of ``p``) in the middle of a trial; return the trip."""
     args = ['watchdog', '--reset-fault'] + list(checker_args)
@@ -174,7 +170,7 @@ def _judge_kills(interface, trips, reliability_figure):
 
 def _stack(tmp_path, netns, interface, channel, reliability_figure):
     params = _write_params(tmp_path, interface, channel)
-    p = _Processes(tmp_path, netns)
+    p = stack_helpers.Processes(tmp_path, netns, CHECK_TIMEOUT)
     checker_args = ('--supply-pa', str(SUPPLY_PA), '--interface', interface,
                     '--channel', channel)
     try:

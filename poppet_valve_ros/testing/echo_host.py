@@ -13,10 +13,12 @@ tests)::
 """
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
 import sys
+import threading
 import time
 
 import can
@@ -29,6 +31,8 @@ from poppet_valve_ros.can_codec import ValvePressure
 from poppet_valve_ros.can_codec import ValveProtocol
 from poppet_valve_ros.can_codec import ValveState
 from poppet_valve_ros.can_codec.protocol import DEFAULT_SUPPLY_NODE_ID
+from poppet_valve_ros.firmware.emulator import FirmwareConfig
+from poppet_valve_ros.firmware.emulator import ValveFirmware
 
 #: Amplitude of the default test current profile [A].
 PROFILE_AMPLITUDE_A = 0.03
@@ -280,6 +284,50 @@ class EchoHost:
             if stop_tick is not None and frame.tick >= stop_tick:
                 break
         return trace
+
+
+@contextlib.contextmanager
+def emulated_valve(channel, rate_hz, seed=1, warmup_ticks=20):
+    """
+    Yield an echo host in lockstep with the firmware emulator on a python-can virtual bus.
+
+    The emulator runs in a thread of this process; the host has answered ``warmup_ticks``
+    ticks (the E2E streams are in step) when the block starts. Both buses are shut down and
+    the emulator stopped when it ends.
+
+    Parameters
+    ----------
+    channel : str
+        Name of the ``virtual`` channel (open another bus on it to watch the frames).
+    rate_hz : float
+        Simulated tick rate [Hz].
+    seed : int, optional
+        Simulation seed.
+    warmup_ticks : int, optional
+        Ticks answered before the block starts.
+
+    Yields
+    ------
+    tuple of (EchoHost, ValveFirmware)
+        The host and the emulator.
+
+    """
+    fw_bus = can.Bus(interface='virtual', channel=channel)
+    host_bus = can.Bus(interface='virtual', channel=channel)
+    thread = None
+    try:
+        firmware = ValveFirmware(fw_bus, FirmwareConfig(seed=seed, rate_hz=rate_hz))
+        thread = threading.Thread(target=firmware.run, daemon=True)
+        thread.start()
+        host = EchoHost(host_bus)
+        host.run_lockstep(warmup_ticks, sine_policy(0))
+        yield host, firmware
+    finally:
+        if thread is not None:
+            firmware.stop()
+            thread.join()
+        fw_bus.shutdown()
+        host_bus.shutdown()
 
 
 def _lockstep_session(host, args, summary):
