@@ -9,12 +9,15 @@ included, :func:`poppet_valve_ros.can_codec.bus_budget.classic_frame_bits`):
    ``--rate``, a sine current). Per tick: the frames and bits of VALVE_STATE,
    VALVE_PRESSURE and VALVE_COMMAND, against the calculator's worst case; from them the
    highest host-loop rate of one valve at each bit rate (periodic frames at their DBC
-   cycle times, as the calculator counts them).
-2. Valve loop: one download and one upload of a trial of ``--samples`` samples, in the
-   block layout of :func:`~poppet_valve_ros.can_codec.bus_budget.valve_loop_transfers`,
-   sent through the can-isotp package (the ISO 15765-2 implementation a valve-loop mode
-   would use) and counted on the tap: frames and bus time at 1 Mbit/s against the
-   calculator.
+   cycle times, as the calculator counts them). Then the same with the emulator modelling
+   125 and 500 kbit/s (``FirmwareConfig.bus_bitrate``): the ticks per second the bus's bit
+   time lets through.
+2. Valve loop: ``--trials`` trials of the paper's reference in valve-loop mode, the
+   emulated firmware in a thread and the host of
+   :class:`~poppet_valve_ros.valve_loop.bench.ValveLoopBench` moving the program down and
+   the log up over ISO-TP (can-isotp): the frames and bits of the download, the upload and
+   the orders per trial, and the bus time at 1 Mbit/s against
+   :func:`~poppet_valve_ros.can_codec.bus_budget.valve_loop_transfers`.
 
 Run::
 
@@ -26,7 +29,6 @@ Run::
 
 import argparse
 import json
-import random
 import statistics
 import time
 
@@ -49,6 +51,18 @@ def _drain(tap):
         if msg is None:
             return frames
         frames.append(msg)
+
+
+def measure_paced_host_loop(ticks, rate_hz, bitrate):
+    """Return the lockstep ticks per second of wall clock with the emulator's bit-time model."""
+    with emulated_valve('bench_bus_budget_paced_%d' % bitrate, rate_hz,
+                        bus_bitrate=bitrate) as (host, firmware):
+        start, bits = time.perf_counter(), firmware.bus_time.bits
+        host.run_lockstep(ticks, sine_policy(0), timeout=TIMEOUT)
+        elapsed = time.perf_counter() - start
+        booked = firmware.bus_time.bits - bits
+    return {'bitrate': bitrate, 'ticks': ticks, 'ticks_per_s': ticks / elapsed,
+            'bus_load': booked / bitrate / elapsed}
 
 
 def measure_host_loop(ticks, rate_hz):
@@ -101,53 +115,61 @@ def measure_host_loop(ticks, rate_hz):
     }
 
 
-def measure_transfer(length, block_size=0):
-    """
-    Send one ISO-TP message through can-isotp and count what it put on the bus.
+#: PCI types of ISO-TP frames (high nibble of the first byte).
+_SINGLE, _FIRST, _CONSECUTIVE, _FLOW = 0, 1, 2, 3
 
-    Parameters
-    ----------
-    length : int
-        Message length [byte].
-    block_size : int, optional
-        Receiver block size.
+
+def measure_valve_loop(trials):
+    """
+    Run valve-loop trials (firmware thread and host, virtual bus) and count their frames.
+
+    Each trial: the host holds the parked valve for the hold (a RUN), sends the program,
+    starts it, gets the log (:class:`~poppet_valve_ros.valve_loop.bench.ValveLoopBench`).
+    Frames on the two transfer identifiers are split into the download (the program's
+    first and consecutive frames, the valve's flow control), the upload (the log's, the
+    host's flow control) and the orders and answers (single frames).
 
     Returns
     -------
     dict
-        Frames, exact bits, and the wall time of the transfer on the virtual bus.
+        Per part: frames and exact bits per trial (mean over the trials), bytes; the wall
+        time of a trial cycle on the virtual bus.
 
     """
-    import isotp
-    channel = 'bench_bus_budget_isotp_%d' % length
-    buses = [can.Bus(interface='virtual', channel=channel) for _ in range(3)]
-    params = {'blocksize': block_size, 'stmin': 0, 'tx_data_length': 8,
-              'tx_data_min_length': 8, 'tx_padding': 0xCC, 'max_frame_size': 1 << 20,
-              'rx_flowcontrol_timeout': 5000, 'rx_consecutive_frame_timeout': 5000}
-    sender = isotp.CanStack(buses[0], address=isotp.Address(
-        isotp.AddressingMode.Normal_11bits, txid=0x601, rxid=0x581), params=params)
-    receiver = isotp.CanStack(buses[1], address=isotp.Address(
-        isotp.AddressingMode.Normal_11bits, txid=0x581, rxid=0x601), params=params)
-    payload = bytes(random.Random(length).randrange(256) for _ in range(length))
-    try:
-        sender.start()
-        receiver.start()
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    from poppet_valve_ros.valve_loop import blocks
+    from poppet_valve_ros.valve_loop.bench import ValveLoopBench
+    down_id, up_id = blocks.transfer_ids(1)
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), seed=1)
+    channel = 'bench_bus_budget_valve_loop'
+    parts = {'download': [0, 0], 'upload': [0, 0], 'orders and answers': [0, 0]}
+    with ValveLoopBench(config, channel=channel) as bench:
+        tap = can.Bus(interface='virtual', channel=channel)
+        _drain(tap)
         start = time.perf_counter()
-        sender.send(payload)
-        received = receiver.recv(block=True, timeout=TIMEOUT)
+        for _ in range(trials):
+            bench.run_trial()
         elapsed = time.perf_counter() - start
-    finally:
-        sender.stop()
-        receiver.stop()
-    frames = _drain(buses[2])
-    for bus in buses:
-        bus.shutdown()
-    if received != payload:
-        raise RuntimeError('the ISO-TP transfer of %d bytes did not arrive intact' % length)
-    return {'length': length, 'frames': len(frames),
-            'bits': sum(bus_budget.classic_frame_bits(f.arbitration_id, f.data)
-                        for f in frames),
-            'wall_s': elapsed}
+        time.sleep(0.05)
+        for msg in _drain(tap):
+            if msg.arbitration_id not in (down_id, up_id):
+                continue
+            kind = msg.data[0] >> 4
+            if kind == _SINGLE:
+                part = 'orders and answers'
+            elif (msg.arbitration_id == down_id) == (kind != _FLOW):
+                part = 'download'
+            else:
+                part = 'upload'
+            parts[part][0] += 1
+            parts[part][1] += bus_budget.classic_frame_bits(msg.arbitration_id, msg.data)
+        tap.shutdown()
+    samples = len(bench.reference)
+    sizes = {'download': blocks.program_size(samples), 'upload': blocks.log_size(samples)}
+    return {'trials': trials, 'samples': samples, 'cycle_wall_s': elapsed / trials,
+            'parts': {name: {'frames': frames / trials, 'bits': bits / trials,
+                             'bytes': sizes.get(name)}
+                      for name, (frames, bits) in parts.items()}}
 
 
 def main(argv=None):
@@ -155,8 +177,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description='bus load of the valve protocol')
     parser.add_argument('--ticks', type=int, default=4000, help='lockstep ticks')
     parser.add_argument('--rate', type=float, default=16_000.0, help='tick rate [Hz]')
-    parser.add_argument('--samples', type=int, default=3200,
-                        help='samples of a valve-loop trial')
+    parser.add_argument('--trials', type=int, default=3,
+                        help='valve-loop trials (the paper\'s, 3,200 samples at 16 kHz)')
     parser.add_argument('--json', help='also write the figures to this JSON file')
     args = parser.parse_args(argv)
 
@@ -179,22 +201,39 @@ def main(argv=None):
         print('  highest rate of one valve at %7d bit/s: %5.0f Hz from the measured bits, '
               '%5.0f Hz worst case' % (bitrate, measured, budget.max_rate_hz))
     loop['rates'] = rates
+    loop['paced'] = []
+    for bitrate in (125_000, 500_000):
+        paced = measure_paced_host_loop(min(args.ticks, 1000), args.rate, bitrate)
+        paced['calculated_hz'] = rates[str(bitrate)]['measured_hz']
+        loop['paced'].append(paced)
+        print('  with the emulator modelling %7d bit/s: %5.0f ticks/s (the measured bits '
+              'allow %5.0f), bus %.0f %% booked'
+              % (bitrate, paced['ticks_per_s'], paced['calculated_hz'],
+                 100 * paced['bus_load']))
 
-    transfers = []
-    for planned in bus_budget.valve_loop_transfers(args.samples):
-        measured = measure_transfer(planned.length)
-        measured.update(name=planned.name, calculated_frames=planned.frames,
-                        calculated_bits=planned.bits)
-        transfers.append(measured)
-        print('valve loop, %s: %d bytes in %d frames (calculator %d), %d bits = %.3f s at '
-              '1 Mbit/s (calculator, worst case, %.3f s); can-isotp took %.2f s of wall time'
-              % (planned.name, planned.length, measured['frames'], planned.frames,
-                 measured['bits'], measured['bits'] / 1e6, planned.seconds(1e6),
-                 measured['wall_s']))
+    valve_loop = measure_valve_loop(args.trials)
+    planned = dict(zip(('download', 'upload'),
+                       bus_budget.valve_loop_transfers(valve_loop['samples'])))
+    print('valve loop, %d trials of %d samples (firmware thread + host, virtual bus; %.2f s '
+          'of wall time per trial cycle):'
+          % (args.trials, valve_loop['samples'], valve_loop['cycle_wall_s']))
+    total = 0.0
+    for name, part in valve_loop['parts'].items():
+        total += part['bits']
+        plan = planned.get(name)
+        if plan is not None:
+            part.update(calculated_frames=plan.frames, calculated_bits=plan.bits)
+        print('  %-18s %7.1f frames, %9.0f bits = %.3f s at 1 Mbit/s%s' % (
+            name, part['frames'], part['bits'], part['bits'] / 1e6,
+            '' if plan is None else ' (calculator, worst case: %d frames, %.3f s)'
+            % (plan.frames, plan.seconds(1e6))))
+    worst = sum(p.bits for p in planned.values())
+    print('  per trial %.0f bits = %.3f s of a 1 Mbit/s bus (calculator %.3f s, ratio %.2f)'
+          % (total, total / 1e6, worst / 1e6, worst / max(total, 1.0)))
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as stream:
-            json.dump({'host_loop': loop, 'transfers': transfers, 'samples': args.samples,
-                       'rate_hz': args.rate}, stream, indent=1)
+            json.dump({'host_loop': loop, 'valve_loop': valve_loop, 'rate_hz': args.rate},
+                      stream, indent=1)
             stream.write('\n')
     return 0
 

@@ -24,6 +24,7 @@ Sources (one generator per name in :data:`GENERATORS`):
 """
 
 import argparse
+import functools
 import importlib
 import json
 import os
@@ -129,9 +130,9 @@ def _case(row):
     return '' if row.get('case') is None else row['case']
 
 
-def demo_rows():
-    """Return the table of ``make demo``: ROS beside the offline run and the paper."""
-    results = _load('demo.json')
+def demo_rows(name='demo.json'):
+    """Return the table of ``make demo`` (or another run): ROS beside offline and the paper."""
+    results = _load(name)
     rows = []
     for p in results['comparison']:
         diff = '-' if p['diff'] is None else f'{100 * p["diff"]:+.0f} %'
@@ -141,15 +142,16 @@ def demo_rows():
     within = sum(not p['flagged'] for p in results['comparison'])
     diffs = [abs(p['diff']) for p in results['comparison'] if p['diff'] is not None]
     largest = f', largest difference {100 * max(diffs):.0f} %' if diffs else ''
+    close = sum(d <= 0.05 for d in diffs)
     return (_table(['Table', 'dP_init [MPa]', 'FF', 'case', 'ROS [mm]', 'offline [mm]',
                     'ROS vs offline', 'paper [mm]'], rows)
             + f'\n{within} of {len(results["comparison"])} rows within 15 % of the offline '
-            f'run{largest}.\n')
+            f'run ({close} within 5 %){largest}.\n')
 
 
-def demo_phases():
-    """Return the table of the wall time of each phase of ``make demo`` [s]."""
-    results = _load('demo.json')
+def demo_phases(name='demo.json'):
+    """Return the table of the wall time of each phase of ``make demo`` (or a run) [s]."""
+    results = _load(name)
     phases = results['phases_s']
     return _table(['Phase', 'Wall time [s]'],
                   [[k[:-2], f'{v:.1f}'] for k, v in phases.items()]) + (
@@ -169,9 +171,9 @@ def _learning(curves, other=None):
     return rows
 
 
-def demo_learning():
-    """Return the learning curves of ``make demo`` (ROS and offline) [mm]."""
-    results = _load('demo.json')
+def demo_learning(name='demo.json'):
+    """Return the learning curves of ``make demo`` (or a run; ROS and offline) [mm]."""
+    results = _load(name)
     offline = (results.get('offline') or {}).get('learning', {})
     return _table(['Table pressure [MPa]', 'ROS: RMSE per trial [mm]',
                    'offline: RMSE per trial [mm]'],
@@ -241,7 +243,9 @@ def reliability():
 BUDGET_VALVES = (1, 2, 3)
 #: Samples of one trial in valve-loop mode: the paper's 0.2 s at 16 kHz.
 TRIAL_SAMPLES = 3200
-TRIAL_S = 0.2
+#: Time in the valve per trial [s]: the 0.2 s trial, its 0.05 s settle and the 0.1 s hold
+#: before the next (ControlLoop's defaults).
+TRIAL_CYCLE_S = 0.35
 
 
 def _rate(bitrate):
@@ -279,9 +283,10 @@ def bus_budget_valve_loop():
     rows = [[t.name, f'{t.length:,}', f'{t.frames:,}', f'{t.bits:,}']
             + [f'{t.seconds(r):.3f} s' for r in bus_budget.CLASSIC_BITRATES]
             for t in transfers]
-    per_minute = [60.0 / (TRIAL_S + sum(t.seconds(r) for t in transfers))
+    per_minute = [60.0 / (TRIAL_CYCLE_S + sum(t.seconds(r) for t in transfers))
                   for r in bus_budget.CLASSIC_BITRATES]
-    rows.append(['trials per minute (transfers + the 0.2 s trial)', '', '', '']
+    rows.append(['trials per minute (transfers + 0.35 s of trial, settle and hold)', '', '',
+                 '']
                 + [f'{x:.0f}' for x in per_minute])
     return _table(['Transfer', 'bytes', 'frames', 'bits (worst)']
                   + [f'at {_rate(r)}' for r in bus_budget.CLASSIC_BITRATES], rows)
@@ -298,10 +303,24 @@ def bus_measured():
              worst[name]] for name, f in loop['frames'].items()]
     rows.append([f'one tick of the host loop ({loop["ticks"]:,} lockstep ticks)',
                  f'{loop["tick_mean_bits"]:.1f}', loop['tick_max_bits'], sum(worst.values())])
-    for t in data['transfers']:
-        rows.append([f'{t["name"]} ({t["length"]:,} bytes, {t["frames"]:,} frames; '
-                     f'calculated {t["calculated_frames"]:,})', '-', f'{t["bits"]:,}',
-                     f'{t["calculated_bits"]:,}'])
+    for paced in loop.get('paced', []):
+        rows.append([f'host loop, the emulator modelling {_rate(paced["bitrate"])} '
+                     f'({paced["ticks"]:,} ticks): {paced["ticks_per_s"]:,.0f} ticks/s, bus '
+                     f'{100 * paced["bus_load"]:.0f} % booked', '-', '-',
+                     f'{paced["calculated_hz"]:,.0f} ticks/s (measured bits)'])
+    valve_loop = data['valve_loop']
+    for name, part in valve_loop['parts'].items():
+        size = f'{part["bytes"]:,} bytes, ' if part.get('bytes') else ''
+        calculated = (f'; calculated {part["calculated_frames"]:,}'
+                      if 'calculated_frames' in part else '')
+        rows.append([f'valve loop {name} per trial ({size}{part["frames"]:,.0f} frames'
+                     f'{calculated})', '-', f'{part["bits"]:,.0f}',
+                     f'{part["calculated_bits"]:,}' if 'calculated_bits' in part else '-'])
+    total = sum(p['bits'] for p in valve_loop['parts'].values())
+    worst = sum(p.get('calculated_bits', 0) for p in valve_loop['parts'].values())
+    rows.append([f'valve loop, all of one trial ({valve_loop["trials"]} trials): '
+                 f'{total / 1e6:.3f} s of a 1 Mbit/s bus', '-', f'{total:,.0f}',
+                 f'{worst:,} (transfers)'])
     return _table(['What', 'bits, mean', 'bits, largest or total', 'worst case'], rows)
 
 
@@ -317,6 +336,9 @@ GENERATORS = {
     'demo-rows': demo_rows,
     'demo-phases': demo_phases,
     'demo-learning': demo_learning,
+    'valve-loop-rows': functools.partial(demo_rows, 'valve_loop.json'),
+    'valve-loop-phases': functools.partial(demo_phases, 'valve_loop.json'),
+    'valve-loop-learning': functools.partial(demo_learning, 'valve_loop.json'),
     'offline-rows': offline_rows,
     'offline-learning': offline_learning,
     'tick-budget': tick_budget,

@@ -13,6 +13,11 @@ gets its emulator, can_bridge, controller and ilc, the nodes in the namespace
 
     ros2 launch poppet_valve_ros poppet_valve.launch.py channel:=vcan0 valves:=2
 
+Valve-loop mode (``loop:=valve``): the valve runs eq. (8) and the feedforward itself and
+the nodes move each trial's program and log (can_bridge and controller ``loop_mode``)::
+
+    ros2 launch poppet_valve_ros poppet_valve.launch.py channel:=vcan0 loop:=valve
+
 Each node reads ``share/poppet_valve_ros/config/<executable>.yaml`` when that file exists
 (keyed ``/**/<node>``, so it applies in any namespace); the launch arguments override the
 bus (``can_interface``, ``can_channel``, ``node_id`` and ``supply_node_id`` of can_bridge)
@@ -61,6 +66,7 @@ def _valve_nodes(context, *args, **kwargs):
     interface = LaunchConfiguration('interface')
     channel = LaunchConfiguration('channel')
     rate = LaunchConfiguration('rate')
+    loop = {'loop_mode': ParameterValue(LaunchConfiguration('loop'), value_type=str)}
     actions = []
     for slot in bus_layout(LaunchConfiguration('valves').perform(context),
                            LaunchConfiguration('node_id').perform(context)):
@@ -81,11 +87,11 @@ def _valve_nodes(context, *args, **kwargs):
                 name='valve_sim' + suffix, output='screen'),
             Node(package=PACKAGE, executable='can_bridge', name='can_bridge',
                  namespace=slot.namespace, output='screen',
-                 parameters=_params_files('can_bridge') + [can_params]),
+                 parameters=_params_files('can_bridge') + [can_params, loop]),
             Node(package=PACKAGE, executable='controller', name='controller',
                  namespace=slot.namespace, output='screen',
                  parameters=_params_files('controller')
-                 + [{'sample_rate_hz': ParameterValue(rate, value_type=float)}]),
+                 + [{'sample_rate_hz': ParameterValue(rate, value_type=float)}, loop]),
             Node(package=PACKAGE, executable='ilc', name='ilc', namespace=slot.namespace,
                  output='screen', parameters=_params_files('ilc') + (
                      # One table file per valve: the files of two ilcs must not replace
@@ -104,7 +110,7 @@ def generate_launch_description():
     -------
     launch.LaunchDescription
         The launch arguments ``interface``, ``channel``, ``node_id``, ``valves`` and
-        ``rate``; per valve the emulator process and the three nodes.
+        ``rate`` and ``loop``; per valve the emulator process and the three nodes.
 
     """
     return LaunchDescription([
@@ -125,5 +131,9 @@ def generate_launch_description():
         DeclareLaunchArgument(
             'rate', default_value='16000.0',
             description='lockstep control tick rate [Hz] of emulator, bridge and controller'),
+        DeclareLaunchArgument(
+            'loop', default_value='host', choices=['host', 'valve'],
+            description='host: the controller closes the loop through the bus every tick; '
+                        'valve: the valve runs it, the nodes move trial programs and logs'),
         OpaqueFunction(function=_valve_nodes),
     ])

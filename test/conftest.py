@@ -1,5 +1,6 @@
 """Hermetic test harness: ROS network hygiene, network namespaces, vcan, leak checks."""
 
+import faulthandler
 import gc
 import json
 import os
@@ -77,6 +78,16 @@ def context():
 
 
 @pytest.fixture
+def ros():
+    """Initialise rclpy's default context for one test; collect, then shut it down."""
+    import rclpy
+    rclpy.init()
+    yield
+    gc.collect()        # as in ``context``: finalise the test's leftovers while it lives
+    rclpy.try_shutdown()
+
+
+@pytest.fixture
 def netns():
     """
     Yield an open :class:`~poppet_valve_ros.launcher.NetNamespace`, closed afterwards.
@@ -119,10 +130,49 @@ def pytest_addoption(parser):
                      'of the table in doc/reliability.md: doc/generate.py)')
 
 
+#: Stash key of the watchdog's stream: the terminal's stderr, outside pytest's capture.
+_WATCHDOG_STREAM = pytest.StashKey[object]()
+#: A test still running this long after its start is ended by the watchdog [s]: beyond the
+#: ``timeout`` of pytest.ini, which pytest-timeout's thread cannot enforce on a hang that
+#: holds the GIL.
+WATCHDOG_SECONDS = 420.0
+
+
 def pytest_configure(config):
-    """Make the stores of the reliability table."""
+    """Make the stores of the reliability table and the watchdog's stream."""
     config.stash[_FIGURES] = []
     config.stash[_OUTCOMES] = {}
+    capture = config.pluginmanager.getplugin('capturemanager')
+    if capture is not None:
+        with capture.global_and_fixture_disabled():
+            config.stash[_WATCHDOG_STREAM] = open(os.dup(sys.stderr.fileno()), 'w')
+    else:
+        config.stash[_WATCHDOG_STREAM] = sys.stderr
+
+
+def pytest_unconfigure(config):
+    """Close the watchdog's stream."""
+    stream = config.stash.get(_WATCHDOG_STREAM, None)
+    if stream is not None and stream is not sys.stderr:
+        stream.close()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """
+    End the run, with every thread's Python stack, if a test hangs past the watchdog.
+
+    pytest-timeout's thread is Python and needs the GIL; a hang in C code that holds it (a
+    DDS entity finalised after its context's shutdown spins so) starves that thread and
+    the run hangs until CI kills it, silent. faulthandler's watchdog is a C thread: it dumps
+    the stacks without the GIL and exits the process.
+    """
+    faulthandler.dump_traceback_later(WATCHDOG_SECONDS, exit=True,
+                                      file=item.config.stash[_WATCHDOG_STREAM])
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -27,6 +27,7 @@ from poppet_valve_ros.can_codec import e2e_crc
 from poppet_valve_ros.can_codec import ErrorCode
 from poppet_valve_ros.can_codec import FirmwareState
 from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.can_codec import valve_loop_layout
 from poppet_valve_ros.can_codec import ValveProtocol
 
 #: Bit rate the floods are paced to [bit/s] (classic CAN, the valve bus).
@@ -194,10 +195,19 @@ def _stream_of(protocol, arbitration_id):
 
 
 def _other_node(protocol, message):
-    """Tell whether a frame is a DBC message at a node id of the DBC's range not served."""
+    """
+    Tell whether a frame is one of another node.
+
+    A DBC message, or a valve-loop transfer frame (ISO-TP identifiers, doc/protocol.md), at
+    a node id of the DBC's range not served.
+    """
     if message.is_extended_id:
         return False
     low, high = protocol.node_id_range
+    served = {node for _, node in protocol.streams}
+    if any(message.arbitration_id in valve_loop_layout.transfer_ids(node)
+           for node in range(low, high + 1) if node not in served):
+        return True
     return any(message.arbitration_id - m.frame_id in range(low, high + 1)
                for m in protocol.database.messages)
 
@@ -207,10 +217,12 @@ def emulator_bucket(message, protocol):
     Return where the emulator (valve node 1, regulator 15) must count a received frame.
 
     From its documented receive rules: ``error_frame``; ``ignored`` (extended, a node id it
-    does not serve, an id it sends); ``rx_unknown_id``; ``rx_decode_error`` (remote frame at
-    a command id); ``rx_wrong_length``; ``rx_bad_crc``; otherwise ``crc_ok`` (then judged
-    by the E2E counter, the ranges and the tick: ``rx_resync``, ``rx_repeated``,
-    ``rx_wrong_sequence``, ``rx_out_of_range``, ``rx_stale`` or valid).
+    does not serve, an id it sends, its valve-loop transfer answers among them);
+    ``transfer`` (a data frame at its valve-loop transfer identifier: to the ISO-TP link);
+    ``rx_unknown_id``; ``rx_decode_error`` (remote frame at a command or transfer id);
+    ``rx_wrong_length``; ``rx_bad_crc``; otherwise ``crc_ok`` (then judged by the E2E
+    counter, the ranges and the tick: ``rx_resync``, ``rx_repeated``, ``rx_wrong_sequence``,
+    ``rx_out_of_range``, ``rx_stale`` or valid).
     """
     if message.is_error_frame:
         return 'error_frame'
@@ -218,11 +230,14 @@ def emulator_bucket(message, protocol):
     received = {protocol.arbitration_id('VALVE_COMMAND'): ('VALVE_COMMAND', VALVE_NODE),
                 protocol.arbitration_id('SUPPLY_COMMAND', SUPPLY_NODE):
                     ('SUPPLY_COMMAND', SUPPLY_NODE)}
+    transfer_in, transfer_out = valve_loop_layout.transfer_ids(VALVE_NODE)
     sent = {protocol.arbitration_id(name, node) for name, node in protocol.streams} \
-        - set(received)
+        - set(received) | {transfer_out}
     if message.is_extended_id or arbitration_id & 0x7F not in (VALVE_NODE, SUPPLY_NODE) \
             or arbitration_id in sent:
         return 'ignored'
+    if arbitration_id == transfer_in:
+        return 'rx_decode_error' if message.is_remote_frame else 'transfer'
     if arbitration_id not in received:
         return 'rx_unknown_id'
     if message.is_remote_frame:

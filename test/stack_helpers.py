@@ -178,7 +178,8 @@ class _Checker:
         if not self.spin_until(self.valve_enable.service_is_ready, 30.0):
             raise TimeoutError('valve/enable not available')
         self.spin_until(lambda: False, 0.5)  # let the controller discover it too
-        self._wait_loop_closed()
+        if not self.args.valve_loop:         # the valve closes its own loop
+            self._wait_loop_closed()
         if self.args.reset_fault:
             self._reset_after_restart()
         response = self.call(self.enable, set_bool.Request(data=True))
@@ -241,6 +242,16 @@ class _Checker:
             if j + 1 < trials:  # the ilc pushes its new table: wait for the controller
                 self.spin_until(lambda: self.table_events > events, 10.0)
         return curve
+
+    def row_peaks(self):
+        """Return the largest magnitude of each row of the controller's table [A]."""
+        request = self._types[3].Request(names=['table.pressures_pa', 'table.rows'])
+        pressures, rows = self.call(self.get_params, request).values
+        rows = list(rows.double_array_value)
+        n = len(pressures.double_array_value)
+        width = len(rows) // n if n else 0
+        return [max((abs(x) for x in rows[k * width:(k + 1) * width]), default=0.0)
+                for k in range(n)]
 
     def table_rows(self):
         """Return the controller's ``table.rows`` parameter (list of float)."""
@@ -318,8 +329,8 @@ def checker_main(argv=None):
     Run the checker: ``learn`` trials, ``watchdog`` (mid-trial kill) or ``resume``.
 
     ``learn N``: enable, set the supply, N trials, print ``{"rmse_mm": [...],
-    "table_rows": [...], "diagnostics": {...}}`` (the controller's table, the last
-    /diagnostics of the bridge of ``--node-id``).
+    "row_peaks": [...], "diagnostics": {...}}`` (the largest magnitude of each row of the
+    controller's table, the last /diagnostics of the bridge of ``--node-id``).
     ``watchdog``: enable, set the supply, open a sniffing bus, start a trial, print
     ``MIDTRIAL <epoch>`` once the poppet's step shows on the bus, then sniff the bus for the
     watchdog trip (the test kills the controller or the bridge meanwhile) and print the
@@ -344,6 +355,8 @@ def checker_main(argv=None):
                         help='longest wait for /diagnostics to report SAFE [s]')
     parser.add_argument('--node-id', type=int, default=1,
                         help='valve whose bridge diagnostics count (1)')
+    parser.add_argument('--valve-loop', action='store_true',
+                        help='the nodes run in valve-loop mode (no per-tick commands)')
     if argv is None:
         from rclpy.utilities import remove_ros_args
         argv = remove_ros_args(sys.argv)[1:]
@@ -354,7 +367,7 @@ def checker_main(argv=None):
         result = {}
         if args.action == 'learn':
             result['rmse_mm'] = checker.learn(args.trials)
-            result['table_rows'] = checker.table_rows()
+            result['row_peaks'] = checker.row_peaks()
             checker.spin_until(lambda: False, 0.3)   # a fresh /diagnostics of its bridge
             result['diagnostics'] = checker.diag_values
         elif args.action == 'watchdog':

@@ -462,7 +462,7 @@ def test_tick_helpers():
     (lambda p: p.encode_command(float('inf'), ValveMode.ENABLE, 0), 'bad_value'),
     (lambda p: p.encode_command('0.1', ValveMode.ENABLE, 0), 'bad_value'),
     (lambda p: p.encode_command(True, ValveMode.ENABLE, 0), 'bad_value'),
-    (lambda p: p.encode_command(0.1, 3, 0), 'bad_value'),
+    (lambda p: p.encode_command(0.1, 4, 0), 'bad_value'),
     (lambda p: p.encode_command(0.1, ValveMode.ENABLE, 65_536), 'out_of_range'),
     (lambda p: p.encode_command(0.1, ValveMode.ENABLE, -1), 'out_of_range'),
     (lambda p: p.encode_command(0.1, ValveMode.ENABLE, 1.5), 'bad_value'),

@@ -32,14 +32,6 @@ pytestmark = pytest.mark.ros
 RATE = 16_000.0
 
 
-@pytest.fixture
-def ros():
-    """Initialise rclpy for one test and shut it down afterwards."""
-    rclpy.init()
-    yield
-    rclpy.try_shutdown()
-
-
 def make_stack(overrides=()):
     """Return ``(executor, controller, valve)`` in one process."""
     from rclpy.experimental import EventsExecutor

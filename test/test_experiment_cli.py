@@ -46,6 +46,8 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     (['--offline', '--eval-pressures', '0.9'], 'pressures'),
     (['--offline', '--config', '/nonexistent/valve.yaml'], 'cannot read'),
     (['--offline', '--bogus'], 'unrecognized arguments'),
+    (['--offline', '--loop', 'valve'], 'drop --offline'),
+    (['--loop', 'both'], 'invalid choice'),
 ])
 def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):
     proc = run_experiment(*args, '--output', str(tmp_path / 'x'), timeout=60)

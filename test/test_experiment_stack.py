@@ -131,11 +131,11 @@ def test_mcap_raw_messages_decode_with_mcap_ros2_reader(tmp_path):
     assert got['/controller/trial'].layout.dim[0].label == 'samples'
 
 
-def _check_short_run(out):
+def _check_short_run(out, rate=2000.0, per_tick=PER_TICK):
     """Check the ordering of the cases and the outputs of a short run in ``out``."""
     with open(os.path.join(out, 'results.json')) as stream:
         results = json.load(stream)
-    assert results['completed'] and results['rate'] == 2000.0 and results['transport']
+    assert results['completed'] and results['rate'] == rate and results['transport']
     curves = results['learning']
     assert set(curves) == {'0.000', '0.250'}
     for key, curve in curves.items():
@@ -151,7 +151,7 @@ def _check_short_run(out):
         summary = make_reader(stream).get_summary()
     counts = {summary.channels[c].topic: n
               for c, n in summary.statistics.channel_message_counts.items()}
-    for topic in PER_TICK + ('/controller/trial', '/supply/pressure'):
+    for topic in per_tick + ('/controller/trial', '/supply/pressure'):
         assert counts.get(topic, 0) > 0, counts
     assert counts['/controller/trial'] >= 3 * 2 + 6
     with open(os.path.join(out, 'report.md')) as stream:
@@ -171,6 +171,25 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     assert 'CAN bus state gone' not in proc.stderr   # the stack closed the bus itself
     results = _check_short_run(out)
     assert results['interface'] == 'virtual'
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_short_embedded_run_in_valve_loop_mode(tmp_path):
+    """The valve closes the loop at 16 kHz; the nodes move programs and logs over ISO-TP."""
+    out = str(tmp_path / 'ros')
+    proc = subprocess.run(_experiment(out, '--loop', 'valve'), env=ros_environment(),
+                          capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert '[ERROR]' not in proc.stderr and '[WARN]' not in proc.stderr, proc.stderr[-3000:]
+    results = _check_short_run(out, rate=16_000.0, per_tick=('/valve/state',))
+    assert 'valve-loop mode' in results['transport']
+    for row in results['comparison']:     # no learned row: the trial is the offline one
+        if row['ff'] == 'none':
+            assert abs(row['diff']) < 0.02, row
+    print('\n' + '\n'.join('%s %.3f %s: ROS %.5f mm, offline %.5f mm' % (
+        r['table'], r['dp_init_mpa'], r['ff'], r['ros_mm'], r['offline_mm'])
+        for r in results['comparison']))
 
 
 #: Opens the embedded stack, runs one trial and closes it: a normal shutdown.

@@ -37,14 +37,6 @@ from test_controller_node import teardown_stack  # noqa: E402
 pytestmark = pytest.mark.ros
 
 
-@pytest.fixture
-def ros():
-    """Initialise rclpy for one test and shut it down afterwards."""
-    rclpy.init()
-    yield
-    rclpy.try_shutdown()
-
-
 def _array(name, values):
     return Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in values])
 

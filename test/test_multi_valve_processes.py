@@ -1,5 +1,5 @@
 """
-Two valves on one CAN bus across processes, each learning its own table at its own pressure.
+Several valves on one CAN bus across processes, each learning its own table at its pressure.
 
 The layout of ``launch/poppet_valve.launch.py valves:=2`` (``poppet_valve_ros.bus_layout``):
 valve 1 with its regulator at node 15 and its can_bridge, controller and ilc under
@@ -22,19 +22,23 @@ would have (bad CRC: the data ids differ per node), each emulator ignores them. 
 both learning curves beside the runs alone and their largest difference, and, from a
 sniffer on the bus, the frames per second and the bus load they would make at 1 Mbit/s.
 
-The curves are not asserted trial by trial: ``udp_multicast`` drops datagrams when a
-receiver is starved of CPU for longer than its socket buffer lasts (about 0.2 s of this
-traffic), a trial that lost a state sample is invalid and not learned from, and the
-learning of that valve is one trial behind from there on (seen in 3 of 5 runs: 2 to 10 %
-apart trial by trial when no trial was lost, up to 280 % one trial behind).
+In the host loop the curves are not asserted trial by trial: ``udp_multicast`` drops
+datagrams when a receiver is starved of CPU for longer than its socket buffer lasts (about
+0.2 s of this traffic), a trial that lost a state sample is invalid and not learned from,
+and the learning of that valve is one trial behind from there on (seen in 3 of 5 runs: 2 to
+10 % apart trial by trial when no trial was lost, up to 280 % one trial behind).
+
+Three valves in valve-loop mode (``loop_mode: valve``, 16 kHz in each valve, the layout of
+``valves:=3``: regulators 15, 14, 13): a lost telemetry datagram spoils nothing and a lost
+frame of a program or log is sent again; the other valves' transfer frames count
+``other_node`` at each bridge like their DBC frames. Its curves are printed too, not asserted
+(the test's docstring says why).
 """
 
 import json
 import subprocess
 import sys
 import textwrap
-
-import numpy as np
 
 from poppet_valve_ros.bus_layout import bus_layout
 from poppet_valve_ros.controllers.table_file import read_table_file
@@ -46,8 +50,10 @@ import stack_helpers
 #: IPv4 multicast group of the bus (routed to lo inside the namespace).
 GROUP = '239.74.163.5'
 RATE = 2_000.0
-#: Supply pressure of each valve [MPa gauge]: valve 1, valve 2 (both table pressures).
-PRESSURES_MPA = (0.25, 0.30)
+#: Valve-loop mode: the valve's own loop runs the paper's rate.
+VALVE_LOOP_RATE = 16_000.0
+#: Supply pressure of each valve [MPa gauge]: valves 1, 2, 3 (all table pressures).
+PRESSURES_MPA = (0.25, 0.30, 0.20)
 TRIALS = 4
 #: Command watchdog of each valve_sim [s]. On 2 cores a valve's host loop was starved for
 #: 0.51 s (valve_sim command_gaps max_ms 506: a 0.5 s watchdog tripped), and a command the
@@ -56,8 +62,22 @@ TRIALS = 4
 #: test_stack_processes'); lockstep, the learning does not depend on it.
 WATCHDOG_S = 5.0
 VALVE_LOST_TIMEOUT_S = 3.0
-#: Nice value change of each valve_sim (see test_stack_processes.VALVE_SIM_NICE).
-VALVE_SIM_NICE = -10
+#: Nice value change of each valve_sim (see test_stack_processes.VALVE_SIM_NICE); none in
+#: valve-loop mode, where an emulator computes flat out while it has work and, ahead of the
+#: others, starved the bridges' receivers until datagrams were dropped.
+VALVE_SIM_NICE = {'host': -10, 'valve': 0}
+#: Valve-loop mode: the idle RUNs give each valve at most this many ticks a second of wall
+#: clock (three emulators running flat out on 2 cores left the rest no CPU); telemetry every
+#: this many ticks (every process reads every frame of the bus: fewer frames, fewer
+#: datagrams dropped by a starved receiver); a lost block sent again up to this many times.
+VALVE_LOOP_IDLE_RATE = 4_000.0
+VALVE_LOOP_DECIMATION = 64
+VALVE_LOOP_RETRIES = 10
+#: Valve-loop mode: the valves' slow random drifts (friction, regulator; Ornstein-Uhlenbeck
+#: with 1-2 s correlation) off. With them a valve's curve depended on how long it idled before
+#: its first trial: one that waited 30 s for the others (7.5 s simulated) learned 33 % worse
+#: at its third trial than alone (two of three runs). What this test compares is isolation.
+NO_DRIFT_YAML = 'variation:\n  supply_drift: 0.0\n  friction_drift: 0.0\n'
 #: Longest checker run [s] (two valves share 2 cores: slower than one).
 CHECK_TIMEOUT = 240.0
 #: Largest relative difference of a trial's RMSE from the valve's run alone.
@@ -99,22 +119,33 @@ _SNIFFER = textwrap.dedent('''
 ''')
 
 
-def _start_valve(p, tmp_path, slot, supply_pa):
+def _start_valve(p, tmp_path, slot, supply_pa, loop):
     ns = slot.namespace
+    rate = VALVE_LOOP_RATE if loop == 'valve' else RATE
     params = stack_helpers.write_params(tmp_path, {
         'can_bridge': {
-            'can_interface': 'udp_multicast', 'can_channel': GROUP, 'tick_rate': RATE,
+            'can_interface': 'udp_multicast', 'can_channel': GROUP, 'tick_rate': rate,
             'node_id': slot.node_id, 'supply_node_id': slot.supply_node_id,
             'command_deadline': 1.0, 'diagnostics_period': 0.1,
-            'valve_lost_timeout': VALVE_LOST_TIMEOUT_S},
-        'controller': {'sample_rate_hz': RATE},
+            'valve_lost_timeout': VALVE_LOST_TIMEOUT_S, 'loop_mode': loop,
+            **({'valve_loop_idle_rate': VALVE_LOOP_IDLE_RATE,
+                'transfer_retries': VALVE_LOOP_RETRIES} if loop == 'valve' else {})},
+        'controller': {'sample_rate_hz': rate, 'loop_mode': loop,
+                       **({'telemetry_decimation': VALVE_LOOP_DECIMATION}
+                          if loop == 'valve' else {})},
         'ilc': {'table_file': str(tmp_path / ('%s_learned.yaml' % ns)),
                 'patience': TRIALS + 2}}, ns)
+    config = []
+    if loop == 'valve':
+        path = tmp_path / 'valve_sim_no_drift.yaml'
+        path.write_text(NO_DRIFT_YAML)
+        config = ['--config', str(path)]
     p.start('valve_sim_' + ns, [
-        script('valve_sim'), '--interface', 'udp_multicast', '--channel', GROUP,
+        script('valve_sim'), '--interface', 'udp_multicast', '--channel', GROUP, *config,
         '--node-id', str(slot.node_id), '--supply-node-id', str(slot.supply_node_id),
-        '--rate', str(RATE), '--seed', '5', '--supply-pa', str(supply_pa),
-        '--watchdog', str(WATCHDOG_S), '--status-period', '1', '--nice', str(VALVE_SIM_NICE)],
+        '--rate', str(rate), '--seed', '5', '--supply-pa', str(supply_pa),
+        '--watchdog', str(WATCHDOG_S), '--status-period', '1', '--nice',
+        str(VALVE_SIM_NICE[loop])],
         ros=False)
     files = sum((['--params-file', params[node]] for node in ('can_bridge', 'controller',
                                                               'ilc')), [])
@@ -132,7 +163,7 @@ def _firmware_counts(p, ns):
     return ignored, rejects
 
 
-def _run(tmp_path, netns, slots):
+def _run(tmp_path, netns, slots, loop='host'):
     """Run the valves of ``slots`` together on one bus; return their results, the bus's."""
     p = stack_helpers.Processes(tmp_path, netns, CHECK_TIMEOUT)
     pressures = {slot.node_id: PRESSURES_MPA[slot.node_id - 1] for slot in slots}
@@ -141,12 +172,13 @@ def _run(tmp_path, netns, slots):
     try:
         assert sniffer.stdout.readline().strip() == 'ready'
         for slot in slots:
-            _start_valve(p, tmp_path, slot, 101_325.0 + pressures[slot.node_id] * 1e6)
+            _start_valve(p, tmp_path, slot, 101_325.0 + pressures[slot.node_id] * 1e6, loop)
         checkers = [p.checker('learn', '--trials', str(TRIALS), '--supply-pa',
                               str(101_325.0 + pressures[slot.node_id] * 1e6),
                               '--node-id', str(slot.node_id), '--interface', 'udp_multicast',
-                              '--channel', GROUP, stream=True,
-                              name='checker_' + slot.namespace, namespace=slot.namespace)
+                              '--channel', GROUP, *(['--valve-loop'] if loop == 'valve' else []),
+                              stream=True, name='checker_' + slot.namespace,
+                              namespace=slot.namespace)
                     for slot in slots]
         results = {}
         for slot, proc in zip(slots, checkers):
@@ -161,32 +193,31 @@ def _run(tmp_path, netns, slots):
     return results, json.loads(bus_out.strip().splitlines()[-1])
 
 
-@pytest.mark.netns
-@pytest.mark.slow
-def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
-    slots = bus_layout('2')
-    assert [(s.namespace, s.node_id, s.supply_node_id) for s in slots] == [
-        ('valve1', 1, 15), ('valve2', 2, 14)]
+def _run_together_and_alone(tmp_path, netns, slots, loop):
     together_dir = tmp_path / 'together'
     together_dir.mkdir()
-    together, bus = _run(together_dir, netns, slots)
+    together, bus = _run(together_dir, netns, slots, loop)
     alone = {}
     for slot in slots:
         alone_dir = tmp_path / ('alone_' + slot.namespace)
         alone_dir.mkdir()
-        alone[slot.node_id] = _run(alone_dir, netns, [slot])[0][slot.node_id]
+        alone[slot.node_id] = _run(alone_dir, netns, [slot], loop)[0][slot.node_id]
+    return together_dir, together, alone, bus
 
+
+def _check(slots, together_dir, together, alone, bus, what, curves_asserted):
+    """Check isolation and learning of every valve; print curves and the bus load."""
     seconds = bus['seconds']
     frames = sum(bus['ids'].values())
     load = bus['bits'] / seconds / 1e6
-    print('\ntwo valves on one udp_multicast bus, %g Hz lockstep: %d frames in %.1f s '
-          '(%.0f frames/s), %.1f %% of a 1 Mbit/s bus (exact bits of the frames seen)'
-          % (RATE, frames, seconds, frames / seconds, 100 * load))
+    print('\n%s on one udp_multicast bus: %d frames in %.1f s (%.0f frames/s), %.1f %% of a '
+          '1 Mbit/s bus (exact bits of the frames seen)'
+          % (what, frames, seconds, frames / seconds, 100 * load))
     for slot in slots:
         mine, solo = together[slot.node_id], alone[slot.node_id]
         diag = mine['diagnostics']
         other = int(diag.get('rejected/other_node', 0))
-        # What a frame of the other valve taken for one's own would cause: a CRC that
+        # What a frame of another valve taken for one's own would cause: a CRC that
         # fails (the data ids differ per node), an identifier refused, a wrong length.
         foreign = {k: int(diag.get('rejected/' + k, 0)) for k in FOREIGN_CAUSES}
         timing = {k[len('rejected/'):]: v for k, v in diag.items()
@@ -194,7 +225,7 @@ def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
                   and k[len('rejected/'):] not in FOREIGN_CAUSES + ('other_node',)}
         ignored, fw_rejects = mine['firmware']
         print('%s (node %d, regulator %d, %.2f MPa): RMSE per trial [mm] together %s, alone '
-              '%s; bridge: %d frames of the other valve counted other_node, %s; other '
+              '%s; bridge: %d frames of the other valves counted other_node, %s; other '
               'rejects (lockstep re-sends, datagrams the loaded bus dropped) %s; re-answered '
               'samples %s; valve_sim: %d frames ignored, rejects {%s}'
               % (slot.namespace, slot.node_id, slot.supply_node_id,
@@ -203,7 +234,7 @@ def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
                  ' '.join('%.5f' % x for x in solo['rmse_mm']), other, foreign,
                  timing or 'none', diag.get('valve/re-answered samples'), ignored,
                  fw_rejects))
-        assert other > 0, 'the bridge never saw the other valve: not one shared bus'
+        assert other > 0, 'the bridge never saw another valve: not one shared bus'
         assert not any(foreign.values()), foreign
         assert not any(cause in fw_rejects for cause in FIRMWARE_FOREIGN_CAUSES), fw_rejects
         assert ignored > 0
@@ -212,15 +243,51 @@ def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
         worst = max(abs(a - b) / b for a, b in zip(mine['rmse_mm'], solo['rmse_mm']))
         print('  largest difference of a trial from the run alone: %.0f %%%s'
               % (100 * worst, '' if worst <= CURVE_TOLERANCE else
-                 ' (more than %.0f %%: trials made invalid by datagrams the loaded bus '
-                 'dropped, see the controller log, were not learned from)'
+                 ' (more than %.0f %%; see the docstring of this test)'
                  % (100 * CURVE_TOLERANCE)))
+        if curves_asserted:
+            assert worst <= CURVE_TOLERANCE, (mine['rmse_mm'], solo['rmse_mm'])
         saved = str(together_dir / ('%s_learned.yaml' % slot.namespace))
         assert read_table_file(saved, slot.node_name('controller')) is not None
-    # Each valve learned at its own pressure only: its row there moved, the other's stayed.
-    rows = {node: np.reshape(together[node]['table_rows'], (len(TABLE_PRESSURES_MPA), -1))
-            for node in (1, 2)}
-    row_of = {node: TABLE_PRESSURES_MPA.index(PRESSURES_MPA[node - 1]) for node in (1, 2)}
-    for node, other in ((1, 2), (2, 1)):
-        assert np.any(rows[node][row_of[node]] != 0.0)
-        assert not np.any(rows[node][row_of[other]])
+    # Each valve learned at its own pressure only: its row there moved, the others' stayed.
+    nodes = [slot.node_id for slot in slots]
+    peaks = {node: together[node]['row_peaks'] for node in nodes}
+    row_of = {node: TABLE_PRESSURES_MPA.index(PRESSURES_MPA[node - 1]) for node in nodes}
+    for node in nodes:
+        assert len(peaks[node]) == len(TABLE_PRESSURES_MPA)
+        assert peaks[node][row_of[node]] > 0.0
+        for other in nodes:
+            if other != node:
+                assert peaks[node][row_of[other]] == 0.0, (node, other, peaks[node])
+
+
+@pytest.mark.netns
+@pytest.mark.slow
+def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
+    slots = bus_layout('2')
+    assert [(s.namespace, s.node_id, s.supply_node_id) for s in slots] == [
+        ('valve1', 1, 15), ('valve2', 2, 14)]
+    together_dir, together, alone, bus = _run_together_and_alone(tmp_path, netns, slots,
+                                                                 'host')
+    _check(slots, together_dir, together, alone, bus,
+           'two valves, %g Hz lockstep host loop' % RATE, curves_asserted=False)
+
+
+@pytest.mark.netns
+@pytest.mark.slow
+def test_three_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
+    """
+    Learn in valve-loop mode: isolation, learning and the first trial asserted as above.
+
+    A dropped datagram spoils nothing there (a lost block frame is sent again), but the
+    curves are still printed, not asserted: between two trials a lockstep valve idles on
+    RUNs paced by the wall clock, so a valve that waited longer for its host (three on 2
+    cores) starts its next trial from a fuller tank and learns along another path (its
+    third trial 30 % apart from the run alone in some runs, the same without drifts).
+    """
+    slots = bus_layout('3')
+    assert [(s.node_id, s.supply_node_id) for s in slots] == [(1, 15), (2, 14), (3, 13)]
+    together_dir, together, alone, bus = _run_together_and_alone(tmp_path, netns, slots,
+                                                                 'valve')
+    _check(slots, together_dir, together, alone, bus,
+           'three valves, valve-loop mode at %g Hz' % VALVE_LOOP_RATE, curves_asserted=False)

@@ -223,7 +223,7 @@ def test_every_reject_counted_by_cause_and_reported_in_heartbeats():
         send(cmd_id, command(1))                       # valid E2E, tick not sent: rx_stale
         send(cmd_id, command(1))                       # rx_repeated
         send(cmd_id, command(7))                       # rx_wrong_sequence
-        send(cmd_id, command(8, mode=3))               # rx_out_of_range (mode 3 not in VAL_)
+        send(cmd_id, command(8, mode=4))               # rx_out_of_range (mode 4 not in VAL_)
         bad = bytearray(command(9))
         bad[0] ^= 0x01
         send(cmd_id, bytes(bad))                       # rx_bad_crc
@@ -274,7 +274,8 @@ def _settle(firmware, expected, timeout=20.0):
 def _buckets(firmware):
     """Every frame received, by the counter it went to (both nodes summed)."""
     counts = {'error_frame': firmware.stats['rx_error_frames'],
-              'ignored': firmware.stats['rx_ignored'], 'valid': firmware.stats['rx_valid']}
+              'ignored': firmware.stats['rx_ignored'], 'valid': firmware.stats['rx_valid'],
+              'transfer': firmware.stats['transfer_frames']}
     for node in (1, 15):
         for name, count in firmware.rejects(node).items():
             counts[name] = counts.get(name, 0) + count
@@ -351,7 +352,7 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
     wire_s = wire_1 + wire_2
     rate = sent / wire_s
     rejects_1 = {k: v for k, v in phase_1.items()
-                 if v and k not in ('ignored', 'error_frame', 'valid')}
+                 if v and k not in ('ignored', 'error_frame', 'valid', 'transfer')}
     print('\nflood at the emulator: %d hostile frames, wire time %.2f s at 1 Mbit/s (%.0f '
           'frames/s, the most the bus carries for these frames), sent in %.2f s; phase 1 '
           'received %d, by cause %s (oracle %s); phase 2 received %d (the host sent %d '
@@ -365,11 +366,13 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
         '%d frames paced to 1 Mbit/s classic CAN (%.0f frames/s, wire %.2f s); 0 crashes '
         '(thread alive, lockstep %d/1500 ticks during the flood, %d/200 after); idle '
         'flood of %d: %d rejected by cause %s + %d ignored by design (extended, other '
-        'nodes, own ids) + %d error frames + %d accepted = %d; flood during lockstep: '
-        '%d hostile + %d host commands = %d counted; stateless causes = oracle'
+        'nodes, own ids) + %d error frames + %d to the valve-loop ISO-TP link + %d accepted '
+        '= %d; flood during lockstep: %d hostile + %d host commands = %d counted; '
+        'stateless causes = oracle'
         % (sent, rate, wire_s, len(trace), len(after), count, sum(rejects_1.values()),
-           rejects_1, phase_1['ignored'], phase_1['error_frame'], phase_1['valid'],
-           sum(phase_1.values()), count, host_commands, sum(phase_2.values())),
+           rejects_1, phase_1['ignored'], phase_1['error_frame'], phase_1['transfer'],
+           phase_1['valid'], sum(phase_1.values()), count, host_commands,
+           sum(phase_2.values())),
         '0 crashes; every frame counted once, by cause')
     assert alive and len(after) == 200 and state_after is FirmwareState.ACTIVE
     assert received == count and received_2 == count + host_commands

@@ -95,6 +95,9 @@ class BridgeConfig:
         Bus-state timing [s] (:class:`~poppet_valve_ros.bridge.bus_state.BusStateMonitor`).
     send_failure_limit : int >= 1
         Failed sends in a row that declare the bus gone.
+    telemetry : bool
+        VALVE_STATE is telemetry, every n-th tick (valve-loop mode): the ticks between two
+        samples are not lost samples.
 
     """
 
@@ -110,6 +113,7 @@ class BridgeConfig:
     error_hold: float = 1.0
     bus_off_timeout: float = 0.5
     send_failure_limit: int = 10
+    telemetry: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -383,7 +387,8 @@ class BridgeCore:
                 step = 1
                 self.stamps.clear()
             self._behind.reset()
-            self.lost_samples += step - 1
+            if not self.config.telemetry:
+                self.lost_samples += step - 1
         self._state_tick = frame.tick
         self.last_state = frame
         self.state_gaps.tick(now)

@@ -38,6 +38,8 @@ True
 from dataclasses import dataclass
 import math
 
+from poppet_valve_ros.can_codec import valve_loop_layout
+
 #: Bit rates of the budget tables [bit/s]: the usual classic CAN rates.
 CLASSIC_BITRATES = (125_000, 500_000, 1_000_000)
 #: Data-phase bit rate of CAN FD assumed with a 1 Mbit/s arbitration phase [bit/s].
@@ -342,18 +344,7 @@ def isotp_transfer(name, length, block_size=0):
     return Transfer(name, int(length), frames, frames * classic_frame_bits_worst(8))
 
 
-#: Layout assumed for the blocks of a valve-loop trial: the PID gains (kp, ki, kd, td) as
-#: 4-byte floats, every sample of a channel as a 2-byte integer, a CRC-32 after each block.
-GAIN_BYTES = 4 * 4
-SAMPLE_BYTES = 2
-BLOCK_CRC_BYTES = 4
-#: Channels moved per sample: feedforward and reference down; reference, position,
-#: feedforward, current and upstream pressure up (the full-rate log).
-DOWNLOAD_CHANNELS = 2
-UPLOAD_CHANNELS = 5
-
-
-def valve_loop_transfers(samples, block_size=0):
+def valve_loop_transfers(samples, block_size=valve_loop_layout.BLOCK_SIZE):
     """
     Return the two block transfers of one valve-loop trial (ISO-TP over classic CAN).
 
@@ -362,21 +353,22 @@ def valve_loop_transfers(samples, block_size=0):
     samples : int
         Samples of the trial (3,200 for the paper's 0.2 s at 16 kHz).
     block_size : int, optional
-        Receiver block size, as for :func:`isotp_frames`.
+        Receiver block size, as for :func:`isotp_frames` (default: the valve-loop link's).
 
     Returns
     -------
     tuple of Transfer
-        ``(download, upload)``: gains, feedforward and reference before the trial; the
-        five-channel log after it (layout: :data:`GAIN_BYTES`, :data:`SAMPLE_BYTES`,
-        :data:`BLOCK_CRC_BYTES`).
+        ``(download, upload)``: the trial program before the trial (header with gains,
+        reference and feedforward), the five-channel log after it; sizes from
+        :mod:`~poppet_valve_ros.can_codec.valve_loop_layout`.
 
     """
     if samples < 1:
         raise ValueError('a trial has at least one sample, got %r' % (samples,))
-    down = GAIN_BYTES + DOWNLOAD_CHANNELS * SAMPLE_BYTES * samples + BLOCK_CRC_BYTES
-    up = UPLOAD_CHANNELS * SAMPLE_BYTES * samples + BLOCK_CRC_BYTES
-    return (isotp_transfer('download: gains, feedforward, reference', down, block_size),
+    down = valve_loop_layout.program_size(samples)
+    up = valve_loop_layout.log_size(samples)
+    return (isotp_transfer('download: program (gains, reference, feedforward)', down,
+                           block_size),
             isotp_transfer('upload: log of 5 channels', up, block_size))
 
 

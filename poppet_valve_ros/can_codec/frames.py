@@ -66,6 +66,9 @@ class ValveMode(enum.IntEnum):
     ENABLE = 1
     #: Clear a latched fault, coil off.
     RESET_FAULT = 2
+    #: Drive the coil from the valve's own loop (valve-loop mode); the frame is the host's
+    #: keep-alive, its current setpoint is ignored.
+    VALVE_LOOP = 3
 
 
 class FirmwareState(enum.IntEnum):

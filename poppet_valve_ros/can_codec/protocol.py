@@ -40,6 +40,7 @@ import numbers
 import pathlib
 
 from poppet_valve_ros.can_codec import frames
+from poppet_valve_ros.can_codec import valve_loop_layout
 from poppet_valve_ros.can_codec.dbc import default_dbc_path
 from poppet_valve_ros.can_codec.dbc import E2E_COUNTER_SIGNAL
 from poppet_valve_ros.can_codec.dbc import E2E_CRC_SIGNAL
@@ -149,10 +150,14 @@ class ValveProtocol:
                 self._rx[stream.arbitration_id] = stream
                 self._tx[(spec.name, stream.node_id)] = stream
         # Frames of the DBC at node ids this object does not serve: other nodes of a shared
-        # bus, told apart from identifiers that are no frame at all.
+        # bus, told apart from identifiers that are no frame at all; with them the other
+        # nodes' valve-loop transfers (ISO-TP, valve_loop_layout).
+        served = {stream.node_id for stream in self._rx.values()}
         self._other_ids = frozenset(
             spec.message.frame_id + node for spec in self._definition.specs.values()
-            for node in range(low, high + 1)) - set(self._rx)
+            for node in range(low, high + 1)) - set(self._rx) | frozenset(
+            can_id for node in range(low, high + 1) if node not in served
+            for can_id in valve_loop_layout.transfer_ids(node))
 
     # -- description -------------------------------------------------------------------
 

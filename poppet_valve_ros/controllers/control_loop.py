@@ -182,6 +182,10 @@ class ControlLoop:
         """Start a trial as soon as the hold has lasted ``hold_time``."""
         self._requested = True
 
+    def cancel_request(self):
+        """Withdraw a trial request that has not started (a running trial goes on)."""
+        self._requested = False
+
     def enable(self, enabled=True):
         """Enable (start holding) or disable (zero current, trial aborted)."""
         if enabled and self.phase is Phase.DISABLED:
@@ -266,21 +270,34 @@ class ControlLoop:
         self._hold_errors.fill(np.inf)
         self._k = 0
 
-    def _start_trial(self):
+    def next_feedforward(self, dp_init_pa):
+        """
+        Begin the next trial's bookkeeping: take a queued table into use, count the trial.
+
+        Returns the trial's feedforward row [A] at ``dp_init_pa`` [Pa] (eq. 6): the
+        override's, the table's interpolation, or zeros. The host loop calls it at the
+        start of a trial; in valve-loop mode the controller calls it before it sends the
+        row to the valve.
+        """
         self._requested = False
         self._table = self._pending_table
         n = len(self.reference)
-        dp = float(np.mean(self._pressures)) - self.ambient_pressure_pa
-        self._dp_init = max(0.0, dp)
         if self.feedforward_override is not None:
-            ff = np.asarray(self.feedforward_override(self._dp_init), dtype=float)
+            ff = np.asarray(self.feedforward_override(dp_init_pa), dtype=float)
         elif self._table is not None:
-            ff = self._table.interpolate(self._dp_init)
+            ff = self._table.interpolate(dp_init_pa)
         else:
             ff = np.zeros(n)
         if ff.shape != (n,):
             raise ValveConfigError(f'feedforward must have {n} samples, got {ff.shape}')
         self.trial_id += 1
+        return ff
+
+    def _start_trial(self):
+        n = len(self.reference)
+        dp = float(np.mean(self._pressures)) - self.ambient_pressure_pa
+        self._dp_init = max(0.0, dp)
+        ff = self.next_feedforward(self._dp_init)
         self._ref_array = self.reference.positions
         self._ff = ff
         self._rec_y = np.empty(n)

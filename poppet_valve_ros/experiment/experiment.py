@@ -10,7 +10,9 @@ the ilc node learning the table; by default all in one process over python-can
 network namespace, runs each part as a process), in lockstep at ``--rate`` (2 kHz by
 default). It also runs the offline reproduction at the same rate and seed and reports
 both beside the paper, records the run's topics to ``DIR/run.mcap`` and prints the wall
-time of each phase.
+time of each phase. ``--loop valve`` runs it in valve-loop mode: the emulated valve
+closes the loop at its own rate (16 kHz by default) and the nodes move each trial's
+program and log over ISO-TP.
 """
 
 import argparse
@@ -61,6 +63,11 @@ def build_parser():
     parser.add_argument('--no-offline', action='store_true',
                         help='through ROS: skip the offline run beside it')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    parser.add_argument('--loop', default='host', choices=('host', 'valve'),
+                        help='through ROS: host = the controller closes the loop through '
+                        'the bus every tick (default); valve = the valve runs eq. (8) and the '
+                        'feedforward itself, the nodes download each trial and upload its '
+                        'log (16 kHz by default)')
     return parser
 
 
@@ -90,6 +97,10 @@ def main(argv=None):
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    if args.offline and args.loop != 'host':
+        print('experiment: --loop valve runs through ROS and CAN; drop --offline',
+              file=sys.stderr)
+        return 2
     if not args.offline:
         from poppet_valve_ros.experiment.ros_main import main_ros
         return main_ros(args, argv)

@@ -18,6 +18,8 @@ from poppet_valve_ros.errors import ValveError
 
 #: Default lockstep rate through ROS [Hz] (doc/results.md: why 2 kHz fits the time budget).
 DEFAULT_ROS_RATE_HZ = 2_000.0
+#: Default rate of a valve-loop run: the paper's (the valve's own loop) [Hz].
+VALVE_LOOP_RATE_HZ = 16_000.0
 #: ILC updates per table pressure through ROS (learning converges in 2-4; doc/results.md).
 DEFAULT_ROS_ITERATIONS = 4
 #: Trials averaged per evaluated row through ROS.
@@ -135,7 +137,9 @@ def main_ros(args, argv):
                                   else args.eval_trials,
                                   eval_pressures_mpa=tuple(args.eval_pressures),
                                   seed=args.seed, params=params,
-                                  sample_rate_hz=args.rate or DEFAULT_ROS_RATE_HZ,
+                                  sample_rate_hz=args.rate or (
+                                      VALVE_LOOP_RATE_HZ if args.loop == 'valve'
+                                      else DEFAULT_ROS_RATE_HZ),
                                   **table_pressures(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)
@@ -163,9 +167,10 @@ def main_ros(args, argv):
 
     def make_stack():
         if interface == 'virtual':
-            return stack_mod.EmbeddedStack(config, recorder=recorder is not None)
+            return stack_mod.EmbeddedStack(config, recorder=recorder is not None,
+                                           loop=args.loop)
         return stack_mod.ProcessStack(config, interface, channel, log_dir=out,
-                                      recorder=recorder is not None)
+                                      recorder=recorder is not None, loop=args.loop)
 
     started = time.perf_counter()
     code, error, recorder = 0, None, None

@@ -304,7 +304,7 @@ class RosLearning:
         return record, types.SimpleNamespace(action='pushed')
 
 
-def _node_parameters(config):
+def _node_parameters(config, loop='host'):
     """Return ``(controller, ilc, bridge)`` parameter dicts for the run's settings."""
     rate = float(config.sample_rate_hz)
     pressures = [float(p) * 1e6 for p in config.table_pressures_mpa]
@@ -320,6 +320,8 @@ def _node_parameters(config):
     # safe state) waits as long as the valve's watchdog (EXPERIMENT_WATCHDOG_S).
     bridge = {'tick_rate': rate, 'command_deadline': 1.0,
               'valve_lost_timeout': EXPERIMENT_WATCHDOG_S}
+    if loop == 'valve':                 # the valve closes the loop; the nodes move trials
+        controller['loop_mode'] = bridge['loop_mode'] = 'valve'
     return controller, ilc, bridge
 
 
@@ -343,14 +345,20 @@ class EmbeddedStack:
         Run settings.
     recorder : bool, optional
         An MCAP recorder runs (see :class:`RosBench`).
+    loop : str, optional
+        ``'host'`` (default): the controller closes the loop through the bus every tick;
+        ``'valve'``: the valve runs it, the nodes move trial programs and logs.
 
     """
 
     transport = 'embedded (python-can virtual, one process, DDS between the nodes)'
 
-    def __init__(self, config, recorder=False):
+    def __init__(self, config, recorder=False, loop='host'):
         self.config = config
         self.recorder = recorder
+        self.loop = loop
+        if loop == 'valve':
+            self.transport = self.transport[:-1] + '; valve-loop mode)'
         self._closed = False
         self.context = self.executor = self._driver_executor = self.bus = None
         self.firmware = None
@@ -387,7 +395,7 @@ class EmbeddedStack:
             self.firmware = ValveFirmware(self.bus, FirmwareConfig(
                 rate_hz=cfg.sample_rate_hz, seed=cfg.seed, watchdog_s=EXPERIMENT_WATCHDOG_S,
                 initial_position_m=paper_reference(cfg.sample_rate_hz).start), cfg.params)
-            controller, ilc, bridge = _node_parameters(cfg)
+            controller, ilc, bridge = _node_parameters(cfg, self.loop)
             ctx = self.context
             self.nodes.append(CanBridge(context=ctx, parameter_overrides=[
                 Parameter('can_channel', value=channel)] + _overrides(bridge)))
@@ -517,15 +525,19 @@ class ProcessStack(EmbeddedStack):
         Folder for each process's log (``<name>.log``); ``None``: discard.
     recorder : bool, optional
         An MCAP recorder runs (see :class:`RosBench`).
+    loop : str, optional
+        As for :class:`EmbeddedStack`.
 
     """
 
-    def __init__(self, config, interface, channel, log_dir=None, recorder=False):
-        super().__init__(config, recorder)
+    def __init__(self, config, interface, channel, log_dir=None, recorder=False,
+                 loop='host'):
+        super().__init__(config, recorder, loop)
         if interface == 'udp_multicast' and not in_private_netns():
             raise StackError('udp_multicast only inside a private network namespace')
         self.interface, self.channel, self.log_dir = interface, channel, log_dir
-        self.transport = f'processes ({interface} {channel}, one process per part, DDS)'
+        self.transport = f'processes ({interface} {channel}, one process per part, DDS' + (
+            '; valve-loop mode)' if loop == 'valve' else ')')
         self.processes = {}
 
     def open(self):
@@ -535,7 +547,7 @@ class ProcessStack(EmbeddedStack):
         from rclpy.signals import SignalHandlerOptions
         cfg = self.config
         env = ros_environment()
-        controller, ilc, bridge = _node_parameters(cfg)
+        controller, ilc, bridge = _node_parameters(cfg, self.loop)
         bridge.update({'can_interface': self.interface, 'can_channel': self.channel})
         commands = {
             'valve_sim': [_script('valve_sim'), '--interface', self.interface, '--channel',

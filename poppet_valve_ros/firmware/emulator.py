@@ -83,7 +83,11 @@ from poppet_valve_ros.can_codec import wrap_tick
 from poppet_valve_ros.can_codec.frames import DIAG_COUNTER_OF_CAUSE
 from poppet_valve_ros.can_codec.protocol import DEFAULT_SUPPLY_NODE_ID
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.firmware.bus_time import BusTime
+from poppet_valve_ros.firmware.valve_loop import FirmwareLoop
 from poppet_valve_ros.tick_timing import TickGaps
+from poppet_valve_ros.valve_loop import blocks
+from poppet_valve_ros.valve_loop.link import IsoTpLink
 from poppet_valve_ros.valve_model.params import ValveParams
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 
@@ -121,10 +125,18 @@ SEND_TIMEOUT_S = 0.01
 RECV_ERROR_BACKOFF_S = 0.01
 #: Longest single wait in ``bus.recv`` [s] (bounds the reaction to ``stop``).
 MAX_WAIT_S = 0.05
+#: Most queued frames handled in one go between two services of the tick (a valve-loop
+#: trial computing flat out once took one frame per batch of ticks, fell seconds behind a
+#: shared bus and tripped its watchdog on keep-alives still queued).
+RECV_DRAIN_LIMIT = 256
 #: Largest value of a heartbeat counter (16 bit, saturating).
 COUNTER_MAX = 0xFFFF
 #: Base identifiers are multiples of 0x80; the low 7 bits are the node id.
 NODE_ID_MASK = 0x7F
+#: Valve-loop lockstep: most ticks run between two looks at the bus.
+VALVE_LOOP_BATCH = 32
+#: Telemetry decimation before a program names one [ticks].
+DEFAULT_TELEMETRY_DECIMATION = 16
 #: CANopen error register bits (object 0x1001).
 ERR_REG_GENERIC = 0x01
 ERR_REG_CURRENT = 0x02
@@ -198,6 +210,12 @@ class FirmwareConfig:
         Heartbeat boot id; None: drawn at random at construction.
     dbc_path : str or None
         Protocol DBC; None: the installed ``poppet_valve.dbc``.
+    bus_bitrate : int > 0 or None
+        Model this bus bit rate [bit/s]: every frame sent or received holds the bus for its
+        length, and a send waits for the bus
+        (:class:`~poppet_valve_ros.firmware.bus_time.BusTime`), so a lockstep run over a
+        python-can bus without bit time puts no more bits per second on it than a real bus
+        would carry. None (default): no model.
 
     Raises
     ------
@@ -224,6 +242,7 @@ class FirmwareConfig:
     initial_position_m: float = 0.0
     boot_id: typing.Optional[int] = None
     dbc_path: typing.Optional[str] = None
+    bus_bitrate: typing.Optional[int] = None
 
     def __post_init__(self):
         """Validate every value (ranges in the class docstring)."""
@@ -248,6 +267,8 @@ class FirmwareConfig:
                       unit='Pa')
         _check_number('initial_position_m', self.initial_position_m, unit='m')
         _check_number('boot_id', self.boot_id, 0, 255, integer=True, optional=True)
+        _check_number('bus_bitrate', self.bus_bitrate, 0, 10_000_000, open_low=True,
+                      integer=True, optional=True, unit='bit/s')
 
 
 class ValveFirmware:
@@ -334,15 +355,18 @@ class ValveFirmware:
         self._cmd_id = self.protocol.arbitration_id('VALVE_COMMAND')
         self._supply_cmd_id = (self.protocol.arbitration_id('SUPPLY_COMMAND', cfg.supply_node_id)
                                if cfg.supply_node_id else None)
+        self._xfer_rx_id, self._xfer_tx_id = blocks.transfer_ids(cfg.node_id)
         self._tx_ids = {self.protocol.arbitration_id(name, node)
                         for name, node in self.protocol.streams
                         if name not in ('VALVE_COMMAND', 'SUPPLY_COMMAND')}
+        self._tx_ids.add(self._xfer_tx_id)
         self.rx_counts = {node: {c: 0 for c in DiagCounter} for node in self._node_ids}
         self.stats = dict.fromkeys((
             'rx_frames', 'rx_valid', 'rx_ignored', 'rx_error_frames', 'rx_bus_errors',
             'tx_frames', 'tx_errors', 'tx_dropped', 'tx_encode_errors', 'resends',
-            'idle_ticks', 'overruns', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent'),
-            0)
+            'idle_ticks', 'overruns', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent',
+            'transfer_frames', 'transfer_errors', 'programs_accepted', 'programs_refused',
+            'orders_refused', 'trials_run', 'logs_sent'), 0)
         self.state = FirmwareState.BOOT
         self.fault_code = ErrorCode.NO_ERROR
         self.last_watchdog_latency_s = None
@@ -357,6 +381,17 @@ class ValveFirmware:
         self._t_last_valid = None
         self._diag_index = {node: 0 for node in self._node_ids}
         self.command_gaps = TickGaps()
+        #: The bus's bit time (``bus_bitrate``), or None.
+        self.bus_time = BusTime(cfg.bus_bitrate) if cfg.bus_bitrate else None
+        #: Valve-loop mode: the ISO-TP endpoint of the block transfers and the valve's loop.
+        self.link = IsoTpLink(self._xfer_tx_id, self._xfer_rx_id, self._send_raw)
+        self.valve_loop = FirmwareLoop(self.rate_hz, self.boot_id, self.ambient_pa,
+                                       (self.position_min_m, self.position_max_m))
+        self.valve_loop_engaged = False
+        self._run_ticks = 0
+        self._ran_ticks = 0
+        self._decimation = DEFAULT_TELEMETRY_DECIMATION
+        self._link_failed = False
 
     # -- public ------------------------------------------------------------------------
 
@@ -480,15 +515,22 @@ class ValveFirmware:
             if status_callback is not None and now >= self._t_status:
                 self._t_status = now + status_period_s
                 status_callback(self)
-            if lockstep:
+            if self.valve_loop_engaged:
+                deadline = min(deadline, self._valve_loop_service(now, lockstep))
+            elif lockstep:
                 deadline = min(deadline, self._lockstep_service(now))
             else:
                 deadline = min(deadline, self._realtime_service(now))
             if t_end is not None:
                 deadline = min(deadline, t_end)
             message = self._recv(min(max(deadline - time.monotonic(), 0.0), MAX_WAIT_S))
-            if message is not None:
-                self._on_message(message, time.monotonic())
+            drained = 0
+            while message is not None:   # every frame queued: a busy valve-loop trial
+                self._on_message(message, time.monotonic())   # must not leave them behind
+                drained += 1
+                message = self._recv(0.0) if drained < RECV_DRAIN_LIMIT else None
+            if self.link.busy:
+                self._service_link()     # flow-control waits and timeouts
 
     # -- the loop ----------------------------------------------------------------------
 
@@ -544,10 +586,59 @@ class ValveFirmware:
                 self._t_next_tick = now + 1.0 / self.rate_hz
         return self._t_next_tick
 
-    def _advance(self, current_a, now):
+    def _valve_loop_service(self, now, lockstep):
+        """
+        Valve-loop mode: the valve's own loop computes every tick's current.
+
+        Realtime: one tick per period of wall clock. Lockstep: ticks run back to back
+        while the valve has work (a trial armed, running or settling, or ticks of a RUN
+        left), up to :data:`VALVE_LOOP_BATCH` between two looks at the bus; then it parks
+        until the host orders more, as a lockstep valve waits for a command.
+        """
+        if not lockstep:
+            if now >= self._t_next_tick:
+                self._valve_loop_tick(now)
+                self._t_next_tick += 1.0 / self.rate_hz
+                if self._t_next_tick <= now:
+                    self.stats['overruns'] += 1
+                    self._t_next_tick = now + 1.0 / self.rate_hz
+            return self._t_next_tick
+        for _ in range(VALVE_LOOP_BATCH):
+            if not (self.valve_loop_engaged and (self.valve_loop.busy or self._run_ticks)):
+                return math.inf
+            self._valve_loop_tick(now)
+        return now
+
+    def _valve_loop_tick(self, now):
+        sample = self._sample
+        current = self.valve_loop.step(sample.position_m, sample.upstream_pressure_pa)
+        send = (sample.tick + 1) % self._decimation == 0
+        self._advance(self.safe_current_a if current is None else current, now, send)
+        if self._saturated:
+            self.valve_loop.note_saturated()
+        self._send_finished_log()
+        if self._run_ticks:
+            self._run_ticks -= 1
+            self._ran_ticks += 1
+            if not self._run_ticks:
+                self._send_status(blocks.StatusCode.PARKED, 0, self._ran_ticks)
+                self._ran_ticks = 0
+
+    def _send_finished_log(self):
+        log = self.valve_loop.finished()
+        if log is not None:
+            self.stats['trials_run'] += 1
+            self._send_log(log)
+
+    def _send_log(self, log):
+        self.link.send(log.encode())
+        self._send_status(blocks.StatusCode.TRIAL_DONE, log.program_id, len(log.reference))
+        self.stats['logs_sent'] += 1
+
+    def _advance(self, current_a, now, send=True):
         """Apply a coil current for one tick, check the limits, send the new sample."""
         applied = _clip(current_a, self.current_limit_a)
-        self._saturated = applied != current_a
+        self._saturated = bool(applied != current_a)
         sample = self.valve.step(applied)
         self._sample = sample
         self._t_sample = now
@@ -557,14 +648,36 @@ class ValveFirmware:
                                   ERR_REG_GENERIC | ERR_REG_DEVICE_PROFILE)
             elif abs(sample.coil_current_a) > self.over_current_a:
                 self._enter_fault(ErrorCode.OVER_CURRENT, ERR_REG_GENERIC | ERR_REG_CURRENT)
-        self._send_sample(now)
+        if send:
+            self._send_sample(now)
         if (self.config.mode == LOCKSTEP and self._supply_cmd_id is not None
                 and sample.tick % self._supply_ticks == 0):
             self._send_supply_state()
 
     # -- state machine -----------------------------------------------------------------
 
+    def _engage_valve_loop(self):
+        self.valve_loop_engaged = True
+        self._answer = None
+        self._run_ticks = self._ran_ticks = 0
+        self.valve_loop.engage()
+
+    def _disengage_valve_loop(self):
+        """Leave valve-loop mode; a trial in progress ends and its log (interrupted) goes."""
+        if not self.valve_loop_engaged:
+            return
+        self.valve_loop_engaged = False
+        self._run_ticks = self._ran_ticks = 0
+        log, dropped = self.valve_loop.disengage()
+        if log is not None:
+            self.stats['trials_run'] += 1
+            self._send_log(log)
+        if dropped is not None:
+            self._send_status(blocks.StatusCode.REFUSED, dropped,
+                              blocks.TransferCause.NOT_ACTIVE)
+
     def _trip_watchdog(self, now):
+        self._disengage_valve_loop()
         self.last_watchdog_latency_s = now - self._t_last_valid
         self.command_gaps.tick(now)      # the gap that tripped it
         self.command_gaps.pause()
@@ -576,6 +689,7 @@ class ValveFirmware:
         self._send_emcy(ErrorCode.WATCHDOG, ERR_REG_GENERIC | ERR_REG_COMMUNICATION)
 
     def _enter_fault(self, code, register):
+        self._disengage_valve_loop()
         self.state = FirmwareState.FAULT
         self.command_gaps.pause()
         self.fault_code = code
@@ -587,6 +701,11 @@ class ValveFirmware:
         """Run the state machine on a valid, fresh command; return the coil current [A]."""
         state, mode = self.state, command.mode
         if state is FirmwareState.ACTIVE:
+            if mode is ValveMode.VALVE_LOOP:
+                if not self.valve_loop_engaged:
+                    self._engage_valve_loop()
+                return self.safe_current_a
+            self._disengage_valve_loop()
             if mode is ValveMode.ENABLE:
                 return command.current_a
             self.state = FirmwareState.READY
@@ -594,8 +713,11 @@ class ValveFirmware:
             if mode is ValveMode.ENABLE:
                 self.state = FirmwareState.ACTIVE
                 return command.current_a
+            if mode is ValveMode.VALVE_LOOP:
+                self.state = FirmwareState.ACTIVE
+                self._engage_valve_loop()
         elif state is FirmwareState.SAFE:
-            if mode is not ValveMode.ENABLE:
+            if mode not in (ValveMode.ENABLE, ValveMode.VALVE_LOOP):
                 self.state = FirmwareState.READY
                 self._send_emcy(ErrorCode.NO_ERROR, 0)
         elif state is FirmwareState.FAULT and mode is ValveMode.RESET_FAULT:
@@ -618,16 +740,27 @@ class ValveFirmware:
     def _on_message(self, message, now):
         """Judge one received frame; count every reject by cause; never raise."""
         self.stats['rx_frames'] += 1
+        arbitration_id = message.arbitration_id
+        if self.bus_time is not None and (message.is_extended_id
+                                          or arbitration_id not in self._tx_ids):
+            self.bus_time.received(arbitration_id, message.data)   # not its own echo
         if message.is_error_frame:
             self.stats['rx_error_frames'] += 1
             return
-        arbitration_id = message.arbitration_id
         node = arbitration_id & NODE_ID_MASK
         if message.is_extended_id or node not in self._node_ids \
                 or arbitration_id in self._tx_ids:
             self.stats['rx_ignored'] += 1
             return
         counts = self.rx_counts[node]
+        if arbitration_id == self._xfer_rx_id:
+            if message.is_remote_frame:
+                counts[DiagCounter.RX_DECODE_ERROR] += 1
+                return
+            self.stats['transfer_frames'] += 1
+            self.link.feed(arbitration_id, message.data)
+            self._service_link()
+            return
         if arbitration_id != self._cmd_id and arbitration_id != self._supply_cmd_id:
             counts[DiagCounter.RX_UNKNOWN_ID] += 1
             return
@@ -646,7 +779,11 @@ class ValveFirmware:
 
     def _on_command(self, command, counts, now):
         tick = wrap_tick(self.tick)
-        if self.config.mode == LOCKSTEP and self.state is FirmwareState.ACTIVE:
+        if self.valve_loop_engaged or command.mode is ValveMode.VALVE_LOOP:
+            # Valve-loop mode: the frame is a keep-alive (or leaves the mode); the valve
+            # does not wait for it, so its tick names whatever telemetry the host saw last.
+            fresh = True
+        elif self.config.mode == LOCKSTEP and self.state is FirmwareState.ACTIVE:
             fresh = command.tick == tick and self._answer is None
         elif self.config.mode == LOCKSTEP:
             # Idle pace: the firmware did not wait for this answer, so a host slower than
@@ -668,11 +805,83 @@ class ValveFirmware:
             self.command_gaps.tick(now)
         else:
             self.command_gaps.pause()
+        if self.valve_loop_engaged:
+            return
+        if self.config.mode == LOCKSTEP and command.mode is ValveMode.VALVE_LOOP:
+            return                       # refused (SAFE, FAULT): nothing to answer
         if self.config.mode == LOCKSTEP:
             self._answer = current if command.tick == tick else self.safe_current_a
         else:
             self._held_current = current
             self._held_tick = command.tick
+
+    # -- valve-loop transfers ---------------------------------------------------------
+
+    def _service_link(self):
+        for payload in self.link.process():
+            self._link_failed = False
+            self._on_transfer(payload)
+        for cause in self.link.pop_errors():
+            self.stats['transfer_errors'] += 1
+            # One report per broken message: the consecutive frames still on their way
+            # after a failed reception each raise an unexpected-frame error.
+            if cause is not blocks.TransferCause.FRAMING or not self._link_failed:
+                self._send_status(blocks.StatusCode.TRANSFER_ERROR, 0, cause)
+            self._link_failed = True
+
+    def _on_transfer(self, payload):
+        """Act on one complete ISO-TP message; refuse what does not fit, with its cause."""
+        kind = blocks.message_kind(payload)
+        if kind is blocks.Kind.PROGRAM:
+            program_id = int.from_bytes(payload[2:4], 'little') if len(payload) >= 4 else 0
+            try:
+                program = blocks.TrialProgram.decode(payload)
+                cause = self.valve_loop.load(program, self.valve_loop_engaged)
+            except blocks.TransferError as exc:
+                cause = exc.cause
+            if cause is blocks.TransferCause.NONE:
+                self.stats['programs_accepted'] += 1
+                self._decimation = program.telemetry_decimation
+                self._send_status(blocks.StatusCode.PROGRAM_ACCEPTED, program_id)
+            else:
+                self.stats['programs_refused'] += 1
+                self._send_status(blocks.StatusCode.PROGRAM_REFUSED, program_id, cause)
+            return
+        try:
+            order = blocks.Control.decode(payload)
+        except blocks.TransferError as exc:
+            self.stats['orders_refused'] += 1
+            self._send_status(blocks.StatusCode.REFUSED, 0, exc.cause)
+            return
+        if order.kind is blocks.Kind.START:
+            cause = self.valve_loop.start(order.program_id, order.boot_id,
+                                          self.valve_loop_engaged)
+            if cause is blocks.TransferCause.NONE:
+                self._send_status(blocks.StatusCode.TRIAL_STARTED, order.program_id)
+                return
+        elif order.kind is blocks.Kind.UPLOAD:
+            cause, log = self.valve_loop.upload(order.program_id, order.boot_id)
+            if log is not None:
+                self.link.abort_send()   # the copy the host lost, if still going
+                self._send_log(log)
+                return
+        else:                            # RUN
+            cause = (blocks.TransferCause.WRONG_BOOT if order.boot_id != self.boot_id
+                     else blocks.TransferCause.NOT_ACTIVE if not self.valve_loop_engaged
+                     else blocks.TransferCause.NONE)
+            if cause is blocks.TransferCause.NONE:
+                if order.ticks == 0 or self.config.mode == REALTIME:
+                    self._send_status(blocks.StatusCode.PARKED, 0, 0)
+                else:
+                    self._run_ticks = order.ticks
+                    self._ran_ticks = 0
+                return
+        self.stats['orders_refused'] += 1
+        self._send_status(blocks.StatusCode.REFUSED, order.program_id, cause)
+
+    def _send_status(self, code, program_id, detail=0):
+        self.link.send(blocks.Status(code, program_id, int(detail)).encode())
+        self.link.process()
 
     def _on_supply_command(self, command, counts):
         gauge_pa = max(0.0, command.setpoint_pa - self.ambient_pa)  # below ambient: vent
@@ -686,9 +895,14 @@ class ValveFirmware:
 
     # -- sending -----------------------------------------------------------------------
 
+    def _send_raw(self, arbitration_id, data):
+        self._send((arbitration_id, data))
+
     def _send(self, encoded):
         arbitration_id, data = encoded
         message = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        if self.bus_time is not None:
+            self.bus_time.before_send(arbitration_id, data)
         for _ in range(1 + SEND_RETRIES):
             try:
                 self._bus.send(message, timeout=SEND_TIMEOUT_S)

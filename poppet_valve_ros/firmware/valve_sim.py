@@ -89,6 +89,10 @@ def build_parser():
     parser.add_argument('--boot-id', type=int, default=None,
                         help='heartbeat boot id 0..255 (random)')
     parser.add_argument('--bitrate', type=int, default=None, help='bus bitrate [bit/s]')
+    parser.add_argument('--bus-bitrate', type=int, default=None, metavar='BIT/S',
+                        help='model this bit rate on a bus without bit time (virtual, '
+                             'udp_multicast): no more bits per second than such a bus '
+                             'carries (default: no model)')
     parser.add_argument('--fd', action='store_true', help='open the bus with fd=True')
     parser.add_argument('--status-period', type=float, default=STATUS_PERIOD_S,
                         help='period of the status line on stderr [s] (%g)' % STATUS_PERIOD_S)
@@ -141,7 +145,8 @@ def main(argv=None):
             node_id=args.node_id, supply_node_id=args.supply_node_id, mode=args.mode,
             rate_hz=args.rate, watchdog_s=args.watchdog, idle_rate_hz=args.idle_rate,
             retry_s=args.retry, max_age_ticks=args.max_age, safe_current_a=args.safe_current,
-            seed=args.seed, initial_supply_pa=args.supply_pa, boot_id=args.boot_id)
+            seed=args.seed, initial_supply_pa=args.supply_pa, boot_id=args.boot_id,
+            bus_bitrate=args.bus_bitrate)
     except ValveConfigError as exc:
         print('valve_sim: %s' % exc, file=sys.stderr)
         return EXIT_USAGE

@@ -20,7 +20,22 @@ that made the trial invalid travel with it in the label of ``dim[1]``, and the P
 of eq. (8) the trial ran with (``data[4:8]``) tell the ilc node which ``C_FB`` enters its
 learning filter L of eq. (10). A message of another header length (an older layout) is
 refused.
+
+Valve-loop mode: the controller's trial program on ``valve/trial_program`` and the valve's
+log on ``valve/trial_log`` (both ``Float64MultiArray``, the fields of
+:class:`~poppet_valve_ros.valve_loop.blocks.TrialProgram` and
+:class:`~poppet_valve_ros.valve_loop.blocks.TrialLog` in SI units)::
+
+    program: data_offset 11: program_id, sample_rate_hz, kp, ki, kd, td, current_limit_a,
+             dither_amplitude_a, dither_frequency_hz, dp_init_pa, telemetry_decimation;
+             dim[0] 'program' size 2 (rows: reference [m], feedforward [A]), dim[1]
+             'samples' size n (the bridge adds the valve's boot id)
+    log:     data_offset 6: program_id, boot_id, faults, trial_counter, sample_rate_hz,
+             dp_init_pa; dim[0] 'log' size 5 (rows: reference [m], position [m],
+             feedforward [A], current [A], upstream pressure [Pa]), dim[1] 'samples' size n
 """
+
+import math
 
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -29,6 +44,7 @@ import numpy as np
 from poppet_valve_ros.controllers.control_loop import TrialRecord
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.valve_loop import blocks
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -96,6 +112,93 @@ def unpack_trial(msg):
     return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
                        dims[0].label[len(_REFERENCE):], empty, empty.copy(), err, ff,
                        empty.copy(), empty.copy(), faults, gains)
+
+
+_PROGRAM_HEADER = ('program_id', 'sample_rate_hz', 'kp', 'ki', 'kd', 'td', 'current_limit_a',
+                   'dither_amplitude_a', 'dither_frequency_hz', 'dp_init_pa',
+                   'telemetry_decimation')
+_LOG_HEADER = ('program_id', 'boot_id', 'faults', 'trial_counter', 'sample_rate_hz',
+               'dp_init_pa')
+_INTEGER_FIELDS = ('program_id', 'boot_id', 'faults', 'trial_counter', 'telemetry_decimation')
+
+
+def _pack_rows(label, header, rows):
+    n = len(rows[0])
+    msg = Float64MultiArray()
+    msg.layout.data_offset = len(header)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(rows), stride=len(rows) * n),
+                      MultiArrayDimension(label=_SAMPLES, size=n, stride=n)]
+    data = np.empty(len(header) + len(rows) * n)
+    data[:len(header)] = header
+    data[len(header):] = np.concatenate([np.asarray(r, dtype=float) for r in rows])
+    msg.data = data.tolist()
+    return msg
+
+
+def _unpack_rows(msg, label, names, rows):
+    dims = msg.layout.dim
+    if (len(dims) != 2 or dims[0].label != label or dims[0].size != rows
+            or dims[1].label != _SAMPLES or msg.layout.data_offset != len(names)):
+        raise ValveConfigError(f'message does not have the {label} layout')
+    n = dims[1].size
+    data = np.asarray(msg.data, dtype=float)
+    if data.size != len(names) + rows * n or n == 0:
+        raise ValveConfigError(f'{label} message holds {data.size} values, expected '
+                               f'{len(names)} + {rows} * {n}')
+    header = dict(zip(names, data[:len(names)].tolist()))
+    for name in _INTEGER_FIELDS:
+        if name in header:
+            value = header[name]
+            if not (math.isfinite(value) and value == int(value) and value >= 0):
+                raise ValveConfigError(f'{label} {name}={value!r} is not a count')
+            header[name] = int(value)
+    return header, data[len(names):].reshape(rows, n)
+
+
+def pack_program(program):
+    """Return the ``valve/trial_program`` message of a TrialProgram (boot id left out)."""
+    return _pack_rows('program', [getattr(program, name) for name in _PROGRAM_HEADER],
+                      [program.reference, program.feedforward])
+
+
+def unpack_program(msg, boot_id):
+    """
+    Return the TrialProgram of a ``valve/trial_program`` message, meant for ``boot_id``.
+
+    Raises
+    ------
+    ValveConfigError
+        When the layout is not the one above or a count is not one.
+
+    """
+    header, (reference, feedforward) = _unpack_rows(msg, 'program', _PROGRAM_HEADER, 2)
+    return blocks.TrialProgram(boot_id=boot_id, reference=reference, feedforward=feedforward,
+                               **header)
+
+
+def pack_log(log):
+    """Return the ``valve/trial_log`` message of a TrialLog."""
+    header = [log.program_id, log.boot_id, int(log.faults), log.trial_counter,
+              log.sample_rate_hz, log.dp_init_pa]
+    return _pack_rows('log', header, [getattr(log, name) for name in blocks.LOG_CHANNELS])
+
+
+def unpack_log(msg):
+    """
+    Return the TrialLog of a ``valve/trial_log`` message.
+
+    Raises
+    ------
+    ValveConfigError
+        When the layout is not the one above, a count is not one or the fault bits unknown.
+
+    """
+    header, rows = _unpack_rows(msg, 'log', _LOG_HEADER, len(blocks.LOG_CHANNELS))
+    try:
+        header['faults'] = blocks.LogFault(header['faults'])
+    except ValueError:
+        raise ValveConfigError(f'log fault bits {header["faults"]} unknown') from None
+    return blocks.TrialLog(**header, **dict(zip(blocks.LOG_CHANNELS, rows)))
 
 
 def joint_state(stamp, position, effort=None):

@@ -72,7 +72,24 @@ def build_or_destroy(node, base, build, *args):
         build(*args)
     except BaseException:
         base.destroy_node(node)
+        release_lifecycle(node)
         raise
+
+
+def release_lifecycle(node):
+    """
+    Destroy the state machine of a lifecycle node now (call after its ``destroy_node``).
+
+    rclpy 7.1's ``LifecycleNode.destroy_node`` leaves the node's
+    ``_rclpy.LifecycleStateMachine`` alone, and it holds the rcl node: the node, its
+    lifecycle services and DDS entities stayed in the graph after ``destroy_node`` until the
+    garbage collector finalised the state machine, at a random later time, after the
+    context's shutdown too (the Fast DDS spin with the GIL held that
+    :func:`build_or_destroy` tells of). A node without a state machine is left as it is.
+    """
+    machine = getattr(node, '_state_machine', None)
+    if machine is not None:
+        machine.destroy_when_not_in_use()
 
 
 def run_node(node_factory, args, usage, name):

@@ -30,13 +30,16 @@ from poppet_valve_ros.bridge import PressureSample
 from poppet_valve_ros.bridge import SupplySample
 from poppet_valve_ros.bridge import ValveSample
 from poppet_valve_ros.bridge.supervisor import BUS_FAILURES
+from poppet_valve_ros.bridge.valve_loop_worker import ValveLoopWorker
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._logging import Throttle
 from poppet_valve_ros.nodes._runner import build_or_destroy
+from poppet_valve_ros.nodes._runner import release_lifecycle
 from poppet_valve_ros.nodes._runner import run_node
 from poppet_valve_ros.nodes.parameters import Param
 from poppet_valve_ros.nodes.parameters import ParameterSpec
+from poppet_valve_ros.valve_loop.blocks import transfer_ids
 from rclpy.lifecycle import LifecycleNode
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy
@@ -44,6 +47,7 @@ from rclpy.qos import QoSProfile
 from rclpy.qos import ReliabilityPolicy
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
@@ -60,6 +64,8 @@ SUPPLY_PERIOD = 0.1
 DRAIN_LIMIT = 256
 #: Command rejections logged at info, not warn, while the valve is not enabled.
 QUIET_CAUSES = ('late', 'superseded', 'unknown_stamp')
+#: Values of ``loop_mode``.
+LOOP_MODES = ('host', 'valve')
 
 
 def check_parameters(values):
@@ -136,6 +142,19 @@ PARAMETERS = ParameterSpec([
           '(reopen)', range=(1, 1_000_000)),
     Param('autostart', 'bool', True, 'configure and activate at start (false: wait for '
           'lifecycle transitions)'),
+    Param('loop_mode', 'string', 'host', "'host': the controller closes the loop through the "
+          "bus every tick; 'valve': the valve runs its own loop, the bridge moves trial "
+          'programs and logs (valve/trial_program, valve/trial_log)', choices=LOOP_MODES),
+    Param('valve_loop_idle_ticks', 'int', 160, "valve-loop mode: ticks of each RUN order "
+          'that lets a lockstep valve advance while idle; 0 for a valve on its own clock',
+          'ticks', (0, 65_535)),
+    Param('valve_loop_idle_rate', 'double', 0.0, 'valve-loop mode: most ticks per second of '
+          'wall clock the idle RUN orders give a lockstep valve; 0: as fast as it runs',
+          'Hz', (0.0, 1.0e6)),
+    Param('transfer_timeout', 'double', 5.0, 'valve-loop mode: longest wait for each answer '
+          'of the valve', 's', (0.01, 600.0)),
+    Param('transfer_retries', 'int', 3, 'valve-loop mode: repeats of a lost program or log',
+          range=(0, 100)),
 ], check=check_parameters)
 
 
@@ -187,6 +206,23 @@ class CanBridge(LifecycleNode):
         self._status_pub = self.create_publisher(DiagnosticArray, 'valve/status', latched)
         self._bus_state_pub = self.create_publisher(String, 'can/bus_state', latched)
         self.create_subscription(JointState, 'valve/current_command', self.command_callback, 10)
+        #: Valve-loop mode: the worker thread (built at configure) and its topics.
+        self.worker = None
+        self._valve_loop = p['loop_mode'] == 'valve'
+        #: This valve's transfer identifiers (its frames and the echo of the bridge's own,
+        #: which udp_multicast loops back): the worker's, never the core's.
+        self._transfer_ids = frozenset(transfer_ids(p['node_id']))
+        #: Node ids whose frames the worker needs: the valve's and its regulator's (on a
+        #: shared bus the other valves' frames would only cost it time).
+        self._worker_nodes = frozenset(n for n in (p['node_id'], p['supply_node_id']) if n)
+        if self._valve_loop:
+            reliable = QoSProfile(depth=4, reliability=ReliabilityPolicy.RELIABLE)
+            self._log_pub = self.create_publisher(Float64MultiArray, 'valve/trial_log',
+                                                  reliable)
+            self._trial_status_pub = self.create_publisher(DiagnosticStatus,
+                                                           'valve/trial_status', reliable)
+            self.create_subscription(Float64MultiArray, 'valve/trial_program',
+                                     self.program_callback, reliable)
         self.create_subscription(FluidPressure, 'supply/setpoint', self.setpoint_callback, 10)
         self.create_service(SetBool, 'valve/enable', self.enable_callback)
         self.create_service(Trigger, 'valve/reset_fault', self.reset_fault_callback)
@@ -198,7 +234,8 @@ class CanBridge(LifecycleNode):
         self.rejected_inactive = 0
         self.transitions = {'configure': 0, 'activate': 0, 'deactivate': 0, 'cleanup': 0}
         # The first log call of a process costs ~100 ms (_logging): paid here, not in the loop.
-        self.get_logger().info('%s, tick rate %g Hz' % (self._hardware_id, p['tick_rate']))
+        self.get_logger().info('%s, tick rate %g Hz, %s loop' % (
+            self._hardware_id, p['tick_rate'], p['loop_mode']))
         if p['autostart']:
             self.trigger_configure()
             if self.core is not None:
@@ -220,7 +257,7 @@ class CanBridge(LifecycleNode):
             command_deadline=p['command_deadline'], tick_rate=p['tick_rate'],
             velocity_cutoff=p['velocity_cutoff'], stamp_map_size=p['stamp_map_size'],
             error_hold=p['error_hold'], bus_off_timeout=p['bus_off_timeout'],
-            send_failure_limit=p['send_failure_limit']))
+            send_failure_limit=p['send_failure_limit'], telemetry=self._valve_loop))
         bus_kwargs = {'interface': p['can_interface'], 'channel': p['can_channel']}
         bus_kwargs.update({'bitrate': p['bitrate']} if p['bitrate'] else {})
         bus_kwargs.update({'fd': True} if p['fd'] else {})
@@ -236,6 +273,13 @@ class CanBridge(LifecycleNode):
         self._setpoint = None
         self._status_key = None
         self._stop.clear()
+        if self._valve_loop:
+            self.worker = ValveLoopWorker(
+                self._worker_send, p['node_id'], p['supply_node_id'] or None,
+                idle_ticks=p['valve_loop_idle_ticks'], timeout_s=p['transfer_timeout'],
+                retries=p['transfer_retries'], on_log=self._on_trial_log,
+                on_event=self._on_trial_event, idle_rate_hz=p['valve_loop_idle_rate'])
+            self.worker.start()
         self._reader = threading.Thread(target=self._reader_loop, name='can_bridge_reader',
                                         daemon=True)
         self._reader.start()
@@ -251,7 +295,9 @@ class CanBridge(LifecycleNode):
 
     def on_deactivate(self, state):
         """Send one DISABLE frame (coil to its safe current), then refuse commands."""
-        if self.core is not None:
+        if self.worker is not None:
+            self.worker.request_engage(False)
+        elif self.core is not None:
             self._mode_request(ValveMode.DISABLE)
         self._active = False
         self.transitions['deactivate'] += 1
@@ -277,6 +323,9 @@ class CanBridge(LifecycleNode):
 
     def _teardown(self):
         self._stop.set()
+        worker, self.worker = self.worker, None
+        if worker is not None:
+            worker.stop()
         reader, self._reader = self._reader, None
         if reader is not None and reader.is_alive() and reader is not threading.current_thread():
             reader.join(timeout=2.0)
@@ -362,6 +411,14 @@ class CanBridge(LifecycleNode):
             # The frame's age counts from its receive stamp: time queued behind other frames
             # (a flood, a slow reader) is part of a sample's age at the command deadline.
             received = now - min(max(clock_ns - stamp, 0) * 1e-9, 1.0)
+            worker = self.worker
+            if worker is not None and (msg.arbitration_id & 0x7F) in self._worker_nodes:
+                worker.feed(msg)
+                if msg.arbitration_id in self._transfer_ids and not msg.is_extended_id:
+                    core.rx_frames.inc('VALVE_LOOP_TRANSFER')
+                    drained += 1
+                    msg = self._recv(bus, 0.0) if drained < DRAIN_LIMIT else None
+                    continue
             out = core.on_frame(msg.arbitration_id, msg.data, received, stamp,
                                 is_extended_id=msg.is_extended_id,
                                 is_remote_frame=msg.is_remote_frame,
@@ -490,6 +547,10 @@ class CanBridge(LifecycleNode):
         core = self.core
         if self._inactive(core.cmd_rejected if core else None, 'command'):
             return
+        if self._valve_loop:
+            core.cmd_rejected.inc('valve_loop_mode')
+            return self._reject('command refused: loop_mode valve (the valve runs its own '
+                                'loop)')
         if len(msg.effort) < 1:
             core.cmd_rejected.inc('bad_message')
             return self._reject('command without effort[0] (coil current [A])')
@@ -548,6 +609,11 @@ class CanBridge(LifecycleNode):
         if not self._active:
             response.success = False
             response.message = 'node not active (lifecycle): nothing sent'
+        elif self.worker is not None:
+            self.worker.request_engage(request.data)
+            response.success = True
+            response.message = ('VALVE_LOOP (valve-loop mode) requested' if request.data
+                                else 'DISABLE requested')
         else:
             response.success, response.message = self._mode_request(mode)
         return response
@@ -557,9 +623,52 @@ class CanBridge(LifecycleNode):
         if not self._active:
             response.success = False
             response.message = 'node not active (lifecycle): nothing sent'
+        elif self.worker is not None:
+            self.worker.request_mode(ValveMode.RESET_FAULT)
+            response.success, response.message = True, 'RESET_FAULT requested'
         else:
             response.success, response.message = self._mode_request(ValveMode.RESET_FAULT)
         return response
+
+    # -- valve-loop mode -----------------------------------------------------------------
+
+    def program_callback(self, msg):
+        """Hand a trial program to the worker (it adds the valve's boot id and sends it)."""
+        if not self._active or self.worker is None:
+            self.rejected_inactive += 1
+            return self._on_trial_event('warn', None, 'trial program refused: node not '
+                                                      'active')
+        try:
+            program_id = int(msg.data[0]) if msg.data else None
+            _messages.unpack_program(msg, 0)          # the layout is checked here, now
+        except (ValueError, TypeError) as exc:
+            return self._on_trial_event('error', None, 'trial program refused: %s' % exc)
+        self.worker.submit(lambda boot_id: _messages.unpack_program(msg, boot_id))
+        self.get_logger().debug('trial program %s queued' % program_id)
+
+    def _worker_send(self, message):
+        """Send a frame of the worker; a failure is counted as any send's (never raises)."""
+        core = self.core
+        if core is not None and self.supervisor is not None:
+            if self._send(message.arbitration_id, message.data, core.cmd_rejected):
+                core.tx_frames.inc('VALVE_LOOP')
+
+    def _on_trial_log(self, log):
+        """Publish a trial's log (worker thread)."""
+        if self.context.ok():
+            self._log_pub.publish(_messages.pack_log(log))
+
+    def _on_trial_event(self, level, program_id, text):
+        """Publish and log a refusal or failure of valve-loop mode (worker thread)."""
+        if not self.context.ok():
+            return
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.ERROR if level == 'error' else DiagnosticStatus.WARN,
+            name='%s: valve loop' % self.get_name(), message=text,
+            hardware_id=self._hardware_id,
+            values=[KeyValue(key='program_id', value=str(program_id))])
+        self._trial_status_pub.publish(status)
+        self._log(level, text)
 
     def diagnostics_callback(self):
         """Publish the counters, E2E states, latency, bus and valve state."""
@@ -576,6 +685,11 @@ class CanBridge(LifecycleNode):
                      'passive': DiagnosticStatus.WARN}.get(self.core.bus_state.state,
                                                            DiagnosticStatus.ERROR)
         valve = sections['valve']
+        if self.worker is not None:
+            valve['valve loop'] = 'engaged' if self.worker.engaged else 'not engaged'
+            valve['valve loop counts'] = dict(sorted(self.worker.counts.items()))
+            valve['valve loop host'] = dict(sorted(
+                (k, v) for k, v in self.worker.host.stats.items() if k != 'tx_frames'))
         valve_level = {'alive': DiagnosticStatus.OK, 'unknown': DiagnosticStatus.WARN}.get(
             valve['liveness'], DiagnosticStatus.ERROR)
         if valve.get('fault') or valve.get('firmware state') == 'FAULT':
@@ -594,10 +708,12 @@ class CanBridge(LifecycleNode):
         self._diag_pub.publish(array)
 
     def destroy_node(self):
-        """Stop the reader thread and close the bus, then destroy the node."""
+        """Stop the reader thread and close the bus, then destroy the node (now, wholly)."""
         self._active = False
         self._teardown()
-        return super().destroy_node()
+        result = super().destroy_node()
+        release_lifecycle(self)
+        return result
 
 
 def _stamp(msg, stamp_ns):

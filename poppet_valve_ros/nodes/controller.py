@@ -9,12 +9,15 @@ parameters are tabled in ``doc/nodes.md``; the trial message layout is in
 effect between trials, never inside one.
 """
 
+import collections
 import inspect
 import math
 import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticStatus
+import numpy as np
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
@@ -28,12 +31,15 @@ from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
 from poppet_valve_ros.nodes._logging import Throttle
 from poppet_valve_ros.nodes._runner import build_or_destroy
+from poppet_valve_ros.nodes._runner import release_lifecycle
 from poppet_valve_ros.nodes._runner import run_node
 from poppet_valve_ros.nodes.parameters import Param
 from poppet_valve_ros.nodes.parameters import ParameterSpec
 from poppet_valve_ros.nodes.parameters import UNBOUNDED
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import PAPER_REFERENCE
+from poppet_valve_ros.valve_loop.records import program_for
+from poppet_valve_ros.valve_loop.records import record_of
 from rclpy.lifecycle import LifecycleNode
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy
@@ -113,7 +119,17 @@ PARAMETERS = ParameterSpec([
           'controller/tracking_error every N-th sample, and only while they have a subscriber '
           '(0: never); the trial record on controller/trial has every sample',
           range=(0, 1_000_000), runtime=True),
+    Param('loop_mode', 'string', 'host', "'host': answer every valve/state with a command; "
+          "'valve': the valve runs eq. (8) itself, each trial is a program sent on "
+          'valve/trial_program and its log comes back on valve/trial_log (the can_bridge '
+          'must run with the same loop_mode)', choices=('host', 'valve')),
+    Param('telemetry_decimation', 'int', 16, 'valve-loop mode: the valve sends valve/state '
+          'and valve/upstream_pressure every this many ticks (during a trial too)', 'ticks',
+          (1, 65_535)),
 ])
+#: Valve-loop mode: telemetry silent this long [s] while a trial is requested and the hold's
+#: count is not reached: the trial is sent with the pressures received.
+PARKED_AFTER_S = 0.3
 #: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
 #: comes is served within this).
 MONITOR_CHECK_PERIOD = 0.2
@@ -212,6 +228,29 @@ class Controller(LifecycleNode):
         self._valve_enable = self.create_client(SetBool, 'valve/enable')
         self._valve_reset = self.create_client(Trigger, 'valve/reset_fault')
         self.create_timer(0.05, self._release_held)
+        #: Valve-loop mode: recent upstream pressures (telemetry) and the program in flight.
+        self.valve_loop = values['loop_mode'] == 'valve'
+        per_sample = values['telemetry_decimation'] / values['sample_rate_hz']   # [s]
+        self._recent_pressures = collections.deque(
+            maxlen=max(1, round(values['pressure_window'] / per_sample)))
+        #: Telemetry samples after a trial's log (or enable) before dP_init is measured: its
+        #: settle and a hold, as the host loop holds before a trial.
+        self._samples_before_trial = max(self._recent_pressures.maxlen, round(
+            (values['settle_time'] + values['hold_time']) / per_sample))
+        self._samples_since_trial = 0
+        self._trial_requested = False
+        self._program = None
+        self._last_pressure_s = 0.0
+        #: Programs sent because the telemetry stopped before the count (valve parked).
+        self.parked_sends = 0
+        if self.valve_loop:
+            reliable = QoSProfile(depth=4, reliability=ReliabilityPolicy.RELIABLE)
+            self._program_pub = self.create_publisher(Float64MultiArray, 'valve/trial_program',
+                                                      reliable)
+            self.create_subscription(Float64MultiArray, 'valve/trial_log', self.log_callback,
+                                     reliable)
+            self.create_subscription(DiagnosticStatus, 'valve/trial_status',
+                                     self.trial_status_callback, reliable)
         PARAMETERS.attach(self, self._values, check=self.parameters_callback,
                           apply=self._apply_parameters)
         self._publish_mode()
@@ -308,6 +347,8 @@ class Controller(LifecycleNode):
             return 'inactive'
         if self.safe_reason is not None:
             return 'safe'
+        if self._program is not None:
+            return 'trial'
         return self.loop.phase.name.lower()
 
     def _publish_mode(self):
@@ -403,20 +444,34 @@ class Controller(LifecycleNode):
             self.bad_pressure += 1
             self._pressure_fault = f'upstream pressure {value!r} Pa refused'
             self._good_pressures = 0
+            self._recent_pressures.clear()      # valve-loop dP_init: good pressures only
             if self._pressure_throttle.due():   # throttled here: see _logging
                 self.get_logger().warn(f'upstream pressure {value!r} Pa refused (not finite '
                                        f'or negative); keeping {self._pressure} Pa'
                                        + self._pressure_throttle.note())
             return
         self._pressure = value
+        self._last_pressure_s = time.monotonic()
         if self._pressure_fault is not None:
             self._good_pressures += 1
+        if self.valve_loop:
+            self._recent_pressures.append(value)
+            if self._pressure_fault is not None and \
+                    self._good_pressures >= self._recent_pressures.maxlen:
+                self._pressure_fault = None         # a whole window of good ones since
+            self._samples_since_trial += 1
+            if self._trial_requested and self._program is None and self._active \
+                    and self.safe_reason is None \
+                    and self._samples_since_trial >= self._samples_before_trial:
+                self._send_program()
 
     def state_callback(self, msg):
         """Answer one state sample with one command stamped like it (only while active)."""
         if not self._active:
             self.dropped_inactive += 1
             return
+        if self.valve_loop:
+            return                  # telemetry: the valve closes the loop itself
         stamp = msg.header.stamp
         stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
         position = msg.position
@@ -530,6 +585,14 @@ class Controller(LifecycleNode):
         if self._held:
             for record in self.supervisor.release(time.monotonic()):
                 self._publish_trial(record)
+        if self._trial_requested and self._program is None and self._active \
+                and self.safe_reason is None and len(self._recent_pressures) \
+                >= self._recent_pressures.maxlen \
+                and time.monotonic() - self._last_pressure_s > PARKED_AFTER_S:
+            # Telemetry stopped with the count not reached (a lockstep valve that parked, or
+            # lost datagrams): send with the newest window rather than wait for ever.
+            self.parked_sends += 1
+            self._send_program()
 
     def reset_fault_callback(self, request, response):
         """Clear the safe state (refused while the valve is lost); ask the bridge to reset."""
@@ -560,12 +623,82 @@ class Controller(LifecycleNode):
         """Request a trial; it starts once the hold has settled."""
         decision = self.supervisor.start_trial_decision(self._active, self.loop)
         response.success = decision.accepted
-        if decision.accepted:
+        if decision.accepted and self.valve_loop:
+            if self._program is not None:
+                response.success = False
+                response.message = f'trial {self._program[1]} is still running in the valve'
+            else:
+                self._trial_requested = True
+                response.message = (f'trial {self.loop.trial_id + 1} requested; sent to the '
+                                    'valve once settle_time + hold_time of telemetry '
+                                    'followed the last trial')
+                if self._samples_since_trial >= self._samples_before_trial:
+                    self._send_program()
+        elif decision.accepted:
             self.loop.request_trial()
             response.message = f'trial {self.loop.trial_id + 1} requested'
         else:
             response.message = decision.message
         return response
+
+    # -- valve-loop mode -------------------------------------------------------------------
+
+    def _send_program(self):
+        """
+        Send the requested trial to the valve: dP_init now, the row at it (eq. 6), gains.
+
+        ``dP_init`` is the mean of the newest telemetry pressures over ``pressure_window``
+        (taken once ``settle_time + hold_time`` of telemetry followed the last trial's log) minus
+        the ambient pressure; the valve measures its own over the same window at the
+        trial's start and the record carries that one. A refused pressure keeps the request
+        waiting for a window of good ones.
+        """
+        if self._pressure_fault is not None or not self._recent_pressures:
+            return
+        self._trial_requested = False
+        if self._pending_live is not None:
+            self._apply_live()
+        loop, values = self.loop, self._values
+        dp = max(0.0, float(np.mean(self._recent_pressures)) - loop.ambient_pressure_pa)
+        try:
+            feedforward = loop.next_feedforward(dp)
+            program = program_for(
+                loop.trial_id & 0xFFFF, 0, self.reference, feedforward, dp, loop.pid.gains,
+                loop.pid.current_limit, values['telemetry_decimation'],
+                loop.dither.amplitude, loop.dither.frequency_hz)
+            message = _messages.pack_program(program)
+        except (ValveConfigError, ValueError) as exc:
+            self.get_logger().error(f'trial program not made: {exc}')
+            return
+        self._program = (program.program_id, loop.trial_id, loop.pid.gains)
+        self._program_pub.publish(message)
+        self._publish_mode()
+
+    def log_callback(self, msg):
+        """Publish the trial record of the valve's log of the program in flight."""
+        try:
+            log = _messages.unpack_log(msg)
+        except ValveConfigError as exc:
+            self.get_logger().warn(f'valve/trial_log ignored: {exc}')
+            return
+        if self._program is None or log.program_id != self._program[0]:
+            self.get_logger().warn(f'valve/trial_log of program {log.program_id} ignored: '
+                                   'not the trial in flight')
+            return
+        _, trial_id, gains = self._program
+        self._program = None
+        self._samples_since_trial = 0           # its settle and the next hold begin
+        self._publish_trial(record_of(log, trial_id, self.reference.name, gains))
+        self._publish_mode()
+
+    def trial_status_callback(self, msg):
+        """End the program in flight that was refused or failed: its trial did not run."""
+        program_id = next((kv.value for kv in msg.values if kv.key == 'program_id'), 'None')
+        if self._program is not None and program_id in ('None', str(self._program[0])):
+            self.get_logger().error(f'trial {self._program[1]} not run: {msg.message}')
+            self._program = None
+            self._samples_since_trial = 0
+            self._publish_mode()
 
     def enable_callback(self, request, response):
         """Enable or disable the loop, and ask the bridge (``valve/enable``) to follow."""
@@ -576,8 +709,10 @@ class Controller(LifecycleNode):
         if self.loop is not None:
             if request.data:
                 self.loop.enable(True)
+                self._samples_since_trial = 0
             else:
                 self._stop_loop('disabled during the trial')
+                self._program, self._trial_requested = None, False
             self._publish_mode()
         if self._valve_enable.service_is_ready():
             future = self._valve_enable.call_async(SetBool.Request(data=request.data))
@@ -589,6 +724,12 @@ class Controller(LifecycleNode):
         response.success = True
         response.message = ('enabled' if request.data else 'disabled') + note
         return response
+
+    def destroy_node(self):
+        """Destroy the node now, wholly (its lifecycle state machine too)."""
+        result = super().destroy_node()
+        release_lifecycle(self)
+        return result
 
     def _valve_enable_done(self, future):
         result = future.result()

@@ -287,7 +287,7 @@ class EchoHost:
 
 
 @contextlib.contextmanager
-def emulated_valve(channel, rate_hz, seed=1, warmup_ticks=20):
+def emulated_valve(channel, rate_hz, seed=1, warmup_ticks=20, bus_bitrate=None):
     """
     Yield an echo host in lockstep with the firmware emulator on a python-can virtual bus.
 
@@ -305,6 +305,8 @@ def emulated_valve(channel, rate_hz, seed=1, warmup_ticks=20):
         Simulation seed.
     warmup_ticks : int, optional
         Ticks answered before the block starts.
+    bus_bitrate : int, optional
+        The emulator models this bus bit rate (``FirmwareConfig.bus_bitrate``).
 
     Yields
     ------
@@ -316,7 +318,8 @@ def emulated_valve(channel, rate_hz, seed=1, warmup_ticks=20):
     host_bus = can.Bus(interface='virtual', channel=channel)
     thread = None
     try:
-        firmware = ValveFirmware(fw_bus, FirmwareConfig(seed=seed, rate_hz=rate_hz))
+        firmware = ValveFirmware(fw_bus, FirmwareConfig(seed=seed, rate_hz=rate_hz,
+                                                        bus_bitrate=bus_bitrate))
         thread = threading.Thread(target=firmware.run, daemon=True)
         thread.start()
         host = EchoHost(host_bus)

@@ -1,0 +1,475 @@
+"""
+Blocks of the valve-loop mode: the trial program the host downloads, the log it uploads.
+
+In valve-loop mode the valve runs eq. (8) plus the feedforward at its own rate; the host
+sends it, before each trial, a :class:`TrialProgram` (gains, reference and feedforward
+row interpolated at the measured ``dP_init``, eq. 6) and gets back a :class:`TrialLog`
+(reference, position, feedforward, current and upstream pressure of every sample). Both
+travel as ISO-TP (ISO 15765-2) messages on a pair of identifiers per node
+(:func:`transfer_ids`); the short control messages (:class:`Control`) and the valve's
+answers (:class:`Status`) are ISO-TP single frames on the same pair.
+
+Layout, little-endian (:mod:`poppet_valve_ros.can_codec.valve_loop_layout`). A block is a
+header (``PROGRAM_HEADER``, ``LOG_HEADER``), then each channel as int16 samples
+(``value = raw * scale``, one scale per channel in the header, chosen so the largest
+magnitude is 32767), then a CRC-32 (ISO-HDLC, ``zlib.crc32``)
+of all the bytes before it. ISO-TP's 4-bit sequence numbers catch a lost or reordered
+consecutive frame (the receiver drops the message), the CRC-32 a corrupted one, the
+``boot_id`` a block meant for an earlier boot of the valve, the ``program_id`` a stale
+program or log. Imports the standard library and numpy only.
+"""
+
+import dataclasses
+import enum
+import math
+import struct
+import zlib
+
+import numpy as np
+from poppet_valve_ros.can_codec.valve_loop_layout import CONTROL
+from poppet_valve_ros.can_codec.valve_loop_layout import CRC_BYTES
+from poppet_valve_ros.can_codec.valve_loop_layout import LOG_CHANNELS
+from poppet_valve_ros.can_codec.valve_loop_layout import LOG_HEADER
+from poppet_valve_ros.can_codec.valve_loop_layout import log_size  # noqa: F401 (re-export)
+from poppet_valve_ros.can_codec.valve_loop_layout import MAX_SAMPLES
+from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_CHANNELS
+from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_HEADER
+from poppet_valve_ros.can_codec.valve_loop_layout import program_size  # noqa: F401
+from poppet_valve_ros.can_codec.valve_loop_layout import RAW_MAX
+from poppet_valve_ros.can_codec.valve_loop_layout import SAMPLE_BYTES
+from poppet_valve_ros.can_codec.valve_loop_layout import STATUS
+from poppet_valve_ros.can_codec.valve_loop_layout import transfer_ids  # noqa: F401
+from poppet_valve_ros.can_codec.valve_loop_layout import VERSION
+from poppet_valve_ros.errors import ValveCommError
+
+
+class Kind(enum.IntEnum):
+    """First byte of a message on the transfer identifiers."""
+
+    PROGRAM = 1
+    LOG = 2
+    START = 3
+    UPLOAD = 4
+    RUN = 5
+    STATUS = 6
+
+
+class StatusCode(enum.IntEnum):
+    """What a :class:`Status` reports (``detail`` carries a count or a cause)."""
+
+    #: The program is loaded and checked; a START with its id runs it.
+    PROGRAM_ACCEPTED = 0
+    #: The program was refused (``detail``: :class:`TransferCause` value); nothing changed.
+    PROGRAM_REFUSED = 1
+    #: The trial of the started program is running.
+    TRIAL_STARTED = 2
+    #: The trial ended; its log follows (``detail``: samples recorded).
+    TRIAL_DONE = 3
+    #: A START or UPLOAD was refused (``detail``: :class:`TransferCause` value).
+    REFUSED = 4
+    #: A RUN ran its ticks and the valve waits (``detail``: ticks run, saturated).
+    PARKED = 5
+    #: An ISO-TP reception failed (``detail``: :class:`TransferCause` value); the partial
+    #: message was dropped.
+    TRANSFER_ERROR = 6
+
+
+class TransferCause(enum.IntEnum):
+    """Why a block, a control message or a transfer was refused."""
+
+    NONE = 0
+    BAD_CRC = 1
+    WRONG_LENGTH = 2
+    WRONG_VERSION = 3
+    WRONG_KIND = 4
+    WRONG_BOOT = 5
+    OUT_OF_RANGE = 6
+    NO_PROGRAM = 7
+    WRONG_PROGRAM = 8
+    BUSY = 9
+    NOT_ACTIVE = 10
+    NO_LOG = 11
+    SEQUENCE = 12
+    TIMEOUT = 13
+    FRAMING = 14
+
+
+class LogFault(enum.IntFlag):
+    """Faults a valve reports for a trial (log header ``faults``)."""
+
+    NONE = 0
+    #: The trial ended before its last sample.
+    CUT_SHORT = 1
+    #: The valve left valve-loop mode (DISABLE, watchdog, fault) during the trial.
+    INTERRUPTED = 2
+    #: A coil current was limited by the firmware's current limit.
+    SATURATED = 4
+
+
+class TransferError(ValveCommError):
+    """
+    A block or control message that must not be used.
+
+    Attributes
+    ----------
+    cause : TransferCause
+        Why (also the ``detail`` of a refusing :class:`Status`).
+
+    """
+
+    def __init__(self, cause, reason):
+        super().__init__(reason)
+        self.cause = TransferCause(cause)
+
+
+def _scale(values, name):
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 1:
+        raise TransferError(TransferCause.WRONG_LENGTH, '%s must be one row' % name)
+    if not np.all(np.isfinite(values)):
+        raise TransferError(TransferCause.OUT_OF_RANGE, '%s has non-finite samples' % name)
+    peak = float(np.max(np.abs(values))) if values.size else 0.0
+    scale = peak / RAW_MAX if peak > 0.0 else 1.0
+    if not math.isfinite(np.float32(scale)) or (peak > 0.0 and np.float32(scale) == 0.0):
+        raise TransferError(TransferCause.OUT_OF_RANGE, '%s: peak %g does not fit' % (
+            name, peak))
+    return float(np.float32(scale))
+
+
+def _quantise(values, scale):
+    raw = np.rint(np.asarray(values, dtype=float) / scale)
+    return np.clip(raw, -RAW_MAX, RAW_MAX).astype('<i2')
+
+
+def _seal(body):
+    return body + struct.pack('<I', zlib.crc32(body))
+
+
+def _open(block, kind, header, channels):
+    """Check CRC, kind, version and length; return (header fields, channel arrays)."""
+    block = bytes(block)
+    if len(block) < header.size + CRC_BYTES:
+        raise TransferError(TransferCause.WRONG_LENGTH, 'block of %d bytes is shorter '
+                            'than its header' % len(block))
+    body, (crc,) = block[:-CRC_BYTES], struct.unpack('<I', block[-CRC_BYTES:])
+    if zlib.crc32(body) != crc:
+        raise TransferError(TransferCause.BAD_CRC, 'CRC-32 0x%08X of the block does not '
+                            'match its 0x%08X' % (zlib.crc32(body), crc))
+    fields = header.unpack_from(body)
+    if fields[0] != kind:
+        raise TransferError(TransferCause.WRONG_KIND, 'kind %d where %s (%d) was expected'
+                            % (fields[0], Kind(kind).name, kind))
+    if fields[1] != VERSION:
+        raise TransferError(TransferCause.WRONG_VERSION, 'layout version %d, this codec '
+                            'reads %d' % (fields[1], VERSION))
+    samples = fields[5]
+    expected = header.size + len(channels) * SAMPLE_BYTES * samples
+    if len(body) != expected:
+        raise TransferError(TransferCause.WRONG_LENGTH, 'block of %d bytes for %d samples '
+                            '(%d expected)' % (len(block), samples, expected + CRC_BYTES))
+    raw = np.frombuffer(body, dtype='<i2', offset=header.size).reshape(len(channels), samples)
+    return fields, raw
+
+
+def _finite_positive(name, value, unit, allow_zero=False):
+    if not math.isfinite(value) or value < 0.0 or (value == 0.0 and not allow_zero):
+        raise TransferError(TransferCause.OUT_OF_RANGE, '%s=%r %s is not %s' % (
+            name, value, unit, '>= 0' if allow_zero else '> 0'))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialProgram:
+    """
+    What the valve needs to run one trial on its own (host to valve).
+
+    Attributes
+    ----------
+    program_id : int within [0, 65535]
+        The host's number of this program; a START names it.
+    boot_id : int within [0, 255]
+        Boot id of the valve the program is meant for (its heartbeat's).
+    sample_rate_hz : float
+        Rate of the rows [Hz]; must be the valve's loop rate.
+    kp, ki, kd, td : float
+        Gains of eq. (8) [A/m, A/(m s), A s/m, s].
+    current_limit_a : float
+        Output limit of the PID [A].
+    dither_amplitude_a, dither_frequency_hz : float
+        Dither added to the command [A], [Hz].
+    dp_init_pa : float
+        Initial pressure difference the host measured and interpolated the row at [Pa].
+    reference : numpy.ndarray
+        Position reference per sample [m]; its first sample is the hold position.
+    feedforward : numpy.ndarray
+        Feedforward current per sample [A], the table row at ``dp_init_pa`` (eq. 6).
+    telemetry_decimation : int within [1, 65535]
+        The valve sends VALVE_STATE and VALVE_PRESSURE every this many ticks.
+
+    """
+
+    program_id: int
+    boot_id: int
+    sample_rate_hz: float
+    kp: float
+    ki: float
+    kd: float
+    td: float
+    current_limit_a: float
+    dither_amplitude_a: float
+    dither_frequency_hz: float
+    dp_init_pa: float
+    reference: np.ndarray
+    feedforward: np.ndarray
+    telemetry_decimation: int = 16
+
+    def encode(self):
+        """
+        Return the block (bytes, :func:`program_size` of the samples).
+
+        Raises
+        ------
+        TransferError
+            If a value does not fit the layout (cause OUT_OF_RANGE or WRONG_LENGTH).
+
+        """
+        n = len(self.reference)
+        if len(self.feedforward) != n or not 1 <= n <= MAX_SAMPLES:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'reference (%d) and feedforward '
+                                '(%d) must have the same 1..%d samples' % (
+                                    n, len(self.feedforward), MAX_SAMPLES))
+        if not (0 <= self.program_id <= 0xFFFF and 0 <= self.boot_id <= 0xFF
+                and 1 <= self.telemetry_decimation <= 0xFFFF):
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'program_id, boot_id or '
+                                'telemetry_decimation out of range')
+        ref_scale = _scale(self.reference, 'reference')
+        ff_scale = _scale(self.feedforward, 'feedforward')
+        header = PROGRAM_HEADER.pack(
+            Kind.PROGRAM, VERSION, self.program_id, self.boot_id, 0, n,
+            self.telemetry_decimation, self.sample_rate_hz, self.kp, self.ki, self.kd,
+            self.td, self.current_limit_a, self.dither_amplitude_a, self.dither_frequency_hz,
+            self.dp_init_pa, ref_scale, ff_scale)
+        body = (header + _quantise(self.reference, ref_scale).tobytes()
+                + _quantise(self.feedforward, ff_scale).tobytes())
+        return _seal(body)
+
+    @classmethod
+    def decode(cls, block):
+        """
+        Return the program of a block, checked.
+
+        Raises
+        ------
+        TransferError
+            On a bad CRC, a wrong kind, version or length, or values out of range.
+
+        """
+        fields, raw = _open(block, Kind.PROGRAM, PROGRAM_HEADER, PROGRAM_CHANNELS)
+        (_, _, program_id, boot_id, _flags, _n, decimation, rate, kp, ki, kd, td, limit,
+         dither_a, dither_f, dp_init, ref_scale, ff_scale) = fields
+        _finite_positive('sample_rate_hz', rate, 'Hz')
+        for name, value in (('kp', kp), ('ki', ki), ('kd', kd)):
+            _finite_positive(name, value, '', allow_zero=True)
+        _finite_positive('td', td, 's')
+        _finite_positive('current_limit_a', limit, 'A')
+        _finite_positive('dither_amplitude_a', dither_a, 'A', allow_zero=True)
+        _finite_positive('dither_frequency_hz', dither_f, 'Hz', allow_zero=True)
+        _finite_positive('dp_init_pa', dp_init, 'Pa', allow_zero=True)
+        _finite_positive('reference scale', ref_scale, 'm')
+        _finite_positive('feedforward scale', ff_scale, 'A')
+        if decimation < 1:
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'telemetry_decimation 0')
+        feedforward = raw[1] * ff_scale
+        if np.max(np.abs(feedforward)) > limit * (1.0 + 1e-6):
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'feedforward peak %.4f A beyond '
+                                'the current limit %.4f A' % (
+                                    np.max(np.abs(feedforward)), limit))
+        return cls(program_id, boot_id, rate, kp, ki, kd, td, limit, dither_a, dither_f,
+                   dp_init, raw[0] * ref_scale, feedforward, decimation)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialLog:
+    """
+    The full-rate record of one trial the valve ran (valve to host).
+
+    Attributes
+    ----------
+    program_id : int
+        Program the trial ran.
+    boot_id : int
+        Boot id of the valve that ran it.
+    faults : LogFault
+        What went wrong (``LogFault.NONE`` for a clean trial).
+    trial_counter : int
+        The valve's count of trials run since boot (16 bit, wrapping).
+    sample_rate_hz : float
+        Rate of the channels [Hz].
+    dp_init_pa : float
+        Initial pressure difference the valve measured at the trial's start [Pa].
+    reference, position, feedforward, current, upstream_pressure : numpy.ndarray
+        Per sample [m], [m], [A], [A] (total command), [Pa] (absolute).
+
+    """
+
+    program_id: int
+    boot_id: int
+    faults: LogFault
+    trial_counter: int
+    sample_rate_hz: float
+    dp_init_pa: float
+    reference: np.ndarray
+    position: np.ndarray
+    feedforward: np.ndarray
+    current: np.ndarray
+    upstream_pressure: np.ndarray
+
+    def encode(self):
+        """Return the block (bytes, :func:`log_size` of the samples)."""
+        channels = [np.asarray(getattr(self, name), dtype=float) for name in LOG_CHANNELS]
+        n = len(channels[0])
+        if any(len(c) != n for c in channels) or not n <= MAX_SAMPLES:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'log channels must have the '
+                                'same 0..%d samples' % MAX_SAMPLES)
+        scales = [_scale(c, name) for c, name in zip(channels, LOG_CHANNELS)]
+        header = LOG_HEADER.pack(Kind.LOG, VERSION, self.program_id, self.boot_id,
+                                 int(self.faults), n, self.trial_counter & 0xFFFF,
+                                 self.sample_rate_hz, self.dp_init_pa, *scales)
+        return _seal(header + b''.join(_quantise(c, s).tobytes()
+                                       for c, s in zip(channels, scales)))
+
+    @classmethod
+    def decode(cls, block):
+        """
+        Return the log of a block, checked.
+
+        Raises
+        ------
+        TransferError
+            On a bad CRC, a wrong kind, version or length, or values out of range.
+
+        """
+        fields, raw = _open(block, Kind.LOG, LOG_HEADER, LOG_CHANNELS)
+        _, _, program_id, boot_id, faults, _n, counter, rate, dp_init = fields[:9]
+        scales = fields[9:]
+        _finite_positive('sample_rate_hz', rate, 'Hz')
+        _finite_positive('dp_init_pa', dp_init, 'Pa', allow_zero=True)
+        for name, scale in zip(LOG_CHANNELS, scales):
+            _finite_positive('%s scale' % name, scale, '')
+        try:
+            faults = LogFault(faults)
+        except ValueError:
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'unknown fault bits 0x%02X'
+                                % faults) from None
+        channels = [row * scale for row, scale in zip(raw, scales)]
+        return cls(program_id, boot_id, faults, counter, rate, dp_init, *channels)
+
+
+@dataclasses.dataclass(frozen=True)
+class Control:
+    """
+    A short order of the host (single frame): START, UPLOAD or RUN.
+
+    Attributes
+    ----------
+    kind : Kind
+        START runs the loaded program ``program_id``; UPLOAD sends its log again; RUN
+        lets a valve in lockstep advance ``ticks`` ticks holding, then park.
+    program_id : int
+        Program named (START, UPLOAD); 0 for RUN.
+    boot_id : int
+        Boot id of the valve meant.
+    ticks : int within [0, 65535]
+        Ticks of a RUN.
+
+    """
+
+    kind: Kind
+    program_id: int
+    boot_id: int
+    ticks: int = 0
+
+    def encode(self):
+        """Return the message (bytes)."""
+        return CONTROL.pack(self.kind, VERSION, self.program_id & 0xFFFF, self.boot_id & 0xFF,
+                            self.ticks & 0xFFFF)
+
+    @classmethod
+    def decode(cls, data):
+        """Return the control message, or raise :class:`TransferError`."""
+        data = bytes(data)
+        if len(data) != CONTROL.size:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'control message of %d bytes, '
+                                '%d expected' % (len(data), CONTROL.size))
+        kind, version, program_id, boot_id, ticks = CONTROL.unpack(data)
+        if kind not in (Kind.START, Kind.UPLOAD, Kind.RUN):
+            raise TransferError(TransferCause.WRONG_KIND, 'kind %d is no control message'
+                                % kind)
+        if version != VERSION:
+            raise TransferError(TransferCause.WRONG_VERSION, 'layout version %d, this codec '
+                                'reads %d' % (version, VERSION))
+        return cls(Kind(kind), program_id, boot_id, ticks)
+
+
+@dataclasses.dataclass(frozen=True)
+class Status:
+    """
+    The valve's answer (single frame).
+
+    Attributes
+    ----------
+    code : StatusCode
+        What happened.
+    program_id : int
+        Program concerned (0 for a RUN).
+    detail : int
+        A count (samples, ticks) or a :class:`TransferCause` value, by ``code``.
+
+    """
+
+    code: StatusCode
+    program_id: int
+    detail: int = 0
+
+    @property
+    def cause(self):
+        """Return the :class:`TransferCause` of a refusing status (NONE otherwise)."""
+        if self.code in (StatusCode.PROGRAM_REFUSED, StatusCode.REFUSED,
+                         StatusCode.TRANSFER_ERROR):
+            try:
+                return TransferCause(self.detail)
+            except ValueError:
+                return TransferCause.NONE
+        return TransferCause.NONE
+
+    def encode(self):
+        """Return the message (bytes)."""
+        return STATUS.pack(Kind.STATUS, VERSION, self.program_id & 0xFFFF, self.code,
+                           min(int(self.detail), 0xFFFF))
+
+    @classmethod
+    def decode(cls, data):
+        """Return the status, or raise :class:`TransferError`."""
+        data = bytes(data)
+        if len(data) != STATUS.size:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'status of %d bytes, %d expected'
+                                % (len(data), STATUS.size))
+        kind, version, program_id, code, detail = STATUS.unpack(data)
+        if kind != Kind.STATUS or version != VERSION:
+            raise TransferError(TransferCause.WRONG_KIND, 'kind %d version %d is no status'
+                                % (kind, version))
+        try:
+            code = StatusCode(code)
+        except ValueError:
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'unknown status code %d'
+                                % code) from None
+        return cls(code, program_id, detail)
+
+
+def message_kind(data):
+    """Return the :class:`Kind` of a received message, or None if unknown or empty."""
+    if not data:
+        return None
+    try:
+        return Kind(data[0])
+    except ValueError:
+        return None

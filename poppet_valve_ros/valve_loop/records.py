@@ -1,0 +1,39 @@
+"""
+Trial programs and logs of the valve-loop mode from and to the core's trial types.
+
+:func:`program_for` makes the program of one trial (the host loop's gains, limit and
+dither, the reference, the feedforward row interpolated at ``dP_init``, eq. 6);
+:func:`record_of` makes of a valve's log the
+:class:`~poppet_valve_ros.controllers.control_loop.TrialRecord` the host loop would have
+made, so the ILC learns from it unchanged.
+"""
+
+import numpy as np
+from poppet_valve_ros.controllers.control_loop import TrialRecord
+from poppet_valve_ros.valve_loop import blocks
+
+#: Dither of the host loop's defaults (ControlLoop) [A], [Hz].
+DITHER_A, DITHER_HZ = 0.04, 400.0
+#: Telemetry decimation of a program unless given [ticks].
+DEFAULT_DECIMATION = 16
+
+
+def program_for(program_id, boot_id, reference, feedforward, dp_init_pa, gains,
+                current_limit_a, telemetry_decimation=DEFAULT_DECIMATION,
+                dither_amplitude_a=DITHER_A, dither_frequency_hz=DITHER_HZ):
+    """Return the :class:`~poppet_valve_ros.valve_loop.blocks.TrialProgram` of one trial."""
+    return blocks.TrialProgram(
+        program_id, boot_id, reference.sample_rate_hz, gains.kp, gains.ki, gains.kd,
+        gains.td, current_limit_a, dither_amplitude_a, dither_frequency_hz,
+        max(0.0, dp_init_pa), np.asarray(reference.positions, dtype=float),
+        np.asarray(feedforward, dtype=float), telemetry_decimation)
+
+
+def record_of(log, program_id, reference_name, gains, extra_faults=()):
+    """Return the :class:`TrialRecord` of a trial log (the host loop's record)."""
+    faults = [name.lower().replace('_', ' ') for name in ('CUT_SHORT', 'INTERRUPTED')
+              if log.faults & blocks.LogFault[name]]
+    faults += list(extra_faults)
+    return TrialRecord(program_id, log.dp_init_pa, log.sample_rate_hz, reference_name,
+                       log.reference, log.position, log.reference - log.position,
+                       log.feedforward, log.current, log.upstream_pressure, faults, gains)

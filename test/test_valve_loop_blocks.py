@@ -1,0 +1,159 @@
+"""Valve-loop blocks: round trips, quantisation, and every refusal with its cause."""
+
+import struct
+import zlib
+
+import numpy as np
+from poppet_valve_ros.can_codec import bus_budget
+from poppet_valve_ros.can_codec import valve_loop_layout
+from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.valve_loop import blocks
+from poppet_valve_ros.valve_loop.blocks import TransferCause
+import pytest
+
+REFERENCE = paper_reference(16_000.0).positions
+RNG = np.random.default_rng(7)
+FEEDFORWARD = (0.4 * np.sin(np.arange(REFERENCE.size) / 90.0)
+               + RNG.normal(0, 0.01, REFERENCE.size))
+
+
+def program(**changes):
+    values = dict(program_id=513, boot_id=77, sample_rate_hz=16_000.0, kp=442.0, ki=1.0e4,
+                  kd=0.819, td=6.6e-4, current_limit_a=2.0, dither_amplitude_a=0.04,
+                  dither_frequency_hz=400.0, dp_init_pa=250_000.0, reference=REFERENCE,
+                  feedforward=FEEDFORWARD, telemetry_decimation=16)
+    values.update(changes)
+    return blocks.TrialProgram(**values)
+
+
+def log(**changes):
+    n = REFERENCE.size
+    values = dict(program_id=513, boot_id=77, faults=blocks.LogFault.NONE, trial_counter=9,
+                  sample_rate_hz=16_000.0, dp_init_pa=249_873.0, reference=REFERENCE,
+                  position=REFERENCE + RNG.normal(0, 3e-6, n), feedforward=FEEDFORWARD,
+                  current=FEEDFORWARD + 0.1, upstream_pressure=np.full(n, 351_325.0))
+    values.update(changes)
+    return blocks.TrialLog(**values)
+
+
+def reseal(block):
+    """Return ``block`` with its CRC-32 made right again (a consistent hostile block)."""
+    body = bytes(block[:-4])
+    return body + struct.pack('<I', zlib.crc32(body))
+
+
+def test_program_round_trip_within_half_a_step_of_its_scale():
+    block = program().encode()
+    assert len(block) == blocks.program_size(REFERENCE.size) == 12_858
+    back = blocks.TrialProgram.decode(block)
+    assert (back.program_id, back.boot_id, back.telemetry_decimation) == (513, 77, 16)
+    ref_step = np.max(np.abs(REFERENCE)) / blocks.RAW_MAX
+    ff_step = np.max(np.abs(FEEDFORWARD)) / blocks.RAW_MAX
+    assert np.max(np.abs(back.reference - REFERENCE)) <= 0.5 * ref_step * (1 + 1e-6)
+    assert np.max(np.abs(back.feedforward - FEEDFORWARD)) <= 0.5 * ff_step * (1 + 1e-6)
+    for name in ('kp', 'ki', 'kd', 'td', 'current_limit_a', 'dp_init_pa'):
+        assert getattr(back, name) == pytest.approx(getattr(program(), name), rel=1e-7)
+
+
+def test_log_round_trip_and_faults():
+    original = log(faults=blocks.LogFault.CUT_SHORT | blocks.LogFault.SATURATED)
+    block = original.encode()
+    assert len(block) == blocks.log_size(REFERENCE.size) == 32_042
+    back = blocks.TrialLog.decode(block)
+    assert back.faults == blocks.LogFault.CUT_SHORT | blocks.LogFault.SATURATED
+    for name in blocks.LOG_CHANNELS:
+        values = getattr(original, name)
+        step = np.max(np.abs(values)) / blocks.RAW_MAX
+        assert np.max(np.abs(getattr(back, name) - values)) <= 0.5 * step * (1 + 1e-6)
+    # The position error through the log: quantisation far below the 3 um floor.
+    error = (back.reference - back.position) - (original.reference - original.position)
+    assert np.sqrt(np.mean(error ** 2)) < 0.05e-6
+
+
+def test_sizes_agree_with_the_bus_budget():
+    down, up = bus_budget.valve_loop_transfers(REFERENCE.size)
+    assert down.length == len(program().encode())
+    assert up.length == len(log().encode())
+    assert valve_loop_layout.transfer_ids(3) == (0x603, 0x583)
+    with pytest.raises(ValueError):
+        valve_loop_layout.transfer_ids(0)
+
+
+def _hostile_programs():
+    good = program().encode()
+    flipped = bytearray(good)
+    flipped[1000] ^= 0x10
+    version = bytearray(good)
+    version[1] = 2
+    kind = bytearray(good)
+    kind[0] = blocks.Kind.LOG
+    long_count = bytearray(good)
+    long_count[6:8] = struct.pack('<H', REFERENCE.size + 1)
+    return [
+        ('one flipped bit', bytes(flipped), TransferCause.BAD_CRC),
+        ('truncated', good[:-7], TransferCause.BAD_CRC),
+        ('shorter than a header', good[:20], TransferCause.WRONG_LENGTH),
+        ('wrong version', reseal(version), TransferCause.WRONG_VERSION),
+        ('a log where a program belongs', reseal(kind), TransferCause.WRONG_KIND),
+        ('sample count beyond the data', reseal(long_count), TransferCause.WRONG_LENGTH),
+        ('NaN gain', program(kp=float('nan')).encode(), TransferCause.OUT_OF_RANGE),
+        ('zero filter time', program(td=0.0).encode(), TransferCause.OUT_OF_RANGE),
+        ('feedforward beyond the limit', program(current_limit_a=0.2).encode(),
+         TransferCause.OUT_OF_RANGE),
+        ('zero rate', program(sample_rate_hz=0.0).encode(), TransferCause.OUT_OF_RANGE),
+    ]
+
+
+@pytest.mark.parametrize('case, block, cause', _hostile_programs(),
+                         ids=[c[0] for c in _hostile_programs()])
+def test_hostile_program_refused_with_its_cause(case, block, cause):
+    with pytest.raises(blocks.TransferError) as info:
+        blocks.TrialProgram.decode(block)
+    assert info.value.cause is cause, str(info.value)
+    assert str(info.value)
+
+
+def test_every_single_bit_flip_of_a_log_is_refused():
+    good = bytearray(log(reference=REFERENCE[:200], position=REFERENCE[:200],
+                         feedforward=FEEDFORWARD[:200], current=FEEDFORWARD[:200],
+                         upstream_pressure=np.full(200, 2e5)).encode())
+    refused = 0
+    for bit in range(len(good) * 8):
+        block = bytearray(good)
+        block[bit // 8] ^= 1 << (bit % 8)
+        try:
+            blocks.TrialLog.decode(bytes(block))
+        except blocks.TransferError:
+            refused += 1
+    assert refused == len(good) * 8
+
+
+def test_unencodable_values_refused():
+    with pytest.raises(blocks.TransferError) as info:
+        program(feedforward=np.where(np.arange(REFERENCE.size) == 5, np.inf, 0.0)).encode()
+    assert info.value.cause is TransferCause.OUT_OF_RANGE
+    with pytest.raises(blocks.TransferError) as info:
+        program(feedforward=FEEDFORWARD[:-1]).encode()
+    assert info.value.cause is TransferCause.WRONG_LENGTH
+    with pytest.raises(blocks.TransferError):
+        program(program_id=70_000).encode()
+
+
+def test_control_and_status_round_trip_and_refusals():
+    order = blocks.Control(blocks.Kind.RUN, 0, 77, 160)
+    data = order.encode()
+    assert len(data) == 7          # one ISO-TP single frame of classic CAN
+    assert blocks.Control.decode(data) == order
+    status = blocks.Status(blocks.StatusCode.PROGRAM_REFUSED, 513, TransferCause.BAD_CRC)
+    assert blocks.Status.decode(status.encode()).cause is TransferCause.BAD_CRC
+    assert blocks.Status(blocks.StatusCode.TRIAL_DONE, 1, 3200).cause is TransferCause.NONE
+    for data, cause in ((data[:6], TransferCause.WRONG_LENGTH),
+                        (bytes([blocks.Kind.PROGRAM]) + data[1:], TransferCause.WRONG_KIND),
+                        (data[:1] + b'\x07' + data[2:], TransferCause.WRONG_VERSION)):
+        with pytest.raises(blocks.TransferError) as info:
+            blocks.Control.decode(data)
+        assert info.value.cause is cause
+    with pytest.raises(blocks.TransferError) as info:
+        blocks.Status.decode(blocks.STATUS.pack(blocks.Kind.STATUS, 1, 0, 99, 0))
+    assert info.value.cause is TransferCause.OUT_OF_RANGE
+    assert blocks.message_kind(b'') is None and blocks.message_kind(b'\xee') is None

@@ -1,0 +1,116 @@
+"""
+Valve-loop mode through real rclpy in one process: can_bridge and controller, emulator.
+
+The controller sends each trial as a program (``valve/trial_program``), the bridge moves
+it over ISO-TP and publishes the valve's log (``valve/trial_log``), the controller
+publishes the record on ``controller/trial`` as in the host loop. Per-tick commands and
+malformed or unfit programs are refused with a reason and reach nothing.
+"""
+
+import numpy as np
+from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.testing.rig import InProcessStack
+from poppet_valve_ros.testing.rig import offline_trial
+from poppet_valve_ros.testing.rig import wait_for
+from poppet_valve_ros.valve_loop.records import program_for
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402,I100 (needs rclpy)
+from poppet_valve_ros.nodes import _messages  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+from rclpy.qos import ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+from std_msgs.msg import MultiArrayDimension  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+RATE = 16_000.0
+VALVE_LOOP = {'loop_mode': 'valve'}
+
+
+class Heard:
+    """What the checker node hears: trial records, trial statuses."""
+
+    def __init__(self):
+        self.trials, self.statuses = [], []
+
+    def setup(self, node):
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        node.create_subscription(Float64MultiArray, 'controller/trial', self.trials.append, 10)
+        node.create_subscription(DiagnosticStatus, 'valve/trial_status', self.statuses.append,
+                                 reliable)
+        self.program_pub = node.create_publisher(Float64MultiArray, 'valve/trial_program',
+                                                 reliable)
+        self.command_pub = node.create_publisher(JointState, 'valve/current_command', 10)
+
+
+@pytest.fixture
+def stack():
+    heard = Heard()
+    with InProcessStack(RATE, controller_params=VALVE_LOOP, bridge_params=VALVE_LOOP,
+                        checker_setup=heard.setup) as s:
+        s.heard = heard
+        yield s
+
+
+def test_trial_in_the_valve_through_ros_matches_the_offline_trial(stack):
+    stack.enable()
+    rmse = stack.trial()
+    offline = offline_trial()
+    assert wait_for(lambda: stack.heard.trials, 5.0)
+    record = _messages.unpack_trial(stack.heard.trials[-1])
+    worker = stack.bridge.worker
+    print(f'\nvalve loop through ROS: RMSE {rmse:.5f} mm, offline {offline:.5f} mm; worker '
+          f'{dict(worker.counts)}; firmware programs {stack.firmware.stats["programs_accepted"]}'
+          f', trials {stack.firmware.stats["trials_run"]}')
+    assert record.is_valid and len(record.error) == len(paper_reference(RATE))
+    assert abs(rmse - offline) <= 0.05 * offline
+    assert worker.counts['programs'] == 1 and worker.counts['logs'] == 1
+    assert stack.firmware.stats['trials_run'] == 1
+    assert stack.controller._mode_name() == 'hold'
+    # Telemetry comes every telemetry_decimation ticks: the ticks between are not lost.
+    assert stack.bridge.core.lost_samples == 0 and stack.bridge.core.last_state.tick % 16 == 0
+
+
+def test_per_tick_commands_and_bad_programs_are_refused(stack):
+    stack.enable()
+    heard, firmware = stack.heard, stack.firmware
+    accepted = firmware.stats['programs_accepted']
+    command = JointState(effort=[0.5])
+    heard.command_pub.publish(command)
+    assert wait_for(lambda: stack.bridge.core.cmd_rejected.snapshot().get(
+        'valve_loop_mode', 0) >= 1, 5.0)
+
+    broken = Float64MultiArray(data=[1.0, 2.0, 3.0])
+    broken.layout.dim = [MultiArrayDimension(label='program', size=2, stride=2)]
+    heard.program_pub.publish(broken)
+    assert wait_for(lambda: heard.statuses, 5.0), 'no valve/trial_status'
+    assert heard.statuses[-1].level == DiagnosticStatus.ERROR
+    assert 'layout' in heard.statuses[-1].message
+
+    reference = paper_reference(RATE)
+    beyond = program_for(9, 0, reference, np.full(len(reference), 1.9), 0.0, PidGains(), 1.0)
+    heard.program_pub.publish(_messages.pack_program(beyond))
+    assert wait_for(lambda: len(heard.statuses) >= 2, 10.0), [s.message for s in heard.statuses]
+    print('\n' + '\n'.join(s.message for s in heard.statuses))
+    assert 'OUT_OF_RANGE' in heard.statuses[-1].message
+    assert firmware.stats['programs_accepted'] == accepted      # nothing was loaded
+    assert firmware.stats['trials_run'] == 0
+
+
+def test_a_refused_pressure_holds_the_trial_until_a_window_of_good_ones(stack):
+    import math
+    from sensor_msgs.msg import FluidPressure
+    stack.enable()
+    publisher = stack.checker.create_publisher(FluidPressure, 'valve/upstream_pressure', 10)
+    assert wait_for(lambda: publisher.get_subscription_count() >= 1, 5.0)
+    publisher.publish(FluidPressure(fluid_pressure=math.nan))
+    assert wait_for(lambda: stack.controller.bad_pressure == 1, 5.0)
+    rmse = stack.trial()                 # sent once a pressure window of good ones arrived
+    record = _messages.unpack_trial(stack.heard.trials[-1])
+    assert record.is_valid and abs(rmse - offline_trial()) <= 0.05 * offline_trial()
+    assert stack.controller._pressure_fault is None

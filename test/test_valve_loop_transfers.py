@@ -1,0 +1,326 @@
+"""
+Valve-loop mode on a python-can virtual bus: emulated firmware thread and the host.
+
+A trial in the valve is the offline trial (the same tick sequence); the block transfers
+survive a lost, corrupted or reordered frame in either direction (repeated, counted),
+refuse what does not fit with its cause (nothing is applied), and a reboot of the valve in
+the middle of a download leaves it with no program at all.
+"""
+
+import threading
+import uuid
+
+import can
+import numpy as np
+from poppet_valve_ros.can_codec import FirmwareState
+from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.controllers.control_loop import Phase
+from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.errors import ValveTimeoutError
+from poppet_valve_ros.experiment.offline import ExperimentConfig
+from poppet_valve_ros.experiment.offline import learn_table
+from poppet_valve_ros.experiment.offline import OfflineBench
+from poppet_valve_ros.firmware.emulator import FirmwareConfig
+from poppet_valve_ros.firmware.emulator import ValveFirmware
+from poppet_valve_ros.firmware.valve_loop import FirmwareLoop
+from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.valve_loop import blocks
+from poppet_valve_ros.valve_loop.bench import ValveLoopBench
+from poppet_valve_ros.valve_loop.blocks import TransferCause
+from poppet_valve_ros.valve_loop.host import TransferRefused
+from poppet_valve_ros.valve_loop.host import ValveLoopHost
+from poppet_valve_ros.valve_loop.host import ValveRebooted
+from poppet_valve_ros.valve_loop.records import program_for
+import pytest
+
+RATE = 16_000.0
+REFERENCE = paper_reference(RATE)
+DOWN, UP = blocks.transfer_ids(1)
+
+
+class Tamper:
+    """Between the host and its bus: drop, flip a bit in, or swap chosen transfer frames."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.plans = {DOWN: {}, UP: {}}
+        self.counts = {DOWN: 0, UP: 0}
+        self.done = []
+        self._held = {DOWN: None, UP: None}
+
+    def _pass(self, message):
+        """Return the frames to let through in place of ``message``."""
+        key = message.arbitration_id
+        if key not in self.plans:
+            return [message]
+        if self._held[key] is not None:        # the second of a swapped pair
+            held, self._held[key] = self._held[key], None
+            return [message, held]
+        self.counts[key] += 1
+        action = self.plans[key].pop(self.counts[key], None)
+        if action is None:
+            return [message]
+        self.done.append((hex(key), self.counts[key], action))
+        if action == 'drop':
+            return []
+        if action == 'flip':
+            data = bytearray(message.data)
+            data[3] ^= 0x04
+            return [can.Message(arbitration_id=key, data=bytes(data), is_extended_id=False)]
+        if action == 'swap':
+            self._held[key] = message
+            return []
+        action()                               # a callable: an event at that frame
+        return [message]
+
+    def send(self, message):
+        for out in self._pass(message):
+            self.bus.send(out)
+
+    def recv(self, timeout):
+        queued = getattr(self, '_queued', [])
+        if queued:
+            return queued.pop(0)
+        message = self.bus.recv(timeout)
+        if message is None:
+            return None
+        passed = self._pass(message)
+        if not passed:
+            return None
+        self._queued = passed[1:]
+        return passed[0]
+
+
+class Rig:
+    """A firmware thread and a host behind a Tamper, one virtual channel."""
+
+    def __init__(self, retries=3, timeout_s=3.0):
+        self.channel = 'vl_%s' % uuid.uuid4().hex[:8]
+        self.fw_bus = can.Bus(interface='virtual', channel=self.channel,
+                              receive_own_messages=False)
+        self.host_bus = can.Bus(interface='virtual', channel=self.channel,
+                                receive_own_messages=False)
+        self.firmware = self._boot(boot_id=11)
+        self.tamper = Tamper(self.host_bus)
+        self.host = ValveLoopHost(self.tamper.recv, self.tamper.send, timeout_s=timeout_s,
+                                  retries=retries)
+        self.host.wait_boot()
+        self.gains = PidGains()
+        self._id = 0
+
+    def _boot(self, boot_id):
+        firmware = ValveFirmware(self.fw_bus, FirmwareConfig(
+            seed=3, watchdog_s=1.0, boot_id=boot_id, initial_position_m=REFERENCE.start))
+        self.thread = threading.Thread(target=firmware.run, daemon=True)
+        self.thread.start()
+        return firmware
+
+    def reboot(self):
+        """Stop the firmware and boot a new one (new boot id, empty memory)."""
+        self.firmware.stop()
+        self.thread.join(5.0)
+        self.firmware = self._boot(boot_id=12)
+
+    def program(self, feedforward=None, **changes):
+        self._id += 1
+        ff = np.zeros(len(REFERENCE)) if feedforward is None else feedforward
+        program = program_for(self._id, self.host.boot_id, REFERENCE, ff, 0.0, self.gains,
+                              2.0)
+        return blocks.TrialProgram(**dict(program.__dict__, **changes))
+
+    def trial(self, feedforward=None):
+        program = self.program(feedforward)
+        self.host.download(program)
+        self.host.start(program.program_id)
+        return program, self.host.wait_log(program.program_id)
+
+    def close(self):
+        self.firmware.stop()
+        self.thread.join(5.0)
+        self.fw_bus.shutdown()
+        self.host_bus.shutdown()
+
+
+@pytest.fixture
+def rig():
+    made = []
+
+    def make(**kwargs):
+        made.append(Rig(**kwargs))
+        return made[-1]
+    yield make
+    for r in made:
+        r.close()
+
+
+def test_learning_in_the_valve_follows_the_offline_run():
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=2, seed=1)
+    _, offline, _ = learn_table(OfflineBench(config), config)
+    with ValveLoopBench(config) as bench:
+        _, in_valve, _ = learn_table(bench, config)
+        stats = bench.firmware.stats
+    print(f'\nRMSE per trial, offline {offline["0.000"]} mm, in the valve {in_valve["0.000"]}'
+          f' mm; firmware {stats["programs_accepted"]} programs, {stats["logs_sent"]} logs, '
+          f'{stats["transfer_errors"]} transfer errors')
+    assert stats['transfer_errors'] == 0 and stats['logs_sent'] == 3
+    for a, b in zip(offline['0.000'], in_valve['0.000']):
+        assert b == pytest.approx(a, rel=0.05)
+    assert in_valve['0.000'][-1] < 0.3 * in_valve['0.000'][0]
+
+
+def test_the_trial_runs_the_downloaded_feedforward(rig):
+    r = rig()
+    r.host.download(r.program())
+    r.host.engage()
+    feedforward = 0.05 * np.sin(np.arange(len(REFERENCE)) / 50.0)
+    program, log = r.trial(feedforward)
+    assert log.program_id == program.program_id and log.boot_id == 11
+    assert log.faults == blocks.LogFault.NONE
+    step = np.max(np.abs(feedforward)) / blocks.RAW_MAX
+    assert np.max(np.abs(log.feedforward - feedforward)) <= 1.5 * step
+    # Quantised twice (down, up): within one int16 step of the reference's peak.
+    ref_step = np.max(np.abs(REFERENCE.positions)) / blocks.RAW_MAX
+    assert np.max(np.abs(log.reference - REFERENCE.positions)) <= 1.01 * ref_step
+
+
+@pytest.mark.parametrize('direction, action', [
+    (DOWN, 'drop'), (DOWN, 'flip'), (DOWN, 'swap'), (UP, 'drop'), (UP, 'flip'),
+    (UP, 'swap')])
+def test_a_damaged_block_frame_is_sent_again_and_never_used(rig, direction, action):
+    r = rig()
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program(np.full(len(REFERENCE), 0.02))
+    # Frame 40 of the next block in that direction: a consecutive frame mid-program or
+    # mid-log (the valve's flow-control frames of a download share its identifier).
+    if direction == DOWN:
+        r.tamper.plans[DOWN] = {r.tamper.counts[DOWN] + 40: action}
+    r.host.download(program)
+    r.host.start(program.program_id)
+    if direction == UP:
+        r.tamper.plans[UP] = {r.tamper.counts[UP] + 40: action}
+    log = r.host.wait_log(program.program_id)
+    stats, host = r.firmware.stats, r.host.stats
+    print(f'\n{hex(direction)} {action}: tampered {r.tamper.done}; firmware programs '
+          f'accepted {stats["programs_accepted"]} refused {stats["programs_refused"]} '
+          f'transfer errors {stats["transfer_errors"]} logs {stats["logs_sent"]}; host '
+          f'{dict(host)}')
+    assert r.tamper.done, 'the planned frame was never seen'
+    assert log.program_id == program.program_id
+    assert np.allclose(log.feedforward, 0.02, atol=1e-6)
+    assert stats['trials_run'] == 1
+    if direction == DOWN:
+        assert host['download_retries'] == 1
+        if action == 'flip':
+            assert stats['programs_refused'] == 1         # CRC-32, never applied
+        else:
+            assert stats['transfer_errors'] >= 1          # ISO-TP sequence number
+    else:
+        lost = host['upload_losses'] + host['bad_log_bad_crc']
+        assert lost == 1 and stats['logs_sent'] == 2
+
+
+def test_a_lost_download_without_retries_leaves_the_old_program(rig):
+    r = rig(retries=0, timeout_s=1.5)
+    first = r.program()
+    r.host.download(first)
+    r.host.engage()
+    r.tamper.plans[DOWN] = {r.tamper.counts[DOWN] + 40: 'drop'}
+    second = r.program(np.full(len(REFERENCE), 0.3))
+    with pytest.raises(ValveTimeoutError):
+        r.host.download(second)
+    with pytest.raises(TransferRefused) as info:
+        r.host.start(second.program_id)
+    assert info.value.cause is TransferCause.WRONG_PROGRAM
+    assert r.firmware.valve_loop.program.program_id == first.program_id
+    assert r.firmware.stats['trials_run'] == 0
+
+
+def test_refusals_name_their_cause_and_change_nothing(rig):
+    r = rig()
+    loaded = r.program()
+    r.host.download(loaded)
+    cases = [
+        (r.program(sample_rate_hz=8_000.0), TransferCause.OUT_OF_RANGE),
+        (r.program(reference=np.full(len(REFERENCE), 0.02)), TransferCause.OUT_OF_RANGE),
+        (r.program(boot_id=99), TransferCause.WRONG_BOOT),
+    ]
+    for program, cause in cases:
+        with pytest.raises(TransferRefused) as info:
+            r.host.download(program)
+        assert info.value.cause is cause, info.value
+    assert r.firmware.valve_loop.program is loaded or \
+        r.firmware.valve_loop.program.program_id == loaded.program_id
+    with pytest.raises(TransferRefused) as info:
+        r.host.start(loaded.program_id)             # not engaged yet
+    assert info.value.cause is TransferCause.NOT_ACTIVE
+    r.host.engage()
+    with pytest.raises(TransferRefused) as info:
+        r.host.start(loaded.program_id + 100)
+    assert info.value.cause is TransferCause.WRONG_PROGRAM
+    r.host.start(loaded.program_id)
+    r.host.wait_log(loaded.program_id)
+    with pytest.raises(TransferRefused) as info:    # a program runs once
+        r.host.start(loaded.program_id)
+    assert info.value.cause is TransferCause.NO_PROGRAM
+    assert r.firmware.stats['trials_run'] == 1
+
+
+def test_reboot_in_the_middle_of_a_download_applies_nothing(rig):
+    r = rig(retries=1, timeout_s=2.0)
+    r.host.download(r.program())
+    r.host.engage()
+    r.tamper.plans[DOWN] = {r.tamper.counts[DOWN] + 600: r.reboot}
+    program = r.program(np.full(len(REFERENCE), 0.1))
+    with pytest.raises((ValveRebooted, TransferRefused)) as info:
+        r.host.download(program)
+    print(f'\nreboot mid-download: {type(info.value).__name__}: {info.value}; new firmware '
+          f'stats {r.firmware.stats}')
+    r.host.wait_boot()
+    assert r.host.boot_id == 12
+    assert r.firmware.valve_loop.program is None
+    assert r.firmware.stats['programs_accepted'] == 0
+    with pytest.raises(TransferRefused):
+        r.host.start(program.program_id)
+    assert r.firmware.stats['trials_run'] == 0
+
+
+def test_disable_after_start_drops_the_armed_trial(rig):
+    r = rig()
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program()
+    r.host.download(program)
+    r.host.start(program.program_id)
+    r.host.send_mode(ValveMode.DISABLE)     # before the hold is over: the trial never runs
+    with pytest.raises(TransferRefused) as info:
+        r.host.wait_log(program.program_id)
+    assert info.value.cause is TransferCause.NOT_ACTIVE
+    assert r.firmware.stats['trials_run'] == 0
+
+
+def test_silent_host_trips_the_watchdog_in_valve_loop_mode(rig):
+    r = rig()
+    r.host.download(r.program())
+    r.host.engage()
+    r.host.engaged = False                  # keep-alives stop
+    r.host._wait(lambda: r.host.state is FirmwareState.SAFE, 'SAFE heartbeat', 5.0)
+    assert r.firmware.watchdog_trips == 1 and not r.firmware.valve_loop_engaged
+
+
+def test_leaving_valve_loop_mid_trial_gives_an_interrupted_log():
+    loop = FirmwareLoop(RATE, 5, 101_325.0, (-2e-4, 5e-3))
+    program = program_for(1, 5, REFERENCE, np.zeros(len(REFERENCE)), 0.0, PidGains(), 2.0)
+    assert loop.load(program, engaged=True) is TransferCause.NONE
+    loop.engage()
+    assert loop.start(1, 5, engaged=True) is TransferCause.NONE
+    position = REFERENCE.start
+    for _ in range(40_000):
+        loop.step(position, 101_325.0)
+        if loop.loop.phase is Phase.TRIAL and loop.loop.trial_sample > 100:
+            break
+    log, dropped = loop.disengage()
+    assert dropped is None
+    assert log.faults & blocks.LogFault.INTERRUPTED and log.faults & blocks.LogFault.CUT_SHORT
+    assert 100 < len(log.reference) < len(REFERENCE)
+    assert loop.busy is False and loop.start(1, 5, engaged=True) is TransferCause.NO_PROGRAM
