@@ -524,11 +524,14 @@ class ValveFirmware:
             if t_end is not None:
                 deadline = min(deadline, t_end)
             message = self._recv(min(max(deadline - time.monotonic(), 0.0), MAX_WAIT_S))
+            # Valve-loop mode: every frame queued (a trial computing flat out must not leave
+            # them behind); the host loop takes one a turn, its frames come one a tick.
+            limit = RECV_DRAIN_LIMIT if self.valve_loop_engaged else 1
             drained = 0
-            while message is not None:   # every frame queued: a busy valve-loop trial
-                self._on_message(message, time.monotonic())   # must not leave them behind
+            while message is not None:
+                self._on_message(message, time.monotonic())
                 drained += 1
-                message = self._recv(0.0) if drained < RECV_DRAIN_LIMIT else None
+                message = self._recv(0.0) if drained < limit else None
             if self.link.busy:
                 self._service_link()     # flow-control waits and timeouts
 

@@ -78,6 +78,7 @@ class IsoTpLink:
                                 rxid=self.rxid)
         self._logic = isotp.TransportLayerLogic(self._rxfn, self._txfn, address,
                                                 error_handler=self._on_error, params=params)
+        self._busy = False
 
     def _rxfn(self, timeout):
         return self._rx.popleft() if self._rx else None
@@ -100,6 +101,7 @@ class IsoTpLink:
     def send(self, payload):
         """Queue a message for sending (sent by :meth:`process`)."""
         self._logic.send(bytes(payload))
+        self._busy = True
 
     def process(self):
         """
@@ -112,6 +114,7 @@ class IsoTpLink:
 
         """
         self._logic.process()
+        self._busy = self._logic.transmitting() or self._logic.is_rx_active()
         received = []
         while self._logic.available():
             received.append(bytes(self._logic.recv()))
@@ -124,13 +127,8 @@ class IsoTpLink:
 
     @property
     def busy(self):
-        """Tell whether a message is being sent or received."""
-        return self._logic.transmitting() or self._logic.is_rx_active()
-
-    @property
-    def sending(self):
-        """Tell whether a message is queued or being sent."""
-        return self._logic.transmitting()
+        """Tell whether a message was being sent or received at the last :meth:`process`."""
+        return self._busy
 
     def abort_send(self):
         """Drop the message being sent and those queued (the receiver gets no more)."""
@@ -140,3 +138,4 @@ class IsoTpLink:
         """Drop every partial message in both directions and every queued frame."""
         self._rx.clear()
         self._logic.reset()
+        self._busy = False
