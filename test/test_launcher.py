@@ -167,16 +167,24 @@ _SHM_PROBE = textwrap.dedent('''
     from std_msgs.msg import String
     rclpy.init()
     node = rclpy.create_node('shm_probe_' + sys.argv[1])
-    heard = []
-    node.create_subscription(
-        String, 'shm_probe', lambda m: m.data != sys.argv[1] and heard.append(m.data), 10)
+    heard, partner = [], [0]
+
+    def on_message(m):
+        name, count = m.data.split()
+        if name != sys.argv[1]:
+            heard.append(name)
+            partner[0] = max(partner[0], int(count))
+    node.create_subscription(String, 'shm_probe', on_message, 10)
     pub = node.create_publisher(String, 'shm_probe', 10)
+    # Talk until both have heard the other 3 times (each message says how often its sender
+    # heard): one that stopped once it had heard enough left a partner that discovered it
+    # later hearing nothing.
     deadline = time.monotonic() + 20.0
-    while time.monotonic() < deadline and len(heard) < 3:
-        pub.publish(String(data=sys.argv[1]))
+    while time.monotonic() < deadline and (len(heard) < 3 or partner[0] < 3):
+        pub.publish(String(data='%s %d' % (sys.argv[1], len(heard))))
         rclpy.spin_once(node, timeout_sec=0.05)
-    for _ in range(20):   # keep talking a moment: the partner may hear us later
-        pub.publish(String(data=sys.argv[1]))
+    for _ in range(5):    # the last counts still on their way
+        pub.publish(String(data='%s %d' % (sys.argv[1], len(heard))))
         rclpy.spin_once(node, timeout_sec=0.05)
     with open('/proc/self/maps') as maps:
         shm = sorted({line.split()[-1] for line in maps if '/dev/shm/' in line})
