@@ -20,6 +20,7 @@ from poppet_valve_ros.experiment.offline import ExperimentConfig
 from poppet_valve_ros.experiment.offline import feedforward_row
 from poppet_valve_ros.experiment.recording import message_definition
 from poppet_valve_ros.experiment.recording import McapRecorder
+from poppet_valve_ros.experiment.recording import RecorderProcess
 from poppet_valve_ros.experiment.recording import TOPICS
 from poppet_valve_ros.experiment.ros_run import compare_rows
 from poppet_valve_ros.experiment.ros_run import n_progress_steps
@@ -129,6 +130,48 @@ def test_mcap_raw_messages_decode_with_mcap_ros2_reader(tmp_path):
     assert got['/valve/state'].header.stamp.sec == 7
     assert list(got['/controller/trial'].data) == [1.0, 2.0, 3.0]
     assert got['/controller/trial'].layout.dim[0].label == 'samples'
+
+
+@pytest.mark.ros
+def test_recorder_gets_trials_published_before_it_matched(ros, tmp_path):
+    """A record the controller published before the recorder's reader matched is recorded."""
+    import time
+    import rclpy
+    from mcap_ros2.reader import read_ros2_messages
+    from poppet_valve_ros.nodes.controller import Controller
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from std_msgs.msg import Float64MultiArray
+    controller, probe = Controller(), rclpy.create_node('probe')
+    executor = SingleThreadedExecutor()
+    for node in (controller, probe):
+        executor.add_node(node)
+    recorder = RecorderProcess(str(tmp_path / 'run.mcap'))
+    try:
+        deadline = time.monotonic() + 30.0
+        while not probe.get_publishers_info_by_topic('/controller/trial'):
+            assert time.monotonic() < deadline, 'the controller\'s trial publisher not seen'
+            executor.spin_once(timeout_sec=0.05)
+        # The controller's own publisher's durability and reliability, as the graph has them.
+        offered = probe.get_publishers_info_by_topic('/controller/trial')[0].qos_profile
+        publisher = probe.create_publisher(
+            Float64MultiArray, 'controller/trial',
+            QoSProfile(depth=10, reliability=offered.reliability, durability=offered.durability))
+        for k in range(3):
+            publisher.publish(Float64MultiArray(data=[float(k)]))
+        assert recorder.start()         # only now: nothing of it matched before
+        assert recorder.wait_for_trials(3), recorder.trials
+        publisher.publish(Float64MultiArray(data=[3.0]))
+        assert recorder.wait_for_trials(4), recorder.trials
+    finally:
+        counts = recorder.stop()
+        executor.shutdown()
+        probe.destroy_node()
+        controller.destroy_node()
+    assert counts['controller/trial'] == 4, counts
+    got = [list(m.ros_msg.data) for m in read_ros2_messages(str(tmp_path / 'run.mcap'))
+           if m.channel.topic == '/controller/trial']
+    assert got == [[0.0], [1.0], [2.0], [3.0]]
 
 
 def _check_short_run(out, rate=2000.0, per_tick=PER_TICK):

@@ -11,6 +11,13 @@ Schemas come from the ``.msg`` files the ``ros-jazzy-*`` wheels install under
 ``<prefix>/share/<package>/msg/`` (e.g. ``sensor_msgs/msg/JointState.msg``), with their
 dependencies appended in the ros2msg form (a line of 80 ``=``, ``MSG: pkg/Type``, the
 definition), as rosbag2 writes them.
+
+The trial records are what a recording exists for, and one published before the controller's
+participant matched the recorder's reader would be gone: ``controller/trial`` is published
+transient local (a history of ``qos_depth`` records), and the recorder subscribes to it
+transient local, so a record published before the match is delivered on it. It prints
+``TRIALS n`` after writing the n-th record: :class:`RecorderProcess` waits for the count the
+run saw before the stack (and with it the controller's history) goes away.
 """
 
 import os
@@ -36,6 +43,8 @@ TOPICS = {
     'controller/trial_rmse': 'std_msgs/msg/Float64',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
 }
+#: The topic of the trial records (published and recorded transient local).
+TRIAL_TOPIC = 'controller/trial'
 _PRIMITIVES = {'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16',
                'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'}
 
@@ -166,15 +175,27 @@ def record(path, topics=None):
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy
     from rclpy.qos import QoSProfile
     topics = dict(TOPICS if topics is None else topics)
     rclpy.init()
     recorder = McapRecorder(path, topics)
     node = rclpy.create_node('recorder')
     qos = QoSProfile(depth=1000)
+    history = QoSProfile(depth=1000, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+    def write_trial(data):
+        recorder.write(TRIAL_TOPIC, data)
+        print(f'TRIALS {recorder.counts[TRIAL_TOPIC]}', flush=True)
+
     for topic, type_name in topics.items():
-        node.create_subscription(_type_class(type_name), topic,
-                                 lambda data, t=topic: recorder.write(t, data), qos, raw=True)
+        if topic == TRIAL_TOPIC:
+            node.create_subscription(_type_class(type_name), topic, write_trial, history,
+                                     raw=True)
+        else:
+            node.create_subscription(_type_class(type_name), topic,
+                                     lambda data, t=topic: recorder.write(t, data), qos,
+                                     raw=True)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     signal.signal(signal.SIGTERM, _sigterm)
@@ -208,6 +229,98 @@ def _drain(executor, recorder, quiet_s=DRAIN_QUIET_S, limit_s=DRAIN_LIMIT_S):
             last, quiet_since = total, time.monotonic()
         elif time.monotonic() - quiet_since >= quiet_s:
             return
+
+
+class RecorderProcess:
+    """
+    The recorder as a process of its own: start it, wait for the trials, stop it.
+
+    A thread reads its standard output (``RECORDING``, ``TRIALS n``, ``RECORDED ...``).
+
+    Parameters
+    ----------
+    path : str
+        The MCAP file to write.
+    start_timeout : float, optional
+        How long :meth:`start` waits for the recorder's subscriptions [s].
+
+    """
+
+    def __init__(self, path, start_timeout=30.0):
+        self.path = path
+        self.start_timeout = start_timeout
+        self.proc = None
+        #: Trial records written so far (from its ``TRIALS`` lines).
+        self.trials = 0
+        #: Topic -> messages written, from its last line (None until it stopped).
+        self.counts = None
+        self._recording = False
+        self._changed = None
+        self._reader = None
+
+    def start(self):
+        """Start the recorder; return True once it subscribed, False if it did not start."""
+        import subprocess
+        import threading
+        from poppet_valve_ros.launcher import ros_environment
+        from poppet_valve_ros.launcher import spawn_ros_process
+        self._changed = threading.Condition()
+        self.proc = spawn_ros_process(
+            [sys.executable, '-m', 'poppet_valve_ros.experiment.recording', self.path],
+            ros_environment(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+        self._reader = threading.Thread(target=self._read, name='recorder-stdout', daemon=True)
+        self._reader.start()
+        if self._wait(lambda: self._recording or self.proc.poll() is not None,
+                      self.start_timeout) and self._recording:
+            return True
+        self.proc.kill()
+        self.proc.wait()
+        self._reader.join()
+        self.proc = None
+        return False
+
+    def wait_for_trials(self, count, timeout=30.0):
+        """Wait until the recorder wrote ``count`` trial records; return whether it did."""
+        return self.proc is not None and self._wait(
+            lambda: self.trials >= count or self.proc.poll() is not None, timeout) \
+            and self.trials >= count
+
+    def stop(self, timeout=30.0):
+        """SIGTERM (it writes what is in flight, then closes the file); return the counts."""
+        import subprocess
+        if self.proc is None:
+            return None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._reader.join()
+        self.proc = None
+        return self.counts if self.counts is not None else {}
+
+    def _wait(self, done, timeout):
+        with self._changed:
+            return self._changed.wait_for(done, timeout)
+
+    def _read(self):
+        for line in self.proc.stdout:
+            with self._changed:
+                if line.startswith('RECORDING'):
+                    self._recording = True
+                elif line.startswith('TRIALS '):
+                    self.trials = int(line.split()[1])
+                elif line.startswith('RECORDED'):
+                    self.counts = {}
+                    for item in line.split()[1:]:
+                        topic, _, n = item.rpartition('=')
+                        self.counts[topic] = int(n)
+                self._changed.notify_all()
+        self.proc.stdout.close()
+        with self._changed:
+            self._changed.notify_all()
 
 
 def main(argv=None):

@@ -60,49 +60,6 @@ def _reexec_in_netns(argv):
                 continue
 
 
-def _start_recorder(path):
-    """Start the MCAP recorder process; return it once it subscribed (or None)."""
-    import select
-    import subprocess
-    from poppet_valve_ros.launcher import ros_environment
-    from poppet_valve_ros.launcher import spawn_ros_process
-    proc = spawn_ros_process(
-        [sys.executable, '-m', 'poppet_valve_ros.experiment.recording', path],
-        ros_environment(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL, text=True, start_new_session=True)
-    deadline = time.monotonic() + 30.0
-    while time.monotonic() < deadline:
-        if select.select([proc.stdout], [], [], 0.1)[0]:
-            if proc.stdout.readline().startswith('RECORDING'):
-                return proc
-        if proc.poll() is not None:
-            break
-    print('experiment: the MCAP recorder did not start; no run.mcap', file=sys.stderr)
-    proc.kill()
-    proc.wait()
-    return None
-
-
-def _stop_recorder(proc):
-    """Stop the recorder (SIGTERM: it drains what is in flight) and return its counts."""
-    import subprocess
-    if proc is None:
-        return None
-    proc.send_signal(signal.SIGTERM)
-    try:
-        out, _ = proc.communicate(timeout=30.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    counts = {}
-    for line in (out or '').splitlines():
-        if line.startswith('RECORDED'):
-            for item in line.split()[1:]:
-                topic, _, n = item.rpartition('=')
-                counts[topic] = int(n)
-    return counts
-
-
 def _progress_bar(total, enabled):
     if not enabled:
         return None
@@ -128,6 +85,7 @@ def main_ros(args, argv):
     from poppet_valve_ros.experiment.report import render_markdown
     from poppet_valve_ros.experiment.report import write_json
     from poppet_valve_ros.experiment import ros_run
+    from poppet_valve_ros.experiment.recording import RecorderProcess
     from poppet_valve_ros.valve_model.params import ValveParams
     try:
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
@@ -175,16 +133,26 @@ def main_ros(args, argv):
     started = time.perf_counter()
     code, error, recorder = 0, None, None
     mcap_path = os.path.join(out, 'run.mcap')
+
+    def wait_for_recorder(n_trials):
+        if recorder is not None and not recorder.wait_for_trials(n_trials):
+            print(f'experiment: the MCAP recorder wrote {recorder.trials} of the run\'s '
+                  f'{n_trials} trial records', file=sys.stderr)
+
     try:
         if not args.no_record:
-            recorder = _start_recorder(mcap_path)
-        ros_run.run_through_stack(config, make_stack, state, progress)
+            recorder = RecorderProcess(mcap_path)
+            if not recorder.start():
+                print('experiment: the MCAP recorder did not start; no run.mcap',
+                      file=sys.stderr)
+                recorder = None
+        ros_run.run_through_stack(config, make_stack, state, progress, wait_for_recorder)
     except KeyboardInterrupt:
         code, error = 130, 'interrupted (Ctrl-C): partial results'
     except ValveError as exc:
         code, error = 1, f'run failed: {exc}'
     finally:
-        counts = _stop_recorder(recorder)
+        counts = None if recorder is None else recorder.stop()
         signal.signal(signal.SIGTERM, previous)
         if bar is not None:
             bar.close()

@@ -25,7 +25,7 @@ def new_state():
             'phases': {}, 'transport': None, 'completed': False}
 
 
-def run_through_stack(config, make_stack, state, progress=None):
+def run_through_stack(config, make_stack, state, progress=None, before_close=None):
     """
     Learn and evaluate the plan through a stack; fill ``state`` on the way.
 
@@ -39,6 +39,10 @@ def run_through_stack(config, make_stack, state, progress=None):
         From :func:`new_state`; ``phases`` gets the wall time of each phase [s].
     progress : callable, optional
         ``progress(phase, j, rmse_mm, outcome)`` after each trial or row.
+    before_close : callable, optional
+        ``before_close(n_trials)`` with the number of trial records the run received,
+        once the plan completed, before the stack closes (the recorder waits for them
+        there: a record still being repaired needs its publisher).
 
     """
     from poppet_valve_ros.experiment.stack import RosLearning
@@ -61,6 +65,8 @@ def run_through_stack(config, make_stack, state, progress=None):
                  state['examples'])
         phases['evaluation_s'] = time.perf_counter() - t
         state['completed'] = True
+        if before_close is not None:
+            before_close(len(bench.records))
     finally:
         t = time.perf_counter()
         stack.close()

@@ -219,7 +219,11 @@ class Controller(LifecycleNode):
                                                     qos_depth)
         self._error_pub = self.create_publisher(JointState, 'controller/tracking_error',
                                                 qos_depth)
-        self._trial_pub = self.create_publisher(Float64MultiArray, 'controller/trial', qos_depth)
+        # Transient local: a recorder that matched late still gets the last qos_depth records.
+        self._trial_pub = self.create_publisher(
+            Float64MultiArray, 'controller/trial',
+            QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self._rmse_pub = self.create_publisher(Float64, 'controller/trial_rmse', qos_depth)
         self._mode_pub = self.create_publisher(String, 'controller/mode', latched)
         self.create_service(Trigger, 'controller/start_trial', self.start_trial_callback)
