@@ -124,6 +124,8 @@ class _Checker:
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.rmse_mm, self.table_events, self.supply = [], 0, None
+        namespace = self.node.get_namespace().rstrip('/')
+        self._controller_name = namespace + '/controller'
         self.diag_state = self.mode = self.commands_out = None
         self.diag_values = {}           # the bridge's last /diagnostics, key -> value
         node = self.node
@@ -144,7 +146,8 @@ class _Checker:
         self._types = (SetBool, Trigger, FluidPressure, GetParameters)
 
     def _on_event(self, msg):
-        if msg.node.rstrip('/').endswith('controller') and any(
+        # /parameter_events is one topic for every namespace: only this valve's controller.
+        if msg.node == self._controller_name and any(
                 p.name == 'table.rows' for p in msg.changed_parameters + msg.new_parameters):
             self.table_events += 1
 

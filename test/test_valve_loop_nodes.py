@@ -102,7 +102,8 @@ def test_per_tick_commands_and_bad_programs_are_refused(stack):
     assert firmware.stats['trials_run'] == 0
 
 
-def test_a_refused_pressure_holds_the_trial_until_a_window_of_good_ones(stack):
+def test_a_refused_telemetry_pressure_leaves_the_valves_trial_alone(stack):
+    """The valve measures its own dP_init: a bad telemetry pressure is counted, no more."""
     import math
     from sensor_msgs.msg import FluidPressure
     stack.enable()
@@ -110,7 +111,64 @@ def test_a_refused_pressure_holds_the_trial_until_a_window_of_good_ones(stack):
     assert wait_for(lambda: publisher.get_subscription_count() >= 1, 5.0)
     publisher.publish(FluidPressure(fluid_pressure=math.nan))
     assert wait_for(lambda: stack.controller.bad_pressure == 1, 5.0)
-    rmse = stack.trial()                 # sent once a pressure window of good ones arrived
+    rmse = stack.trial()
     record = _messages.unpack_trial(stack.heard.trials[-1])
     assert record.is_valid and abs(rmse - offline_trial()) <= 0.05 * offline_trial()
     assert stack.controller._pressure_fault is None
+
+
+def test_the_ticks_between_trials_do_not_depend_on_the_wall_clock(stack):
+    """
+    A lockstep valve parks after each trial's settle and holds hold_time on the next HOLD.
+
+    Between two trials it runs exactly its settle, the hold and the trial, whether the
+    host asked for the next one at once or a second later; the trial takes the dP_init
+    the valve reported when it held.
+    """
+    import time
+    firmware = stack.firmware
+    stack.enable()
+    ticks, held = [], []
+    for pause in (0.0, 0.0, 1.0, 0.0):
+        time.sleep(pause)
+        stack.trial()
+        assert wait_for(lambda: not firmware.valve_loop.busy, 10.0)
+        parked = firmware.tick
+        time.sleep(0.3)
+        assert firmware.tick == parked, 'the valve ran on after its settle'
+        ticks.append(parked)
+        held.append([s for s in stack.heard.statuses if s.message == 'held'])
+    gaps = np.diff(ticks)
+    n = len(paper_reference(RATE))
+    hold, settle = round(0.1 * RATE), round(0.05 * RATE)    # the controller's defaults
+    print(f'\nticks between trials: {gaps.tolist()} (hold {hold} + 1 + trial {n} + settle '
+          f'{settle} = {hold + 1 + n + settle})')
+    assert gaps.tolist() == [hold + 1 + n + settle] * 3
+    statuses = held[-1]
+    assert len(statuses) == 3          # the first trial: no program yet, so no HOLD met
+    record = _messages.unpack_trial(stack.heard.trials[-1])
+    reported = float({kv.key: kv.value for kv in statuses[-1].values}['dp_init_pa'])
+    assert abs(record.dp_init_pa - reported) <= 50.0, (record.dp_init_pa, reported)
+
+
+def test_a_held_status_without_a_pressure_is_refused(stack):
+    """A ``held`` whose dp_init_pa is no pressure sends nothing; the next trial runs."""
+    from diagnostic_msgs.msg import KeyValue
+    stack.enable()
+    stack.trial()                        # the valve has a program, so its HOLDs are met
+    worker = stack.bridge.worker
+    programs = worker.counts['programs']
+    publisher = stack.checker.create_publisher(
+        DiagnosticStatus, 'valve/trial_status',
+        QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    assert wait_for(lambda: publisher.get_subscription_count() >= 2, 5.0)
+    stack.controller._trial_requested = True    # as if a trial waited for its HOLD
+    for bad in ('nan', '-5.0', 'many'):
+        publisher.publish(DiagnosticStatus(level=DiagnosticStatus.OK, message='held', values=[
+            KeyValue(key='program_id', value='None'), KeyValue(key='dp_init_pa', value=bad)]))
+    # Then a good one: delivered after the bad ones (one publisher, one topic, in order).
+    n = len(stack.rmse_mm)
+    publisher.publish(DiagnosticStatus(level=DiagnosticStatus.OK, message='held', values=[
+        KeyValue(key='program_id', value='None'), KeyValue(key='dp_init_pa', value='1.0e5')]))
+    assert wait_for(lambda: len(stack.rmse_mm) > n, 90.0), 'the good one sent no trial'
+    assert worker.counts['programs'] == programs + 1    # the bad ones sent nothing

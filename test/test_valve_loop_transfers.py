@@ -8,6 +8,7 @@ the middle of a download leaves it with no program at all.
 """
 
 import threading
+import time
 import uuid
 
 import can
@@ -324,3 +325,53 @@ def test_leaving_valve_loop_mid_trial_gives_an_interrupted_log():
     assert log.faults & blocks.LogFault.INTERRUPTED and log.faults & blocks.LogFault.CUT_SHORT
     assert 100 < len(log.reference) < len(REFERENCE)
     assert loop.busy is False and loop.start(1, 5, engaged=True) is TransferCause.NO_PROGRAM
+
+
+def test_hold_reports_the_valves_dp_init_and_parks():
+    """HOLD: a lockstep valve runs the ticks still missing, reports dP_init, then waits."""
+    config = ExperimentConfig(table_pressures_mpa=(0.15,), seed=2)
+    with ValveLoopBench(config) as bench:
+        firmware, host = bench.firmware, bench.host
+        bench.set_supply(0.15e6)
+        bench.run_trial()
+        while firmware.valve_loop.busy:     # its settle
+            time.sleep(0.01)
+        parked = firmware.tick
+        time.sleep(0.2)
+        assert firmware.tick == parked, 'the valve ran on after its settle'
+        dp = host.hold(1600)
+        assert firmware.tick == parked + 1600
+        expected = firmware.valve_loop.loop.hold_dp_init()
+        assert abs(dp - expected) <= blocks.DP_UNIT_PA / 2 and dp > 1.0e5, (dp, expected)
+        assert host.hold(1600) == dp and firmware.tick == parked + 1600   # met: at once
+        record = bench.run_trial()          # its HOLD is met: the trial starts at once
+        assert abs(record.dp_init_pa - dp) <= 50.0, (record.dp_init_pa, dp)
+
+
+def test_hold_refusals_name_their_cause(rig):
+    r = rig()
+    with pytest.raises(TransferRefused) as info:
+        r.host.hold(1600)
+    assert info.value.cause is TransferCause.NOT_ACTIVE
+    r.host.engage()
+    with pytest.raises(TransferRefused) as info:     # no program: no hold position
+        r.host.hold(1600)
+    assert info.value.cause is TransferCause.NO_PROGRAM
+
+
+def test_a_lost_held_answer_is_asked_again_without_more_ticks(rig):
+    r = rig(timeout_s=0.5)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program()
+    r.host.download(program)
+    r.host.start(program.program_id)
+    r.host.wait_log(program.program_id)
+    while r.firmware.valve_loop.busy:   # its settle
+        time.sleep(0.01)
+    parked = r.firmware.tick
+    r.tamper.plans[UP] = {r.tamper.counts[UP] + 1: 'drop'}    # the HELD answer
+    r.host.hold(1600)
+    assert r.tamper.done and r.tamper.done[-1][2] == 'drop'
+    assert r.host.stats['hold_timeouts'] == 1
+    assert r.firmware.tick == parked + 1600

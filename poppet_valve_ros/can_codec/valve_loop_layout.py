@@ -42,6 +42,8 @@ LOG_HEADER = struct.Struct('<BBHBBHH7f')
 CONTROL = struct.Struct('<BBHBH')
 #: Status message (valve to host, single frame): kind, version, program_id, code, detail.
 STATUS = struct.Struct('<BBHBH')
+#: Unit of the ``dP_init`` a HELD status carries in its 16-bit detail [Pa] (up to 524 kPa).
+DP_UNIT_PA = 8.0
 #: Channels of a program and of a log, in block order.
 PROGRAM_CHANNELS = ('reference', 'feedforward')
 LOG_CHANNELS = ('reference', 'position', 'feedforward', 'current', 'upstream_pressure')

@@ -178,6 +178,25 @@ class ControlLoop:
         """Return the index of the next trial sample, or -1 outside a trial."""
         return self._k if self.phase is Phase.TRIAL else -1
 
+    @property
+    def held_ticks(self):
+        """Return the samples held since the hold began (0 outside the hold)."""
+        return self._k if self.phase is Phase.HOLD else 0
+
+    def hold_dp_init(self):
+        """
+        Return the ``dP_init`` a trial starting now would take [Pa], or None.
+
+        The mean upstream pressure over the last ``pressure_window`` of the hold minus the
+        ambient pressure, as at a trial's start; None before a whole window was held.
+        """
+        if self.phase is not Phase.HOLD or self._k < self._window:
+            return None
+        return self._window_dp()
+
+    def _window_dp(self):
+        return max(0.0, float(np.mean(self._pressures)) - self.ambient_pressure_pa)
+
     def request_trial(self):
         """Start a trial as soon as the hold has lasted ``hold_time``."""
         self._requested = True
@@ -295,8 +314,7 @@ class ControlLoop:
 
     def _start_trial(self):
         n = len(self.reference)
-        dp = float(np.mean(self._pressures)) - self.ambient_pressure_pa
-        self._dp_init = max(0.0, dp)
+        self._dp_init = self._window_dp()
         ff = self.next_feedforward(self._dp_init)
         self._ref_array = self.reference.positions
         self._ff = ff

@@ -390,6 +390,8 @@ class ValveFirmware:
         self.valve_loop_engaged = False
         self._run_ticks = 0
         self._ran_ticks = 0
+        #: Ticks of the HOLD waiting for its answer (None: none).
+        self._hold_ticks = None
         self._decimation = DEFAULT_TELEMETRY_DECIMATION
         self._link_failed = False
 
@@ -607,7 +609,8 @@ class ValveFirmware:
                     self._t_next_tick = now + 1.0 / self.rate_hz
             return self._t_next_tick
         for _ in range(VALVE_LOOP_BATCH):
-            if not (self.valve_loop_engaged and (self.valve_loop.busy or self._run_ticks)):
+            if not (self.valve_loop_engaged and (self.valve_loop.busy or self._run_ticks
+                                                 or self._hold_ticks is not None)):
                 return math.inf
             self._valve_loop_tick(now)
         return now
@@ -626,6 +629,16 @@ class ValveFirmware:
             if not self._run_ticks:
                 self._send_status(blocks.StatusCode.PARKED, 0, self._ran_ticks)
                 self._ran_ticks = 0
+        if self._hold_ticks is not None:
+            self._answer_hold()
+
+    def _answer_hold(self):
+        """Answer a HOLD once the valve held its ticks: HELD with the ``dP_init`` of now."""
+        dp = self.valve_loop.held_dp_init(self._hold_ticks)
+        if dp is not None:
+            self._hold_ticks = None
+            self._send_status(blocks.StatusCode.HELD, 0,
+                              min(0xFFFF, int(round(dp / blocks.DP_UNIT_PA))))
 
     def _send_finished_log(self):
         log = self.valve_loop.finished()
@@ -663,6 +676,7 @@ class ValveFirmware:
         self.valve_loop_engaged = True
         self._answer = None
         self._run_ticks = self._ran_ticks = 0
+        self._hold_ticks = None
         self.valve_loop.engage()
 
     def _disengage_valve_loop(self):
@@ -671,6 +685,7 @@ class ValveFirmware:
             return
         self.valve_loop_engaged = False
         self._run_ticks = self._ran_ticks = 0
+        self._hold_ticks = None
         log, dropped = self.valve_loop.disengage()
         if log is not None:
             self.stats['trials_run'] += 1
@@ -868,10 +883,16 @@ class ValveFirmware:
                 self.link.abort_send()   # the copy the host lost, if still going
                 self._send_log(log)
                 return
-        else:                            # RUN
+        else:                            # RUN, HOLD
             cause = (blocks.TransferCause.WRONG_BOOT if order.boot_id != self.boot_id
                      else blocks.TransferCause.NOT_ACTIVE if not self.valve_loop_engaged
+                     else blocks.TransferCause.NO_PROGRAM
+                     if order.kind is blocks.Kind.HOLD and self.valve_loop.loop is None
                      else blocks.TransferCause.NONE)
+            if cause is blocks.TransferCause.NONE and order.kind is blocks.Kind.HOLD:
+                self._hold_ticks = order.ticks
+                self._answer_hold()      # held long enough already: at once
+                return
             if cause is blocks.TransferCause.NONE:
                 if order.ticks == 0 or self.config.mode == REALTIME:
                     self._send_status(blocks.StatusCode.PARKED, 0, 0)

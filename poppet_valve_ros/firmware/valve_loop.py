@@ -132,6 +132,17 @@ class FirmwareLoop:
             return TransferCause.NO_LOG, None
         return TransferCause.NONE, self.log
 
+    def held_dp_init(self, ticks):
+        """
+        Return the ``dP_init`` a trial starting now takes [Pa] once held ``ticks`` ticks.
+
+        None while the valve still settles, or has held fewer ticks (and less than one
+        pressure window) since its hold began.
+        """
+        if self.loop is None or self.running is not None or self.loop.held_ticks < ticks:
+            return None
+        return self.loop.hold_dp_init()
+
     # -- the tick ----------------------------------------------------------------------
 
     def engage(self):

@@ -49,6 +49,7 @@ from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_msgs.msg import String
+from std_msgs.msg import UInt32
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
@@ -144,10 +145,12 @@ PARAMETERS = ParameterSpec([
           'lifecycle transitions)'),
     Param('loop_mode', 'string', 'host', "'host': the controller closes the loop through the "
           "bus every tick; 'valve': the valve runs its own loop, the bridge moves trial "
-          'programs and logs (valve/trial_program, valve/trial_log)', choices=LOOP_MODES),
+          'programs and logs (valve/trial_hold, valve/trial_program, valve/trial_log)',
+          choices=LOOP_MODES),
     Param('valve_loop_idle_ticks', 'int', 160, "valve-loop mode: ticks of each RUN order "
-          'that lets a lockstep valve advance while idle; 0 for a valve on its own clock',
-          'ticks', (0, 65_535)),
+          'that lets a lockstep valve advance while idle (from valve/enable or a new '
+          'supply/setpoint to the next trial; after a trial it parks); 0 for a valve on its '
+          'own clock', 'ticks', (0, 65_535)),
     Param('valve_loop_idle_rate', 'double', 0.0, 'valve-loop mode: most ticks per second of '
           'wall clock the idle RUN orders give a lockstep valve; 0: as fast as it runs',
           'Hz', (0.0, 1.0e6)),
@@ -223,6 +226,7 @@ class CanBridge(LifecycleNode):
                                                            'valve/trial_status', reliable)
             self.create_subscription(Float64MultiArray, 'valve/trial_program',
                                      self.program_callback, reliable)
+            self.create_subscription(UInt32, 'valve/trial_hold', self.hold_callback, reliable)
         self.create_subscription(FluidPressure, 'supply/setpoint', self.setpoint_callback, 10)
         self.create_service(SetBool, 'valve/enable', self.enable_callback)
         self.create_service(Trigger, 'valve/reset_fault', self.reset_fault_callback)
@@ -278,7 +282,8 @@ class CanBridge(LifecycleNode):
                 self._worker_send, p['node_id'], p['supply_node_id'] or None,
                 idle_ticks=p['valve_loop_idle_ticks'], timeout_s=p['transfer_timeout'],
                 retries=p['transfer_retries'], on_log=self._on_trial_log,
-                on_event=self._on_trial_event, idle_rate_hz=p['valve_loop_idle_rate'])
+                on_event=self._on_trial_event, on_held=self._on_held,
+                idle_rate_hz=p['valve_loop_idle_rate'])
             self.worker.start()
         self._reader = threading.Thread(target=self._reader_loop, name='can_bridge_reader',
                                         daemon=True)
@@ -587,6 +592,8 @@ class CanBridge(LifecycleNode):
         self._setpoint = msg.fluid_pressure
         if self._send(*frame, self.core.setpoint_rejected):
             self.core.tx_frames.inc('SUPPLY_COMMAND')
+        if self.worker is not None:
+            self.worker.resume()        # a lockstep valve must run for the supply to settle
 
     def supply_timer_callback(self):
         """Repeat the last valid supply setpoint (DBC cycle time 100 ms)."""
@@ -646,6 +653,23 @@ class CanBridge(LifecycleNode):
         self.worker.submit(lambda boot_id: _messages.unpack_program(msg, boot_id))
         self.get_logger().debug('trial program %s queued' % program_id)
 
+    def hold_callback(self, msg):
+        """Ask the valve for the next trial's ``dP_init`` once it held ``data`` ticks."""
+        if not self._active or self.worker is None:
+            self.rejected_inactive += 1
+            return self._on_trial_event('warn', None, 'trial hold refused: node not active')
+        self.worker.request_hold(msg.data)
+
+    def _on_held(self, dp_init_pa, ticks):
+        """Publish that the valve held (worker thread): its ``dP_init`` for the program."""
+        if self.context.ok():
+            self._trial_status_pub.publish(DiagnosticStatus(
+                level=DiagnosticStatus.OK, name='%s: valve loop' % self.get_name(),
+                message='held', hardware_id=self._hardware_id,
+                values=[KeyValue(key='program_id', value='None'),
+                        KeyValue(key='dp_init_pa', value=repr(float(dp_init_pa))),
+                        KeyValue(key='ticks', value=str(int(ticks)))]))
+
     def _worker_send(self, message):
         """Send a frame of the worker; a failure is counted as any send's (never raises)."""
         core = self.core
@@ -658,15 +682,18 @@ class CanBridge(LifecycleNode):
         if self.context.ok():
             self._log_pub.publish(_messages.pack_log(log))
 
-    def _on_trial_event(self, level, program_id, text):
+    def _on_trial_event(self, level, program_id, text, cause=None):
         """Publish and log a refusal or failure of valve-loop mode (worker thread)."""
         if not self.context.ok():
             return
+        values = [KeyValue(key='program_id', value=str(program_id))]
+        if cause is not None:
+            values.append(KeyValue(key='cause', value=cause.name))
         status = DiagnosticStatus(
-            level=DiagnosticStatus.ERROR if level == 'error' else DiagnosticStatus.WARN,
+            level={'error': DiagnosticStatus.ERROR, 'warn': DiagnosticStatus.WARN}.get(
+                level, DiagnosticStatus.OK),
             name='%s: valve loop' % self.get_name(), message=text,
-            hardware_id=self._hardware_id,
-            values=[KeyValue(key='program_id', value=str(program_id))])
+            hardware_id=self._hardware_id, values=values)
         self._trial_status_pub.publish(status)
         self._log(level, text)
 

@@ -9,7 +9,6 @@ parameters are tabled in ``doc/nodes.md``; the trial message layout is in
 effect between trials, never inside one.
 """
 
-import collections
 import inspect
 import math
 import sys
@@ -17,7 +16,6 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.msg import DiagnosticStatus
-import numpy as np
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
@@ -50,6 +48,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_msgs.msg import Float64MultiArray
 from std_msgs.msg import String
+from std_msgs.msg import UInt32
 from std_srvs.srv import SetBool
 from std_srvs.srv import Trigger
 
@@ -127,9 +126,6 @@ PARAMETERS = ParameterSpec([
           'and valve/upstream_pressure every this many ticks (during a trial too)', 'ticks',
           (1, 65_535)),
 ])
-#: Valve-loop mode: telemetry silent this long [s] while a trial is requested and the hold's
-#: count is not reached: the trial is sent with the pressures received.
-PARKED_AFTER_S = 0.3
 #: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
 #: comes is served within this).
 MONITOR_CHECK_PERIOD = 0.2
@@ -232,27 +228,17 @@ class Controller(LifecycleNode):
         self._valve_enable = self.create_client(SetBool, 'valve/enable')
         self._valve_reset = self.create_client(Trigger, 'valve/reset_fault')
         self.create_timer(0.05, self._release_held)
-        #: Valve-loop mode: recent upstream pressures (telemetry) and the program in flight.
+        #: Valve-loop mode: a trial requested (its HOLD asked for), the program in flight.
         self.valve_loop = values['loop_mode'] == 'valve'
-        per_sample = values['telemetry_decimation'] / values['sample_rate_hz']   # [s]
-        self._recent_pressures = collections.deque(
-            maxlen=max(1, round(values['pressure_window'] / per_sample)))
-        #: Telemetry samples after a trial's log (or enable) before dP_init is measured: its
-        #: settle and a hold, as the host loop holds before a trial.
-        self._samples_before_trial = max(self._recent_pressures.maxlen, round(
-            (values['settle_time'] + values['hold_time']) / per_sample))
-        self._samples_since_trial = 0
         self._trial_requested = False
         self._program = None
-        self._last_pressure_s = 0.0
-        #: Programs sent because the telemetry stopped before the count (valve parked).
-        self.parked_sends = 0
         if self.valve_loop:
             reliable = QoSProfile(depth=4, reliability=ReliabilityPolicy.RELIABLE)
             self._program_pub = self.create_publisher(Float64MultiArray, 'valve/trial_program',
                                                       reliable)
             self.create_subscription(Float64MultiArray, 'valve/trial_log', self.log_callback,
                                      reliable)
+            self._hold_pub = self.create_publisher(UInt32, 'valve/trial_hold', reliable)
             self.create_subscription(DiagnosticStatus, 'valve/trial_status',
                                      self.trial_status_callback, reliable)
         PARAMETERS.attach(self, self._values, check=self.parameters_callback,
@@ -444,30 +430,20 @@ class Controller(LifecycleNode):
         value = msg.fluid_pressure
         if not (math.isfinite(value) and value >= 0.0):
             # Refused; the trial now running, or the next one (whose dP_init averages this
-            # window), is invalid until a pressure window of good values has arrived.
+            # window), is invalid until a pressure window of good values has arrived. In
+            # valve-loop mode it is telemetry only: the valve measures its own dP_init.
             self.bad_pressure += 1
-            self._pressure_fault = f'upstream pressure {value!r} Pa refused'
-            self._good_pressures = 0
-            self._recent_pressures.clear()      # valve-loop dP_init: good pressures only
+            if not self.valve_loop:
+                self._pressure_fault = f'upstream pressure {value!r} Pa refused'
+                self._good_pressures = 0
             if self._pressure_throttle.due():   # throttled here: see _logging
                 self.get_logger().warn(f'upstream pressure {value!r} Pa refused (not finite '
                                        f'or negative); keeping {self._pressure} Pa'
                                        + self._pressure_throttle.note())
             return
         self._pressure = value
-        self._last_pressure_s = time.monotonic()
         if self._pressure_fault is not None:
             self._good_pressures += 1
-        if self.valve_loop:
-            self._recent_pressures.append(value)
-            if self._pressure_fault is not None and \
-                    self._good_pressures >= self._recent_pressures.maxlen:
-                self._pressure_fault = None         # a whole window of good ones since
-            self._samples_since_trial += 1
-            if self._trial_requested and self._program is None and self._active \
-                    and self.safe_reason is None \
-                    and self._samples_since_trial >= self._samples_before_trial:
-                self._send_program()
 
     def state_callback(self, msg):
         """Answer one state sample with one command stamped like it (only while active)."""
@@ -589,14 +565,6 @@ class Controller(LifecycleNode):
         if self._held:
             for record in self.supervisor.release(time.monotonic()):
                 self._publish_trial(record)
-        if self._trial_requested and self._program is None and self._active \
-                and self.safe_reason is None and len(self._recent_pressures) \
-                >= self._recent_pressures.maxlen \
-                and time.monotonic() - self._last_pressure_s > PARKED_AFTER_S:
-            # Telemetry stopped with the count not reached (a lockstep valve that parked, or
-            # lost datagrams): send with the newest window rather than wait for ever.
-            self.parked_sends += 1
-            self._send_program()
 
     def reset_fault_callback(self, request, response):
         """Clear the safe state (refused while the valve is lost); ask the bridge to reset."""
@@ -633,11 +601,11 @@ class Controller(LifecycleNode):
                 response.message = f'trial {self._program[1]} is still running in the valve'
             else:
                 self._trial_requested = True
+                ticks = max(1, round(self._values['hold_time'] * self._values['sample_rate_hz']))
+                self._hold_pub.publish(UInt32(data=min(ticks, 0xFFFF)))
                 response.message = (f'trial {self.loop.trial_id + 1} requested; sent to the '
-                                    'valve once settle_time + hold_time of telemetry '
-                                    'followed the last trial')
-                if self._samples_since_trial >= self._samples_before_trial:
-                    self._send_program()
+                                    f'valve once it held {ticks} ticks (hold_time) and '
+                                    'reported its dP_init')
         elif decision.accepted:
             self.loop.request_trial()
             response.message = f'trial {self.loop.trial_id + 1} requested'
@@ -647,23 +615,18 @@ class Controller(LifecycleNode):
 
     # -- valve-loop mode -------------------------------------------------------------------
 
-    def _send_program(self):
+    def _send_program(self, dp):
         """
-        Send the requested trial to the valve: dP_init now, the row at it (eq. 6), gains.
+        Send the requested trial to the valve: the row at its ``dP_init`` (eq. 6), gains.
 
-        ``dP_init`` is the mean of the newest telemetry pressures over ``pressure_window``
-        (taken once ``settle_time + hold_time`` of telemetry followed the last trial's log) minus
-        the ambient pressure; the valve measures its own over the same window at the
-        trial's start and the record carries that one. A refused pressure keeps the request
-        waiting for a window of good ones.
+        ``dp`` [Pa] is what the valve reported once it held (its mean upstream pressure over
+        its pressure window, minus the ambient pressure): the ``dP_init`` its trial takes
+        (a lockstep valve waits parked until the START; the record carries the valve's).
         """
-        if self._pressure_fault is not None or not self._recent_pressures:
-            return
         self._trial_requested = False
         if self._pending_live is not None:
             self._apply_live()
         loop, values = self.loop, self._values
-        dp = max(0.0, float(np.mean(self._recent_pressures)) - loop.ambient_pressure_pa)
         try:
             feedforward = loop.next_feedforward(dp)
             program = program_for(
@@ -691,17 +654,43 @@ class Controller(LifecycleNode):
             return
         _, trial_id, gains = self._program
         self._program = None
-        self._samples_since_trial = 0           # its settle and the next hold begin
         self._publish_trial(record_of(log, trial_id, self.reference.name, gains))
         self._publish_mode()
 
     def trial_status_callback(self, msg):
-        """End the program in flight that was refused or failed: its trial did not run."""
-        program_id = next((kv.value for kv in msg.values if kv.key == 'program_id'), 'None')
+        """
+        Send the requested trial once the valve held; end one that was refused or failed.
+
+        ``held`` (level OK) carries the valve's ``dP_init``; any other status names the
+        program it concerns (``None``: the HOLD or no program), whose trial did not run; a
+        HOLD refused with NO_PROGRAM (the valve's first trial) sends the program at once.
+        """
+        values = {kv.key: kv.value for kv in msg.values}
+        program_id = values.get('program_id', 'None')
+        if msg.level == DiagnosticStatus.OK and msg.message == 'held':
+            try:
+                dp = float(values['dp_init_pa'])
+            except (KeyError, ValueError):
+                dp = math.nan
+            if not (math.isfinite(dp) and dp >= 0.0):
+                self.get_logger().warn(f'valve/trial_status held ignored: dp_init_pa '
+                                       f'{values.get("dp_init_pa")!r} is no pressure')
+            elif self._trial_requested and self._program is None and self._active \
+                    and self.safe_reason is None:
+                self._send_program(dp)
+            return
         if self._program is not None and program_id in ('None', str(self._program[0])):
             self.get_logger().error(f'trial {self._program[1]} not run: {msg.message}')
             self._program = None
-            self._samples_since_trial = 0
+            self._publish_mode()
+        elif self._program is None and self._trial_requested and program_id == 'None' \
+                and values.get('cause') == 'NO_PROGRAM':
+            # No program ever loaded, so no hold position: the first trial goes at the
+            # newest telemetry pressure, and the valve holds hold_time before it starts.
+            self._send_program(max(0.0, self._pressure - self.loop.ambient_pressure_pa))
+        elif self._program is None and self._trial_requested and program_id == 'None':
+            self.get_logger().error(f'trial {self.loop.trial_id + 1} not run: {msg.message}')
+            self._trial_requested = False
             self._publish_mode()
 
     def enable_callback(self, request, response):
@@ -713,7 +702,6 @@ class Controller(LifecycleNode):
         if self.loop is not None:
             if request.data:
                 self.loop.enable(True)
-                self._samples_since_trial = 0
             else:
                 self._stop_loop('disabled during the trial')
                 self._program, self._trial_requested = None, False

@@ -23,14 +23,11 @@ from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.references import paper_reference
 from poppet_valve_ros.valve_loop.host import ValveLoopHost
-from poppet_valve_ros.valve_loop.records import DEFAULT_DECIMATION
 from poppet_valve_ros.valve_loop.records import program_for
 from poppet_valve_ros.valve_loop.records import record_of
 
 #: SUPPLY_STATE period of simulated time (DBC cycle time) [s]: one RUN while settling.
 SUPPLY_PERIOD_S = 0.01
-#: Telemetry decimation of the bench's programs [ticks].
-TELEMETRY_DECIMATION = DEFAULT_DECIMATION
 
 
 class ValveLoopBench:
@@ -83,12 +80,6 @@ class ValveLoopBench:
         return program_for(self._program_id, self.host.boot_id, self.reference,
                            feedforward, dp_init_pa, self.gains, self.current_limit_a)
 
-    def dp_estimate(self):
-        """Return the mean upstream pressure of the newest telemetry minus ambient [Pa]."""
-        window = max(1, int(round(0.05 * self.config.sample_rate_hz / TELEMETRY_DECIMATION)))
-        recent = [p for _, p in list(self.host.pressures)[-window:]]
-        return max(0.0, float(np.mean(recent)) - self.ambient_pa) if recent else 0.0
-
     def set_supply(self, dp_pa):
         """Set the regulator to ``dp_pa`` gauge [Pa]; hold until the supply settled."""
         cfg = self.config
@@ -110,11 +101,10 @@ class ValveLoopBench:
         Run one trial in the valve; return its :class:`TrialRecord` (host loop's form).
 
         The valve parked after the last trial's settle; it first holds for ``hold_time``
-        (a RUN), whose telemetry gives ``dP_init`` for the row, then starts at once: the
-        ticks are those of the offline bench's settle, hold and trial.
+        (a HOLD) and reports the ``dP_init`` for the row, then starts at once: the ticks
+        are those of the offline bench's settle, hold and trial.
         """
-        self.host.run(self._hold_ticks)
-        dp = self.dp_estimate()
+        dp = self.host.hold(self._hold_ticks)
         if callable(feedforward):
             row = feedforward(dp)
         elif feedforward is not None:

@@ -28,6 +28,7 @@ import zlib
 import numpy as np
 from poppet_valve_ros.can_codec.valve_loop_layout import CONTROL
 from poppet_valve_ros.can_codec.valve_loop_layout import CRC_BYTES
+from poppet_valve_ros.can_codec.valve_loop_layout import DP_UNIT_PA
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_CHANNELS
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_HEADER
 from poppet_valve_ros.can_codec.valve_loop_layout import log_size  # noqa: F401 (re-export)
@@ -52,6 +53,7 @@ class Kind(enum.IntEnum):
     UPLOAD = 4
     RUN = 5
     STATUS = 6
+    HOLD = 7
 
 
 class StatusCode(enum.IntEnum):
@@ -72,6 +74,10 @@ class StatusCode(enum.IntEnum):
     #: An ISO-TP reception failed (``detail``: :class:`TransferCause` value); the partial
     #: message was dropped.
     TRANSFER_ERROR = 6
+    #: A HOLD was met: the valve held at the reference's start for the ticks asked and
+    #: waits (a lockstep valve) or holds on (``detail``: ``dP_init`` a trial starting now
+    #: takes, in units of :data:`DP_UNIT_PA`).
+    HELD = 7
 
 
 class TransferCause(enum.IntEnum):
@@ -367,19 +373,21 @@ class TrialLog:
 @dataclasses.dataclass(frozen=True)
 class Control:
     """
-    A short order of the host (single frame): START, UPLOAD or RUN.
+    A short order of the host (single frame): START, UPLOAD, RUN or HOLD.
 
     Attributes
     ----------
     kind : Kind
         START runs the loaded program ``program_id``; UPLOAD sends its log again; RUN
-        lets a valve in lockstep advance ``ticks`` ticks holding, then park.
+        lets a valve in lockstep advance ``ticks`` ticks holding, then park; HOLD asks for
+        the ``dP_init`` once the valve held for ``ticks`` ticks since its hold began (a
+        lockstep valve runs the ticks still missing, then parks): answered HELD.
     program_id : int
-        Program named (START, UPLOAD); 0 for RUN.
+        Program named (START, UPLOAD); 0 for RUN and HOLD.
     boot_id : int
         Boot id of the valve meant.
     ticks : int within [0, 65535]
-        Ticks of a RUN.
+        Ticks of a RUN or a HOLD.
 
     """
 
@@ -401,7 +409,7 @@ class Control:
             raise TransferError(TransferCause.WRONG_LENGTH, 'control message of %d bytes, '
                                 '%d expected' % (len(data), CONTROL.size))
         kind, version, program_id, boot_id, ticks = CONTROL.unpack(data)
-        if kind not in (Kind.START, Kind.UPLOAD, Kind.RUN):
+        if kind not in (Kind.START, Kind.UPLOAD, Kind.RUN, Kind.HOLD):
             raise TransferError(TransferCause.WRONG_KIND, 'kind %d is no control message'
                                 % kind)
         if version != VERSION:
@@ -429,6 +437,11 @@ class Status:
     code: StatusCode
     program_id: int
     detail: int = 0
+
+    @property
+    def dp_init_pa(self):
+        """Return the ``dP_init`` of a HELD status [Pa] (None for any other code)."""
+        return self.detail * DP_UNIT_PA if self.code is StatusCode.HELD else None
 
     @property
     def cause(self):

@@ -376,6 +376,40 @@ class ValveLoopHost:
                 self.node_id, status.cause.name))
         return status.detail
 
+    def hold(self, ticks, timeout_s=None):
+        """
+        Return the valve's ``dP_init`` [Pa] once it held ``ticks`` ticks since its hold began.
+
+        A lockstep valve runs the ticks still missing and parks, so that the trial a START
+        then begins takes this ``dP_init``, and the ticks between two trials are the
+        settle and ``ticks``, whatever the host's wall clock did. A lost answer is asked
+        for again (a HOLD met is answered at once), up to ``retries`` times.
+
+        Raises
+        ------
+        TransferRefused
+            The valve refused (not engaged, no program ever loaded, another boot).
+        ValveTimeoutError
+            No answer after the repeats.
+
+        """
+        for attempt in range(1 + self.retries):
+            self._statuses.clear()
+            self._order(blocks.Kind.HOLD, 0, ticks)
+            try:
+                status = self._wait(self._status((blocks.StatusCode.HELD,
+                                                  blocks.StatusCode.REFUSED), 0),
+                                    'answer to HOLD', timeout_s)
+            except ValveTimeoutError:
+                self.stats['hold_timeouts'] += 1
+                continue
+            if status.code is not blocks.StatusCode.HELD:
+                raise TransferRefused(status.cause, 'valve %d refused HOLD: %s' % (
+                    self.node_id, status.cause.name))
+            return status.dp_init_pa
+        raise ValveTimeoutError('no answer to HOLD %d from valve %d after %d attempts' % (
+            ticks, self.node_id, 1 + self.retries))
+
     def wait_log(self, program_id, timeout_s=None):
         """
         Return the :class:`~poppet_valve_ros.valve_loop.blocks.TrialLog` of a started trial.
