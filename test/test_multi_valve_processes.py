@@ -31,8 +31,10 @@ and the learning of that valve is one trial behind from there on (seen in 3 of 5
 Three valves in valve-loop mode (``loop_mode: valve``, 16 kHz in each valve, the layout of
 ``valves:=3``: regulators 15, 14, 13): a lost telemetry datagram spoils nothing and a lost
 frame of a program or log is sent again; the other valves' transfer frames count
-``other_node`` at each bridge like their DBC frames. Its curves are printed too, not asserted
-(the test's docstring says why).
+``other_node`` at each bridge like their DBC frames. There the curves are asserted too: a
+lockstep valve in valve-loop mode runs only for its orders (SETTLE, HOLD) and its trials
+(``valve_sim --idle-rate 0``), so its ticks, and with them its noise and its learning, are
+the same whatever the other valves cost its host in wall clock.
 """
 
 import json
@@ -66,17 +68,13 @@ VALVE_LOST_TIMEOUT_S = 3.0
 #: valve-loop mode, where an emulator computes flat out while it has work and, ahead of the
 #: others, starved the bridges' receivers until datagrams were dropped.
 VALVE_SIM_NICE = {'host': -10, 'valve': 0}
-#: Valve-loop mode: the idle RUNs give each valve at most this many ticks a second of wall
-#: clock (three emulators running flat out on 2 cores left the rest no CPU); telemetry every
-#: this many ticks (every process reads every frame of the bus: fewer frames, fewer
-#: datagrams dropped by a starved receiver); a lost block sent again up to this many times.
-VALVE_LOOP_IDLE_RATE = 4_000.0
+#: Valve-loop mode: telemetry every this many ticks (every process reads every frame of the
+#: bus: fewer frames, fewer datagrams dropped by a starved receiver); a lost block sent
+#: again up to this many times.
 VALVE_LOOP_DECIMATION = 64
 VALVE_LOOP_RETRIES = 10
 #: Valve-loop mode: the valves' slow random drifts (friction, regulator; Ornstein-Uhlenbeck
-#: with 1-2 s correlation) off. With them a valve's curve depended on how long it idled before
-#: its first trial: one that waited 30 s for the others (7.5 s simulated) learned 33 % worse
-#: at its third trial than alone (two of three runs). What this test compares is isolation.
+#: with 1-2 s correlation) off: what this test compares is isolation.
 NO_DRIFT_YAML = 'variation:\n  supply_drift: 0.0\n  friction_drift: 0.0\n'
 #: Longest checker run [s] (two valves share 2 cores: slower than one).
 CHECK_TIMEOUT = 240.0
@@ -128,8 +126,7 @@ def _start_valve(p, tmp_path, slot, supply_pa, loop):
             'node_id': slot.node_id, 'supply_node_id': slot.supply_node_id,
             'command_deadline': 1.0, 'diagnostics_period': 0.1,
             'valve_lost_timeout': VALVE_LOST_TIMEOUT_S, 'loop_mode': loop,
-            **({'valve_loop_idle_rate': VALVE_LOOP_IDLE_RATE,
-                'transfer_retries': VALVE_LOOP_RETRIES} if loop == 'valve' else {})},
+            **({'transfer_retries': VALVE_LOOP_RETRIES} if loop == 'valve' else {})},
         'controller': {'sample_rate_hz': rate, 'loop_mode': loop,
                        **({'telemetry_decimation': VALVE_LOOP_DECIMATION}
                           if loop == 'valve' else {})},
@@ -144,6 +141,7 @@ def _start_valve(p, tmp_path, slot, supply_pa, loop):
         script('valve_sim'), '--interface', 'udp_multicast', '--channel', GROUP, *config,
         '--node-id', str(slot.node_id), '--supply-node-id', str(slot.supply_node_id),
         '--rate', str(rate), '--seed', '5', '--supply-pa', str(supply_pa),
+        *(['--idle-rate', '0'] if loop == 'valve' else []),
         '--watchdog', str(WATCHDOG_S), '--status-period', '1', '--nice',
         str(VALVE_SIM_NICE[loop])],
         ros=False)
@@ -277,17 +275,15 @@ def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
 @pytest.mark.slow
 def test_three_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
     """
-    Learn in valve-loop mode: isolation, learning and the first trial asserted as above.
+    Learn in valve-loop mode: isolation and learning as above, every trial within 15 %.
 
-    A dropped datagram spoils nothing there (a lost block frame is sent again), but the
-    curves are still printed, not asserted: between two trials a lockstep valve idles on
-    RUNs paced by the wall clock, so a valve that waited longer for its host (three on 2
-    cores) starts its next trial from a fuller tank and learns along another path (its
-    third trial 30 % apart from the run alone in some runs, the same without drifts).
+    A dropped datagram spoils nothing there (a lost block frame is sent again), and the
+    valve's ticks are its own (module docstring): each curve is its run alone's (equal to
+    the last digit in every run so far).
     """
     slots = bus_layout('3')
     assert [(s.node_id, s.supply_node_id) for s in slots] == [(1, 15), (2, 14), (3, 13)]
     together_dir, together, alone, bus = _run_together_and_alone(tmp_path, netns, slots,
                                                                  'valve')
     _check(slots, together_dir, together, alone, bus,
-           'three valves, valve-loop mode at %g Hz' % VALVE_LOOP_RATE, curves_asserted=False)
+           'three valves, valve-loop mode at %g Hz' % VALVE_LOOP_RATE, curves_asserted=True)

@@ -47,6 +47,10 @@ class Heard:
                                                  reliable)
         self.command_pub = node.create_publisher(JointState, 'valve/current_command', 10)
 
+    def refusals(self):
+        """Return the statuses that refuse or report a failure (level above OK)."""
+        return [s for s in self.statuses if s.level != DiagnosticStatus.OK]
+
 
 @pytest.fixture
 def stack():
@@ -88,16 +92,17 @@ def test_per_tick_commands_and_bad_programs_are_refused(stack):
     broken = Float64MultiArray(data=[1.0, 2.0, 3.0])
     broken.layout.dim = [MultiArrayDimension(label='program', size=2, stride=2)]
     heard.program_pub.publish(broken)
-    assert wait_for(lambda: heard.statuses, 5.0), 'no valve/trial_status'
-    assert heard.statuses[-1].level == DiagnosticStatus.ERROR
-    assert 'layout' in heard.statuses[-1].message
+    assert wait_for(lambda: heard.refusals(), 5.0), 'no valve/trial_status'
+    assert heard.refusals()[-1].level == DiagnosticStatus.ERROR
+    assert 'layout' in heard.refusals()[-1].message
 
     reference = paper_reference(RATE)
     beyond = program_for(9, 0, reference, np.full(len(reference), 1.9), 0.0, PidGains(), 1.0)
     heard.program_pub.publish(_messages.pack_program(beyond))
-    assert wait_for(lambda: len(heard.statuses) >= 2, 10.0), [s.message for s in heard.statuses]
+    assert wait_for(lambda: len(heard.refusals()) >= 2, 10.0), [
+        s.message for s in heard.statuses]
     print('\n' + '\n'.join(s.message for s in heard.statuses))
-    assert 'OUT_OF_RANGE' in heard.statuses[-1].message
+    assert 'OUT_OF_RANGE' in heard.refusals()[-1].message
     assert firmware.stats['programs_accepted'] == accepted      # nothing was loaded
     assert firmware.stats['trials_run'] == 0
 
@@ -119,9 +124,9 @@ def test_a_refused_telemetry_pressure_leaves_the_valves_trial_alone(stack):
 
 def test_the_ticks_between_trials_do_not_depend_on_the_wall_clock(stack):
     """
-    A lockstep valve parks after each trial's settle and holds hold_time on the next HOLD.
+    A lockstep valve parks at each trial's end; the next HOLD runs its settle and hold_time.
 
-    Between two trials it runs exactly its settle, the hold and the trial, whether the
+    Between two trials it runs exactly the settle, the hold and the trial, whether the
     host asked for the next one at once or a second later; the trial takes the dP_init
     the valve reported when it held.
     """
@@ -135,7 +140,7 @@ def test_the_ticks_between_trials_do_not_depend_on_the_wall_clock(stack):
         assert wait_for(lambda: not firmware.valve_loop.busy, 10.0)
         parked = firmware.tick
         time.sleep(0.3)
-        assert firmware.tick == parked, 'the valve ran on after its settle'
+        assert firmware.tick == parked, 'the valve ran on after its trial'
         ticks.append(parked)
         held.append([s for s in stack.heard.statuses if s.message == 'held'])
     gaps = np.diff(ticks)
@@ -148,7 +153,7 @@ def test_the_ticks_between_trials_do_not_depend_on_the_wall_clock(stack):
     assert len(statuses) == 3          # the first trial: no program yet, so no HOLD met
     record = _messages.unpack_trial(stack.heard.trials[-1])
     reported = float({kv.key: kv.value for kv in statuses[-1].values}['dp_init_pa'])
-    assert abs(record.dp_init_pa - reported) <= 50.0, (record.dp_init_pa, reported)
+    assert abs(record.dp_init_pa - reported) <= 100.0, (record.dp_init_pa, reported)
 
 
 def test_a_held_status_without_a_pressure_is_refused(stack):

@@ -334,18 +334,19 @@ def test_hold_reports_the_valves_dp_init_and_parks():
         firmware, host = bench.firmware, bench.host
         bench.set_supply(0.15e6)
         bench.run_trial()
-        while firmware.valve_loop.busy:     # its settle
-            time.sleep(0.01)
-        parked = firmware.tick
+        parked = firmware.tick              # at the trial's end
         time.sleep(0.2)
-        assert firmware.tick == parked, 'the valve ran on after its settle'
-        dp = host.hold(1600)
-        assert firmware.tick == parked + 1600
+        assert firmware.tick == parked, 'the valve ran on after its trial'
+        dp = host.hold(1600)                # its settle, then 1600 ticks of hold
+        settle = round(0.05 * config.sample_rate_hz)
+        assert firmware.tick == parked + settle + 1600
         expected = firmware.valve_loop.loop.hold_dp_init()
         assert abs(dp - expected) <= blocks.DP_UNIT_PA / 2 and dp > 1.0e5, (dp, expected)
-        assert host.hold(1600) == dp and firmware.tick == parked + 1600   # met: at once
-        record = bench.run_trial()          # its HOLD is met: the trial starts at once
-        assert abs(record.dp_init_pa - dp) <= 50.0, (record.dp_init_pa, dp)
+        assert host.hold(1600) == dp and firmware.tick == parked + settle + 1600  # at once
+        # Its HOLD is met: the trial starts at the first tick the hold allows (its pressure
+        # window a few samples on, in a tank still recovering from the last trial).
+        record = bench.run_trial()
+        assert abs(record.dp_init_pa - dp) <= 1.0e-3 * dp, (record.dp_init_pa, dp)
 
 
 def test_hold_refusals_name_their_cause(rig):
@@ -353,6 +354,12 @@ def test_hold_refusals_name_their_cause(rig):
     with pytest.raises(TransferRefused) as info:
         r.host.hold(1600)
     assert info.value.cause is TransferCause.NOT_ACTIVE
+    with pytest.raises(TransferRefused) as info:
+        r.host.settle(1500.0, 0.3)
+    assert info.value.cause is TransferCause.NOT_ACTIVE
+    for tolerance, time_s in ((0.0, 0.3), (70_000.0, 0.3), (1500.0, 0.0), (1500.0, 70.0)):
+        with pytest.raises(ValueError):        # not representable in the order
+            r.host.settle(tolerance, time_s)
     r.host.engage()
     with pytest.raises(TransferRefused) as info:     # no program: no hold position
         r.host.hold(1600)
@@ -367,11 +374,9 @@ def test_a_lost_held_answer_is_asked_again_without_more_ticks(rig):
     r.host.download(program)
     r.host.start(program.program_id)
     r.host.wait_log(program.program_id)
-    while r.firmware.valve_loop.busy:   # its settle
-        time.sleep(0.01)
-    parked = r.firmware.tick
+    parked = r.firmware.tick            # at the trial's end: the settle comes with the HOLD
     r.tamper.plans[UP] = {r.tamper.counts[UP] + 1: 'drop'}    # the HELD answer
     r.host.hold(1600)
     assert r.tamper.done and r.tamper.done[-1][2] == 'drop'
     assert r.host.stats['hold_timeouts'] == 1
-    assert r.firmware.tick == parked + 1600
+    assert r.firmware.tick == parked + round(0.05 * r.firmware.rate_hz) + 1600

@@ -5,20 +5,18 @@ In valve-loop mode the can_bridge node hands every frame its reader receives to
 :meth:`ValveLoopWorker.feed`; the worker's thread keeps a
 :class:`~poppet_valve_ros.valve_loop.host.ValveLoopHost` on them: it engages and
 disengages the valve on request (VALVE_COMMAND is then sent by this thread only, so its
-E2E counter has one owner), asks the valve for each trial's ``dP_init`` (HOLD: the valve
-holds a given number of ticks and reports it), sends each trial program it is given
-(download, START, upload), and lets a lockstep valve advance by ``RUN`` orders of
-``idle_ticks`` (0 for a valve on its own clock) while it idles: from engagement or
-:meth:`ValveLoopWorker.resume` (a new supply setpoint: the supply must settle) until the
-next HOLD or program. After a trial a lockstep valve parks at the end of its settle, so
-the ticks between two trials are the settle and the HOLD's, as offline, whatever the
-host's wall clock did between them. Results and refusals go to the callbacks. No ROS here.
+E2E counter has one owner), waits for the supply to settle after each new setpoint
+(SETTLE), asks the valve for each trial's ``dP_init`` (HOLD: the valve holds a given number
+of ticks and reports it), and sends each trial program it is given (download, START,
+upload). A lockstep valve runs only for those orders and its trials, and parks otherwise
+(after a trial, at the end of its settle): the ticks of a run are the valve's own, the
+same whatever the host's wall clock did between two orders. Results and refusals go to
+the callbacks. No ROS here.
 """
 
 import collections
 import queue
 import threading
-import time
 
 from poppet_valve_ros.can_codec import FirmwareState
 from poppet_valve_ros.can_codec import ValveMode
@@ -32,8 +30,6 @@ from poppet_valve_ros.valve_loop.host import ValveLoopHost
 
 #: Wait of the idle worker between two looks at its requests [s].
 IDLE_PUMP_S = 0.02
-#: Longest wait for the end of an idle RUN [s] (its answer lost: the worker goes on).
-IDLE_RUN_TIMEOUT_S = 1.0
 
 
 class ValveLoopWorker:
@@ -47,11 +43,6 @@ class ValveLoopWorker:
         (it must not raise).
     node_id, supply_node_id : int
         Node ids of the valve and its regulator (None: none).
-    idle_ticks : int
-        Ticks of each ``RUN`` while engaged and idle (0: none, a realtime valve).
-    idle_rate_hz : float
-        Most ticks per second of wall clock those RUNs give a lockstep valve (0: as fast as
-        it runs; on a loaded host, a few emulators running flat out starve the rest).
     timeout_s : float
         Longest wait for each answer of the valve [s].
     retries : int
@@ -60,6 +51,9 @@ class ValveLoopWorker:
         ``on_log(TrialLog)``, called from the worker thread.
     on_held : callable
         ``on_held(dp_init_pa, ticks)`` when a HOLD was met, from the worker thread.
+    on_settled : callable
+        ``on_settled(setpoint_pa, seconds)`` when a SETTLE was met (``seconds`` of the
+        valve's clock it took), from the worker thread.
     on_event : callable
         ``on_event(level, program_id, text, cause=None)`` for refusals and failures (level
         'warn' or 'error', 'info' for the first trial's HOLD refused NO_PROGRAM;
@@ -73,20 +67,19 @@ class ValveLoopWorker:
 
     """
 
-    def __init__(self, send, node_id, supply_node_id, *, idle_ticks, timeout_s, retries,
-                 on_log, on_event, on_held=None, idle_rate_hz=0.0):
+    def __init__(self, send, node_id, supply_node_id, *, timeout_s, retries, on_log,
+                 on_event, on_held=None, on_settled=None, settle_timeout_s=120.0):
         self._frames = queue.SimpleQueue()
         self._stop = threading.Event()
         self.host = ValveLoopHost(self._recv, send, node_id, supply_node_id,
                                   timeout_s=timeout_s, retries=retries, stop=self._stop)
-        self.idle_ticks = int(idle_ticks)
-        self.idle_period_s = idle_ticks / idle_rate_hz if idle_rate_hz > 0.0 else 0.0
         self._on_log, self._on_event = on_log, on_event
         self._on_held = on_held if on_held is not None else (lambda dp, ticks: None)
+        self._on_settled = on_settled if on_settled is not None else (lambda p, s: None)
+        self.settle_timeout_s = float(settle_timeout_s)
         self._lock = threading.Lock()
         self._job = None
-        #: A lockstep valve idles by RUN orders (from engagement or resume to the next job).
-        self._idle = False
+        self._settle = None
         self._engage = None
         self._modes = collections.deque()
         self._thread = None
@@ -110,10 +103,15 @@ class ValveLoopWorker:
         """Queue a HOLD of ``ticks`` ticks; ``on_held`` gets the valve's ``dP_init``."""
         self._queue(('hold', int(ticks)))
 
-    def resume(self):
-        """Let a lockstep valve idle again (RUN orders) until the next HOLD or program."""
+    def request_settle(self, setpoint_pa, tolerance_pa, time_s):
+        """
+        Queue a SETTLE: wait for the supply to stay near ``setpoint_pa`` [Pa].
+
+        Within ``tolerance_pa`` [Pa] for ``time_s`` [s]; it goes before the next HOLD or
+        program, and a newer request replaces one not yet sent.
+        """
         with self._lock:
-            self._idle = True
+            self._settle = (float(setpoint_pa), float(tolerance_pa), float(time_s))
 
     def _queue(self, job):
         with self._lock:
@@ -127,7 +125,8 @@ class ValveLoopWorker:
         """Ask for valve-loop mode (True) or DISABLE (False)."""
         with self._lock:
             self._engage = bool(engage)
-            self._job = None if not engage else self._job
+            if not engage:
+                self._job = self._settle = None
 
     def request_mode(self, mode):
         """Send one VALVE_COMMAND of ``mode`` (RESET_FAULT, DISABLE) from the worker."""
@@ -176,15 +175,10 @@ class ValveLoopWorker:
     def _step(self, host):
         with self._lock:
             engage, self._engage = self._engage, None
-            job, self._job = self._job, None
-            if job is not None:
-                self._idle = False
-            idle = self._idle
         while self._modes:
             host.send_mode(self._modes.popleft())
         if engage is True and not host.engaged:
             host.engage()
-            self.resume()
         elif engage is False:
             host.engaged = False
             host.send_mode(ValveMode.DISABLE)
@@ -193,7 +187,15 @@ class ValveLoopWorker:
             self.counts['left_valve_loop'] += 1
             self._on_event('error', None, 'the valve left valve-loop mode (state %s): '
                                           'enable again' % host.state.name)
-        if job is not None and not host.engaged:
+        with self._lock:       # a SETTLE first (it waits for engagement), then a job
+            settle = job = None
+            if self._settle is not None and host.engaged:
+                settle, self._settle = self._settle, None
+            else:
+                job, self._job = self._job, None
+        if settle is not None:
+            self._run_settle(*settle)
+        elif job is not None and not host.engaged:
             self.counts['refused_not_engaged'] += 1
             self._on_event('error', None, 'trial %s refused: the valve is not in '
                                           'valve-loop mode (valve/enable first)' % job[0])
@@ -201,10 +203,21 @@ class ValveLoopWorker:
             self._run_hold(job[1])
         elif job is not None:
             self._run_job(job[1])
-        elif host.engaged and self.idle_ticks and idle:
-            self._idle_run(host)
         else:
             host.pump(IDLE_PUMP_S)
+
+    def _run_settle(self, setpoint_pa, tolerance_pa, time_s):
+        try:
+            took_s = self.host.settle(tolerance_pa, time_s, self.settle_timeout_s)
+        except HostStopped:
+            raise
+        except (TransferError, ValveError, ValueError) as exc:
+            self.counts['settle_failed'] += 1
+            self._on_event('error', None, 'supply at %.0f Pa not settled: %s: %s' % (
+                setpoint_pa, type(exc).__name__, exc))
+            return
+        self.counts['settles'] += 1
+        self._on_settled(setpoint_pa, took_s)
 
     def _run_hold(self, ticks):
         try:
@@ -225,17 +238,6 @@ class ValveLoopWorker:
             return
         self.counts['holds'] += 1
         self._on_held(dp, ticks)
-
-    def _idle_run(self, host):
-        """One RUN of ``idle_ticks``, paced to ``idle_rate_hz``; a lost answer is no fault."""
-        started = time.monotonic()
-        try:
-            host.run(self.idle_ticks, timeout_s=IDLE_RUN_TIMEOUT_S)
-        except ValveTimeoutError:
-            self.counts['idle_runs_unanswered'] += 1   # its PARKED lost: the next RUN goes
-        rest = self.idle_period_s - (time.monotonic() - started)
-        if rest > 0.0:
-            host.pump(rest)
 
     def _run_job(self, make_program):
         host = self.host

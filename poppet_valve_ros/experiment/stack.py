@@ -43,6 +43,9 @@ from poppet_valve_ros.references import paper_reference
 
 #: SUPPLY_STATE period of simulated time in lockstep (DBC cycle time) [s].
 SUPPLY_PERIOD_S = 0.01
+#: Lockstep idle pace of the emulator in valve-loop mode: none, it runs only for its orders
+#: and trials (so a run's ticks do not depend on how long the stack took to engage it).
+VALVE_LOOP_IDLE_RATE_HZ = 0.0
 #: Longest wall time to wait for one answer of the graph (service, parameters) [s].
 CALL_TIMEOUT = 30.0
 #: Longest wall time for a table push of the ilc node to reach the controller [s].
@@ -87,10 +90,14 @@ class RosBench:
         Called while waiting; raises when a part of the stack died.
     recorder : bool, optional
         An MCAP recorder runs: :meth:`prepare` waits until it subscribed to the trials.
+    loop : {'host', 'valve'}, optional
+        The stack's loop mode. In valve-loop mode a lockstep valve runs only for its
+        orders: the supply settles on a SETTLE the bridge sends for each setpoint, whose
+        answer (``supply settled`` on ``valve/trial_status``) ends :meth:`set_supply`.
 
     """
 
-    def __init__(self, node, config, alive=None, recorder=False):
+    def __init__(self, node, config, alive=None, recorder=False, loop='host'):
         from poppet_valve_ros.nodes import _messages
         from rcl_interfaces.msg import ParameterEvent
         from rclpy.parameter_client import AsyncParameterClient
@@ -102,6 +109,16 @@ class RosBench:
             _messages, FluidPressure, Trigger, SetBool
         self.node, self.config, self._alive = node, config, alive
         self.recorder = recorder
+        self.valve_loop = loop == 'valve'
+        self._settled = None        # valve-loop mode: setpoints the bridge saw settle [Pa]
+        if self.valve_loop:
+            from diagnostic_msgs.msg import DiagnosticStatus
+            from rclpy.qos import QoSProfile
+            from rclpy.qos import ReliabilityPolicy
+            self._settled = []
+            node.create_subscription(
+                DiagnosticStatus, 'valve/trial_status', self._on_trial_status,
+                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         self.reference = paper_reference(config.sample_rate_hz)
         self.ambient_pa = config.params.supply.ambient_pressure
         self.timeout = wall_timeout(config)
@@ -121,6 +138,12 @@ class RosBench:
         self.ilc_params = AsyncParameterClient(node, 'ilc')
 
     # -- callbacks (executor thread) ------------------------------------------------------
+
+    def _on_trial_status(self, msg):
+        if msg.message == 'supply settled':
+            values = {kv.key: kv.value for kv in msg.values}
+            with self._lock:
+                self._settled.append(float(values.get('setpoint_pa', 'nan')))
 
     def _on_trial(self, msg):
         with self._lock:
@@ -191,7 +214,8 @@ class RosBench:
             if not response.success or time.monotonic() > deadline:
                 raise StackError(f'controller/enable: {response.message}')
             time.sleep(0.2)
-        self.wait(lambda: self._supply, 60.0, 'first supply/pressure sample')
+        if not self.valve_loop:     # a lockstep valve in valve-loop mode waits parked
+            self.wait(lambda: self._supply, 60.0, 'first supply/pressure sample')
 
     def set_supply(self, dp_pa):
         """Set the supply to ``dp_pa`` gauge [Pa] and wait until it settled."""
@@ -200,11 +224,15 @@ class RosBench:
         need = max(1, int(round(cfg.supply_settle_time / SUPPLY_PERIOD_S)))
         with self._lock:
             self._supply.clear()
+            if self._settled is not None:
+                self._settled.clear()
         self._setpoint.publish(self._fluid(fluid_pressure=float(target)))
         state = {'ok': 0, 'seen': 0}
 
         def settled():
             with self._lock:
+                if self._settled and self._settled[-1] == float(target):
+                    return True         # the valve's SETTLE: it waits parked from here
                 new, self._supply[:] = list(self._supply), []
             for value in new:
                 state['ok'] = state['ok'] + 1 if abs(value - target) < cfg.supply_tolerance_pa \
@@ -322,6 +350,9 @@ def _node_parameters(config, loop='host'):
               'valve_lost_timeout': EXPERIMENT_WATCHDOG_S}
     if loop == 'valve':                 # the valve closes the loop; the nodes move trials
         controller['loop_mode'] = bridge['loop_mode'] = 'valve'
+        # The valve's SETTLE asks what set_supply asks: the supply settles on its clock.
+        bridge.update(supply_settle_tolerance=float(config.supply_tolerance_pa),
+                      supply_settle_time=float(config.supply_settle_time))
     return controller, ilc, bridge
 
 
@@ -394,6 +425,7 @@ class EmbeddedStack:
             self.bus = can.Bus(interface='virtual', channel=channel)
             self.firmware = ValveFirmware(self.bus, FirmwareConfig(
                 rate_hz=cfg.sample_rate_hz, seed=cfg.seed, watchdog_s=EXPERIMENT_WATCHDOG_S,
+                idle_rate_hz=VALVE_LOOP_IDLE_RATE_HZ if self.loop == 'valve' else None,
                 initial_position_m=paper_reference(cfg.sample_rate_hz).start), cfg.params)
             controller, ilc, bridge = _node_parameters(cfg, self.loop)
             ctx = self.context
@@ -406,7 +438,7 @@ class EmbeddedStack:
             self.nodes.append(self.driver)
             for node in self.nodes:  # the per-trial INFO lines would bury the progress bar
                 node.get_logger().set_level(LoggingSeverity.WARN)
-            self.bench = RosBench(self.driver, cfg, self._alive, self.recorder)
+            self.bench = RosBench(self.driver, cfg, self._alive, self.recorder, self.loop)
             # The loop's nodes on an EventsExecutor (one dispatch costs ~20 us, the
             # SingleThreadedExecutor's rebuilt wait set of four nodes ~1 ms); the driver,
             # whose waits and parameter clients are no part of the loop, on its own.
@@ -552,7 +584,8 @@ class ProcessStack(EmbeddedStack):
         commands = {
             'valve_sim': [_script('valve_sim'), '--interface', self.interface, '--channel',
                           self.channel, '--rate', repr(float(cfg.sample_rate_hz)), '--seed',
-                          str(cfg.seed), '--watchdog', repr(EXPERIMENT_WATCHDOG_S)],
+                          str(cfg.seed), '--watchdog', repr(EXPERIMENT_WATCHDOG_S)]
+            + (['--idle-rate', repr(VALVE_LOOP_IDLE_RATE_HZ)] if self.loop == 'valve' else []),
             'can_bridge': [_script('can_bridge')] + _ros_args(bridge),
             'controller': [_script('controller')] + _ros_args(controller),
             'ilc': [_script('ilc')] + _ros_args(ilc)}
@@ -570,7 +603,7 @@ class ProcessStack(EmbeddedStack):
             rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
             self.driver = rclpy.create_node('experiment', context=self.context)
             self.nodes.append(self.driver)
-            self.bench = RosBench(self.driver, cfg, self._alive, self.recorder)
+            self.bench = RosBench(self.driver, cfg, self._alive, self.recorder, self.loop)
             self._driver_executor = SingleThreadedExecutor(context=self.context)
             self._driver_executor.add_node(self.driver)
             self._threads = [threading.Thread(target=self._spin, args=(self._driver_executor,),

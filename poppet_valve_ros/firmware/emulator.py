@@ -182,9 +182,11 @@ class FirmwareConfig:
         1 kHz in realtime. In realtime also the wall-clock tick rate.
     watchdog_s : float > 0 or None
         Command watchdog [s] of wall clock; None: 0.2 s lockstep, 0.05 s realtime.
-    idle_rate_hz : float > 0 or None
+    idle_rate_hz : float >= 0 or None
         Lockstep pace while not ACTIVE and unanswered [ticks/s of wall clock]; None:
-        min(rate_hz, 1000).
+        min(rate_hz, 1000); 0: none (a valve in valve-loop mode, which then runs only for
+        its orders and trials: the ticks of a run do not depend on how long the host took
+        to engage it).
     retry_s : float > 0
         Lockstep resend interval of an unanswered sample [s] (default 0.005).
     max_age_ticks : int >= 0
@@ -251,8 +253,7 @@ class FirmwareConfig:
         _check_number('rate_hz', self.rate_hz, 0, open_low=True, optional=True, unit='Hz')
         _check_number('watchdog_s', self.watchdog_s, 0, open_low=True, optional=True,
                       unit='s')
-        _check_number('idle_rate_hz', self.idle_rate_hz, 0, open_low=True, optional=True,
-                      unit='Hz')
+        _check_number('idle_rate_hz', self.idle_rate_hz, 0, optional=True, unit='Hz')
         _check_number('retry_s', self.retry_s, 0, open_low=True, unit='s')
         _check_number('max_age_ticks', self.max_age_ticks, 0, 30_000, integer=True,
                       unit='ticks')
@@ -321,7 +322,8 @@ class ValveFirmware:
         cfg = self.config
         self.rate_hz = float(cfg.rate_hz or DEFAULT_RATE_HZ[cfg.mode])
         self.watchdog_s = float(cfg.watchdog_s or DEFAULT_WATCHDOG_S[cfg.mode])
-        self.idle_rate_hz = float(cfg.idle_rate_hz or min(self.rate_hz, DEFAULT_IDLE_RATE_HZ))
+        self.idle_rate_hz = float(min(self.rate_hz, DEFAULT_IDLE_RATE_HZ)
+                                  if cfg.idle_rate_hz is None else cfg.idle_rate_hz)
         self._idle_accept_ticks = max(cfg.max_age_ticks,
                                       int(round(IDLE_ACCEPT_S * self.idle_rate_hz)))
         self.protocol = ValveProtocol(cfg.node_id, cfg.dbc_path,
@@ -392,6 +394,8 @@ class ValveFirmware:
         self._ran_ticks = 0
         #: Ticks of the HOLD waiting for its answer (None: none).
         self._hold_ticks = None
+        #: The SETTLE running: [tolerance Pa, ticks needed, ticks within, ticks run] or None.
+        self._settle = None
         self._decimation = DEFAULT_TELEMETRY_DECIMATION
         self._link_failed = False
 
@@ -565,7 +569,7 @@ class ValveFirmware:
             self._answer = None
             self._advance(answer, now)
             return now
-        if self.state is not FirmwareState.ACTIVE:
+        if self.state is not FirmwareState.ACTIVE and self.idle_rate_hz > 0.0:
             t_idle = self._t_sample + 1.0 / self.idle_rate_hz
             if now >= t_idle:
                 self.stats['idle_ticks'] += 1
@@ -610,7 +614,8 @@ class ValveFirmware:
             return self._t_next_tick
         for _ in range(VALVE_LOOP_BATCH):
             if not (self.valve_loop_engaged and (self.valve_loop.busy or self._run_ticks
-                                                 or self._hold_ticks is not None)):
+                                                 or self._hold_ticks is not None
+                                                 or self._settle is not None)):
                 return math.inf
             self._valve_loop_tick(now)
         return now
@@ -631,6 +636,24 @@ class ValveFirmware:
                 self._ran_ticks = 0
         if self._hold_ticks is not None:
             self._answer_hold()
+        if self._settle is not None:
+            self._check_settle(self._sample)     # the sample this tick made
+
+    def _check_settle(self, sample):
+        """Count the ticks the supply stayed within the SETTLE's tolerance; answer when met."""
+        settle = self._settle
+        settle[3] += 1
+        if abs(sample.supply_pressure_pa - self.supply_setpoint_pa) < settle[0]:
+            settle[2] += 1
+        else:
+            settle[2] = 0
+        ms = min(0xFFFF, int(round(settle[3] * 1000.0 / self.rate_hz)))
+        if settle[2] >= settle[1]:
+            self._settle = None
+            self._send_status(blocks.StatusCode.SETTLED, 0, ms)
+        elif settle[3] >= blocks.SETTLE_LIMIT_S * self.rate_hz:
+            self._settle = None
+            self._send_status(blocks.StatusCode.UNSETTLED, 0, ms)
 
     def _answer_hold(self):
         """Answer a HOLD once the valve held its ticks: HELD with the ``dP_init`` of now."""
@@ -676,7 +699,7 @@ class ValveFirmware:
         self.valve_loop_engaged = True
         self._answer = None
         self._run_ticks = self._ran_ticks = 0
-        self._hold_ticks = None
+        self._hold_ticks = self._settle = None
         self.valve_loop.engage()
 
     def _disengage_valve_loop(self):
@@ -685,7 +708,7 @@ class ValveFirmware:
             return
         self.valve_loop_engaged = False
         self._run_ticks = self._ran_ticks = 0
-        self._hold_ticks = None
+        self._hold_ticks = self._settle = None
         log, dropped = self.valve_loop.disengage()
         if log is not None:
             self.stats['trials_run'] += 1
@@ -883,7 +906,7 @@ class ValveFirmware:
                 self.link.abort_send()   # the copy the host lost, if still going
                 self._send_log(log)
                 return
-        else:                            # RUN, HOLD
+        else:                            # RUN, HOLD, SETTLE
             cause = (blocks.TransferCause.WRONG_BOOT if order.boot_id != self.boot_id
                      else blocks.TransferCause.NOT_ACTIVE if not self.valve_loop_engaged
                      else blocks.TransferCause.NO_PROGRAM
@@ -892,6 +915,10 @@ class ValveFirmware:
             if cause is blocks.TransferCause.NONE and order.kind is blocks.Kind.HOLD:
                 self._hold_ticks = order.ticks
                 self._answer_hold()      # held long enough already: at once
+                return
+            if cause is blocks.TransferCause.NONE and order.kind is blocks.Kind.SETTLE:
+                need = max(1, int(round(order.ticks * 1e-3 * self.rate_hz)))
+                self._settle = [float(order.program_id), need, 0, 0]
                 return
             if cause is blocks.TransferCause.NONE:
                 if order.ticks == 0 or self.config.mode == REALTIME:

@@ -186,9 +186,13 @@ class FirmwareLoop:
 
     @property
     def busy(self):
-        """Tell whether a trial is armed, running or settling (the valve has work)."""
-        return self.running is not None or (
-            self.loop is not None and self.loop.phase in (Phase.TRIAL, Phase.SETTLE))
+        """
+        Tell whether a trial is armed or running (a lockstep valve has work of its own).
+
+        Its settle is not: a lockstep valve parks at a trial's end, and the settle runs with
+        the ticks of the next order, as the offline bench goes on from a trial's end.
+        """
+        return self.running is not None
 
     def finished(self):
         """Return the log of a trial finished since the last call, or None."""

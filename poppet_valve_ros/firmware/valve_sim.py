@@ -75,7 +75,7 @@ def build_parser():
                         % (DEFAULT_WATCHDOG_S['lockstep'], DEFAULT_WATCHDOG_S['realtime']))
     parser.add_argument('--idle-rate', type=float, default=None,
                         help='lockstep ticks/s while not enabled and unanswered '
-                        '(min(rate, %g))' % DEFAULT_IDLE_RATE_HZ)
+                        '(min(rate, %g); 0: none, for valve-loop mode)' % DEFAULT_IDLE_RATE_HZ)
     parser.add_argument('--retry', type=float, default=DEFAULT_RETRY_S,
                         help='lockstep resend interval of an unanswered state [s] (%g)'
                         % DEFAULT_RETRY_S)

@@ -147,13 +147,12 @@ PARAMETERS = ParameterSpec([
           "bus every tick; 'valve': the valve runs its own loop, the bridge moves trial "
           'programs and logs (valve/trial_hold, valve/trial_program, valve/trial_log)',
           choices=LOOP_MODES),
-    Param('valve_loop_idle_ticks', 'int', 160, "valve-loop mode: ticks of each RUN order "
-          'that lets a lockstep valve advance while idle (from valve/enable or a new '
-          'supply/setpoint to the next trial; after a trial it parks); 0 for a valve on its '
-          'own clock', 'ticks', (0, 65_535)),
-    Param('valve_loop_idle_rate', 'double', 0.0, 'valve-loop mode: most ticks per second of '
-          'wall clock the idle RUN orders give a lockstep valve; 0: as fast as it runs',
-          'Hz', (0.0, 1.0e6)),
+    Param('supply_settle_tolerance', 'double', 1_500.0, 'valve-loop mode: after each new '
+          'supply/setpoint the valve is asked (SETTLE) to report once the supply stayed '
+          'within this of it for supply_settle_time (a lockstep valve runs only until then)',
+          'Pa', (1.0, 65_535.0)),
+    Param('supply_settle_time', 'double', 0.3, 'valve-loop mode: see supply_settle_tolerance',
+          's', (0.001, 65.535)),
     Param('transfer_timeout', 'double', 5.0, 'valve-loop mode: longest wait for each answer '
           'of the valve', 's', (0.01, 600.0)),
     Param('transfer_retries', 'int', 3, 'valve-loop mode: repeats of a lost program or log',
@@ -280,10 +279,9 @@ class CanBridge(LifecycleNode):
         if self._valve_loop:
             self.worker = ValveLoopWorker(
                 self._worker_send, p['node_id'], p['supply_node_id'] or None,
-                idle_ticks=p['valve_loop_idle_ticks'], timeout_s=p['transfer_timeout'],
-                retries=p['transfer_retries'], on_log=self._on_trial_log,
-                on_event=self._on_trial_event, on_held=self._on_held,
-                idle_rate_hz=p['valve_loop_idle_rate'])
+                timeout_s=p['transfer_timeout'], retries=p['transfer_retries'],
+                on_log=self._on_trial_log, on_event=self._on_trial_event,
+                on_held=self._on_held, on_settled=self._on_settled)
             self.worker.start()
         self._reader = threading.Thread(target=self._reader_loop, name='can_bridge_reader',
                                         daemon=True)
@@ -592,8 +590,10 @@ class CanBridge(LifecycleNode):
         self._setpoint = msg.fluid_pressure
         if self._send(*frame, self.core.setpoint_rejected):
             self.core.tx_frames.inc('SUPPLY_COMMAND')
-        if self.worker is not None:
-            self.worker.resume()        # a lockstep valve must run for the supply to settle
+        if self.worker is not None:     # a lockstep valve runs until the supply settled
+            self.worker.request_settle(msg.fluid_pressure,
+                                       self._params['supply_settle_tolerance'],
+                                       self._params['supply_settle_time'])
 
     def supply_timer_callback(self):
         """Repeat the last valid supply setpoint (DBC cycle time 100 ms)."""
@@ -669,6 +669,16 @@ class CanBridge(LifecycleNode):
                 values=[KeyValue(key='program_id', value='None'),
                         KeyValue(key='dp_init_pa', value=repr(float(dp_init_pa))),
                         KeyValue(key='ticks', value=str(int(ticks)))]))
+
+    def _on_settled(self, setpoint_pa, seconds):
+        """Publish that the supply settled at ``setpoint_pa`` (worker thread)."""
+        if self.context.ok():
+            self._trial_status_pub.publish(DiagnosticStatus(
+                level=DiagnosticStatus.OK, name='%s: valve loop' % self.get_name(),
+                message='supply settled', hardware_id=self._hardware_id,
+                values=[KeyValue(key='program_id', value='None'),
+                        KeyValue(key='setpoint_pa', value=repr(float(setpoint_pa))),
+                        KeyValue(key='valve_time_s', value=repr(float(seconds)))]))
 
     def _worker_send(self, message):
         """Send a frame of the worker; a failure is counted as any send's (never raises)."""

@@ -661,9 +661,10 @@ class Controller(LifecycleNode):
         """
         Send the requested trial once the valve held; end one that was refused or failed.
 
-        ``held`` (level OK) carries the valve's ``dP_init``; any other status names the
-        program it concerns (``None``: the HOLD or no program), whose trial did not run; a
-        HOLD refused with NO_PROGRAM (the valve's first trial) sends the program at once.
+        ``held`` (level OK) carries the valve's ``dP_init``; a HOLD refused with NO_PROGRAM
+        (the valve's first trial) sends the program at once; other news at level OK (the
+        supply settled) changes nothing; any other status names the program it concerns
+        (``None``: the HOLD or no program), whose trial did not run.
         """
         values = {kv.key: kv.value for kv in msg.values}
         program_id = values.get('program_id', 'None')
@@ -679,15 +680,18 @@ class Controller(LifecycleNode):
                     and self.safe_reason is None:
                 self._send_program(dp)
             return
+        if program_id == 'None' and values.get('cause') == 'NO_PROGRAM':
+            # No program ever loaded, so no hold position: the first trial goes at the
+            # newest telemetry pressure, and the valve holds hold_time before it starts.
+            if self._program is None and self._trial_requested:
+                self._send_program(max(0.0, self._pressure - self.loop.ambient_pressure_pa))
+            return
+        if msg.level == DiagnosticStatus.OK:
+            return                  # news (the supply settled), not a refusal
         if self._program is not None and program_id in ('None', str(self._program[0])):
             self.get_logger().error(f'trial {self._program[1]} not run: {msg.message}')
             self._program = None
             self._publish_mode()
-        elif self._program is None and self._trial_requested and program_id == 'None' \
-                and values.get('cause') == 'NO_PROGRAM':
-            # No program ever loaded, so no hold position: the first trial goes at the
-            # newest telemetry pressure, and the valve holds hold_time before it starts.
-            self._send_program(max(0.0, self._pressure - self.loop.ambient_pressure_pa))
         elif self._program is None and self._trial_requested and program_id == 'None':
             self.get_logger().error(f'trial {self.loop.trial_id + 1} not run: {msg.message}')
             self._trial_requested = False

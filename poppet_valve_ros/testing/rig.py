@@ -566,7 +566,9 @@ class InProcessStack(EmbeddedStack):
         assert wait_for(self.controller._valve_enable.service_is_ready, CALL_TIMEOUT), \
             'the controller did not discover valve/enable'
         assert self.call(SetBool, 'controller/enable', SetBool.Request(data=True)).success
-        assert wait_for(lambda: self.bridge.core.last_state is not None
+        worker = self.bridge.worker         # valve-loop mode: a lockstep valve sends
+        assert wait_for(lambda: worker.engaged if worker is not None   # nothing till SETTLE
+                        else self.bridge.core.last_state is not None
                         and self.bridge.core.last_state.enabled, 10.0), 'valve not enabled'
         self.setpoint.publish(FluidPressure(fluid_pressure=supply_pa))
         assert wait_for(lambda: self.supply is not None and abs(self.supply - supply_pa) < 1_500,

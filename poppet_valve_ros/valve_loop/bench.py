@@ -6,8 +6,8 @@ and :func:`~poppet_valve_ros.experiment.offline.evaluate` (``set_supply``, ``run
 the emulated firmware runs in a thread on a python-can ``virtual`` channel (lockstep: its
 simulated clock advances only while it has work, so a trial is the same tick sequence as
 offline), and a :class:`~poppet_valve_ros.valve_loop.host.ValveLoopHost` moves the program
-and the log. The supply settles as offline: ``RUN`` orders of one SUPPLY_STATE period
-each, until the supply stayed within the tolerance for ``supply_settle_time``.
+and the log. The supply settles as offline, on the valve's SETTLE: the valve runs until
+the supply stayed within the tolerance for ``supply_settle_time``.
 """
 
 import inspect
@@ -18,16 +18,12 @@ import can
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.pid import PidGains
-from poppet_valve_ros.errors import ValveTimeoutError
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.references import paper_reference
 from poppet_valve_ros.valve_loop.host import ValveLoopHost
 from poppet_valve_ros.valve_loop.records import program_for
 from poppet_valve_ros.valve_loop.records import record_of
-
-#: SUPPLY_STATE period of simulated time (DBC cycle time) [s]: one RUN while settling.
-SUPPLY_PERIOD_S = 0.01
 
 
 class ValveLoopBench:
@@ -60,7 +56,7 @@ class ValveLoopBench:
         self._buses = [can.Bus(interface='virtual', channel=channel,
                                receive_own_messages=False) for _ in range(2)]
         self.firmware = ValveFirmware(self._buses[0], FirmwareConfig(
-            seed=config.seed, rate_hz=config.sample_rate_hz, watchdog_s=2.0,
+            seed=config.seed, rate_hz=config.sample_rate_hz, watchdog_s=2.0, idle_rate_hz=0.0,
             initial_position_m=self.reference.start), config.params)
         self._thread = threading.Thread(target=self.firmware.run, name='valve_firmware',
                                         daemon=True)
@@ -81,20 +77,21 @@ class ValveLoopBench:
                            feedforward, dp_init_pa, self.gains, self.current_limit_a)
 
     def set_supply(self, dp_pa):
-        """Set the regulator to ``dp_pa`` gauge [Pa]; hold until the supply settled."""
+        """
+        Set the regulator to ``dp_pa`` gauge [Pa]; hold until the supply settled.
+
+        The valve's SETTLE: it runs until the supply stayed within ``supply_tolerance_pa``
+        for ``supply_settle_time``, tick by tick as the offline bench checks it.
+
+        Raises
+        ------
+        ValveTimeoutError
+            When the supply does not settle within the valve's limit.
+
+        """
         cfg = self.config
         self.host.set_supply(self.ambient_pa + dp_pa)
-        ticks = max(1, int(round(SUPPLY_PERIOD_S * cfg.sample_rate_hz)))
-        need = max(1, int(round(cfg.supply_settle_time / SUPPLY_PERIOD_S)))
-        ok = 0
-        for _ in range(int(cfg.max_wait / SUPPLY_PERIOD_S)):
-            self.host.run(ticks)
-            pressure = self.host.supply_pressure_pa
-            ok = ok + 1 if pressure is not None and abs(
-                pressure - self.ambient_pa - dp_pa) < cfg.supply_tolerance_pa else 0
-            if ok >= need:
-                return
-        raise ValveTimeoutError(f'supply did not settle at {dp_pa:.0f} Pa in {cfg.max_wait} s')
+        self.host.settle(cfg.supply_tolerance_pa, cfg.supply_settle_time)
 
     def run_trial(self, table=None, feedforward=None):
         """

@@ -54,6 +54,11 @@ class Kind(enum.IntEnum):
     RUN = 5
     STATUS = 6
     HOLD = 7
+    SETTLE = 8
+
+
+#: Longest a SETTLE runs on the valve's clock before it answers UNSETTLED [s].
+SETTLE_LIMIT_S = 60.0
 
 
 class StatusCode(enum.IntEnum):
@@ -78,6 +83,12 @@ class StatusCode(enum.IntEnum):
     #: waits (a lockstep valve) or holds on (``detail``: ``dP_init`` a trial starting now
     #: takes, in units of :data:`DP_UNIT_PA`).
     HELD = 7
+    #: A SETTLE was met: the supply stayed within the tolerance for the time asked
+    #: (``detail``: ms of the valve's clock it took, at most 65535).
+    SETTLED = 8
+    #: A SETTLE was not met within :data:`SETTLE_LIMIT_S` of the valve's clock (``detail``:
+    #: ms it ran).
+    UNSETTLED = 9
 
 
 class TransferCause(enum.IntEnum):
@@ -373,7 +384,7 @@ class TrialLog:
 @dataclasses.dataclass(frozen=True)
 class Control:
     """
-    A short order of the host (single frame): START, UPLOAD, RUN or HOLD.
+    A short order of the host (single frame): START, UPLOAD, RUN, HOLD or SETTLE.
 
     Attributes
     ----------
@@ -381,13 +392,17 @@ class Control:
         START runs the loaded program ``program_id``; UPLOAD sends its log again; RUN
         lets a valve in lockstep advance ``ticks`` ticks holding, then park; HOLD asks for
         the ``dP_init`` once the valve held for ``ticks`` ticks since its hold began (a
-        lockstep valve runs the ticks still missing, then parks): answered HELD.
+        lockstep valve runs the ticks still missing, then parks): answered HELD; SETTLE
+        asks to be told once the supply pressure stayed within ``program_id`` Pa of its
+        setpoint for ``ticks`` ms (a lockstep valve runs until then, then parks): answered
+        SETTLED, or UNSETTLED after :data:`SETTLE_LIMIT_S`.
     program_id : int
-        Program named (START, UPLOAD); 0 for RUN and HOLD.
+        Program named (START, UPLOAD); 0 for RUN and HOLD; the tolerance [Pa] of a
+        SETTLE.
     boot_id : int
         Boot id of the valve meant.
     ticks : int within [0, 65535]
-        Ticks of a RUN or a HOLD.
+        Ticks of a RUN or a HOLD; the time [ms] of a SETTLE.
 
     """
 
@@ -409,7 +424,7 @@ class Control:
             raise TransferError(TransferCause.WRONG_LENGTH, 'control message of %d bytes, '
                                 '%d expected' % (len(data), CONTROL.size))
         kind, version, program_id, boot_id, ticks = CONTROL.unpack(data)
-        if kind not in (Kind.START, Kind.UPLOAD, Kind.RUN, Kind.HOLD):
+        if kind not in (Kind.START, Kind.UPLOAD, Kind.RUN, Kind.HOLD, Kind.SETTLE):
             raise TransferError(TransferCause.WRONG_KIND, 'kind %d is no control message'
                                 % kind)
         if version != VERSION:

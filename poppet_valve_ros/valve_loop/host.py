@@ -28,6 +28,8 @@ from poppet_valve_ros.valve_loop.link import IsoTpLink
 
 #: Period of the VALVE_LOOP keep-alive [s] (well inside the valve's watchdog).
 DEFAULT_KEEPALIVE_S = 0.04
+#: Most frames :meth:`ValveLoopHost.pump` takes in a row before it looks at the keep-alive.
+_DRAIN_LIMIT = 256
 #: Longest wait for an answer of the valve [s].
 DEFAULT_TIMEOUT_S = 5.0
 #: Repeats of a download or upload after a lost block.
@@ -208,7 +210,9 @@ class ValveLoopHost:
             message = self._recv(max(0.0, min(remaining, _RECV_S)))
             if message is not None:
                 self.on_frame(message, time.monotonic())
-                while True:                       # drain what is queued
+                # Drain what is queued, a bounded number: a valve computing flat out sends
+                # telemetry as fast as it is read, and the keep-alive must still go out.
+                for _ in range(_DRAIN_LIMIT):
                     message = self._recv(0.0)
                     if message is None:
                         break
@@ -409,6 +413,40 @@ class ValveLoopHost:
             return status.dp_init_pa
         raise ValveTimeoutError('no answer to HOLD %d from valve %d after %d attempts' % (
             ticks, self.node_id, 1 + self.retries))
+
+    def settle(self, tolerance_pa, time_s, timeout_s=None):
+        """
+        Return once the supply stayed within ``tolerance_pa`` of its setpoint for ``time_s``.
+
+        A lockstep valve runs until then and parks, so the ticks a supply change takes are
+        the valve's own, whatever the host's wall clock did. Returns the valve's time it
+        took [s] (at most 65.535).
+
+        Raises
+        ------
+        TransferRefused
+            The valve refused (not engaged, another boot).
+        ValveTimeoutError
+            The valve answered UNSETTLED (not within its limit), or no answer in time.
+
+        """
+        tolerance = int(round(tolerance_pa))
+        if not 1 <= tolerance <= 0xFFFF or not 0.0 < time_s <= 65.535:
+            raise ValueError('SETTLE takes a tolerance within [1, 65535] Pa and a time '
+                             'within (0, 65.535] s, got %r Pa, %r s' % (tolerance_pa, time_s))
+        self._statuses.clear()
+        self._order(blocks.Kind.SETTLE, tolerance, max(1, int(round(time_s * 1e3))))
+        status = self._wait(self._status((blocks.StatusCode.SETTLED,
+                                          blocks.StatusCode.UNSETTLED,
+                                          blocks.StatusCode.REFUSED)),
+                            'answer to SETTLE', timeout_s)
+        if status.code is blocks.StatusCode.REFUSED:
+            raise TransferRefused(status.cause, 'valve %d refused SETTLE: %s' % (
+                self.node_id, status.cause.name))
+        if status.code is blocks.StatusCode.UNSETTLED:
+            raise ValveTimeoutError('the supply of valve %d did not settle within %.1f s of '
+                                    'its clock' % (self.node_id, status.detail * 1e-3))
+        return status.detail * 1e-3
 
     def wait_log(self, program_id, timeout_s=None):
         """
