@@ -273,6 +273,17 @@ def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
 
 @pytest.mark.netns
 @pytest.mark.slow
+def test_two_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
+    """The two valves of the host-loop case in valve-loop mode: every trial within 15 %."""
+    slots = bus_layout('2')
+    together_dir, together, alone, bus = _run_together_and_alone(tmp_path, netns, slots,
+                                                                 'valve')
+    _check(slots, together_dir, together, alone, bus,
+           'two valves, valve-loop mode at %g Hz' % VALVE_LOOP_RATE, curves_asserted=True)
+
+
+@pytest.mark.netns
+@pytest.mark.slow
 def test_three_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
     """
     Learn in valve-loop mode: isolation and learning as above, every trial within 15 %.
