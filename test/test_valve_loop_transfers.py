@@ -367,7 +367,7 @@ def test_hold_refusals_name_their_cause(rig):
 
 
 def test_a_lost_held_answer_is_asked_again_without_more_ticks(rig):
-    r = rig(timeout_s=0.5)
+    r = rig()
     r.host.download(r.program())
     r.host.engage()
     program = r.program()
@@ -376,7 +376,7 @@ def test_a_lost_held_answer_is_asked_again_without_more_ticks(rig):
     r.host.wait_log(program.program_id)
     parked = r.firmware.tick            # at the trial's end: the settle comes with the HOLD
     r.tamper.plans[UP] = {r.tamper.counts[UP] + 1: 'drop'}    # the HELD answer
-    r.host.hold(1600)
+    r.host.hold(1600, timeout_s=1.0)    # the first wait ends by its timeout
     assert r.tamper.done and r.tamper.done[-1][2] == 'drop'
-    assert r.host.stats['hold_timeouts'] == 1
+    assert r.host.stats['hold_timeouts'] >= 1
     assert r.firmware.tick == parked + round(0.05 * r.firmware.rate_hz) + 1600

@@ -9,9 +9,9 @@ E2E counter has one owner), waits for the supply to settle after each new setpoi
 (SETTLE), asks the valve for each trial's ``dP_init`` (HOLD: the valve holds a given number
 of ticks and reports it), and sends each trial program it is given (download, START,
 upload). A lockstep valve runs only for those orders and its trials, and parks otherwise
-(after a trial, at the end of its settle): the ticks of a run are the valve's own, the
-same whatever the host's wall clock did between two orders. Results and refusals go to
-the callbacks. No ROS here.
+(at a trial's end: its settle runs with the next order): the ticks of a run are the
+valve's own, the same whatever the host's wall clock did between two orders. Results and
+refusals go to the callbacks. No ROS here.
 """
 
 import collections
