@@ -123,7 +123,7 @@ def measure_valve_loop(trials):
     """
     Run valve-loop trials (firmware thread and host, virtual bus) and count their frames.
 
-    Each trial: the host holds the parked valve for the hold (a RUN), sends the program,
+    Each trial: the host has the parked valve settle and hold (a HOLD), sends the program,
     starts it, gets the log (:class:`~poppet_valve_ros.valve_loop.bench.ValveLoopBench`).
     Frames on the two transfer identifiers are split into the download (the program's
     first and consecutive frames, the valve's flow control), the upload (the log's, the

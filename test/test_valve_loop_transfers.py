@@ -370,10 +370,7 @@ def test_a_lost_held_answer_is_asked_again_without_more_ticks(rig):
     r = rig()
     r.host.download(r.program())
     r.host.engage()
-    program = r.program()
-    r.host.download(program)
-    r.host.start(program.program_id)
-    r.host.wait_log(program.program_id)
+    r.trial()
     parked = r.firmware.tick            # at the trial's end: the settle comes with the HOLD
     r.tamper.plans[UP] = {r.tamper.counts[UP] + 1: 'drop'}    # the HELD answer
     r.host.hold(1600, timeout_s=1.0)    # the first wait ends by its timeout

@@ -662,23 +662,23 @@ class CanBridge(LifecycleNode):
 
     def _on_held(self, dp_init_pa, ticks):
         """Publish that the valve held (worker thread): its ``dP_init`` for the program."""
-        if self.context.ok():
-            self._trial_status_pub.publish(DiagnosticStatus(
-                level=DiagnosticStatus.OK, name='%s: valve loop' % self.get_name(),
-                message='held', hardware_id=self._hardware_id,
-                values=[KeyValue(key='program_id', value='None'),
-                        KeyValue(key='dp_init_pa', value=repr(float(dp_init_pa))),
-                        KeyValue(key='ticks', value=str(int(ticks)))]))
+        self._publish_trial_status(DiagnosticStatus.OK, 'held', None,
+                                   dp_init_pa=repr(float(dp_init_pa)), ticks=str(int(ticks)))
 
     def _on_settled(self, setpoint_pa, seconds):
         """Publish that the supply settled at ``setpoint_pa`` (worker thread)."""
+        self._publish_trial_status(DiagnosticStatus.OK, 'supply settled', None,
+                                   setpoint_pa=repr(float(setpoint_pa)),
+                                   valve_time_s=repr(float(seconds)))
+
+    def _publish_trial_status(self, level, message, program_id, **values):
+        """Publish one ``valve/trial_status`` (key ``program_id``, then ``values``)."""
         if self.context.ok():
             self._trial_status_pub.publish(DiagnosticStatus(
-                level=DiagnosticStatus.OK, name='%s: valve loop' % self.get_name(),
-                message='supply settled', hardware_id=self._hardware_id,
-                values=[KeyValue(key='program_id', value='None'),
-                        KeyValue(key='setpoint_pa', value=repr(float(setpoint_pa))),
-                        KeyValue(key='valve_time_s', value=repr(float(seconds)))]))
+                level=level, name='%s: valve loop' % self.get_name(), message=message,
+                hardware_id=self._hardware_id,
+                values=[KeyValue(key='program_id', value=str(program_id))]
+                + [KeyValue(key=k, value=v) for k, v in values.items()]))
 
     def _worker_send(self, message):
         """Send a frame of the worker; a failure is counted as any send's (never raises)."""
@@ -696,15 +696,10 @@ class CanBridge(LifecycleNode):
         """Publish and log a refusal or failure of valve-loop mode (worker thread)."""
         if not self.context.ok():
             return
-        values = [KeyValue(key='program_id', value=str(program_id))]
-        if cause is not None:
-            values.append(KeyValue(key='cause', value=cause.name))
-        status = DiagnosticStatus(
-            level={'error': DiagnosticStatus.ERROR, 'warn': DiagnosticStatus.WARN}.get(
-                level, DiagnosticStatus.OK),
-            name='%s: valve loop' % self.get_name(), message=text,
-            hardware_id=self._hardware_id, values=values)
-        self._trial_status_pub.publish(status)
+        self._publish_trial_status(
+            {'error': DiagnosticStatus.ERROR, 'warn': DiagnosticStatus.WARN}.get(
+                level, DiagnosticStatus.OK), text, program_id,
+            **({} if cause is None else {'cause': cause.name}))
         self._log(level, text)
 
     def diagnostics_callback(self):

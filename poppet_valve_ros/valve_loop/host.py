@@ -369,17 +369,6 @@ class ValveLoopHost:
             raise TransferRefused(status.cause, 'valve %d refused START %d: %s' % (
                 self.node_id, program_id, status.cause.name))
 
-    def run(self, ticks, timeout_s=None):
-        """Lockstep valve: let it hold for ``ticks`` ticks; return the ticks it ran."""
-        self._statuses.clear()
-        self._order(blocks.Kind.RUN, 0, ticks)
-        status = self._wait(self._status((blocks.StatusCode.PARKED,
-                                          blocks.StatusCode.REFUSED)), 'end of RUN', timeout_s)
-        if status.code is not blocks.StatusCode.PARKED:
-            raise TransferRefused(status.cause, 'valve %d refused RUN: %s' % (
-                self.node_id, status.cause.name))
-        return status.detail
-
     def hold(self, ticks, timeout_s=None):
         """
         Return the valve's ``dP_init`` [Pa] once it held ``ticks`` ticks since its hold began.
