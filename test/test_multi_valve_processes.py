@@ -225,13 +225,13 @@ def _check(slots, together_dir, together, alone, bus, what, curves_asserted):
         print('%s (node %d, regulator %d, %.2f MPa): RMSE per trial [mm] together %s, alone '
               '%s; bridge: %d frames of the other valves counted other_node, %s; other '
               'rejects (lockstep re-sends, datagrams the loaded bus dropped) %s; re-answered '
-              'samples %s; valve_sim: %d frames ignored, rejects {%s}'
+              'samples %s; valve_sim: %d frames ignored, rejects {%s}; valve-loop host %s'
               % (slot.namespace, slot.node_id, slot.supply_node_id,
                  PRESSURES_MPA[slot.node_id - 1],
                  ' '.join('%.5f' % x for x in mine['rmse_mm']),
                  ' '.join('%.5f' % x for x in solo['rmse_mm']), other, foreign,
                  timing or 'none', diag.get('valve/re-answered samples'), ignored,
-                 fw_rejects))
+                 fw_rejects, diag.get('valve/valve loop host', 'none')))
         assert other > 0, 'the bridge never saw another valve: not one shared bus'
         assert not any(foreign.values()), foreign
         assert not any(cause in fw_rejects for cause in FIRMWARE_FOREIGN_CAUSES), fw_rejects

@@ -261,10 +261,12 @@ def test_refusals_name_their_cause_and_change_nothing(rig):
     assert info.value.cause is TransferCause.WRONG_PROGRAM
     r.host.start(loaded.program_id)
     r.host.wait_log(loaded.program_id)
-    with pytest.raises(TransferRefused) as info:    # a program runs once
-        r.host.start(loaded.program_id)
-    assert info.value.cause is TransferCause.NO_PROGRAM
+    r.host.start(loaded.program_id)     # a program runs once: a repeat is answered only
+    assert r.firmware.stats['start_repeated'] == 1
     assert r.firmware.stats['trials_run'] == 1
+    with pytest.raises(TransferRefused) as info:    # nothing loaded for another
+        r.host.start(loaded.program_id + 1)
+    assert info.value.cause is TransferCause.NO_PROGRAM
 
 
 def test_reboot_in_the_middle_of_a_download_applies_nothing(rig):
@@ -324,7 +326,9 @@ def test_leaving_valve_loop_mid_trial_gives_an_interrupted_log():
     assert dropped is None
     assert log.faults & blocks.LogFault.INTERRUPTED and log.faults & blocks.LogFault.CUT_SHORT
     assert 100 < len(log.reference) < len(REFERENCE)
-    assert loop.busy is False and loop.start(1, 5, engaged=True) is TransferCause.NO_PROGRAM
+    # Its START repeated is answered as it was, and runs nothing; another has no program.
+    assert loop.start(1, 5, engaged=True) is TransferCause.NONE and loop.busy is False
+    assert loop.start(2, 5, engaged=True) is TransferCause.NO_PROGRAM
 
 
 def test_hold_reports_the_valves_dp_init_and_parks():
@@ -377,3 +381,47 @@ def test_a_lost_held_answer_is_asked_again_without_more_ticks(rig):
     assert r.tamper.done and r.tamper.done[-1][2] == 'drop'
     assert r.host.stats['hold_timeouts'] >= 1
     assert r.firmware.tick == parked + round(0.05 * r.firmware.rate_hz) + 1600
+
+
+@pytest.mark.parametrize('direction', [DOWN, UP])
+def test_a_lost_start_or_its_answer_is_sent_again_and_the_trial_runs_once(rig, direction):
+    r = rig(timeout_s=1.0)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program(np.full(len(REFERENCE), 0.02))
+    r.host.download(program)
+    # The next frame that way: the START (a single frame), or the valve's TRIAL_STARTED.
+    r.tamper.plans[direction] = {r.tamper.counts[direction] + 1: 'drop'}
+    r.host.start(program.program_id)
+    log = r.host.wait_log(program.program_id)
+    assert r.tamper.done and r.tamper.done[-1][2] == 'drop'
+    assert r.host.stats['start_retries'] == 1
+    assert log.program_id == program.program_id
+    assert np.allclose(log.feedforward, 0.02, atol=1e-6)
+    assert r.firmware.stats['trials_run'] == 1
+    # The valve saw the repeat only when its first START had come through.
+    assert r.firmware.stats['start_repeated'] == (1 if direction == UP else 0)
+
+
+@pytest.mark.parametrize('direction', [DOWN, UP])
+def test_a_lost_settle_or_its_answer_is_sent_again_without_more_ticks(rig, direction):
+    r = rig(timeout_s=1.0)
+    r.host.download(r.program())
+    r.host.engage()
+    r.trial()
+    r.host.set_supply(101_325.0 + 0.2e6)
+    r.host.pump(0.2)                    # the setpoint reaches the valve, parked
+    parked = r.firmware.tick
+    r.tamper.plans[direction] = {r.tamper.counts[direction] + 1: 'drop'}
+    took_s = r.host.settle(1500.0, 0.3, timeout_s=30.0)
+    assert r.tamper.done and r.tamper.done[-1][2] == 'drop'
+    # Repeated every second of the host's: the valve took every repeat but the one that
+    # replaced the lost order as a repeat (of the settle running, or of the one it met).
+    repeats = r.host.stats['settle_repeats']
+    assert repeats >= 1
+    assert r.firmware.stats['settle_repeated'] == (repeats if direction == UP else repeats - 1)
+    # The settle ran once: the valve's ticks since it parked are the time it reported.
+    ticks = r.firmware.tick - parked
+    assert ticks == pytest.approx(took_s * r.firmware.rate_hz, abs=r.firmware.rate_hz / 2e3)
+    assert took_s >= 0.3
+    assert r.host.settle(1500.0, 0.3) == took_s and r.firmware.tick == parked + ticks

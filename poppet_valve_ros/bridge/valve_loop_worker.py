@@ -21,7 +21,6 @@ import threading
 from poppet_valve_ros.can_codec import FirmwareState
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.errors import ValveError
-from poppet_valve_ros.errors import ValveTimeoutError
 from poppet_valve_ros.valve_loop.blocks import TransferCause
 from poppet_valve_ros.valve_loop.blocks import TransferError
 from poppet_valve_ros.valve_loop.host import HostStopped
@@ -247,10 +246,7 @@ class ValveLoopWorker:
             program_id = program.program_id
             host.download(program)
             self.counts['programs'] += 1
-            try:
-                host.start(program_id)
-            except ValveTimeoutError:     # the answer may be what was lost: the log tells
-                self.counts['start_unanswered'] += 1
+            host.start(program_id)
             log = host.wait_log(program_id)
         except TransferRefused as exc:
             self.counts['refused_' + exc.cause.name.lower()] += 1

@@ -368,7 +368,8 @@ class ValveFirmware:
             'tx_frames', 'tx_errors', 'tx_dropped', 'tx_encode_errors', 'resends',
             'idle_ticks', 'overruns', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent',
             'transfer_frames', 'transfer_errors', 'programs_accepted', 'programs_refused',
-            'orders_refused', 'trials_run', 'logs_sent'), 0)
+            'orders_refused', 'trials_run', 'logs_sent', 'start_repeated', 'settle_repeated'),
+            0)
         self.state = FirmwareState.BOOT
         self.fault_code = ErrorCode.NO_ERROR
         self.last_watchdog_latency_s = None
@@ -396,6 +397,10 @@ class ValveFirmware:
         self._hold_ticks = None
         #: The SETTLE running: [tolerance Pa, ticks needed, ticks within, ticks run] or None.
         self._settle = None
+        #: The last SETTLE met, while the supply stays within its tolerance since:
+        #: (tolerance Pa, ticks needed, setpoint Pa, ms it took), or None. A repeat of it
+        #: (its answer was lost) is answered at once.
+        self._settled = None
         self._decimation = DEFAULT_TELEMETRY_DECIMATION
         self._link_failed = False
 
@@ -638,18 +643,43 @@ class ValveFirmware:
             self._answer_hold()
         if self._settle is not None:
             self._check_settle(self._sample)     # the sample this tick made
+        elif self._settled is not None and not self._within(self._sample, self._settled[0]):
+            self._settled = None
+
+    def _within(self, sample, tolerance_pa):
+        return abs(sample.supply_pressure_pa - self.supply_setpoint_pa) < tolerance_pa
+
+    def _on_settle(self, tolerance_pa, need):
+        """
+        Take a SETTLE order; idempotent, so that a host may repeat one it got no answer to.
+
+        The SETTLE running goes on unchanged; the one met last, with the supply within its
+        tolerance since and the same setpoint, is answered at once (a lockstep valve runs
+        no tick for it); anything else starts a new count.
+        """
+        if self._settle is not None and self._settle[:2] == [tolerance_pa, need]:
+            self.stats['settle_repeated'] += 1
+            return
+        if (self._settled is not None and self._settled[:3]
+                == (tolerance_pa, need, self.supply_setpoint_pa)):
+            self.stats['settle_repeated'] += 1
+            self._send_status(blocks.StatusCode.SETTLED, 0, self._settled[3])
+            return
+        self._settled = None
+        self._settle = [tolerance_pa, need, 0, 0]
 
     def _check_settle(self, sample):
         """Count the ticks the supply stayed within the SETTLE's tolerance; answer when met."""
         settle = self._settle
         settle[3] += 1
-        if abs(sample.supply_pressure_pa - self.supply_setpoint_pa) < settle[0]:
+        if self._within(sample, settle[0]):
             settle[2] += 1
         else:
             settle[2] = 0
         ms = min(0xFFFF, int(round(settle[3] * 1000.0 / self.rate_hz)))
         if settle[2] >= settle[1]:
             self._settle = None
+            self._settled = (settle[0], settle[1], self.supply_setpoint_pa, ms)
             self._send_status(blocks.StatusCode.SETTLED, 0, ms)
         elif settle[3] >= blocks.SETTLE_LIMIT_S * self.rate_hz:
             self._settle = None
@@ -699,7 +729,7 @@ class ValveFirmware:
         self.valve_loop_engaged = True
         self._answer = None
         self._run_ticks = self._ran_ticks = 0
-        self._hold_ticks = self._settle = None
+        self._hold_ticks = self._settle = self._settled = None
         self.valve_loop.engage()
 
     def _disengage_valve_loop(self):
@@ -708,7 +738,7 @@ class ValveFirmware:
             return
         self.valve_loop_engaged = False
         self._run_ticks = self._ran_ticks = 0
-        self._hold_ticks = self._settle = None
+        self._hold_ticks = self._settle = self._settled = None
         log, dropped = self.valve_loop.disengage()
         if log is not None:
             self.stats['trials_run'] += 1
@@ -895,6 +925,8 @@ class ValveFirmware:
             self._send_status(blocks.StatusCode.REFUSED, 0, exc.cause)
             return
         if order.kind is blocks.Kind.START:
+            if self.valve_loop.started(order.program_id):
+                self.stats['start_repeated'] += 1
             cause = self.valve_loop.start(order.program_id, order.boot_id,
                                           self.valve_loop_engaged)
             if cause is blocks.TransferCause.NONE:
@@ -917,8 +949,8 @@ class ValveFirmware:
                 self._answer_hold()      # held long enough already: at once
                 return
             if cause is blocks.TransferCause.NONE and order.kind is blocks.Kind.SETTLE:
-                need = max(1, int(round(order.ticks * 1e-3 * self.rate_hz)))
-                self._settle = [float(order.program_id), need, 0, 0]
+                self._on_settle(float(order.program_id),
+                                max(1, int(round(order.ticks * 1e-3 * self.rate_hz))))
                 return
             if cause is blocks.TransferCause.NONE:
                 if order.ticks == 0 or self.config.mode == REALTIME:

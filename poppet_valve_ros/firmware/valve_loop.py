@@ -104,9 +104,16 @@ class FirmwareLoop:
         return TransferCause.NONE
 
     def start(self, program_id, boot_id, engaged):
-        """Arm the loaded program ``program_id``; return the refusal cause (NONE if armed)."""
+        """
+        Arm the loaded program ``program_id``; return the refusal cause (NONE if armed).
+
+        Idempotent: a START of the trial already armed, running or logged (the host did
+        not get the answer to its first START) is answered NONE again and changes nothing.
+        """
         if boot_id != self.boot_id:
             return TransferCause.WRONG_BOOT
+        if self.started(program_id):
+            return TransferCause.NONE
         if not engaged:
             return TransferCause.NOT_ACTIVE
         if self.running is not None:
@@ -123,6 +130,13 @@ class FirmwareLoop:
         self._saturated = False
         self.loop.request_trial()
         return TransferCause.NONE
+
+    def started(self, program_id):
+        """Tell whether the trial of ``program_id`` is armed, running or logged."""
+        if self.running is not None:
+            return self.running.program_id == program_id
+        loaded = self.program is not None and self.program.program_id == program_id
+        return not loaded and self.log is not None and self.log.program_id == program_id
 
     def upload(self, program_id, boot_id):
         """Return ``(cause, log)``: the last trial's log if it is ``program_id``'s."""

@@ -395,7 +395,8 @@ class Control:
         lockstep valve runs the ticks still missing, then parks): answered HELD; SETTLE
         asks to be told once the supply pressure stayed within ``program_id`` Pa of its
         setpoint for ``ticks`` ms (a lockstep valve runs until then, then parks): answered
-        SETTLED, or UNSETTLED after :data:`SETTLE_LIMIT_S`.
+        SETTLED, or UNSETTLED after :data:`SETTLE_LIMIT_S`. START and SETTLE may be
+        repeated: a repeat is answered as the first and changes nothing.
     program_id : int
         Program named (START, UPLOAD); 0 for RUN and HOLD; the tolerance [Pa] of a
         SETTLE.

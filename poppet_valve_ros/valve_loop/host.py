@@ -352,22 +352,37 @@ class ValveLoopHost:
         """
         Start the loaded program ``program_id``.
 
+        A START or its answer lost on the way is sent again, up to ``retries`` times: the
+        valve answers a START of the trial it already armed, ran or logged as it answered
+        the first, and runs it once.
+
         Raises
         ------
         TransferRefused
             The valve refused (no such program, not engaged, busy, another boot).
+        ValveTimeoutError
+            No answer after the repeats.
 
         """
         self._statuses.clear()
         self._logs.clear()
         self._rx_failed = False
-        self._order(blocks.Kind.START, program_id)
-        status = self._wait(self._status((blocks.StatusCode.TRIAL_STARTED,
-                                          blocks.StatusCode.REFUSED), program_id),
-                            'answer to START %d' % program_id)
-        if status.code is not blocks.StatusCode.TRIAL_STARTED:
-            raise TransferRefused(status.cause, 'valve %d refused START %d: %s' % (
-                self.node_id, program_id, status.cause.name))
+        for attempt in range(1 + self.retries):
+            if attempt:
+                self.stats['start_retries'] += 1
+            self._order(blocks.Kind.START, program_id)
+            try:
+                status = self._wait(self._status((blocks.StatusCode.TRIAL_STARTED,
+                                                  blocks.StatusCode.REFUSED), program_id),
+                                    'answer to START %d' % program_id)
+            except ValveTimeoutError:
+                continue
+            if status.code is not blocks.StatusCode.TRIAL_STARTED:
+                raise TransferRefused(status.cause, 'valve %d refused START %d: %s' % (
+                    self.node_id, program_id, status.cause.name))
+            return
+        raise ValveTimeoutError('no answer to START %d from valve %d after %d attempts' % (
+            program_id, self.node_id, 1 + self.retries))
 
     def hold(self, ticks, timeout_s=None):
         """
@@ -409,7 +424,10 @@ class ValveLoopHost:
 
         A lockstep valve runs until then and parks, so the ticks a supply change takes are
         the valve's own, whatever the host's wall clock did. Returns the valve's time it
-        took [s] (at most 65.535).
+        took [s] (at most 65.535). Without an answer within ``timeout_s`` of the host (the
+        constructor's) the SETTLE is sent again, until ``timeout_s`` of this call: the
+        valve goes on with a SETTLE it is running and answers one it met (the supply
+        within the tolerance since) at once, so a lost order or answer costs no tick.
 
         Raises
         ------
@@ -424,11 +442,22 @@ class ValveLoopHost:
             raise ValueError('SETTLE takes a tolerance within [1, 65535] Pa and a time '
                              'within (0, 65.535] s, got %r Pa, %r s' % (tolerance_pa, time_s))
         self._statuses.clear()
-        self._order(blocks.Kind.SETTLE, tolerance, max(1, int(round(time_s * 1e3))))
-        status = self._wait(self._status((blocks.StatusCode.SETTLED,
-                                          blocks.StatusCode.UNSETTLED,
-                                          blocks.StatusCode.REFUSED)),
-                            'answer to SETTLE', timeout_s)
+        ms = max(1, int(round(time_s * 1e3)))
+        answer = self._status((blocks.StatusCode.SETTLED, blocks.StatusCode.UNSETTLED,
+                               blocks.StatusCode.REFUSED))
+        total_s = self.timeout_s if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + total_s
+        status = None
+        while status is None:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                raise ValveTimeoutError('no answer to SETTLE from valve %d within %.1f s'
+                                        % (self.node_id, total_s))
+            self._order(blocks.Kind.SETTLE, tolerance, ms)
+            try:
+                status = self._wait(answer, 'answer to SETTLE', min(left, self.timeout_s))
+            except ValveTimeoutError:
+                self.stats['settle_repeats'] += 1
         if status.code is blocks.StatusCode.REFUSED:
             raise TransferRefused(status.cause, 'valve %d refused SETTLE: %s' % (
                 self.node_id, status.cause.name))
