@@ -8,6 +8,9 @@
     convergence_tol: 0.03       # relative best-RMSE improvement under which a row converged
     patience: 4                 # trials over which convergence is judged
     rollback_margin: 0.5        # relative RMSE increase over the best that rolls a row back
+    grow_after: 2               # trials in a row at a pressure no row covers that add a
+                                # row there (extrapolated seed); 0 = the table never grows
+    max_rows: 12                # most rows the table grows to
     learning_gain: 1.0          # scale of L e in eq. (5), (0, 2); 1 = the paper's law
     q_cutoff_hz: 300.0          # Q of eq. (9) [Hz]
     current_limit: 2.0          # largest |feedforward| of a learned row [A]: the controller's

@@ -184,12 +184,65 @@ def offline_rows():
     """Return the table of the offline reproduction beside the paper [mm]."""
     results = _load('offline.json')
     rows = [[r['table'], f'{r["dp_init_mpa"]:.3f}', r['ff'], _case(r), _mm(r['rmse_mm']),
-             _mm(r['paper_rmse_mm'])] for r in results['rows']]
+             _mm(r['paper_rmse_mm'])] for r in results['rows'] if r['table'] != 'references']
     return _table(['Table', 'dP_init [MPa]', 'FF', 'case', 'here [mm]', 'paper [mm]'],
                   rows) + (
         f'\nSeed {results["seed"]}, {results["sample_rate_hz"]:.0f} Hz, '
         f'{results["iterations"]} ILC updates per table pressure, each row the mean of '
         f'{results["eval_trials"]} trials; this run took {results["elapsed_s"]:.1f} s.\n')
+
+
+def offline_references():
+    """Return the references the table never learned, offline: per reference and pressure."""
+    from poppet_valve_ros.experiment.any_reference import floor_at, reference_summary
+    results = _load('offline.json')
+    by = {}
+    for r in results['rows']:
+        if r['table'] == 'references':
+            by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = \
+                r['rmse_mm']
+    if not by:
+        raise GenerationError('doc/data/offline.json has no references rows (a run with '
+                              '--references none?)')
+    pressures = sorted({p for per in by.values() for p in per})
+    rows = []
+    for name, per in by.items():
+        cells = [name]
+        for p in pressures:
+            mode = per.get(p, {})
+            floor = floor_at(results['learning'], p)
+            general, none = mode.get('general'), mode.get('none')
+            cells.append('-' if general is None or none is None else
+                         f'{1e3 * none:.1f} / {1e3 * general:.1f} ({general / floor:.1f}x)')
+        rows.append(cells)
+    summary = reference_summary(results)
+    met = [s['reference'] for s in summary if s['worst_floor_ratio'] <= 2.0]
+    cut = [s['reference'] for s in summary if s['least_cut'] >= 0.7]
+    return (_table(['reference'] + [f'{p:.3f} MPa' for p in pressures], rows)
+            + f'\nEach cell: feedback alone / generalising feedforward [um] (its ratio to '
+            f'the floor). Within 2x the floor at every pressure: {len(met)} of {len(summary)}'
+            f' ({", ".join(met) or "none"}); at least 70 % below feedback alone at every '
+            f'pressure: {len(cut)} of {len(summary)}. Seed {results["seed"]}, each cell the '
+            f'mean of {results["eval_trials"]} trials.\n')
+
+
+def offline_growth():
+    """Return the trials beyond the table, offline: the clamped end row, then the new row."""
+    from poppet_valve_ros.experiment.any_reference import floor_at
+    results = _load('offline.json')
+    growth = results.get('growth')
+    if not growth:
+        raise GenerationError('doc/data/offline.json has no growth (a run without '
+                              '--grow-pressures?)')
+    rows = []
+    for key, entry in growth.items():
+        curve, at = entry['rmse_mm'], entry['grown_at_trial']
+        floor = floor_at(results['learning'], float(key))
+        rows.append([key, ' '.join(f'{v:.4f}' for v in curve),
+                     '-' if at is None else at + 1,
+                     f'{curve[-1] / floor:.2f}x the floor ({floor:.4f} mm)'])
+    return _table(['dP_init [MPa]', 'RMSE per trial [mm]', 'row added after trial',
+                   'last trial'], rows)
 
 
 def offline_learning():
@@ -333,6 +386,8 @@ GENERATORS = {
     'parameters-can_bridge': node_parameters('can_bridge'),
     'parameters-controller': node_parameters('controller'),
     'parameters-ilc': node_parameters('ilc'),
+    'offline-references': offline_references,
+    'offline-growth': offline_growth,
     'demo-rows': demo_rows,
     'demo-phases': demo_phases,
     'demo-learning': demo_learning,

@@ -254,3 +254,51 @@ def test_learner_freezes_a_converged_row():
 def test_learner_rejects_rate_mismatch():
     with pytest.raises(ValveConfigError, match='rate'):
         TableLearner(_table(), IlcUpdate(1_000.0))
+
+
+# -- table growth ---------------------------------------------------------------------------
+
+def test_repeated_trials_beyond_the_table_add_a_row_seeded_by_extrapolation():
+    table = _table().with_row(5, np.full(N, 0.1)).with_row(6, np.full(N, 0.2))
+    learner = TableLearner(table, IlcUpdate(FS), grow_after=2, max_rows=8)
+    first = learner.learn(_record(351e3))
+    assert first.action == 'out_of_table' and '1 of 2 trials there' in first.message
+    grown = learner.learn(_record(349e3))
+    print('\n' + grown.message)
+    assert grown.action == 'grown' and grown.row_index == 7
+    assert learner.table.pressures_pa[7] == pytest.approx(350e3)
+    np.testing.assert_allclose(learner.table.rows[7], 0.3)   # 0.2 + (0.2 - 0.1)
+    assert 'extrapolation of the rows at 250000 and 300000 Pa' in grown.message
+    # The next trial there is learned into the new row (from the feedforward it ran with).
+    nxt = learner.learn(_record(350e3, feedforward=np.full(N, 0.3)))
+    assert nxt.action == 'updated' and nxt.row_index == 7
+    assert not np.allclose(learner.table.rows[7], 0.3)
+    # The bound: a full table adds no row, and says so.
+    for dp in (500e3, 500e3, 500e3):
+        outcome = learner.learn(_record(dp))
+    assert outcome.action == 'out_of_table' and 'max_rows = 8' in outcome.message
+    assert len(learner.table.pressures_pa) == 8
+
+
+def test_growth_needs_trials_in_a_row_at_one_pressure_and_fills_wide_gaps():
+    table = LookupTable([0.0, 100e3, 300e3], np.zeros((3, N)), FS, current_limit=2.0)
+    learner = TableLearner(table, IlcUpdate(FS), grow_after=2)
+    # Alternating pressures never repeat: no row; a covered trial between breaks the count.
+    for dp in (200e3, 400e3, 200e3, 100e3, 200e3):
+        assert learner.learn(_record(dp)).action in ('out_of_table', 'updated')
+    assert len(learner.table.pressures_pa) == 3
+    outcome = learner.learn(_record(201e3))
+    assert outcome.action == 'grown' and outcome.row_index == 2
+    assert 'by eq. (6) between its neighbours' in outcome.message
+    assert learner.table.pressures_pa.tolist() == [0.0, 100e3, 200.5e3, 300e3]
+
+
+def test_growth_is_off_by_default_and_checked():
+    learner = TableLearner(_table(), IlcUpdate(FS))
+    for _ in range(5):
+        assert learner.learn(_record(400e3)).action == 'out_of_table'
+    assert len(learner.table.pressures_pa) == 7
+    with pytest.raises(ValveConfigError):
+        TableLearner(_table(), IlcUpdate(FS), grow_after=-1)
+    with pytest.raises(ValveConfigError):
+        TableLearner(_table(), IlcUpdate(FS), max_rows=0)

@@ -257,3 +257,34 @@ def test_from_dict_rejects_unknown_missing_and_inconsistent():
         LookupTable.from_dict({**good, 'rows': good['rows'][:-1]})
     with pytest.raises(ValveConfigError):
         LookupTable.from_dict([1, 2, 3])
+
+
+# -- growth: rows added beyond the ends or in a gap ---------------------------------------
+
+def _two_rows():
+    return LookupTable([0.25e6, 0.30e6], [[0.0, 0.2, -0.1], [0.1, 0.4, -0.3]], 16_000.0,
+                       current_limit=0.5)
+
+
+def test_extrapolate_is_the_line_through_the_end_rows_and_eq_6_inside():
+    t = _two_rows()
+    np.testing.assert_allclose(t.extrapolate(0.35e6), [0.2, 0.5, -0.5])   # 0.6, -0.5 clipped
+    np.testing.assert_allclose(t.extrapolate(0.20e6), [-0.1, 0.0, 0.1])
+    np.testing.assert_allclose(t.extrapolate(0.275e6), t.interpolate(0.275e6))
+    one = LookupTable([0.1e6], [[0.3, 0.1, 0.0]], 16_000.0)
+    np.testing.assert_allclose(one.extrapolate(0.4e6), [0.3, 0.1, 0.0])
+    with pytest.raises(ValveConfigError):
+        t.extrapolate(float('nan'))
+
+
+def test_with_pressure_inserts_a_seeded_row_in_order():
+    t = _two_rows()
+    grown = t.with_pressure(0.35e6).with_pressure(0.1e6)
+    assert grown.pressures_pa.tolist() == [0.1e6, 0.25e6, 0.30e6, 0.35e6]
+    np.testing.assert_allclose(grown.rows[3], t.extrapolate(0.35e6))
+    np.testing.assert_allclose(grown.rows[0], t.extrapolate(0.1e6))
+    np.testing.assert_allclose(grown.rows[1:3], t.rows)
+    assert t.pressures_pa.tolist() == [0.25e6, 0.30e6]     # the old table is unchanged
+    for bad in (0.25e6, -1.0, float('inf')):
+        with pytest.raises(ValveConfigError):
+            t.with_pressure(bad)

@@ -8,6 +8,7 @@ import sys
 import pytest
 
 ROW_KEYS = {'table', 'dp_init_mpa', 'ff', 'case', 'rmse_mm', 'paper_rmse_mm'}
+REFERENCE_KEYS = {'table', 'reference', 'dp_init_mpa', 'ff', 'rmse_mm'}
 
 
 def run_experiment(*args, timeout=300):
@@ -19,8 +20,12 @@ def run_experiment(*args, timeout=300):
 @pytest.mark.slow
 def test_offline_run_writes_results_report_and_figures(tmp_path):
     out = tmp_path / 'run'
+    refs = tmp_path / 'refs.yaml'
+    refs.write_text('- {name: ramp_6ms, type: ramp, start: 4.0e-5, end: 3.0e-4, '
+                    'ramp_time: 6.0e-3}\n')
     proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
-                          '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3')
+                          '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3',
+                          '--references', str(refs))
     print(proc.stderr[-600:])
     assert proc.returncode == 0, proc.stderr
     results = json.loads((out / 'results.json').read_text())
@@ -31,11 +36,23 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     tables = [r['table'] for r in results['rows']]
     assert tables.count('II') == 7 and tables.count('III') == 5 and tables.count('eval') == 3
     for row in results['rows']:
-        assert ROW_KEYS <= set(row)
+        assert (REFERENCE_KEYS if row['table'] == 'references' else ROW_KEYS) <= set(row)
         assert row['rmse_mm'] > 0.0
+    # The reference of the file at the 7 table pressures, 0.125 and 0.275 MPa, both ways.
+    refs = [(r['reference'], r['dp_init_mpa'], r['ff']) for r in results['rows']
+            if r['table'] == 'references']
+    assert len(refs) == len(set(refs)) == 9 * 2
+    assert {name for name, _, _ in refs} == {'ramp_6ms'}
+    assert {p for _, p, _ in refs} == {0.0, 0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3}
     report = (out / 'report.md').read_text()
     assert '0.0546' in report and 'Table III' in report and '## Targets' in report
-    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png'):
+    assert '| ramp_6ms | 0.275 |' in report and 'ramp_6ms (never learned)' in report
+    # Beyond the table (0.35 MPa by default): 8 trials, a row added after the second.
+    growth = results['growth']['0.350']
+    assert len(growth['rmse_mm']) == 8 and growth['grown_at_trial'] == 1
+    assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
+    assert '## Beyond the table' in report and 'grown table at 0.350 MPa' in report
+    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png', 'fig_references.png'):
         data = (out / name).read_bytes()
         assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000, name
     assert not [f for f in os.listdir(out) if f.startswith('.tmp-')]
@@ -47,6 +64,8 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     (['--offline', '--config', '/nonexistent/valve.yaml'], 'cannot read'),
     (['--offline', '--bogus'], 'unrecognized arguments'),
     (['--offline', '--loop', 'valve'], 'drop --offline'),
+    (['--offline', '--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
+    (['--references', 'none'], 'offline only'),
     (['--loop', 'both'], 'invalid choice'),
 ])
 def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):

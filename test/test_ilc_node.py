@@ -247,3 +247,40 @@ def test_ilc_learns_with_the_gains_of_a_retuned_controller(context):
     assert not np.allclose(after, stale)
     learned_first = IlcUpdate(2_000.0, PidGains()).update(first.feedforward, first.error)
     assert np.array_equal(before, learned_first)
+
+
+def test_repeated_trials_beyond_the_table_grow_it_push_and_save_it(context, tmp_path):
+    """Two trials at 0.35 MPa (the paper's table ends at 0.30): a row is added there."""
+    path = str(tmp_path / 'learned.yaml')
+    controller = Controller(context=context)
+    ilc = Ilc(context=context, parameter_overrides=_overrides({
+        'table_file': path, 'grow_after': 2, 'max_rows': 8}))
+    executor = SingleThreadedExecutor(context=context)
+    for node in (controller, ilc):
+        executor.add_node(node)
+
+    def learn(dp_pa):
+        n = len(ilc.outcomes)
+        ilc.trial_callback(_messages.pack_trial(_record(dp_pa)))
+        for _ in range(400):
+            if len(ilc.outcomes) > n and ilc.accepted == ilc.pushed:
+                break
+            executor.spin_once(timeout_sec=0.05)
+        return ilc.outcomes[-1]
+
+    try:
+        assert learn(351_000.0).action == 'out_of_table'
+        grown = learn(349_000.0)
+        print('\n' + grown.message)
+        assert grown.action == 'grown' and grown.row_index == 7
+        pressures = list(controller.get_parameter('table.pressures_pa').value)
+        assert len(pressures) == 8 and pressures[-1] == pytest.approx(350_000.0)
+        assert ilc.pushed == ilc.accepted >= 1
+        saved = read_table_file(path, '/controller')
+        assert saved.pressures_pa.tolist() == pressures
+        assert learn(350_000.0).action == 'updated' and ilc.outcomes[-1].row_index == 7
+        for _ in range(3):                 # the bound: 8 rows, no ninth
+            outcome = learn(500_000.0)
+        assert outcome.action == 'out_of_table' and 'max_rows = 8' in outcome.message
+    finally:
+        teardown_stack(executor, controller, ilc)

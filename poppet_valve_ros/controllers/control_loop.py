@@ -168,6 +168,26 @@ class ControlLoop:
             table.check_compatible(len(self.reference), self.sample_rate_hz)
         self._pending_table = table
 
+    def set_reference(self, reference):
+        """
+        Use ``reference`` from the next trial on.
+
+        A trial under way keeps its own; the hold and the settle after a trial go to the
+        new start (a trial starts only once the poppet held there, ``hold_tolerance``).
+
+        Raises
+        ------
+        ValveConfigError
+            A rate other than the loop's, or a next trial's table of another length.
+
+        """
+        if not math.isclose(reference.sample_rate_hz, self.sample_rate_hz, rel_tol=1e-9):
+            raise ValveConfigError(f'reference rate {reference.sample_rate_hz} Hz differs '
+                                   f'from the loop rate {self.sample_rate_hz} Hz')
+        if self._pending_table is not None:     # the table the next trial takes
+            self._pending_table.check_compatible(len(reference), self.sample_rate_hz)
+        self.reference = reference
+
     @property
     def table(self):
         """Return the table in use (a queued one replaces it at the next trial)."""

@@ -141,6 +141,48 @@ class LookupTable:
         w = (pressure_pa - p[k]) / (p[k + 1] - p[k])
         return (1.0 - w) * self.rows[k] + w * self.rows[k + 1]
 
+    def extrapolate(self, pressure_pa):
+        """
+        Return the row for ``pressure_pa`` [Pa], beyond the ends too, as a new array [A].
+
+        Eq. (6) inside; beyond an end the line through the two end rows (one row: that
+        row), clipped to the current limit.
+        """
+        if not math.isfinite(pressure_pa):
+            raise ValveConfigError(f'pressure must be finite, got {pressure_pa!r}')
+        p, rows = self.pressures_pa, self.rows
+        if len(p) == 1 or p[0] <= pressure_pa <= p[-1]:
+            return self.interpolate(min(max(pressure_pa, p[0]), p[-1]))
+        i, j = (-2, -1) if pressure_pa > p[-1] else (1, 0)
+        w = (pressure_pa - p[j]) / (p[j] - p[i])
+        row = rows[j] + w * (rows[j] - rows[i])
+        if self.current_limit is not None:
+            row = np.clip(row, -self.current_limit, self.current_limit)
+        return row
+
+    def with_pressure(self, pressure_pa):
+        """
+        Return a new table with a row added at ``pressure_pa`` [Pa].
+
+        The row is seeded by :meth:`extrapolate`.
+
+        Raises
+        ------
+        ValveConfigError
+            A pressure not finite, below 0 or already a row's.
+
+        """
+        if not (math.isfinite(pressure_pa) and pressure_pa >= 0.0):
+            raise ValveConfigError(f'a row pressure must be finite and >= 0 Pa, got '
+                                   f'{pressure_pa!r}')
+        if np.any(self.pressures_pa == pressure_pa):
+            raise ValveConfigError(f'the table has a row at {pressure_pa:.0f} Pa already')
+        k = int(np.searchsorted(self.pressures_pa, pressure_pa))
+        pressures = np.insert(self.pressures_pa, k, pressure_pa)
+        rows = np.insert(self.rows, k, self.extrapolate(pressure_pa), axis=0)
+        return LookupTable(pressures, rows, self.sample_rate_hz, self.current_limit,
+                           self.extrapolation)
+
     def with_row(self, index, row):
         """Return a new table with row ``index`` replaced by ``row`` [A] (validated)."""
         rows = self.rows.copy()

@@ -147,6 +147,19 @@ class PidController:
         self.integral = integral
         return raw
 
+    def transfer_function(self):
+        """
+        Return the linear controller ``C(z)`` (no limit) as ``(num, den)`` in powers of z^-1.
+
+        ``C(z) = kp + (ki T / 2) (1 + z^-1) / (1 - z^-1) + D(z)`` with the filtered
+        derivative ``D(z) = g (1 - z^-1) / (1 - a z^-1)`` of :meth:`update`.
+        """
+        ki, g, a = self._ki_half_t, self._d_gain, self._d_pole
+        den = np.convolve([1.0, -1.0], [1.0, -a])
+        num = (self.gains.kp * den + np.convolve([ki, ki], [1.0, -a])
+               + np.convolve([g, -g], [1.0, -1.0]))
+        return num, den
+
     def filter_error(self, error):
         """
         Apply the linear controller to a whole error sequence from rest, no limit.

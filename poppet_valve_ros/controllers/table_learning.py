@@ -10,6 +10,14 @@ A row stops learning once converged (its best RMSE improved by less than
 feedforward. A trial whose RMSE exceeds the row's best by more than
 ``rollback_margin`` rolls the row back to that best feedforward. Faulty trials are
 refused. None of this knows ROS; the ilc node and the offline experiment use it.
+
+The table grows where the valve is used (``grow_after`` > 0): once ``grow_after`` trials in
+a row landed within ``tolerance_pa`` of one pressure that no row covers (beyond the table's
+ends, where the end row is clamped, or in a gap wider than twice the tolerance), a row is
+added at their mean ``dP_init``, seeded by eq. (6) between its neighbours or by linear
+extrapolation of the two end rows beyond the table (clipped to the current limit), and is
+learned from the next trial on (the trials that asked for it ran with another feedforward,
+so none is learned into it). At most ``max_rows`` rows.
 """
 
 from dataclasses import dataclass, field
@@ -39,8 +47,8 @@ class LearnOutcome:
     ----------
     action : str
         ``'updated'``, ``'converged'`` (row frozen, not updated), ``'rolled_back'``,
-        ``'rejected'`` (faulty trial or an update beyond the current limit) or
-        ``'out_of_table'``.
+        ``'rejected'`` (faulty trial or an update beyond the current limit),
+        ``'out_of_table'`` or ``'grown'`` (a row was added: ``row_index``).
     row_index : int or None
         Row concerned.
     rmse_mm : float
@@ -74,11 +82,15 @@ class TableLearner:
         Trials over which that improvement is judged, >= 1.
     rollback_margin : float
         Relative RMSE increase over the best that triggers a roll-back, > 0.
+    grow_after : int
+        Trials in a row near one uncovered pressure that add a row there; 0: never.
+    max_rows : int
+        Largest number of rows the table grows to.
 
     """
 
     def __init__(self, table, ilc, tolerance_pa=12_500.0, convergence_tol=0.03, patience=4,
-                 rollback_margin=0.5):
+                 rollback_margin=0.5, grow_after=0, max_rows=12):
         if abs(ilc.sample_rate_hz - table.sample_rate_hz) > 1e-9 * table.sample_rate_hz:
             raise ValveConfigError(f'ILC rate {ilc.sample_rate_hz} Hz differs from the table '
                                    f'rate {table.sample_rate_hz} Hz')
@@ -90,13 +102,20 @@ class TableLearner:
             raise ValveConfigError(f'patience must be >= 1, got {patience!r}')
         if not rollback_margin > 0.0:
             raise ValveConfigError(f'rollback_margin must be > 0, got {rollback_margin!r}')
+        if int(grow_after) < 0 or int(max_rows) < 1:
+            raise ValveConfigError(f'grow_after must be >= 0 and max_rows >= 1, got '
+                                   f'{grow_after!r} and {max_rows!r}')
         self.table = table
         self.ilc = ilc
         self.tolerance_pa = float(tolerance_pa)
         self.convergence_tol = float(convergence_tol)
         self.patience = int(patience)
         self.rollback_margin = float(rollback_margin)
+        self.grow_after = int(grow_after)
+        self.max_rows = int(max_rows)
         self.rows = [RowState() for _ in table.pressures_pa]
+        #: dP_init [Pa] of the last trials in a row near one uncovered pressure.
+        self._uncovered = []
 
     def learn(self, record):
         """
@@ -114,9 +133,8 @@ class TableLearner:
                                 'trial saw a fault: ' + '; '.join(record.faults))
         idx = self.table.index_of(record.dp_init_pa, self.tolerance_pa)
         if idx is None:
-            return LearnOutcome('out_of_table', None, rmse,
-                                f'dP_init {record.dp_init_pa:.0f} Pa is farther than '
-                                f'{self.tolerance_pa:.0f} Pa from every row')
+            return self._out_of_table(record.dp_init_pa, rmse)
+        self._uncovered = []
         ff = np.asarray(record.feedforward, dtype=float)
         if ff.size != self.table.n_samples:
             return LearnOutcome('rejected', idx, rmse, f'trial has {ff.size} samples, the '
@@ -148,3 +166,35 @@ class TableLearner:
         self.table = self.table.with_row(idx, new_row)
         state.updates += 1
         return LearnOutcome('updated', idx, rmse, f'row {idx} updated')
+
+    def _out_of_table(self, dp_pa, rmse):
+        """Count a trial no row covers toward a new row there (``grow_after``)."""
+        reason = (f'dP_init {dp_pa:.0f} Pa is farther than {self.tolerance_pa:.0f} Pa from '
+                  'every row')
+        if not self.grow_after:
+            return LearnOutcome('out_of_table', None, rmse, reason)
+        if self._uncovered and abs(np.mean(self._uncovered) - dp_pa) > self.tolerance_pa:
+            self._uncovered = []         # another pressure: count again
+        self._uncovered.append(dp_pa)
+        if len(self.table.pressures_pa) >= self.max_rows:
+            return LearnOutcome('out_of_table', None, rmse, reason + f'; the table has '
+                                f'max_rows = {self.max_rows} rows: no row added')
+        if len(self._uncovered) < self.grow_after:
+            return LearnOutcome('out_of_table', None, rmse, reason + f' ({len(self._uncovered)}'
+                                f' of {self.grow_after} trials there before a row is added)')
+        pressure = float(np.mean(self._uncovered))
+        self._uncovered = []
+        old = self.table
+        self.table = old.with_pressure(pressure)
+        idx = self.table.index_of(pressure)
+        self.rows.insert(idx, RowState())
+        p = old.pressures_pa
+        if len(p) == 1:
+            how = 'with the only row'
+        elif p[0] < pressure < p[-1]:
+            how = 'by eq. (6) between its neighbours'
+        else:
+            ends = (p[-2], p[-1]) if pressure > p[-1] else (p[0], p[1])
+            how = 'by extrapolation of the rows at %.0f and %.0f Pa' % ends
+        return LearnOutcome('grown', idx, rmse, f'row {idx} added at {pressure:.0f} Pa, '
+                            f'seeded {how}; the table has {len(self.table.pressures_pa)} rows')

@@ -3,7 +3,10 @@ The ``experiment`` command: reproduce the paper's Tables II and III.
 
 ``experiment --offline --output DIR`` runs the offline reproduction (simulated valve
 and control loop in one process, no ROS, no CAN) and writes ``DIR/results.json``,
-``DIR/report.md`` and the figures. Without ``--offline`` it runs the same plan through
+``DIR/report.md`` and the figures; offline, the run then serves references the table never
+learned with the generalising feedforward (``--references FILE``, default a built-in set)
+and lets the table grow beyond its ends (``--grow-pressures``, default 0.35 MPa). Without
+``--offline`` it runs the same plan through
 the full ROS and CAN stack: emulator, CAN bus, can_bridge, controller and ilc,
 the ilc node learning the table; by default all in one process over python-can
 ``virtual`` (``--interface socketcan --channel vcan0``, or ``udp_multicast`` in a private
@@ -63,6 +66,15 @@ def build_parser():
     parser.add_argument('--no-offline', action='store_true',
                         help='through ROS: skip the offline run beside it')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    parser.add_argument('--references', default=None, metavar='FILE',
+                        help='offline: YAML list of references the table never learned '
+                        '({name, type: step|ramp|multi, ...}), each run at the table '
+                        'pressures and --eval-pressures with feedback alone and with the '
+                        'generalising feedforward (default: the built-in set; "none": skip)')
+    parser.add_argument('--grow-pressures', type=float, nargs='*', default=[0.35],
+                        metavar='MPA', help='offline: pressures beyond the table where, after '
+                        'the evaluation, 8 trials run and the table grows a row (default: '
+                        '%(default)s; none: give the option alone)')
     parser.add_argument('--loop', default='host', choices=('host', 'valve'),
                         help='through ROS: host = the controller closes the loop through '
                         'the bus every tick (default); valve = the valve runs eq. (8) and the '
@@ -101,15 +113,22 @@ def main(argv=None):
         print('experiment: --loop valve runs through ROS and CAN; drop --offline',
               file=sys.stderr)
         return 2
+    if not args.offline and args.references is not None:
+        print('experiment: --references runs offline only so far; add --offline',
+              file=sys.stderr)
+        return 2
     if not args.offline:
         from poppet_valve_ros.experiment.ros_main import main_ros
         return main_ros(args, argv)
+    from poppet_valve_ros.experiment.any_reference import BUILTIN_REFERENCES, load_references
     from poppet_valve_ros.experiment.figures import write_figures
     from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
     from poppet_valve_ros.experiment.report import render_markdown, write_json
     from poppet_valve_ros.valve_model.params import ValveParams
 
     try:
+        references = (BUILTIN_REFERENCES if args.references is None else ()
+                      if args.references == 'none' else tuple(load_references(args.references)))
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
         config = ExperimentConfig(iterations=8 if args.iterations is None else args.iterations,
                                   eval_trials=3 if args.eval_trials is None
@@ -117,6 +136,8 @@ def main(argv=None):
                                   eval_pressures_mpa=tuple(args.eval_pressures),
                                   seed=args.seed, params=params,
                                   sample_rate_hz=args.rate or 16_000.0,
+                                  references=references,
+                                  grow_pressures_mpa=tuple(args.grow_pressures),
                                   **table_pressures(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)

@@ -99,7 +99,49 @@ def write_figures(run, output_dir):
     axes[2].legend(fontsize=7)
     axes[2].grid(alpha=0.3)
     paths.append(_save(fig, output_dir, 'fig9.png'))
+    if run.get('reference_examples'):
+        paths.append(_reference_figure(plt, run, output_dir))
     return paths
+
+
+def _reference_figure(plt, run, output_dir):
+    """``fig_references.png``: RMSE over pressure per reference; traces at one pressure."""
+    rows = [r for r in run['results']['rows'] if r['table'] == 'references']
+    names = list(dict.fromkeys(r['reference'] for r in rows))
+    fig, axes = plt.subplots(2, 1, figsize=(7, 8))
+    for k, name in enumerate(names):
+        color = 'C%d' % (k % 10)
+        for ff, style in (('none', ':'), ('general', '-')):
+            sel = sorted((r['dp_init_mpa'], r['rmse_mm']) for r in rows
+                         if r['reference'] == name and r['ff'] == ff)
+            label = f'{name} ({"FB only" if ff == "none" else "general FF"})'
+            axes[0].plot([p for p, _ in sel], [v for _, v in sel], style, color=color,
+                         marker='o', ms=3, label=label)
+    axes[0].set_yscale('log')
+    axes[0].set_xlabel('dP_init [MPa]')
+    axes[0].set_ylabel('RMSE [mm]')
+    axes[0].set_title('References the table never learned: feedback only (dotted) and the '
+                      'generalising feedforward (solid)', fontsize=9)
+    axes[0].legend(fontsize=6, ncol=2)
+    axes[0].grid(alpha=0.3)
+    examples = run['reference_examples']
+    p_show = max(p for _, p, _ in examples) if 0.25 not in {p for _, p, _ in examples} \
+        else 0.25
+    for k, name in enumerate(names):
+        rec = examples.get((name, p_show, 'general'))
+        if rec is None:
+            continue
+        t = _t_ms(rec)
+        axes[1].plot(t, rec.reference * 1e3, 'k--', lw=0.8)
+        axes[1].plot(t, rec.position * 1e3, color='C%d' % (k % 10), lw=1,
+                     label=f'{name} ({rec.rmse_mm:.4f} mm)')
+    axes[1].set_xlabel('time [ms]')
+    axes[1].set_ylabel('poppet position [mm]')
+    axes[1].set_title(f'Generalising feedforward at {p_show:.3f} MPa (references dashed)',
+                      fontsize=9)
+    axes[1].legend(fontsize=7)
+    axes[1].grid(alpha=0.3)
+    return _save(fig, output_dir, 'fig_references.png')
 
 
 def _save(fig, output_dir, name):

@@ -64,6 +64,17 @@ class ExperimentConfig:
         Longest wait for the supply or a trial start [s] before giving up.
     paper_tables : bool
         Evaluate the conditions of Tables II and III (``False``: only the extra pressures).
+    references : tuple of dict
+        References the table never learned, run with feedback alone and with the
+        generalising feedforward (:mod:`~poppet_valve_ros.experiment.any_reference`); each
+        a ``name`` and the keys of :func:`~poppet_valve_ros.references.from_spec`.
+    grow_pressures_mpa : tuple of float
+        Pressures beyond the table (or in a gap) where, after the evaluation, the table
+        grows a row and learns it (:func:`grow_table`) [MPa].
+    grow_trials : int
+        Trials at each of them (the first ``grow_after`` ask for the row).
+    grow_after : int
+        Trials at an uncovered pressure that add a row there.
 
     """
 
@@ -79,6 +90,10 @@ class ExperimentConfig:
     max_wait: float = 20.0
     paper_tables: bool = True
     params: ValveParams = field(default_factory=ValveParams)
+    references: tuple = ()
+    grow_pressures_mpa: tuple = ()
+    grow_trials: int = 8
+    grow_after: int = 2
 
     def __post_init__(self):
         if self.iterations < 0 or self.eval_trials < 1:
@@ -90,6 +105,15 @@ class ExperimentConfig:
         for p in tuple(self.table_pressures_mpa) + tuple(self.eval_pressures_mpa):
             if not (math.isfinite(p) and 0.0 <= p <= 0.6):
                 raise ValveConfigError(f'pressures must be within [0, 0.6] MPa, got {p!r}')
+        if self.grow_trials < 1 or self.grow_after < 1 or self.grow_after > self.grow_trials:
+            raise ValveConfigError(f'grow_after must be within [1, grow_trials], got '
+                                   f'{self.grow_after} and {self.grow_trials}')
+        if any(not (math.isfinite(p) and 0.0 <= p <= 0.6) for p in self.grow_pressures_mpa):
+            raise ValveConfigError(f'grow pressures must be within [0, 0.6] MPa, got '
+                                   f'{self.grow_pressures_mpa!r}')
+        if self.references:
+            from poppet_valve_ros.experiment.any_reference import check_references
+            check_references(self.references, sample_rate_hz=self.sample_rate_hz)
 
 
 class OfflineBench:
@@ -116,6 +140,20 @@ class OfflineBench:
         self._m = self.valve.step(0.0)
         #: True mass flow through the valve during the last trial [kg/s].
         self.last_mass_flow = np.zeros(0)
+
+    def set_reference(self, reference):
+        """
+        Run the next trials on ``reference`` (without a table: a feedforward is given).
+
+        Parameters
+        ----------
+        reference : poppet_valve_ros.references.Reference
+            At the bench's rate.
+
+        """
+        self.loop.set_table(None)
+        self.loop.set_reference(reference)
+        self.reference = reference
 
     def _step(self):
         m = self._m
@@ -252,6 +290,34 @@ def learn_table(bench, config, progress=None, learning=None, curves=None, record
     return learning, curves, records
 
 
+def grow_table(bench, learning, config, progress=None, curves=None):
+    """
+    Run ``grow_trials`` trials at each of ``config.grow_pressures_mpa``, the table growing.
+
+    The table's learner adds a row at a pressure no row covers after ``grow_after`` trials
+    there (seeded by extrapolation of the end rows, :class:`TableLearner`) and learns it
+    from the next trial on. Returns ``curves``: ``'0.350' -> {'rmse_mm': [...],
+    'grown_at_trial': j or None}``.
+    """
+    curves = {} if curves is None else curves
+    learner = learning.learner
+    learner.grow_after = config.grow_after
+    learner.max_rows = max(learner.max_rows,
+                           len(learner.table.pressures_pa) + len(config.grow_pressures_mpa))
+    bench.set_reference(paper_reference(config.sample_rate_hz))
+    for p_mpa in config.grow_pressures_mpa:
+        bench.set_supply(p_mpa * MPA)
+        entry = curves[f'{p_mpa:.3f}'] = {'rmse_mm': [], 'grown_at_trial': None}
+        for j in range(config.grow_trials):
+            record, outcome = learning.trial(bench, learn=True)
+            entry['rmse_mm'].append(record.rmse_mm)
+            if outcome.action == 'grown':
+                entry['grown_at_trial'] = j
+            if progress:
+                progress(f'grow {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
+    return curves
+
+
 def feedforward_row(ff, table):
     """
     Return the fixed feedforward row [A] of an evaluated ``ff`` mode, or ``None``.
@@ -331,12 +397,25 @@ def run_offline(config=ExperimentConfig(), progress=None):
     -------
     dict
         ``results`` (the ``results.json`` content), plus ``table`` (LookupTable),
-        ``examples`` and ``learning_records`` for the figures.
+        ``examples`` and ``learning_records`` for the figures; with ``config.references``
+        also ``general`` (the fitted BasisFeedforward) and ``reference_examples``.
 
     """
     bench = OfflineBench(config)
     learning, curves, records = learn_table(bench, config, progress)
     rows, examples = evaluate(bench, learning.table, conditions_of(config), config, progress)
+    table = learning.table
+    growth = (grow_table(bench, learning, config, progress) if config.grow_pressures_mpa
+              else {})
+    general, reference_examples = None, {}
+    if config.references:
+        from poppet_valve_ros.experiment import any_reference
+        general = any_reference.fit_general(records, config)
+        any_reference.evaluate_references(bench, general, config.references, config,
+                                          progress, rows, reference_examples)
     results = results_dict(config, rows, curves)
-    return {'results': results, 'table': learning.table, 'examples': examples,
-            'learning_records': records}
+    if growth:
+        results['growth'] = growth
+    return {'results': results, 'table': table, 'examples': examples,
+            'learning_records': records, 'general': general,
+            'reference_examples': reference_examples}

@@ -12,6 +12,7 @@ import os
 import numpy as np
 
 from poppet_valve_ros.atomic_file import write_atomically
+from poppet_valve_ros.experiment.any_reference import floor_at, reference_summary
 from poppet_valve_ros.valve_model.params import parameter_table
 
 
@@ -84,6 +85,20 @@ def check_targets(results):
         floor = max(final[lower], final[upper])
         add(f'interpolated table at {p:.3f} MPa within 2x the neighbours\' floor',
             r['rmse_mm'] <= 2.0 * floor, f'{r["rmse_mm"]:.4f} mm against 2 x {floor:.4f} mm')
+    for key, entry in results.get('growth', {}).items():
+        curve, floor = entry['rmse_mm'], floor_at(learning, float(key))
+        if curve and floor:
+            add(f'grown table at {key} MPa within 1.5x the floor after <= {len(curve)} trials '
+                'there', curve[-1] <= 1.5 * floor,
+                f'{curve[-1]:.4f} mm against 1.5 x {floor:.4f} mm (first trial, the end row '
+                f'clamped: {curve[0]:.4f} mm)')
+    for ref in reference_summary(results):
+        add(f'{ref["reference"]} (never learned): generalising FF within 2x the floor at '
+            'every pressure', ref['worst_floor_ratio'] <= 2.0,
+            f'worst {ref["worst_floor_ratio"]:.2f}x at {ref["at_mpa"]:.3f} MPa')
+        add(f'{ref["reference"]} (never learned): generalising FF >= 70 % below feedback '
+            'alone at every pressure', ref['least_cut'] >= 0.7,
+            f'least {100 * ref["least_cut"]:.0f} % at {ref["cut_at_mpa"]:.3f} MPa')
     return out
 
 
@@ -119,6 +134,8 @@ def render_markdown(results, command, elapsed_s=None, figures=()):
                          f'{r["case"] if r["case"] is not None else ""} | '
                          f'{_fmt(r["rmse_mm"])} | {_fmt(r["paper_rmse_mm"])} |')
         lines.append('')
+    lines += _growth_lines(results)
+    lines += _reference_lines(results)
     lines += ['## Learning curves', '',
               '| dP_init [MPa] | RMSE per trial [mm] (first: feedback only) |', '|---|---|']
     for key, curve in learning.items():
@@ -134,6 +151,51 @@ def render_markdown(results, command, elapsed_s=None, figures=()):
         lines += ['', '## Figures', '']
         lines += [f'![{os.path.basename(f)}]({os.path.basename(f)})' for f in figures]
     return '\n'.join(lines) + '\n'
+
+
+def _growth_lines(results):
+    """Return the report's section on the table grown beyond its ends (none: no lines)."""
+    growth = results.get('growth')
+    if not growth:
+        return []
+    lines = ['## Beyond the table', '',
+             'Trials at a pressure no row covers, the table growing: the first trials run '
+             'with the end row (clamped), then a row is added there, seeded by '
+             'extrapolation of the two end rows, and learned.', '',
+             '| dP_init [MPa] | RMSE per trial [mm] | row added after trial |', '|---|---|---|']
+    for key, entry in growth.items():
+        at = entry['grown_at_trial']
+        lines.append(f'| {key} | ' + ' '.join(f'{v:.4f}' for v in entry['rmse_mm'])
+                     + f' | {"-" if at is None else at + 1} |')
+    return lines + ['']
+
+
+def _reference_lines(results):
+    """Return the report's section on references the table never learned (or no lines)."""
+    rows = [r for r in results['rows'] if r['table'] == 'references']
+    if not rows:
+        return []
+    by = {}
+    for r in rows:
+        by.setdefault((r['reference'], r['dp_init_mpa']), {})[r['ff']] = r['rmse_mm']
+    lines = ['## References the table never learned', '',
+             'Each run with no learning trial on it: feedback alone and the generalising '
+             'feedforward (basis functions of the reference, weights fitted per table '
+             'pressure from the table\'s own trials and interpolated by eq. (6); '
+             '`doc/general_feedforward.md`). Floor: the RMSE the table reached on the '
+             'paper\'s reference at that pressure (between two table pressures, the larger '
+             'of the two).', '',
+             '| reference | dP_init [MPa] | feedback only [mm] | general FF [mm] | '
+             'below FB | x floor |', '|---|---|---|---|---|---|']
+    for (name, p), mode in by.items():
+        none, general = mode.get('none'), mode.get('general')
+        floor = floor_at(results['learning'], p)
+        cut = (f'{100 * (1 - general / none):.0f} %' if none and general is not None
+               else '-')
+        ratio = f'{general / floor:.2f}' if floor and general is not None else '-'
+        lines.append(f'| {name} | {p:.3f} | {_fmt(none)} | {_fmt(general)} | {cut} | '
+                     f'{ratio} |')
+    return lines + ['']
 
 
 def learning_table_dict(table):

@@ -6,7 +6,10 @@ Each ``controller/trial`` record goes to
 of the trial's pressure):
 
 - a trial farther than ``tolerance_pa`` from every table pressure is ``out_of_table`` and
-  not learned from: it belongs to no row, the interpolation of eq. (6) serves it;
+  not learned from: it belongs to no row, the interpolation of eq. (6) serves it; once
+  ``grow_after`` trials in a row came near one such pressure (beyond the table's ends, or in
+  a gap), a row is added there, seeded by extrapolation of the end rows (eq. 6 in a gap),
+  and learned from the next trial on, up to ``max_rows`` rows (``grow_after`` 0: never);
 - a trial that saw a fault (lost sample, late command, disable...) is refused, and the
   log says why (the reasons travel in the record);
 - a converged row is frozen at its best feedforward and no longer updated;
@@ -63,6 +66,10 @@ PARAMETERS = ParameterSpec([
           'judged', range=(1, 1_000_000)),
     Param('rollback_margin', 'double', float(_LEARNER['rollback_margin']), 'relative RMSE '
           'increase over the best that rolls a row back', range=(1.0e-6, 1.0e3)),
+    Param('grow_after', 'int', 2, 'trials in a row near one pressure no row covers that add '
+          'a row there (seeded by extrapolation); 0: the table never grows', range=(0, 1000)),
+    Param('max_rows', 'int', int(_LEARNER['max_rows']), 'most rows the table grows to',
+          range=(1, 64)),
     Param('learning_gain', 'double', float(_ILC['learning_gain']), 'scale of L e in eq. (5), '
           'within (0, 2); 1 is the paper\'s law', range=(1.0e-6, 1.999)),
     Param('q_cutoff_hz', 'double', float(_ILC['q_cutoff_hz']), 'cut-off of the robustness '
@@ -208,7 +215,8 @@ class Ilc(Node):
                 v = self.values
                 table = self._initial_table(record.error.size, record.sample_rate_hz)
                 self.learner = TableLearner(table, law, v['tolerance_pa'], v['convergence_tol'],
-                                            v['patience'], v['rollback_margin'])
+                                            v['patience'], v['rollback_margin'],
+                                            v['grow_after'], v['max_rows'])
             elif self.learner.ilc is not law:
                 self.learner.ilc = law      # the controller was retuned: L of its new gains
                 self.get_logger().info(f'trial {record.trial_id}: learning filter L of the '
@@ -223,6 +231,9 @@ class Ilc(Node):
                 f'{outcome.rmse_mm:.4f} mm: {outcome.action}: {outcome.message}')
         if outcome.action == 'rejected':
             log.warn('refused ' + text)
+        elif outcome.action == 'grown':
+            log.warn(text + (f' (saved to {self.values["table_file"]})'
+                             if self.values['table_file'] else ''))
         elif outcome.action == 'rolled_back':
             log.warn(text)
         else:

@@ -88,6 +88,17 @@ class NominalPlant:
         b2 = k * ((1.0 - e) / p - T * e)
         return (b1, b2), (-(1.0 + e), e)
 
+    def transfer_function(self, sample_rate_hz):
+        """
+        Return ``z^-n G_zoh(z)`` with its dead time as ``(num, den)`` in powers of z^-1.
+
+        ``num = [0] * (n + 1) + [b1, b2]``, ``den = [1, a1, a2]`` of
+        :meth:`zoh_coefficients`, ``n`` = :meth:`delay_samples`.
+        """
+        (b1, b2), (a1, a2) = self.zoh_coefficients(sample_rate_hz)
+        n = self.delay_samples(sample_rate_hz)
+        return np.array([0.0] * (n + 1) + [b1, b2]), np.array([1.0, a1, a2])
+
     def discrete_response(self, omega, sample_rate_hz):
         """
         ZOH-discretised response with the dead time rounded to samples [m/A].

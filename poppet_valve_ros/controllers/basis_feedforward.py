@@ -1,0 +1,347 @@
+r"""
+A feedforward for any reference: functions of the reference, weighted per pressure.
+
+The table of eq. (6) holds one learned row per pressure for *one* reference. Here the
+feedforward of a trial is a combination of functions of its reference (basis-function
+ILC [1]_, [2]_),
+
+.. math::
+
+    f = \Psi(r)\,\theta(P),
+
+with one weight vector ``theta`` per table pressure, interpolated linearly over
+``dP_init`` as eq. (6) (``f`` is linear in ``theta``: interpolating the weights is
+interpolating the rows). The columns of ``Psi(r)`` are functions of the reference advanced
+by the dead time of eq. (7), each scaled to about 0.05 A for a paper-sized trial:
+
+- ``r''`` and ``r'``: the inverse of the nominal plant of eq. (7) (``M r'' + D r'``), with
+  free weights;
+- ``tanh(r' / v_f)``: Coulomb friction, smoothed;
+- ``max(r - y_k, 0)`` for knots ``y_k`` over the stroke, minus its value at the start: the
+  static force of the opening (flow force and jet thrust grow with the flow area, which
+  the flow characteristic shapes), piecewise linear in the opening;
+- first-order low passes, time constants ``T_i``, of ``r - r(0)``: the dynamic part, the
+  inlet pressure dropping and ringing while the flow rises (Fig. 3 (b)) as a linear line
+  and tank make it.
+
+Assumptions: (1) the air force along a trial is a causal, time-invariant function of the
+path of the reference (the poppet tracks it; the flow it opens drives a linear supply line);
+(2) each trial starts from a steady hold and supply, as eq. (6) assumes; (3) the weights
+change smoothly with pressure between two table rows. Where it fails: a reference that
+dwells where no training trial went (its knot weights stay near zero there); and openings
+where the air force grows with the opening faster than feedback holds (a negative
+stiffness: in the emulated valve about 0.15-0.25 mm, where the reference-specific ILC
+diverges as well).
+
+The weights minimise the tracking error a trial would have left with them,
+
+.. math::
+
+    \theta = \arg\min_\theta \|e + J (f - \Psi\theta)\|^2 + \lambda \|\theta\|^2,
+
+``J`` the lifted nominal process sensitivity ``G / (1 + C G)`` (eq. 7, 8 and 10; the
+inverse of the learning filter ``L``), ``f`` and ``e`` the trial's feedforward and error:
+from a converged trial of the table's ILC (no extra trial), or online from each trial with
+this feedforward, ``theta_{j+1} = theta_j + beta (theta_fit - theta_j)`` (``beta`` the
+learning gain; with ``lambda`` = 0 and ``beta`` = 1 this is the basis-function ILC update
+``theta_j + (A^T A)^{-1} A^T e_j``, ``A = J Psi``).
+
+References
+----------
+.. [1] J. van de Wijdeven, O. Bosgra, "Using basis functions in iterative learning
+   control: analysis and design theory", International Journal of Control 83(4), 2010.
+.. [2] J. Bolder, T. Oomen, S. Koekebakker, M. Steinbuch, "Using iterative learning
+   control with basis functions to compensate medium deformation in a wide-format inkjet
+   printer", Mechatronics 24(8), 2014.
+
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+from scipy.signal import fftconvolve, lfilter
+
+from poppet_valve_ros.controllers.pid import PidController, PidGains
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.valve_model.nominal import NominalPlant
+
+#: Knots of the static opening functions [m]: every 0.04 mm over 0-0.48 mm.
+DEFAULT_KNOTS_M = tuple(round(k * 0.04e-3, 12) for k in range(13))
+#: Time constants of the dynamic (pressure) functions [s].
+DEFAULT_TIME_CONSTANTS_S = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3, 32e-3, 64e-3)
+#: Velocity of the friction function's smoothing [m/s].
+DEFAULT_FRICTION_VELOCITY_M_S = 1.0e-3
+#: Column scale: this much current [A] ...
+_SCALE_A = 0.05
+#: ... per this much opening [m] (the paper reference's step); friction [A].
+_SCALE_M = 0.28e-3
+_FRICTION_A = 0.01
+#: Default regularisation ``lambda``, relative to the mean of ``diag(A^T A)``.
+DEFAULT_REGULARISATION = 1.0e-3
+
+
+class ReferenceBasis:
+    """
+    The basis functions ``Psi(r)`` of a reference (module docstring).
+
+    Parameters
+    ----------
+    sample_rate_hz : float
+        Rate of the references [Hz].
+    plant : NominalPlant
+        Nominal plant of eq. (7): its dead time advances the reference, ``M`` and ``D``
+        scale the inverse-plant columns.
+    knots_m : sequence of float
+        Knots of the static opening functions [m], increasing.
+    time_constants_s : sequence of float
+        Time constants of the dynamic functions [s], > 0.
+    friction_velocity_m_s : float
+        Smoothing velocity of the friction function [m/s], > 0.
+    dynamic_knots_m : sequence of float
+        Knots whose opening function gets the low passes (default: 0, the opening
+        ``r - r(0)`` itself for references above the seat).
+
+    """
+
+    def __init__(self, sample_rate_hz=16_000.0, plant=NominalPlant(),
+                 knots_m=DEFAULT_KNOTS_M, time_constants_s=DEFAULT_TIME_CONSTANTS_S,
+                 friction_velocity_m_s=DEFAULT_FRICTION_VELOCITY_M_S, dynamic_knots_m=(0.0,)):
+        if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
+            raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
+        knots = [float(k) for k in knots_m]
+        if any(not math.isfinite(k) for k in knots) or knots != sorted(set(knots)):
+            raise ValveConfigError(f'knots_m must be finite and increasing, got {knots_m!r}')
+        taus = [float(t) for t in time_constants_s]
+        if any(not (math.isfinite(t) and t > 0.0) for t in taus):
+            raise ValveConfigError(f'time constants must be > 0 s, got {time_constants_s!r}')
+        if not (math.isfinite(friction_velocity_m_s) and friction_velocity_m_s > 0.0):
+            raise ValveConfigError(f'friction_velocity_m_s must be > 0 m/s, got '
+                                   f'{friction_velocity_m_s!r}')
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.plant = plant
+        self.knots_m = tuple(knots)
+        self.time_constants_s = tuple(taus)
+        self.friction_velocity_m_s = float(friction_velocity_m_s)
+        self.dynamic_knots_m = tuple(float(k) for k in dynamic_knots_m)
+        if any(not math.isfinite(k) for k in self.dynamic_knots_m):
+            raise ValveConfigError(f'dynamic_knots_m must be finite, got {dynamic_knots_m!r}')
+        self.delay_samples = plant.delay_samples(sample_rate_hz)
+
+    @property
+    def names(self):
+        """Return the names of the columns, in order (str)."""
+        return (['acceleration', 'velocity', 'friction']
+                + ['opening_%.3fmm' % (k * 1e3) for k in self.knots_m]
+                + ['lag_%.1fms_%.3fmm' % (t * 1e3, k * 1e3) for k in self.dynamic_knots_m
+                   for t in self.time_constants_s])
+
+    @property
+    def size(self):
+        """Return the number of columns (int)."""
+        return 3 + len(self.knots_m) + len(self.dynamic_knots_m) * len(self.time_constants_s)
+
+    def matrix(self, positions):
+        """
+        Return ``Psi(r)``, shape ``(len(positions), size)`` [A per unit weight].
+
+        Raises
+        ------
+        ValveConfigError
+            For fewer than 3 samples or non-finite positions.
+
+        """
+        r = np.asarray(positions, dtype=float)
+        if r.ndim != 1 or r.size < 3 or not np.all(np.isfinite(r)):
+            raise ValveConfigError(f'a reference needs >= 3 finite samples, got {r.shape}')
+        fs, n = self.sample_rate_hz, min(self.delay_samples, r.size - 1)
+        r = np.concatenate([r[n:], np.full(n, r[-1])])   # advanced by the dead time
+        velocity = np.gradient(r) * fs
+        acceleration = np.gradient(velocity) * fs
+        columns = [acceleration * self.plant.mass / self.plant.force_constant,
+                   velocity * self.plant.damping / self.plant.force_constant,
+                   np.tanh(velocity / self.friction_velocity_m_s) * _FRICTION_A]
+        for knot in self.knots_m:
+            columns.append(self._opening(r, knot))
+        for knot in self.dynamic_knots_m:
+            opening = self._opening(r, knot)
+            for tau in self.time_constants_s:
+                a = math.exp(-1.0 / (fs * tau))
+                columns.append(lfilter([1.0 - a], [1.0, -a], opening))
+        return np.stack(columns, axis=1)
+
+    @staticmethod
+    def _opening(r, knot):
+        """``max(r - knot, 0)`` minus its start value, scaled [A per unit weight]."""
+        ramp = np.maximum(r - knot, 0.0)
+        return (ramp - ramp[0]) * (_SCALE_A / _SCALE_M)
+
+
+class ProcessSensitivity:
+    """
+    The lifted nominal process sensitivity ``J = G / (1 + C G)`` (eq. 7, 8).
+
+    The causal map from a feedforward ``f`` [A] to the position it moves the closed loop
+    by [m], from rest; ``L`` of eq. (10) is its inverse.
+
+    Parameters
+    ----------
+    sample_rate_hz : float
+        Rate [Hz].
+    gains : PidGains
+        Feedback of eq. (8).
+    plant : NominalPlant
+        Nominal plant of eq. (7) (ZOH, dead time in whole samples).
+
+    """
+
+    def __init__(self, sample_rate_hz=16_000.0, gains=PidGains(), plant=NominalPlant()):
+        b, a = plant.transfer_function(sample_rate_hz)
+        nc, dc = PidController(gains, sample_rate_hz, current_limit=1e9).transfer_function()
+        num = np.convolve(b, dc)
+        den = _poly_sum(np.convolve(a, dc), np.convolve(b, nc))
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.num, self.den = num / den[0], den / den[0]
+        self._impulse = np.zeros(0)
+
+    def impulse(self, n):
+        """Return the first ``n`` samples of the impulse response [m/A]."""
+        if self._impulse.size < n:
+            x = np.zeros(max(n, 2 * self._impulse.size))
+            x[0] = 1.0
+            self._impulse = lfilter(self.num, self.den, x)
+        return self._impulse[:n]
+
+    def apply(self, signal):
+        """Return ``J f`` for one signal, or for each column of a 2-D array [m]."""
+        f = np.asarray(signal, dtype=float)
+        h = self.impulse(f.shape[0])
+        if f.ndim == 1:
+            return fftconvolve(f, h)[:f.size]
+        return fftconvolve(f, h[:, None], axes=0)[:f.shape[0]]
+
+
+def _poly_sum(p, q):
+    out = np.zeros(max(p.size, q.size))
+    out[:p.size] += p
+    out[:q.size] += q
+    return out
+
+
+@dataclass(frozen=True)
+class BasisFeedforward:
+    """
+    Weights of :class:`ReferenceBasis` per pressure, interpolated by eq. (6).
+
+    Attributes
+    ----------
+    basis : ReferenceBasis
+        The functions.
+    pressures_pa : tuple of float
+        Pressures of the weight rows [Pa], increasing; outside them the end row is used.
+    weights : numpy.ndarray
+        Shape ``(len(pressures_pa), basis.size)``, dimensionless.
+    current_limit : float
+        The feedforward is clipped to ``[-current_limit, current_limit]`` [A].
+
+    """
+
+    basis: ReferenceBasis
+    pressures_pa: tuple
+    weights: np.ndarray
+    current_limit: float = 2.0
+
+    def __post_init__(self):
+        p = tuple(float(x) for x in self.pressures_pa)
+        w = np.array(self.weights, dtype=float)
+        if not p or any(not math.isfinite(x) for x in p) or list(p) != sorted(set(p)):
+            raise ValveConfigError(f'pressures must be finite and increasing, got {p!r}')
+        if w.shape != (len(p), self.basis.size) or not np.all(np.isfinite(w)):
+            raise ValveConfigError(f'weights must be finite, shape {(len(p), self.basis.size)},'
+                                   f' got {w.shape}')
+        if not (math.isfinite(self.current_limit) and self.current_limit > 0.0):
+            raise ValveConfigError(f'current_limit must be > 0 A, got {self.current_limit!r}')
+        w.setflags(write=False)
+        object.__setattr__(self, 'pressures_pa', p)
+        object.__setattr__(self, 'weights', w)
+
+    @classmethod
+    def zeros(cls, basis, pressures_pa, current_limit=2.0):
+        """Return weights of zero at ``pressures_pa`` [Pa]: feedback alone."""
+        return cls(basis, tuple(pressures_pa), np.zeros((len(pressures_pa), basis.size)),
+                   current_limit)
+
+    def weights_at(self, pressure_pa):
+        """Return the weights at ``pressure_pa`` [Pa], eq. (6) (end rows outside)."""
+        if not math.isfinite(pressure_pa):
+            raise ValveConfigError(f'pressure must be finite, got {pressure_pa!r}')
+        p, w = self.pressures_pa, self.weights
+        if pressure_pa <= p[0] or pressure_pa >= p[-1]:
+            return w[0 if pressure_pa <= p[0] else -1].copy()
+        k = int(np.searchsorted(p, pressure_pa)) - 1
+        s = (pressure_pa - p[k]) / (p[k + 1] - p[k])
+        return (1.0 - s) * w[k] + s * w[k + 1]
+
+    def row(self, positions, pressure_pa):
+        """Return the feedforward [A] of the reference ``positions`` [m] at ``pressure_pa``."""
+        f = self.basis.matrix(positions) @ self.weights_at(pressure_pa)
+        return np.clip(f, -self.current_limit, self.current_limit)
+
+    def with_weights(self, index, weights):
+        """Return a copy with row ``index`` replaced by ``weights``."""
+        w = np.array(self.weights)
+        w[index] = weights
+        return BasisFeedforward(self.basis, self.pressures_pa, w, self.current_limit)
+
+
+class BasisFit:
+    """
+    Weights from one trial: the least-squares problem of the module docstring.
+
+    Parameters
+    ----------
+    basis : ReferenceBasis
+        The functions.
+    sensitivity : ProcessSensitivity
+        ``J`` at the basis's rate.
+    regularisation : float
+        ``lambda`` relative to the mean of ``diag(A^T A)``, >= 0.
+
+    """
+
+    def __init__(self, basis, sensitivity, regularisation=DEFAULT_REGULARISATION):
+        if not (math.isfinite(regularisation) and regularisation >= 0.0):
+            raise ValveConfigError(f'regularisation must be >= 0, got {regularisation!r}')
+        self.basis, self.sensitivity = basis, sensitivity
+        self.regularisation = float(regularisation)
+
+    def weights(self, reference, feedforward, error):
+        """
+        Return the weights that would have left the least error in this trial.
+
+        Parameters
+        ----------
+        reference, feedforward, error : array_like
+            The trial's reference [m], feedforward [A] and error ``r - y`` [m].
+
+        Raises
+        ------
+        ValveConfigError
+            Different lengths or non-finite values.
+
+        """
+        r, f, e = (np.asarray(x, dtype=float) for x in (reference, feedforward, error))
+        if not (r.shape == f.shape == e.shape and r.ndim == 1):
+            raise ValveConfigError(f'reference, feedforward and error must be 1-D of equal '
+                                   f'length, got {r.shape}, {f.shape}, {e.shape}')
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(e))):
+            raise ValveConfigError('feedforward and error must be finite')
+        a = self.sensitivity.apply(self.basis.matrix(r))
+        target = self.sensitivity.apply(f) + e
+        # [A; sqrt(lambda) I] theta = [target; 0] in the least-squares sense: a column the
+        # reference never excites (a knot above it) gets weight 0, even with lambda = 0.
+        lam = self.regularisation * float(np.mean(np.sum(a * a, axis=0)))
+        m = a.shape[1]
+        stacked = np.concatenate([a, math.sqrt(lam) * np.eye(m)])
+        rhs = np.concatenate([target, np.zeros(m)])
+        return np.linalg.lstsq(stacked, rhs, rcond=None)[0]

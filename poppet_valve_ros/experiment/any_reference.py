@@ -1,0 +1,223 @@
+"""
+Feedforward for references the table never learned: fit, evaluation, reference files.
+
+After the table is learned on the paper's reference, the generalising feedforward of
+:mod:`poppet_valve_ros.controllers.basis_feedforward` is fitted at every table pressure from
+that pressure's best trial of the table's ILC: no extra trial. Every reference of a file
+(or the built-in set) is then run at every evaluated pressure with feedback alone
+(``ff: none``) and with the generalising feedforward (``ff: general``), with no learning
+trial on it: rows ``{"table": "references", "reference": NAME, "dp_init_mpa": P,
+"ff": ..., "rmse_mm": ...}`` of ``results.json``.
+
+A reference file is a YAML list; each entry a ``name`` and the keys of
+:func:`poppet_valve_ros.references.from_spec` (``type: step | ramp | multi | paper``), in
+SI units::
+
+    - {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, rise_time: 4.0e-3}
+    - {name: ramp_10ms, type: ramp, start: 4.0e-5, end: 3.2e-4, ramp_time: 0.01}
+"""
+
+import numpy as np
+
+from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
+from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
+from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.references import from_spec
+from poppet_valve_ros.valve_model.nominal import NominalPlant
+
+MPA = 1.0e6
+
+#: The built-in references, none used in training: another end position (below and above
+#: the paper's 0.32 mm), half and double the rise time, a ramp and a two-step profile.
+BUILTIN_REFERENCES = (
+    {'name': 'end_0.28mm', 'type': 'step', 'start': 4.0e-5, 'end': 2.8e-4,
+     'rise_time': 4.0e-3},
+    {'name': 'end_0.36mm', 'type': 'step', 'start': 4.0e-5, 'end': 3.6e-4,
+     'rise_time': 4.0e-3},
+    {'name': 'rise_2ms', 'type': 'step', 'start': 4.0e-5, 'end': 3.2e-4, 'rise_time': 2.0e-3},
+    {'name': 'rise_8ms', 'type': 'step', 'start': 4.0e-5, 'end': 3.2e-4, 'rise_time': 8.0e-3},
+    {'name': 'ramp_10ms', 'type': 'ramp', 'start': 4.0e-5, 'end': 3.2e-4, 'ramp_time': 0.01},
+    {'name': 'two_step', 'type': 'multi', 'levels': [4.0e-5, 2.8e-4, 3.6e-4],
+     'times': [0.02, 0.1], 'rise_time': 4.0e-3, 'duration': 0.2},
+)
+
+
+def load_references(path):
+    """
+    Read a reference file: a YAML list of ``{name, type, ...}`` mappings.
+
+    Returns
+    -------
+    list of dict
+        The entries, checked (each builds a reference; names unique).
+
+    Raises
+    ------
+    ValveConfigError
+        Unreadable YAML, not a list, an entry without a name, a duplicate name, or an
+        entry :func:`~poppet_valve_ros.references.from_spec` refuses (with its index).
+
+    """
+    import yaml
+
+    try:
+        with open(path, encoding='utf-8') as stream:
+            data = yaml.safe_load(stream)
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValveConfigError(f'cannot read reference file {path}: {exc}') from exc
+    if not isinstance(data, list) or not data:
+        raise ValveConfigError(f'reference file {path} must hold a non-empty YAML list, '
+                               f'got {type(data).__name__}')
+    check_references(data, source=str(path))
+    return data
+
+
+def check_references(specs, source='references', sample_rate_hz=16_000.0):
+    """Raise :class:`ValveConfigError` unless every spec builds, with a unique name."""
+    names = set()
+    for k, spec in enumerate(specs):
+        if not isinstance(spec, dict) or not isinstance(spec.get('name'), str) \
+                or not spec['name']:
+            raise ValveConfigError(f'{source}: entry {k} needs a mapping with a name, got '
+                                   f'{spec!r}')
+        if spec['name'] in names:
+            raise ValveConfigError(f'{source}: entry {k}: name {spec["name"]!r} is used twice')
+        names.add(spec['name'])
+        try:
+            build_reference(spec, sample_rate_hz)
+        except ValveConfigError as exc:
+            raise ValveConfigError(f'{source}: entry {k} ({spec["name"]}): {exc}') from exc
+
+
+def build_reference(spec, sample_rate_hz):
+    """Return the reference of one entry (its ``name`` kept) at ``sample_rate_hz`` [Hz]."""
+    spec = dict(spec)
+    name = spec.pop('name')
+    ref = from_spec(spec, sample_rate_hz)
+    return type(ref)(name, ref.positions, ref.sample_rate_hz)
+
+
+def fit_general(records, config, basis=None):
+    """
+    Fit the generalising feedforward at every table pressure from the table's trials.
+
+    Parameters
+    ----------
+    records : dict
+        ``'0.250' -> [TrialRecord, ...]`` of :func:`~poppet_valve_ros.experiment.offline.
+        learn_table`; the valid trial of least RMSE at each pressure is used.
+    config : ExperimentConfig
+        Rate, current limit.
+    basis : ReferenceBasis, optional
+        The functions (default: :class:`ReferenceBasis` at the run's rate).
+
+    Raises
+    ------
+    ValveConfigError
+        No valid trial at some pressure.
+
+    """
+    rate = config.sample_rate_hz
+    basis = basis if basis is not None else ReferenceBasis(rate, NominalPlant())
+    fit = BasisFit(basis, ProcessSensitivity(rate, PidGains(), basis.plant))
+    pressures, weights = [], []
+    for key, trials in sorted(records.items(), key=lambda item: float(item[0])):
+        valid = [r for r in trials if r.is_valid]
+        if not valid:
+            raise ValveConfigError(f'no valid trial at {key} MPa to fit the feedforward')
+        best = min(valid, key=lambda r: r.rmse_mm)
+        pressures.append(float(key) * MPA)
+        weights.append(fit.weights(best.reference, best.feedforward, best.error))
+    return BasisFeedforward(basis, tuple(pressures), np.array(weights),
+                            config.params.poppet.current_limit)
+
+
+def evaluation_pressures(config):
+    """Return the pressures the references are run at [MPa]: table, extra, 0.275."""
+    extra = tuple(config.eval_pressures_mpa) + ((0.275,) if config.paper_tables else ())
+    return tuple(sorted(set(config.table_pressures_mpa) | set(extra), reverse=True))
+
+
+def evaluate_references(bench, general, specs, config, progress=None, rows=None,
+                        examples=None):
+    """
+    Run every reference at every evaluated pressure, feedback alone and ``general``.
+
+    Returns the rows (filled into ``rows`` when given, as they finish) and example
+    records ``(reference name, p_mpa, ff) -> TrialRecord`` in ``examples``.
+    """
+    rows = [] if rows is None else rows
+    examples = {} if examples is None else examples
+    references = [build_reference(spec, config.sample_rate_hz) for spec in specs]
+    for p_mpa in evaluation_pressures(config):
+        bench.set_supply(p_mpa * MPA)
+        for ref in references:
+            bench.set_reference(ref)
+            positions = ref.positions
+            for ff, feedforward in (('none', np.zeros(len(ref))),
+                                    ('general', lambda dp: general.row(positions, dp))):
+                records = [bench.run_trial(feedforward=feedforward)
+                           for _ in range(config.eval_trials)]
+                rmses = [r.rmse_mm for r in records]
+                examples[(ref.name, p_mpa, ff)] = records[-1]
+                rows.append({'table': 'references', 'reference': ref.name,
+                             'dp_init_mpa': p_mpa, 'ff': ff,
+                             'rmse_mm': float(np.mean(rmses)),
+                             'rmse_trials_mm': [float(x) for x in rmses]})
+                if progress:
+                    progress(f'ref {ref.name} {p_mpa:.3f} MPa {ff}', 0, rows[-1]['rmse_mm'],
+                             None)
+    return rows, examples
+
+
+def floor_at(curves, p_mpa):
+    """
+    Return the learned floor at ``p_mpa`` [mm]: the paper reference's table there.
+
+    The last RMSE of the learning curve at a table pressure; between two, the larger of
+    the neighbours'; outside the table, the end's. None without curves.
+    """
+    finals = {float(k): v[-1] for k, v in curves.items() if v}
+    if not finals:
+        return None
+    ps = sorted(finals)
+    lower = max((q for q in ps if q <= p_mpa + 1e-9), default=ps[0])
+    upper = min((q for q in ps if q >= p_mpa - 1e-9), default=ps[-1])
+    return max(finals[lower], finals[upper])
+
+
+def reference_summary(results):
+    """
+    Return, per reference, its worst ratio to the floor and its least cut below feedback.
+
+    Returns
+    -------
+    list of dict
+        ``{'reference', 'worst_floor_ratio', 'at_mpa', 'least_cut', 'cut_at_mpa'}`` in the
+        order of the rows.
+
+    """
+    rows = [r for r in results['rows'] if r['table'] == 'references']
+    by = {}
+    for r in rows:
+        by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = \
+            r['rmse_mm']
+    out = []
+    for name, per_p in by.items():
+        ratios, cuts = {}, {}
+        for p, mode in per_p.items():
+            floor = floor_at(results['learning'], p)
+            if 'general' in mode and floor:
+                ratios[p] = mode['general'] / floor
+            if 'general' in mode and mode.get('none'):
+                cuts[p] = 1.0 - mode['general'] / mode['none']
+        if not ratios or not cuts:
+            continue
+        worst = max(ratios, key=ratios.get)
+        least = min(cuts, key=cuts.get)
+        out.append({'reference': name, 'worst_floor_ratio': ratios[worst], 'at_mpa': worst,
+                    'least_cut': cuts[least], 'cut_at_mpa': least})
+    return out

@@ -1,0 +1,106 @@
+"""References the table never learned: reference files, the fit from the table's trials."""
+
+import numpy as np
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.experiment import any_reference
+from poppet_valve_ros.experiment.offline import ExperimentConfig
+from poppet_valve_ros.experiment.offline import learn_table
+from poppet_valve_ros.experiment.offline import OfflineBench
+from poppet_valve_ros.experiment.report import check_targets, render_markdown
+import pytest
+
+GOOD = '''\
+- {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, rise_time: 4.0e-3}
+- name: two_step
+  type: multi
+  levels: [4.0e-5, 2.8e-4, 3.6e-4]
+  times: [0.02, 0.1]
+  rise_time: 4.0e-3
+  duration: 0.2
+'''
+
+
+def test_a_reference_file_is_read_and_each_entry_builds(tmp_path):
+    path = tmp_path / 'refs.yaml'
+    path.write_text(GOOD)
+    specs = any_reference.load_references(str(path))
+    assert [s['name'] for s in specs] == ['end_0.36mm', 'two_step']
+    ref = any_reference.build_reference(specs[1], 16_000.0)
+    assert ref.name == 'two_step' and len(ref) == 3200
+    assert ref.positions[-1] == pytest.approx(3.6e-4)
+    any_reference.check_references(any_reference.BUILTIN_REFERENCES)
+
+
+@pytest.mark.parametrize('text, message', [
+    ('{name: a, type: step}', 'must hold a non-empty YAML list'),
+    ('[]', 'must hold a non-empty YAML list'),
+    ('- {type: step, start: 0.0, end: 1.0e-4, rise_time: 1.0e-3}', 'entry 0 needs'),
+    ('- {name: a, type: ramp, start: 0.0, end: 1.0e-4, ramp_time: 1.0e-2}\n'
+     '- {name: a, type: ramp, start: 0.0, end: 2.0e-4, ramp_time: 1.0e-2}',
+     "entry 1: name 'a' is used twice"),
+    ('- {name: a, type: spiral}', "entry 0 (a): unknown reference type 'spiral'"),
+    ('- {name: a, type: step, start: 0.0, end: 1.0e-4, rise: 1.0e-3}',
+     'entry 0 (a): unknown or missing keys'),
+    ('- {name: a, type: step, start: 0.0, end: 1.0e-4, rise_time: -1.0}',
+     'entry 0 (a): rise_time must be'),
+    ('- [unclosed', 'cannot read reference file'),
+])
+def test_a_broken_reference_file_is_refused_with_its_entry(tmp_path, text, message):
+    path = tmp_path / 'refs.yaml'
+    path.write_text(text)
+    with pytest.raises(ValveConfigError) as info:
+        any_reference.load_references(str(path))
+    assert message in str(info.value)
+
+
+def test_a_missing_file_is_refused():
+    with pytest.raises(ValveConfigError, match='cannot read reference file'):
+        any_reference.load_references('/nonexistent/refs.yaml')
+
+
+def test_the_fit_from_the_tables_trials_serves_a_reference_it_never_saw():
+    """0 MPa (no supply to settle: fast): table learned on the paper's reference only."""
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=3, eval_trials=1,
+                              seed=3, paper_tables=False,
+                              references=(any_reference.BUILTIN_REFERENCES[1],))
+    bench = OfflineBench(config)
+    _, curves, records = learn_table(bench, config)
+    general = any_reference.fit_general(records, config)
+    assert general.pressures_pa == (0.0,)
+    rows, examples = any_reference.evaluate_references(bench, general, config.references,
+                                                       config)
+    by = {r['ff']: r for r in rows}
+    print(f'\nend_0.36mm at 0 MPa: feedback {by["none"]["rmse_mm"]:.4f} mm, general '
+          f'{by["general"]["rmse_mm"]:.4f} mm; the paper reference learned to '
+          f'{curves["0.000"][-1]:.4f} mm')
+    assert set(by) == {'none', 'general'}
+    for row in rows:
+        assert row['table'] == 'references' and row['reference'] == 'end_0.36mm'
+        assert row['dp_init_mpa'] == 0.0 and row['rmse_mm'] > 0.0
+    assert by['general']['rmse_mm'] < 0.3 * by['none']['rmse_mm']
+    assert examples[('end_0.36mm', 0.0, 'general')].reference[-1] == pytest.approx(3.6e-4)
+    results = {'rows': rows, 'learning': curves}
+    targets = {name: ok for name, ok, _ in check_targets(results)}
+    assert 'end_0.36mm (never learned): generalising FF >= 70 % below feedback alone at ' \
+        'every pressure' in targets
+    text = render_markdown(dict(results, sample_rate_hz=16_000.0, seed=3, iterations=3,
+                                eval_trials=1), 'experiment --offline')
+    assert '## References the table never learned' in text and '| end_0.36mm | 0.000 |' in text
+
+
+def test_without_a_valid_trial_there_is_nothing_to_fit():
+    config = ExperimentConfig(table_pressures_mpa=(0.0,))
+
+    class Broken:
+        is_valid = False
+    with pytest.raises(ValveConfigError, match='no valid trial at 0.000 MPa'):
+        any_reference.fit_general({'0.000': [Broken()]}, config)
+
+
+def test_the_floor_is_the_tables_own_and_the_larger_neighbour_between():
+    curves = {'0.250': [0.06, 0.004], '0.300': [0.08, 0.003]}
+    assert any_reference.floor_at(curves, 0.25) == 0.004
+    assert any_reference.floor_at(curves, 0.275) == 0.004
+    assert any_reference.floor_at(curves, 0.35) == 0.003
+    assert any_reference.floor_at({}, 0.25) is None
+    assert np.isclose(any_reference.floor_at(curves, 0.3), 0.003)

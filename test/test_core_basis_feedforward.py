@@ -1,0 +1,161 @@
+"""The generalising feedforward: its basis, the lifted sensitivity, the fit, the weights."""
+
+import numpy as np
+from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
+from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
+from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.controllers.control_loop import ControlLoop
+from poppet_valve_ros.controllers.lookup_table import LookupTable
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.metrics import rmse_mm
+from poppet_valve_ros.references import paper_reference, ramp, smooth_step
+import pytest
+from test_core_ilc import NominalLoop
+
+FS = 16_000.0
+REF = paper_reference(FS)
+
+
+def _smooth_noise(seed, n):
+    rng = np.random.default_rng(seed)
+    return np.convolve(rng.normal(size=n), np.ones(40) / 40, mode='same') * 0.05
+
+
+def test_sensitivity_is_the_nominal_loops_response_to_a_feedforward():
+    """``J f`` is what a feedforward moves the nominal closed loop (built apart) by."""
+    zero = np.zeros(len(REF))
+    loop = NominalLoop(zero, zero)
+    f = _smooth_noise(1, len(REF))
+    f[0] = 0.0                                   # that loop computes no command at tick 0
+    moved = -loop.trial(f)                       # r = 0: the error is -y
+    predicted = ProcessSensitivity(FS).apply(f)
+    print(f'\nJ f against the loop: largest difference {np.max(np.abs(moved - predicted)):.2e}'
+          f' m of {np.max(np.abs(moved)):.2e} m')
+    np.testing.assert_allclose(predicted, moved, rtol=0, atol=1e-9 * np.max(np.abs(moved)))
+    both = ProcessSensitivity(FS).apply(np.stack([f, 2 * f], axis=1))
+    np.testing.assert_allclose(both[:, 1], 2 * predicted, atol=1e-15)
+
+
+def test_basis_columns_names_and_the_dead_time_advance():
+    basis = ReferenceBasis(FS)
+    psi = basis.matrix(REF.positions)
+    assert psi.shape == (len(REF), basis.size) == (len(REF), len(basis.names))
+    # The acceleration column peaks the dead time (14 samples) before the reference's.
+    accel = np.gradient(np.gradient(REF.positions))
+    assert np.argmax(psi[:, 0]) == np.argmax(accel) - basis.delay_samples
+    # An opening function is zero until the reference passes its knot, and 0 at the start.
+    k = basis.names.index('opening_0.200mm')
+    below = REF.positions[basis.delay_samples:] < 0.2e-3
+    assert np.all(psi[:-basis.delay_samples][below, k] == 0.0) and psi[0, k] == 0.0
+    assert np.max(psi[:, k]) > 0.0
+    # Every column is 0 at the start (the hold), so the feedforward starts at 0 A.
+    assert np.all(psi[0] == 0.0)
+
+
+@pytest.mark.parametrize('kwargs', [
+    {'knots_m': (0.0, 0.1e-3, 0.05e-3)}, {'knots_m': (0.0, float('nan'))},
+    {'time_constants_s': (1e-3, 0.0)}, {'friction_velocity_m_s': 0.0},
+    {'sample_rate_hz': -1.0}, {'dynamic_knots_m': (float('inf'),)}])
+def test_basis_rejects_bad_settings(kwargs):
+    with pytest.raises(ValveConfigError):
+        ReferenceBasis(**kwargs)
+
+
+@pytest.mark.parametrize('positions', [[0.0, 1e-4], [0.0, float('nan'), 1e-4, 1e-4],
+                                       np.zeros((3, 3))])
+def test_basis_rejects_bad_references(positions):
+    with pytest.raises(ValveConfigError):
+        ReferenceBasis(FS).matrix(positions)
+
+
+def test_the_fit_recovers_a_feedforward_of_the_basis_on_the_nominal_loop():
+    """An input disturbance in the span of the basis: the fitted weights cancel it."""
+    basis = ReferenceBasis(FS)
+    truth = np.random.default_rng(2).normal(size=basis.size)
+    needed = basis.matrix(REF.positions) @ truth       # what the feedforward must supply
+    zero = np.zeros(len(REF))
+    loop = NominalLoop(zero, -needed)
+    fit = BasisFit(basis, ProcessSensitivity(FS), regularisation=0.0)
+    e0 = loop.trial(zero)
+    weights = fit.weights(REF.positions, zero, e0)
+    after = loop.trial(basis.matrix(REF.positions) @ weights)
+    print(f'\nfeedback alone {rmse_mm(e0):.5f} mm, fitted weights {rmse_mm(after):.2e} mm; '
+          f'largest weight error {np.max(np.abs(weights - truth)):.2e}')
+    assert rmse_mm(after) < 1e-6 * rmse_mm(e0)
+    # From a trial with a feedforward already (the table's), the same weights.
+    f1 = 0.5 * needed
+    again = fit.weights(REF.positions, f1, loop.trial(f1))
+    np.testing.assert_allclose(basis.matrix(REF.positions) @ again, needed,
+                               atol=1e-6 * np.max(np.abs(needed)))
+
+
+def test_the_fit_rejects_bad_trials():
+    fit = BasisFit(ReferenceBasis(FS), ProcessSensitivity(FS))
+    n = len(REF)
+    with pytest.raises(ValveConfigError):
+        fit.weights(REF.positions, np.zeros(n - 1), np.zeros(n))
+    with pytest.raises(ValveConfigError):
+        fit.weights(REF.positions, np.full(n, np.nan), np.zeros(n))
+    with pytest.raises(ValveConfigError):
+        BasisFit(ReferenceBasis(FS), ProcessSensitivity(FS), regularisation=-1.0)
+
+
+def _general():
+    basis = ReferenceBasis(FS)
+    weights = np.zeros((3, basis.size))
+    weights[:, 0] = [1.0, 2.0, 4.0]             # the acceleration weight per pressure
+    return BasisFeedforward(basis, (0.1e6, 0.2e6, 0.3e6), weights, current_limit=2.0)
+
+
+def test_weights_are_interpolated_over_pressure_by_eq_6():
+    general = _general()
+    assert general.weights_at(0.15e6)[0] == pytest.approx(1.5)
+    assert general.weights_at(0.275e6)[0] == pytest.approx(3.5)
+    assert general.weights_at(0.0)[0] == 1.0 and general.weights_at(0.5e6)[0] == 4.0
+    psi = general.basis.matrix(REF.positions)
+    np.testing.assert_allclose(general.row(REF.positions, 0.15e6), 1.5 * psi[:, 0])
+    changed = general.with_weights(1, np.zeros(general.basis.size))
+    assert changed.weights_at(0.2e6)[0] == 0.0 and general.weights_at(0.2e6)[0] == 2.0
+
+
+def test_the_row_is_clipped_at_the_current_limit():
+    general = _general()
+    fast = smooth_step(4e-5, 4e-4, 2e-4, sample_rate_hz=FS)     # 0.2 ms: a huge r''
+    row = general.row(fast.positions, 0.3e6)
+    assert np.max(np.abs(row)) == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize('pressures, shape', [((0.2e6, 0.1e6), (2, 24)),
+                                              ((0.1e6, 0.1e6), (2, 24)),
+                                              ((0.1e6,), (1, 5)), ((), (0, 24))])
+def test_weights_reject_bad_tables(pressures, shape):
+    basis = ReferenceBasis(FS)
+    assert basis.size == 24
+    with pytest.raises(ValveConfigError):
+        BasisFeedforward(basis, pressures, np.zeros(shape))
+    with pytest.raises(ValveConfigError):
+        BasisFeedforward(basis, (0.1e6,), np.full((1, 24), np.nan))
+    with pytest.raises(ValveConfigError):
+        _general().weights_at(float('nan'))
+
+
+def test_the_loop_takes_a_new_reference_from_the_next_trial():
+    loop = ControlLoop(REF, dither_amplitude=0.0)
+    loop.enable()
+    other = ramp(REF.start, 2.0e-4, 0.01, sample_rate_hz=FS)
+    with pytest.raises(ValveConfigError):          # another rate
+        loop.set_reference(ramp(REF.start, 2.0e-4, 0.01, sample_rate_hz=8_000.0))
+    short = LookupTable([0.0], np.zeros((1, 100)), FS)
+    loop.set_table(LookupTable([0.0], np.zeros((1, len(REF))), FS))
+    loop.set_reference(other)                       # same length: the table still fits
+    with pytest.raises(ValveConfigError):
+        loop.set_table(short)
+    loop.request_trial()
+    y = REF.start
+    while not loop.completed:
+        loop.step(y, 101_325.0)
+        if loop.trial_sample > 0:
+            y = loop.last_reference_m                # a perfect poppet
+    record = loop.pop_completed()[0]
+    np.testing.assert_array_equal(record.reference, other.positions)
