@@ -13,12 +13,17 @@
     dither_amplitude: 0.04      # [A], 0 disables
     dither_frequency_hz: 400.0  # [Hz]
     reference:
-      type: paper               # paper | step | ramp (start..duration ignored for paper)
+      type: paper               # paper | step | ramp | multi (start..duration ignored for
+                                # paper); reference.* may change between trials
       start: 0.00004            # [m]
       end: 0.00032              # [m]
       rise_time: 0.004          # [s] (ramp time for 'ramp')
       delay: 0.02               # [s]
       duration: 0.2             # [s]
+      # multi: levels [m] (the first the start) and step times [s]: set levels and times,
+      # then type (or all at once); ignored for the other types.
+    feedforward: table          # table (eq. 6) | general (any reference; general.* below,
+                                # fitted by the ilc node) | none
     sample_rate_hz: 16000.0     # rate of valve/state [Hz]: 16000 in lockstep
     hold_time: 0.1              # [s]
     pressure_window: 0.05       # [s], <= hold_time

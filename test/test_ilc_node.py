@@ -249,6 +249,17 @@ def test_ilc_learns_with_the_gains_of_a_retuned_controller(context):
     assert np.array_equal(before, learned_first)
 
 
+def _learn_pushed(executor, ilc, record):
+    """Give the ilc one record; spin until its outcome and any push are done."""
+    n = len(ilc.outcomes)
+    ilc.trial_callback(_messages.pack_trial(record))
+    for _ in range(400):
+        if len(ilc.outcomes) > n and ilc.accepted == ilc.pushed:
+            break
+        executor.spin_once(timeout_sec=0.05)
+    return ilc.outcomes[-1]
+
+
 def test_repeated_trials_beyond_the_table_grow_it_push_and_save_it(context, tmp_path):
     """Two trials at 0.35 MPa (the paper's table ends at 0.30): a row is added there."""
     path = str(tmp_path / 'learned.yaml')
@@ -260,13 +271,7 @@ def test_repeated_trials_beyond_the_table_grow_it_push_and_save_it(context, tmp_
         executor.add_node(node)
 
     def learn(dp_pa):
-        n = len(ilc.outcomes)
-        ilc.trial_callback(_messages.pack_trial(_record(dp_pa)))
-        for _ in range(400):
-            if len(ilc.outcomes) > n and ilc.accepted == ilc.pushed:
-                break
-            executor.spin_once(timeout_sec=0.05)
-        return ilc.outcomes[-1]
+        return _learn_pushed(executor, ilc, _record(dp_pa))
 
     try:
         assert learn(351_000.0).action == 'out_of_table'
@@ -284,3 +289,60 @@ def test_repeated_trials_beyond_the_table_grow_it_push_and_save_it(context, tmp_
         assert outcome.action == 'out_of_table' and 'max_rows = 8' in outcome.message
     finally:
         teardown_stack(executor, controller, ilc)
+
+
+def _step_record(dp_pa, name, end, rmse_scale, trial_id=1):
+    """Return a trial record of a step (0.04 mm to ``end``), its error a lagged copy."""
+    from poppet_valve_ros.references import smooth_step
+    ref = smooth_step(4e-5, end, 4e-3, sample_rate_hz=16_000.0).positions
+    error = rmse_scale * (ref - np.roll(ref, 40))
+    return TrialRecord(trial_id, dp_pa, 16_000.0, name, ref, ref - error, error,
+                       np.zeros(ref.size), np.zeros(ref.size), np.zeros(ref.size), [])
+
+
+def test_the_generalising_feedforward_is_fitted_pushed_saved_and_refined(context, tmp_path):
+    path = str(tmp_path / 'learned.yaml')
+    controller = Controller(context=context)
+    ilc = Ilc(context=context, parameter_overrides=_overrides({'table_file': path}))
+    executor = SingleThreadedExecutor(context=context)
+    for node in (controller, ilc):
+        executor.add_node(node)
+
+    def learn(record):
+        return _learn_pushed(executor, ilc, record)
+
+    try:
+        assert learn(_step_record(250_000.0, 'paper', 3.2e-4, 1.0)).action == 'updated'
+        assert ilc.table_reference == 'paper'
+        pressures = list(controller.get_parameter('general.pressures_pa').value)
+        weights = np.array(controller.get_parameter('general.weights').value)
+        assert pressures == [250_000.0] and weights.size == 24
+        np.testing.assert_allclose(weights, ilc.general.weights[0])
+        # A worse trial of the table's reference at that row: the fit stays.
+        learn(_step_record(250_000.0, 'paper', 3.2e-4, 2.0, trial_id=2))
+        np.testing.assert_array_equal(ilc.general.weights[0], weights)
+        # A trial of another reference: the table is not learned from, the weights move.
+        rows = ilc.learner.table.rows.copy()
+        outcome = learn(_step_record(251_000.0, 'end_0.36mm', 3.6e-4, 1.0, trial_id=3))
+        print('\n' + outcome.message)
+        assert outcome.action == 'general_updated'
+        np.testing.assert_array_equal(ilc.learner.table.rows, rows)
+        refined = np.array(controller.get_parameter('general.weights').value)
+        assert not np.allclose(refined, weights)
+        # ... and one far from every fitted row changes nothing.
+        assert learn(_step_record(100_000.0, 'end_0.36mm', 3.6e-4, 1.0)).action == \
+            'out_of_table'
+        # The file holds both: a controller started from it has the same weights.
+        text = open(path).read()
+        assert 'general:' in text and 'weights:' in text
+    finally:
+        teardown_stack(executor, controller, ilc)
+    rclpy_args = ['--ros-args', '--params-file', path]
+    ctx = rclpy.Context()
+    rclpy.init(args=rclpy_args, context=ctx)
+    try:
+        again = Controller(context=ctx)
+        np.testing.assert_allclose(again.get_parameter('general.weights').value, refined)
+        again.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -314,6 +314,7 @@ class BasisFit:
             raise ValveConfigError(f'regularisation must be >= 0, got {regularisation!r}')
         self.basis, self.sensitivity = basis, sensitivity
         self.regularisation = float(regularisation)
+        self._last = None       # (reference, A = J Psi, A^T A) of the last trial
 
     def weights(self, reference, feedforward, error):
         """
@@ -336,12 +337,17 @@ class BasisFit:
                                    f'length, got {r.shape}, {f.shape}, {e.shape}')
         if not (np.all(np.isfinite(f)) and np.all(np.isfinite(e))):
             raise ValveConfigError('feedforward and error must be finite')
-        a = self.sensitivity.apply(self.basis.matrix(r))
+        if self._last is not None and np.array_equal(self._last[0], r):
+            a, normal = self._last[1:]          # the same reference as the last trial
+        else:
+            a = self.sensitivity.apply(self.basis.matrix(r))
+            normal = a.T @ a
+            self._last = (r.copy(), a, normal)
         target = self.sensitivity.apply(f) + e
-        # [A; sqrt(lambda) I] theta = [target; 0] in the least-squares sense: a column the
-        # reference never excites (a knot above it) gets weight 0, even with lambda = 0.
-        lam = self.regularisation * float(np.mean(np.sum(a * a, axis=0)))
+        lam = self.regularisation * float(np.mean(np.diag(normal)))
         m = a.shape[1]
-        stacked = np.concatenate([a, math.sqrt(lam) * np.eye(m)])
-        rhs = np.concatenate([target, np.zeros(m)])
-        return np.linalg.lstsq(stacked, rhs, rcond=None)[0]
+        if lam > 0.0:
+            # Positive definite: a column the reference never excites (a knot above it)
+            # gets weight 0.
+            return np.linalg.solve(normal + lam * np.eye(m), a.T @ target)
+        return np.linalg.lstsq(a, target, rcond=None)[0]     # minimum norm, the same

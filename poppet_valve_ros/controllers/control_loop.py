@@ -337,6 +337,7 @@ class ControlLoop:
         self._dp_init = self._window_dp()
         ff = self.next_feedforward(self._dp_init)
         self._ref_array = self.reference.positions
+        self._ref_name = self.reference.name
         self._ff = ff
         self._rec_y = np.empty(n)
         self._rec_u = np.empty(n)
@@ -352,7 +353,7 @@ class ControlLoop:
         if k < self._ref_array.size:
             self.mark_fault(f'trial cut short after {k} of {self._ref_array.size} samples')
         self.completed.append(TrialRecord(
-            self.trial_id, self._dp_init, self.sample_rate_hz, self.reference.name,
+            self.trial_id, self._dp_init, self.sample_rate_hz, self._ref_name,
             ref.copy(), y.copy(), ref - y, self._ff[:k].copy(), self._rec_u[:k].copy(),
             self._rec_p[:k].copy(), list(self._faults), self.pid.gains))
         self._settle_from = float(ref[-1]) if k else self.reference.start

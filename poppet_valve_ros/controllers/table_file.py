@@ -169,9 +169,21 @@ def parameter_file_text(node_name, parameters):
     return '\n'.join(lines) + '\n'
 
 
-def write_table_file(path, table, node_name='controller'):
+def general_to_parameters(general):
     """
-    Save ``table`` atomically as a parameter file of ``node_name``.
+    Return the controller's ``general.*`` values of a generalising feedforward.
+
+    ``general.pressures_pa`` [Pa] and ``general.weights`` (row-major, one row of
+    ``basis.size`` weights per pressure) of a
+    :class:`~poppet_valve_ros.controllers.basis_feedforward.BasisFeedforward`.
+    """
+    return {'general.pressures_pa': [float(p) for p in general.pressures_pa],
+            'general.weights': [float(w) for w in np.asarray(general.weights).ravel()]}
+
+
+def write_table_file(path, table, node_name='controller', general=None):
+    """
+    Save ``table`` (and a generalising feedforward) atomically as a parameter file.
 
     Parameters
     ----------
@@ -181,9 +193,14 @@ def write_table_file(path, table, node_name='controller'):
         The table to save.
     node_name : str
         Key of the node in the file (the controller's name).
+    general : BasisFeedforward, optional
+        Saved as the controller's ``general.*`` too.
 
     """
-    write_atomically(path, parameter_file_text(node_name, table_to_parameters(table)))
+    parameters = table_to_parameters(table)
+    if general is not None:
+        parameters.update(general_to_parameters(general))
+    write_atomically(path, parameter_file_text(node_name, parameters))
 
 
 def read_table_file(path, node_name=None, current_limit=None):

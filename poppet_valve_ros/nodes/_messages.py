@@ -5,8 +5,8 @@ Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one messa
 (rclpy has no intra-process path or loaned messages)::
 
     data[0]  trial id                      layout.data_offset = 8 (these header values)
-    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 2,
-    data[2]  sample period [s]                            stride 2 n   (rows: f, e)
+    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 3,
+    data[2]  sample period [s]                            stride 3 n   (rows: f, e, r)
     data[3]  valid flag (1.0 valid, 0.0)   layout.dim[1]: label 'samples' or
     data[4]  kp [A/m]                                     'samples;faults:<r1>; <r2>',
     data[5]  ki [A/(m s)]                                 size n, stride n
@@ -14,8 +14,11 @@ Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one messa
     data[7]  td [s]
     data[8 : 8 + n]       feedforward f [A]
     data[8 + n : 8 + 2n]  error e = y_ref - y [m]
+    data[8 + 2n : 8 + 3n] reference y_ref [m]
 
-so ``data[8:]`` is the 2 x n row-major array (feedforward, error) of the trial, the faults
+so ``data[8:]`` is the 3 x n row-major array (feedforward, error, reference) of the trial
+(the reference lets the ilc node fit the generalising feedforward of any reference; a
+message of size 2, without it, is read with the reference unknown), the faults
 that made the trial invalid travel with it in the label of ``dim[1]``, and the PID gains
 of eq. (8) the trial ran with (``data[4:8]``) tell the ilc node which ``C_FB`` enters its
 learning filter L of eq. (10). A message of another header length (an older layout) is
@@ -66,22 +69,23 @@ def pack_trial(record):
     msg.layout.data_offset = HEADER_VALUES
     faults = (_FAULTS + '; '.join(record.faults)) if record.faults else ''
     msg.layout.dim = [
-        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=2, stride=2 * n),
+        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=3, stride=3 * n),
         MultiArrayDimension(label=_SAMPLES + faults, size=n, stride=n)]
-    data = np.empty(HEADER_VALUES + 2 * n)
+    data = np.empty(HEADER_VALUES + 3 * n)
     gains = record.gains
     data[:HEADER_VALUES] = (record.trial_id, record.dp_init_pa,
                             1.0 / record.sample_rate_hz, 1.0 if record.is_valid else 0.0,
                             gains.kp, gains.ki, gains.kd, gains.td)
     data[HEADER_VALUES:HEADER_VALUES + n] = record.feedforward
-    data[HEADER_VALUES + n:] = record.error
+    data[HEADER_VALUES + n:HEADER_VALUES + 2 * n] = record.error
+    data[HEADER_VALUES + 2 * n:] = record.reference
     msg.data = data.tolist()
     return msg
 
 
 def unpack_trial(msg):
     """
-    Rebuild a :class:`TrialRecord` from a trial message (reference/position not carried).
+    Rebuild a :class:`TrialRecord` from a trial message (the position not carried: NaN).
 
     Raises
     ------
@@ -90,15 +94,15 @@ def unpack_trial(msg):
 
     """
     dims = msg.layout.dim
-    if (len(dims) != 2 or msg.layout.data_offset != HEADER_VALUES or dims[0].size != 2
+    if (len(dims) != 2 or msg.layout.data_offset != HEADER_VALUES or dims[0].size not in (2, 3)
             or not dims[0].label.startswith(_REFERENCE)
             or not dims[1].label.startswith(_SAMPLES)):
         raise ValveConfigError('controller/trial message does not have the trial layout')
-    n = dims[1].size
+    n, rows = dims[1].size, dims[0].size
     data = np.asarray(msg.data, dtype=float)
-    if data.size != HEADER_VALUES + 2 * n or n == 0:
+    if data.size != HEADER_VALUES + rows * n or n == 0:
         raise ValveConfigError(f'trial message holds {data.size} values, expected '
-                               f'{HEADER_VALUES} + 2 * {n}')
+                               f'{HEADER_VALUES} + {rows} * {n}')
     trial_id, dp_init, period, valid, kp, ki, kd, td = data[:HEADER_VALUES]
     gains = PidGains(float(kp), float(ki), float(kd), float(td))
     label = dims[1].label
@@ -107,10 +111,11 @@ def unpack_trial(msg):
     if valid < 0.5 and not faults:
         faults = ['marked invalid']
     ff = data[HEADER_VALUES:HEADER_VALUES + n].copy()
-    err = data[HEADER_VALUES + n:].copy()
+    err = data[HEADER_VALUES + n:HEADER_VALUES + 2 * n].copy()
     empty = np.full(n, np.nan)
+    ref = data[HEADER_VALUES + 2 * n:].copy() if rows == 3 else empty.copy()
     return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
-                       dims[0].label[len(_REFERENCE):], empty, empty.copy(), err, ff,
+                       dims[0].label[len(_REFERENCE):], ref, empty.copy(), err, ff,
                        empty.copy(), empty.copy(), faults, gains)
 
 

@@ -16,6 +16,9 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.msg import DiagnosticStatus
+import numpy as np
+from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
+from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
@@ -70,17 +73,31 @@ PARAMETERS = ParameterSpec([
     Param('dither_frequency_hz', 'double', float(_LOOP['dither_frequency_hz']),
           'dither frequency (below half of sample_rate_hz)', 'Hz', (0.0, 1.0e5), runtime=True),
     Param('reference.type', 'string', 'paper', "trial reference: 'paper' (start..duration "
-          "ignored), 'step' (minimum jerk) or 'ramp' (rise_time = ramp time)",
-          choices=('paper', 'step', 'ramp')),
+          "ignored), 'step' (minimum jerk), 'ramp' (rise_time = ramp time) or 'multi' "
+          '(minimum-jerk steps between reference.levels at reference.times); changed between '
+          'trials', choices=('paper', 'step', 'ramp', 'multi'), runtime=True),
     Param('reference.start', 'double', PAPER_REFERENCE['start'], 'start (hold) position', 'm',
-          (0.0, 0.01)),
-    Param('reference.end', 'double', PAPER_REFERENCE['end'], 'end position', 'm', (0.0, 0.01)),
+          (0.0, 0.01), runtime=True),
+    Param('reference.end', 'double', PAPER_REFERENCE['end'], 'end position', 'm', (0.0, 0.01),
+          runtime=True),
     Param('reference.rise_time', 'double', PAPER_REFERENCE['rise_time'], 'rise (or ramp) '
-          'time', 's', (1.0e-5, 10.0)),
+          'time', 's', (1.0e-5, 10.0), runtime=True),
     Param('reference.delay', 'double', PAPER_REFERENCE['delay'], 'step start within the '
-          'trial', 's', (0.0, 10.0)),
+          'trial', 's', (0.0, 10.0), runtime=True),
     Param('reference.duration', 'double', PAPER_REFERENCE['duration'], 'trial length', 's',
-          (1.0e-3, 60.0)),
+          (1.0e-3, 60.0), runtime=True),
+    Param('reference.levels', 'double_array', [], "'multi': the positions, the first the "
+          'start', 'm', runtime=True),
+    Param('reference.times', 'double_array', [], "'multi': the start of each step within the "
+          'trial, one fewer than the levels', 's', runtime=True),
+    Param('feedforward', 'string', 'table', "'table': the row of eq. (6) for the trial's "
+          "dP_init; 'general': the generalising feedforward of any reference (general.*); "
+          "'none': feedback only", choices=('table', 'general', 'none'), runtime=True),
+    Param('general.pressures_pa', 'double_array', [], 'pressures of the generalising '
+          "feedforward's weight rows ([]: none yet; the ilc node fits them)", 'Pa',
+          runtime=True),
+    Param('general.weights', 'double_array', [], 'its weights, row-major (one row of '
+          'ReferenceBasis.size per pressure)', runtime=True),
     Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
           'lockstep)', 'Hz', (1.0, 1.0e6)),
     Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
@@ -134,6 +151,12 @@ _LOOP_LIVE = frozenset(_GAINS + ('current_limit', 'dither_amplitude', 'dither_fr
 #: Parameters that make a new table (the current limit bounds its values).
 _TABLE_NAMES = frozenset(('table.pressures_pa', 'table.rows', 'table.sample_rate_hz',
                           'current_limit'))
+_REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.end',
+                              'reference.rise_time', 'reference.delay', 'reference.duration',
+                              'reference.levels', 'reference.times'))
+#: Parameters that make a new feedforward choice.
+_FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
+                                'current_limit')) | _REFERENCE_NAMES
 
 
 class Controller(LifecycleNode):
@@ -167,6 +190,7 @@ class Controller(LifecycleNode):
         values = PARAMETERS.declare(self)
         self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
         self._values = values
+        self._basis = ReferenceBasis(values['sample_rate_hz'])
         self._build_loop()          # inconsistent parameters are an error at start
         self.loop = None
         self._active = False
@@ -287,14 +311,17 @@ class Controller(LifecycleNode):
     def _build_loop(self):
         """Return a ControlLoop of the parameter values (raises ValveConfigError)."""
         values = self._values
-        return ControlLoop(
-            self.reference, table=self._table(values), gains=self._gains(values),
+        loop = ControlLoop(
+            self.reference, table=self._table_for(values, self.reference),
+            gains=self._gains(values),
             current_limit=values['current_limit'],
             dither_amplitude=values['dither_amplitude'],
             dither_frequency_hz=values['dither_frequency_hz'],
             hold_time=values['hold_time'], pressure_window=values['pressure_window'],
             settle_time=values['settle_time'], ambient_pressure_pa=values['ambient_pressure_pa'],
             hold_tolerance=values['hold_tolerance'])
+        loop.feedforward_override = self._feedforward(values, self.reference)
+        return loop
 
     def on_activate(self, state):
         """Start answering samples; enable the loop if ``start_enabled``."""
@@ -353,6 +380,10 @@ class Controller(LifecycleNode):
     def _reference_spec(v):
         if v['reference.type'] == 'paper':
             return {'type': 'paper'}
+        if v['reference.type'] == 'multi':
+            return {'type': 'multi', 'levels': list(v['reference.levels']),
+                    'times': list(v['reference.times']),
+                    'rise_time': v['reference.rise_time'], 'duration': v['reference.duration']}
         spec = {'type': v['reference.type'], 'start': v['reference.start'],
                 'end': v['reference.end'], 'delay': v['reference.delay'],
                 'duration': v['reference.duration']}
@@ -360,13 +391,46 @@ class Controller(LifecycleNode):
             v['reference.rise_time']
         return spec
 
+    def _feedforward(self, v, reference):
+        """
+        Return the loop's feedforward override for the values (None: the table's rows).
+
+        Raises ValveConfigError for ``general`` without weights, or broken ones.
+        """
+        general = self._general(v)       # checked whenever given, used or not
+        if v['feedforward'] == 'table':
+            return None
+        if v['feedforward'] == 'none':
+            zeros = np.zeros(len(reference))
+            return lambda dp_init_pa: zeros
+        if general is None:
+            raise ValveConfigError("feedforward 'general' needs general.pressures_pa and "
+                                   'general.weights (the ilc node fits them from the table\'s '
+                                   'trials)')
+        positions = reference.positions
+        return lambda dp_init_pa: general.row(positions, dp_init_pa)
+
+    def _general(self, v):
+        """Return the BasisFeedforward of ``general.*``, None if empty (or ValveConfigError)."""
+        pressures, weights = list(v['general.pressures_pa']), list(v['general.weights'])
+        if not pressures and not weights:
+            return None
+        m = self._basis.size
+        if len(weights) != m * len(pressures):
+            raise ValveConfigError(f'general.weights must hold {m} weights per pressure of '
+                                   f'general.pressures_pa ({m * len(pressures)}), got '
+                                   f'{len(weights)}')
+        return BasisFeedforward(self._basis, tuple(pressures),
+                                np.reshape(weights, (len(pressures), m)), v['current_limit'])
+
     @staticmethod
     def _gains(v):
         return PidGains(*(float(v[name]) for name in _GAINS))
 
-    def _table(self, v):
+    def _table(self, v, reference=None):
         """Build the table of the values at the loop rate (raises ValveConfigError)."""
-        rate, n = v['sample_rate_hz'], len(self.reference)
+        reference = self.reference if reference is None else reference
+        rate, n = v['sample_rate_hz'], len(reference)
         table_rate = v['table.sample_rate_hz'] if v['table.rows'] else rate
         table = table_from_parameters(
             v['table.pressures_pa'], v['table.rows'], table_rate,
@@ -376,6 +440,25 @@ class Controller(LifecycleNode):
         if table is not None:
             table.check_compatible(n, rate)
         return table
+
+    def _table_for(self, v, reference):
+        """
+        Return the loop's table for the values and ``reference`` (raises ValveConfigError).
+
+        None when a learned table of another length is not in use (``feedforward`` other
+        than ``table``); its rows must still make a table.
+        """
+        try:
+            return self._table(v, reference)
+        except ValveConfigError:
+            if v['feedforward'] == 'table' or not v['table.rows'] \
+                    or not v['table.pressures_pa']:
+                raise
+            table_from_parameters(v['table.pressures_pa'], v['table.rows'],
+                                  v['table.sample_rate_hz'],
+                                  n_samples=len(v['table.rows']) // len(v['table.pressures_pa']),
+                                  current_limit=v['current_limit'])
+            return None
 
     def parameters_callback(self, values, names):
         """
@@ -387,27 +470,46 @@ class Controller(LifecycleNode):
         """
         try:
             self._gains(values)
-            table = self._table(values) if names & _TABLE_NAMES else None
+            reference = self.reference
+            if names & _REFERENCE_NAMES:
+                reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
+            table = (self._table_for(values, reference)
+                     if names & (_TABLE_NAMES | _REFERENCE_NAMES | {'feedforward'}) else None)
+            feedforward = (self._feedforward(values, reference) if names & _FEEDFORWARD_NAMES
+                           else None)
             if names & _LOOP_LIVE:
                 Dither(values['dither_amplitude'], values['dither_frequency_hz'],
                        values['sample_rate_hz'])
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().warn(f'parameters rejected: {exc}')
             return str(exc)
-        self._checked = (values, table)
+        self._checked = (values, table, reference, feedforward)
         return None
 
     def _apply_parameters(self, names):
         """Take an accepted change into use (post-set): queue the table, the loop settings."""
         values, loop = self._values, self.loop
         checked, self._checked = self._checked, None
-        if names & _TABLE_NAMES:
+        fresh = checked is not None and all(checked[0][n] is values[n] for n in names)
+        if names & _REFERENCE_NAMES:
+            self.reference = checked[2] if fresh else from_spec(
+                self._reference_spec(values), values['sample_rate_hz'])
+            if loop is not None:
+                loop.set_table(None)              # the table's length may change with it
+                loop.set_reference(self.reference)
+            self.get_logger().info(f'reference {self.reference.name} '
+                                   f'({len(self.reference)} samples): from the next trial')
+        if names & (_TABLE_NAMES | _REFERENCE_NAMES | {'feedforward'}):
             if loop is not None:        # unconfigured: configure builds the loop from values
-                table = checked[1] if checked is not None and all(
-                    checked[0][n] is values[n] for n in _TABLE_NAMES) else self._table(values)
+                table = checked[1] if fresh else self._table_for(values, self.reference)
                 loop.set_table(table)
-                self.get_logger().info('new table queued: takes effect at the next trial')
-            self.table_updates += 1
+                if names & _TABLE_NAMES:
+                    self.get_logger().info('new table queued: takes effect at the next trial')
+            if names & _TABLE_NAMES:
+                self.table_updates += 1
+        if names & _FEEDFORWARD_NAMES and loop is not None:
+            loop.feedforward_override = checked[3] if fresh else self._feedforward(
+                values, self.reference)
         if loop is None:
             return
         if names & _LOOP_LIVE:
@@ -637,7 +739,8 @@ class Controller(LifecycleNode):
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().error(f'trial program not made: {exc}')
             return
-        self._program = (program.program_id, loop.trial_id, loop.pid.gains)
+        self._program = (program.program_id, loop.trial_id, loop.pid.gains,
+                         self.reference.name)
         self._program_pub.publish(message)
         self._publish_mode()
 
@@ -652,9 +755,9 @@ class Controller(LifecycleNode):
             self.get_logger().warn(f'valve/trial_log of program {log.program_id} ignored: '
                                    'not the trial in flight')
             return
-        _, trial_id, gains = self._program
+        _, trial_id, gains, reference_name = self._program
         self._program = None
-        self._publish_trial(record_of(log, trial_id, self.reference.name, gains))
+        self._publish_trial(record_of(log, trial_id, reference_name, gains))
         self._publish_mode()
 
     def trial_status_callback(self, msg):

@@ -15,6 +15,13 @@ of the trial's pressure):
 - a converged row is frozen at its best feedforward and no longer updated;
 - an update that made the row worse by more than ``rollback_margin`` is rolled back.
 
+The generalising feedforward (:mod:`~poppet_valve_ros.controllers.basis_feedforward`,
+``general_feedforward``): at each row, the weights fitted from the best trial of the
+table's reference there (no extra trial), pushed to the controller's ``general.*`` with
+the table; a trial of another reference (the controller's ``reference.*`` changed, its
+``feedforward`` ``general``) is not learned into the table but refines the weights of its
+row, ``theta += general_learning_gain * (theta_fit - theta)`` (basis-function ILC).
+
 The learning filter L of eq. (10) holds the controller's PID ``C_FB``: it is built from the
 gains each trial record carries (the gains that trial ran with), so a controller retuned
 at run time is learned for with its new gains from its next trial on; one law is built per
@@ -33,13 +40,21 @@ import inspect
 import os
 import sys
 
+import numpy as np
+
+from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
+from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
+from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
+from poppet_valve_ros.controllers.table_file import general_to_parameters
 from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.controllers.table_file import table_to_parameters
 from poppet_valve_ros.controllers.table_file import write_table_file
+from poppet_valve_ros.controllers.table_learning import LearnOutcome
 from poppet_valve_ros.controllers.table_learning import TableLearner
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
@@ -70,6 +85,11 @@ PARAMETERS = ParameterSpec([
           'a row there (seeded by extrapolation); 0: the table never grows', range=(0, 1000)),
     Param('max_rows', 'int', int(_LEARNER['max_rows']), 'most rows the table grows to',
           range=(1, 64)),
+    Param('general_feedforward', 'bool', True, 'fit the generalising feedforward at each '
+          "row and push it to the controller's general.* (false: table only)"),
+    Param('general_learning_gain', 'double', 0.5, 'share of the fit of a trial of another '
+          'reference taken into the weights of its row (basis-function ILC)',
+          range=(1.0e-3, 1.0)),
     Param('learning_gain', 'double', float(_ILC['learning_gain']), 'scale of L e in eq. (5), '
           'within (0, 2); 1 is the paper\'s law', range=(1.0e-6, 1.999)),
     Param('q_cutoff_hz', 'double', float(_ILC['q_cutoff_hz']), 'cut-off of the robustness '
@@ -121,6 +141,14 @@ class Ilc(Node):
         self.ignored = 0
         #: Table saves that failed (the table stays in memory and on the controller).
         self.save_failures = 0
+        #: Name of the reference the table learns (the first record's).
+        self.table_reference = None
+        #: Generalising feedforward: row pressure [Pa] -> (RMSE of the trial fitted [mm],
+        #: weights); the BasisFeedforward made of them (None before the first fit).
+        self.general_rows = {}
+        self.general = None
+        #: (rate [Hz], PidGains) -> BasisFit (J of eq. 7, 8 with those gains).
+        self.fits = {}
         self._own_change = False
         PARAMETERS.attach(self, self.values, check=self._parameters_callback)
         self._controller = AsyncParameterClient(self, v['controller_node'])
@@ -217,12 +245,17 @@ class Ilc(Node):
                 self.learner = TableLearner(table, law, v['tolerance_pa'], v['convergence_tol'],
                                             v['patience'], v['rollback_margin'],
                                             v['grow_after'], v['max_rows'])
+                self.table_reference = record.reference_name
             elif self.learner.ilc is not law:
                 self.learner.ilc = law      # the controller was retuned: L of its new gains
                 self.get_logger().info(f'trial {record.trial_id}: learning filter L of the '
                                        f'controller gains {record.gains}')
-            before = self.learner.table
-            outcome = self.learner.learn(record)
+            before, general_before = self.learner.table, self.general
+            if record.reference_name != self.table_reference:
+                outcome = self._refine_general(record)
+            else:
+                outcome = self.learner.learn(record)
+                self._fit_general(record, outcome)
         except (ValveConfigError, RuntimeError, KeyError) as exc:
             self.get_logger().error(f'trial record not learned: {exc}')
             return
@@ -238,19 +271,82 @@ class Ilc(Node):
             log.warn(text)
         else:
             log.info(text)
-        if self.learner.table is not before:
-            self._publish_table(self.learner.table)
+        if self.learner.table is not before or self.general is not general_before:
+            self._publish_table(self.learner.table, self.general is not general_before)
         # Recorded last, so that an observer who sees this outcome also sees its push in
         # ``pushed`` (an executor thread may run this while another thread reads both).
         self.outcomes.append(outcome)
 
-    def _publish_table(self, table):
+    # -- the generalising feedforward ----------------------------------------------------
+
+    def _fitter(self, record):
+        key = (float(record.sample_rate_hz), record.gains)
+        fit = self.fits.get(key)
+        if fit is None:
+            rate = record.sample_rate_hz
+            fit = BasisFit(ReferenceBasis(rate), ProcessSensitivity(rate, record.gains))
+            if len(self.fits) >= LAW_CACHE_SIZE:
+                self.fits.pop(next(iter(self.fits)))
+            self.fits[key] = fit
+        return fit
+
+    def _fit_general(self, record, outcome):
+        """Fit the weights of the trial's row from its best trial of the table's reference."""
+        if not self.values['general_feedforward'] or outcome.row_index is None \
+                or not record.is_valid or not np.all(np.isfinite(record.reference)):
+            return
+        pressure = float(self.learner.table.pressures_pa[outcome.row_index])
+        best = self.general_rows.get(pressure)
+        if best is not None and best[0] <= record.rmse_mm:
+            return
+        weights = self._fitter(record).weights(record.reference, record.feedforward,
+                                               record.error)
+        self.general_rows[pressure] = (record.rmse_mm, weights)
+        self._make_general(record)
+
+    def _refine_general(self, record):
+        """Refine the weights of the row of a trial of another reference (no table update)."""
+        rmse = record.rmse_mm
+        other = (f'a trial of reference {record.reference_name}; the table learns '
+                 f'{self.table_reference}')
+        if not record.is_valid:
+            return LearnOutcome('rejected', None, rmse,
+                                'trial saw a fault: ' + '; '.join(record.faults))
+        if not self.values['general_feedforward'] or not self.general_rows \
+                or not np.all(np.isfinite(record.reference)):
+            return LearnOutcome('rejected', None, rmse, other + ': not learned')
+        pressures = sorted(self.general_rows)
+        nearest = min(pressures, key=lambda p: abs(p - record.dp_init_pa))
+        if abs(nearest - record.dp_init_pa) > self.values['tolerance_pa']:
+            return LearnOutcome('out_of_table', None, rmse, other + f': dP_init '
+                                f'{record.dp_init_pa:.0f} Pa is farther than '
+                                f'{self.values["tolerance_pa"]:.0f} Pa from every row of '
+                                'the generalising feedforward')
+        fitted = self._fitter(record).weights(record.reference, record.feedforward,
+                                              record.error)
+        best, weights = self.general_rows[nearest]
+        gain = self.values['general_learning_gain']
+        self.general_rows[nearest] = (best, weights + gain * (fitted - weights))
+        self._make_general(record)
+        return LearnOutcome('general_updated', pressures.index(nearest), rmse, other + ': the '
+                            f'generalising feedforward at {nearest:.0f} Pa refined')
+
+    def _make_general(self, record):
+        pressures = sorted(self.general_rows)
+        self.general = BasisFeedforward(
+            self._fitter(record).basis, tuple(pressures),
+            np.array([self.general_rows[p][1] for p in pressures]), self.values['current_limit'])
+
+    def _publish_table(self, table, general_changed=False):
         parameters = _messages.table_parameters(table_to_parameters(table))
         self._own_change = True
         try:
             self.set_parameters(parameters)
         finally:
             self._own_change = False
+        if general_changed:
+            parameters = parameters + _messages.table_parameters(
+                general_to_parameters(self.general))
         if self._controller.services_are_ready():
             self.pushed += 1
             self._controller.set_parameters_atomically(parameters, self._pushed_callback)
@@ -260,7 +356,7 @@ class Ilc(Node):
         path = self.values['table_file']
         if path:
             try:
-                write_table_file(path, table, self.table_key)
+                write_table_file(path, table, self.table_key, self.general)
             except OSError as exc:  # keep learning; the last good file stays as it was
                 self.save_failures += 1
                 self.get_logger().error(f'table not saved to {path}: {exc} (the last good '

@@ -1,0 +1,152 @@
+"""
+The controller's reference and feedforward changed at run time (real rclpy, one process).
+
+``reference.*`` set between trials take effect at the next trial; ``feedforward`` picks the
+table (eq. 6), the generalising feedforward (``general.*``) or none; a change that cannot
+work (a learned table of another length in use, ``general`` without weights, a broken
+multi-step) is refused with its reason and changes nothing.
+"""
+
+import numpy as np
+from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
+from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.references import multi_step
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from poppet_valve_ros.nodes import _messages  # noqa: E402,I100 (needs rclpy)
+from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+RATE = 2_000.0
+SHORT = {'sample_rate_hz': RATE, 'table.sample_rate_hz': RATE, 'table.pressures_pa': [0.0],
+         'reference.type': 'step', 'reference.duration': 0.05, 'reference.delay': 0.01,
+         'hold_time': 0.01, 'pressure_window': 0.005, 'settle_time': 0.005,
+         'dither_amplitude': 0.0, 'start_enabled': True}
+MAX_SAMPLES = 10_000
+
+
+class Rig:
+    """The controller and a probe on ``controller/trial``, one executor."""
+
+    def __init__(self, context, **changes):
+        values = dict(SHORT, **changes)
+        self.controller = Controller(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in values.items()])
+        self.probe = rclpy.create_node('probe', context=context)
+        self.records = []
+        self.probe.create_subscription(
+            Float64MultiArray, 'controller/trial',
+            lambda m: self.records.append(_messages.unpack_trial(m)), 10)
+        self.executor = SingleThreadedExecutor(context=context)
+        for node in (self.controller, self.probe):
+            self.executor.add_node(node)
+        self._k = 0
+
+    def trial(self):
+        """Run one trial, the poppet lagging its reference by 10 %; return its record."""
+        loop, n = self.controller.loop, len(self.records)
+        start = loop.trial_id
+        loop.request_trial()
+        state = JointState(name=['poppet'], position=[0.0])
+        for _ in range(MAX_SAMPLES):
+            if loop.trial_id > start and loop.trial_sample < 0:
+                break
+            state.position[0] = 0.9 * loop.last_reference_m
+            state.header.stamp.sec, state.header.stamp.nanosec = divmod(
+                1_000_000_000 + 500_000 * self._k, 1_000_000_000)
+            self.controller.state_callback(state)
+            self._k += 1
+        for _ in range(400):
+            if len(self.records) > n:
+                break
+            self.executor.spin_once(timeout_sec=0.05)
+        assert len(self.records) == n + 1, 'no trial record'
+        return self.records[-1]
+
+    def set(self, **values):
+        """Set parameters on the controller, all or none; return the reason of a refusal."""
+        result = self.controller.set_parameters_atomically(
+            [Parameter(k, value=v) for k, v in values.items()])
+        return [] if result.successful else [result.reason]
+
+    def close(self):
+        for node in (self.controller, self.probe):
+            self.executor.remove_node(node)
+            node.destroy_node()
+        self.executor.shutdown()
+
+
+def test_a_new_reference_takes_effect_at_the_next_trial(context):
+    rig = Rig(context)
+    try:
+        first = rig.trial()
+        assert first.reference[-1] == pytest.approx(rig.controller.reference.positions[-1])
+        assert rig.set(**{'reference.end': 2.4e-4}) == []
+        second = rig.trial()
+        assert second.reference[-1] == pytest.approx(2.4e-4)
+        assert second.reference_name != first.reference_name
+        # A two-step profile, 0.08 s long: zero table rows follow its length.
+        assert rig.set(**{'reference.type': 'multi',
+                          'reference.levels': [4e-5, 2e-4, 3e-4],
+                          'reference.times': [0.01, 0.04],
+                          'reference.duration': 0.08}) == []
+        third = rig.trial()
+        expected = multi_step([4e-5, 2e-4, 3e-4], [0.01, 0.04], 4e-3, 0.08, RATE)
+        np.testing.assert_allclose(third.reference, expected.positions)
+        np.testing.assert_array_equal(third.feedforward, 0.0)
+    finally:
+        rig.close()
+
+
+def test_changes_that_cannot_work_are_refused_and_change_nothing(context):
+    rows = list(np.full(int(0.05 * RATE), 0.01))
+    rig = Rig(context, **{'table.rows': rows})
+    try:
+        before = rig.controller.reference
+        reasons = rig.set(**{'reference.duration': 0.08})   # the table: 100 samples
+        assert reasons and 'samples' in reasons[0], reasons
+        reasons = rig.set(**{'reference.type': 'multi', 'reference.levels': [4e-5],
+                             'reference.times': [0.01]})
+        assert reasons and 'len(levels) == len(times) + 1' in reasons[0], reasons
+        reasons = rig.set(feedforward='general')
+        assert reasons and 'needs general.pressures_pa' in reasons[0], reasons
+        reasons = rig.set(**{'general.pressures_pa': [0.0], 'general.weights': [1.0, 2.0]})
+        assert reasons and 'general.weights must hold 24 weights' in reasons[0], reasons
+        assert rig.controller.reference is before
+        record = rig.trial()
+        np.testing.assert_allclose(record.feedforward, 0.01)       # the table still
+    finally:
+        rig.close()
+
+
+def test_the_general_feedforward_serves_a_reference_of_another_length(context):
+    rows = list(np.full(int(0.05 * RATE), 0.01))
+    rig = Rig(context, **{'table.rows': rows})
+    basis = ReferenceBasis(RATE)
+    weights = np.zeros((2, basis.size))
+    weights[:, 1] = [1.0, 3.0]                      # the velocity weight at 0 and 0.2 MPa
+    try:
+        assert rig.set(**{'general.pressures_pa': [0.0, 0.2e6],
+                          'general.weights': list(weights.ravel()),
+                          'feedforward': 'general'}) == []
+        assert rig.set(**{'reference.duration': 0.08}) == []   # table not in use
+        record = rig.trial()
+        general = BasisFeedforward(basis, (0.0, 0.2e6), weights)
+        assert len(record.feedforward) == int(0.08 * RATE)
+        np.testing.assert_allclose(record.feedforward,
+                                   general.row(record.reference, record.dp_init_pa))
+        assert np.max(np.abs(record.feedforward)) > 0.0
+        # Back to the table: refused, its rows are of another length; 'none' is not.
+        reasons = rig.set(feedforward='table')
+        assert reasons and 'samples' in reasons[0], reasons
+        assert rig.set(feedforward='none') == []
+        np.testing.assert_array_equal(rig.trial().feedforward, 0.0)
+    finally:
+        rig.close()
