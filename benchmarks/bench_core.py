@@ -2,7 +2,9 @@
 Speed of the ROS-free core; prints figures, asserts nothing.
 
 Run: ``.venv/bin/python benchmarks/bench_core.py`` (add ``--full`` for the whole offline
-reproduction). Figures: one ILC update of a 3,200-sample trial [ms]; the simulated
+reproduction). Figures: one ILC update of a 3,200-sample trial [ms]; one fit of the
+generalising feedforward's weights from such a trial, a new reference and the same one
+again (the ilc node fits each improved trial) [ms]; the simulated
 valve alone and valve plus control loop, in samples per second and as a multiple of
 real time at 16 kHz; the offline reproduction [s].
 """
@@ -34,6 +36,27 @@ def bench_ilc(repeats=200):
     return float(np.median(times))
 
 
+def bench_basis_fit(repeats=50):
+    """Return the median times of one weight fit [s]: a new reference, the same again."""
+    from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+    from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
+    from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+    rng = np.random.default_rng(1)
+    ref = paper_reference(RATE_HZ).positions
+    f, e = rng.normal(0, 0.01, ref.size), rng.normal(0, 1e-5, ref.size)
+    fit = BasisFit(ReferenceBasis(RATE_HZ), ProcessSensitivity(RATE_HZ))
+    new, same = [], []
+    for k in range(repeats):
+        shifted = ref + 1e-9 * (k + 1)          # another reference each time
+        t0 = time.perf_counter()
+        fit.weights(shifted, f, e)
+        t1 = time.perf_counter()
+        fit.weights(shifted, f, e)
+        new.append(t1 - t0)
+        same.append(time.perf_counter() - t1)
+    return float(np.median(new)), float(np.median(same))
+
+
 def bench_valve(seconds=2.0, with_loop=False):
     """Return samples per second of the valve (optionally with the control loop)."""
     ref = paper_reference(RATE_HZ)
@@ -60,6 +83,9 @@ def main():
     parser.add_argument('--full', action='store_true', help='also time the offline run')
     args = parser.parse_args()
     print(f'ILC update, 3,200 samples:          {bench_ilc() * 1e3:8.2f} ms (median)')
+    new, same = bench_basis_fit()
+    print(f'general FF fit, 3,200 samples:      {new * 1e3:8.2f} ms a new reference, '
+          f'{same * 1e3:.2f} ms the same again (median)')
     for with_loop in (False, True):
         rate = bench_valve(with_loop=with_loop)
         name = 'valve + control loop' if with_loop else 'simulated valve alone'
