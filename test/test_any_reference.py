@@ -65,10 +65,10 @@ def test_the_fit_from_the_tables_trials_serves_a_reference_it_never_saw():
                               references=(any_reference.BUILTIN_REFERENCES[1],))
     bench = OfflineBench(config)
     _, curves, records = learn_table(bench, config)
-    general = any_reference.fit_general(records, config)
+    general = bench.general = any_reference.fit_general(
+        any_reference.learned_trials(records, config), config)
     assert general.pressures_pa == (0.0,)
-    rows, examples = any_reference.evaluate_references(bench, general, config.references,
-                                                       config)
+    rows, examples = any_reference.evaluate_references(bench, config.references, config)
     by = {r['ff']: r for r in rows}
     print(f'\nend_0.36mm at 0 MPa: feedback {by["none"]["rmse_mm"]:.4f} mm, general '
           f'{by["general"]["rmse_mm"]:.4f} mm; the paper reference learned to '
@@ -86,6 +86,16 @@ def test_the_fit_from_the_tables_trials_serves_a_reference_it_never_saw():
     text = render_markdown(dict(results, sample_rate_hz=16_000.0, seed=3, iterations=3,
                                 eval_trials=1), 'experiment --offline')
     assert '## References the table never learned' in text and '| end_0.36mm | 0.000 |' in text
+
+
+def test_the_trials_fitted_are_those_the_table_learned_from():
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=3)
+    records = {'0.000': ['t0', 't1', 't2', 't3'], '0.350': ['g0', 'g1', 'g2', 'g3']}
+    growth = {'0.350': {'rmse_mm': [0.0] * 4, 'grown_at_trial': 1}}
+    assert any_reference.learned_trials({'0.000': records['0.000']}, config) == {
+        '0.000': ['t0', 't1', 't2']}
+    assert any_reference.learned_trials(records, config, growth, records) == {
+        '0.000': ['t0', 't1', 't2'], '0.350': ['g1', 'g2', 'g3']}
 
 
 def test_without_a_valid_trial_there_is_nothing_to_fit():

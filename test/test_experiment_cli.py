@@ -65,7 +65,7 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     (['--offline', '--bogus'], 'unrecognized arguments'),
     (['--offline', '--loop', 'valve'], 'drop --offline'),
     (['--offline', '--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
-    (['--references', 'none'], 'offline only'),
+    (['--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--loop', 'both'], 'invalid choice'),
 ])
 def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):

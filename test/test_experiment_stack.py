@@ -184,7 +184,8 @@ def _check_short_run(out, rate=2000.0, per_tick=PER_TICK):
     for key, curve in curves.items():
         assert len(curve) == 3
         assert curve[-1] < 0.5 * curve[0], (key, curve)   # the ilc node learned
-    rmse = {(r['dp_init_mpa'], r['ff']): r['rmse_mm'] for r in results['rows']}
+    rmse = {(r['dp_init_mpa'], r['ff']): r['rmse_mm'] for r in results['rows']
+            if r['table'] != 'references'}
     for p in (0.25, 0.275):
         assert rmse[(p, 'interpolated')] < 0.5 * rmse[(p, 'none')], rmse
         assert rmse[(p, 'interpolated')] < rmse[(p, 'ilc_no_air')], rmse
@@ -205,15 +206,41 @@ def _check_short_run(out, rate=2000.0, per_tick=PER_TICK):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_short_embedded_run_orders_the_cases(tmp_path):
-    """Whole stack in one process over virtual: ILC learns, interpolation beats none."""
+    """
+    Whole stack in one process over virtual: ILC learns, interpolation beats none.
+
+    And a reference the table never learned, set on the controller through its
+    parameters, on the generalising feedforward the ilc node fitted: far below feedback
+    alone at both table pressures, beside the offline run's rows; and the table grown by
+    the ilc node beyond its end.
+    """
     out = str(tmp_path / 'ros')
-    proc = subprocess.run(_experiment(out), env=ros_environment(), capture_output=True,
-                          text=True, timeout=280)
+    refs = tmp_path / 'refs.yaml'
+    refs.write_text('- {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, '
+                    'rise_time: 4.0e-3}\n')
+    proc = subprocess.run(_experiment(out, '--references', str(refs), '--grow-pressures',
+                                      '0.3'), env=ros_environment(),
+                          capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert 'benchmark: startup' in proc.stderr
     assert 'CAN bus state gone' not in proc.stderr   # the stack closed the bus itself
     results = _check_short_run(out)
     assert results['interface'] == 'virtual'
+    pairs = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
+             if p['table'] == 'references'}
+    print('\n' + '\n'.join('end_0.36mm %.3f MPa %s: ROS %.5f mm, offline %.5f mm (%+.0f %%)'
+                           % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                           for (p, ff), r in sorted(pairs.items())))
+    assert set(pairs) == {(p, ff) for p in (0.0, 0.25, 0.275) for ff in ('none', 'general')}
+    for p in (0.0, 0.25, 0.275):
+        assert pairs[(p, 'general')]['ros_mm'] < 0.3 * pairs[(p, 'none')]['ros_mm'], pairs
+        assert pairs[(p, 'general')]['offline_mm'] is not None
+    # Beyond the table (0.30 MPa, the table ends at 0.25): the ilc node adds a row there
+    # after the second trial and learns it.
+    growth = results['growth']['0.300']
+    print('0.300 MPa, the table growing:', ' '.join('%.4f' % v for v in growth['rmse_mm']))
+    assert growth['grown_at_trial'] == 1 and len(growth['rmse_mm']) == 8
+    assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
 
 
 @pytest.mark.ros

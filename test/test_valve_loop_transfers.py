@@ -294,8 +294,11 @@ def test_disable_after_start_drops_the_armed_trial(rig):
     r.host.engage()
     program = r.program()
     r.host.download(program)
-    r.host.start(program.program_id)
-    r.host.send_mode(ValveMode.DISABLE)     # before the hold is over: the trial never runs
+    # START and DISABLE back to back (start() would wait for the answer first): the valve
+    # takes both before its hold of 1,600 ticks can end, however loaded the machine (a host
+    # starved between the answer and the DISABLE let a trial begin: an interrupted log).
+    r.host._order(blocks.Kind.START, program.program_id)
+    r.host.send_mode(ValveMode.DISABLE)
     with pytest.raises(TransferRefused) as info:
         r.host.wait_log(program.program_id)
     assert info.value.cause is TransferCause.NOT_ACTIVE

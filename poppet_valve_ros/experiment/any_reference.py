@@ -100,15 +100,32 @@ def build_reference(spec, sample_rate_hz):
     return type(ref)(name, ref.positions, ref.sample_rate_hz)
 
 
+def learned_trials(records, config, growth=None, growth_records=None):
+    """
+    Return, per row, the trials the table learned from, as the ilc node sees them.
+
+    ``records`` of :func:`~poppet_valve_ros.experiment.offline.learn_table`: all but the
+    last at each table pressure (not learned from); ``growth`` and ``growth_records`` of
+    :func:`~poppet_valve_ros.experiment.offline.grow_table`: at a grown row, the trial that
+    added it and those after.
+    """
+    out = {key: (trials[:config.iterations] if config.iterations else trials)
+           for key, trials in records.items()}
+    for key, entry in (growth or {}).items():
+        if entry['grown_at_trial'] is not None:
+            out[key] = (growth_records or {}).get(key, [])[entry['grown_at_trial']:]
+    return out
+
+
 def fit_general(records, config, basis=None):
     """
-    Fit the generalising feedforward at every table pressure from the table's trials.
+    Fit the generalising feedforward at every row from the trials the table learned from.
 
     Parameters
     ----------
     records : dict
-        ``'0.250' -> [TrialRecord, ...]`` of :func:`~poppet_valve_ros.experiment.offline.
-        learn_table`; the valid trial of least RMSE at each pressure is used.
+        ``'0.250' -> [TrialRecord, ...]`` (:func:`learned_trials`); at each pressure the
+        valid trial of least RMSE is used, as the ilc node does through ROS.
     config : ExperimentConfig
         Rate, current limit.
     basis : ReferenceBasis, optional
@@ -141,24 +158,25 @@ def evaluation_pressures(config):
     return tuple(sorted(set(config.table_pressures_mpa) | set(extra), reverse=True))
 
 
-def evaluate_references(bench, general, specs, config, progress=None, rows=None,
-                        examples=None):
+def evaluate_references(bench, specs, config, progress=None, rows=None, examples=None):
     """
-    Run every reference at every evaluated pressure, feedback alone and ``general``.
+    Run every reference at every evaluated pressure: feedback alone, the bench's general.
 
-    Returns the rows (filled into ``rows`` when given, as they finish) and example
-    records ``(reference name, p_mpa, ff) -> TrialRecord`` in ``examples``.
+    The bench (offline or through ROS) takes ``set_reference(reference, spec)`` and
+    ``run_trial(feedforward=...)`` with a fixed row (zeros: feedback alone) or
+    ``'general'`` (its generalising feedforward: offline the one :func:`fit_general`
+    made, through ROS the controller's, fitted by the ilc node). Returns the rows (filled
+    into ``rows`` when given, as they finish) and example records ``(reference name, p_mpa,
+    ff) -> TrialRecord`` in ``examples``.
     """
     rows = [] if rows is None else rows
     examples = {} if examples is None else examples
-    references = [build_reference(spec, config.sample_rate_hz) for spec in specs]
+    references = [(build_reference(spec, config.sample_rate_hz), spec) for spec in specs]
     for p_mpa in evaluation_pressures(config):
         bench.set_supply(p_mpa * MPA)
-        for ref in references:
-            bench.set_reference(ref)
-            positions = ref.positions
-            for ff, feedforward in (('none', np.zeros(len(ref))),
-                                    ('general', lambda dp: general.row(positions, dp))):
+        for ref, spec in references:
+            bench.set_reference(ref, spec)
+            for ff, feedforward in (('none', np.zeros(len(ref))), ('general', 'general')):
                 records = [bench.run_trial(feedforward=feedforward)
                            for _ in range(config.eval_trials)]
                 rmses = [r.rmse_mm for r in records]

@@ -26,6 +26,10 @@ import time
 from poppet_valve_ros.errors import ValveError
 
 
+#: Offline, where the table grows beyond its ends by default [MPa].
+DEFAULT_GROW_PRESSURES_MPA = (0.35,)
+
+
 def build_parser():
     """Return the command-line parser."""
     parser = argparse.ArgumentParser(
@@ -67,20 +71,39 @@ def build_parser():
                         help='through ROS: skip the offline run beside it')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--references', default=None, metavar='FILE',
-                        help='offline: YAML list of references the table never learned '
-                        '({name, type: step|ramp|multi, ...}), each run at the table '
-                        'pressures and --eval-pressures with feedback alone and with the '
-                        'generalising feedforward (default: the built-in set; "none": skip)')
-    parser.add_argument('--grow-pressures', type=float, nargs='*', default=[0.35],
-                        metavar='MPA', help='offline: pressures beyond the table where, after '
-                        'the evaluation, 8 trials run and the table grows a row (default: '
-                        '%(default)s; none: give the option alone)')
+                        help='YAML list of references the table never learned ({name, type: '
+                        'step|ramp|multi, ...}), each run at the table pressures and '
+                        '--eval-pressures with feedback alone and with the generalising '
+                        'feedforward (default: offline the built-in set, through ROS none; '
+                        '"none": skip; "builtin": the built-in set)')
+    parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
+                        metavar='MPA', help='pressures beyond the table where, after the '
+                        'evaluation, 8 trials run and the table grows a row (default: '
+                        f'offline {DEFAULT_GROW_PRESSURES_MPA[0]}, through ROS none; none: '
+                        'give the option alone)')
     parser.add_argument('--loop', default='host', choices=('host', 'valve'),
                         help='through ROS: host = the controller closes the loop through '
                         'the bus every tick (default); valve = the valve runs eq. (8) and the '
                         'feedforward itself, the nodes download each trial and upload its '
                         'log (16 kHz by default)')
     return parser
+
+
+def reference_specs(args, default):
+    """Return the references of ``--references``: ``default`` if not given (ValveError)."""
+    from poppet_valve_ros.experiment.any_reference import BUILTIN_REFERENCES, load_references
+    if args.references is None:
+        return tuple(default)
+    if args.references == 'none':
+        return ()
+    if args.references == 'builtin':
+        return BUILTIN_REFERENCES
+    return tuple(load_references(args.references))
+
+
+def grow_pressures(args, default):
+    """Return the pressures of ``--grow-pressures`` [MPa]: ``default`` if not given."""
+    return tuple(default if args.grow_pressures is None else args.grow_pressures)
 
 
 def table_pressures(args):
@@ -113,22 +136,17 @@ def main(argv=None):
         print('experiment: --loop valve runs through ROS and CAN; drop --offline',
               file=sys.stderr)
         return 2
-    if not args.offline and args.references is not None:
-        print('experiment: --references runs offline only so far; add --offline',
-              file=sys.stderr)
-        return 2
     if not args.offline:
         from poppet_valve_ros.experiment.ros_main import main_ros
         return main_ros(args, argv)
-    from poppet_valve_ros.experiment.any_reference import BUILTIN_REFERENCES, load_references
+    from poppet_valve_ros.experiment.any_reference import BUILTIN_REFERENCES
     from poppet_valve_ros.experiment.figures import write_figures
     from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
     from poppet_valve_ros.experiment.report import render_markdown, write_json
     from poppet_valve_ros.valve_model.params import ValveParams
 
     try:
-        references = (BUILTIN_REFERENCES if args.references is None else ()
-                      if args.references == 'none' else tuple(load_references(args.references)))
+        references = reference_specs(args, BUILTIN_REFERENCES)
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
         config = ExperimentConfig(iterations=8 if args.iterations is None else args.iterations,
                                   eval_trials=3 if args.eval_trials is None
@@ -137,7 +155,8 @@ def main(argv=None):
                                   seed=args.seed, params=params,
                                   sample_rate_hz=args.rate or 16_000.0,
                                   references=references,
-                                  grow_pressures_mpa=tuple(args.grow_pressures),
+                                  grow_pressures_mpa=grow_pressures(
+                                      args, DEFAULT_GROW_PRESSURES_MPA),
                                   **table_pressures(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)

@@ -140,8 +140,11 @@ class OfflineBench:
         self._m = self.valve.step(0.0)
         #: True mass flow through the valve during the last trial [kg/s].
         self.last_mass_flow = np.zeros(0)
+        #: The generalising feedforward of ``run_trial(feedforward='general')``
+        #: (a BasisFeedforward; :func:`~poppet_valve_ros.experiment.any_reference.fit_general`).
+        self.general = None
 
-    def set_reference(self, reference):
+    def set_reference(self, reference, spec=None):
         """
         Run the next trials on ``reference`` (without a table: a feedforward is given).
 
@@ -149,11 +152,18 @@ class OfflineBench:
         ----------
         reference : poppet_valve_ros.references.Reference
             At the bench's rate.
+        spec : dict, optional
+            Its :func:`~poppet_valve_ros.references.from_spec` mapping (unused here; the
+            bench through ROS sets the controller's parameters from it).
 
         """
         self.loop.set_table(None)
         self.loop.set_reference(reference)
         self.reference = reference
+
+    def use_table(self, table):
+        """Run the next trials with ``table`` (a learning run passes its own each trial)."""
+        self.loop.set_table(table)
 
     def _step(self):
         m = self._m
@@ -191,8 +201,9 @@ class OfflineBench:
         ----------
         table : LookupTable, optional
             Table interpolated at the trial's measured ``dP_init``.
-        feedforward : callable or array, optional
-            ``f(dp_init_pa) -> row``, or one fixed row [A], overriding the table.
+        feedforward : callable, array or 'general', optional
+            ``f(dp_init_pa) -> row``, one fixed row [A], or ``'general'`` (``self.general``
+            for the reference in use), overriding the table.
 
         Raises
         ------
@@ -202,7 +213,12 @@ class OfflineBench:
         """
         loop = self.loop
         loop.set_table(table)
-        if feedforward is not None and not callable(feedforward):
+        if isinstance(feedforward, str) and feedforward == 'general':
+            general, positions = self.general, self.reference.positions
+            if general is None:
+                raise ValveConfigError('no generalising feedforward fitted yet')
+            feedforward = lambda dp: general.row(positions, dp)  # noqa: E731
+        elif feedforward is not None and not callable(feedforward):
             row = np.asarray(feedforward, dtype=float)
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
         loop.feedforward_override = feedforward
@@ -290,28 +306,34 @@ def learn_table(bench, config, progress=None, learning=None, curves=None, record
     return learning, curves, records
 
 
-def grow_table(bench, learning, config, progress=None, curves=None):
+def grow_table(bench, learning, config, progress=None, curves=None, records=None):
     """
     Run ``grow_trials`` trials at each of ``config.grow_pressures_mpa``, the table growing.
 
     The table's learner adds a row at a pressure no row covers after ``grow_after`` trials
     there (seeded by extrapolation of the end rows, :class:`TableLearner`) and learns it
     from the next trial on. Returns ``curves``: ``'0.350' -> {'rmse_mm': [...],
-    'grown_at_trial': j or None}``.
+    'grown_at_trial': j or None}``; ``records``, when given, gets the trials there.
     """
     curves = {} if curves is None else curves
-    learner = learning.learner
-    learner.grow_after = config.grow_after
-    learner.max_rows = max(learner.max_rows,
-                           len(learner.table.pressures_pa) + len(config.grow_pressures_mpa))
-    bench.set_reference(paper_reference(config.sample_rate_hz))
+    records = {} if records is None else records
+    learner = getattr(learning, 'learner', None)     # through ROS: the ilc node's own
+    if learner is not None:
+        learner.grow_after = config.grow_after
+        learner.max_rows = max(learner.max_rows,
+                               len(learner.table.pressures_pa) + len(config.grow_pressures_mpa))
+    bench.set_reference(paper_reference(config.sample_rate_hz), {'type': 'paper'})
+    bench.use_table(learning.table)
     for p_mpa in config.grow_pressures_mpa:
         bench.set_supply(p_mpa * MPA)
         entry = curves[f'{p_mpa:.3f}'] = {'rmse_mm': [], 'grown_at_trial': None}
+        trials = records[f'{p_mpa:.3f}'] = []
         for j in range(config.grow_trials):
+            rows = len(learning.table.pressures_pa)
             record, outcome = learning.trial(bench, learn=True)
             entry['rmse_mm'].append(record.rmse_mm)
-            if outcome.action == 'grown':
+            trials.append(record)
+            if len(learning.table.pressures_pa) > rows:
                 entry['grown_at_trial'] = j
             if progress:
                 progress(f'grow {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
@@ -405,14 +427,16 @@ def run_offline(config=ExperimentConfig(), progress=None):
     learning, curves, records = learn_table(bench, config, progress)
     rows, examples = evaluate(bench, learning.table, conditions_of(config), config, progress)
     table = learning.table
-    growth = (grow_table(bench, learning, config, progress) if config.grow_pressures_mpa
-              else {})
+    growth_records = {}
+    growth = (grow_table(bench, learning, config, progress, records=growth_records)
+              if config.grow_pressures_mpa else {})
     general, reference_examples = None, {}
     if config.references:
         from poppet_valve_ros.experiment import any_reference
-        general = any_reference.fit_general(records, config)
-        any_reference.evaluate_references(bench, general, config.references, config,
-                                          progress, rows, reference_examples)
+        general = bench.general = any_reference.fit_general(
+            any_reference.learned_trials(records, config, growth, growth_records), config)
+        any_reference.evaluate_references(bench, config.references, config, progress, rows,
+                                          reference_examples)
     results = results_dict(config, rows, curves)
     if growth:
         results['growth'] = growth

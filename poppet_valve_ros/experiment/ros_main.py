@@ -78,6 +78,8 @@ def main_ros(args, argv):
     interface = args.interface
     if interface == 'udp_multicast' and not stack_mod.in_private_netns():
         return _reexec_in_netns(argv)
+    from poppet_valve_ros.experiment.experiment import grow_pressures
+    from poppet_valve_ros.experiment.experiment import reference_specs
     from poppet_valve_ros.experiment.experiment import table_pressures
     from poppet_valve_ros.experiment.figures import write_figures
     from poppet_valve_ros.experiment.offline import ExperimentConfig
@@ -98,6 +100,8 @@ def main_ros(args, argv):
                                   sample_rate_hz=args.rate or (
                                       VALVE_LOOP_RATE_HZ if args.loop == 'valve'
                                       else DEFAULT_ROS_RATE_HZ),
+                                  references=reference_specs(args, ()),
+                                  grow_pressures_mpa=grow_pressures(args, ()),
                                   **table_pressures(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)

@@ -12,6 +12,7 @@ import time
 
 from poppet_valve_ros.experiment.offline import conditions_of
 from poppet_valve_ros.experiment.offline import evaluate
+from poppet_valve_ros.experiment.offline import grow_table
 from poppet_valve_ros.experiment.offline import learn_table
 from poppet_valve_ros.experiment.offline import results_dict
 
@@ -22,7 +23,7 @@ ROW_TOLERANCE = 0.15
 def new_state():
     """Return an empty run state (filled by :func:`run_through_stack`)."""
     return {'curves': {}, 'records': {}, 'rows': [], 'examples': {}, 'table': None,
-            'phases': {}, 'transport': None, 'completed': False}
+            'growth': {}, 'phases': {}, 'transport': None, 'completed': False}
 
 
 def run_through_stack(config, make_stack, state, progress=None, before_close=None):
@@ -64,6 +65,16 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
         evaluate(bench, state['table'], conditions_of(config), config, progress, state['rows'],
                  state['examples'])
         phases['evaluation_s'] = time.perf_counter() - t
+        if config.grow_pressures_mpa:
+            t = time.perf_counter()
+            grow_table(bench, learning, config, progress, state['growth'])
+            learning.enable(False)      # no reference trial reaches the ilc node
+            phases['growth_s'] = time.perf_counter() - t
+        if config.references:
+            t = time.perf_counter()
+            from poppet_valve_ros.experiment.any_reference import evaluate_references
+            evaluate_references(bench, config.references, config, progress, state['rows'])
+            phases['references_s'] = time.perf_counter() - t
         state['completed'] = True
         if before_close is not None:
             before_close(len(bench.records))
@@ -75,7 +86,10 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
 
 def as_run(config, state):
     """Return the ``run`` mapping of the figures (and ``results``) from a state."""
-    return {'results': results_dict(config, state['rows'], state['curves']),
+    results = results_dict(config, state['rows'], state['curves'])
+    if state['growth']:
+        results['growth'] = state['growth']
+    return {'results': results,
             'table': state['table'], 'examples': state['examples'],
             'learning_records': state['records']}
 
@@ -88,12 +102,16 @@ def n_progress_steps(config):
     :func:`~poppet_valve_ros.experiment.offline.evaluate` every row once (the mean of its
     ``eval_trials`` trials), so the rows count once whatever ``eval_trials``.
     """
+    from poppet_valve_ros.experiment.any_reference import evaluation_pressures
+    references = (2 * len(config.references) * len(evaluation_pressures(config))
+                  if config.references else 0)
     return (len(config.table_pressures_mpa) * (config.iterations + 1)
-            + len(conditions_of(config)))
+            + len(conditions_of(config)) + references
+            + len(config.grow_pressures_mpa) * config.grow_trials)
 
 
 def _key(row):
-    return (row['table'], round(row['dp_init_mpa'], 6), row['ff'])
+    return (row['table'], row.get('reference'), round(row['dp_init_mpa'], 6), row['ff'])
 
 
 def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
@@ -115,11 +133,16 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
         diff = None if o is None or not o['rmse_mm'] else \
             (r['rmse_mm'] - o['rmse_mm']) / o['rmse_mm']
         out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
-                    'case': r['case'], 'ros_mm': r['rmse_mm'],
-                    'offline_mm': None if o is None else o['rmse_mm'],
-                    'paper_mm': r['paper_rmse_mm'], 'diff': diff,
+                    'case': r.get('case'), 'reference': r.get('reference'),
+                    'ros_mm': r['rmse_mm'], 'offline_mm': None if o is None else o['rmse_mm'],
+                    'paper_mm': r.get('paper_rmse_mm'), 'diff': diff,
                     'flagged': diff is not None and abs(diff) > tolerance})
     return out
+
+
+def _table_name(pair):
+    """Return the table of a row, with the reference of a references row."""
+    return pair['table'] + (f' {pair["reference"]}' if pair.get('reference') else '')
 
 
 def _fmt(x, digits=4):
@@ -145,13 +168,23 @@ def render_comparison(ros, offline, phases=None, transport=None):
         diff = '-' if p['diff'] is None else f'{100 * p["diff"]:+.0f} %'
         if p['flagged']:
             diff = f'**{diff} (> {100 * ROW_TOLERANCE:.0f} %)**'
-        lines.append(f'| {p["table"]} | {p["dp_init_mpa"]:.3f} | {p["ff"]} | '
+        lines.append(f'| {_table_name(p)} | {p["dp_init_mpa"]:.3f} | {p["ff"]} | '
                      f'{p["case"] if p["case"] is not None else ""} | {_fmt(p["ros_mm"])} | '
                      f'{_fmt(p["offline_mm"])} | {diff} | {_fmt(p["paper_mm"])} |')
     lines += ['', f'{len(pairs) - len(flagged)} of {len(pairs)} rows within '
               f'{100 * ROW_TOLERANCE:.0f} % of the offline run'
-              + (': flagged ' + ', '.join(f'{p["table"]} {p["dp_init_mpa"]:.3f} {p["ff"]}'
+              + (': flagged ' + ', '.join(f'{_table_name(p)} {p["dp_init_mpa"]:.3f} {p["ff"]}'
                                           for p in flagged) if flagged else '') + '.', '']
+    if ros.get('growth'):
+        lines += ['Beyond the table, the table growing (RMSE per trial [mm]), ROS / offline:', '']
+        for key, entry in ros['growth'].items():
+            other = ((offline or {}).get('growth') or {}).get(key, {})
+            at = entry['grown_at_trial']
+            lines.append(f'- {key} MPa (row added after trial '
+                         f'{"-" if at is None else at + 1}): '
+                         + ' '.join(f'{v:.4f}' for v in entry['rmse_mm']) + ' / '
+                         + ' '.join(f'{v:.4f}' for v in other.get('rmse_mm', [])))
+        lines.append('')
     if offline and offline.get('learning'):
         lines += ['Learning curves (RMSE per trial [mm], first feedback only), ROS / offline:',
                   '']

@@ -127,6 +127,7 @@ class RosBench:
         self._lock = threading.Lock()
         self.records, self.table_events, self._supply = [], 0, []
         self._table_key = None
+        self._mode = 'table'        # the controller's feedforward parameter
         node.create_subscription(Float64MultiArray, 'controller/trial', self._on_trial, 10)
         node.create_subscription(FluidPressure, 'supply/pressure', self._on_supply, 100)
         node.create_subscription(ParameterEvent, '/parameter_events', self._on_event, 100)
@@ -249,19 +250,55 @@ class RosBench:
         self.set_parameters(self.controller_params, params, 'controller table')
         self._table_key = key
 
+    def _set_mode(self, mode):
+        """Set the controller's ``feedforward`` (table, general, none) if it changes."""
+        if mode != self._mode:
+            from rclpy.parameter import Parameter
+            self.set_parameters(self.controller_params, [Parameter('feedforward', value=mode)],
+                                f'controller feedforward {mode}')
+            self._mode = mode
+
+    def use_table(self, table):
+        """Put ``table`` on the controller (the ilc node replaces it with each push)."""
+        self._set_table(table)
+        self._set_mode('table')
+
+    def set_reference(self, reference, spec):
+        """
+        Run the next trials on ``reference``: the controller's ``reference.*`` from ``spec``.
+
+        Set in one atomic call with ``feedforward: none`` (a learned table of another
+        length would refuse the change); :meth:`run_trial` picks the feedforward.
+        """
+        from poppet_valve_ros.nodes.controller import reference_parameters
+        from rclpy.parameter import Parameter
+        values = dict(reference_parameters(spec), feedforward='none')
+        self.set_parameters(self.controller_params,
+                            [Parameter(k, value=v) for k, v in values.items()],
+                            f'controller reference {reference.name}')
+        self._mode, self._table_key = 'none', None
+        self.reference = reference
+        self.last_mass_flow = np.full(len(reference), np.nan)
+
     def run_trial(self, table=None, feedforward=None):
         """
         Run one trial and return its :class:`TrialRecord` (position = reference - error).
 
         ``feedforward`` (a fixed row [A]) goes to the controller as a one-row table,
-        ``table`` as itself; with neither the controller keeps its table (the ilc's).
+        ``table`` as itself; ``'general'`` runs the controller's generalising feedforward
+        (the ilc node's weights); with neither the controller keeps its table (the ilc's).
         """
-        if feedforward is not None:
+        if isinstance(feedforward, str):
+            self._set_mode(feedforward)
+        elif feedforward is None and table is None:
+            self._set_mode('table')             # the controller's own (the ilc's)
+        elif feedforward is not None:
             row = np.asarray(feedforward, dtype=float)
             table = LookupTable([0.0], row[None, :], self.config.sample_rate_hz,
                                 current_limit=self.config.params.poppet.current_limit)
         if table is not None:
             self._set_table(table)
+            self._set_mode('table')
         with self._lock:
             n = len(self.records)
         response = self.call(self._start, self._trigger.Request(), 'start_trial')
@@ -276,10 +313,16 @@ class RosBench:
         record.position = record.reference - record.error[:m]
         return record
 
-    def learned_table(self):
-        """Return the controller's table (what the ilc node pushed) as a LookupTable."""
+    def learned_table(self, node='controller'):
+        """
+        Return the table of the controller, or of the ``'ilc'``, as a LookupTable.
+
+        The controller's is what the ilc node pushed last or the bench set since; the
+        ilc node's what it learned.
+        """
         names = ['table.pressures_pa', 'table.rows', 'table.sample_rate_hz']
-        p, rows, rate = self.get_parameters(self.controller_params, names, 'controller table')
+        client = self.ilc_params if node == 'ilc' else self.controller_params
+        p, rows, rate = self.get_parameters(client, names, f'{node} table')
         return table_from_parameters(
             list(p.double_array_value), list(rows.double_array_value), rate.double_value,
             n_samples=len(self.reference),
@@ -312,8 +355,8 @@ class RosLearning:
 
     @property
     def table(self):
-        """LookupTable: the table learned so far, as the controller holds it."""
-        return self.bench.learned_table()
+        """LookupTable: the table the ilc node learned so far."""
+        return self.bench.learned_table('ilc')
 
     def trial(self, bench, learn):
         """Run one trial with the controller's table; the ilc node learns if ``learn``."""
@@ -342,7 +385,9 @@ def _node_parameters(config, loop='host'):
                   'ambient_pressure_pa': float(config.params.supply.ambient_pressure)}
     ilc = {'patience': int(config.iterations) + 1, 'learning_gain': float(config.learning_gain),
            'table.pressures_pa': pressures, 'table.sample_rate_hz': rate,
-           'current_limit': float(config.params.poppet.current_limit)}
+           'current_limit': float(config.params.poppet.current_limit),
+           'grow_after': int(config.grow_after),
+           'max_rows': max(12, len(pressures) + len(config.grow_pressures_mpa))}
     # Lockstep: a command is never late, whatever the wall clock says; and a host stall is
     # no danger to a simulated poppet, so heartbeat loss (which latches the controller's
     # safe state) waits as long as the valve's watchdog (EXPERIMENT_WATCHDOG_S).

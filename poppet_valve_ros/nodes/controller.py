@@ -38,7 +38,10 @@ from poppet_valve_ros.nodes.parameters import Param
 from poppet_valve_ros.nodes.parameters import ParameterSpec
 from poppet_valve_ros.nodes.parameters import UNBOUNDED
 from poppet_valve_ros.references import from_spec
+from poppet_valve_ros.references import multi_step
 from poppet_valve_ros.references import PAPER_REFERENCE
+from poppet_valve_ros.references import ramp
+from poppet_valve_ros.references import smooth_step
 from poppet_valve_ros.valve_loop.records import program_for
 from poppet_valve_ros.valve_loop.records import record_of
 from rclpy.lifecycle import LifecycleNode
@@ -157,6 +160,45 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
+
+
+def reference_parameters(spec):
+    """
+    Return the ``reference.*`` values of a reference mapping, the defaults filled in.
+
+    The mapping is one :func:`~poppet_valve_ros.references.from_spec` takes; the result is
+    what the node builds that reference from (its builder's defaults for missing keys).
+
+    Raises
+    ------
+    ValveConfigError
+        A type or key the node's parameters cannot hold.
+
+    """
+    spec = {k: v for k, v in dict(spec).items() if k != 'name'}
+    kind = spec.pop('type', 'paper')
+    if kind == 'paper':
+        return {'reference.type': 'paper'}
+    builders = {'step': smooth_step, 'ramp': ramp, 'multi': multi_step}
+    if kind not in builders:
+        raise ValveConfigError(f'reference type {kind!r} has no controller parameters')
+    defaults = {k: p.default for k, p in inspect.signature(builders[kind]).parameters.items()
+                if p.default is not inspect.Parameter.empty}
+    values = dict(defaults, **spec)
+    values.pop('sample_rate_hz', None)
+    values.pop('name', None)
+    if 'ramp_time' in values:
+        values['rise_time'] = values.pop('ramp_time')
+    unknown = set(values) - {'start', 'end', 'rise_time', 'delay', 'duration', 'levels',
+                             'times'}
+    if unknown:
+        raise ValveConfigError(f'reference keys {sorted(unknown)} have no controller '
+                               'parameters')
+    out = {'reference.type': kind}
+    for key, value in values.items():
+        out['reference.' + key] = ([float(x) for x in value] if key in ('levels', 'times')
+                                   else float(value))
+    return out
 
 
 class Controller(LifecycleNode):
