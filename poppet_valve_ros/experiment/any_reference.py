@@ -2,8 +2,9 @@
 Feedforward for references the table never learned: fit, evaluation, reference files.
 
 After the table is learned on the paper's reference, the generalising feedforward of
-:mod:`poppet_valve_ros.controllers.basis_feedforward` is fitted at every table pressure from
-that pressure's best trial of the table's ILC: no extra trial. Every reference of a file
+:mod:`poppet_valve_ros.controllers.basis_feedforward` is fitted at every row from the best
+of the trials the table learned from there (:func:`learned_trials`): no extra trial (the
+ilc node does the same through ROS). Every reference of a file
 (or the built-in set) is then run at every evaluated pressure with feedback alone
 (``ff: none``) and with the generalising feedforward (``ff: general``), with no learning
 trial on it: rows ``{"table": "references", "reference": NAME, "dp_init_mpa": P,
