@@ -194,7 +194,7 @@ def offline_rows():
 
 def offline_references():
     """Return the references the table never learned, offline: per reference and pressure."""
-    from poppet_valve_ros.experiment.any_reference import floor_at, reference_summary
+    from poppet_valve_ros.experiment.any_reference import floor_for, reference_summary
     results = _load('offline.json')
     by = {}
     for r in results['rows']:
@@ -205,12 +205,15 @@ def offline_references():
         raise GenerationError('doc/data/offline.json has no references rows (a run with '
                               '--references none?)')
     pressures = sorted({p for per in by.values() for p in per})
+    own = any('specific' in mode for per in by.values() for mode in per.values())
+    floors = ('of a table learned on that reference alone' if own
+              else "of the table on the paper's reference")
     rows = []
     for name, per in by.items():
         cells = [name]
         for p in pressures:
             mode = per.get(p, {})
-            floor = floor_at(results['learning'], p)
+            floor = floor_for(results, name, p)
             general, none = mode.get('general'), mode.get('none')
             cells.append('-' if general is None or none is None else
                          f'{1e3 * none:.1f} / {1e3 * general:.1f} ({general / floor:.1f}x)')
@@ -220,8 +223,9 @@ def offline_references():
     cut = [s['reference'] for s in summary if s['least_cut'] >= 0.7]
     return (_table(['reference'] + [f'{p:.3f} MPa' for p in pressures], rows)
             + f'\nEach cell: feedback alone / generalising feedforward [um] (its ratio to '
-            f'the floor). Within 2x the floor at every pressure: {len(met)} of {len(summary)}'
-            f' ({", ".join(met) or "none"}); at least 70 % below feedback alone at every '
+            f'the floor {floors}). Within 2x the floor at every pressure: {len(met)} of '
+            f'{len(summary)} ({", ".join(met) or "none"}); at least 70 % below feedback alone '
+            f'at every '
             f'pressure: {len(cut)} of {len(summary)}. Seed {results["seed"]}, each cell the '
             f'mean of {results["eval_trials"]} trials.\n')
 

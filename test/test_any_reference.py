@@ -98,6 +98,28 @@ def test_the_trials_fitted_are_those_the_table_learned_from():
         '0.000': ['t0', 't1', 't2'], '0.350': ['g1', 'g2', 'g3']}
 
 
+def test_a_reference_learned_alone_gives_its_own_floor():
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=2, eval_trials=1,
+                              seed=3, paper_tables=False,
+                              references=(any_reference.BUILTIN_REFERENCES[4],))
+    bench = OfflineBench(config)
+    rows = any_reference.learn_floors(bench, config.references, config)
+    (row,) = rows
+    print(f'\nramp_10ms learned alone at 0 MPa: {row["rmse_trials_mm"]}')
+    assert row['ff'] == 'specific' and row['reference'] == 'ramp_10ms'
+    assert len(row['rmse_trials_mm']) == 3 and row['rmse_mm'] == row['rmse_trials_mm'][-1]
+    assert row['rmse_mm'] < 0.3 * row['rmse_trials_mm'][0]       # it learned
+    results = {'rows': rows + [{'table': 'references', 'reference': 'ramp_10ms',
+                                'dp_init_mpa': 0.0, 'ff': 'general', 'rmse_mm': 0.005},
+                               {'table': 'references', 'reference': 'ramp_10ms',
+                                'dp_init_mpa': 0.0, 'ff': 'none', 'rmse_mm': 0.02}],
+               'learning': {'0.000': [0.03, 0.001]}}
+    assert any_reference.floor_for(results, 'ramp_10ms', 0.0) == row['rmse_mm']
+    assert any_reference.floor_for(results, 'other', 0.0) == 0.001     # the paper's table
+    (summary,) = any_reference.reference_summary(results)
+    assert summary['worst_floor_ratio'] == pytest.approx(0.005 / row['rmse_mm'])
+
+
 def test_without_a_valid_trial_there_is_nothing_to_fit():
     config = ExperimentConfig(table_pressures_mpa=(0.0,))
 

@@ -25,7 +25,7 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
                     'ramp_time: 6.0e-3}\n')
     proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
                           '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3',
-                          '--references', str(refs))
+                          '--references', str(refs), '--reference-floors')
     print(proc.stderr[-600:])
     assert proc.returncode == 0, proc.stderr
     results = json.loads((out / 'results.json').read_text())
@@ -40,9 +40,13 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
         assert row['rmse_mm'] > 0.0
     # The reference of the file at the 7 table pressures, 0.125 and 0.275 MPa, both ways.
     refs = [(r['reference'], r['dp_init_mpa'], r['ff']) for r in results['rows']
-            if r['table'] == 'references']
+            if r['table'] == 'references' and r['ff'] != 'specific']
     assert len(refs) == len(set(refs)) == 9 * 2
     assert {name for name, _, _ in refs} == {'ramp_6ms'}
+    # --reference-floors: a row learned on the reference alone at each table pressure.
+    own = [r for r in results['rows'] if r['ff'] == 'specific']
+    assert sorted(r['dp_init_mpa'] for r in own) == [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3]
+    assert all(len(r['rmse_trials_mm']) == 3 for r in own)
     assert {p for _, p, _ in refs} == {0.0, 0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3}
     report = (out / 'report.md').read_text()
     assert '0.0546' in report and 'Table III' in report and '## Targets' in report

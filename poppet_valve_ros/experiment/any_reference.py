@@ -24,7 +24,10 @@ from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import BasisFit
 from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.controllers.ilc import IlcUpdate
+from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.controllers.table_learning import TableLearner
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.valve_model.nominal import NominalPlant
@@ -192,6 +195,55 @@ def evaluate_references(bench, specs, config, progress=None, rows=None, examples
     return rows, examples
 
 
+def learn_floors(bench, specs, config, progress=None, rows=None):
+    """
+    Learn a reference-specific row for every reference at every table pressure: its floor.
+
+    The paper's ILC (eq. 5) on that reference alone, ``config.iterations`` updates from
+    feedback alone, as the table was learned on the paper's reference: rows ``{"table":
+    "references", "reference": NAME, "dp_init_mpa": P, "ff": "specific", "rmse_mm": the
+    last trial's, "rmse_trials_mm": the curve}``; what the generalising feedforward is
+    compared with (:func:`floor_for`). Costs ``len(specs) x len(table pressures) x
+    (iterations + 1)`` trials, none of them used by the generalising feedforward.
+    """
+    rows = [] if rows is None else rows
+    rate = config.sample_rate_hz
+    references = [(build_reference(spec, rate), spec) for spec in specs]
+    for p_mpa in sorted(config.table_pressures_mpa, reverse=True):
+        bench.set_supply(p_mpa * MPA)
+        for ref, spec in references:
+            bench.set_reference(ref, spec)
+            table = LookupTable([p_mpa * MPA], np.zeros((1, len(ref))), rate,
+                                current_limit=config.params.poppet.current_limit)
+            learner = TableLearner(table, IlcUpdate(rate, learning_gain=config.learning_gain),
+                                   patience=config.iterations + 1)
+            curve = []
+            for j in range(config.iterations + 1):
+                record = bench.run_trial(table=learner.table)
+                curve.append(record.rmse_mm)
+                if j < config.iterations:
+                    learner.learn(record)
+                if progress:
+                    progress(f'floor {ref.name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+            rows.append({'table': 'references', 'reference': ref.name, 'dp_init_mpa': p_mpa,
+                         'ff': 'specific', 'rmse_mm': float(curve[-1]),
+                         'rmse_trials_mm': [float(x) for x in curve]})
+    return rows
+
+
+def floor_for(results, reference, p_mpa):
+    """
+    Return the floor a reference's generalising feedforward is judged by at ``p_mpa`` [mm].
+
+    Its own learned floor (the ``specific`` rows of :func:`learn_floors`) where the run has
+    them, else the paper reference's table (:func:`floor_at` of the learning curves).
+    """
+    own = {f'{r["dp_init_mpa"]:.3f}': [r['rmse_mm']] for r in results['rows']
+           if r['table'] == 'references' and r['reference'] == reference
+           and r['ff'] == 'specific'}
+    return floor_at(own or results['learning'], p_mpa)
+
+
 def floor_at(curves, p_mpa):
     """
     Return the learned floor at ``p_mpa`` [mm]: the paper reference's table there.
@@ -228,7 +280,7 @@ def reference_summary(results):
     for name, per_p in by.items():
         ratios, cuts = {}, {}
         for p, mode in per_p.items():
-            floor = floor_at(results['learning'], p)
+            floor = floor_for(results, name, p)
             if 'general' in mode and floor:
                 ratios[p] = mode['general'] / floor
             if 'general' in mode and mode.get('none'):

@@ -76,6 +76,10 @@ def build_parser():
                         '--eval-pressures with feedback alone and with the generalising '
                         'feedforward (default: offline the built-in set, through ROS none; '
                         '"none": skip; "builtin": the built-in set)')
+    parser.add_argument('--reference-floors', action='store_true',
+                        help='offline: also learn a row on each reference alone at every '
+                        'table pressure, the floor its generalising feedforward is judged by '
+                        '(--iterations updates each)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
                         metavar='MPA', help='pressures beyond the table where, after the '
                         'evaluation, 8 trials run and the table grows a row (default: '
@@ -155,6 +159,7 @@ def main(argv=None):
                                   seed=args.seed, params=params,
                                   sample_rate_hz=args.rate or 16_000.0,
                                   references=references,
+                                  reference_floors=args.reference_floors,
                                   grow_pressures_mpa=grow_pressures(
                                       args, DEFAULT_GROW_PRESSURES_MPA),
                                   **table_pressures(args))

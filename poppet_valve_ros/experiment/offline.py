@@ -75,6 +75,9 @@ class ExperimentConfig:
         Trials at each of them (the first ``grow_after`` ask for the row).
     grow_after : int
         Trials at an uncovered pressure that add a row there.
+    reference_floors : bool
+        Also learn a row on each of ``references`` alone at every table pressure, the
+        floor its generalising feedforward is judged by (``iterations`` updates each).
 
     """
 
@@ -94,6 +97,7 @@ class ExperimentConfig:
     grow_pressures_mpa: tuple = ()
     grow_trials: int = 8
     grow_after: int = 2
+    reference_floors: bool = False
 
     def __post_init__(self):
         if self.iterations < 0 or self.eval_trials < 1:
@@ -437,6 +441,8 @@ def run_offline(config=ExperimentConfig(), progress=None):
             any_reference.learned_trials(records, config, growth, growth_records), config)
         any_reference.evaluate_references(bench, config.references, config, progress, rows,
                                           reference_examples)
+        if config.reference_floors:
+            any_reference.learn_floors(bench, config.references, config, progress, rows)
     results = results_dict(config, rows, curves)
     if growth:
         results['growth'] = growth

@@ -12,7 +12,7 @@ import os
 import numpy as np
 
 from poppet_valve_ros.atomic_file import write_atomically
-from poppet_valve_ros.experiment.any_reference import floor_at, reference_summary
+from poppet_valve_ros.experiment.any_reference import floor_at, floor_for, reference_summary
 from poppet_valve_ros.valve_model.params import parameter_table
 
 
@@ -182,19 +182,22 @@ def _reference_lines(results):
              'Each run with no learning trial on it: feedback alone and the generalising '
              'feedforward (basis functions of the reference, weights fitted per table '
              'pressure from the table\'s own trials and interpolated by eq. (6); '
-             '`doc/general_feedforward.md`). Floor: the RMSE the table reached on the '
-             'paper\'s reference at that pressure (between two table pressures, the larger '
-             'of the two).', '',
+             '`doc/general_feedforward.md`). Floor: the RMSE a table learned on that '
+             'reference alone reached (`--reference-floors`; `specific`), else the one the '
+             'table reached on the paper\'s reference, at that pressure (between two table '
+             'pressures, the larger of the two).', '',
              '| reference | dP_init [MPa] | feedback only [mm] | general FF [mm] | '
-             'below FB | x floor |', '|---|---|---|---|---|---|']
+             'below FB | floor [mm] | x floor |', '|---|---|---|---|---|---|---|']
     for (name, p), mode in by.items():
         none, general = mode.get('none'), mode.get('general')
-        floor = floor_at(results['learning'], p)
+        if general is None and none is None:
+            continue                    # a specific row only (at its table pressure)
+        floor = floor_for(results, name, p)
         cut = (f'{100 * (1 - general / none):.0f} %' if none and general is not None
                else '-')
         ratio = f'{general / floor:.2f}' if floor and general is not None else '-'
         lines.append(f'| {name} | {p:.3f} | {_fmt(none)} | {_fmt(general)} | {cut} | '
-                     f'{ratio} |')
+                     f'{_fmt(floor)} | {ratio} |')
     return lines + ['']
 
 
