@@ -125,9 +125,10 @@ def measure_valve_loop(trials):
 
     Each trial: the host has the parked valve settle and hold (a HOLD), sends the program,
     starts it, gets the log (:class:`~poppet_valve_ros.valve_loop.bench.ValveLoopBench`).
-    Frames on the two transfer identifiers are split into the download (the program's
-    first and consecutive frames, the valve's flow control), the upload (the log's, the
-    host's flow control) and the orders and answers (single frames).
+    Frames on the two transfer identifiers are split into the download (the program
+    segments' first and consecutive frames, the valve's flow control), the upload (the
+    log segments', the host's flow control) and the orders and answers (single frames:
+    the orders, the valve's answers and acknowledgements of program segments).
 
     Returns
     -------
@@ -165,7 +166,8 @@ def measure_valve_loop(trials):
             parts[part][1] += bus_budget.classic_frame_bits(msg.arbitration_id, msg.data)
         tap.shutdown()
     samples = len(bench.reference)
-    sizes = {'download': blocks.program_size(samples), 'upload': blocks.log_size(samples)}
+    sizes = {name: transfer.length for name, transfer in zip(
+        ('download', 'upload'), bus_budget.valve_loop_transfers(samples))}
     return {'trials': trials, 'samples': samples, 'cycle_wall_s': elapsed / trials,
             'parts': {name: {'frames': frames / trials, 'bits': bits / trials,
                              'bytes': sizes.get(name)}

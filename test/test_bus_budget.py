@@ -150,15 +150,18 @@ def test_isotp_frames_match_can_isotp_on_a_virtual_bus(length, block_size):
 
 def test_valve_loop_transfers_of_the_papers_trial():
     down, up = bus_budget.valve_loop_transfers(3200, block_size=0)
-    # Headers of 54 and 38 bytes, int16 channels (2 down, 5 up), CRC-32.
-    assert down.length == 54 + 2 * 2 * 3200 + 4
-    assert up.length == 38 + 5 * 2 * 3200 + 4
-    # Escaped first frame (2 bytes), 7 bytes per consecutive frame, one flow control.
-    assert down.frames == 1 + -(-(down.length - 2) // 7) + 1
+    # Blocks: headers of 54 and 38 bytes, int16 channels (2 down, 5 up), CRC-32; in
+    # segments of 1,024 bytes, each with a 9-byte header and a CRC-32 of its own.
+    program, log = 54 + 2 * 2 * 3200 + 4, 38 + 5 * 2 * 3200 + 4
+    assert (-(-program // 1024), -(-log // 1024)) == (13, 32)
+    assert down.length == program + 13 * 13 and up.length == log + 32 * 13
+    # A full segment, 1,037 bytes: a first frame of 6 bytes, 148 consecutive frames of 7.
+    full = 1 + -(-(1037 - 6) // 7)
+    last = 1 + -(-(program - 12 * 1024 + 13 - 6) // 7)
+    assert down.frames == 12 * (full + 1) + last + 1        # one flow control each
     # The link's block size 16: a flow control before every 16 consecutive frames.
     linked, _ = bus_budget.valve_loop_transfers(3200)
-    consecutive = -(-(down.length - 2) // 7)
-    assert linked.frames == 1 + consecutive + -(-consecutive // 16)
+    assert linked.frames == 12 * (full + -(-(full - 1) // 16)) + last + -(-(last - 1) // 16)
     assert up.bits == up.frames * 135
     assert up.seconds(1_000_000) == pytest.approx(up.bits * 1e-6)
     with pytest.raises(ValueError, match='at least one sample'):

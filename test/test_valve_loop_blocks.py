@@ -12,6 +12,7 @@ from poppet_valve_ros.valve_loop.blocks import TransferCause
 import pytest
 
 REFERENCE = paper_reference(16_000.0).positions
+LOG = blocks.Kind.LOG_SEGMENT
 RNG = np.random.default_rng(7)
 FEEDFORWARD = (0.4 * np.sin(np.arange(REFERENCE.size) / 90.0)
                + RNG.normal(0, 0.01, REFERENCE.size))
@@ -72,8 +73,10 @@ def test_log_round_trip_and_faults():
 
 def test_sizes_agree_with_the_bus_budget():
     down, up = bus_budget.valve_loop_transfers(REFERENCE.size)
-    assert down.length == len(program().encode())
-    assert up.length == len(log().encode())
+    assert up.length == sum(len(m) for m in blocks.log_segments(log()))
+    assert down.length == sum(len(m) for m in blocks.program_segments(program()))
+    assert up.length - len(log().encode()) == 32 * 13      # 32 segments: header, CRC
+    assert down.length - len(program().encode()) == 13 * 13
     assert valve_loop_layout.transfer_ids(3) == (0x603, 0x583)
     with pytest.raises(ValueError):
         valve_loop_layout.transfer_ids(0)
@@ -84,7 +87,7 @@ def _hostile_programs():
     flipped = bytearray(good)
     flipped[1000] ^= 0x10
     version = bytearray(good)
-    version[1] = 2
+    version[1] = blocks.VERSION + 1
     kind = bytearray(good)
     kind[0] = blocks.Kind.LOG
     long_count = bytearray(good)
@@ -154,6 +157,82 @@ def test_control_and_status_round_trip_and_refusals():
             blocks.Control.decode(data)
         assert info.value.cause is cause
     with pytest.raises(blocks.TransferError) as info:
-        blocks.Status.decode(blocks.STATUS.pack(blocks.Kind.STATUS, 1, 0, 99, 0))
+        blocks.Status.decode(blocks.STATUS.pack(blocks.Kind.STATUS, blocks.VERSION, 0, 99,
+                                                0))
     assert info.value.cause is TransferCause.OUT_OF_RANGE
     assert blocks.message_kind(b'') is None and blocks.message_kind(b'\xee') is None
+
+
+def test_log_segments_gathered_in_any_order_give_the_log():
+    original = log()
+    messages = blocks.log_segments(original)
+    assert len(messages) == 32
+    assert all(len(m) <= blocks.SEGMENT_BYTES + 13 for m in messages)
+    assembly = blocks.Assembly(513, 77)
+    order = np.random.default_rng(3).permutation(len(messages))
+    for n, index in enumerate(order):
+        assert assembly.add(blocks.Segment.decode(messages[index], LOG))
+        assert not assembly.add(blocks.Segment.decode(messages[index], LOG))   # a repeat
+        assert assembly.received == n + 1 and len(assembly.missing()) == 31 - n
+    assert assembly.complete and assembly.duplicates == 32
+    back = blocks.TrialLog.decode(assembly.block())
+    assert back.encode() == original.encode()
+    # A program the same way, host to valve: 13 segments.
+    messages = blocks.program_segments(program())
+    assembly = blocks.Assembly(513, 77)
+    for message in reversed(messages):
+        assert assembly.add(blocks.Segment.decode(message, blocks.Kind.PROGRAM_SEGMENT))
+    assert len(messages) == 13 and assembly.repeats(
+        blocks.Segment.decode(messages[4], blocks.Kind.PROGRAM_SEGMENT))
+    assert blocks.TrialProgram.decode(assembly.block()).encode() == program().encode()
+
+
+def _hostile_segments():
+    good = blocks.log_segments(log())
+    segment = blocks.Segment.decode(good[3], LOG)
+    flipped = bytearray(good[3])
+    flipped[100] ^= 0x01
+    header = blocks.SEGMENT_HEADER.size
+
+    def made(**changes):
+        return blocks.Segment(**dict(segment.__dict__, **changes)).encode()
+    return [
+        ('one flipped bit', bytes(flipped), TransferCause.BAD_CRC),
+        ('no data', made(data=b''), TransferCause.WRONG_LENGTH),
+        ('more than a segment', made(data=bytes(blocks.SEGMENT_BYTES + 1)),
+         TransferCause.WRONG_LENGTH),
+        ('wrong version', reseal(good[3][:1] + bytes([blocks.VERSION + 1]) + good[3][2:]),
+         TransferCause.WRONG_VERSION),
+        ('a status kind', reseal(bytes([blocks.Kind.STATUS]) + good[3][1:]),
+         TransferCause.WRONG_KIND),
+        ('a program segment where a log one belongs',
+         blocks.program_segments(program())[0], TransferCause.WRONG_KIND),
+        ('index beyond the count', made(index=32), TransferCause.OUT_OF_RANGE),
+        ('count of all segments', made(count=blocks.ALL_SEGMENTS), TransferCause.OUT_OF_RANGE),
+        ('shorter than its header', good[3][:header], TransferCause.WRONG_LENGTH),
+    ]
+
+
+@pytest.mark.parametrize('case, message, cause', _hostile_segments(),
+                         ids=[c[0] for c in _hostile_segments()])
+def test_hostile_segment_refused_with_its_cause(case, message, cause):
+    with pytest.raises(blocks.TransferError) as info:
+        blocks.Segment.decode(message, LOG)
+    assert info.value.cause is cause, str(info.value)
+
+
+def test_a_segment_of_another_log_changes_nothing_gathered():
+    messages = blocks.log_segments(log())
+    segment = blocks.Segment.decode(messages[0], LOG)
+    assembly = blocks.Assembly(513, 77)
+    assembly.add(segment)
+    for changes, cause in (({'program_id': 514}, TransferCause.WRONG_PROGRAM),
+                           ({'boot_id': 78}, TransferCause.WRONG_BOOT),
+                           ({'count': 31, 'index': 1}, TransferCause.WRONG_LENGTH),
+                           ({'index': 1, 'data': b'short'}, TransferCause.WRONG_LENGTH)):
+        with pytest.raises(blocks.TransferError) as info:
+            assembly.add(blocks.Segment(**dict(segment.__dict__, **changes)))
+        assert info.value.cause is cause
+    assert assembly.received == 1 and assembly.missing() == list(range(1, 32))
+    assembly.clear()
+    assert assembly.count is None and assembly.missing() == [] and not assembly.complete

@@ -48,12 +48,17 @@ class Tamper:
         self.counts = {DOWN: 0, UP: 0}
         self.done = []
         self._held = {DOWN: None, UP: None}
+        #: ``drop_if(message)``: True drops a transfer frame whatever the plans say.
+        self.drop_if = None
 
     def _pass(self, message):
         """Return the frames to let through in place of ``message``."""
         key = message.arbitration_id
         if key not in self.plans:
             return [message]
+        if self.drop_if is not None and self.drop_if(message):
+            self.done.append((hex(key), None, 'drop_if'))
+            return []
         if self._held[key] is not None:        # the second of a swapped pair
             held, self._held[key] = self._held[key], None
             return [message, held]
@@ -211,14 +216,22 @@ def test_a_damaged_block_frame_is_sent_again_and_never_used(rig, direction, acti
     assert np.allclose(log.feedforward, 0.02, atol=1e-6)
     assert stats['trials_run'] == 1
     if direction == DOWN:
-        assert host['download_retries'] == 1
+        # One segment of the program lost or corrupted: that one sent again.
+        assert host['download_retries'] == 1 and host['segments_resent'] == 1
+        assert stats['programs_refused'] == 0 and stats['programs_accepted'] == 2
         if action == 'flip':
-            assert stats['programs_refused'] == 1         # CRC-32, never applied
+            assert stats['segments_refused'] == 1         # its CRC-32: never used
         else:
             assert stats['transfer_errors'] >= 1          # ISO-TP sequence number
     else:
-        lost = host['upload_losses'] + host['bad_log_bad_crc']
-        assert lost == 1 and stats['logs_sent'] == 2
+        # One segment of the log lost or corrupted: that one asked for again, not the log.
+        assert stats['logs_sent'] == 1 and stats['uploads'] == 1
+        assert host['upload_requests'] == 1 and host['upload_rounds'] == 1
+        assert stats['segments_sent'] == 32 + 1
+        if action == 'flip':
+            assert host['bad_segment_bad_crc'] == 1
+        else:
+            assert host['transfer_error_sequence'] >= 1
 
 
 def test_a_lost_download_without_retries_leaves_the_old_program(rig):
@@ -226,10 +239,12 @@ def test_a_lost_download_without_retries_leaves_the_old_program(rig):
     first = r.program()
     r.host.download(first)
     r.host.engage()
-    r.tamper.plans[DOWN] = {r.tamper.counts[DOWN] + 40: 'drop'}
+    # Every frame to the valve from the 40th of the download on lost: no segment taken.
+    r.tamper.plans[DOWN] = {r.tamper.counts[DOWN] + n: 'drop' for n in range(40, 4000)}
     second = r.program(np.full(len(REFERENCE), 0.3))
     with pytest.raises(ValveTimeoutError):
         r.host.download(second)
+    r.tamper.plans[DOWN].clear()
     with pytest.raises(TransferRefused) as info:
         r.host.start(second.program_id)
     assert info.value.cause is TransferCause.WRONG_PROGRAM
@@ -428,3 +443,130 @@ def test_a_lost_settle_or_its_answer_is_sent_again_without_more_ticks(rig, direc
     assert ticks == pytest.approx(took_s * r.firmware.rate_hz, abs=r.firmware.rate_hz / 2e3)
     assert took_s >= 0.3
     assert r.host.settle(1500.0, 0.3) == took_s and r.firmware.tick == parked + ticks
+
+
+def test_a_log_through_a_lossy_link_arrives_whole_by_its_lost_segments(rig):
+    # One frame in 60 of the valve's dropped (seeded): 76 of the log's 4,800 frames, so
+    # hardly one segment in a row of 149 frames comes through the first time.
+    r = rig(retries=2)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program(np.full(len(REFERENCE), 0.02))
+    r.host.download(program)
+    r.host.start(program.program_id)
+    first = r.tamper.counts[UP] + 1
+    drops = np.random.default_rng(5).choice(np.arange(first, first + 6000), 100,
+                                            replace=False)
+    r.tamper.plans[UP] = {int(n): 'drop' for n in drops}
+    log = r.host.wait_log(program.program_id)
+    host, stats = r.host.stats, r.firmware.stats
+    print('\ndropped %d frames; host %s; valve uploads %d, segments sent %d' % (
+        len(r.tamper.done), dict(host), stats['uploads'], stats['segments_sent']))
+    assert len(r.tamper.done) >= 50
+    assert np.allclose(log.feedforward, 0.02, atol=1e-6) and log.program_id == 2
+    assert stats['trials_run'] == 1 and stats['logs_sent'] == 1
+    # Only lost segments were asked for: every request is one segment the host lacked.
+    assert host['upload_rounds'] >= 2 and stats['uploads'] == host['upload_requests']
+    assert stats['segments_sent'] == 32 + host['upload_requests']
+    assert host['upload_requests'] < 4 * 32
+
+
+def test_a_lost_log_sent_is_followed_by_a_request_after_the_timeout(rig):
+    r = rig(retries=1, timeout_s=1.0)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program()
+    r.host.download(program)
+    r.host.start(program.program_id)
+    # The valve's log: TRIAL_DONE (1), 32 segments of 149 frames but the last (45), then
+    # LOG_SENT: dropping the end of the last segment and LOG_SENT leaves the host waiting.
+    end = r.tamper.counts[UP] + 1 + 31 * 149 + 45
+    r.tamper.plans[UP] = {end: 'drop', end + 1: 'drop'}
+    log = r.host.wait_log(program.program_id)
+    host = r.host.stats
+    print('\nhost %s' % dict(host))
+    assert len(r.tamper.done) == 2
+    assert host['upload_timeouts'] == 1 and host['upload_requests'] == 1
+    assert log.program_id == program.program_id
+
+
+def test_a_slow_host_gets_its_log_without_a_request_while_it_comes(rig):
+    # A host that stalls 0.3 s every 300 frames of the log takes far longer than its
+    # timeout for the whole log; each stall is within ISO-TP's 1 s, so nothing is lost and
+    # the wait, counted from the last progress, never runs out.
+    r = rig(retries=0, timeout_s=0.8)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program()
+    r.host.download(program)
+    r.host.start(program.program_id)
+    start = r.tamper.counts[UP]
+    r.tamper.plans[UP] = {start + n: (lambda: time.sleep(0.3)) for n in range(50, 4800, 300)}
+    t0 = time.monotonic()
+    log = r.host.wait_log(program.program_id)
+    took = time.monotonic() - t0
+    print('\nlog in %.1f s with a timeout of 0.8 s; host %s' % (took, dict(r.host.stats)))
+    assert len(r.tamper.done) == 16 and took > 16 * 0.3
+    assert r.host.stats['upload_requests'] == 0 and r.firmware.stats['uploads'] == 0
+    assert log.program_id == program.program_id
+
+
+def test_a_host_stalled_past_the_isotp_timeout_loses_only_segments(rig):
+    # 1.5 s without reading, mid-log: the valve gives up the segment it was sending (no
+    # flow control within 1 s) and goes on with the next; the host asks for what it lacks.
+    r = rig(retries=0)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program()
+    r.host.download(program)
+    r.host.start(program.program_id)
+    r.tamper.plans[UP] = {r.tamper.counts[UP] + 1000: lambda: time.sleep(1.5)}
+    log = r.host.wait_log(program.program_id)
+    host, stats = r.host.stats, r.firmware.stats
+    print('\nhost %s; valve transfer errors %d, uploads %d' % (
+        dict(host), stats['transfer_errors'], stats['uploads']))
+    assert r.tamper.done and log.program_id == program.program_id
+    assert 1 <= host['upload_requests'] <= 3 and stats['uploads'] == host['upload_requests']
+
+
+def test_a_program_through_a_lossy_link_is_taken_by_its_lost_segments(rig):
+    r = rig(retries=2)
+    r.host.download(r.program())
+    r.host.engage()
+    program = r.program(np.full(len(REFERENCE), 0.05))
+    first = r.tamper.counts[DOWN] + 1
+    drops = np.random.default_rng(8).choice(np.arange(first, first + 2500), 40,
+                                            replace=False)
+    r.tamper.plans[DOWN] = {int(n): 'drop' for n in drops}
+    r.host.download(program)
+    host, stats = r.host.stats, r.firmware.stats
+    print('\ndropped %d frames; host %s; valve accepted %d, refused segments %d' % (
+        len(r.tamper.done), dict(host), stats['programs_accepted'], stats['segments_refused']))
+    assert len(r.tamper.done) >= 25
+    assert stats['programs_accepted'] == 2 and stats['programs_refused'] == 0
+    assert host['download_retries'] >= 1 and host['segments_resent'] < 4 * 13
+    r.host.start(program.program_id)
+    assert np.allclose(r.host.wait_log(program.program_id).feedforward, 0.05, atol=1e-6)
+
+
+def test_a_lost_program_answer_is_given_again_and_the_program_loaded_once(rig):
+    r = rig(retries=1, timeout_s=1.0)
+    r.host.download(r.program())
+    r.host.engage()
+    accepted = blocks.Status(blocks.StatusCode.PROGRAM_ACCEPTED, 2).encode()
+    lost = []
+
+    def first_answer(message):
+        if message.arbitration_id == UP and bytes(message.data[1:8]) == accepted and not lost:
+            lost.append(message)
+            return True
+        return False
+    r.tamper.drop_if = first_answer
+    program = r.program()
+    r.host.download(program)
+    host, stats = r.host.stats, r.firmware.stats
+    print('\nhost %s' % dict(host))
+    assert lost and host['download_timeouts'] == 1 and host['segments_resent'] == 1
+    assert stats['programs_accepted'] == 2
+    r.host.start(program.program_id)
+    assert r.host.wait_log(program.program_id).program_id == program.program_id

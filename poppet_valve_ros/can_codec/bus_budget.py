@@ -359,17 +359,25 @@ def valve_loop_transfers(samples, block_size=valve_loop_layout.BLOCK_SIZE):
     -------
     tuple of Transfer
         ``(download, upload)``: the trial program before the trial (header with gains,
-        reference and feedforward), the five-channel log after it; sizes from
+        reference and feedforward), the five-channel log after it (its segments, each
+        an ISO-TP message); sizes from
         :mod:`~poppet_valve_ros.can_codec.valve_loop_layout`.
 
     """
     if samples < 1:
         raise ValueError('a trial has at least one sample, got %r' % (samples,))
-    down = valve_loop_layout.program_size(samples)
-    up = valve_loop_layout.log_size(samples)
-    return (isotp_transfer('download: program (gains, reference, feedforward)', down,
-                           block_size),
-            isotp_transfer('upload: log of 5 channels', up, block_size))
+    return (_segmented('download: program (gains, reference, feedforward)',
+                       valve_loop_layout.program_size(samples), block_size),
+            _segmented('upload: log of 5 channels',
+                       valve_loop_layout.log_size(samples), block_size))
+
+
+def _segmented(name, size, block_size):
+    """Return the transfer of a block of ``size`` bytes in segments, one message each."""
+    parts = [isotp_transfer(name, length, block_size)
+             for length in valve_loop_layout.segment_sizes(size)]
+    return Transfer('%s, %d segments' % (name, len(parts)), sum(p.length for p in parts),
+                    sum(p.frames for p in parts), sum(p.bits for p in parts))
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ The identifiers, the header structs, the CRC and the sizes; the encoders and dec
 import struct
 
 #: Version of the block layout (first-but-one byte of every block and control message).
-VERSION = 1
+#: Version 2: program and log travel in checked segments, each sent again on its own.
+VERSION = 2
 #: Base identifiers of the ISO-TP pair (plus node id): host to valve, valve to host. The
 #: CANopen SDO identifiers (this protocol runs no SDO), so the pair sits in the free
 #: 0x580/0x600 rows of the CANopen-style identifier plan.
@@ -37,6 +38,15 @@ PROGRAM_HEADER = struct.Struct('<BBHBBHH11f')
 #: valve, then float32 sample_rate_hz, dp_init_pa and the scales of reference [m], position
 #: [m], feedforward [A], current [A] and upstream pressure [Pa].
 LOG_HEADER = struct.Struct('<BBHBBHH7f')
+#: Segment header (a program's host to valve, a log's valve to host): kind, version,
+#: program_id, boot_id, index, count; then up to :data:`SEGMENT_BYTES` bytes of the block,
+#: then a CRC-32 of all before.
+SEGMENT_HEADER = struct.Struct('<BBHBHH')
+#: Bytes of a block each segment carries (the last one: the rest). A lost frame costs one
+#: segment of 149 ISO-TP frames, not the block (the paper's log is 4,600 frames).
+SEGMENT_BYTES = 1024
+#: UPLOAD's argument asking for every segment (any other: the segment of that index).
+ALL_SEGMENTS = 0xFFFF
 #: Control message (host to valve, single frame): kind, version, program_id, boot_id,
 #: argument (ticks of a RUN).
 CONTROL = struct.Struct('<BBHBH')
@@ -72,3 +82,10 @@ def program_size(samples):
 def log_size(samples):
     """Return the bytes of a trial log of ``samples`` samples (header, 5 channels, CRC)."""
     return LOG_HEADER.size + len(LOG_CHANNELS) * SAMPLE_BYTES * samples + CRC_BYTES
+
+
+def segment_sizes(size):
+    """Return the bytes of each segment message of a block of ``size`` bytes."""
+    overhead = SEGMENT_HEADER.size + CRC_BYTES
+    return [overhead + min(SEGMENT_BYTES, size - start)
+            for start in range(0, size, SEGMENT_BYTES)]

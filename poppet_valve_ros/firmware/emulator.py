@@ -368,8 +368,8 @@ class ValveFirmware:
             'tx_frames', 'tx_errors', 'tx_dropped', 'tx_encode_errors', 'resends',
             'idle_ticks', 'overruns', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent',
             'transfer_frames', 'transfer_errors', 'programs_accepted', 'programs_refused',
-            'orders_refused', 'trials_run', 'logs_sent', 'start_repeated', 'settle_repeated'),
-            0)
+            'orders_refused', 'trials_run', 'logs_sent', 'uploads', 'segments_sent',
+            'sends_aborted', 'segments_refused', 'start_repeated', 'settle_repeated'), 0)
         self.state = FirmwareState.BOOT
         self.fault_code = ErrorCode.NO_ERROR
         self.last_watchdog_latency_s = None
@@ -403,6 +403,9 @@ class ValveFirmware:
         self._settled = None
         self._decimation = DEFAULT_TELEMETRY_DECIMATION
         self._link_failed = False
+        self._segments = None            # (log, its segment messages) of the last upload
+        self._program_assembly = None    # the program being gathered
+        self._program_answer = None      # (assembly, status code, cause) answered last
 
     # -- public ------------------------------------------------------------------------
 
@@ -700,9 +703,24 @@ class ValveFirmware:
             self._send_log(log)
 
     def _send_log(self, log):
-        self.link.send(log.encode())
         self._send_status(blocks.StatusCode.TRIAL_DONE, log.program_id, len(log.reference))
+        self._send_segments(log, blocks.ALL_SEGMENTS)
         self.stats['logs_sent'] += 1
+
+    def _send_segments(self, log, which):
+        """Queue the log's segment ``which`` (or all), then LOG_SENT; False if none such."""
+        if self._segments is None or self._segments[0] is not log:
+            self._segments = (log, blocks.log_segments(log))
+        segments = self._segments[1]
+        if which != blocks.ALL_SEGMENTS:
+            if which >= len(segments):
+                return False
+            segments = segments[which:which + 1]
+        for segment in segments:
+            self.link.send(segment)
+        self.stats['segments_sent'] += len(segments)
+        self._send_status(blocks.StatusCode.LOG_SENT, log.program_id, which)
+        return True
 
     def _advance(self, current_a, now, send=True):
         """Apply a coil current for one tick, check the limits, send the new sample."""
@@ -893,6 +911,9 @@ class ValveFirmware:
             self._link_failed = False
             self._on_transfer(payload)
         for cause in self.link.pop_errors():
+            if cause is blocks.TransferCause.ABORTED:
+                self.stats['sends_aborted'] += 1   # the host stopped a segment it lost
+                continue
             self.stats['transfer_errors'] += 1
             # One report per broken message: the consecutive frames still on their way
             # after a failed reception each raise an unexpected-frame error.
@@ -903,20 +924,8 @@ class ValveFirmware:
     def _on_transfer(self, payload):
         """Act on one complete ISO-TP message; refuse what does not fit, with its cause."""
         kind = blocks.message_kind(payload)
-        if kind is blocks.Kind.PROGRAM:
-            program_id = int.from_bytes(payload[2:4], 'little') if len(payload) >= 4 else 0
-            try:
-                program = blocks.TrialProgram.decode(payload)
-                cause = self.valve_loop.load(program, self.valve_loop_engaged)
-            except blocks.TransferError as exc:
-                cause = exc.cause
-            if cause is blocks.TransferCause.NONE:
-                self.stats['programs_accepted'] += 1
-                self._decimation = program.telemetry_decimation
-                self._send_status(blocks.StatusCode.PROGRAM_ACCEPTED, program_id)
-            else:
-                self.stats['programs_refused'] += 1
-                self._send_status(blocks.StatusCode.PROGRAM_REFUSED, program_id, cause)
+        if kind is blocks.Kind.PROGRAM_SEGMENT:
+            self._on_program_segment(payload)
             return
         try:
             order = blocks.Control.decode(payload)
@@ -935,9 +944,10 @@ class ValveFirmware:
         elif order.kind is blocks.Kind.UPLOAD:
             cause, log = self.valve_loop.upload(order.program_id, order.boot_id)
             if log is not None:
-                self.link.abort_send()   # the copy the host lost, if still going
-                self._send_log(log)
-                return
+                if self._send_segments(log, order.ticks):
+                    self.stats['uploads'] += 1
+                    return
+                cause = blocks.TransferCause.OUT_OF_RANGE
         else:                            # RUN, HOLD, SETTLE
             cause = (blocks.TransferCause.WRONG_BOOT if order.boot_id != self.boot_id
                      else blocks.TransferCause.NOT_ACTIVE if not self.valve_loop_engaged
@@ -961,6 +971,60 @@ class ValveFirmware:
                 return
         self.stats['orders_refused'] += 1
         self._send_status(blocks.StatusCode.REFUSED, order.program_id, cause)
+
+    def _on_program_segment(self, payload):
+        """
+        Take one segment of a program: acknowledge it, and answer the program once whole.
+
+        A segment of another program than the one gathered starts a new one; a segment of
+        the program answered last is acknowledged and the answer sent again (the host lost
+        it). A refused segment is counted and not acknowledged (the host sends it again).
+        """
+        try:
+            segment = blocks.Segment.decode(payload, blocks.Kind.PROGRAM_SEGMENT)
+        except blocks.TransferError:
+            self.stats['segments_refused'] += 1
+            return
+        if segment.boot_id != self.boot_id:
+            self.stats['programs_refused'] += 1
+            self._send_status(blocks.StatusCode.PROGRAM_REFUSED, segment.program_id,
+                              blocks.TransferCause.WRONG_BOOT)
+            return
+        answered = self._program_answer
+        if answered is not None and answered[0].program_id == segment.program_id:
+            if answered[0].repeats(segment):
+                self._send_status(blocks.StatusCode.SEGMENT_TAKEN, segment.program_id,
+                                  segment.index)
+                self._send_status(answered[1], segment.program_id, answered[2])
+                return
+            self._program_answer = None  # the same id, another program: a new one
+        if self._program_assembly is None or \
+                self._program_assembly.program_id != segment.program_id:
+            self._program_assembly = blocks.Assembly(segment.program_id, self.boot_id)
+        assembly = self._program_assembly
+        try:
+            assembly.add(segment)
+        except blocks.TransferError:
+            self.stats['segments_refused'] += 1
+            return
+        self._send_status(blocks.StatusCode.SEGMENT_TAKEN, segment.program_id, segment.index)
+        if not assembly.complete:
+            return
+        self._program_assembly = None
+        try:
+            program = blocks.TrialProgram.decode(assembly.block())
+            cause = self.valve_loop.load(program, self.valve_loop_engaged)
+        except blocks.TransferError as exc:
+            cause = exc.cause
+        if cause is blocks.TransferCause.NONE:
+            self.stats['programs_accepted'] += 1
+            self._decimation = program.telemetry_decimation
+            code = blocks.StatusCode.PROGRAM_ACCEPTED
+        else:
+            self.stats['programs_refused'] += 1
+            code = blocks.StatusCode.PROGRAM_REFUSED
+        self._program_answer = (assembly, code, int(cause))
+        self._send_status(code, segment.program_id, cause)
 
     def _send_status(self, code, program_id, detail=0):
         self.link.send(blocks.Status(code, program_id, int(detail)).encode())

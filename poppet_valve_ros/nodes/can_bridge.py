@@ -154,9 +154,9 @@ PARAMETERS = ParameterSpec([
     Param('supply_settle_time', 'double', 0.3, 'valve-loop mode: see supply_settle_tolerance',
           's', (0.001, 65.535)),
     Param('transfer_timeout', 'double', 5.0, 'valve-loop mode: longest wait for each answer '
-          'of the valve', 's', (0.01, 600.0)),
-    Param('transfer_retries', 'int', 3, 'valve-loop mode: repeats of a lost program or log',
-          range=(0, 100)),
+          'of the valve after the last progress of a transfer', 's', (0.01, 600.0)),
+    Param('transfer_retries', 'int', 3, 'valve-loop mode: rounds in a row of lost program or '
+          'log segments sent again that may bring none', range=(0, 100)),
 ], check=check_parameters)
 
 

@@ -4,10 +4,13 @@ Blocks of the valve-loop mode: the trial program the host downloads, the log it 
 In valve-loop mode the valve runs eq. (8) plus the feedforward at its own rate; the host
 sends it, before each trial, a :class:`TrialProgram` (gains, reference and feedforward
 row interpolated at the measured ``dP_init``, eq. 6) and gets back a :class:`TrialLog`
-(reference, position, feedforward, current and upstream pressure of every sample). Both
-travel as ISO-TP (ISO 15765-2) messages on a pair of identifiers per node
-(:func:`transfer_ids`); the short control messages (:class:`Control`) and the valve's
-answers (:class:`Status`) are ISO-TP single frames on the same pair.
+(reference, position, feedforward, current and upstream pressure of every sample). Each
+block travels as :class:`Segment` messages of 1 KiB, ISO-TP (ISO 15765-2) messages on a
+pair of identifiers per node (:func:`transfer_ids`), that the receiver gathers
+(:class:`Assembly`): the valve acknowledges each program segment it took, the host asks
+for each log segment it lacks, so a lost frame costs one segment, not the block. The
+short control messages (:class:`Control`) and the valve's answers (:class:`Status`) are
+ISO-TP single frames on the same pair.
 
 Layout, little-endian (:mod:`poppet_valve_ros.can_codec.valve_loop_layout`). A block is a
 header (``PROGRAM_HEADER``, ``LOG_HEADER``), then each channel as int16 samples
@@ -26,6 +29,7 @@ import struct
 import zlib
 
 import numpy as np
+from poppet_valve_ros.can_codec.valve_loop_layout import ALL_SEGMENTS
 from poppet_valve_ros.can_codec.valve_loop_layout import CONTROL
 from poppet_valve_ros.can_codec.valve_loop_layout import CRC_BYTES
 from poppet_valve_ros.can_codec.valve_loop_layout import DP_UNIT_PA
@@ -38,6 +42,8 @@ from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_HEADER
 from poppet_valve_ros.can_codec.valve_loop_layout import program_size  # noqa: F401
 from poppet_valve_ros.can_codec.valve_loop_layout import RAW_MAX
 from poppet_valve_ros.can_codec.valve_loop_layout import SAMPLE_BYTES
+from poppet_valve_ros.can_codec.valve_loop_layout import SEGMENT_HEADER
+from poppet_valve_ros.can_codec.valve_loop_layout import SEGMENT_BYTES
 from poppet_valve_ros.can_codec.valve_loop_layout import STATUS
 from poppet_valve_ros.can_codec.valve_loop_layout import transfer_ids  # noqa: F401
 from poppet_valve_ros.can_codec.valve_loop_layout import VERSION
@@ -55,6 +61,8 @@ class Kind(enum.IntEnum):
     STATUS = 6
     HOLD = 7
     SETTLE = 8
+    LOG_SEGMENT = 9
+    PROGRAM_SEGMENT = 10
 
 
 #: Longest a SETTLE runs on the valve's clock before it answers UNSETTLED [s].
@@ -89,6 +97,12 @@ class StatusCode(enum.IntEnum):
     #: A SETTLE was not met within :data:`SETTLE_LIMIT_S` of the valve's clock (``detail``:
     #: ms it ran).
     UNSETTLED = 9
+    #: The segments of a log asked for went out, before this status on the same link
+    #: (``detail``: the UPLOAD's argument, a segment index or :data:`ALL_SEGMENTS`).
+    LOG_SENT = 10
+    #: A program segment was taken intact (``detail``: its index); the program's answer
+    #: (PROGRAM_ACCEPTED or PROGRAM_REFUSED) follows its last one.
+    SEGMENT_TAKEN = 11
 
 
 class TransferCause(enum.IntEnum):
@@ -109,6 +123,8 @@ class TransferCause(enum.IntEnum):
     SEQUENCE = 12
     TIMEOUT = 13
     FRAMING = 14
+    #: The receiver stopped a message it could not take whole (its reception broke).
+    ABORTED = 15
 
 
 class LogFault(enum.IntFlag):
@@ -381,6 +397,201 @@ class TrialLog:
         return cls(program_id, boot_id, faults, counter, rate, dp_init, *channels)
 
 
+_SEGMENT_KINDS = (Kind.LOG_SEGMENT, Kind.PROGRAM_SEGMENT)
+
+
+@dataclasses.dataclass(frozen=True)
+class Segment:
+    """
+    One segment of a block: its own CRC-32, so it is checked alone.
+
+    Attributes
+    ----------
+    kind : Kind
+        LOG_SEGMENT (valve to host) or PROGRAM_SEGMENT (host to valve).
+    program_id, boot_id : int
+        Program and boot of the block.
+    index, count : int
+        Which of how many segments (``count`` within [1, 65534]).
+    data : bytes
+        ``SEGMENT_BYTES`` bytes of the block from ``index * SEGMENT_BYTES`` (the last
+        segment: the rest, at least one byte).
+
+    """
+
+    kind: Kind
+    program_id: int
+    boot_id: int
+    index: int
+    count: int
+    data: bytes
+
+    def encode(self):
+        """Return the message (bytes)."""
+        return _seal(SEGMENT_HEADER.pack(self.kind, VERSION, self.program_id, self.boot_id,
+                                         self.index, self.count) + bytes(self.data))
+
+    @classmethod
+    def decode(cls, message, kind):
+        """
+        Return the segment of a message of ``kind``, checked.
+
+        Raises
+        ------
+        TransferError
+            On a bad CRC, another kind or version, an index beyond the count, or no data
+            or more than a segment's.
+
+        """
+        message = bytes(message)
+        low = SEGMENT_HEADER.size + CRC_BYTES
+        if not low < len(message) <= low + SEGMENT_BYTES:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'segment of %d bytes, %d to %d '
+                                'expected' % (len(message), low + 1, low + SEGMENT_BYTES))
+        body, (crc,) = message[:-CRC_BYTES], struct.unpack('<I', message[-CRC_BYTES:])
+        if zlib.crc32(body) != crc:
+            raise TransferError(TransferCause.BAD_CRC, 'CRC-32 0x%08X of the segment does '
+                                'not match its 0x%08X' % (zlib.crc32(body), crc))
+        got, version, program_id, boot_id, index, count = SEGMENT_HEADER.unpack_from(body)
+        if got != kind:
+            raise TransferError(TransferCause.WRONG_KIND, 'kind %d where %s (%d) was '
+                                'expected' % (got, Kind(kind).name, kind))
+        if version != VERSION:
+            raise TransferError(TransferCause.WRONG_VERSION, 'layout version %d, this codec '
+                                'reads %d' % (version, VERSION))
+        if not index < count < ALL_SEGMENTS:
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'segment %d of %d' % (
+                index, count))
+        return cls(Kind(kind), program_id, boot_id, index, count,
+                   body[SEGMENT_HEADER.size:])
+
+
+def segments(kind, block, program_id, boot_id):
+    """
+    Return the segment messages of a block, in order (list of bytes).
+
+    Parameters
+    ----------
+    kind : Kind
+        LOG_SEGMENT or PROGRAM_SEGMENT.
+    block : bytes
+        The encoded block (:meth:`TrialLog.encode`, :meth:`TrialProgram.encode`), cut
+        into ``SEGMENT_BYTES`` pieces.
+    program_id, boot_id : int
+        Program and boot the block is of.
+
+    """
+    if kind not in _SEGMENT_KINDS:
+        raise ValueError('no segment kind: %r' % (kind,))
+    pieces = [block[i:i + SEGMENT_BYTES] for i in range(0, len(block), SEGMENT_BYTES)]
+    if not 0 < len(pieces) < ALL_SEGMENTS:
+        raise TransferError(TransferCause.WRONG_LENGTH, 'a block of %d bytes does not fit '
+                            'in segments' % len(block))
+    return [Segment(kind, program_id, boot_id, index, len(pieces), piece).encode()
+            for index, piece in enumerate(pieces)]
+
+
+def log_segments(log):
+    """Return the segment messages of a :class:`TrialLog` (list of bytes)."""
+    return segments(Kind.LOG_SEGMENT, log.encode(), log.program_id, log.boot_id)
+
+
+def program_segments(program):
+    """Return the segment messages of a :class:`TrialProgram` (list of bytes)."""
+    return segments(Kind.PROGRAM_SEGMENT, program.encode(), program.program_id,
+                    program.boot_id)
+
+
+class Assembly:
+    """
+    The segments of one block gathered, in any order, each once, until the block is whole.
+
+    Parameters
+    ----------
+    program_id, boot_id : int
+        The block wanted; segments of another are refused.
+
+    Attributes
+    ----------
+    count : int or None
+        Segments of the block (None until the first arrives).
+    duplicates : int
+        Segments received again.
+
+    """
+
+    def __init__(self, program_id, boot_id):
+        self.program_id, self.boot_id = int(program_id), int(boot_id)
+        self.count = None
+        self.duplicates = 0
+        self._pieces = {}
+
+    def add(self, segment):
+        """
+        Take a checked :class:`Segment`; return True if it was new.
+
+        Raises
+        ------
+        TransferError
+            WRONG_PROGRAM or WRONG_BOOT for another block's segment; WRONG_LENGTH for a
+            count other than the first segment's, or a short segment that is not the last.
+
+        """
+        if segment.program_id != self.program_id:
+            raise TransferError(TransferCause.WRONG_PROGRAM, 'segment of program %d, not %d'
+                                % (segment.program_id, self.program_id))
+        if segment.boot_id != self.boot_id:
+            raise TransferError(TransferCause.WRONG_BOOT, 'segment of boot %d, not %d' % (
+                segment.boot_id, self.boot_id))
+        if self.count is not None and segment.count != self.count:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'segment of %d, the block has '
+                                '%d' % (segment.count, self.count))
+        if segment.index < segment.count - 1 and len(segment.data) != SEGMENT_BYTES:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'segment %d of %d carries %d '
+                                'bytes, not %d' % (segment.index, segment.count,
+                                                   len(segment.data), SEGMENT_BYTES))
+        self.count = segment.count
+        if segment.index in self._pieces:
+            self.duplicates += 1
+            return False
+        self._pieces[segment.index] = segment.data
+        return True
+
+    def repeats(self, segment):
+        """Tell whether ``segment`` is one of those gathered, the same bytes again."""
+        return (segment.program_id == self.program_id and segment.boot_id == self.boot_id
+                and segment.count == self.count
+                and self._pieces.get(segment.index) == segment.data)
+
+    def clear(self):
+        """Forget every segment received."""
+        self.count = None
+        self._pieces = {}
+
+    @property
+    def received(self):
+        """Return the number of distinct segments received."""
+        return len(self._pieces)
+
+    def missing(self):
+        """Return the indices not received yet (empty before the first segment)."""
+        if self.count is None:
+            return []
+        return [i for i in range(self.count) if i not in self._pieces]
+
+    @property
+    def complete(self):
+        """Tell whether every segment is there."""
+        return self.count is not None and len(self._pieces) == self.count
+
+    def block(self):
+        """Return the bytes gathered, once every segment is there."""
+        if not self.complete:
+            raise TransferError(TransferCause.WRONG_LENGTH, '%d of %s segments' % (
+                len(self._pieces), self.count))
+        return b''.join(self._pieces[i] for i in range(self.count))
+
+
 @dataclasses.dataclass(frozen=True)
 class Control:
     """
@@ -389,7 +600,8 @@ class Control:
     Attributes
     ----------
     kind : Kind
-        START runs the loaded program ``program_id``; UPLOAD sends its log again; RUN
+        START runs the loaded program ``program_id``; UPLOAD sends a segment of its log
+        again (``ticks``: the index, or :data:`ALL_SEGMENTS` for the whole log); RUN
         lets a valve in lockstep advance ``ticks`` ticks holding, then park; HOLD asks for
         the ``dP_init`` once the valve held for ``ticks`` ticks since its hold began (a
         lockstep valve runs the ticks still missing, then parks): answered HELD; SETTLE
@@ -403,7 +615,7 @@ class Control:
     boot_id : int
         Boot id of the valve meant.
     ticks : int within [0, 65535]
-        Ticks of a RUN or a HOLD; the time [ms] of a SETTLE.
+        Ticks of a RUN or a HOLD; the time [ms] of a SETTLE; the segment of an UPLOAD.
 
     """
 

@@ -6,10 +6,13 @@ caller owns: it keeps the valve engaged (VALVE_COMMAND ``VALVE_LOOP``, the watch
 keep-alive), follows its heartbeat (boot id, state), telemetry (VALVE_STATE and
 VALVE_PRESSURE every ``telemetry_decimation`` ticks) and the regulator's SUPPLY_STATE,
 and moves the blocks of :mod:`~poppet_valve_ros.valve_loop.blocks` over ISO-TP. Every
-order waits for the valve's answer; a block lost on the way (an ISO-TP error, a CRC
-mismatch, no answer in time) is sent or asked for again up to ``retries`` times, a
-refusal is raised at once with its cause, and a reboot of the valve (a new boot id)
-ends whatever was in flight: nothing meant for the old boot is ever applied. No ROS.
+order waits for the valve's answer, ``timeout_s`` after the last sign of progress (a frame
+of a transfer under way: a slow bus or a starved process is no loss). A frame lost on the
+way (an ISO-TP error, a CRC mismatch, no answer in time) costs the segment it was in: the
+program's segments the valve did not acknowledge are sent again, the log's segments the
+host lacks are asked for again, until ``retries`` + 1 rounds in a row bring none. A
+refusal is raised at once with its cause, and a reboot of the valve (a new boot id) ends
+whatever was in flight: nothing meant for the old boot is ever applied. No ROS.
 """
 
 import collections
@@ -36,6 +39,8 @@ DEFAULT_TIMEOUT_S = 5.0
 DEFAULT_RETRIES = 3
 #: Longest single wait in ``bus.recv`` [s].
 _RECV_S = 0.01
+#: Most answers "no log yet" (the trial still runs) :meth:`ValveLoopHost.wait_log` takes.
+_EARLY_LIMIT = 100
 
 
 class TransferRefused(ValveCommError):
@@ -80,9 +85,10 @@ class ValveLoopHost:
     keepalive_s : float
         Period of the VALVE_LOOP keep-alive while engaged [s].
     timeout_s : float
-        Longest wait for each answer [s].
+        Longest wait for each answer after the last progress of a transfer [s].
     retries : int
-        Repeats of a lost download or upload.
+        Rounds in a row of segments sent again (a program's) or asked for again (a log's)
+        that may bring none before the transfer fails.
     stop : threading.Event, optional
         When set, every wait ends at once with :class:`HostStopped`.
 
@@ -130,10 +136,10 @@ class ValveLoopHost:
         self.engaged = False
         self.supply_setpoint_pa = None
         self._statuses = collections.deque()
-        self._logs = collections.deque()
+        self._segments = collections.deque()
         self._t_keepalive = 0.0
+        self._t_progress = 0.0
         self._boot_changes = 0
-        self._rx_failed = False
 
     @classmethod
     def for_bus(cls, bus, node_id=1, supply_node_id=15, **kwargs):
@@ -157,7 +163,8 @@ class ValveLoopHost:
         if message.arbitration_id == self._transfer_rx:
             self.stats['transfer_frames'] += 1
             self.link.feed(message.arbitration_id, message.data)
-            self._service_link()
+            if self._service_link() or self.link.busy:
+                self._t_progress = now   # a message moved: whatever waits on it waits on
             return
         try:
             frame = self.protocol.receive(message.arbitration_id, message.data, now)
@@ -170,7 +177,7 @@ class ValveLoopHost:
                 self._boot_changes += 1
                 self.link.reset()            # whatever was in flight is void
                 self._statuses.clear()
-                self._logs.clear()
+                self._segments.clear()
             self.boot_id, self.state = frame.boot_id, frame.state
         elif name == 'VALVE_STATE':
             self.position_m, self.last_tick = frame.position_m, frame.tick
@@ -182,22 +189,25 @@ class ValveLoopHost:
             self.supply_states += 1
 
     def _service_link(self):
+        """Run the link; queue the statuses and log segments received; count the rest."""
+        taken = 0
         for payload in self.link.process():
             kind = blocks.message_kind(payload)
             if kind is blocks.Kind.STATUS:
                 try:
                     self._statuses.append(blocks.Status.decode(payload))
+                    taken += 1
                 except blocks.TransferError as exc:
                     self.stats['bad_status_' + exc.cause.name.lower()] += 1
-            elif kind is blocks.Kind.LOG:
-                self._logs.append(payload)
+            elif kind is blocks.Kind.LOG_SEGMENT:
+                self._segments.append(payload)
+                taken += 1
             else:
                 self.stats['unexpected_messages'] += 1
         for cause in self.link.pop_errors():
+            # A reception broken under way (a lost segment is asked for again).
             self.stats['transfer_error_' + cause.name.lower()] += 1
-            # A reception broken under way; stray frames of it (FRAMING) are no new loss.
-            if cause is not blocks.TransferCause.FRAMING:
-                self._rx_failed = True
+        return taken
 
     def pump(self, duration_s):
         """Receive and act for ``duration_s`` [s]; keep the valve engaged meanwhile."""
@@ -230,9 +240,15 @@ class ValveLoopHost:
             self._send_encoded(self.protocol.encode_supply_command(self.supply_setpoint_pa))
 
     def _wait(self, predicate, what, timeout_s=None):
-        """Pump until ``predicate()`` is true; raise ValveTimeoutError after the timeout."""
+        """
+        Pump until ``predicate()`` is true; return its value.
+
+        Raises ValveTimeoutError once ``timeout_s`` (the constructor's) passed since the
+        call and since the last progress of a transfer, whichever is later.
+        """
         boot_changes = self._boot_changes
-        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        wait_s = self.timeout_s if timeout_s is None else timeout_s
+        start = time.monotonic()
         while True:
             result = predicate()
             if result:
@@ -242,29 +258,19 @@ class ValveLoopHost:
             if self._boot_changes != boot_changes:
                 raise ValveRebooted('the valve booted again (boot id %s) while waiting for '
                                     '%s' % (self.boot_id, what))
-            if time.monotonic() > deadline:
+            if time.monotonic() > max(start, self._t_progress) + wait_s:
                 raise ValveTimeoutError('no %s from valve %d within %.1f s' % (
-                    what, self.node_id, self.timeout_s if timeout_s is None else timeout_s))
+                    what, self.node_id, wait_s))
             self.pump(0.002)
 
-    def _status(self, codes, program_id=None, transfer_errors=False):
-        """
-        Return a predicate that takes the first status of ``codes`` (for ``program_id``).
-
-        With ``transfer_errors`` a TRANSFER_ERROR status (the valve lost a frame of what it
-        was receiving: the download) is taken too; otherwise it is counted and skipped.
-        """
+    def _status(self, codes, program_id=None):
+        """Return a predicate that takes the first status of ``codes`` (for ``program_id``)."""
         def find():
             while self._statuses:
                 status = self._statuses.popleft()
                 if status.code in codes and (program_id is None
                                              or status.program_id == program_id):
                     return status
-                if status.code is blocks.StatusCode.TRANSFER_ERROR:
-                    self.stats['valve_transfer_errors'] += 1
-                    if transfer_errors:
-                        return status
-                    continue
                 self.stats['status_ignored'] += 1
             return None
         return find
@@ -307,42 +313,78 @@ class ValveLoopHost:
         """
         Send a program; return once the valve accepted it.
 
+        Every segment goes out; the valve acknowledges each it took intact, and answers
+        the program once it has all. Once the last segment sent is acknowledged, or none
+        came within ``timeout_s`` of the last progress, those not acknowledged are sent
+        again (the last alone when all were but the answer did not come: the valve
+        answers again).
+
         Raises
         ------
         TransferRefused
             The valve refused the program (its cause); the valve's program is unchanged.
         ValveTimeoutError
-            No acceptance after ``retries`` repeats.
+            ``retries + 1`` rounds in a row brought no acknowledgement.
         ValveRebooted
             The valve booted again meanwhile.
 
         """
-        block = program.encode()
-        for attempt in range(1 + self.retries):
-            if attempt:
-                self.stats['download_retries'] += 1
-            self._statuses.clear()
-            self.link.send(block)
+        messages = blocks.program_segments(program)
+        program_id = program.program_id
+        taken = set()
+        sending = list(range(len(messages)))
+        idle = 0
+        self._statuses.clear()
+        while True:
+            for index in sending:
+                self.link.send(messages[index])
             self._service_link()
+            before = len(taken)
             try:
-                status = self._wait(self._status(
-                    (blocks.StatusCode.PROGRAM_ACCEPTED, blocks.StatusCode.PROGRAM_REFUSED),
-                    program.program_id, transfer_errors=True),
-                    'answer to program %d' % program.program_id)
+                status = self._wait(lambda: self._take_acknowledgements(
+                    program_id, taken, sending[-1], len(messages)),
+                    'answer to program %d' % program_id)
             except ValveTimeoutError:
-                self.link.reset()
-                continue
-            if status.code is blocks.StatusCode.PROGRAM_ACCEPTED:
-                return
-            if status.code is blocks.StatusCode.TRANSFER_ERROR:
-                self.link.abort_send()       # a frame was lost on the way: send again
-                continue
-            if status.cause is blocks.TransferCause.BAD_CRC:
-                continue                     # corrupted on the way: send again
-            raise TransferRefused(status.cause, 'valve %d refused program %d: %s' % (
-                self.node_id, program.program_id, status.cause.name))
-        raise ValveTimeoutError('program %d not accepted after %d attempts' % (
-            program.program_id, 1 + self.retries))
+                self.stats['download_timeouts'] += 1
+                self.link.abort_send()   # what is still queued goes again, once
+                status = True
+            if status is not True:
+                if status.code is blocks.StatusCode.PROGRAM_ACCEPTED:
+                    return
+                raise TransferRefused(status.cause, 'valve %d refused program %d: %s' % (
+                    self.node_id, program_id, status.cause.name))
+            idle = 0 if len(taken) > before else idle + 1
+            if idle > self.retries:
+                raise ValveTimeoutError(
+                    'program %d not accepted by valve %d: %d of %d segments taken after %d '
+                    'rounds without one' % (program_id, self.node_id, len(taken),
+                                            len(messages), idle))
+            sending = [i for i in range(len(messages)) if i not in taken] or [
+                len(messages) - 1]
+            self.stats['download_retries'] += 1
+            self.stats['segments_resent'] += len(sending)
+
+    def _take_acknowledgements(self, program_id, taken, last, count):
+        """
+        Take the valve's answers to a program's segments; tell what follows.
+
+        Returns the program's answer, True once ``last`` (the last segment sent) was
+        acknowledged while some are not, and None meanwhile.
+        """
+        round_over = False
+        while self._statuses:
+            status = self._statuses.popleft()
+            if status.program_id != program_id:
+                self.stats['status_ignored'] += 1
+            elif status.code is blocks.StatusCode.SEGMENT_TAKEN:
+                taken.add(status.detail)
+                round_over = round_over or status.detail == last
+            elif status.code in (blocks.StatusCode.PROGRAM_ACCEPTED,
+                                 blocks.StatusCode.PROGRAM_REFUSED):
+                return status
+            else:
+                self.stats['status_ignored'] += 1
+        return True if round_over and len(taken) < count else None
 
     def _order(self, kind, program_id, ticks=0):
         self.link.send(blocks.Control(kind, program_id, self.boot_id, ticks).encode())
@@ -365,8 +407,7 @@ class ValveLoopHost:
 
         """
         self._statuses.clear()
-        self._logs.clear()
-        self._rx_failed = False
+        self._segments.clear()
         for attempt in range(1 + self.retries):
             if attempt:
                 self.stats['start_retries'] += 1
@@ -470,66 +511,94 @@ class ValveLoopHost:
         """
         Return the :class:`~poppet_valve_ros.valve_loop.blocks.TrialLog` of a started trial.
 
-        A log lost or corrupted on the way is asked for again (UPLOAD) up to ``retries``
-        times.
+        The valve sends every segment of the log at the trial's end, then LOG_SENT. Once
+        every request is answered (or none came within ``timeout_s`` of the last progress)
+        the segments still missing are asked for again, each by its own UPLOAD (the whole
+        log while none arrived); a request answered "no log yet" (the trial still runs) is
+        followed by the log at the trial's end.
 
         Raises
         ------
         TransferRefused
             The trial was dropped before it ran (the valve left valve-loop mode).
         ValveTimeoutError
-            No intact log after the repeats.
+            ``retries + 1`` rounds of requests in a row brought no new segment.
 
         """
-        failures = 0
+        assembly = blocks.Assembly(program_id, self.boot_id)
+        asked = {blocks.ALL_SEGMENTS}    # the valve's own send at the trial's end
+        idle = early = 0
+        what = 'log of program %d' % program_id
         while True:
+            before, early_before = assembly.received, self.stats['upload_before_the_end']
             try:
-                payload = self._wait(lambda: self._take_log(program_id),
-                                     'log of program %d' % program_id, timeout_s)
-            except (ValveTimeoutError, _LostBlock) as exc:
-                failures += 1
-                self.stats['upload_' + ('timeouts' if isinstance(exc, ValveTimeoutError)
-                                        else 'losses')] += 1
-                if failures > self.retries:
-                    raise ValveTimeoutError('no intact log of program %d after %d attempts'
-                                            % (program_id, failures)) from None
-                self.link.reset()
-                self._rx_failed = False
-                self._order(blocks.Kind.UPLOAD, program_id)
-                continue
-            if isinstance(payload, blocks.Status):
-                raise TransferRefused(payload.cause, 'valve %d dropped program %d: %s' % (
-                    self.node_id, program_id, payload.cause.name))
-            try:
-                log = blocks.TrialLog.decode(payload)
-            except blocks.TransferError as exc:
-                self.stats['bad_log_' + exc.cause.name.lower()] += 1
-                failures += 1
-                if failures > self.retries:
-                    raise
-                self._rx_failed = False
-                self._order(blocks.Kind.UPLOAD, program_id)
-                continue
-            if log.program_id == program_id and log.boot_id == self.boot_id:
-                return log
-            self.stats['stale_logs'] += 1
+                result = self._wait(lambda: self._take_log(assembly, asked), what, timeout_s)
+            except ValveTimeoutError:
+                self.stats['upload_timeouts'] += 1
+                result = None
+            if isinstance(result, blocks.TrialLog):
+                return result
+            if isinstance(result, blocks.Status):
+                raise TransferRefused(result.cause, 'valve %d has no log of program %d: %s'
+                                      % (self.node_id, program_id, result.cause.name))
+            if self.stats['upload_before_the_end'] > early_before:
+                early += 1               # the valve is there; its trial runs on
+                if early > _EARLY_LIMIT:
+                    raise ValveTimeoutError('the trial of program %d on valve %d did not '
+                                            'end within %d requests' % (
+                                                program_id, self.node_id, early))
+            elif assembly.received > before:
+                idle = 0
+            else:
+                idle += 1
+                if idle > self.retries:
+                    raise ValveTimeoutError(
+                        'no intact log of program %d from valve %d: %d of %s segments after '
+                        '%d rounds of requests without one' % (
+                            program_id, self.node_id, assembly.received,
+                            assembly.count if assembly.count is not None else '?', idle))
+            missing = assembly.missing() or [blocks.ALL_SEGMENTS]
+            self.stats['upload_rounds'] += 1
+            self.stats['upload_requests'] += len(missing)
+            asked.clear()
+            asked.update(missing)
+            for index in missing:
+                self._order(blocks.Kind.UPLOAD, program_id, index)
 
-    def _take_log(self, program_id):
-        while self._statuses:            # a START dropped before it ran
+    def _take_log(self, assembly, asked):
+        """
+        Take the statuses and segments received for ``assembly``; tell what follows.
+
+        Returns the log once whole, a refusing status, True once every request in
+        ``asked`` was answered and segments are missing, and None meanwhile.
+        """
+        while self._statuses:
             status = self._statuses.popleft()
-            if (status.code is blocks.StatusCode.REFUSED
-                    and status.program_id == program_id):
-                if status.cause is blocks.TransferCause.NO_LOG:
-                    self.stats['upload_before_the_end'] += 1   # asked early: it comes
-                    continue
-                return status
-        if self._logs:
-            return self._logs.popleft()
-        if self._rx_failed and not self.link.busy:
-            self._rx_failed = False
-            raise _LostBlock()
-        return None
-
-
-class _LostBlock(Exception):
-    """A message from the valve was dropped by ISO-TP (lost or reordered frame)."""
+            if status.program_id != assembly.program_id:
+                self.stats['status_ignored'] += 1
+            elif status.code is blocks.StatusCode.LOG_SENT:
+                asked.discard(status.detail)
+            elif status.code is blocks.StatusCode.REFUSED:
+                if status.cause is not blocks.TransferCause.NO_LOG:
+                    return status        # a START dropped before it ran
+                self.stats['upload_before_the_end'] += 1   # asked early: it comes
+                asked.clear()
+                asked.add(blocks.ALL_SEGMENTS)
+            else:
+                self.stats['status_ignored'] += 1   # TRIAL_DONE, a repeated TRIAL_STARTED
+        while self._segments:
+            try:
+                segment = blocks.Segment.decode(self._segments.popleft(),
+                                                blocks.Kind.LOG_SEGMENT)
+                if not assembly.add(segment):
+                    self.stats['segments_repeated'] += 1
+            except blocks.TransferError as exc:
+                self.stats['bad_segment_' + exc.cause.name.lower()] += 1
+        if assembly.complete:
+            try:
+                return blocks.TrialLog.decode(assembly.block())
+            except blocks.TransferError as exc:   # every segment intact, the whole not
+                self.stats['bad_log_' + exc.cause.name.lower()] += 1
+                assembly.clear()
+                return True
+        return True if not asked else None

@@ -7,6 +7,12 @@ its own: the firmware's loop and the bridge's reader each own their bus) and han
 frame it must send to the owner's ``send``. Errors of the state machines (a lost or
 reordered consecutive frame, a timeout, an unexpected frame) drop the partial message and
 are counted by :class:`~poppet_valve_ros.valve_loop.blocks.TransferCause`.
+
+A reception broken by a lost or reordered consecutive frame is answered at once with a
+flow control of status overflow (OVFLW) when the sender would wait for a flow control
+before the message's end: it drops the message and goes on with its next one, where it
+would otherwise wait its flow control timeout (1 s) for every frame lost. In the last
+block of a message the sender ends on its own, and a stop would hit its next message.
 """
 
 import collections
@@ -33,9 +39,12 @@ _CAUSE_OF_ERROR = {
     isotp.WrongSequenceNumberError: TransferCause.SEQUENCE,
     isotp.ConsecutiveFrameTimeoutError: TransferCause.TIMEOUT,
     isotp.FlowControlTimeoutError: TransferCause.TIMEOUT,
-    isotp.OverflowError: TransferCause.WRONG_LENGTH,
+    isotp.OverflowError: TransferCause.ABORTED,
     isotp.FrameTooLongError: TransferCause.WRONG_LENGTH,
 }
+#: Flow control frame, status overflow (PCI 0x32, block size and STmin 0), padded: the
+#: receiver's "stop sending this message".
+ABORT_FLOW_CONTROL = bytes([0x32, 0x00, 0x00]) + bytes([0xCC] * 5)
 
 
 class IsoTpLink:
@@ -58,7 +67,10 @@ class IsoTpLink:
     Attributes
     ----------
     errors : collections.Counter
-        Receptions and transmissions dropped, by :class:`TransferCause`.
+        Receptions and transmissions dropped, by :class:`TransferCause` (ABORTED: a
+        message this end sent, stopped by the receiver).
+    aborts_sent : int
+        Overflow flow controls this end sent to stop a message it could not take whole.
 
     """
 
@@ -69,6 +81,7 @@ class IsoTpLink:
         self._rx = collections.deque()
         self._events = []
         self.errors = collections.Counter()
+        self.aborts_sent = 0
         params = {'blocksize': int(block_size), 'stmin': 0, 'tx_data_length': 8,
                   'tx_data_min_length': 8, 'tx_padding': 0xCC, 'max_frame_size': max_size,
                   'wftmax': 0, 'rx_flowcontrol_timeout': int(timeout_s * 1000),
@@ -79,9 +92,37 @@ class IsoTpLink:
         self._logic = isotp.TransportLayerLogic(self._rxfn, self._txfn, address,
                                                 error_handler=self._on_error, params=params)
         self._busy = False
+        self._block_size = int(block_size)
+        # The reception as can-isotp takes it, frame by frame: (first-frame data bytes,
+        # message length) and consecutive frames since its first frame.
+        self._rx_message = None
+        self._rx_consecutive = 0
 
     def _rxfn(self, timeout):
-        return self._rx.popleft() if self._rx else None
+        if not self._rx:
+            return None
+        message = self._rx.popleft()
+        data = message.data
+        kind = data[0] >> 4 if data else None
+        if kind == 1 and len(data) >= 2:
+            length = ((data[0] & 0x0F) << 8) | data[1]
+            if length == 0 and len(data) >= 6:    # the 32-bit length escape
+                self._rx_message = (2, int.from_bytes(data[2:6], 'big'))
+            else:
+                self._rx_message = (6, length)
+            self._rx_consecutive = 0
+        elif kind == 2:
+            self._rx_consecutive += 1
+        return message
+
+    def _sender_waits_for_flow_control(self):
+        """Tell whether the sender of a reception that broke at the last frame will wait."""
+        if self._rx_message is None or self._block_size <= 0:
+            return False
+        first, length = self._rx_message
+        total = -(-(length - first) // 7)                  # consecutive frames
+        block = (self._rx_consecutive - 1) // self._block_size
+        return total > (block + 1) * self._block_size
 
     def _txfn(self, message):
         self._send(message.arbitration_id, bytes(message.data))
@@ -91,6 +132,9 @@ class IsoTpLink:
                      TransferCause.FRAMING)
         self.errors[cause] += 1
         self._events.append(cause)
+        if cause is TransferCause.SEQUENCE and self._sender_waits_for_flow_control():
+            self._send(self.txid, ABORT_FLOW_CONTROL)
+            self.aborts_sent += 1
 
     def feed(self, arbitration_id, data):
         """Queue a received frame (call :meth:`process` to act on it); others ignored."""
@@ -133,9 +177,11 @@ class IsoTpLink:
     def abort_send(self):
         """Drop the message being sent and those queued (the receiver gets no more)."""
         self._logic.stop_sending()
+        self._logic.clear_tx_queue()
 
     def reset(self):
         """Drop every partial message in both directions and every queued frame."""
         self._rx.clear()
+        self._rx_message = None
         self._logic.reset()
         self._busy = False
