@@ -4,7 +4,9 @@ Speed of the ROS-free core; prints figures, asserts nothing.
 Run: ``.venv/bin/python benchmarks/bench_core.py`` (add ``--full`` for the whole offline
 reproduction). Figures: one ILC update of a 3,200-sample trial [ms]; one fit of the
 generalising feedforward's weights from such a trial, a new reference and the same one
-again (the ilc node fits each improved trial) [ms]; the simulated
+again (the ilc node fits each improved trial) [ms]; its row of a trial, with the basis
+built and from the basis built once (what the controller does at a trial's start) [ms];
+the simulated
 valve alone and valve plus control loop, in samples per second and as a multiple of
 real time at 16 kHz; the offline reproduction [s].
 """
@@ -57,6 +59,32 @@ def bench_basis_fit(repeats=50):
     return float(np.median(new)), float(np.median(same))
 
 
+def bench_general_row(repeats=50):
+    """
+    Return the median times of the generalising feedforward's row of a trial [s].
+
+    ``(whole, at_start)``: built from the reference (basis and weights, what a loop paid
+    at each trial's start when it built the basis there), and from the basis built once
+    (:meth:`BasisFeedforward.rows_of`: one product at the trial's start).
+    """
+    from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
+    from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+    basis = ReferenceBasis(RATE_HZ)
+    rng = np.random.default_rng(1)
+    general = BasisFeedforward(basis, (1.0e5, 3.0e5), rng.normal(0, 0.1, (2, basis.size)))
+    ref = paper_reference(RATE_HZ).positions
+    row_at = general.rows_of(ref)
+    whole, at_start = [], []
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        general.row(ref, 2.0e5 + k)
+        t1 = time.perf_counter()
+        row_at(2.0e5 + k)
+        whole.append(t1 - t0)
+        at_start.append(time.perf_counter() - t1)
+    return float(np.median(whole)), float(np.median(at_start))
+
+
 def bench_valve(seconds=2.0, with_loop=False):
     """Return samples per second of the valve (optionally with the control loop)."""
     ref = paper_reference(RATE_HZ)
@@ -86,6 +114,9 @@ def main():
     new, same = bench_basis_fit()
     print(f'general FF fit, 3,200 samples:      {new * 1e3:8.2f} ms a new reference, '
           f'{same * 1e3:.2f} ms the same again (median)')
+    whole, at_start = bench_general_row()
+    print(f'general FF row of a trial:          {whole * 1e3:8.2f} ms with its basis, '
+          f'{at_start * 1e3:.3f} ms from the basis built once (median)')
     for with_loop in (False, True):
         rate = bench_valve(with_loop=with_loop)
         name = 'valve + control loop' if with_loop else 'simulated valve alone'

@@ -29,6 +29,8 @@ from poppet_valve_ros.valve_loop.host import ValveLoopHost
 
 #: Wait of the idle worker between two looks at its requests [s].
 IDLE_PUMP_S = 0.02
+#: What :meth:`ValveLoopWorker._attempt` returns for an order that failed.
+_FAILED = object()
 
 
 class ValveLoopWorker:
@@ -219,45 +221,51 @@ class ValveLoopWorker:
         self._on_settled(setpoint_pa, took_s)
 
     def _run_hold(self, ticks):
-        try:
-            dp = self.host.hold(ticks)
-        except TransferRefused as exc:
-            self.counts['refused_' + exc.cause.name.lower()] += 1
-            # NO_PROGRAM: the valve's first trial (no hold position yet); the controller
-            # then sends the program at once.
-            level = 'info' if exc.cause is TransferCause.NO_PROGRAM else 'error'
-            self._on_event(level, None, 'trial not started: %s' % exc, cause=exc.cause)
-            return
-        except HostStopped:
-            raise
-        except (TransferError, ValveError) as exc:
-            self.counts['failed'] += 1
-            self._on_event('error', None, 'trial not started: HOLD failed: %s: %s' % (
-                type(exc).__name__, exc))
-            return
-        self.counts['holds'] += 1
-        self._on_held(dp, ticks)
+        dp = self._attempt(lambda: self.host.hold(ticks), 'trial not started: HOLD failed',
+                           refused_prefix='trial not started: ',
+                           # NO_PROGRAM: the valve's first trial (no hold position yet);
+                           # the controller then sends the program at once.
+                           expected=(TransferCause.NO_PROGRAM,))
+        if dp is not _FAILED:
+            self.counts['holds'] += 1
+            self._on_held(dp, ticks)
 
     def _run_job(self, make_program):
         host = self.host
-        program_id = None
-        try:
+        named = [None]                   # the program id, once the program is made
+
+        def run():
             program = make_program(host.boot_id)
-            program_id = program.program_id
+            named[0] = program.program_id
             host.download(program)
             self.counts['programs'] += 1
-            host.start(program_id)
-            log = host.wait_log(program_id)
-        except TransferRefused as exc:
-            self.counts['refused_' + exc.cause.name.lower()] += 1
-            self._on_event('error', program_id, str(exc), cause=exc.cause)
-            return
+            host.start(program.program_id)
+            return host.wait_log(program.program_id)
+        log = self._attempt(run, 'trial program %s not run', program_id=lambda: named[0])
+        if log is not _FAILED:
+            self.counts['logs'] += 1
+            self._on_log(log)
+
+    def _attempt(self, run, failed, program_id=lambda: None, refused_prefix='',
+                 expected=()):
+        """
+        Return ``run()``, or _FAILED once its failure is counted and published.
+
+        A refusal is counted by its cause (published at level info for a cause in
+        ``expected``), any other failure as ``failed``; ``failed`` is the text (with ``%s``
+        for the program id, if any). HostStopped goes through: the worker ends.
+        """
+        try:
+            return run()
         except HostStopped:
             raise
+        except TransferRefused as exc:
+            self.counts['refused_' + exc.cause.name.lower()] += 1
+            level = 'info' if exc.cause in expected else 'error'
+            self._on_event(level, program_id(), refused_prefix + str(exc), cause=exc.cause)
         except (TransferError, ValveError, ValueError) as exc:
             self.counts['failed'] += 1
-            self._on_event('error', program_id, 'trial program %s not run: %s: %s' % (
-                program_id, type(exc).__name__, exc))
-            return
-        self.counts['logs'] += 1
-        self._on_log(log)
+            text = failed % program_id() if '%s' in failed else failed
+            self._on_event('error', program_id(), '%s: %s: %s' % (
+                text, type(exc).__name__, exc))
+        return _FAILED

@@ -284,8 +284,22 @@ class BasisFeedforward:
 
     def row(self, positions, pressure_pa):
         """Return the feedforward [A] of the reference ``positions`` [m] at ``pressure_pa``."""
-        f = self.basis.matrix(positions) @ self.weights_at(pressure_pa)
-        return np.clip(f, -self.current_limit, self.current_limit)
+        return self.rows_of(positions)(pressure_pa)
+
+    def rows_of(self, positions):
+        """
+        Return ``row_at(pressure_pa)``, the feedforward [A] of one reference at a pressure.
+
+        ``Psi(r)`` of the reference ``positions`` [m] is built once, here; each call then
+        costs one product with the weights of eq. (6), so a loop asks for its trial's row
+        at the trial's start without building the basis in its tick.
+        """
+        psi = self.basis.matrix(positions)
+        limit = self.current_limit
+
+        def row_at(pressure_pa):
+            return np.clip(psi @ self.weights_at(pressure_pa), -limit, limit)
+        return row_at
 
     def with_weights(self, index, weights):
         """Return a copy with row ``index`` replaced by ``weights``."""

@@ -64,6 +64,10 @@ class LearnOutcome:
     message: str
 
 
+#: Most rows a table grows to, unless told otherwise.
+DEFAULT_MAX_ROWS = 12
+
+
 class TableLearner:
     """
     Apply the ILC update of eq. (5) to the rows of a :class:`LookupTable`.
@@ -90,7 +94,7 @@ class TableLearner:
     """
 
     def __init__(self, table, ilc, tolerance_pa=12_500.0, convergence_tol=0.03, patience=4,
-                 rollback_margin=0.5, grow_after=0, max_rows=12):
+                 rollback_margin=0.5, grow_after=0, max_rows=DEFAULT_MAX_ROWS):
         if abs(ilc.sample_rate_hz - table.sample_rate_hz) > 1e-9 * table.sample_rate_hz:
             raise ValveConfigError(f'ILC rate {ilc.sample_rate_hz} Hz differs from the table '
                                    f'rate {table.sample_rate_hz} Hz')

@@ -23,7 +23,7 @@ from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
-from poppet_valve_ros.controllers.table_learning import TableLearner
+from poppet_valve_ros.controllers.table_learning import DEFAULT_MAX_ROWS, TableLearner
 from poppet_valve_ros.errors import ValveConfigError, ValveTimeoutError
 from poppet_valve_ros.experiment.paper import (
     eval_conditions, PAPER_CONDITIONS, TABLE_PRESSURES_MPA)
@@ -118,6 +118,12 @@ class ExperimentConfig:
         if self.references:
             from poppet_valve_ros.experiment.any_reference import check_references
             check_references(self.references, sample_rate_hz=self.sample_rate_hz)
+
+    @property
+    def max_rows(self):
+        """Return the most rows the table grows to: room for every grow pressure (int)."""
+        return max(DEFAULT_MAX_ROWS,
+                   len(self.table_pressures_mpa) + len(self.grow_pressures_mpa))
 
 
 class OfflineBench:
@@ -218,10 +224,9 @@ class OfflineBench:
         loop = self.loop
         loop.set_table(table)
         if isinstance(feedforward, str) and feedforward == 'general':
-            general, positions = self.general, self.reference.positions
-            if general is None:
+            if self.general is None:
                 raise ValveConfigError('no generalising feedforward fitted yet')
-            feedforward = lambda dp: general.row(positions, dp)  # noqa: E731
+            feedforward = self.general.rows_of(self.reference.positions)
         elif feedforward is not None and not callable(feedforward):
             row = np.asarray(feedforward, dtype=float)
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
@@ -261,7 +266,8 @@ class LocalLearning:
         ilc = IlcUpdate(config.sample_rate_hz, learning_gain=config.learning_gain)
         # Patience longer than the run: learning is stopped by the iteration count here,
         # so the curve shows the whole learning behaviour.
-        self.learner = TableLearner(table, ilc, patience=config.iterations + 1)
+        self.learner = TableLearner(table, ilc, patience=config.iterations + 1,
+                                    grow_after=config.grow_after, max_rows=config.max_rows)
 
     @property
     def table(self):
@@ -314,18 +320,15 @@ def grow_table(bench, learning, config, progress=None, curves=None, records=None
     """
     Run ``grow_trials`` trials at each of ``config.grow_pressures_mpa``, the table growing.
 
-    The table's learner adds a row at a pressure no row covers after ``grow_after`` trials
-    there (seeded by extrapolation of the end rows, :class:`TableLearner`) and learns it
-    from the next trial on. Returns ``curves``: ``'0.350' -> {'rmse_mm': [...],
-    'grown_at_trial': j or None}``; ``records``, when given, gets the trials there.
+    The table's learner (set up with ``config.grow_after`` and ``config.max_rows``: the
+    learning's own, or the ilc node's through ROS) adds a row at a pressure no row covers
+    after ``grow_after`` trials there (seeded by extrapolation of the end rows,
+    :class:`TableLearner`) and learns it from the next trial on. Returns ``curves``:
+    ``'0.350' -> {'rmse_mm': [...], 'grown_at_trial': j or None}``; ``records``, when
+    given, gets the trials there.
     """
     curves = {} if curves is None else curves
     records = {} if records is None else records
-    learner = getattr(learning, 'learner', None)     # through ROS: the ilc node's own
-    if learner is not None:
-        learner.grow_after = config.grow_after
-        learner.max_rows = max(learner.max_rows,
-                               len(learner.table.pressures_pa) + len(config.grow_pressures_mpa))
     bench.set_reference(paper_reference(config.sample_rate_hz), {'type': 'paper'})
     bench.use_table(learning.table)
     for p_mpa in config.grow_pressures_mpa:

@@ -387,7 +387,7 @@ def _node_parameters(config, loop='host'):
            'table.pressures_pa': pressures, 'table.sample_rate_hz': rate,
            'current_limit': float(config.params.poppet.current_limit),
            'grow_after': int(config.grow_after),
-           'max_rows': max(12, len(pressures) + len(config.grow_pressures_mpa))}
+           'max_rows': config.max_rows}
     # Lockstep: a command is never late, whatever the wall clock says; and a host stall is
     # no danger to a simulated poppet, so heartbeat loss (which latches the controller's
     # safe state) waits as long as the valve's watchdog (EXPERIMENT_WATCHDOG_S).

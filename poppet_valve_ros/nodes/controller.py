@@ -449,8 +449,7 @@ class Controller(LifecycleNode):
             raise ValveConfigError("feedforward 'general' needs general.pressures_pa and "
                                    'general.weights (the ilc node fits them from the table\'s '
                                    'trials)')
-        positions = reference.positions
-        return lambda dp_init_pa: general.row(positions, dp_init_pa)
+        return general.rows_of(reference.positions)     # Psi(r) now, not at a trial's start
 
     def _general(self, v):
         """Return the BasisFeedforward of ``general.*``, None if empty (or ValveConfigError)."""

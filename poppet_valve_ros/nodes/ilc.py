@@ -109,8 +109,19 @@ PARAMETERS = ParameterSpec([
     Param('learning_enabled', 'bool', True, 'learn from trial records; false: records are '
           'ignored (e.g. while a table is evaluated)', runtime=True),
 ])
-#: Learning laws kept, one per (rate, gains) (a controller retuned back and forth).
+#: Learning laws and weight fits kept, one per (rate, gains) (a controller retuned back
+#: and forth).
 LAW_CACHE_SIZE = 4
+
+
+def _cached(cache, key, make):
+    """Return ``cache[key]``, made by ``make()`` if missing; the oldest of LAW_CACHE_SIZE goes."""
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= LAW_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+        value = cache[key] = make()
+    return value
 
 
 class Ilc(Node):
@@ -203,16 +214,10 @@ class Ilc(Node):
         Built once per (rate, gains) and kept: a record with the gains of the last one
         costs a dictionary look-up.
         """
-        key = (float(sample_rate_hz), gains)
-        law = self.laws.get(key)
-        if law is None:
-            v = self.values
-            law = IlcUpdate(sample_rate_hz, gains, q_cutoff_hz=v['q_cutoff_hz'],
-                            learning_gain=v['learning_gain'])
-            if len(self.laws) >= LAW_CACHE_SIZE:
-                self.laws.pop(next(iter(self.laws)))
-            self.laws[key] = law
-        return law
+        v = self.values
+        return _cached(self.laws, (float(sample_rate_hz), gains), lambda: IlcUpdate(
+            sample_rate_hz, gains, q_cutoff_hz=v['q_cutoff_hz'],
+            learning_gain=v['learning_gain']))
 
     def _initial_table(self, n_samples, rate):
         v, path = self.values, self.values['table_file']
@@ -280,15 +285,10 @@ class Ilc(Node):
     # -- the generalising feedforward ----------------------------------------------------
 
     def _fitter(self, record):
-        key = (float(record.sample_rate_hz), record.gains)
-        fit = self.fits.get(key)
-        if fit is None:
-            rate = record.sample_rate_hz
-            fit = BasisFit(ReferenceBasis(rate), ProcessSensitivity(rate, record.gains))
-            if len(self.fits) >= LAW_CACHE_SIZE:
-                self.fits.pop(next(iter(self.fits)))
-            self.fits[key] = fit
-        return fit
+        """Return the weight fit of the record's rate and gains (kept as :meth:`law`)."""
+        rate = float(record.sample_rate_hz)
+        return _cached(self.fits, (rate, record.gains), lambda: BasisFit(
+            ReferenceBasis(rate), ProcessSensitivity(rate, record.gains)))
 
     def _fit_general(self, record, outcome):
         """Fit the weights of the trial's row from its best trial of the table's reference."""
