@@ -198,7 +198,7 @@ def main(argv=None):
     rates = {}
     for bitrate in bus_budget.CLASSIC_BITRATES:
         budget = bus_budget.host_loop_budget(1, bitrate)
-        measured = (1.0 - budget.periodic_load) * bitrate / loop['tick_mean_bits']
+        measured = max(0.0, 1.0 - budget.periodic_load) * bitrate / loop['tick_mean_bits']
         rates[str(bitrate)] = {'measured_hz': measured, 'calculated_hz': budget.max_rate_hz}
         print('  highest rate of one valve at %7d bit/s: %5.0f Hz from the measured bits, '
               '%5.0f Hz worst case' % (bitrate, measured, budget.max_rate_hz))

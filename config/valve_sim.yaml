@@ -46,6 +46,9 @@ sensors:
   pressure_resolution: 10.0  # [Pa] assumption: pressure quantum
   current_noise: 0.001  # [A] assumption: RMS noise of current sense
   velocity_filter_hz: 500.0  # [Hz] assumption: first-order filter of the velocity estimate
+  flow_time_constant: 0.001  # [s] assumption: first-order lag of the mass-flow sensor
+  flow_noise: 5.0e-06  # [kg/s] assumption: RMS white noise of the mass-flow sensor
+  flow_resolution: 1.0e-08  # [kg/s] assumption: mass-flow quantum
 
 variation:
   supply_drift: 400.0  # [Pa] assumption: RMS drift of regulator setpoint

@@ -182,7 +182,8 @@ def test_valve_traffic_from_the_dbc():
 def test_host_loop_budget_one_valve_at_1_mbit():
     budget = bus_budget.host_loop_budget(1, 1_000_000)
     assert budget.tick_time_s == pytest.approx((135 + 125 + 125) * 1e-6)
-    periodic = (2 * 135 / 0.1 + 135 / 0.01 + 105 / 0.1) * 1e-6   # heartbeats, supply
+    # Heartbeats, supply state and command, the flow sensor's VALVE_FLOW every 10 ms.
+    periodic = (2 * 135 / 0.1 + 135 / 0.01 + 105 / 0.1 + 125 / 0.01) * 1e-6
     assert budget.periodic_load == pytest.approx(periodic)
     assert budget.max_rate_hz == pytest.approx((1 - periodic) / 385e-6)
     assert 2_500 < budget.max_rate_hz < 2_600

@@ -29,6 +29,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: I100 (ROS messages last)
+from geometry_msgs.msg import Vector3Stamped
 from sensor_msgs.msg import FluidPressure
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
@@ -52,12 +53,15 @@ class Harness:
         self.bridge = CanBridge(context=context, parameter_overrides=overrides)
         self.node = rclpy.create_node('checker_%s' % uuid.uuid4().hex[:8], context=context)
         self.states, self.pressures, self.supplies, self.diags = [], [], [], []
+        self.flows = []
         self.echo_current = 0.25 if echo else None
         self.node.create_subscription(JointState, 'valve/state', self._on_state, 100)
         self.node.create_subscription(FluidPressure, 'valve/upstream_pressure',
                                       self.pressures.append, 100)
         self.node.create_subscription(FluidPressure, 'supply/pressure',
                                       self.supplies.append, 100)
+        self.node.create_subscription(Vector3Stamped, 'valve/mass_flow', self.flows.append,
+                                      100)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
         self.commands = self.node.create_publisher(JointState, 'valve/current_command', 10)
         self.setpoints = self.node.create_publisher(FluidPressure, 'supply/setpoint', 10)
@@ -117,7 +121,7 @@ def harness(context):
         item.close()
 
 
-def test_state_pressure_supply_published_with_units_and_stamps(harness):
+def test_state_pressure_supply_flow_published_with_units_and_stamps(harness):
     h = harness()
     h.send(h.valve.encode_heartbeat(FirmwareState.READY, 1))
     before = time.time()
@@ -128,14 +132,16 @@ def test_state_pressure_supply_published_with_units_and_stamps(harness):
                                  (h.valve.encode_state(1e-4 + tick * 1e-6, 0.5, tick),
                                   lambda: h.states),
                                  (h.valve.encode_supply_state(300_000.0, 310_000.0),
-                                  lambda: h.supplies)):
+                                  lambda: h.supplies),
+                                 (h.valve.encode_flow(2.0e-3 + tick * 1e-5, 16 * tick),
+                                  lambda: h.flows)):
             if tick == 0:
                 h.send(frame)           # E2E INITIAL: judged, not published
             else:
                 assert h.send_paced(frame, published), 'sample %d not published' % tick
     after = time.time()
     assert wait_for(lambda: len(h.states) == 5 and len(h.pressures) == 5
-                    and len(h.supplies) == 5)
+                    and len(h.supplies) == 5 and len(h.flows) == 5)
     first, last = h.states[0], h.states[-1]
     assert last.name == ['poppet']
     assert last.position[0] == pytest.approx(1e-4 + 5e-6, abs=1e-7)    # m
@@ -147,7 +153,10 @@ def test_state_pressure_supply_published_with_units_and_stamps(harness):
     assert h.pressures[-1].fluid_pressure == pytest.approx(200_005.0, abs=0.1)  # Pa abs.
     assert h.pressures[-1].variance == 0.0
     assert h.supplies[-1].fluid_pressure == pytest.approx(300_000.0, abs=0.1)
-    assert h.bridge.core.rx_rejected['initial'] == 4  # first of each stream not used
+    assert h.flows[-1].vector.x == pytest.approx(2.05e-3, abs=1e-8)           # kg/s
+    flow_stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in h.flows]
+    assert flow_stamps == sorted(flow_stamps) and flow_stamps[0] >= before - 1e-3
+    assert h.bridge.core.rx_rejected['initial'] == 5  # first of each stream not used
 
 
 def test_command_answered_by_stamp_carries_the_tick(harness):

@@ -9,6 +9,7 @@ from poppet_valve_ros.bridge import BridgeCore
 from poppet_valve_ros.bridge import BusGone
 from poppet_valve_ros.bridge import BusSupervisor
 from poppet_valve_ros.bridge import CommandRejected
+from poppet_valve_ros.bridge import FlowSample
 from poppet_valve_ros.bridge import frame_stamp_ns
 from poppet_valve_ros.bridge import LatencyStats
 from poppet_valve_ros.bridge import StampTickMap
@@ -135,6 +136,26 @@ def test_core_publishes_only_newer_valid_samples():
     assert _feed(core, peer.encode_state(2e-4, 0.1, 6), 0.002, 3) is None  # same tick
     assert _feed(core, peer.encode_state(2e-4, 0.1, 4), 0.003, 4) is None  # older tick
     assert core.rx_rejected['not_newer'] == 2 and core.rx_rejected['initial'] == 1
+
+
+def test_core_publishes_the_flow_sensor_on_its_own_cycle_newer_ticks_only():
+    core, peer = _core()
+    assert _feed(core, peer.encode_flow(1.0e-3, 16), 0.0, 1) is None    # INITIAL
+    sample = _feed(core, peer.encode_flow(2.5e-3, 32), 0.001, 5)
+    assert isinstance(sample, FlowSample) and sample.tick == 32
+    assert sample.mass_flow_kg_s == pytest.approx(2.5e-3, abs=1e-8) and sample.stamp_ns == 5
+    assert _feed(core, peer.encode_flow(2.6e-3, 32), 0.002, 6) is None  # same tick
+    later = _feed(core, peer.encode_flow(2.6e-3, 48), 0.003, 5)         # stamp not newer
+    assert later.stamp_ns == 6 and later.tick == 48
+    assert core.rx_rejected['not_newer'] == 1
+    # Its ticks are apart by its cycle: RESYNC_FRAMES frames behind a forged tick that
+    # go on rising bring the stream back, whatever their step.
+    _feed(core, peer.encode_flow(0.0, 30_000), 0.004, 7)                # a forged tick
+    taken = [_feed(core, peer.encode_flow(1e-3, 64 + 16 * k), 0.005, 8 + k)
+             for k in range(RESYNC_FRAMES)]
+    assert taken[:-1] == [None] * (RESYNC_FRAMES - 1) and taken[-1].tick == 64 + 16 * (
+        RESYNC_FRAMES - 1)
+    assert core.tick_resyncs == 1
 
 
 def test_core_republishes_a_resent_unanswered_sample_under_its_stamp():

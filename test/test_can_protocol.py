@@ -29,6 +29,7 @@ from poppet_valve_ros.can_codec.frames import SupplyState
 from poppet_valve_ros.can_codec.frames import tick_delta
 from poppet_valve_ros.can_codec.frames import ValveCommand
 from poppet_valve_ros.can_codec.frames import ValveMode
+from poppet_valve_ros.can_codec.frames import ValveFlow
 from poppet_valve_ros.can_codec.frames import ValvePressure
 from poppet_valve_ros.can_codec.frames import ValveState
 from poppet_valve_ros.can_codec.frames import wrap_tick
@@ -50,6 +51,7 @@ NUMERIC_FIELDS = {
     ValveState: ('VALVE_STATE', {'position_m': 'position', 'current_a': 'current',
                                  'tick': 'tick'}),
     ValvePressure: ('VALVE_PRESSURE', {'pressure_pa': 'upstream_pressure', 'tick': 'tick'}),
+    ValveFlow: ('VALVE_FLOW', {'mass_flow_kg_s': 'mass_flow', 'tick': 'tick'}),
     SupplyCommand: ('SUPPLY_COMMAND', {'setpoint_pa': 'pressure_setpoint'}),
     SupplyState: ('SUPPLY_STATE', {'pressure_pa': 'supply_pressure',
                                    'setpoint_pa': 'pressure_setpoint'}),
@@ -64,6 +66,7 @@ MAX_LSB = {
     ('VALVE_STATE', 'position'): 1e-7,
     ('VALVE_STATE', 'current'): 1e-3,
     ('VALVE_PRESSURE', 'upstream_pressure'): 1.0,
+    ('VALVE_FLOW', 'mass_flow'): 1e-7,
     ('SUPPLY_COMMAND', 'pressure_setpoint'): 1.0,
     ('SUPPLY_STATE', 'supply_pressure'): 1.0,
     ('SUPPLY_STATE', 'pressure_setpoint'): 1.0,
@@ -74,6 +77,7 @@ MIN_RANGE = {
     ('VALVE_STATE', 'position'): (-1e-3, 5e-3),
     ('VALVE_STATE', 'current'): (-3.0, 3.0),
     ('VALVE_PRESSURE', 'upstream_pressure'): (0.0, 1e6),
+    ('VALVE_FLOW', 'mass_flow'): (0.0, 0.05),
     ('SUPPLY_COMMAND', 'pressure_setpoint'): (0.0, 1e6),
     ('SUPPLY_STATE', 'supply_pressure'): (0.0, 1e6),
     ('SUPPLY_STATE', 'pressure_setpoint'): (0.0, 1e6),
@@ -81,11 +85,11 @@ MIN_RANGE = {
 #: Base identifier of each message (CANopen-style function codes).
 BASE_IDS = {'NODE_EMCY': 0x080, 'VALVE_STATE': 0x180, 'VALVE_COMMAND': 0x200,
             'VALVE_PRESSURE': 0x280, 'SUPPLY_COMMAND': 0x300, 'SUPPLY_STATE': 0x380,
-            'NODE_HEARTBEAT': 0x700}
+            'VALVE_FLOW': 0x480, 'NODE_HEARTBEAT': 0x700}
 #: E2E data id base of each message: high byte protocol version 1, then the message code.
 DATA_ID_BASES = {'NODE_EMCY': 0x100, 'VALVE_STATE': 0x110, 'VALVE_COMMAND': 0x120,
                  'VALVE_PRESSURE': 0x130, 'SUPPLY_COMMAND': 0x140, 'SUPPLY_STATE': 0x150,
-                 'NODE_HEARTBEAT': 0x160}
+                 'NODE_HEARTBEAT': 0x160, 'VALVE_FLOW': 0x170}
 #: Frames sent by the regulator node rather than the valve node.
 SUPPLY_FRAMES = (SupplyCommand, SupplyState)
 SUPPLY_NAMES = ('SUPPLY_COMMAND', 'SUPPLY_STATE')
@@ -118,6 +122,7 @@ def _defaults(frame_type):
         ValveCommand: dict(current_a=0.0, mode=ValveMode.ENABLE, tick=0),
         ValveState: dict(position_m=0.0, current_a=0.0, tick=0),
         ValvePressure: dict(pressure_pa=101_325.0, tick=0),
+        ValveFlow: dict(mass_flow_kg_s=0.0, tick=0),
         SupplyCommand: dict(setpoint_pa=101_325.0),
         SupplyState: dict(pressure_pa=101_325.0, setpoint_pa=101_325.0),
         Heartbeat: dict(state=FirmwareState.READY, boot_id=0,
@@ -721,7 +726,8 @@ def test_every_single_bit_flip_is_detected(proto, database, reliability_figure):
              stream_detected, genuine_valid, genuine_initial, id_rejected, id_causes,
              exhaustive_detected, exhaustive))
     reliability_figure(
-        2, 'one flipped bit in each of N valid frames (all 7 E2E-protected frame types)',
+        2, 'one flipped bit in each of N valid frames (all %d E2E-protected frame types)'
+        % len(frames_module.FRAME_TYPES),
         'data bit: %d/%d detected (%.2f %%; decode and the stateful receiver, which still '
         'takes the genuine frame after the corrupt one); identifier bit: %d/%d rejected; '
         'every data bit of one frame per type: %d/%d'

@@ -155,6 +155,42 @@ def test_fast_opening_at_03mpa_drops_and_rings_the_upstream_pressure():
     assert changes >= 2                         # rings: falls, recovers, falls again
 
 
+def test_the_flow_sensor_follows_the_mass_flow_with_its_lag_and_noise():
+    valve = SimulatedValve(seed=4)
+    valve.reset(supply_gauge_pa=0.3e6, position_m=0.0)
+    readings, truth = [], []
+    for _ in range(8000):                         # 0.5 s: opened, the supply settled
+        m = valve.step(1.2)
+        readings.append(m.mass_flow_kg_s)
+        truth.append(valve.mass_flow_kg_s)
+    readings, truth = np.array(readings[-3200:]), np.array(truth[-3200:])
+    sn = valve.params.sensors
+    assert np.mean(truth) > 1e-3                  # open: above 1 g/s
+    assert abs(np.mean(readings) - np.mean(truth)) < 0.005 * np.mean(truth)
+    assert np.std(readings - truth) == pytest.approx(sn.flow_noise, rel=0.2)
+    # A step of the flow shows in the reading after the sensor's time constant: at the
+    # opening from the seat, 63 % of the first steady flow about 1 ms after the valve's.
+    valve.reset(supply_gauge_pa=0.3e6, position_m=0.0)
+    trace = [(valve.mass_flow_kg_s, valve.step(2.0).mass_flow_kg_s) for _ in range(400)]
+    true_flow, read_flow = np.array(trace).T
+    level = 0.3 * true_flow.max()
+    lag_ticks = np.argmax(read_flow > level) - np.argmax(true_flow > level)
+    assert 4 <= lag_ticks <= 40                   # 0.25 .. 2.5 ms at 16 kHz
+
+
+def test_the_flow_sensor_leaves_every_other_reading_as_it_was():
+    # Its noise has a generator of its own: position, current and pressures of a seed are
+    # those of a rig whose flow sensor is noiseless.
+    quiet = ValveParams.from_dict({'sensors': {'flow_noise': 0.0}})
+    a, b = SimulatedValve(seed=9), SimulatedValve(params=quiet, seed=9)
+    for valve in (a, b):
+        valve.reset(supply_gauge_pa=0.2e6, position_m=0.0)
+    for k in range(3000):
+        ma, mb = a.step(0.8 + 0.3 * (k % 400 < 200)), b.step(0.8 + 0.3 * (k % 400 < 200))
+        assert ma[:6] == mb[:6]
+    assert ma.mass_flow_kg_s != mb.mass_flow_kg_s
+
+
 def test_iso6358_flow_hand_computed():
     c, b = 6.3e-9, 0.4
     # Choked (p_d / p_u = 0.25 <= b): mdot = C rho0 p_u sqrt(T0 / T) (ISO 6358).

@@ -16,6 +16,7 @@ import threading
 import time
 
 import can
+import numpy as np
 from poppet_valve_ros.can_codec import e2e_crc
 from poppet_valve_ros.can_codec import E2EStatus
 from poppet_valve_ros.can_codec import ErrorCode
@@ -409,6 +410,20 @@ def test_supply_command_moves_tank_pressure_and_supply_state_reports_it():
         assert last.setpoint_pa == pytest.approx(setpoint, abs=0.1)
         assert last.pressure_pa > first.pressure_pa + 5_000.0
         assert 0.007 < period < 0.02
+
+
+def test_the_flow_sensor_goes_out_every_10_ms_of_ticks():
+    with rig(seed=6, idle_rate_hz=20.0) as (firmware, host):
+        assert firmware.flow_ticks == 160          # 10 ms at 16 kHz (DBC cycle time)
+        host.run_lockstep(3220, sine_policy(20), stop_tick=3219)
+        flows = dict(host.flows)
+    ticks = sorted(t for t in flows if 20 <= t < 3220)
+    # Every 160th tick, the first of the stream (E2E INITIAL) not used.
+    assert ticks in (list(range(160, 3220, 160)), list(range(320, 3220, 160)))
+    values = np.array([flows[t] for t in ticks])
+    print('\nVALVE_FLOW: %d frames, %.3f..%.3f g/s' % (len(values), 1e3 * values.min(),
+                                                       1e3 * values.max()))
+    assert np.all(values >= 0.0) and values.max() > 2 * values.min() + 1e-5
 
 
 def test_realtime_ticks_on_clock_newest_command_wins_stale_rejected():

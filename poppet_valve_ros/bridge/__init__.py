@@ -10,6 +10,7 @@ from poppet_valve_ros.bridge.core import BridgeConfig
 from poppet_valve_ros.bridge.bus_state import BusStateMonitor
 from poppet_valve_ros.bridge.core import BridgeCore
 from poppet_valve_ros.bridge.core import CommandRejected
+from poppet_valve_ros.bridge.core import FlowSample
 from poppet_valve_ros.bridge.core import PressureSample
 from poppet_valve_ros.bridge.core import SupplySample
 from poppet_valve_ros.bridge.core import ValveSample
@@ -24,7 +25,7 @@ from poppet_valve_ros.bridge.velocity import VelocityFilter
 
 __all__ = [
     'BridgeConfig', 'BridgeCore', 'BusGone', 'BusStateMonitor', 'BusSupervisor',
-    'CommandRejected', 'Counters',
+    'CommandRejected', 'Counters', 'FlowSample',
     'frame_stamp_ns', 'LatencyStats', 'PressureSample', 'StampTickMap', 'SupplySample',
     'ValveSample', 'ValveStatus', 'VelocityFilter',
 ]

@@ -41,6 +41,7 @@ from poppet_valve_ros.can_codec import FrameEncodeError
 from poppet_valve_ros.can_codec import Heartbeat
 from poppet_valve_ros.can_codec import SupplyState
 from poppet_valve_ros.can_codec import tick_delta
+from poppet_valve_ros.can_codec import ValveFlow
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValvePressure
 from poppet_valve_ros.can_codec import ValveProtocol
@@ -78,7 +79,7 @@ class BridgeConfig:
     supply_node_id : int within [1, 15] or None
         Regulator node id; None: no regulator.
     state_timeout : float > 0
-        E2E NO_DATA timeout of VALVE_STATE and VALVE_PRESSURE [s].
+        E2E NO_DATA timeout of VALVE_STATE, VALVE_PRESSURE and VALVE_FLOW [s].
     valve_lost_timeout : float > 0
         Heartbeat silence after which a node is lost [s].
     command_deadline : float > 0
@@ -195,6 +196,15 @@ class PressureSample:
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
+class FlowSample:
+    """A new VALVE_FLOW sample: stamp [ns], tick, mass flow through the valve [kg/s]."""
+
+    stamp_ns: int
+    tick: int
+    mass_flow_kg_s: float
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
 class SupplySample:
     """A new SUPPLY_STATE sample: stamp [ns], absolute supply pressure and setpoint [Pa]."""
 
@@ -242,7 +252,8 @@ class BridgeCore:
 
     def __init__(self, config):
         self.config = config
-        timeouts = {'VALVE_STATE': config.state_timeout, 'VALVE_PRESSURE': config.state_timeout}
+        timeouts = dict.fromkeys(('VALVE_STATE', 'VALVE_PRESSURE', 'VALVE_FLOW'),
+                                 config.state_timeout)
         self._rx = ValveProtocol(config.node_id, config.dbc_path,
                                  supply_node_id=config.supply_node_id, e2e_timeouts_s=timeouts)
         self._tx = ValveProtocol(config.node_id, config.dbc_path,
@@ -291,13 +302,12 @@ class BridgeCore:
         self.reanswered_samples = 0
         self._generation = 0            # + 1 at each valve reboot (reader thread)
         self._state_tick = None
-        self._pressure_tick = None
-        self._pressure_stamp = None
+        self._pressure = _SampleStream(step=1)
+        self._flow = _SampleStream(step=None)
         self._no_data = []
         #: Times a stream followed the valve again after a forged tick (reader thread).
         self.tick_resyncs = 0
         self._behind = _TickResync()
-        self._pressure_behind = _TickResync()
 
     @property
     def rx_protocol(self):
@@ -324,7 +334,7 @@ class BridgeCore:
 
         Returns
         -------
-        ValveSample, PressureSample, SupplySample, Event or None
+        ValveSample, PressureSample, FlowSample, SupplySample, Event or None
             What to publish or log; None for a rejected frame (counted by cause) or one
             that only updates state (heartbeat).
 
@@ -345,19 +355,17 @@ class BridgeCore:
         self.rx_frames.inc(frame.MESSAGE)
         if isinstance(frame, ValveState):
             return self._on_state(frame, now, stamp_ns)
-        if isinstance(frame, ValvePressure):
-            if self._pressure_tick is not None and \
-                    tick_delta(frame.tick, self._pressure_tick) <= 0:
-                if not self._pressure_behind.resync(frame.tick):
-                    self.rx_rejected.inc('not_newer')
-                    return None
-                self.tick_resyncs += 1
-            self._pressure_behind.reset()
-            self._pressure_tick = frame.tick
-            if self._pressure_stamp is not None and stamp_ns <= self._pressure_stamp:
-                stamp_ns = self._pressure_stamp + 1
-            self._pressure_stamp = stamp_ns
-            return PressureSample(stamp_ns, frame.tick, frame.pressure_pa)
+        if isinstance(frame, (ValvePressure, ValveFlow)):
+            pressure = isinstance(frame, ValvePressure)
+            stream = self._pressure if pressure else self._flow
+            stamp_ns, resynced = stream.take(frame.tick, stamp_ns)
+            if stamp_ns is None:
+                self.rx_rejected.inc('not_newer')
+                return None
+            self.tick_resyncs += resynced
+            if pressure:
+                return PressureSample(stamp_ns, frame.tick, frame.pressure_pa)
+            return FlowSample(stamp_ns, frame.tick, frame.mass_flow_kg_s)
         if isinstance(frame, SupplyState):
             return SupplySample(stamp_ns, frame.pressure_pa, frame.setpoint_pa)
         if isinstance(frame, Heartbeat):
@@ -451,7 +459,7 @@ class BridgeCore:
             # boot: DISABLE until the next explicit ENABLE (valve/enable).
             self._generation += 1
             self._state_tick = None
-            self._pressure_tick = None
+            self._pressure.tick = self._flow.tick = None
             self.stamps.clear()
             self.velocity.reset()
             self.mode = ValveMode.DISABLE
@@ -758,9 +766,15 @@ class BridgeCore:
 
 
 class _TickResync:
-    """Counts VALID frames behind the held tick that continue each other (one stream)."""
+    """
+    Counts VALID frames behind the held tick that continue each other (one stream).
 
-    def __init__(self):
+    ``step``: the ticks between two frames of the stream (None: any number, a stream on a
+    cycle of its own).
+    """
+
+    def __init__(self, step=1):
+        self.step = step
         self.reset()
 
     def reset(self):
@@ -768,12 +782,42 @@ class _TickResync:
 
     def resync(self, tick):
         """Record a frame behind the held tick; True once RESYNC_FRAMES continue."""
-        if self._last is not None and tick_delta(tick, self._last) == 1:
+        delta = None if self._last is None else tick_delta(tick, self._last)
+        if delta is not None and (delta == self.step if self.step else delta > 0):
             self._run += 1
         else:
             self._run = 1
         self._last = tick
         return self._run >= RESYNC_FRAMES
+
+
+class _SampleStream:
+    """
+    A telemetry stream of ticks (VALVE_PRESSURE, VALVE_FLOW): newer ticks only, stamps rising.
+
+    A frame at or behind the newest tick is refused, unless ``RESYNC_FRAMES`` of them
+    continue each other (the held tick was a forgery or a glitch: the stream follows the
+    valve again).
+    """
+
+    def __init__(self, step):
+        self.tick = None
+        self._stamp = None
+        self._behind = _TickResync(step)
+
+    def take(self, tick, stamp_ns):
+        """Return ``(stamp_ns, resynced)``: the stamp to publish (None: refused), 0 or 1."""
+        resynced = 0
+        if self.tick is not None and tick_delta(tick, self.tick) <= 0:
+            if not self._behind.resync(tick):
+                return None, 0
+            resynced = 1
+        self._behind.reset()
+        self.tick = tick
+        if self._stamp is not None and stamp_ns <= self._stamp:
+            stamp_ns = self._stamp + 1
+        self._stamp = stamp_ns
+        return stamp_ns, resynced
 
 
 def _name(enum_type, value):

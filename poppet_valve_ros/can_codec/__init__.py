@@ -24,6 +24,7 @@ from poppet_valve_ros.can_codec.frames import SupplyState
 from poppet_valve_ros.can_codec.frames import tick_delta
 from poppet_valve_ros.can_codec.frames import ValveCommand
 from poppet_valve_ros.can_codec.frames import ValveMode
+from poppet_valve_ros.can_codec.frames import ValveFlow
 from poppet_valve_ros.can_codec.frames import ValvePressure
 from poppet_valve_ros.can_codec.frames import ValveState
 from poppet_valve_ros.can_codec.frames import wrap_tick
@@ -34,6 +35,6 @@ __all__ = [
     'crc8_sae_j1850', 'default_dbc_path', 'DiagCounter', 'e2e_crc', 'E2EChecker',
     'E2ECounter', 'E2EStatus', 'Emergency', 'ErrorCode', 'FirmwareState', 'FrameDecodeError',
     'FrameEncodeError', 'FrameError', 'Heartbeat', 'SupplyCommand', 'SupplyState',
-    'tick_delta', 'ValveCommand', 'ValveMode', 'ValvePressure', 'ValveProtocol', 'ValveState',
-    'wrap_tick',
+    'tick_delta', 'ValveCommand', 'ValveFlow', 'ValveMode', 'ValvePressure', 'ValveProtocol',
+    'ValveState', 'wrap_tick',
 ]

@@ -80,6 +80,9 @@ _LAYOUTS = {
     'VALVE_PRESSURE': (frames.ValvePressure, (
         ('pressure_pa', 'upstream_pressure', KIND_FLOAT, None),
         ('tick', 'tick', KIND_INT, None))),
+    'VALVE_FLOW': (frames.ValveFlow, (
+        ('mass_flow_kg_s', 'mass_flow', KIND_FLOAT, None),
+        ('tick', 'tick', KIND_INT, None))),
     'SUPPLY_COMMAND': (frames.SupplyCommand, (
         ('setpoint_pa', 'pressure_setpoint', KIND_FLOAT, None),)),
     'SUPPLY_STATE': (frames.SupplyState, (

@@ -251,6 +251,27 @@ class ValvePressure:
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
+class ValveFlow:
+    """
+    VALVE_FLOW, valve -> host, every 10 ms of ticks: the rig's mass-flow sensor.
+
+    Attributes
+    ----------
+    mass_flow_kg_s : float within [0, 0.16777215]
+        Mass flow through the valve [kg/s] (0.01 mg/s resolution).
+    tick : int within [0, 65535]
+        Control tick of this sample.
+
+    """
+
+    MESSAGE: typing.ClassVar[str] = 'VALVE_FLOW'
+    node_id: int
+    mass_flow_kg_s: float
+    tick: int
+    e2e_counter: typing.Optional[int] = None
+
+
+@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
 class Heartbeat:
     """
     NODE_HEARTBEAT, valve or regulator -> host, every 100 ms.
@@ -348,5 +369,5 @@ class SupplyState:
 
 
 #: Every frame class, in identifier order of their DBC messages.
-FRAME_TYPES = (Emergency, ValveState, ValveCommand, ValvePressure, SupplyCommand, SupplyState,
-               Heartbeat)
+FRAME_TYPES = (Emergency, ValveState, ValveCommand, ValvePressure, ValveFlow, SupplyCommand,
+               SupplyState, Heartbeat)

@@ -259,8 +259,8 @@ class ValveProtocol:
 
         Parameters
         ----------
-        frame : ValveCommand, ValveState, ValvePressure, Heartbeat, Emergency, SupplyCommand
-            or SupplyState
+        frame : ValveCommand, ValveState, ValvePressure, ValveFlow, Heartbeat, Emergency,
+            SupplyCommand or SupplyState
             The frame, in SI units; ``frame.e2e_counter`` None takes (and advances) this
             object's counter of that stream, an int within [0, 15] is sent as given.
 
@@ -357,6 +357,16 @@ class ValveProtocol:
         return self._encode_fields(frames.ValvePressure, None, counter,
                                    pressure_pa=pressure_pa, tick=tick)
 
+    def encode_flow(self, mass_flow_kg_s, tick, *, counter=None):
+        """
+        Encode a VALVE_FLOW of the valve node.
+
+        A :class:`~frames.ValveFlow`, see :meth:`encode`.
+
+        """
+        return self._encode_fields(frames.ValveFlow, None, counter,
+                                   mass_flow_kg_s=mass_flow_kg_s, tick=tick)
+
     def encode_heartbeat(self, state, boot_id, fault_code=frames.ErrorCode.NO_ERROR,
                          diag_select=frames.DiagCounter.WATCHDOG_TRIPS, diag_value=0, *,
                          node_id=None, counter=None):
@@ -423,7 +433,7 @@ class ValveProtocol:
 
         Returns
         -------
-        ValveCommand, ValveState, ValvePressure, Heartbeat, Emergency, SupplyCommand or
+        ValveCommand, ValveState, ValvePressure, ValveFlow, Heartbeat, Emergency, SupplyCommand or
         SupplyState
             The frame, in SI units, with its received ``e2e_counter``.
 
@@ -457,7 +467,7 @@ class ValveProtocol:
 
         Returns
         -------
-        ValveCommand, ValveState, ValvePressure, Heartbeat, Emergency, SupplyCommand or
+        ValveCommand, ValveState, ValvePressure, ValveFlow, Heartbeat, Emergency, SupplyCommand or
         SupplyState
             The VALID frame, in SI units.
 

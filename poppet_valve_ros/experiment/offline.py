@@ -148,7 +148,7 @@ class OfflineBench:
                                 ambient_pressure_pa=config.params.supply.ambient_pressure)
         self.loop.enable()
         self._m = self.valve.step(0.0)
-        #: True mass flow through the valve during the last trial [kg/s].
+        #: The flow sensor's reading per sample of the last trial [kg/s].
         self.last_mass_flow = np.zeros(0)
         #: The generalising feedforward of ``run_trial(feedforward='general')``
         #: (a BasisFeedforward; :func:`~poppet_valve_ros.experiment.any_reference.fit_general`).
@@ -235,9 +235,9 @@ class OfflineBench:
         flow = np.empty(len(self.reference))
         for _ in range(int(self.config.max_wait * self.config.sample_rate_hz)):
             k = loop.trial_sample
-            self._step()
+            m = self._step()
             if k >= 0:
-                flow[k] = self.valve.mass_flow_kg_s
+                flow[k] = m.mass_flow_kg_s        # the rig's flow sensor
             done = loop.pop_completed()
             if done:
                 self.last_mass_flow = flow

@@ -51,6 +51,9 @@ Timing rules.
   time in lockstep (every ``round(0.01 * rate_hz)`` ticks), so a lockstep trace is the same
   frame sequence for a seed and the supply pressure is sampled on the simulation's clock;
   in lockstep also after 100 ms of wall clock without one (the simulation idling).
+- VALVE_FLOW, the rig's mass-flow sensor, every 10 ms of simulated time (DBC
+  GenMsgCycleTime: every ``round(0.01 * rate_hz)`` ticks), in every mode, before the
+  tick's VALVE_PRESSURE and VALVE_STATE.
 
 Receive rules: a frame whose node id (the low 7 bits of the identifier) is neither the
 valve's nor the regulator's is ignored silently; so are extended identifiers and frames at
@@ -117,6 +120,7 @@ DEFAULT_OVER_CURRENT_FACTOR = 1.5
 #: Fallback periods if the DBC has no GenMsgCycleTime [s].
 FALLBACK_HEARTBEAT_PERIOD_S = 0.1
 FALLBACK_SUPPLY_PERIOD_S = 0.01
+FALLBACK_FLOW_PERIOD_S = 0.01
 #: Extra send attempts after a failed ``bus.send``.
 SEND_RETRIES = 2
 #: Timeout of one ``bus.send`` [s].
@@ -333,9 +337,13 @@ class ValveFirmware:
         self.heartbeat_period_s = _cycle_s(db, 'NODE_HEARTBEAT', FALLBACK_HEARTBEAT_PERIOD_S)
         self.supply_period_s = _cycle_s(db, 'SUPPLY_STATE', FALLBACK_SUPPLY_PERIOD_S)
         self._supply_ticks = max(1, int(round(self.supply_period_s * self.rate_hz)))
+        #: VALVE_FLOW goes every this many ticks (its cycle time of ticks).
+        self.flow_ticks = max(1, int(round(
+            _cycle_s(db, 'VALVE_FLOW', FALLBACK_FLOW_PERIOD_S) * self.rate_hz)))
         self._ranges = {name: _signal_range(db, message, name) for message, name in (
             ('VALVE_STATE', 'position'), ('VALVE_STATE', 'current'),
-            ('VALVE_PRESSURE', 'upstream_pressure'), ('SUPPLY_STATE', 'supply_pressure'))}
+            ('VALVE_PRESSURE', 'upstream_pressure'), ('SUPPLY_STATE', 'supply_pressure'),
+            ('VALVE_FLOW', 'mass_flow'))}
         poppet = self.params.poppet
         self.current_limit_a = float(cfg.current_limit_a or poppet.current_limit)
         self.over_current_a = float(cfg.over_current_a
@@ -735,6 +743,11 @@ class ValveFirmware:
                                   ERR_REG_GENERIC | ERR_REG_DEVICE_PROFILE)
             elif abs(sample.coil_current_a) > self.over_current_a:
                 self._enter_fault(ErrorCode.OVER_CURRENT, ERR_REG_GENERIC | ERR_REG_CURRENT)
+        if sample.tick % self.flow_ticks == 0:
+            # The flow sensor streams on its own cycle, before the tick's VALVE_STATE.
+            self._encode_and_send(self.protocol.encode_flow,
+                                  _bound(sample.mass_flow_kg_s, self._ranges['mass_flow']),
+                                  wrap_tick(sample.tick))
         if send:
             self._send_sample(now)
         if (self.config.mode == LOCKSTEP and self._supply_cmd_id is not None

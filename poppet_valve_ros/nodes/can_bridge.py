@@ -20,12 +20,14 @@ import can
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.msg import DiagnosticStatus
 from diagnostic_msgs.msg import KeyValue
+from geometry_msgs.msg import Vector3Stamped
 from poppet_valve_ros.bridge import BridgeConfig
 from poppet_valve_ros.bridge import BridgeCore
 from poppet_valve_ros.bridge import BusGone
 from poppet_valve_ros.bridge import BusSupervisor
 from poppet_valve_ros.bridge import CommandRejected
 from poppet_valve_ros.bridge import frame_stamp_ns
+from poppet_valve_ros.bridge import FlowSample
 from poppet_valve_ros.bridge import PressureSample
 from poppet_valve_ros.bridge import SupplySample
 from poppet_valve_ros.bridge import ValveSample
@@ -202,6 +204,9 @@ class CanBridge(LifecycleNode):
                                                              'valve/upstream_pressure', 10)
         self._supply_pub = self.create_lifecycle_publisher(FluidPressure, 'supply/pressure',
                                                            10)
+        # No message of common_interfaces is a mass flow: vector.x carries it [kg/s].
+        self._flow_msg = Vector3Stamped()
+        self._flow_pub = self.create_lifecycle_publisher(Vector3Stamped, 'valve/mass_flow', 10)
         # Visible in every state, so that a controller and an operator see an inactive or
         # lost bridge: diagnostics, valve status and bus state.
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
@@ -501,6 +506,11 @@ class CanBridge(LifecycleNode):
             msg.fluid_pressure = out.pressure_pa
             _stamp(msg, out.stamp_ns)
             (self._pressure_pub if kind is PressureSample else self._supply_pub).publish(msg)
+        elif kind is FlowSample:
+            msg = self._flow_msg
+            msg.vector.x = out.mass_flow_kg_s
+            _stamp(msg, out.stamp_ns)
+            self._flow_pub.publish(msg)
         else:
             self._log(out.level, out.text)
 

@@ -26,6 +26,7 @@ from poppet_valve_ros.can_codec import Emergency
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import Heartbeat
 from poppet_valve_ros.can_codec import SupplyState
+from poppet_valve_ros.can_codec import ValveFlow
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValvePressure
 from poppet_valve_ros.can_codec import ValveProtocol
@@ -143,6 +144,8 @@ class EchoHost:
         self.emcys = []
         self.supply = None
         self.pressures = {}
+        #: Mass flows of the VALVE_FLOW frames received, by tick [kg/s].
+        self.flows = {}
         self.rejects = {}
 
     def send_command(self, tick, current_a, mode=ValveMode.ENABLE):
@@ -189,8 +192,8 @@ class EchoHost:
         Returns
         -------
         frame or None
-            The decoded frame (heartbeats, emergencies, supply states and pressures are
-            also recorded), or None on timeout, a foreign or own frame, or a reject.
+            The decoded frame (heartbeats, emergencies, supply states, pressures and flows
+            are also recorded), or None on timeout, a foreign or own frame, or a reject.
 
         """
         message = self.bus.recv(timeout)
@@ -205,6 +208,8 @@ class EchoHost:
             return None
         if isinstance(frame, ValvePressure):
             self.pressures[frame.tick] = frame.pressure_pa
+        elif isinstance(frame, ValveFlow):
+            self.flows[frame.tick] = frame.mass_flow_kg_s
         elif isinstance(frame, Heartbeat):
             self.heartbeats[frame.node_id] = frame
             self.counters[(frame.node_id, frame.diag_select.name.lower())] = frame.diag_value

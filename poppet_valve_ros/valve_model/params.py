@@ -80,7 +80,7 @@ class SupplyParams:
 
 @dataclass(frozen=True)
 class SensorParams:
-    """Sensors of the firmware: position, upstream and supply pressure, coil current."""
+    """Sensors of the rig: position, upstream and supply pressure, coil current, mass flow."""
 
     position_noise: float = _p(4.0e-7, 'm', 'assumption', 'RMS white noise of position')
     position_resolution: float = _p(1.0e-7, 'm', 'assumption', 'position quantum (0.1 um)')
@@ -89,6 +89,13 @@ class SensorParams:
     current_noise: float = _p(1.0e-3, 'A', 'assumption', 'RMS noise of current sense')
     velocity_filter_hz: float = _p(500.0, 'Hz', 'assumption',
                                    'first-order filter of the velocity estimate')
+    flow_time_constant: float = _p(1.0e-3, 's', 'assumption',
+                                   'first-order lag of the mass-flow sensor (a fast thermal '
+                                   'MEMS sensor downstream of the valve, as in the paper\'s '
+                                   'rig, Fig. 3)')
+    flow_noise: float = _p(5.0e-6, 'kg/s', 'assumption', 'RMS white noise of the mass-flow '
+                           'sensor (0.17 % of the 3 g/s of a full opening at 0.3 MPa)')
+    flow_resolution: float = _p(1.0e-8, 'kg/s', 'assumption', 'mass-flow quantum')
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,8 @@ All pressures are absolute [Pa], mass flows [kg/s], temperatures [K].
 
 import math
 
+import numpy as np
+
 #: Specific gas constant of air [J/(kg K)].
 R_AIR = 287.05
 #: ISO 6358 reference density of air [kg/m^3] (ISO 8778 standard reference atmosphere).
@@ -69,6 +71,18 @@ def iso6358_mass_flow(conductance, p_up, p_down, critical_ratio, temperature=T_0
         return flow
     x = (ratio - critical_ratio) / (1.0 - critical_ratio)
     return flow * math.sqrt(1.0 - x * x)
+
+
+def iso6358_flow_factor(pressure_ratio, critical_ratio):
+    """
+    Return the ISO 6358 flow factor of a pressure ratio ``p_d / p_u`` [1] (arrays welcome).
+
+    1 where the flow is choked (``ratio <= b``), the ellipse of :func:`iso6358_mass_flow`
+    above, 0 from ``ratio >= 1`` on.
+    """
+    x = np.clip((np.asarray(pressure_ratio, dtype=float) - critical_ratio)
+                / (1.0 - critical_ratio), 0.0, 1.0)
+    return np.sqrt(1.0 - x * x)
 
 
 def line_pressure_drop(mass_flow, density, laminar_resistance, turbulent_coefficient):

@@ -53,6 +53,7 @@ ValveMeasurement = namedtuple('ValveMeasurement', [
     'coil_current_a',        # measured coil current [A]
     'upstream_pressure_pa',  # measured absolute pressure at the valve inlet [Pa]
     'supply_pressure_pa',    # measured absolute tank pressure [Pa]
+    'mass_flow_kg_s',        # measured mass flow through the valve [kg/s]
 ])
 
 
@@ -143,6 +144,12 @@ class SimulatedValve:
         self.mass_flow = self.q_line
         self._v_est = 0.0
         self._y_meas_last = self._measure_position()
+        # The flow sensor draws its noise from a generator of its own: the other sensors'
+        # and the drifts' draws, and so every trial, are those of a rig without it.
+        self._flow_rng = random.Random('%s flow sensor' % (self.seed,))
+        self._flow_lagged = self.mass_flow
+        self._flow_beta = math.exp(-1.0 / (self.sample_rate_hz
+                                           * self.params.sensors.flow_time_constant))
 
     def _conductance(self, y):
         sp = self.params.supply
@@ -317,11 +324,15 @@ class SimulatedValve:
         self._v_est = alpha * self._v_est + (1.0 - alpha) * (
             y_meas - self._y_meas_last) * self.sample_rate_hz
         self._y_meas_last = y_meas
+        beta = self._flow_beta
+        self._flow_lagged = beta * self._flow_lagged + (1.0 - beta) * self.mass_flow
+        flow = self._flow_lagged + self._flow_rng.gauss(0.0, sn.flow_noise)
         return ValveMeasurement(
             self.tick, y_meas, self._v_est,
             self._quantise(self.coil_current, sn.current_noise, 0.0),
             self._quantise(self.p_in, sn.pressure_noise, sn.pressure_resolution),
-            self._quantise(self.p_tank, sn.pressure_noise, sn.pressure_resolution))
+            self._quantise(self.p_tank, sn.pressure_noise, sn.pressure_resolution),
+            round(flow / sn.flow_resolution) * sn.flow_resolution)
 
     # -- truth, for tests and figures ------------------------------------------------
 

@@ -1,0 +1,249 @@
+r"""
+The valve's flow characteristic, identified on the rig: mass flow from opening and pressure.
+
+ISO 6358-1:2013 sonic-conductance form, eq. (1) and (2) of the standard:
+
+.. math::
+
+    \dot m = C(y)\, \rho_0\, p_1 \sqrt{T_0 / T_1}\; \varphi(p_2 / p_1), \qquad
+    \varphi = \begin{cases} 1 & p_2/p_1 \le b \\
+    \sqrt{1 - \left(\frac{p_2/p_1 - b}{1 - b}\right)^2} & \text{otherwise}
+    \end{cases}
+
+with the sonic conductance ``C(y)`` [m^3/(s Pa)] a map of the poppet opening ``y`` (linear
+between knots, non-decreasing: a wider opening passes no less air) and the critical pressure
+ratio ``b``, both fitted (:meth:`FlowCharacteristic.fit`) to steady samples the rig measures:
+opening, upstream pressure ``p_1`` and the mass-flow sensor's reading. ``p_2`` is the
+ambient pressure (the valve exhausts to atmosphere); ``T_1 = T_0`` (no temperature sensor:
+the supply air at the reference temperature, an assumption). The fit knows nothing of the
+simulator: :func:`identify` runs a staircase of openings through the control loop at each
+supply pressure and averages the end of every plateau. Standard library, numpy and scipy.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.references import multi_step
+from poppet_valve_ros.valve_model.pneumatics import iso6358_flow_factor
+from poppet_valve_ros.valve_model.pneumatics import RHO_0
+from scipy.optimize import nnls
+
+#: Critical pressure ratios the fit tries (ISO 6358 values of valves lie within).
+CRITICAL_RATIOS = tuple(np.round(np.linspace(0.10, 0.70, 61), 3))
+#: Flow below which a sample's error counts against this floor, not its own flow [kg/s].
+FLOW_FLOOR_KG_S = 2.0e-5
+#: Largest drift of the opening over a plateau's averaging window, the mean of its second
+#: half against its first, of a steady sample [m] (position noise and dither average out).
+STEADY_DRIFT_M = 3.0e-6
+#: Openings of the identification [m]: dense where the flow grows with the opening (the
+#: curtain area below the seat's), a few beyond, where it no longer does.
+OPENINGS_M = tuple(np.round(np.arange(0.02, 0.47, 0.02), 5) * 1e-3) + (0.6e-3, 0.8e-3)
+#: Knots of the conductance map [m]: every 25 um where the conductance bends most.
+KNOTS_M = tuple(np.round(np.arange(0.0, 0.26, 0.025), 5) * 1e-3) + (
+    0.3e-3, 0.35e-3, 0.4e-3, 0.5e-3, 0.7e-3, 1.0e-3)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowCharacteristic:
+    """
+    Sonic conductance over the opening and the critical pressure ratio of the valve.
+
+    Attributes
+    ----------
+    knots_m : tuple of float
+        Openings of the conductance map [m], increasing, the first at the seat (0).
+    conductances : tuple of float
+        ``C`` at each knot [m^3/(s Pa)], non-negative and non-decreasing.
+    critical_ratio : float within (0, 1)
+        ISO 6358 ``b`` [1].
+    ambient_pressure_pa : float
+        Downstream (exhaust) pressure [Pa] (absolute).
+
+    """
+
+    knots_m: tuple
+    conductances: tuple
+    critical_ratio: float
+    ambient_pressure_pa: float = 101_325.0
+
+    def __post_init__(self):
+        y = np.asarray(self.knots_m, dtype=float)
+        c = np.asarray(self.conductances, dtype=float)
+        if y.ndim != 1 or y.size < 2 or c.shape != y.shape or not np.all(np.isfinite(y)) \
+                or not np.all(np.isfinite(c)) or np.any(np.diff(y) <= 0.0):
+            raise ValveConfigError(f'a flow characteristic needs >= 2 increasing knots and a '
+                                   f'conductance at each, got {self.knots_m!r} and '
+                                   f'{self.conductances!r}')
+        if np.any(c < 0.0) or np.any(np.diff(c) < 0.0):
+            raise ValveConfigError(f'conductances must be >= 0 and non-decreasing, got '
+                                   f'{self.conductances!r}')
+        if not 0.0 < self.critical_ratio < 1.0:
+            raise ValveConfigError(f'critical_ratio must be within (0, 1), got '
+                                   f'{self.critical_ratio!r}')
+        if not (math.isfinite(self.ambient_pressure_pa) and self.ambient_pressure_pa > 0.0):
+            raise ValveConfigError(f'ambient_pressure_pa must be > 0 Pa, got '
+                                   f'{self.ambient_pressure_pa!r}')
+        object.__setattr__(self, 'knots_m', tuple(float(v) for v in y))
+        object.__setattr__(self, 'conductances', tuple(float(v) for v in c))
+
+    def conductance(self, position_m):
+        """Return ``C(y)`` [m^3/(s Pa)] (the end knots' values beyond them)."""
+        return np.interp(position_m, self.knots_m, self.conductances)
+
+    def _pressure_term(self, upstream_pressure_pa):
+        """Return ``rho_0 p_1 phi(p_2/p_1)`` [kg/m^3 Pa]: 0 where no air flows out."""
+        p1 = np.maximum(np.asarray(upstream_pressure_pa, dtype=float), 1.0)
+        ratio = self.ambient_pressure_pa / p1
+        factor = iso6358_flow_factor(ratio, self.critical_ratio)
+        return np.where(ratio < 1.0, RHO_0 * p1 * factor, 0.0)
+
+    def mass_flow(self, position_m, upstream_pressure_pa):
+        """Return the mass flow [kg/s] at the openings [m] and upstream pressures [Pa]."""
+        return self.conductance(position_m) * self._pressure_term(upstream_pressure_pa)
+
+    def opening(self, mass_flow_kg_s, upstream_pressure_pa):
+        """
+        Return the opening [m] that passes ``mass_flow_kg_s`` at ``upstream_pressure_pa``.
+
+        The inverse of :meth:`mass_flow` over the map: the smallest opening of the needed
+        conductance, clipped to the knots (a flow beyond the widest opening asks for it);
+        the seat where no air can flow.
+        """
+        term = self._pressure_term(upstream_pressure_pa)
+        flow = np.maximum(np.asarray(mass_flow_kg_s, dtype=float), 0.0)
+        needed = np.divide(flow, term, out=np.zeros(np.broadcast(flow, term).shape),
+                           where=term > 0.0)
+        c, y = np.asarray(self.conductances), np.asarray(self.knots_m)
+        keep = np.concatenate([[True], np.diff(c) > 0.0])   # a flat stretch: its start
+        return np.interp(needed, c[keep], y[keep])
+
+    @classmethod
+    def fit(cls, position_m, upstream_pressure_pa, mass_flow_kg_s, knots_m=KNOTS_M,
+            ambient_pressure_pa=101_325.0, ratios=CRITICAL_RATIOS, smoothing=3e-4):
+        """
+        Fit the map and ``b`` to steady samples; return ``(characteristic, rms_rel)``.
+
+        For each ``b`` of ``ratios`` the conductances follow from a non-negative least
+        squares fit of the relative error (their increments are the unknowns, so the map
+        cannot fall); the ``b`` of the smallest error wins. ``rms_rel`` is its RMS of
+        ``(estimate - measured) / max(measured, FLOW_FLOOR_KG_S)`` [1].
+
+        Raises
+        ------
+        ValveConfigError
+            For fewer samples than knots, non-finite samples, or knots out of order.
+
+        """
+        y, p1, q = (np.asarray(a, dtype=float).ravel()
+                    for a in (position_m, upstream_pressure_pa, mass_flow_kg_s))
+        knots = np.asarray(knots_m, dtype=float)
+        if not (y.size == p1.size == q.size) or y.size < knots.size:
+            raise ValveConfigError(f'need as many samples of opening, pressure and flow, at '
+                                   f'least one per knot ({knots.size}), got {y.size}, '
+                                   f'{p1.size} and {q.size}')
+        if not all(np.all(np.isfinite(a)) for a in (y, p1, q)):
+            raise ValveConfigError('flow samples must be finite')
+        # Hat functions of the knots, then their running sums: C = hats @ cumsum(d), d >= 0.
+        hats = np.stack([np.interp(y, knots, np.eye(knots.size)[k])
+                         for k in range(knots.size)], axis=1)
+        ramps = hats @ np.tril(np.ones((knots.size, knots.size)))
+        weight = 1.0 / np.maximum(q, FLOW_FLOOR_KG_S)
+        # Smoothness: the increments per metre change little from one knot to the next
+        # (a light penalty on the map's curvature), so a stretch with few samples follows
+        # its neighbours instead of jumping.
+        spans = np.diff(knots)
+        per_span = np.diag(np.concatenate([[1.0], np.mean(spans) / spans]))
+        curvature = smoothing * np.sqrt(y.size) * (
+            np.eye(knots.size, k=1)[:-1] - np.eye(knots.size)[:-1]) @ per_span
+        curvature[0] = 0.0               # the seat's leak: no slope before it
+        best = None
+        for b in ratios:
+            probe = cls((0.0, 1.0), (0.0, 1.0), float(b), ambient_pressure_pa)
+            term = probe._pressure_term(p1)
+            a = ramps * (term * weight)[:, None]
+            scale = np.max(np.abs(a)) or 1.0
+            rows = np.vstack([a / scale, curvature])
+            steps, _ = nnls(rows, np.concatenate([q * weight, np.zeros(knots.size - 1)]))
+            c = np.cumsum(steps / scale)
+            err = float(np.sqrt(np.mean((hats @ c * term - q) ** 2 * weight ** 2)))
+            if best is None or err < best[0]:
+                best = (err, c, float(b))
+        err, c, b = best
+        return cls(tuple(knots), tuple(c), b, ambient_pressure_pa), err
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowSamples:
+    """
+    Steady samples of an identification: one per plateau and pressure.
+
+    Attributes
+    ----------
+    position_m, upstream_pressure_pa, mass_flow_kg_s : numpy.ndarray
+        Mean over the end of each plateau of the measured opening [m], upstream pressure
+        [Pa] (absolute) and the flow sensor's reading [kg/s].
+    supply_mpa : numpy.ndarray
+        Supply pressure (gauge) the sample was taken at [MPa].
+    trials : int
+        Trials the identification ran.
+    unsteady : int
+        Plateaus left out: the opening still drifted by more than ``STEADY_DRIFT_M`` at
+        their end.
+
+    """
+
+    position_m: np.ndarray
+    upstream_pressure_pa: np.ndarray
+    mass_flow_kg_s: np.ndarray
+    supply_mpa: np.ndarray
+    trials: int
+    unsteady: int = 0
+
+
+def staircase(openings_m, plateau_s, rise_s, sample_rate_hz):
+    """Return the identification reference: from the seat up through ``openings_m`` [m]."""
+    levels = [0.0] + [float(v) for v in openings_m]
+    times = [plateau_s * (i + 1) for i in range(len(openings_m))]
+    return multi_step(levels, times, rise_s, plateau_s * (len(levels) + 0.0) + rise_s,
+                      sample_rate_hz, name='flow identification')
+
+
+def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s=0.015,
+             rise_s=0.005):
+    """
+    Run the identification on a bench: one staircase trial per supply pressure.
+
+    The bench (:class:`~poppet_valve_ros.experiment.offline.OfflineBench` or one with its
+    interface: ``set_supply``, ``set_reference``, ``run_trial`` and ``last_mass_flow``, the
+    flow sensor's reading per sample of the last trial) follows the staircase with feedback
+    alone; the last ``average_s`` of every plateau gives one sample.
+
+    Returns
+    -------
+    FlowSamples
+
+    """
+    rate = bench.config.sample_rate_hz
+    reference = staircase(openings_m, plateau_s, rise_s, rate)
+    bench.set_reference(reference, {'type': 'flow identification'})
+    n_avg = max(1, int(round(average_s * rate)))
+    ends = [int(round(plateau_s * (i + 2) * rate)) for i in range(len(openings_m))]
+    rows, unsteady = [], 0
+    for p in supply_mpa:
+        bench.set_supply(p * 1e6)
+        record = bench.run_trial(table=None, feedforward=np.zeros(len(reference)))
+        flow = np.asarray(bench.last_mass_flow, dtype=float)
+        for end in ends:
+            window = slice(end - n_avg, end)
+            half = record.position[window].reshape(2, -1) if n_avg % 2 == 0 else \
+                record.position[end - n_avg + 1:end].reshape(2, -1)
+            if abs(float(np.mean(half[1]) - np.mean(half[0]))) > STEADY_DRIFT_M:
+                unsteady += 1            # still moving: flow and opening out of step
+                continue
+            rows.append((float(np.mean(record.position[window])),
+                         float(np.mean(record.upstream_pressure[window])),
+                         float(np.mean(flow[window])), float(p)))
+    y, p1, q, supply = (np.array(col) for col in zip(*rows)) if rows else [np.zeros(0)] * 4
+    return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady)

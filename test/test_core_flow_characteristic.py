@@ -1,0 +1,86 @@
+"""The flow characteristic: ISO 6358 form, its fit, its inverse, and its identification."""
+
+import numpy as np
+from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.flow_characteristic import identify
+from poppet_valve_ros.controllers.flow_characteristic import KNOTS_M
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.experiment.offline import ExperimentConfig
+from poppet_valve_ros.experiment.offline import OfflineBench
+from poppet_valve_ros.valve_model.pneumatics import iso6358_mass_flow
+import pytest
+
+KNOWN = FlowCharacteristic((0.0, 0.1e-3, 0.3e-3, 1.0e-3), (1e-12, 1e-9, 6e-9, 6.3e-9), 0.35)
+
+
+def test_mass_flow_is_the_iso_6358_form():
+    y, p1 = np.array([0.0, 0.05e-3, 0.2e-3, 0.5e-3]), np.array([1.5e5, 2.0e5, 3.0e5, 4.0e5])
+    expected = [iso6358_mass_flow(float(KNOWN.conductance(a)), b, 101_325.0, 0.35)
+                for a, b in zip(y, p1)]
+    assert KNOWN.mass_flow(y, p1) == pytest.approx(expected, rel=1e-12)
+    assert KNOWN.mass_flow(0.5e-3, 101_325.0) == 0.0 and KNOWN.mass_flow(0.5e-3, 9e4) == 0.0
+
+
+def test_opening_inverts_the_characteristic_and_clips_at_its_ends():
+    y = np.linspace(0.01e-3, 0.29e-3, 15)
+    p1 = np.full(y.size, 2.5e5)
+    assert KNOWN.opening(KNOWN.mass_flow(y, p1), p1) == pytest.approx(y, rel=1e-9)
+    assert KNOWN.opening(1.0, 2.5e5) == pytest.approx(1.0e-3)      # beyond: widest
+    assert KNOWN.opening(-1.0, 2.5e5) == 0.0 and KNOWN.opening(1e-3, 101_325.0) == 0.0
+
+
+def test_fit_recovers_a_known_characteristic_from_noisy_samples():
+    rng = np.random.default_rng(2)
+    y = rng.uniform(0.0, 0.9e-3, 400)
+    p1 = rng.uniform(1.5e5, 4.0e5, 400)
+    q = KNOWN.mass_flow(y, p1) * (1.0 + rng.normal(0.0, 0.002, 400))
+    fitted, rms_rel = FlowCharacteristic.fit(y, p1, q, KNOWN.knots_m)
+    assert fitted.critical_ratio == pytest.approx(0.35, abs=0.03)
+    assert rms_rel < 0.01
+    check = np.linspace(0.02e-3, 0.9e-3, 40)
+    assert fitted.mass_flow(check, 3e5) == pytest.approx(KNOWN.mass_flow(check, 3e5),
+                                                         rel=0.02)
+    assert np.all(np.diff(fitted.conductances) >= 0.0)
+
+
+@pytest.mark.parametrize('args, match', [
+    (((0.0,), (0.0,), 0.3), '>= 2 increasing knots'),
+    (((0.0, 1e-3), (2e-9, 1e-9), 0.3), 'non-decreasing'),
+    (((0.0, 1e-3), (0.0, 1e-9), 1.0), 'critical_ratio'),
+    (((0.0, 1e-3), (0.0, float('nan')), 0.3), 'conductance at each'),
+])
+def test_a_broken_characteristic_is_refused_with_a_reason(args, match):
+    with pytest.raises(ValveConfigError, match=match):
+        FlowCharacteristic(*args)
+    with pytest.raises(ValveConfigError, match='at least one per knot'):
+        FlowCharacteristic.fit([1e-4], [2e5], [1e-3], KNOTS_M)
+
+
+@pytest.mark.slow
+def test_identified_on_the_rig_the_estimate_is_within_5_percent_of_the_sensor():
+    # Identified with staircases at the six table pressures above 0 (the valve passes no
+    # air at 0 MPa); checked at openings between the identified ones, on other trials.
+    bench = OfflineBench(ExperimentConfig(seed=3))
+    samples = identify(bench, (0.05, 0.10, 0.15, 0.20, 0.25, 0.30))
+    fitted, rms_rel = FlowCharacteristic.fit(samples.position_m, samples.upstream_pressure_pa,
+                                             samples.mass_flow_kg_s)
+    openings = tuple(np.array([0.03, 0.05, 0.07, 0.09, 0.11, 0.13, 0.17, 0.21, 0.27, 0.33,
+                               0.39, 0.7]) * 1e-3)
+    report = []
+    for p in (0.05, 0.10, 0.15, 0.20, 0.25, 0.30):
+        check = identify(bench, (p,), openings)
+        estimate = fitted.mass_flow(check.position_m, check.upstream_pressure_pa)
+        full = check.mass_flow_kg_s.max()
+        large = check.mass_flow_kg_s >= 0.1 * full
+        rel = np.abs(estimate - check.mass_flow_kg_s)[large] / check.mass_flow_kg_s[large]
+        small = np.abs(estimate - check.mass_flow_kg_s)[~large] / full
+        report.append((p, large.sum(), rel.max(), small.max() if small.size else 0.0))
+    print('\nflow characteristic: %d samples (%d plateaus unsteady), rms %.2f %%, b %.2f; '
+          'worst per MPa (samples >= 10 %% FS, of reading; below, of FS): %s' % (
+              samples.position_m.size, samples.unsteady, 100 * rms_rel, fitted.critical_ratio,
+              ', '.join('%.2f: %d %.2f %% %.2f %%' % (p, n, 100 * r, 100 * s)
+                        for p, n, r, s in report)))
+    for p, n, rel_max, small_max in report:
+        assert n >= 3, p
+        assert rel_max <= 0.05, p          # within 5 % of the reading, above 10 % FS
+        assert small_max <= 0.005, p       # and within 0.5 % FS below
