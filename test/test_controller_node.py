@@ -146,3 +146,55 @@ def test_table_set_during_trial_applies_at_next(ros):
           f'of the next {np.max(np.abs(second.feedforward)):.3f} A')
     assert np.all(first.feedforward == 0.0)
     assert np.allclose(second.feedforward, 0.05)
+
+
+def test_flow_estimate_published_beside_each_sensor_reading(ros):
+    from geometry_msgs.msg import Vector3Stamped
+    from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import FluidPressure
+    from sensor_msgs.msg import JointState
+    valve = FlowCharacteristic((0.0, 0.1e-3, 0.3e-3, 1.0e-3), (1e-12, 1e-9, 6e-9, 6.3e-9),
+                               0.4)
+    controller = Controller()
+    bad = controller.set_parameters_atomically([
+        Parameter('flow.knots_m', value=[0.0, 1e-3]),
+        Parameter('flow.conductances', value=[2e-9, 1e-9])])
+    assert not bad.successful and 'non-decreasing' in bad.reason
+    assert controller.flow is None
+    assert controller.set_parameters_atomically([
+        Parameter('flow.knots_m', value=list(valve.knots_m)),
+        Parameter('flow.conductances', value=list(valve.conductances)),
+        Parameter('flow.critical_ratio', value=0.4)]).successful
+    assert controller.flow == valve
+    node = rclpy.create_node('flow_checker')
+    got = []
+    node.create_subscription(Vector3Stamped, 'controller/mass_flow_estimate', got.append, 10)
+    states = node.create_publisher(JointState, 'valve/state', 10)
+    pressures = node.create_publisher(FluidPressure, 'valve/upstream_pressure', 10)
+    flows = node.create_publisher(Vector3Stamped, 'valve/mass_flow', 10)
+    executor = SingleThreadedExecutor()
+    executor.add_node(controller)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:
+            pressures.publish(FluidPressure(fluid_pressure=3.0e5))
+            state = JointState(position=[0.2e-3], velocity=[0.0], effort=[0.0])
+            states.publish(state)          # active, loop disabled: answered with 0 A
+            reading = Vector3Stamped()
+            reading.header.stamp.sec = 7
+            reading.vector.x = 1.5e-3
+            flows.publish(reading)
+            for _ in range(20):
+                executor.spin_once(timeout_sec=0.01)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        controller.destroy_node()
+    assert got, 'no estimate published'
+    out = got[-1]
+    expected = float(valve.mass_flow(0.2e-3, 3.0e5))
+    assert out.vector.x == pytest.approx(expected, rel=1e-9)
+    assert out.vector.y == 1.5e-3 and out.vector.z == pytest.approx(expected - 1.5e-3)
+    assert out.header.stamp.sec == 7

@@ -17,7 +17,8 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, 'doc')
 GENERATE = os.path.join(DOC, 'generate.py')
-PAGES = ('nodes', 'protocol', 'method', 'results', 'reliability', 'performance', 'development')
+PAGES = ('nodes', 'protocol', 'method', 'results', 'mass_flow', 'reliability', 'performance',
+         'development')
 
 
 def check(doc_dir=DOC):

@@ -16,12 +16,14 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
 import numpy as np
 from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
+from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.pid import PidController
 from poppet_valve_ros.controllers.pid import PidGains
@@ -101,6 +103,12 @@ PARAMETERS = ParameterSpec([
           runtime=True),
     Param('general.weights', 'double_array', [], 'its weights, row-major (one row of '
           'ReferenceBasis.size per pressure)', runtime=True),
+    Param('flow.knots_m', 'double_array', [], "openings of the valve's identified flow "
+          "characteristic (ISO 6358 form; []: no flow estimate)", 'm', runtime=True),
+    Param('flow.conductances', 'double_array', [], 'its sonic conductance at each knot, '
+          '>= 0 and non-decreasing', 'm^3/(s Pa)', runtime=True),
+    Param('flow.critical_ratio', 'double', 0.4, 'its critical pressure ratio b', '1',
+          (0.01, 0.99), runtime=True),
     Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
           'lockstep)', 'Hz', (1.0, 1.0e6)),
     Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
@@ -158,6 +166,7 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.rise_time', 'reference.delay', 'reference.duration',
                               'reference.levels', 'reference.times'))
 #: Parameters that make a new feedforward choice.
+_FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
 
@@ -287,6 +296,14 @@ class Controller(LifecycleNode):
             QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self._rmse_pub = self.create_publisher(Float64, 'controller/trial_rmse', qos_depth)
+        #: The identified flow characteristic (flow.*), or None; the newest position [m].
+        self.flow = self._flow(values)
+        self._position = math.nan
+        self._flow_msg = Vector3Stamped()
+        self._flow_pub = self.create_publisher(Vector3Stamped, 'controller/mass_flow_estimate',
+                                               qos_depth)
+        self.create_subscription(Vector3Stamped, 'valve/mass_flow', self.flow_callback,
+                                 qos_depth)
         self._mode_pub = self.create_publisher(String, 'controller/mode', latched)
         self.create_service(Trigger, 'controller/start_trial', self.start_trial_callback)
         self.create_service(SetBool, 'controller/enable', self.enable_callback)
@@ -465,6 +482,14 @@ class Controller(LifecycleNode):
                                 np.reshape(weights, (len(pressures), m)), v['current_limit'])
 
     @staticmethod
+    def _flow(v):
+        """Return the FlowCharacteristic of ``flow.*``, None if empty (or ValveConfigError)."""
+        if not v['flow.knots_m'] and not v['flow.conductances']:
+            return None
+        return FlowCharacteristic(tuple(v['flow.knots_m']), tuple(v['flow.conductances']),
+                                  v['flow.critical_ratio'], v['ambient_pressure_pa'])
+
+    @staticmethod
     def _gains(v):
         return PidGains(*(float(v[name]) for name in _GAINS))
 
@@ -518,6 +543,8 @@ class Controller(LifecycleNode):
                      if names & (_TABLE_NAMES | _REFERENCE_NAMES | {'feedforward'}) else None)
             feedforward = (self._feedforward(values, reference) if names & _FEEDFORWARD_NAMES
                            else None)
+            if names & _FLOW_NAMES:
+                self._flow(values)
             if names & _LOOP_LIVE:
                 Dither(values['dither_amplitude'], values['dither_frequency_hz'],
                        values['sample_rate_hz'])
@@ -548,6 +575,8 @@ class Controller(LifecycleNode):
                     self.get_logger().info('new table queued: takes effect at the next trial')
             if names & _TABLE_NAMES:
                 self.table_updates += 1
+        if names & _FLOW_NAMES:
+            self.flow = self._flow(values)
         if names & _FEEDFORWARD_NAMES and loop is not None:
             loop.feedforward_override = checked[3] if fresh else self._feedforward(
                 values, self.reference)
@@ -588,13 +617,33 @@ class Controller(LifecycleNode):
         if self._pressure_fault is not None:
             self._good_pressures += 1
 
+    def flow_callback(self, msg):
+        """
+        Publish the flow estimate beside each reading of the flow sensor.
+
+        ``controller/mass_flow_estimate``: ``vector.x`` the estimate of the identified
+        characteristic at the newest position and upstream pressure [kg/s], ``vector.y``
+        the sensor's reading it is compared with, ``vector.z`` their difference, stamped
+        like the reading. Nothing without a characteristic (``flow.*``) or samples.
+        """
+        flow = self.flow
+        if flow is None or not (math.isfinite(self._position) and self._pressure):
+            return
+        out = self._flow_msg
+        out.header.stamp = msg.header.stamp
+        out.vector.x = float(flow.mass_flow(self._position, self._pressure))
+        out.vector.y = msg.vector.x
+        out.vector.z = out.vector.x - out.vector.y
+        self._flow_pub.publish(out)
+
     def state_callback(self, msg):
         """Answer one state sample with one command stamped like it (only while active)."""
         if not self._active:
             self.dropped_inactive += 1
             return
-        if self.valve_loop:
-            return                  # telemetry: the valve closes the loop itself
+        if self.valve_loop:         # telemetry: the valve closes the loop itself
+            self._position = msg.position[0] if len(msg.position) else math.nan
+            return
         stamp = msg.header.stamp
         stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
         position = msg.position
@@ -622,7 +671,7 @@ class Controller(LifecycleNode):
                 if fault is not None:
                     loop.mark_fault(fault)
             u = loop.step(y, self._pressure)
-        self._last_stamp, self._last_command = stamp_ns, u
+        self._last_stamp, self._last_command, self._position = stamp_ns, u, y
         command.effort[0] = u
         self._command_pub.publish(command)
         deadline = self._values['command_deadline']
