@@ -57,8 +57,12 @@ def _host(run, interface, channel, *extra):
 def _sessions(popen, run, interface, channel):
     digests, statuses = [], []
     for _ in range(2):
-        # 5 Hz idle pace: before the ENABLE tick the host's answers, not the clock, pace.
-        sim = _start_sim(popen, interface, channel, '--idle-rate', '5',
+        # No idle pace: every tick, those before the ENABLE took effect too, waits for the
+        # host's answer. At a 5 Hz pace a host slower than 200 ms at its start (a loaded
+        # machine) let the firmware advance by itself: one CI run had 6 such ticks in one
+        # session and 3 in the other (1046 and 1049 valid commands to tick 1052), so the
+        # traces differed though both were right.
+        sim = _start_sim(popen, interface, channel, '--idle-rate', '0',
                          '--watchdog', str(SESSION_WATCHDOG_S))
         try:
             summary = _host(run, interface, channel, '--ticks', str(TICKS))
