@@ -237,9 +237,8 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
         flow = np.asarray(bench.last_mass_flow, dtype=float)
         for end in ends:
             window = slice(end - n_avg, end)
-            half = record.position[window].reshape(2, -1) if n_avg % 2 == 0 else \
-                record.position[end - n_avg + 1:end].reshape(2, -1)
-            if abs(float(np.mean(half[1]) - np.mean(half[0]))) > STEADY_DRIFT_M:
+            first, second = np.array_split(record.position[window], 2)
+            if n_avg > 1 and abs(float(np.mean(second) - np.mean(first))) > STEADY_DRIFT_M:
                 unsteady += 1            # still moving: flow and opening out of step
                 continue
             rows.append((float(np.mean(record.position[window])),
