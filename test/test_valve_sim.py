@@ -129,6 +129,22 @@ def test_lockstep_first_tick_resend_after_initial():
         assert elapsed < 0.5, 'the resends, not the 1 s idle pace, advanced the tick'
 
 
+def test_lockstep_a_second_answer_to_a_tick_advances_nothing():
+    # Not ACTIVE, no idle pace: a host that also answers a resend of a tick sends the same
+    # answer twice; the second must not stand in for the next tick's answer, or the firmware
+    # runs ahead of the host and an ENABLE meets another tick than the one it names.
+    with rig(seed=1, retry_s=0.005, idle_rate_hz=0.0) as (firmware, host):
+        host.run_lockstep(3, lambda state: (ValveMode.DISABLE, 0.0))   # E2E streams in step
+        state = _wait_state(host, lambda f: f.tick == firmware.tick, 2.0)   # unanswered
+        stale_before = firmware.rejects()['rx_stale']
+        host.send_command(state.tick, 0.0, ValveMode.DISABLE)
+        assert _wait_state(host, lambda f: f.tick == state.tick + 1, 2.0) is not None
+        host.send_command(state.tick, 0.0, ValveMode.DISABLE)          # the repeat
+        time.sleep(0.1)                                                # 20 resend periods
+        assert firmware.tick == state.tick + 1
+        assert firmware.rejects()['rx_stale'] == stale_before + 1
+
+
 def _wait_state(host, predicate, timeout):
     return host.wait_for(lambda f: _is_state(f) and predicate(f), timeout)
 

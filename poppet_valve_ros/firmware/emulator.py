@@ -389,6 +389,7 @@ class ValveFirmware:
         self._held_current = self.safe_current_a
         self._held_tick = None
         self._answer = None
+        self._answered_tick = None       # lockstep: the tick named by the last answer taken
         self._t_last_valid = None
         self._diag_index = {node: 0 for node in self._node_ids}
         self.command_gaps = TickGaps()
@@ -891,8 +892,12 @@ class ValveFirmware:
             # Idle pace: the firmware did not wait for this answer, so a host slower than
             # the idle pace answers an older tick; within IDLE_ACCEPT_S it still counts for
             # its mode (an older one's current is not applied: the safe current instead).
+            # A second answer to a tick already answered (the host answered a resend of it
+            # too) is no answer to the next tick: taken, it let the firmware run ahead of
+            # the host on repeats, and an ENABLE then met another tick than the one named.
             age = tick_delta(tick, command.tick)
-            fresh = 0 <= age <= self._idle_accept_ticks and self._answer is None
+            fresh = (0 <= age <= self._idle_accept_ticks and self._answer is None
+                     and command.tick != self._answered_tick)
         else:
             age = tick_delta(tick, command.tick)
             fresh = 0 <= age <= self.config.max_age_ticks and (
@@ -913,6 +918,7 @@ class ValveFirmware:
             return                       # refused (SAFE, FAULT): nothing to answer
         if self.config.mode == LOCKSTEP:
             self._answer = current if command.tick == tick else self.safe_current_a
+            self._answered_tick = command.tick
         else:
             self._held_current = current
             self._held_tick = command.tick
