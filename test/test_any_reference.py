@@ -28,7 +28,17 @@ def test_a_reference_file_is_read_and_each_entry_builds(tmp_path):
     ref = any_reference.build_reference(specs[1], 16_000.0)
     assert ref.name == 'two_step' and len(ref) == 3200
     assert ref.positions[-1] == pytest.approx(3.6e-4)
-    any_reference.check_references(any_reference.BUILTIN_REFERENCES)
+    any_reference.check_references(any_reference.BUILTIN_SET)
+
+
+def test_a_file_mixes_position_references_and_mass_flow_profiles(tmp_path):
+    path = tmp_path / 'refs.yaml'
+    path.write_text(GOOD + '- {name: flow, type: flow_step, start: 1.0e-4, end: 8.0e-4, '
+                    'rise_time: 8.0e-3}\n')
+    specs = any_reference.load_references(str(path))
+    names = [s['name'] for s in any_reference.position_specs(specs)]
+    assert names == ['end_0.36mm', 'two_step']
+    assert [s['name'] for s in any_reference.flow_specs(specs)] == ['flow']
 
 
 @pytest.mark.parametrize('text, message', [
@@ -44,6 +54,10 @@ def test_a_reference_file_is_read_and_each_entry_builds(tmp_path):
     ('- {name: a, type: step, start: 0.0, end: 1.0e-4, rise_time: -1.0}',
      'entry 0 (a): rise_time must be'),
     ('- [unclosed', 'cannot read reference file'),
+    ('- {name: q, type: flow_step, start: 1.0e-4, end: 0.2}', 'entry 0 (q): a mass-flow '
+     'profile runs within'),
+    ('- {name: q, type: flow_ramp, start: 1.0e-4, end: 8.0e-4, rise_time: 0.01}',
+     'entry 0 (q): unknown or missing keys'),
 ])
 def test_a_broken_reference_file_is_refused_with_its_entry(tmp_path, text, message):
     path = tmp_path / 'refs.yaml'

@@ -22,7 +22,9 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     out = tmp_path / 'run'
     refs = tmp_path / 'refs.yaml'
     refs.write_text('- {name: ramp_6ms, type: ramp, start: 4.0e-5, end: 3.0e-4, '
-                    'ramp_time: 6.0e-3}\n')
+                    'ramp_time: 6.0e-3}\n'
+                    '- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
+                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
     proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
                           '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3',
                           '--references', str(refs), '--reference-floors')
@@ -40,7 +42,7 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
         assert row['rmse_mm'] > 0.0
     # The reference of the file at the 7 table pressures, 0.125 and 0.275 MPa, both ways.
     refs = [(r['reference'], r['dp_init_mpa'], r['ff']) for r in results['rows']
-            if r['table'] == 'references' and r['ff'] != 'specific']
+            if r['table'] == 'references' and r['ff'] != 'specific' and 'rmse_rel' not in r]
     assert len(refs) == len(set(refs)) == 9 * 2
     assert {name for name, _, _ in refs} == {'ramp_6ms'}
     # --reference-floors: a row learned on the reference alone at each table pressure.
@@ -48,7 +50,20 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     assert sorted(r['dp_init_mpa'] for r in own) == [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3]
     assert all(len(r['rmse_trials_mm']) == 3 for r in own)
     assert {p for _, p, _ in refs} == {0.0, 0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3}
+    # The mass-flow profile at every evaluated pressure above 0, both ways, after an
+    # identification of the flow characteristic at the six table pressures above 0.
+    flows = [r for r in results['rows'] if 'rmse_rel' in r]
+    assert {(r['dp_init_mpa'], r['ff']) for r in flows} == {
+        (p, ff) for p in (0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3)
+        for ff in ('none', 'general')}
+    assert all(r['reference'] == 'flow_up' and r['rmse_rel'] > 0.0 and r['overshoot_rel'] >= 0
+               and 0.0 < r['estimate_rel'] < 1.0 for r in flows)
+    flow = results['flow']
+    assert flow['trials'] == 6 and flow['extra_trials'] == 6 + 8 and flow['plateaus'] > 100
+    assert len(flow['knots_m']) == len(flow['conductances'])
     report = (out / 'report.md').read_text()
+    assert '## Mass-flow profiles' in report and '| flow_up | 0.050 |' in report
+    assert 'flow_up (mass flow): overshoot within 5 %' in report
     assert '0.0546' in report and 'Table III' in report and '## Targets' in report
     assert '| ramp_6ms | 0.275 |' in report and 'ramp_6ms (never learned)' in report
     # Beyond the table (0.35 MPa by default): 8 trials, a row added after the second.
@@ -56,7 +71,8 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     assert len(growth['rmse_mm']) == 8 and growth['grown_at_trial'] == 1
     assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
     assert '## Beyond the table' in report and 'grown table at 0.350 MPa' in report
-    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png', 'fig_references.png'):
+    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png', 'fig_references.png',
+                 'fig_flow.png'):
         data = (out / name).read_bytes()
         assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000, name
     assert not [f for f in os.listdir(out) if f.startswith('.tmp-')]

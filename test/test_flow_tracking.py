@@ -1,12 +1,15 @@
 """Mass-flow profiles, their position references and the flow's errors against them."""
 
 import numpy as np
+from poppet_valve_ros.controllers.control_loop import TrialRecord
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.flow_reference import flow_profile
+from poppet_valve_ros.controllers.flow_reference import FlowReference
+from poppet_valve_ros.controllers.flow_reference import position_reference
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
 from poppet_valve_ros.experiment.flow_tracking import flow_errors
-from poppet_valve_ros.experiment.flow_tracking import flow_profile
-from poppet_valve_ros.experiment.flow_tracking import position_reference
+from poppet_valve_ros.experiment.flow_tracking import flow_summary
 import pytest
 
 RATE = 16_000.0
@@ -49,3 +52,57 @@ def test_flow_errors_against_the_amplitude():
     assert overshoot == pytest.approx(0.1)
     assert rmse_rel == pytest.approx(np.sqrt(10 * 0.7e-4 ** 2 / 200) / 7e-4)
     assert flow_errors(profile, profile) == (0.0, 0.0)
+
+
+def test_flow_errors_leave_out_samples_without_a_reading():
+    """Through ROS the sensor's 100 Hz leaves most samples of a 2 kHz trial without one."""
+    profile = np.concatenate([np.full(100, 1e-4), np.full(100, 8e-4)])
+    measured = np.full(200, np.nan)
+    measured[::20] = profile[::20]
+    measured[100] = 8.7e-4
+    rmse_rel, overshoot = flow_errors(measured, profile)
+    assert overshoot == pytest.approx(0.1)
+    assert rmse_rel == pytest.approx(np.sqrt(0.7e-4 ** 2 / 10) / 7e-4)
+    with pytest.raises(ValveConfigError, match='no flow sample'):
+        flow_errors(np.full(200, np.nan), profile)
+
+
+def test_the_flow_summary_takes_the_worst_pressure_of_each_profile():
+    def row(p, ff, rmse, over):
+        return {'table': 'references', 'reference': 'q', 'dp_init_mpa': p, 'ff': ff,
+                'rmse_rel': rmse, 'overshoot_rel': over, 'estimate_rel': 0.01 * p,
+                'rmse_mm': 0.01}
+    results = {'rows': [row(0.1, 'none', 0.2, 0.3), row(0.1, 'general', 0.02, 0.01),
+                        row(0.3, 'none', 1.0, 2.0), row(0.3, 'general', 0.5, 0.4),
+                        {'table': 'references', 'reference': 'end', 'dp_init_mpa': 0.1,
+                         'ff': 'none', 'rmse_mm': 0.03}]}
+    (summary,) = flow_summary(results)
+    assert summary['reference'] == 'q' and summary['cut_at_mpa'] == 0.3
+    assert summary['least_cut'] == pytest.approx(0.5)
+    assert summary['worst_overshoot'] == 0.4 and summary['overshoot_at_mpa'] == 0.3
+    assert summary['worst_estimate'] == pytest.approx(0.003)
+
+
+def test_each_mode_anticipates_from_its_own_last_valid_trial():
+    spec = dict(BUILTIN_FLOW_PROFILES[0])
+    flow = FlowReference.from_spec(spec, VALVE, RATE)
+    now = 3.0e5
+    first = flow.reference('general', now)
+    assert first.name == spec['name'] and len(first) == len(flow) == 3200
+    assert VALVE.mass_flow(first.positions, now) == pytest.approx(flow.profile, rel=1e-9)
+    sag = now - 4.0e4 * np.exp(-((np.arange(3200) - 700) / 300.0) ** 2)
+    zeros = np.zeros(3200)
+    record = TrialRecord(1, 2e5, RATE, spec['name'], first.positions, zeros, zeros, zeros,
+                         zeros, sag)
+    assert flow.observe('general', record)
+    assert flow.reference('general', now).positions[700] > first.positions[700] * 1.05
+    assert flow.reference('none', now).positions == pytest.approx(first.positions)
+    # A faulty trial, or one cut short, predicts nothing: the last good trace stays.
+    faulty = TrialRecord(2, 2e5, RATE, spec['name'], first.positions, zeros, zeros, zeros,
+                         zeros, np.full(3200, 2.0e5), ['lost sample'])
+    short = TrialRecord(3, 2e5, RATE, spec['name'], first.positions[:10], zeros[:10],
+                        zeros[:10], zeros[:10], zeros[:10], np.full(10, 2.0e5))
+    assert not flow.observe('general', faulty) and not flow.observe('general', short)
+    assert flow.predicted_pressure('general', now) == pytest.approx(sag)
+    flow.forget()
+    assert flow.predicted_pressure('general', now) == pytest.approx(np.full(3200, now))

@@ -58,6 +58,9 @@ class TrialRecord:
         Why the trial must not be learned from (empty when valid).
     gains : PidGains
         Feedback gains of eq. (8) the trial ran with (they enter the ILC's L, eq. 10).
+    mass_flow : numpy.ndarray or None
+        The flow sensor's reading per sample [kg/s], NaN where none arrived (the sensor
+        sends at its own, lower rate); None where no reading is kept.
 
     """
 
@@ -73,6 +76,7 @@ class TrialRecord:
     upstream_pressure: np.ndarray
     faults: list = field(default_factory=list)
     gains: PidGains = PidGains()
+    mass_flow: np.ndarray = None
 
     @property
     def is_valid(self):
@@ -236,6 +240,18 @@ class ControlLoop:
                 self._finish_trial(self._k)
             self.phase = Phase.DISABLED
 
+    def record_flow(self, mass_flow_kg_s, steps_back=0):
+        """
+        Keep a reading of the flow sensor in the running trial's record.
+
+        ``steps_back`` 0: the reading is of the sample the next :meth:`step` takes; 1: of
+        the sample the last one took. Outside a trial (or before its first sample) nothing.
+        """
+        if self.phase is Phase.TRIAL:
+            k = self._k - steps_back
+            if 0 <= k < self._rec_q.size:
+                self._rec_q[k] = mass_flow_kg_s
+
     def mark_fault(self, reason):
         """Mark the running trial invalid (a fault, a lost sample, a late command)."""
         if self.phase is Phase.TRIAL and reason not in self._faults:
@@ -342,6 +358,7 @@ class ControlLoop:
         self._rec_y = np.empty(n)
         self._rec_u = np.empty(n)
         self._rec_p = np.empty(n)
+        self._rec_q = np.full(n, np.nan)
         self._faults = []
         self.phase = Phase.TRIAL
         self._k = 0
@@ -355,7 +372,8 @@ class ControlLoop:
         self.completed.append(TrialRecord(
             self.trial_id, self._dp_init, self.sample_rate_hz, self._ref_name,
             ref.copy(), y.copy(), ref - y, self._ff[:k].copy(), self._rec_u[:k].copy(),
-            self._rec_p[:k].copy(), list(self._faults), self.pid.gains))
+            self._rec_p[:k].copy(), list(self._faults), self.pid.gains,
+            self._rec_q[:k].copy()))
         self._settle_from = float(ref[-1]) if k else self.reference.start
         self._settle_ff = float(self._ff[k - 1]) if k else 0.0
         self.phase = Phase.SETTLE

@@ -190,7 +190,7 @@ class FlowSamples:
         Trials the identification ran.
     unsteady : int
         Plateaus left out: the opening still drifted by more than ``STEADY_DRIFT_M`` at
-        their end.
+        their end, or the sensor sent no reading there.
 
     """
 
@@ -202,11 +202,23 @@ class FlowSamples:
     unsteady: int = 0
 
 
-def staircase(openings_m, plateau_s, rise_s, sample_rate_hz):
-    """Return the identification reference: from the seat up through ``openings_m`` [m]."""
+def staircase_spec(openings_m, plateau_s, rise_s):
+    """
+    Return the identification reference as a ``multi`` reference mapping (SI units).
+
+    From the seat up through ``openings_m`` [m], a plateau of ``plateau_s`` [s] each, rises
+    of ``rise_s`` [s]: what the controller's ``reference.*`` take through ROS.
+    """
     levels = [0.0] + [float(v) for v in openings_m]
     times = [plateau_s * (i + 1) for i in range(len(openings_m))]
-    return multi_step(levels, times, rise_s, plateau_s * (len(levels) + 0.0) + rise_s,
+    return {'type': 'multi', 'levels': levels, 'times': times, 'rise_time': float(rise_s),
+            'duration': plateau_s * len(levels) + rise_s}
+
+
+def staircase(openings_m, plateau_s, rise_s, sample_rate_hz):
+    """Return the identification reference: from the seat up through ``openings_m`` [m]."""
+    spec = staircase_spec(openings_m, plateau_s, rise_s)
+    return multi_step(spec['levels'], spec['times'], spec['rise_time'], spec['duration'],
                       sample_rate_hz, name='flow identification')
 
 
@@ -215,10 +227,13 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
     """
     Run the identification on a bench: one staircase trial per supply pressure.
 
-    The bench (:class:`~poppet_valve_ros.experiment.offline.OfflineBench` or one with its
-    interface: ``set_supply``, ``set_reference``, ``run_trial`` and ``last_mass_flow``, the
-    flow sensor's reading per sample of the last trial) follows the staircase with feedback
-    alone; the last ``average_s`` of every plateau gives one sample.
+    The bench (:class:`~poppet_valve_ros.experiment.offline.OfflineBench`, the ROS bench
+    of :mod:`poppet_valve_ros.experiment.stack`, or one with their interface:
+    ``set_supply``, ``set_reference``, ``run_trial`` and ``last_mass_flow``, the flow
+    sensor's reading per sample of the last trial, NaN where it sent none) follows the
+    staircase with feedback alone; the last ``average_s`` of every plateau gives one
+    sample: the means of the opening, the upstream pressure and the readings there. A
+    plateau whose opening still drifts, or without a reading, is left out.
 
     Returns
     -------
@@ -227,7 +242,7 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
     """
     rate = bench.config.sample_rate_hz
     reference = staircase(openings_m, plateau_s, rise_s, rate)
-    bench.set_reference(reference, {'type': 'flow identification'})
+    bench.set_reference(reference, staircase_spec(openings_m, plateau_s, rise_s))
     n_avg = max(1, int(round(average_s * rate)))
     ends = [int(round(plateau_s * (i + 2) * rate)) for i in range(len(openings_m))]
     rows, unsteady = [], 0
@@ -238,11 +253,13 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
         for end in ends:
             window = slice(end - n_avg, end)
             first, second = np.array_split(record.position[window], 2)
-            if n_avg > 1 and abs(float(np.mean(second) - np.mean(first))) > STEADY_DRIFT_M:
-                unsteady += 1            # still moving: flow and opening out of step
+            readings = flow[window][np.isfinite(flow[window])]
+            if n_avg > 1 and abs(float(np.mean(second) - np.mean(first))) > STEADY_DRIFT_M \
+                    or readings.size == 0:
+                unsteady += 1            # still moving (flow and opening out of step), unread
                 continue
             rows.append((float(np.mean(record.position[window])),
                          float(np.mean(record.upstream_pressure[window])),
-                         float(np.mean(flow[window])), float(p)))
+                         float(np.mean(readings)), float(p)))
     y, p1, q, supply = (np.array(col) for col in zip(*rows)) if rows else [np.zeros(0)] * 4
     return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady)

@@ -12,10 +12,13 @@ trial on it: rows ``{"table": "references", "reference": NAME, "dp_init_mpa": P,
 
 A reference file is a YAML list; each entry a ``name`` and the keys of
 :func:`poppet_valve_ros.references.from_spec` (``type: step | ramp | multi | paper``), in
-SI units::
+SI units, or a mass-flow profile (``type: flow_step | flow_ramp``, the keys of the step and
+the ramp with ``start`` and ``end`` in kg/s; :mod:`~poppet_valve_ros.experiment.
+flow_tracking`, whose rows add ``rmse_rel``)::
 
     - {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, rise_time: 4.0e-3}
     - {name: ramp_10ms, type: ramp, start: 4.0e-5, end: 3.2e-4, ramp_time: 0.01}
+    - {name: flow_step, type: flow_step, start: 1.0e-4, end: 8.0e-4, rise_time: 8.0e-3}
 """
 
 import numpy as np
@@ -29,6 +32,9 @@ from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.controllers.table_learning import TableLearner
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.controllers.flow_reference import flow_profile
+from poppet_valve_ros.controllers.flow_reference import is_flow
+from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
 from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.valve_model.nominal import NominalPlant
 
@@ -47,6 +53,8 @@ BUILTIN_REFERENCES = (
     {'name': 'two_step', 'type': 'multi', 'levels': [4.0e-5, 2.8e-4, 3.6e-4],
      'times': [0.02, 0.1], 'rise_time': 4.0e-3, 'duration': 0.2},
 )
+#: What ``experiment --offline`` runs by default: those and the built-in mass-flow profiles.
+BUILTIN_SET = BUILTIN_REFERENCES + BUILTIN_FLOW_PROFILES
 
 
 def load_references(path):
@@ -91,9 +99,22 @@ def check_references(specs, source='references', sample_rate_hz=16_000.0):
             raise ValveConfigError(f'{source}: entry {k}: name {spec["name"]!r} is used twice')
         names.add(spec['name'])
         try:
-            build_reference(spec, sample_rate_hz)
+            if is_flow(spec):
+                flow_profile(spec, sample_rate_hz)
+            else:
+                build_reference(spec, sample_rate_hz)
         except ValveConfigError as exc:
             raise ValveConfigError(f'{source}: entry {k} ({spec["name"]}): {exc}') from exc
+
+
+def position_specs(specs):
+    """Return the position references of ``specs`` (the mass-flow profiles left out)."""
+    return [spec for spec in specs if not is_flow(spec)]
+
+
+def flow_specs(specs):
+    """Return the mass-flow profiles of ``specs``."""
+    return [spec for spec in specs if is_flow(spec)]
 
 
 def build_reference(spec, sample_rate_hz):
@@ -164,7 +185,7 @@ def evaluation_pressures(config):
 
 def evaluate_references(bench, specs, config, progress=None, rows=None, examples=None):
     """
-    Run every reference at every evaluated pressure: feedback alone, the bench's general.
+    Run every position reference at every evaluated pressure: feedback alone and general.
 
     The bench (offline or through ROS) takes ``set_reference(reference, spec)`` and
     ``run_trial(feedforward=...)`` with a fixed row (zeros: feedback alone) or
@@ -175,7 +196,8 @@ def evaluate_references(bench, specs, config, progress=None, rows=None, examples
     """
     rows = [] if rows is None else rows
     examples = {} if examples is None else examples
-    references = [(build_reference(spec, config.sample_rate_hz), spec) for spec in specs]
+    references = [(build_reference(spec, config.sample_rate_hz), spec)
+                  for spec in position_specs(specs)]
     for p_mpa in evaluation_pressures(config):
         bench.set_supply(p_mpa * MPA)
         for ref, spec in references:
@@ -197,7 +219,7 @@ def evaluate_references(bench, specs, config, progress=None, rows=None, examples
 
 def learn_floors(bench, specs, config, progress=None, rows=None):
     """
-    Learn a reference-specific row for every reference at every table pressure: its floor.
+    Learn a reference-specific row for every position reference at every table pressure.
 
     The paper's ILC (eq. 5) on that reference alone, ``config.iterations`` updates from
     feedback alone, as the table was learned on the paper's reference: rows ``{"table":
@@ -208,7 +230,7 @@ def learn_floors(bench, specs, config, progress=None, rows=None):
     """
     rows = [] if rows is None else rows
     rate = config.sample_rate_hz
-    references = [(build_reference(spec, rate), spec) for spec in specs]
+    references = [(build_reference(spec, rate), spec) for spec in position_specs(specs)]
     for p_mpa in sorted(config.table_pressures_mpa, reverse=True):
         bench.set_supply(p_mpa * MPA)
         for ref, spec in references:
@@ -260,6 +282,11 @@ def floor_at(curves, p_mpa):
     return max(finals[lower], finals[upper])
 
 
+def position_rows(results):
+    """Return the ``references`` rows of the position references (no ``rmse_rel``)."""
+    return [r for r in results['rows'] if r['table'] == 'references' and 'rmse_rel' not in r]
+
+
 def reference_summary(results):
     """
     Return, per reference, its worst ratio to the floor and its least cut below feedback.
@@ -271,7 +298,7 @@ def reference_summary(results):
         order of the rows.
 
     """
-    rows = [r for r in results['rows'] if r['table'] == 'references']
+    rows = position_rows(results)
     by = {}
     for r in rows:
         by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = \

@@ -72,10 +72,12 @@ def build_parser():
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--references', default=None, metavar='FILE',
                         help='YAML list of references the table never learned ({name, type: '
-                        'step|ramp|multi, ...}), each run at the table pressures and '
-                        '--eval-pressures with feedback alone and with the generalising '
-                        'feedforward (default: offline the built-in set, through ROS none; '
-                        '"none": skip; "builtin": the built-in set)')
+                        'step|ramp|multi, ...}) and mass-flow profiles ({name, type: '
+                        'flow_step|flow_ramp, start and end in kg/s, ...}), each run at the '
+                        'table pressures and --eval-pressures (profiles above 0 MPa) with '
+                        'feedback alone and with the generalising feedforward (default: '
+                        'offline the built-in set, through ROS none; "none": skip; '
+                        '"builtin": the built-in set)')
     parser.add_argument('--reference-floors', action='store_true',
                         help='offline: also learn a row on each reference alone at every '
                         'table pressure, the floor its generalising feedforward is judged by '
@@ -95,13 +97,13 @@ def build_parser():
 
 def reference_specs(args, default):
     """Return the references of ``--references``: ``default`` if not given (ValveError)."""
-    from poppet_valve_ros.experiment.any_reference import BUILTIN_REFERENCES, load_references
+    from poppet_valve_ros.experiment.any_reference import BUILTIN_SET, load_references
     if args.references is None:
         return tuple(default)
     if args.references == 'none':
         return ()
     if args.references == 'builtin':
-        return BUILTIN_REFERENCES
+        return BUILTIN_SET
     return tuple(load_references(args.references))
 
 
@@ -143,14 +145,14 @@ def main(argv=None):
     if not args.offline:
         from poppet_valve_ros.experiment.ros_main import main_ros
         return main_ros(args, argv)
-    from poppet_valve_ros.experiment.any_reference import BUILTIN_REFERENCES
+    from poppet_valve_ros.experiment.any_reference import BUILTIN_SET
     from poppet_valve_ros.experiment.figures import write_figures
     from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
     from poppet_valve_ros.experiment.report import render_markdown, write_json
     from poppet_valve_ros.valve_model.params import ValveParams
 
     try:
-        references = reference_specs(args, BUILTIN_REFERENCES)
+        references = reference_specs(args, BUILTIN_SET)
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
         config = ExperimentConfig(iterations=8 if args.iterations is None else args.iterations,
                                   eval_trials=3 if args.eval_trials is None

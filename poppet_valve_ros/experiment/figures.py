@@ -101,12 +101,15 @@ def write_figures(run, output_dir):
     paths.append(_save(fig, output_dir, 'fig9.png'))
     if run.get('reference_examples'):
         paths.append(_reference_figure(plt, run, output_dir))
+    if run.get('flow_examples'):
+        paths.append(_flow_figure(plt, run, output_dir))
     return paths
 
 
 def _reference_figure(plt, run, output_dir):
     """``fig_references.png``: RMSE over pressure per reference; traces at one pressure."""
-    rows = [r for r in run['results']['rows'] if r['table'] == 'references']
+    from poppet_valve_ros.experiment.any_reference import position_rows
+    rows = position_rows(run['results'])
     names = list(dict.fromkeys(r['reference'] for r in rows))
     fig, axes = plt.subplots(2, 1, figsize=(7, 8))
     for k, name in enumerate(names):
@@ -142,6 +145,49 @@ def _reference_figure(plt, run, output_dir):
     axes[1].legend(fontsize=7)
     axes[1].grid(alpha=0.3)
     return _save(fig, output_dir, 'fig_references.png')
+
+
+def _flow_figure(plt, run, output_dir):
+    """``fig_flow.png``: flow RMSE over pressure per profile; flow traces at two pressures."""
+    rows = [r for r in run['results']['rows'] if r['table'] == 'references' and 'rmse_rel' in r]
+    names = list(dict.fromkeys(r['reference'] for r in rows))
+    examples = run['flow_examples']
+    pressures = sorted({p for _, p, _ in examples})
+    shown = [pressures[0], pressures[-1]] if len(pressures) > 1 else pressures
+    fig, axes = plt.subplots(1 + len(shown), 1, figsize=(7, 3 + 3 * len(shown)))
+    for k, name in enumerate(names):
+        for ff, style in (('none', ':'), ('general', '-')):
+            sel = sorted((r['dp_init_mpa'], r['rmse_rel']) for r in rows
+                         if r['reference'] == name and r['ff'] == ff)
+            axes[0].plot([p for p, _ in sel], [v for _, v in sel], style, color='C%d' % k,
+                         marker='o', ms=3,
+                         label=f'{name} ({"FB only" if ff == "none" else "general FF"})')
+    axes[0].set_xlabel('dP_init [MPa]')
+    axes[0].set_ylabel('flow RMSE / amplitude [1]')
+    axes[0].set_title('Mass-flow profiles: feedback only (dotted), generalising FF (solid)',
+                      fontsize=9)
+    axes[0].legend(fontsize=7)
+    axes[0].grid(alpha=0.3)
+    name = names[0]
+    for ax, p in zip(axes[1:], shown):
+        drawn = False
+        for ff, label in (('none', 'FB only'), ('general', 'general FF')):
+            item = examples.get((name, p, ff))
+            if item is None:
+                continue
+            rec, flow, profile = item
+            t = np.arange(len(profile)) / rec.sample_rate_hz * 1e3
+            if not drawn:
+                ax.plot(t, profile * 1e3, 'k--', lw=1, label='profile')
+                drawn = True
+            seen = np.isfinite(flow[:len(t)])
+            ax.plot(t[seen], flow[:len(t)][seen] * 1e3, lw=1, label=label)
+        ax.set_title(f'{name} at {p:.3f} MPa', fontsize=9)
+        ax.set_ylabel('mass flow [g/s]')
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel('time [ms]')
+    return _save(fig, output_dir, 'fig_flow.png')
 
 
 def _save(fig, output_dir, name):

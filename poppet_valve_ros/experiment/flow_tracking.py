@@ -1,34 +1,28 @@
 """
-Mass-flow tracking: a flow profile [kg/s] followed at whatever pressure the supply has.
+Mass-flow tracking evaluated: a flow profile [kg/s] followed at whatever pressure the supply has.
 
-A mass-flow reference becomes a poppet position reference through the inverse of the
-valve's identified flow characteristic (:class:`~poppet_valve_ros.controllers.
-flow_characteristic.FlowCharacteristic`) at the upstream pressure the trial will see, and
-the position reference is tracked with the generalising feedforward (any reference, no
-learning trial on it). The upstream pressure drops and rings when the valve opens fast
-(Fig. 3 (b) of the paper): the first trial of a profile predicts it as the supply's
-setpoint, every later one as the pressure the last trial measured, sample by sample, so
-the reference opens further exactly where the pressure will sag (anticipated, a trial
-ahead, like the ILC itself), and feedback only corrects what is left.
+The bench follows a profile as a position reference through the inverse of the valve's
+identified flow characteristic, the upstream pressure anticipated from the last trial of
+the same feedforward mode (:class:`~poppet_valve_ros.controllers.flow_reference.
+FlowReference`: offline the bench, through ROS the controller), tracked with feedback
+alone or with the generalising feedforward (any reference, no learning trial on it).
 
 Rows of ``results.json``: ``{"table": "references", "reference": NAME, "dp_init_mpa": P,
-"ff": "none" | "general", "rmse_rel": ..., "overshoot_rel": ..., "rmse_mm": ...}``:
-``rmse_rel`` the RMS of measured minus profile flow over the trial against the profile's
-amplitude, ``overshoot_rel`` the flow's largest excess over the profile's end against the
-amplitude (a step up; 0 when it stays below), ``rmse_mm`` the position tracking of the
-position reference the profile became.
+"ff": "none" | "general", "rmse_rel": ..., "overshoot_rel": ..., "estimate_rel": ...,
+"rmse_mm": ...}``: ``rmse_rel`` the RMS of the sensor's reading minus the profile over the
+trial against the profile's amplitude, ``overshoot_rel`` the reading's largest excess over
+the profile's end against the amplitude (a step up; 0 when it stays below),
+``estimate_rel`` the RMS of the characteristic's estimate minus the reading against the
+profile's end, ``rmse_mm`` the position tracking of the position reference the profile
+became.
 """
 
 import numpy as np
 
-from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
-from poppet_valve_ros.controllers.basis_feedforward import BasisFit
-from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
-from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.flow_characteristic import identify
+from poppet_valve_ros.controllers.flow_reference import flow_profile
 from poppet_valve_ros.errors import ValveConfigError
-from poppet_valve_ros.references import ramp
-from poppet_valve_ros.references import Reference
-from poppet_valve_ros.references import smooth_step
 
 MPA = 1.0e6
 
@@ -43,119 +37,196 @@ BUILTIN_FLOW_PROFILES = (
 )
 #: Pressures of the mass-flow evaluation [MPa].
 FLOW_PRESSURES_MPA = (0.05, 0.10, 0.15, 0.20, 0.25, 0.30)
-
-
-def flow_profile(spec, sample_rate_hz):
-    """
-    Return the mass flow per sample [kg/s] of a profile entry (``flow_step``, ``flow_ramp``).
-
-    The keys are those of :func:`~poppet_valve_ros.references.smooth_step` and
-    :func:`~poppet_valve_ros.references.ramp`, ``start`` and ``end`` in kg/s.
-    """
-    spec = dict(spec)
-    spec.pop('name', None)
-    kind = spec.pop('type', None)
-    builders = {'flow_step': smooth_step, 'flow_ramp': ramp}
-    if kind not in builders:
-        raise ValveConfigError(f'unknown mass-flow profile type {kind!r}; known: '
-                               f'{sorted(builders)}')
-    if not all(0.0 <= float(spec.get(k, 0.0)) < 0.1 for k in ('start', 'end')):
-        raise ValveConfigError(f'a mass-flow profile runs within [0, 0.1) kg/s, got '
-                               f'{spec.get("start")!r} to {spec.get("end")!r}')
-    try:
-        return builders[kind](sample_rate_hz=sample_rate_hz, **spec).positions
-    except TypeError as exc:
-        raise ValveConfigError(f'unknown or missing keys for {kind!r}: {exc}') from exc
-
-
-def position_reference(name, flow_kg_s, upstream_pressure_pa, characteristic,
-                       sample_rate_hz):
-    """
-    Return the position reference of a flow profile at a predicted upstream pressure.
-
-    ``upstream_pressure_pa`` is a value or a trace per sample [Pa] (absolute).
-    """
-    positions = characteristic.opening(flow_kg_s, upstream_pressure_pa)
-    return Reference(name, np.asarray(positions, dtype=float), sample_rate_hz)
+#: Trials of each feedforward mode before those evaluated: their pressure traces predict
+#: the next trial's.
+ANTICIPATION_TRIALS = 1
 
 
 def flow_errors(measured_kg_s, profile_kg_s):
-    """Return ``(rmse_rel, overshoot_rel)`` of a measured flow against its profile [1]."""
-    measured, profile = np.asarray(measured_kg_s), np.asarray(profile_kg_s)
+    """
+    Return ``(rmse_rel, overshoot_rel)`` of a measured flow against its profile [1].
+
+    Samples where the flow was not measured (NaN: through ROS the sensor's 100 Hz against
+    the control rate) are left out.
+    """
+    measured, profile = np.asarray(measured_kg_s, dtype=float), np.asarray(profile_kg_s)
     start, end = float(profile[0]), float(profile[-1])
     amplitude = abs(end - start) or 1.0
+    seen = np.isfinite(measured)
+    if not np.any(seen):
+        raise ValveConfigError('no flow sample in the trial: is the flow sensor on the bus?')
+    measured, profile = measured[seen], profile[seen]
     rmse_rel = float(np.sqrt(np.mean((measured - profile) ** 2)) / amplitude)
     excess = (np.max(measured) - end) if end >= start else (end - np.min(measured))
     return rmse_rel, float(max(excess, 0.0) / amplitude)
 
 
+def estimate_error(characteristic, record, measured_kg_s, profile_kg_s):
+    """
+    Return the RMS of the flow estimate minus the sensor over a trial, against the profile's end.
+
+    The estimate of the characteristic at the trial's measured opening and upstream
+    pressure, sample by sample; samples without a reading (NaN) left out [1].
+    """
+    measured = np.asarray(measured_kg_s, dtype=float)
+    n = min(measured.size, len(record.position))
+    estimate = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
+    seen = np.isfinite(measured[:n]) & np.isfinite(estimate)
+    if not np.any(seen):
+        return float('nan')
+    diff = estimate[seen] - measured[:n][seen]
+    return float(np.sqrt(np.mean(diff ** 2)) / (abs(float(profile_kg_s[-1])) or 1.0))
+
+
 def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=None,
-                           anticipation_trials=1, refine=False, progress=None, rows=None):
+                           anticipation_trials=ANTICIPATION_TRIALS, progress=None, rows=None,
+                           examples=None):
     """
     Track every profile at every pressure: feedback alone and the generalising feedforward.
 
-    At each pressure the profile's position reference is first made for the supply's
-    setpoint and run with the generalising feedforward; ``anticipation_trials`` times the
-    reference is made again from the upstream pressure that trial measured (counted as
-    ``anticipation_trials`` in the rows). With ``refine`` each of those trials also refits
-    the weights of the feedforward at that pressure, for that profile alone
-    (:meth:`BasisFit.weights`, basis-function ILC). The reference then made is run with
-    feedback alone (``ff: none``) and with the generalising feedforward (``ff: general``).
+    At each pressure and for each profile the bench takes the profile
+    (``set_flow_profile(spec, characteristic)``); for each mode (``ff: none``, feedback alone, and
+    ``ff: general``) ``anticipation_trials`` trials run first (their pressure traces
+    predict the next trial's, counted as ``anticipation_trials`` in the rows), then
+    ``config.eval_trials`` trials, each predicted from the one before, their errors averaged
+    (the largest overshoot kept).
 
-    The bench takes ``set_supply``, ``set_reference``, ``run_trial(feedforward=...)`` and
-    gives ``last_mass_flow`` (the flow sensor per sample of the last trial) and
-    ``ambient_pressure_pa``. Returns the rows (filled into ``rows`` when given).
+    The bench takes ``set_supply``, ``set_flow_profile``, ``run_trial(feedforward=...)`` and
+    gives ``last_mass_flow`` (the flow sensor per sample of the last trial, NaN where it
+    sent none). Returns the rows (filled into ``rows`` when given); ``examples`` gets
+    ``(name, p_mpa, ff) -> (TrialRecord, measured flow, profile)``.
     """
     rows = [] if rows is None else rows
+    examples = {} if examples is None else examples
     rate = config.sample_rate_hz
-    ambient = config.params.supply.ambient_pressure
-    general = bench.general
-    fit = BasisFit(general.basis, ProcessSensitivity(rate, PidGains(), general.basis.plant))
     for p_mpa in (FLOW_PRESSURES_MPA if pressures_mpa is None else pressures_mpa):
         bench.set_supply(p_mpa * MPA)
         for spec in specs:
             profile = flow_profile(spec, rate)
-            predicted = ambient + p_mpa * MPA
-            local = BasisFeedforward(general.basis, (p_mpa * MPA,),
-                                     general.weights_at(p_mpa * MPA)[None, :],
-                                     general.current_limit)
-            bench.general = local
-            for _ in range(anticipation_trials):
-                ref = position_reference(spec['name'], profile, predicted, characteristic,
-                                         rate)
-                bench.set_reference(ref, spec)
-                record = bench.run_trial(feedforward='general')
-                predicted = record.upstream_pressure.copy()
-                if refine and record.is_valid:
-                    bench.general = local = local.with_weights(0, fit.weights(
-                        record.reference, record.feedforward, record.error))
-            ref = position_reference(spec['name'], profile, predicted, characteristic, rate)
-            bench.set_reference(ref, spec)
-            for ff, feedforward in (('none', np.zeros(len(ref))), ('general', 'general')):
-                record = bench.run_trial(feedforward=feedforward)
-                rmse_rel, overshoot = flow_errors(bench.last_mass_flow, profile)
+            bench.set_flow_profile(spec, characteristic)
+            for ff in ('none', 'general'):
+                for _ in range(anticipation_trials):
+                    bench.run_trial(feedforward=ff)
+                errors, estimates, rmse_mm = [], [], []
+                for _ in range(config.eval_trials):
+                    record = bench.run_trial(feedforward=ff)
+                    flow = np.array(bench.last_mass_flow, dtype=float)
+                    errors.append(flow_errors(flow, profile))
+                    estimates.append(estimate_error(characteristic, record, flow, profile))
+                    rmse_mm.append(record.rmse_mm)
+                examples[(spec['name'], p_mpa, ff)] = (record, flow, profile)
                 rows.append({'table': 'references', 'reference': spec['name'],
-                             'dp_init_mpa': p_mpa, 'ff': ff, 'rmse_rel': rmse_rel,
-                             'overshoot_rel': overshoot, 'rmse_mm': record.rmse_mm,
+                             'dp_init_mpa': p_mpa, 'ff': ff,
+                             'rmse_rel': float(np.mean([e[0] for e in errors])),
+                             'overshoot_rel': float(max(e[1] for e in errors)),
+                             'estimate_rel': float(np.mean(estimates)),
+                             'rmse_mm': float(np.mean(rmse_mm)),
+                             'rmse_rel_trials': [float(e[0]) for e in errors],
                              'anticipation_trials': anticipation_trials})
                 if progress:
-                    progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0, rmse_rel, None)
-    bench.general = general
+                    progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0,
+                             rows[-1]['rmse_mm'], None)
     return rows
+
+
+def flow_pressures(config):
+    """Return the pressures mass-flow profiles are run at: the evaluated ones above 0 [MPa]."""
+    from poppet_valve_ros.experiment.any_reference import evaluation_pressures
+    return tuple(p for p in evaluation_pressures(config) if p > 0.0)
+
+
+def identify_on(bench, config, progress=None):
+    """
+    Identify the flow characteristic on a bench at the table pressures above 0.
+
+    Returns
+    -------
+    (FlowCharacteristic, dict)
+        The characteristic and its summary for ``results.json``: ``trials``, ``plateaus``,
+        ``left_out``, ``fit_rms_rel``, ``critical_ratio``, ``knots_m``, ``conductances``.
+
+    """
+    pressures = [p for p in sorted(config.table_pressures_mpa) if p > 0.0]
+    if not pressures:
+        raise ValveConfigError('the flow characteristic needs a table pressure above 0')
+    samples = identify(bench, pressures)
+    characteristic, rms_rel = FlowCharacteristic.fit(
+        samples.position_m, samples.upstream_pressure_pa, samples.mass_flow_kg_s,
+        ambient_pressure_pa=config.params.supply.ambient_pressure)
+    if progress:
+        progress('flow identification', samples.trials, 0.0, None)
+    return characteristic, {
+        'trials': samples.trials, 'plateaus': int(samples.position_m.size),
+        'left_out': samples.unsteady, 'fit_rms_rel': float(rms_rel),
+        'critical_ratio': characteristic.critical_ratio,
+        'knots_m': [float(x) for x in characteristic.knots_m],
+        'conductances': [float(x) for x in characteristic.conductances]}
+
+
+def run_flow(bench, specs, config, progress=None, rows=None, examples=None):
+    """
+    Identify the characteristic, then track every profile at :func:`flow_pressures`.
+
+    The bench's ``general`` feedforward must be fitted. Returns ``(characteristic,
+    summary)``: the summary of :func:`identify_on` with ``extra_trials``, every trial the
+    mass flow took beyond the evaluation itself (identification, and the anticipation trials
+    of each mode).
+    """
+    characteristic, summary = identify_on(bench, config, progress)
+    pressures = flow_pressures(config)
+    evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=pressures,
+                           progress=progress, rows=rows, examples=examples)
+    summary['pressures_mpa'] = list(pressures)
+    summary['extra_trials'] = summary['trials'] + 2 * ANTICIPATION_TRIALS * len(pressures) \
+        * len(specs)
+    return characteristic, summary
+
+
+def flow_summary(results):
+    """
+    Return, per profile, its least cut below feedback alone and its largest overshoot.
+
+    Returns
+    -------
+    list of dict
+        ``{'reference', 'least_cut', 'cut_at_mpa', 'worst_overshoot', 'overshoot_at_mpa',
+        'worst_estimate', 'estimate_at_mpa'}`` in the order of the rows.
+
+    """
+    by = {}
+    for r in results['rows']:
+        if r['table'] == 'references' and 'rmse_rel' in r:
+            by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = r
+    out = []
+    for name, per_p in by.items():
+        cuts = {p: 1.0 - m['general']['rmse_rel'] / m['none']['rmse_rel']
+                for p, m in per_p.items() if 'general' in m and m.get('none', {}).get(
+                    'rmse_rel')}
+        over = {p: m['general']['overshoot_rel'] for p, m in per_p.items() if 'general' in m}
+        est = {p: m['general']['estimate_rel'] for p, m in per_p.items()
+               if 'general' in m and np.isfinite(m['general'].get('estimate_rel', np.nan))}
+        if not cuts or not over:
+            continue
+        least, worst = min(cuts, key=cuts.get), max(over, key=over.get)
+        entry = {'reference': name, 'least_cut': cuts[least], 'cut_at_mpa': least,
+                 'worst_overshoot': over[worst], 'overshoot_at_mpa': worst}
+        if est:
+            w = max(est, key=est.get)
+            entry.update(worst_estimate=est[w], estimate_at_mpa=w)
+        out.append(entry)
+    return out
 
 
 def main(argv=None):
     """
     Learn the table offline, identify the flow characteristic, track the built-in profiles.
 
-    ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]
-    [--refine]``: prints the identification and one line per row (about 100 s).
+    ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]``:
+    prints the identification and one line per row (each the mean of 3 trials).
     """
     import argparse
     import time
 
-    from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
-    from poppet_valve_ros.controllers.flow_characteristic import identify
     from poppet_valve_ros.experiment import any_reference
     from poppet_valve_ros.experiment.offline import ExperimentConfig
     from poppet_valve_ros.experiment.offline import learn_table
@@ -163,10 +234,9 @@ def main(argv=None):
 
     parser = argparse.ArgumentParser(description=main.__doc__.strip().splitlines()[0])
     parser.add_argument('--seed', type=int, default=3)
-    parser.add_argument('--anticipation', type=int, default=1,
-                        help='trials that predict the upstream pressure (default 1)')
-    parser.add_argument('--refine', action='store_true',
-                        help='refit the feedforward weights on each anticipation trial')
+    parser.add_argument('--anticipation', type=int, default=ANTICIPATION_TRIALS,
+                        help='trials of each mode before those evaluated (default '
+                        '%(default)s)')
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     config = ExperimentConfig(seed=args.seed)
@@ -174,18 +244,16 @@ def main(argv=None):
     _, _, records = learn_table(bench, config)
     bench.general = any_reference.fit_general(any_reference.learned_trials(records, config),
                                               config)
-    samples = identify(bench, FLOW_PRESSURES_MPA)
-    characteristic, rms_rel = FlowCharacteristic.fit(
-        samples.position_m, samples.upstream_pressure_pa, samples.mass_flow_kg_s)
-    print(f'flow characteristic: {samples.trials} trials, {samples.position_m.size} steady '
-          f'plateaus ({samples.unsteady} left out), RMS {100 * rms_rel:.2f} %, '
-          f'b {characteristic.critical_ratio:.2f}')
+    characteristic, summary = identify_on(bench, config)
+    print(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
+          f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '
+          f'%, b {characteristic.critical_ratio:.2f}')
     rows = evaluate_flow_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic, config,
-                                  anticipation_trials=args.anticipation, refine=args.refine)
+                                  anticipation_trials=args.anticipation)
     for row in rows:
         print(f'{row["reference"]:<16} {row["dp_init_mpa"]:.2f} MPa {row["ff"]:<8} rmse_rel '
-              f'{row["rmse_rel"]:.4f} overshoot {row["overshoot_rel"]:.4f} position RMSE '
-              f'{row["rmse_mm"]:.4f} mm')
+              f'{row["rmse_rel"]:.4f} overshoot {row["overshoot_rel"]:.4f} estimate '
+              f'{row["estimate_rel"]:.4f} position RMSE {row["rmse_mm"]:.4f} mm')
     print(f'{time.perf_counter() - t0:.0f} s')
     return 0
 

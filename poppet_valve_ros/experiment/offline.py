@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from poppet_valve_ros.controllers.control_loop import ControlLoop
+from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
@@ -153,6 +154,8 @@ class OfflineBench:
         #: The generalising feedforward of ``run_trial(feedforward='general')``
         #: (a BasisFeedforward; :func:`~poppet_valve_ros.experiment.any_reference.fit_general`).
         self.general = None
+        #: The mass-flow profile followed (:meth:`set_flow_profile`), or None.
+        self.flow_reference = None
 
     def set_reference(self, reference, spec=None):
         """
@@ -170,6 +173,18 @@ class OfflineBench:
         self.loop.set_table(None)
         self.loop.set_reference(reference)
         self.reference = reference
+        self.flow_reference = None
+
+    def set_flow_profile(self, spec, characteristic):
+        """
+        Follow a mass-flow profile from the next trial on, as the controller does.
+
+        Each trial's position reference is the profile through the inverse of
+        ``characteristic`` at the pressure the last trial of the same feedforward mode
+        measured (:class:`~poppet_valve_ros.controllers.flow_reference.FlowReference`).
+        """
+        self.flow_reference = FlowReference.from_spec(spec, characteristic,
+                                                      self.config.sample_rate_hz)
 
     def use_table(self, table):
         """Run the next trials with ``table`` (a learning run passes its own each trial)."""
@@ -211,9 +226,9 @@ class OfflineBench:
         ----------
         table : LookupTable, optional
             Table interpolated at the trial's measured ``dP_init``.
-        feedforward : callable, array or 'general', optional
-            ``f(dp_init_pa) -> row``, one fixed row [A], or ``'general'`` (``self.general``
-            for the reference in use), overriding the table.
+        feedforward : callable, array, 'general' or 'none', optional
+            ``f(dp_init_pa) -> row``, one fixed row [A], ``'general'`` (``self.general``
+            for the reference in use) or ``'none'`` (feedback alone), overriding the table.
 
         Raises
         ------
@@ -223,7 +238,13 @@ class OfflineBench:
         """
         loop = self.loop
         loop.set_table(table)
-        if isinstance(feedforward, str) and feedforward == 'general':
+        mode = feedforward if isinstance(feedforward, str) else 'table'
+        if self.flow_reference is not None:
+            self.reference = self.flow_reference.reference(mode, self._m.upstream_pressure_pa)
+            loop.set_reference(self.reference)
+        if mode == 'none':
+            feedforward = np.zeros(len(self.reference))
+        if mode == 'general':
             if self.general is None:
                 raise ValveConfigError('no generalising feedforward fitted yet')
             feedforward = self.general.rows_of(self.reference.positions)
@@ -241,6 +262,8 @@ class OfflineBench:
             done = loop.pop_completed()
             if done:
                 self.last_mass_flow = flow
+                if self.flow_reference is not None:
+                    self.flow_reference.observe(mode, done[0])
                 return done[0]
         raise ValveTimeoutError('no trial finished: the hold never settled')
 
@@ -427,7 +450,9 @@ def run_offline(config=ExperimentConfig(), progress=None):
     dict
         ``results`` (the ``results.json`` content), plus ``table`` (LookupTable),
         ``examples`` and ``learning_records`` for the figures; with ``config.references``
-        also ``general`` (the fitted BasisFeedforward) and ``reference_examples``.
+        also ``general`` (the fitted BasisFeedforward), ``reference_examples`` and, with
+        mass-flow profiles among them, ``flow_examples`` (``results['flow']`` the
+        identified characteristic).
 
     """
     bench = OfflineBench(config)
@@ -437,18 +462,25 @@ def run_offline(config=ExperimentConfig(), progress=None):
     growth_records = {}
     growth = (grow_table(bench, learning, config, progress, records=growth_records)
               if config.grow_pressures_mpa else {})
-    general, reference_examples = None, {}
+    general, reference_examples, flow_examples, flow = None, {}, {}, None
     if config.references:
         from poppet_valve_ros.experiment import any_reference
+        from poppet_valve_ros.experiment import flow_tracking
         general = bench.general = any_reference.fit_general(
             any_reference.learned_trials(records, config, growth, growth_records), config)
         any_reference.evaluate_references(bench, config.references, config, progress, rows,
                                           reference_examples)
+        profiles = any_reference.flow_specs(config.references)
+        if profiles:
+            _, flow = flow_tracking.run_flow(bench, profiles, config, progress, rows,
+                                             flow_examples)
         if config.reference_floors:
             any_reference.learn_floors(bench, config.references, config, progress, rows)
     results = results_dict(config, rows, curves)
     if growth:
         results['growth'] = growth
+    if flow:
+        results['flow'] = flow
     return {'results': results, 'table': table, 'examples': examples,
             'learning_records': records, 'general': general,
-            'reference_examples': reference_examples}
+            'reference_examples': reference_examples, 'flow_examples': flow_examples}

@@ -12,7 +12,9 @@ import os
 import numpy as np
 
 from poppet_valve_ros.atomic_file import write_atomically
-from poppet_valve_ros.experiment.any_reference import floor_at, floor_for, reference_summary
+from poppet_valve_ros.experiment.any_reference import floor_at, floor_for, position_rows
+from poppet_valve_ros.experiment.any_reference import reference_summary
+from poppet_valve_ros.experiment.flow_tracking import flow_summary
 from poppet_valve_ros.valve_model.params import parameter_table
 
 
@@ -99,6 +101,18 @@ def check_targets(results):
         add(f'{ref["reference"]} (never learned): generalising FF >= 70 % below feedback '
             'alone at every pressure', ref['least_cut'] >= 0.7,
             f'least {100 * ref["least_cut"]:.0f} % at {ref["cut_at_mpa"]:.3f} MPa')
+    for ref in flow_summary(results):
+        add(f'{ref["reference"]} (mass flow): flow RMSE >= 70 % below feedback alone at '
+            'every pressure', ref['least_cut'] >= 0.7,
+            f'least {100 * ref["least_cut"]:.0f} % at {ref["cut_at_mpa"]:.3f} MPa')
+        add(f'{ref["reference"]} (mass flow): overshoot within 5 % of the step at every '
+            'pressure', ref['worst_overshoot'] <= 0.05,
+            f'worst {100 * ref["worst_overshoot"]:.1f} % at {ref["overshoot_at_mpa"]:.3f} MPa')
+        if 'worst_estimate' in ref:
+            add(f'{ref["reference"]} (mass flow): estimate within 5 % of the sensor at every '
+                'pressure', ref['worst_estimate'] <= 0.05,
+                f'worst {100 * ref["worst_estimate"]:.1f} % at {ref["estimate_at_mpa"]:.3f} '
+                'MPa')
     return out
 
 
@@ -136,6 +150,7 @@ def render_markdown(results, command, elapsed_s=None, figures=()):
         lines.append('')
     lines += _growth_lines(results)
     lines += _reference_lines(results)
+    lines += _flow_lines(results)
     lines += ['## Learning curves', '',
               '| dP_init [MPa] | RMSE per trial [mm] (first: feedback only) |', '|---|---|']
     for key, curve in learning.items():
@@ -172,7 +187,7 @@ def _growth_lines(results):
 
 def _reference_lines(results):
     """Return the report's section on references the table never learned (or no lines)."""
-    rows = [r for r in results['rows'] if r['table'] == 'references']
+    rows = position_rows(results)
     if not rows:
         return []
     by = {}
@@ -198,6 +213,47 @@ def _reference_lines(results):
         ratio = f'{general / floor:.2f}' if floor and general is not None else '-'
         lines.append(f'| {name} | {p:.3f} | {_fmt(none)} | {_fmt(general)} | {cut} | '
                      f'{_fmt(floor)} | {ratio} |')
+    return lines + ['']
+
+
+def _flow_lines(results):
+    """Return the report's section on mass-flow profiles (no rows: no lines)."""
+    by = {}
+    for r in results['rows']:
+        if r['table'] == 'references' and 'rmse_rel' in r:
+            by.setdefault((r['reference'], r['dp_init_mpa']), {})[r['ff']] = r
+    if not by:
+        return []
+    flow = results.get('flow', {})
+    lines = ['## Mass-flow profiles', '',
+             'Each profile [kg/s] becomes a position reference through the inverse of the '
+             'flow characteristic identified on the rig '
+             f'({flow.get("trials", "-")} staircase trials, {flow.get("plateaus", "-")} '
+             f'plateaus, fit RMS {100 * flow.get("fit_rms_rel", float("nan")):.2f} %), at '
+             'the upstream pressure the last trial measured (one anticipation trial per '
+             'profile and pressure), tracked with feedback alone and with the generalising '
+             'feedforward (`doc/mass_flow.md`). Flow RMSE and overshoot against the '
+             "profile's amplitude; estimate: RMS of the characteristic's estimate minus the "
+             "sensor against the profile's end.", '',
+             '| profile | dP_init [MPa] | flow RMSE, FB only | flow RMSE, general FF | '
+             'below FB | overshoot, FB only | overshoot, general FF | estimate | '
+             'position RMSE, general [mm] |', '|---|---|---|---|---|---|---|---|---|']
+    for (name, p), mode in by.items():
+        none, general = mode.get('none'), mode.get('general')
+        if none is None or general is None:
+            continue
+        cut = 1.0 - general['rmse_rel'] / none['rmse_rel'] if none['rmse_rel'] else None
+        lines.append(f'| {name} | {p:.3f} | {none["rmse_rel"]:.3f} | '
+                     f'{general["rmse_rel"]:.3f} | '
+                     f'{"-" if cut is None else f"{100 * cut:.0f} %"} | '
+                     f'{100 * none["overshoot_rel"]:.1f} % | '
+                     f'{100 * general["overshoot_rel"]:.1f} % | '
+                     f'{100 * general["estimate_rel"]:.1f} % | {_fmt(general["rmse_mm"])} |')
+    if 'extra_trials' in flow:
+        lines += ['', f'Trials the mass flow took beyond the evaluation: '
+                  f'{flow["extra_trials"]} ({flow["trials"]} identification, '
+                  f'{flow["extra_trials"] - flow["trials"]} anticipation), beside the '
+                  "paper's 7 x 8 learning trials."]
     return lines + ['']
 
 

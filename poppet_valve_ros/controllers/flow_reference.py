@@ -1,0 +1,144 @@
+"""
+A mass-flow profile [kg/s] followed as a poppet position reference, a trial ahead.
+
+A flow profile becomes a position reference through the inverse of the valve's identified
+flow characteristic (:class:`~poppet_valve_ros.controllers.flow_characteristic.
+FlowCharacteristic`) at the upstream pressure the trial will see. The upstream pressure
+drops and rings when the valve opens fast (Fig. 3 (b) of the paper): :class:`FlowReference`
+predicts it from the pressure the last valid trial of the same feedforward mode measured,
+sample by sample, so the reference opens further exactly where the pressure will sag
+(anticipated a trial ahead, like the ILC itself); with no such trial yet, from the
+pressure measured now. The controller node and the offline bench both use it.
+"""
+
+import math
+
+import numpy as np
+
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.references import ramp
+from poppet_valve_ros.references import Reference
+from poppet_valve_ros.references import smooth_step
+
+#: Entry types of a mass-flow profile, and the position reference builders they borrow.
+FLOW_TYPES = frozenset(('flow_step', 'flow_ramp'))
+#: A mass-flow profile runs within [0, this) [kg/s].
+MAX_FLOW_KG_S = 0.1
+
+
+def is_flow(spec):
+    """Return True when a reference entry is a mass-flow profile (``type: flow_*``)."""
+    return isinstance(spec, dict) and spec.get('type') in FLOW_TYPES
+
+
+def flow_profile(spec, sample_rate_hz):
+    """
+    Return the mass flow per sample [kg/s] of a profile entry (``flow_step``, ``flow_ramp``).
+
+    The keys are those of :func:`~poppet_valve_ros.references.smooth_step` and
+    :func:`~poppet_valve_ros.references.ramp`, ``start`` and ``end`` in kg/s.
+
+    Raises
+    ------
+    ValveConfigError
+        Another type, flows outside [0, 0.1) kg/s, unknown or missing keys.
+
+    """
+    spec = dict(spec)
+    spec.pop('name', None)
+    kind = spec.pop('type', None)
+    builders = {'flow_step': smooth_step, 'flow_ramp': ramp}
+    if kind not in FLOW_TYPES:
+        raise ValveConfigError(f'unknown mass-flow profile type {kind!r}; known: '
+                               f'{sorted(builders)}')
+    try:
+        ends = [float(spec.get(k, 0.0)) for k in ('start', 'end')]
+    except (TypeError, ValueError) as exc:
+        raise ValveConfigError(f'mass-flow start and end must be numbers: {exc}') from exc
+    if not all(math.isfinite(q) and 0.0 <= q < MAX_FLOW_KG_S for q in ends):
+        raise ValveConfigError(f'a mass-flow profile runs within [0, {MAX_FLOW_KG_S}) kg/s, '
+                               f'got {spec.get("start")!r} to {spec.get("end")!r}')
+    try:
+        return builders[kind](sample_rate_hz=sample_rate_hz, **spec).positions
+    except TypeError as exc:
+        raise ValveConfigError(f'unknown or missing keys for {kind!r}: {exc}') from exc
+
+
+def position_reference(name, flow_kg_s, upstream_pressure_pa, characteristic,
+                       sample_rate_hz):
+    """
+    Return the position reference of a flow profile at a predicted upstream pressure.
+
+    ``upstream_pressure_pa`` is a value or a trace per sample [Pa] (absolute).
+    """
+    positions = characteristic.opening(flow_kg_s, upstream_pressure_pa)
+    return Reference(name, np.asarray(positions, dtype=float), sample_rate_hz)
+
+
+class FlowReference:
+    """
+    A flow profile and the position reference of its next trial, per feedforward mode.
+
+    Parameters
+    ----------
+    name : str
+        Name of the profile (and of the position references made from it).
+    profile_kg_s : numpy.ndarray
+        Mass flow per sample [kg/s].
+    characteristic : FlowCharacteristic
+        The valve's identified flow characteristic.
+    sample_rate_hz : float
+        Rate of the profile [Hz].
+
+    """
+
+    def __init__(self, name, profile_kg_s, characteristic, sample_rate_hz):
+        self.name = name
+        self.profile = np.asarray(profile_kg_s, dtype=float)
+        self.characteristic = characteristic
+        self.sample_rate_hz = float(sample_rate_hz)
+        self._traces = {}
+
+    @classmethod
+    def from_spec(cls, spec, characteristic, sample_rate_hz):
+        """Build it from a profile entry (:func:`flow_profile`; ``name`` optional)."""
+        return cls(spec.get('name') or spec['type'], flow_profile(spec, sample_rate_hz),
+                   characteristic, sample_rate_hz)
+
+    def __len__(self):
+        return self.profile.size
+
+    def predicted_pressure(self, mode, upstream_pressure_pa):
+        """
+        Return the upstream pressure the next trial of ``mode`` is predicted to see [Pa].
+
+        The trace of the last valid trial of that mode, else ``upstream_pressure_pa`` (the
+        pressure now, absolute) for every sample.
+        """
+        trace = self._traces.get(mode)
+        if trace is not None:
+            return trace
+        return np.full(self.profile.size, float(upstream_pressure_pa))
+
+    def reference(self, mode, upstream_pressure_pa):
+        """Return the position reference of the next trial of ``mode`` (Reference)."""
+        return position_reference(self.name, self.profile,
+                                  self.predicted_pressure(mode, upstream_pressure_pa),
+                                  self.characteristic, self.sample_rate_hz)
+
+    def observe(self, mode, record):
+        """
+        Take a finished trial of ``mode``: its pressure trace predicts the next one's.
+
+        A trial with faults, or cut short, predicts nothing (returns False).
+        """
+        trace = np.asarray(record.upstream_pressure, dtype=float)
+        if not record.is_valid or trace.size != self.profile.size \
+                or not np.all(np.isfinite(trace)):
+            return False
+        self._traces[mode] = trace.copy()
+        return True
+
+    def forget(self):
+        """Drop every trace (the supply or the characteristic changed)."""
+        self._traces.clear()
