@@ -194,13 +194,13 @@ def offline_rows():
 
 def offline_references():
     """Return the references the table never learned, offline: per reference and pressure."""
-    from poppet_valve_ros.experiment.any_reference import floor_for, reference_summary
+    from poppet_valve_ros.experiment.any_reference import floor_for, position_rows
+    from poppet_valve_ros.experiment.any_reference import reference_summary
     results = _load('offline.json')
     by = {}
-    for r in results['rows']:
-        if r['table'] == 'references':
-            by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = \
-                r['rmse_mm']
+    for r in position_rows(results):
+        by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = \
+            r['rmse_mm']
     if not by:
         raise GenerationError('doc/data/offline.json has no references rows (a run with '
                               '--references none?)')
@@ -228,6 +228,43 @@ def offline_references():
             f'at every '
             f'pressure: {len(cut)} of {len(summary)}. Seed {results["seed"]}, each cell the '
             f'mean of {results["eval_trials"]} trials.\n')
+
+
+def offline_flow():
+    """Return the mass-flow profiles, offline: flow RMSE and overshoot per pressure."""
+    from poppet_valve_ros.experiment.flow_tracking import flow_summary
+    results = _load('offline.json')
+    by = {}
+    for r in results['rows']:
+        if r['table'] == 'references' and 'rmse_rel' in r:
+            by.setdefault((r['reference'], r['dp_init_mpa']), {})[r['ff']] = r
+    if not by or 'flow' not in results:
+        raise GenerationError('doc/data/offline.json has no mass-flow rows (a run without '
+                              'flow profiles?)')
+    rows = []
+    for (name, p), mode in by.items():
+        none, general = mode['none'], mode['general']
+        cut = 1.0 - general['rmse_rel'] / none['rmse_rel']
+        rows.append([name, f'{p:.3f}', f'{none["rmse_rel"]:.3f}', f'{general["rmse_rel"]:.3f}',
+                     f'{100 * cut:.0f} %', f'{100 * none["overshoot_rel"]:.0f} %',
+                     f'{100 * general["overshoot_rel"]:.0f} %',
+                     f'{100 * general["estimate_rel"]:.1f} %'])
+    flow = results['flow']
+    summary = flow_summary(results)
+    cut = [s['reference'] for s in summary if s['least_cut'] >= 0.7]
+    over = [s['reference'] for s in summary if s['worst_overshoot'] <= 0.05]
+    return (_table(['profile', 'dP_init [MPa]', 'flow RMSE, FB only', 'flow RMSE, general',
+                    'below FB', 'overshoot, FB only', 'overshoot, general',
+                    'estimate vs sensor'], rows)
+            + f'\nFlow RMSE and overshoot against the profile\'s amplitude, from the sensor\'s '
+            f'readings as the host has them (every {1e3 * flow["flow_period_s"]:.0f} ms); estimate: RMS of the characteristic\'s estimate minus the reading against the '
+            f'profile\'s end. Identification: {flow["trials"]} staircase trials, '
+            f'{flow["plateaus"]} plateaus ({flow["left_out"]} left out), fit RMS '
+            f'{100 * flow["fit_rms_rel"]:.1f} %, b {flow["critical_ratio"]:.2f}; '
+            f'{flow["extra_trials"]} trials beyond the evaluation in all. At least 70 % below '
+            f'feedback alone at every pressure: {len(cut)} of {len(summary)}; overshoot within '
+            f'5 % at every pressure: {len(over)} of {len(summary)}. Seed {results["seed"]}, each '
+            f'row the mean of {results["eval_trials"]} trials.\n')
 
 
 def offline_growth():
@@ -391,6 +428,7 @@ GENERATORS = {
     'parameters-controller': node_parameters('controller'),
     'parameters-ilc': node_parameters('ilc'),
     'offline-references': offline_references,
+    'offline-flow': offline_flow,
     'offline-growth': offline_growth,
     'demo-rows': demo_rows,
     'demo-phases': demo_phases,

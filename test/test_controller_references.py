@@ -10,15 +10,19 @@ multi-step) is refused with its reason and changes nothing.
 import numpy as np
 from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.flow_reference import flow_profile
 from poppet_valve_ros.references import multi_step
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
-from poppet_valve_ros.nodes import _messages  # noqa: E402,I100 (needs rclpy)
+from geometry_msgs.msg import Vector3Stamped  # noqa: E402,I100 (needs rclpy)
+from poppet_valve_ros.nodes import _messages  # noqa: E402
 from poppet_valve_ros.nodes.controller import Controller  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import FluidPressure  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
@@ -148,5 +152,84 @@ def test_the_general_feedforward_serves_a_reference_of_another_length(context):
         assert reasons and 'samples' in reasons[0], reasons
         assert rig.set(feedforward='none') == []
         np.testing.assert_array_equal(rig.trial().feedforward, 0.0)
+    finally:
+        rig.close()
+
+
+VALVE = FlowCharacteristic((0.0, 0.1e-3, 0.3e-3, 1.0e-3), (1e-12, 1e-9, 6e-9, 6.3e-9), 0.4)
+FLOW = {'reference.type': 'flow_step', 'reference.flow_start': 1.0e-4,
+        'reference.flow_end': 8.0e-4, 'reference.rise_time': 8.0e-3}
+
+
+def _flow_trial(rig, pressure_of, flow_every=20):
+    """
+    Run a trial with the upstream pressure ``pressure_of(k)`` [Pa] at trial sample k.
+
+    A flow reading ``1e-6 * k`` kg/s of every ``flow_every``-th sample arrives as the
+    bridge sends it, before that sample's state (and so stamped below it). Returns the
+    record and the samples that had a reading.
+    """
+    controller, n = rig.controller, len(rig.records)
+    loop = controller.loop
+    start = loop.trial_id
+    loop.request_trial()
+    state, flow = JointState(name=['poppet'], position=[0.0]), Vector3Stamped()
+    read = []
+    for _ in range(MAX_SAMPLES):
+        if loop.trial_id > start and loop.trial_sample < 0:
+            break
+        k = loop.trial_sample
+        controller.pressure_callback(FluidPressure(fluid_pressure=pressure_of(max(k, 0))))
+        stamp = 1_000_000_000 + 500_000 * rig._k
+        if k >= 0 and k % flow_every == 0:
+            flow.header.stamp.sec, flow.header.stamp.nanosec = divmod(stamp - 1000,
+                                                                      1_000_000_000)
+            flow.vector.x = 1e-6 * k
+            controller.flow_callback(flow)
+            read.append(k)
+        state.position[0] = 0.9 * loop.last_reference_m
+        state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        controller.state_callback(state)
+        rig._k += 1
+    for _ in range(400):
+        if len(rig.records) > n:
+            break
+        rig.executor.spin_once(timeout_sec=0.05)
+    assert len(rig.records) == n + 1, 'no trial record'
+    return rig.records[-1], read
+
+
+def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):
+    rig = Rig(context)
+    try:
+        reasons = rig.set(**FLOW)
+        assert reasons and "needs the valve's flow characteristic" in reasons[0], reasons
+        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
+                          'flow.conductances': list(VALVE.conductances),
+                          'flow.critical_ratio': VALVE.critical_ratio}) == []
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+        assert rig.set(**dict(FLOW, feedforward='none')) == []
+        profile = flow_profile({'type': 'flow_step', 'start': 1.0e-4, 'end': 8.0e-4,
+                                'rise_time': 8.0e-3, 'delay': 0.01, 'duration': 0.05}, RATE)
+        n = profile.size
+
+        def sag(k):                 # the supply sags while the valve opens
+            return 3.0e5 - 4.0e4 * np.exp(-((k - 30) / 10.0) ** 2)
+        first, read = _flow_trial(rig, sag)
+        np.testing.assert_allclose(VALVE.mass_flow(first.reference, 3.0e5), profile,
+                                   rtol=1e-9)
+        np.testing.assert_allclose(first.upstream_pressure, [sag(k) for k in range(n)])
+        # Every reading at its sample, NaN elsewhere.
+        assert read and np.all(np.isnan(np.delete(first.mass_flow, read)))
+        np.testing.assert_allclose(first.mass_flow[read], 1e-6 * np.array(read))
+        # The next trial of the same mode opens further where the last one's pressure sagged.
+        second, _ = _flow_trial(rig, sag)
+        np.testing.assert_allclose(VALVE.mass_flow(second.reference, first.upstream_pressure),
+                                   profile, rtol=1e-9)
+        assert second.reference[30] > first.reference[30] * 1.02
+        # Another mode has no trace of its own yet: the pressure now.
+        assert rig.set(feedforward='table') == []
+        np.testing.assert_allclose(VALVE.mass_flow(rig.controller.reference.positions,
+                                                   sag(n - 1)), profile, rtol=1e-9)
     finally:
         rig.close()

@@ -106,3 +106,12 @@ def test_each_mode_anticipates_from_its_own_last_valid_trial():
     assert flow.predicted_pressure('general', now) == pytest.approx(sag)
     flow.forget()
     assert flow.predicted_pressure('general', now) == pytest.approx(np.full(3200, now))
+
+
+def test_the_offline_bench_keeps_the_flow_readings_the_bus_carries():
+    import cantools
+    from poppet_valve_ros.can_codec.dbc import default_dbc_path
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    cycle = cantools.database.load_file(default_dbc_path()).get_message_by_name(
+        'VALVE_FLOW').cycle_time
+    assert ExperimentConfig().flow_period_s == pytest.approx(cycle * 1e-3)

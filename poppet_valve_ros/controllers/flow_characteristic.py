@@ -191,6 +191,10 @@ class FlowSamples:
     unsteady : int
         Plateaus left out: the opening still drifted by more than ``STEADY_DRIFT_M`` at
         their end, or the sensor sent no reading there.
+    current_a : numpy.ndarray or None
+        Mean coil current over the same window [A] (what holds the poppet there: the
+        :class:`~poppet_valve_ros.controllers.air_force.AirForce` fit); NaN where the
+        bench's records do not carry it.
 
     """
 
@@ -200,6 +204,7 @@ class FlowSamples:
     supply_mpa: np.ndarray
     trials: int
     unsteady: int = 0
+    current_a: np.ndarray = None
 
 
 def staircase_spec(openings_m, plateau_s, rise_s):
@@ -232,8 +237,9 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
     ``set_supply``, ``set_reference``, ``run_trial`` and ``last_mass_flow``, the flow
     sensor's reading per sample of the last trial, NaN where it sent none) follows the
     staircase with feedback alone; the last ``average_s`` of every plateau gives one
-    sample: the means of the opening, the upstream pressure and the readings there. A
-    plateau whose opening still drifts, or without a reading, is left out.
+    sample: the means of the opening, the upstream pressure, the readings and the coil
+    current there. A plateau whose opening still drifts, or without a reading, is left
+    out.
 
     Returns
     -------
@@ -260,6 +266,8 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
                 continue
             rows.append((float(np.mean(record.position[window])),
                          float(np.mean(record.upstream_pressure[window])),
-                         float(np.mean(readings)), float(p)))
-    y, p1, q, supply = (np.array(col) for col in zip(*rows)) if rows else [np.zeros(0)] * 4
-    return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady)
+                         float(np.mean(readings)), float(p),
+                         float(np.mean(record.current[window]))))
+    y, p1, q, supply, i = (np.array(col) for col in zip(*rows)) if rows \
+        else [np.zeros(0)] * 5
+    return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady, i)

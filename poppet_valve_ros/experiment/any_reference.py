@@ -198,7 +198,7 @@ def evaluate_references(bench, specs, config, progress=None, rows=None, examples
     examples = {} if examples is None else examples
     references = [(build_reference(spec, config.sample_rate_hz), spec)
                   for spec in position_specs(specs)]
-    for p_mpa in evaluation_pressures(config):
+    for p_mpa in (evaluation_pressures(config) if references else ()):
         bench.set_supply(p_mpa * MPA)
         for ref, spec in references:
             bench.set_reference(ref, spec)

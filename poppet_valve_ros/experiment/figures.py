@@ -22,6 +22,13 @@ def _t_ms(record):
     return np.arange(len(record.position)) / record.sample_rate_hz * 1e3
 
 
+def _flow_line(ax, t, flow, **kwargs):
+    """Plot the flow sensor's readings [g/s] (NaN between the samples it sends: left out)."""
+    flow = np.asarray(flow, dtype=float)[:len(t)]
+    seen = np.isfinite(flow)
+    ax.plot(np.asarray(t)[:flow.size][seen], flow[seen] * 1e3, **kwargs)
+
+
 def _position_panel(ax, examples, p_mpa, modes, title):
     ref_drawn = False
     for ff, label in modes:
@@ -51,7 +58,7 @@ def write_figures(run, output_dir):
     if item is not None:
         rec, flow = item
         t = _t_ms(rec)
-        axes[0].plot(t, flow * 1e3)
+        _flow_line(axes[0], t, flow)
         axes[1].plot(t, rec.upstream_pressure / 1e6)
     axes[0].set_ylabel('mass flow [g/s]')
     axes[1].set_ylabel('upstream pressure [MPa abs]')
@@ -92,7 +99,7 @@ def write_figures(run, output_dir):
     for ff, label in cases:
         item = examples.get((0.275, ff))
         if item is not None:
-            axes[2].plot(_t_ms(item[0]), item[1] * 1e3, lw=1, label=label)
+            _flow_line(axes[2], _t_ms(item[0]), item[1], lw=1, label=label)
     axes[2].set_ylabel('mass flow [g/s]')
     axes[2].set_xlabel('time [ms]')
     axes[2].set_title('Fig. 9 (c): mass flow at 0.275 MPa', fontsize=9)
@@ -180,8 +187,7 @@ def _flow_figure(plt, run, output_dir):
             if not drawn:
                 ax.plot(t, profile * 1e3, 'k--', lw=1, label='profile')
                 drawn = True
-            seen = np.isfinite(flow[:len(t)])
-            ax.plot(t[seen], flow[:len(t)][seen] * 1e3, lw=1, label=label)
+            _flow_line(ax, t, flow, lw=1, label=label)
         ax.set_title(f'{name} at {p:.3f} MPa', fontsize=9)
         ax.set_ylabel('mass flow [g/s]')
         ax.legend(fontsize=7)

@@ -177,6 +177,7 @@ def run_flow(bench, specs, config, progress=None, rows=None, examples=None):
     evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=pressures,
                            progress=progress, rows=rows, examples=examples)
     summary['pressures_mpa'] = list(pressures)
+    summary['flow_period_s'] = config.flow_period_s
     summary['extra_trials'] = summary['trials'] + 2 * ANTICIPATION_TRIALS * len(pressures) \
         * len(specs)
     return characteristic, summary

@@ -79,6 +79,9 @@ class ExperimentConfig:
     reference_floors : bool
         Also learn a row on each of ``references`` alone at every table pressure, the
         floor its generalising feedforward is judged by (``iterations`` updates each).
+    flow_period_s : float
+        The flow sensor's reading reaches the host every this [s] (VALVE_FLOW's cycle time
+        on the bus): the bench keeps the readings of those ticks only, as the host has them.
 
     """
 
@@ -99,6 +102,7 @@ class ExperimentConfig:
     grow_trials: int = 8
     grow_after: int = 2
     reference_floors: bool = False
+    flow_period_s: float = 0.01
 
     def __post_init__(self):
         if self.iterations < 0 or self.eval_trials < 1:
@@ -149,7 +153,8 @@ class OfflineBench:
                                 ambient_pressure_pa=config.params.supply.ambient_pressure)
         self.loop.enable()
         self._m = self.valve.step(0.0)
-        #: The flow sensor's reading per sample of the last trial [kg/s].
+        #: The flow sensor's readings per sample of the last trial [kg/s] (NaN between the
+        #: samples it sends, ``config.flow_period_s``).
         self.last_mass_flow = np.zeros(0)
         #: The generalising feedforward of ``run_trial(feedforward='general')``
         #: (a BasisFeedforward; :func:`~poppet_valve_ros.experiment.any_reference.fit_general`).
@@ -253,12 +258,13 @@ class OfflineBench:
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
         loop.feedforward_override = feedforward
         loop.request_trial()
-        flow = np.empty(len(self.reference))
+        flow = np.full(len(self.reference), np.nan)
+        flow_ticks = max(1, int(round(self.config.flow_period_s * self.config.sample_rate_hz)))
         for _ in range(int(self.config.max_wait * self.config.sample_rate_hz)):
-            k = loop.trial_sample
-            m = self._step()
-            if k >= 0:
-                flow[k] = m.mass_flow_kg_s        # the rig's flow sensor
+            k, m = loop.trial_sample, self._m       # the sample this step answers
+            self._step()
+            if k >= 0 and m.tick % flow_ticks == 0:
+                flow[k] = m.mass_flow_kg_s        # the rig's flow sensor, as the host has it
             done = loop.pop_completed()
             if done:
                 self.last_mass_flow = flow

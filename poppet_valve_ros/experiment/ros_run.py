@@ -23,7 +23,8 @@ ROW_TOLERANCE = 0.15
 def new_state():
     """Return an empty run state (filled by :func:`run_through_stack`)."""
     return {'curves': {}, 'records': {}, 'rows': [], 'examples': {}, 'table': None,
-            'growth': {}, 'phases': {}, 'transport': None, 'completed': False}
+            'growth': {}, 'flow': None, 'flow_examples': {}, 'phases': {}, 'transport': None,
+            'completed': False}
 
 
 def run_through_stack(config, make_stack, state, progress=None, before_close=None):
@@ -75,6 +76,14 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
             from poppet_valve_ros.experiment.any_reference import evaluate_references
             evaluate_references(bench, config.references, config, progress, state['rows'])
             phases['references_s'] = time.perf_counter() - t
+            from poppet_valve_ros.experiment.any_reference import flow_specs
+            profiles = flow_specs(config.references)
+            if profiles:
+                t = time.perf_counter()
+                from poppet_valve_ros.experiment.flow_tracking import run_flow
+                _, state['flow'] = run_flow(bench, profiles, config, progress, state['rows'],
+                                            state['flow_examples'])
+                phases['mass_flow_s'] = time.perf_counter() - t
         state['completed'] = True
         if before_close is not None:
             before_close(len(bench.records))
@@ -89,9 +98,12 @@ def as_run(config, state):
     results = results_dict(config, state['rows'], state['curves'])
     if state['growth']:
         results['growth'] = state['growth']
+    if state.get('flow'):
+        results['flow'] = state['flow']
     return {'results': results,
             'table': state['table'], 'examples': state['examples'],
-            'learning_records': state['records']}
+            'learning_records': state['records'],
+            'flow_examples': state.get('flow_examples') or {}}
 
 
 def n_progress_steps(config):
@@ -102,9 +114,13 @@ def n_progress_steps(config):
     :func:`~poppet_valve_ros.experiment.offline.evaluate` every row once (the mean of its
     ``eval_trials`` trials), so the rows count once whatever ``eval_trials``.
     """
-    from poppet_valve_ros.experiment.any_reference import evaluation_pressures
-    references = (2 * len(config.references) * len(evaluation_pressures(config))
-                  if config.references else 0)
+    from poppet_valve_ros.experiment.any_reference import evaluation_pressures, flow_specs
+    from poppet_valve_ros.experiment.any_reference import position_specs
+    from poppet_valve_ros.experiment.flow_tracking import flow_pressures
+    profiles = flow_specs(config.references)
+    references = (2 * len(position_specs(config.references)) * len(evaluation_pressures(config))
+                  + 2 * len(profiles) * len(flow_pressures(config))
+                  + (1 if profiles else 0))
     return (len(config.table_pressures_mpa) * (config.iterations + 1)
             + len(conditions_of(config)) + references
             + len(config.grow_pressures_mpa) * config.grow_trials)
@@ -116,33 +132,39 @@ def _key(row):
 
 def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
     """
-    Pair the rows of two results by (table, pressure, ff).
+    Pair the rows of two results by (table, reference, pressure, ff).
+
+    A mass-flow row is compared by its relative flow RMSE (``rmse_rel``), every other
+    by its position RMSE.
 
     Returns
     -------
     list of dict
         ``table, dp_init_mpa, ff, case, ros_mm, offline_mm, paper_mm, diff`` (relative
-        difference ROS - offline over offline, ``None`` without an offline row) and
-        ``flagged`` (``|diff| > tolerance``).
+        difference ROS - offline over offline, ``None`` without an offline row),
+        ``metric`` (``'rmse_mm'`` or ``'rmse_rel'``: what ``ros_mm`` and ``offline_mm``
+        hold) and ``flagged`` (``|diff| > tolerance``).
 
     """
     off = {_key(r): r for r in (offline or {}).get('rows', [])}
     out = []
     for r in ros['rows']:
         o = off.get(_key(r))
-        diff = None if o is None or not o['rmse_mm'] else \
-            (r['rmse_mm'] - o['rmse_mm']) / o['rmse_mm']
+        metric = 'rmse_rel' if 'rmse_rel' in r else 'rmse_mm'
+        value = None if o is None else o.get(metric)
+        diff = None if not value else (r[metric] - value) / value
         out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
                     'case': r.get('case'), 'reference': r.get('reference'),
-                    'ros_mm': r['rmse_mm'], 'offline_mm': None if o is None else o['rmse_mm'],
+                    'metric': metric, 'ros_mm': r[metric], 'offline_mm': value,
                     'paper_mm': r.get('paper_rmse_mm'), 'diff': diff,
                     'flagged': diff is not None and abs(diff) > tolerance})
     return out
 
 
 def _table_name(pair):
-    """Return the table of a row, with the reference of a references row."""
-    return pair['table'] + (f' {pair["reference"]}' if pair.get('reference') else '')
+    """Return the table of a row, with the reference of a references row (and its metric)."""
+    flow = ' (flow RMSE / amplitude)' if pair.get('metric') == 'rmse_rel' else ''
+    return pair['table'] + (f' {pair["reference"]}' if pair.get('reference') else '') + flow
 
 
 def _fmt(x, digits=4):

@@ -122,7 +122,8 @@ class RosBench:
         self.reference = paper_reference(config.sample_rate_hz)
         self.ambient_pa = config.params.supply.ambient_pressure
         self.timeout = wall_timeout(config)
-        #: No mass flow travels through ROS: NaN (the figures leave that panel empty).
+        #: The flow sensor's readings of the last trial, per sample [kg/s] (NaN: none; the
+        #: sensor sends at 100 Hz).
         self.last_mass_flow = np.full(len(self.reference), np.nan)
         self._lock = threading.Lock()
         self.records, self.table_events, self._supply = [], 0, []
@@ -280,13 +281,35 @@ class RosBench:
         self.reference = reference
         self.last_mass_flow = np.full(len(reference), np.nan)
 
+    def set_flow_profile(self, spec, characteristic):
+        """
+        Follow a mass-flow profile from the next trial on: the controller's flow mode.
+
+        The characteristic (``flow.*``) and the profile (``reference.*`` of type
+        ``flow_step`` or ``flow_ramp``) in one atomic call with ``feedforward: none``; the
+        controller makes each trial's position reference from the pressure the last trial
+        of the same feedforward mode measured, and the trial record carries it.
+        """
+        from poppet_valve_ros.nodes.controller import reference_parameters
+        from rclpy.parameter import Parameter
+        values = dict(reference_parameters(spec), feedforward='none')
+        values.update({'flow.knots_m': [float(x) for x in characteristic.knots_m],
+                       'flow.conductances': [float(x) for x in characteristic.conductances],
+                       'flow.critical_ratio': float(characteristic.critical_ratio)})
+        self.set_parameters(self.controller_params,
+                            [Parameter(k, value=v) for k, v in values.items()],
+                            f'controller mass-flow profile {spec.get("name")}')
+        self._mode, self._table_key = 'none', None
+        self.reference = None           # each record carries its own
+
     def run_trial(self, table=None, feedforward=None):
         """
         Run one trial and return its :class:`TrialRecord` (position = reference - error).
 
         ``feedforward`` (a fixed row [A]) goes to the controller as a one-row table,
         ``table`` as itself; ``'general'`` runs the controller's generalising feedforward
-        (the ilc node's weights); with neither the controller keeps its table (the ilc's).
+        (the ilc node's weights), ``'none'`` feedback alone; with neither the controller
+        keeps its table (the ilc's).
         """
         if isinstance(feedforward, str):
             self._set_mode(feedforward)
@@ -308,9 +331,12 @@ class RosBench:
         with self._lock:
             msg = self.records[n]
         record = self._messages.unpack_trial(msg)
-        m = min(len(record.error), len(self.reference))
-        record.reference = np.asarray(self.reference.positions[:m], dtype=float)
-        record.position = record.reference - record.error[:m]
+        if self.reference is not None:
+            m = min(len(record.error), len(self.reference))
+            record.reference = np.asarray(self.reference.positions[:m], dtype=float)
+        record.position = record.reference - record.error[:len(record.reference)]
+        self.last_mass_flow = (record.mass_flow if record.mass_flow is not None
+                               else np.full(len(record.error), np.nan))
         return record
 
     def learned_table(self, node='controller'):

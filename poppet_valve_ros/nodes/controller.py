@@ -24,6 +24,9 @@ from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.flow_reference import FLOW_TYPES
+from poppet_valve_ros.controllers.flow_reference import FlowReference
+from poppet_valve_ros.controllers.flow_reference import MAX_FLOW_KG_S
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.pid import PidController
 from poppet_valve_ros.controllers.pid import PidGains
@@ -78,9 +81,13 @@ PARAMETERS = ParameterSpec([
     Param('dither_frequency_hz', 'double', float(_LOOP['dither_frequency_hz']),
           'dither frequency (below half of sample_rate_hz)', 'Hz', (0.0, 1.0e5), runtime=True),
     Param('reference.type', 'string', 'paper', "trial reference: 'paper' (start..duration "
-          "ignored), 'step' (minimum jerk), 'ramp' (rise_time = ramp time) or 'multi' "
-          '(minimum-jerk steps between reference.levels at reference.times); changed between '
-          'trials', choices=('paper', 'step', 'ramp', 'multi'), runtime=True),
+          "ignored), 'step' (minimum jerk), 'ramp' (rise_time = ramp time), 'multi' "
+          '(minimum-jerk steps between reference.levels at reference.times), or a mass-flow '
+          "profile 'flow_step' or 'flow_ramp' from reference.flow_start to reference.flow_end "
+          '(followed through the inverse of the flow characteristic flow.*, the upstream '
+          'pressure predicted from the last valid trial of the same feedforward mode); '
+          'changed between trials',
+          choices=('paper', 'step', 'ramp', 'multi', 'flow_step', 'flow_ramp'), runtime=True),
     Param('reference.start', 'double', PAPER_REFERENCE['start'], 'start (hold) position', 'm',
           (0.0, 0.01), runtime=True),
     Param('reference.end', 'double', PAPER_REFERENCE['end'], 'end position', 'm', (0.0, 0.01),
@@ -95,6 +102,10 @@ PARAMETERS = ParameterSpec([
           'start', 'm', runtime=True),
     Param('reference.times', 'double_array', [], "'multi': the start of each step within the "
           'trial, one fewer than the levels', 's', runtime=True),
+    Param('reference.flow_start', 'double', 1.0e-4, "'flow_step', 'flow_ramp': start (hold) "
+          'mass flow', 'kg/s', (0.0, MAX_FLOW_KG_S), runtime=True),
+    Param('reference.flow_end', 'double', 8.0e-4, "'flow_step', 'flow_ramp': end mass flow",
+          'kg/s', (0.0, MAX_FLOW_KG_S), runtime=True),
     Param('feedforward', 'string', 'table', "'table': the row of eq. (6) for the trial's "
           "dP_init; 'general': the generalising feedforward of any reference (general.*); "
           "'none': feedback only", choices=('table', 'general', 'none'), runtime=True),
@@ -164,9 +175,10 @@ _TABLE_NAMES = frozenset(('table.pressures_pa', 'table.rows', 'table.sample_rate
                           'current_limit'))
 _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.end',
                               'reference.rise_time', 'reference.delay', 'reference.duration',
-                              'reference.levels', 'reference.times'))
-#: Parameters that make a new feedforward choice.
+                              'reference.levels', 'reference.times', 'reference.flow_start',
+                              'reference.flow_end'))
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
+#: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
 
@@ -188,7 +200,8 @@ def reference_parameters(spec):
     kind = spec.pop('type', 'paper')
     if kind == 'paper':
         return {'reference.type': 'paper'}
-    builders = {'step': smooth_step, 'ramp': ramp, 'multi': multi_step}
+    builders = {'step': smooth_step, 'ramp': ramp, 'multi': multi_step,
+                'flow_step': smooth_step, 'flow_ramp': ramp}
     if kind not in builders:
         raise ValveConfigError(f'reference type {kind!r} has no controller parameters')
     defaults = {k: p.default for k, p in inspect.signature(builders[kind]).parameters.items()
@@ -205,6 +218,8 @@ def reference_parameters(spec):
                                'parameters')
     out = {'reference.type': kind}
     for key, value in values.items():
+        if kind in FLOW_TYPES and key in ('start', 'end'):
+            key = 'flow_' + key             # kg/s, not m
         out['reference.' + key] = ([float(x) for x in value] if key in ('levels', 'times')
                                    else float(value))
     return out
@@ -239,7 +254,10 @@ class Controller(LifecycleNode):
     def _build(self, qos_depth):
         # Unknown overrides and bad values raise here (ValveConfigError: exit status 1).
         values = PARAMETERS.declare(self)
-        self.reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
+        self._pressure = values['ambient_pressure_pa']
+        #: The mass-flow profile followed (reference.type flow_*), or None.
+        self.flow_reference = None
+        self.reference, self.flow_reference = self._make_reference(values)
         self._values = values
         self._basis = ReferenceBasis(values['sample_rate_hz'])
         self._build_loop()          # inconsistent parameters are an error at start
@@ -264,7 +282,7 @@ class Controller(LifecycleNode):
         self._held = self.supervisor.held
         self._futures = set()           # service calls in flight
         self._mode_sent = None
-        self._pressure = values['ambient_pressure_pa']
+        self._pending_flow = None       # a flow reading newer than the last state sample
         self._last_stamp = None
         self._last_command = 0.0
         # Messages of the hot path, built once and filled per sample (publish serializes
@@ -443,12 +461,33 @@ class Controller(LifecycleNode):
             return {'type': 'multi', 'levels': list(v['reference.levels']),
                     'times': list(v['reference.times']),
                     'rise_time': v['reference.rise_time'], 'duration': v['reference.duration']}
-        spec = {'type': v['reference.type'], 'start': v['reference.start'],
-                'end': v['reference.end'], 'delay': v['reference.delay'],
-                'duration': v['reference.duration']}
-        spec['ramp_time' if v['reference.type'] == 'ramp' else 'rise_time'] = \
+        flow = v['reference.type'] in FLOW_TYPES
+        spec = {'type': v['reference.type'],
+                'start': v['reference.flow_start' if flow else 'reference.start'],
+                'end': v['reference.flow_end' if flow else 'reference.end'],
+                'delay': v['reference.delay'], 'duration': v['reference.duration']}
+        spec['ramp_time' if v['reference.type'] in ('ramp', 'flow_ramp') else 'rise_time'] = \
             v['reference.rise_time']
         return spec
+
+    def _make_reference(self, v, flow_reference=None):
+        """
+        Return ``(reference, flow_reference)`` of the values (raises ValveConfigError).
+
+        A position reference: it, None. A mass-flow profile: the position reference of
+        its next trial in the ``feedforward`` mode, and the FlowReference (``flow_reference``
+        when given: its traces kept).
+        """
+        spec = self._reference_spec(v)
+        if spec['type'] not in FLOW_TYPES:
+            return from_spec(spec, v['sample_rate_hz']), None
+        if flow_reference is None:
+            characteristic = self._flow(v)
+            if characteristic is None:
+                raise ValveConfigError(f"reference type {spec['type']!r} needs the valve's "
+                                       'flow characteristic (flow.knots_m, flow.conductances)')
+            flow_reference = FlowReference.from_spec(spec, characteristic, v['sample_rate_hz'])
+        return flow_reference.reference(v['feedforward'], self._pressure), flow_reference
 
     def _feedforward(self, v, reference):
         """
@@ -536,9 +575,11 @@ class Controller(LifecycleNode):
         """
         try:
             self._gains(values)
-            reference = self.reference
-            if names & _REFERENCE_NAMES:
-                reference = from_spec(self._reference_spec(values), values['sample_rate_hz'])
+            reference, flow_reference = self.reference, self.flow_reference
+            if names & _REFERENCE_NAMES or (names & _FLOW_NAMES and flow_reference):
+                reference, flow_reference = self._make_reference(values)
+            elif 'feedforward' in names and flow_reference is not None:
+                reference, _ = self._make_reference(values, flow_reference)
             table = (self._table_for(values, reference)
                      if names & (_TABLE_NAMES | _REFERENCE_NAMES | {'feedforward'}) else None)
             feedforward = (self._feedforward(values, reference) if names & _FEEDFORWARD_NAMES
@@ -551,7 +592,7 @@ class Controller(LifecycleNode):
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().warn(f'parameters rejected: {exc}')
             return str(exc)
-        self._checked = (values, table, reference, feedforward)
+        self._checked = (values, table, reference, feedforward, flow_reference)
         return None
 
     def _apply_parameters(self, names):
@@ -559,9 +600,15 @@ class Controller(LifecycleNode):
         values, loop = self._values, self.loop
         checked, self._checked = self._checked, None
         fresh = checked is not None and all(checked[0][n] is values[n] for n in names)
-        if names & _REFERENCE_NAMES:
-            self.reference = checked[2] if fresh else from_spec(
-                self._reference_spec(values), values['sample_rate_hz'])
+        new_flow = names & _FLOW_NAMES and self.flow_reference is not None
+        if names & _REFERENCE_NAMES or new_flow or (
+                'feedforward' in names and self.flow_reference is not None):
+            if fresh:
+                self.reference, self.flow_reference = checked[2], checked[4]
+            else:
+                self.reference, self.flow_reference = self._make_reference(
+                    values, None if names & _REFERENCE_NAMES or new_flow
+                    else self.flow_reference)
             if loop is not None:
                 loop.set_table(None)              # the table's length may change with it
                 loop.set_reference(self.reference)
@@ -577,9 +624,9 @@ class Controller(LifecycleNode):
                 self.table_updates += 1
         if names & _FLOW_NAMES:
             self.flow = self._flow(values)
-        if names & _FEEDFORWARD_NAMES and loop is not None:
-            loop.feedforward_override = checked[3] if fresh else self._feedforward(
-                values, self.reference)
+        if (names & _FEEDFORWARD_NAMES or new_flow) and loop is not None:
+            loop.feedforward_override = checked[3] if fresh and checked[3] is not None \
+                else self._feedforward(values, self.reference)
         if loop is None:
             return
         if names & _LOOP_LIVE:
@@ -619,13 +666,23 @@ class Controller(LifecycleNode):
 
     def flow_callback(self, msg):
         """
-        Publish the flow estimate beside each reading of the flow sensor.
+        Keep each reading of the flow sensor in the trial's record; publish the estimate.
 
         ``controller/mass_flow_estimate``: ``vector.x`` the estimate of the identified
         characteristic at the newest position and upstream pressure [kg/s], ``vector.y``
         the sensor's reading it is compared with, ``vector.z`` their difference, stamped
         like the reading. Nothing without a characteristic (``flow.*``) or samples.
         """
+        if self._active and not self.valve_loop and self.loop is not None:
+            # Kept in the running trial's record at its sample: the sensor's frame of a tick
+            # comes before the tick's state, so the reading of a stamp above the last state
+            # sample's is of the next sample, else of the last one.
+            stamp = msg.header.stamp
+            stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+            if self._last_stamp is not None and stamp_ns < self._last_stamp:
+                self.loop.record_flow(msg.vector.x, steps_back=1)
+            else:
+                self._pending_flow = msg.vector.x
         flow = self.flow
         if flow is None or not (math.isfinite(self._position) and self._pressure):
             return
@@ -655,6 +712,9 @@ class Controller(LifecycleNode):
             self._command_pub.publish(command)
             return
         loop = self.loop
+        if self._pending_flow is not None:
+            loop.record_flow(self._pending_flow)
+            self._pending_flow = None
         if self._pressure_fault is not None:
             if loop.phase is Phase.TRIAL:
                 loop.mark_fault(self._pressure_fault)
@@ -780,6 +840,18 @@ class Controller(LifecycleNode):
         self.get_logger().info(f'trial {record.trial_id} ({record.reference_name}): dP_init '
                                f'{record.dp_init_pa * 1e-6:.4f} MPa, RMSE '
                                f'{record.rmse_mm:.4f} mm, {note}')
+        self._anticipate(record)
+
+    def _anticipate(self, record):
+        """A mass-flow profile: the next trial's reference from this trial's pressure trace."""
+        flow, values = self.flow_reference, self._values
+        if flow is None or record.reference_name != flow.name \
+                or not flow.observe(values['feedforward'], record):
+            return
+        self.reference, _ = self._make_reference(values, flow)
+        if self.loop is not None:
+            self.loop.set_reference(self.reference)
+            self.loop.feedforward_override = self._feedforward(values, self.reference)
 
     # -- services -----------------------------------------------------------------------
 
