@@ -257,7 +257,8 @@ def offline_flow():
                     'below FB', 'overshoot, FB only', 'overshoot, general',
                     'estimate vs sensor'], rows)
             + f'\nFlow RMSE and overshoot against the profile\'s amplitude, from the sensor\'s '
-            f'readings as the host has them (every {1e3 * flow["flow_period_s"]:.0f} ms); estimate: RMS of the characteristic\'s estimate minus the reading against the '
+            f'readings as the host has them (every {1e3 * flow["flow_period_s"]:.0f} ms); '
+            f'estimate: RMS of the characteristic\'s estimate minus the reading against the '
             f'profile\'s end. Identification: {flow["trials"]} staircase trials, '
             f'{flow["plateaus"]} plateaus ({flow["left_out"]} left out), fit RMS '
             f'{100 * flow["fit_rms_rel"]:.1f} %, b {flow["critical_ratio"]:.2f}; '

@@ -244,8 +244,8 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     flows = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
              if p['reference'] == 'flow_up'}
     print('\n'.join('flow_up %.3f MPa %s: ROS %.4f, offline %.4f (%+.0f %%)'
-                     % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
-                     for (p, ff), r in sorted(flows.items())))
+                    % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                    for (p, ff), r in sorted(flows.items())))
     assert set(flows) == {(p, ff) for p in (0.25, 0.275) for ff in ('none', 'general')}
     assert all(r['metric'] == 'rmse_rel' and r['ros_mm'] > 0.0 for r in flows.values())
     assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10

@@ -843,7 +843,7 @@ class Controller(LifecycleNode):
         self._anticipate(record)
 
     def _anticipate(self, record):
-        """A mass-flow profile: the next trial's reference from this trial's pressure trace."""
+        """Make the next trial's reference from this trial's pressure trace (a flow profile)."""
         flow, values = self.flow_reference, self._values
         if flow is None or record.reference_name != flow.name \
                 or not flow.observe(values['feedforward'], record):
