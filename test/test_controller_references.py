@@ -8,6 +8,7 @@ multi-step) is refused with its reason and changes nothing.
 """
 
 import numpy as np
+from poppet_valve_ros.controllers.air_force import AirForce
 from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
@@ -231,5 +232,34 @@ def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):
         assert rig.set(feedforward='table') == []
         np.testing.assert_allclose(VALVE.mass_flow(rig.controller.reference.positions,
                                                    sag(n - 1)), profile, rtol=1e-9)
+    finally:
+        rig.close()
+
+
+def test_stiffness_compensation_needs_the_air_force_and_acts_on_the_error(context):
+    rig = Rig(context)
+    try:
+        loop = rig.controller.loop
+        reasons = rig.set(stiffness_compensation=1.0)
+        assert reasons and 'needs air_force.coefficients' in reasons[0], reasons
+        reasons = rig.set(**{'air_force.coefficients': [0.0, 1.7e-6, 3.0, -110.0]})
+        assert reasons and 'need the flow characteristic' in reasons[0], reasons
+        assert loop.stiffness is None
+        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
+                          'flow.conductances': list(VALVE.conductances),
+                          'air_force.coefficients': [0.0, 1.7e-6, 3.0, -1.1e5],
+                          'stiffness_compensation': 1.5}) == []
+        gain = loop.stiffness(np.array([0.05e-3, 0.15e-3]), 4.0e5)
+        assert np.all(gain > 0.0)
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=4.0e5))
+        record = rig.trial()
+        # The trial took the gain along its reference at its dP_init: 1.5 x the air's.
+        air = AirForce((0.0, 1.7e-6, 3.0, -1.1e5), VALVE)
+        expected = 1.5 * air.stiffness_gain(record.reference, 101_325.0 + record.dp_init_pa)
+        assert np.max(expected) > 100.0
+        np.testing.assert_allclose(loop._ks, expected)
+        assert rig.set(stiffness_compensation=0.0) == [] and loop.stiffness is None
+        rig.trial()
+        assert loop._ks is None
     finally:
         rig.close()

@@ -59,6 +59,7 @@ def test_trial_message_round_trip():
     assert np.array_equal(back.error, record.error)
     assert np.array_equal(back.feedforward, record.feedforward)
     assert np.array_equal(back.upstream_pressure, record.upstream_pressure)
+    assert np.array_equal(back.current, record.current)
     assert np.all(np.isnan(back.mass_flow))          # no flow reading kept: all NaN
     record.mass_flow = np.full(len(record.error), np.nan)
     record.mass_flow[::20] = 5.0e-4
@@ -66,7 +67,7 @@ def test_trial_message_round_trip():
     assert np.array_equal(back.mass_flow, record.mass_flow, equal_nan=True)
 
 
-def test_a_trial_message_of_three_rows_is_read_with_pressure_and_flow_unknown():
+def test_a_trial_message_of_three_rows_is_read_with_pressure_flow_current_unknown():
     record = _record(250_000.0)
     msg = _messages.pack_trial(record)
     n = len(record.error)
@@ -75,6 +76,7 @@ def test_a_trial_message_of_three_rows_is_read_with_pressure_and_flow_unknown():
     back = _messages.unpack_trial(msg)
     assert np.array_equal(back.reference, record.reference)
     assert np.all(np.isnan(back.upstream_pressure)) and np.all(np.isnan(back.mass_flow))
+    assert np.all(np.isnan(back.current))
 
 
 @pytest.mark.parametrize('dp_pa, faults, action', [

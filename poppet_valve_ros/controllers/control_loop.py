@@ -149,6 +149,9 @@ class ControlLoop:
         self._table = None
         self._pending_table = None
         self.feedforward_override = None
+        self._stiffness = None
+        self._ks = None
+        self._ks_hold = 0.0
         self.set_table(table)
         self._table = self._pending_table
         self.trial_id = 0
@@ -163,6 +166,24 @@ class ControlLoop:
         self.last_feedforward_a = 0.0
 
     # -- configuration (takes effect between trials) ---------------------------------
+
+    @property
+    def stiffness(self):
+        """
+        Return the stiffness compensation: ``gain(positions_m, upstream_pressure_pa) -> [A/m]``.
+
+        Added to the proportional action of eq. (8) along the reference (``u = C_FB e + f +
+        k_s e``, :mod:`~poppet_valve_ros.controllers.air_force`), or None (eq. (8) alone,
+        the paper's loop). A trial takes it at its start, along its reference at its
+        ``dP_init``; the hold (and the settle after a trial) at the start position, every
+        256 ticks at the newest pressure.
+        """
+        return self._stiffness
+
+    @stiffness.setter
+    def stiffness(self, gain):
+        self._stiffness = gain
+        self._ks_hold = 0.0
 
     def set_table(self, table):
         """Queue a new table (or ``None``); it applies at the start of the next trial."""
@@ -285,15 +306,19 @@ class ControlLoop:
             slot = k % self._window
             self._pressures[slot] = upstream_pressure_pa
             self._hold_errors[slot] = y_ref - position_m
+            if self._stiffness is not None and k % 256 == 0:
+                self._ks_hold = float(self._stiffness(np.array([y_ref]),
+                                                      upstream_pressure_pa)[0])
             if (k + 1 >= self._hold_ticks and (self._requested or self.auto_repeat)
                     and slot % 16 == 0
                     and np.max(np.abs(self._hold_errors)) <= self.hold_tolerance):
                 self._start_trial()
-                return self._command(y_ref, position_m, f)
+                return self._command(y_ref, position_m, f, self._ks_hold)
         elif phase is Phase.TRIAL:
             y_ref = self._ref_array[k]
             f = self._ff[k]
-            u = self._command(y_ref, position_m, f)
+            ks = self._ks
+            u = self._command(y_ref, position_m, f, 0.0 if ks is None else ks[k])
             self._rec_y[k] = position_m
             self._rec_u[k] = u
             self._rec_p[k] = upstream_pressure_pa
@@ -307,16 +332,17 @@ class ControlLoop:
             blend = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
             y_ref = self._settle_from + (self.reference.start - self._settle_from) * blend
             f = self._settle_ff * (1.0 - s)
+
             if k + 1 >= self._settle:
                 self._enter_hold()
-                return self._command(y_ref, position_m, f)
+                return self._command(y_ref, position_m, f, self._ks_hold)
         self._k = k + 1
-        return self._command(y_ref, position_m, f)
+        return self._command(y_ref, position_m, f, self._ks_hold)
 
-    def _command(self, y_ref, y, f):
+    def _command(self, y_ref, y, f, ks=0.0):
         self.last_reference_m = y_ref
         self.last_feedforward_a = f
-        return self.pid.update(y_ref, y, f + self.dither.next())
+        return self.pid.update(y_ref, y, f + ks * (y_ref - y) + self.dither.next())
 
     # -- phase changes ------------------------------------------------------------------
 
@@ -355,6 +381,9 @@ class ControlLoop:
         self._ref_array = self.reference.positions
         self._ref_name = self.reference.name
         self._ff = ff
+        self._ks = None if self.stiffness is None else np.asarray(
+            self.stiffness(self._ref_array, self.ambient_pressure_pa + self._dp_init),
+            dtype=float)
         self._rec_y = np.empty(n)
         self._rec_u = np.empty(n)
         self._rec_p = np.empty(n)

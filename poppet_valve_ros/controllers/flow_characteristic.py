@@ -40,6 +40,10 @@ STEADY_DRIFT_M = 3.0e-6
 #: Openings of the identification [m]: dense where the flow grows with the opening (the
 #: curtain area below the seat's), a few beyond, where it no longer does.
 OPENINGS_M = tuple(np.round(np.arange(0.02, 0.47, 0.02), 5) * 1e-3) + (0.6e-3, 0.8e-3)
+#: The identification's staircase up through ``OPENINGS_M`` and down again [m]: every
+#: opening reached from below and from above, so friction's share of the holding current
+#: averages out (:class:`~poppet_valve_ros.controllers.air_force.AirForce`).
+UP_DOWN_OPENINGS_M = OPENINGS_M + tuple(reversed(OPENINGS_M[:-1]))
 #: Knots of the conductance map [m]: every 25 um where the conductance bends most.
 KNOTS_M = tuple(np.round(np.arange(0.0, 0.26, 0.025), 5) * 1e-3) + (
     0.3e-3, 0.35e-3, 0.4e-3, 0.5e-3, 0.7e-3, 1.0e-3)

@@ -19,8 +19,10 @@ became.
 
 import numpy as np
 
+from poppet_valve_ros.controllers.air_force import AirForce
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
+from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_OPENINGS_M
 from poppet_valve_ros.controllers.flow_reference import flow_profile
 from poppet_valve_ros.errors import ValveConfigError
 
@@ -80,16 +82,17 @@ def estimate_error(characteristic, record, measured_kg_s, profile_kg_s):
 
 def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=None,
                            anticipation_trials=ANTICIPATION_TRIALS, progress=None, rows=None,
-                           examples=None):
+                           examples=None, air_force=None):
     """
     Track every profile at every pressure: feedback alone and the generalising feedforward.
 
     At each pressure and for each profile the bench takes the profile
-    (``set_flow_profile(spec, characteristic)``); for each mode (``ff: none``, feedback alone, and
-    ``ff: general``) ``anticipation_trials`` trials run first (their pressure traces
-    predict the next trial's, counted as ``anticipation_trials`` in the rows), then
-    ``config.eval_trials`` trials, each predicted from the one before, their errors averaged
-    (the largest overshoot kept).
+    (``set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation)``:
+    with ``air_force`` the feedback compensates the air's negative stiffness); for each mode
+    (``ff: none``, feedback alone, and ``ff: general``) ``anticipation_trials`` trials run
+    first (their pressure traces predict the next trial's, counted as
+    ``anticipation_trials`` in the rows), then ``config.eval_trials`` trials, each
+    predicted from the one before, their errors averaged (the largest overshoot kept).
 
     The bench takes ``set_supply``, ``set_flow_profile``, ``run_trial(feedforward=...)`` and
     gives ``last_mass_flow`` (the flow sensor per sample of the last trial, NaN where it
@@ -103,7 +106,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
         bench.set_supply(p_mpa * MPA)
         for spec in specs:
             profile = flow_profile(spec, rate)
-            bench.set_flow_profile(spec, characteristic)
+            bench.set_flow_profile(spec, characteristic, air_force,
+                                   config.stiffness_compensation)
             for ff in ('none', 'general'):
                 for _ in range(anticipation_trials):
                     bench.run_trial(feedforward=ff)
@@ -122,7 +126,9 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'estimate_rel': float(np.mean(estimates)),
                              'rmse_mm': float(np.mean(rmse_mm)),
                              'rmse_rel_trials': [float(e[0]) for e in errors],
-                             'anticipation_trials': anticipation_trials})
+                             'anticipation_trials': anticipation_trials,
+                             'stiffness_compensation': config.stiffness_compensation
+                             if air_force is not None else 0.0})
                 if progress:
                     progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0,
                              rows[-1]['rmse_mm'], None)
@@ -139,28 +145,48 @@ def identify_on(bench, config, progress=None):
     """
     Identify the flow characteristic on a bench at the table pressures above 0.
 
+    One staircase trial per pressure, up through the openings and down again.
+
+    The same plateaus' coil currents then fit the static air force
+    (:class:`~poppet_valve_ros.controllers.air_force.AirForce`); where they cannot (no
+    current in the records, a single pressure) there is none, and ``air_force_error`` says
+    why: the profiles then run without stiffness compensation.
+
     Returns
     -------
-    (FlowCharacteristic, dict)
-        The characteristic and its summary for ``results.json``: ``trials``, ``plateaus``,
-        ``left_out``, ``fit_rms_rel``, ``critical_ratio``, ``knots_m``, ``conductances``.
+    (FlowCharacteristic, AirForce or None, dict)
+        The characteristic, the air force and their summary for ``results.json``:
+        ``trials``, ``plateaus``, ``left_out``, ``fit_rms_rel``, ``critical_ratio``,
+        ``knots_m``, ``conductances``, ``air_force`` (coefficients), ``air_force_rms_a`` and
+        ``air_force_error``.
 
     """
     pressures = [p for p in sorted(config.table_pressures_mpa) if p > 0.0]
     if not pressures:
         raise ValveConfigError('the flow characteristic needs a table pressure above 0')
-    samples = identify(bench, pressures)
+    samples = identify(bench, pressures, UP_DOWN_OPENINGS_M)
     characteristic, rms_rel = FlowCharacteristic.fit(
         samples.position_m, samples.upstream_pressure_pa, samples.mass_flow_kg_s,
         ambient_pressure_pa=config.params.supply.ambient_pressure)
+    air_force, air_rms, air_error = None, None, None
+    if samples.current_a is None or not np.all(np.isfinite(samples.current_a)):
+        air_error = 'the records carry no coil current'
+    else:
+        try:
+            air_force, air_rms = AirForce.fit(characteristic, samples.position_m,
+                                              samples.upstream_pressure_pa, samples.current_a)
+        except ValveConfigError as exc:     # e.g. one pressure: no stiffness compensation
+            air_error = str(exc)
     if progress:
         progress('flow identification', samples.trials, 0.0, None)
-    return characteristic, {
+    return characteristic, air_force, {
         'trials': samples.trials, 'plateaus': int(samples.position_m.size),
         'left_out': samples.unsteady, 'fit_rms_rel': float(rms_rel),
         'critical_ratio': characteristic.critical_ratio,
         'knots_m': [float(x) for x in characteristic.knots_m],
-        'conductances': [float(x) for x in characteristic.conductances]}
+        'conductances': [float(x) for x in characteristic.conductances],
+        'air_force': None if air_force is None else list(air_force.coefficients),
+        'air_force_rms_a': air_rms, 'air_force_error': air_error}
 
 
 def run_flow(bench, specs, config, progress=None, rows=None, examples=None):
@@ -172,10 +198,11 @@ def run_flow(bench, specs, config, progress=None, rows=None, examples=None):
     mass flow took beyond the evaluation itself (identification, and the anticipation trials
     of each mode).
     """
-    characteristic, summary = identify_on(bench, config, progress)
+    characteristic, air_force, summary = identify_on(bench, config, progress)
     pressures = flow_pressures(config)
     evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=pressures,
-                           progress=progress, rows=rows, examples=examples)
+                           progress=progress, rows=rows, examples=examples,
+                           air_force=air_force)
     summary['pressures_mpa'] = list(pressures)
     summary['flow_period_s'] = config.flow_period_s
     summary['extra_trials'] = summary['trials'] + 2 * ANTICIPATION_TRIALS * len(pressures) \
@@ -222,8 +249,9 @@ def main(argv=None):
     """
     Learn the table offline, identify the flow characteristic, track the built-in profiles.
 
-    ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]``:
-    prints the identification and one line per row (each the mean of 3 trials).
+    ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]
+    [--compensation S] [--pressures MPA ...]``: prints the identification and one line per
+    row (each the mean of 3 trials).
     """
     import argparse
     import time
@@ -238,19 +266,30 @@ def main(argv=None):
     parser.add_argument('--anticipation', type=int, default=ANTICIPATION_TRIALS,
                         help='trials of each mode before those evaluated (default '
                         '%(default)s)')
+    parser.add_argument('--compensation', type=float,
+                        default=ExperimentConfig.stiffness_compensation,
+                        help="gain s on the air's identified negative stiffness (default "
+                        '%(default)s; 0: eq. (8) alone)')
+    parser.add_argument('--pressures', type=float, nargs='+', default=FLOW_PRESSURES_MPA,
+                        metavar='MPA', help='pressures of the profiles')
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
-    config = ExperimentConfig(seed=args.seed)
+    config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
     bench.general = any_reference.fit_general(any_reference.learned_trials(records, config),
                                               config)
-    characteristic, summary = identify_on(bench, config)
+    characteristic, air_force, summary = identify_on(bench, config)
     print(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
           f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '
           f'%, b {characteristic.critical_ratio:.2f}')
+    if air_force is not None:
+        print(f'air force: coefficients {air_force.coefficients}, RMS '
+              f'{1e3 * summary["air_force_rms_a"]:.2f} mA')
     rows = evaluate_flow_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic, config,
-                                  anticipation_trials=args.anticipation)
+                                  pressures_mpa=tuple(args.pressures),
+                                  anticipation_trials=args.anticipation,
+                                  air_force=air_force)
     for row in rows:
         print(f'{row["reference"]:<16} {row["dp_init_mpa"]:.2f} MPa {row["ff"]:<8} rmse_rel '
               f'{row["rmse_rel"]:.4f} overshoot {row["overshoot_rel"]:.4f} estimate '

@@ -82,6 +82,10 @@ class ExperimentConfig:
     flow_period_s : float
         The flow sensor's reading reaches the host every this [s] (VALVE_FLOW's cycle time
         on the bus): the bench keeps the readings of those ticks only, as the host has them.
+    stiffness_compensation : float
+        Mass-flow profiles: the gain ``s`` on the air's identified negative stiffness that
+        the feedback adds (:mod:`~poppet_valve_ros.controllers.air_force`; 1 cancels it as
+        identified, 0 is eq. (8) alone; 5 measured best, doc/mass_flow.md) [1].
 
     """
 
@@ -103,6 +107,7 @@ class ExperimentConfig:
     grow_after: int = 2
     reference_floors: bool = False
     flow_period_s: float = 0.01
+    stiffness_compensation: float = 5.0
 
     def __post_init__(self):
         if self.iterations < 0 or self.eval_trials < 1:
@@ -120,6 +125,10 @@ class ExperimentConfig:
         if any(not (math.isfinite(p) and 0.0 <= p <= 0.6) for p in self.grow_pressures_mpa):
             raise ValveConfigError(f'grow pressures must be within [0, 0.6] MPa, got '
                                    f'{self.grow_pressures_mpa!r}')
+        if not (math.isfinite(self.stiffness_compensation)
+                and 0.0 <= self.stiffness_compensation <= 20.0):
+            raise ValveConfigError(f'stiffness_compensation must be within [0, 20], got '
+                                   f'{self.stiffness_compensation!r}')
         if self.references:
             from poppet_valve_ros.experiment.any_reference import check_references
             check_references(self.references, sample_rate_hz=self.sample_rate_hz)
@@ -177,19 +186,24 @@ class OfflineBench:
         """
         self.loop.set_table(None)
         self.loop.set_reference(reference)
+        self.loop.stiffness = None
         self.reference = reference
         self.flow_reference = None
 
-    def set_flow_profile(self, spec, characteristic):
+    def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0):
         """
         Follow a mass-flow profile from the next trial on, as the controller does.
 
         Each trial's position reference is the profile through the inverse of
         ``characteristic`` at the pressure the last trial of the same feedforward mode
-        measured (:class:`~poppet_valve_ros.controllers.flow_reference.FlowReference`).
+        measured (:class:`~poppet_valve_ros.controllers.flow_reference.FlowReference`);
+        with ``air_force`` (an :class:`~poppet_valve_ros.controllers.air_force.AirForce`)
+        the feedback cancels ``compensation`` times the air's negative stiffness.
         """
         self.flow_reference = FlowReference.from_spec(spec, characteristic,
                                                       self.config.sample_rate_hz)
+        self.loop.stiffness = None if air_force is None or compensation <= 0.0 else (
+            lambda y, p: compensation * air_force.stiffness_gain(y, p))
 
     def use_table(self, table):
         """Run the next trials with ``table`` (a learning run passes its own each trial)."""

@@ -269,11 +269,13 @@ class RosBench:
         Run the next trials on ``reference``: the controller's ``reference.*`` from ``spec``.
 
         Set in one atomic call with ``feedforward: none`` (a learned table of another
-        length would refuse the change); :meth:`run_trial` picks the feedforward.
+        length would refuse the change) and no stiffness compensation (eq. (8) alone, as
+        the offline bench); :meth:`run_trial` picks the feedforward.
         """
         from poppet_valve_ros.nodes.controller import reference_parameters
         from rclpy.parameter import Parameter
-        values = dict(reference_parameters(spec), feedforward='none')
+        values = dict(reference_parameters(spec), feedforward='none',
+                      stiffness_compensation=0.0)
         self.set_parameters(self.controller_params,
                             [Parameter(k, value=v) for k, v in values.items()],
                             f'controller reference {reference.name}')
@@ -281,21 +283,26 @@ class RosBench:
         self.reference = reference
         self.last_mass_flow = np.full(len(reference), np.nan)
 
-    def set_flow_profile(self, spec, characteristic):
+    def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0):
         """
         Follow a mass-flow profile from the next trial on: the controller's flow mode.
 
-        The characteristic (``flow.*``) and the profile (``reference.*`` of type
-        ``flow_step`` or ``flow_ramp``) in one atomic call with ``feedforward: none``; the
-        controller makes each trial's position reference from the pressure the last trial
-        of the same feedforward mode measured, and the trial record carries it.
+        The characteristic (``flow.*``), the air force (``air_force.coefficients``,
+        ``stiffness_compensation``) and the profile (``reference.*`` of type ``flow_step``
+        or ``flow_ramp``) in one atomic call with ``feedforward: none``; the controller
+        makes each trial's position reference from the pressure the last trial of the same
+        feedforward mode measured, and the trial record carries it.
         """
         from poppet_valve_ros.nodes.controller import reference_parameters
         from rclpy.parameter import Parameter
         values = dict(reference_parameters(spec), feedforward='none')
         values.update({'flow.knots_m': [float(x) for x in characteristic.knots_m],
                        'flow.conductances': [float(x) for x in characteristic.conductances],
-                       'flow.critical_ratio': float(characteristic.critical_ratio)})
+                       'flow.critical_ratio': float(characteristic.critical_ratio),
+                       'air_force.coefficients': [] if air_force is None
+                       else [float(x) for x in air_force.coefficients],
+                       'stiffness_compensation': 0.0 if air_force is None
+                       else float(compensation)})
         self.set_parameters(self.controller_params,
                             [Parameter(k, value=v) for k, v in values.items()],
                             f'controller mass-flow profile {spec.get("name")}')

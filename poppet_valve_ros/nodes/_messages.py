@@ -5,8 +5,8 @@ Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one messa
 (rclpy has no intra-process path or loaned messages)::
 
     data[0]  trial id                      layout.data_offset = 8 (these header values)
-    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 5,
-    data[2]  sample period [s]                            stride 5 n (rows: f, e, r, p, q)
+    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 6,
+    data[2]  sample period [s]                         stride 6 n (rows: f, e, r, p, q, u)
     data[3]  valid flag (1.0 valid, 0.0)   layout.dim[1]: label 'samples' or
     data[4]  kp [A/m]                                     'samples;faults:<r1>; <r2>',
     data[5]  ki [A/(m s)]                                 size n, stride n
@@ -17,12 +17,14 @@ Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one messa
     data[8 + 2n : 8 + 3n]  reference y_ref [m]
     data[8 + 3n : 8 + 4n]  upstream pressure p [Pa] (absolute)
     data[8 + 4n : 8 + 5n]  mass flow q [kg/s], the flow sensor's reading (NaN: none)
+    data[8 + 5n : 8 + 6n]  coil current command u [A]
 
-so ``data[8:]`` is the 5 x n row-major array of the trial (the reference lets the ilc
-node fit the generalising feedforward of any reference; the pressure and the flow serve
-the flow characteristic's identification and the mass-flow evaluation; the flow sensor
-sends at its own rate, so most samples of q are NaN). A message of size 3 (without p and
-q) or 2 (without the reference too) is read with those unknown (NaN). The faults
+so ``data[8:]`` is the 6 x n row-major array of the trial (the reference lets the ilc
+node fit the generalising feedforward of any reference; pressure, flow and current serve
+the identification of the flow characteristic and the air force, and the mass-flow
+evaluation; the flow sensor sends at its own rate, so most samples of q are NaN). A
+message of size 3 (without p, q and u) or 2 (without the reference too) is read with
+those unknown (NaN). The faults
 that made the trial invalid travel with it in the label of ``dim[1]``, and the PID gains
 of eq. (8) the trial ran with (``data[4:8]``) tell the ilc node which ``C_FB`` enters its
 learning filter L of eq. (10). A message of another header length (an older layout) is
@@ -73,9 +75,9 @@ def pack_trial(record):
     msg.layout.data_offset = HEADER_VALUES
     faults = (_FAULTS + '; '.join(record.faults)) if record.faults else ''
     msg.layout.dim = [
-        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=5, stride=5 * n),
+        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=6, stride=6 * n),
         MultiArrayDimension(label=_SAMPLES + faults, size=n, stride=n)]
-    data = np.empty(HEADER_VALUES + 5 * n)
+    data = np.empty(HEADER_VALUES + 6 * n)
     gains = record.gains
     data[:HEADER_VALUES] = (record.trial_id, record.dp_init_pa,
                             1.0 / record.sample_rate_hz, 1.0 if record.is_valid else 0.0,
@@ -84,7 +86,9 @@ def pack_trial(record):
     data[HEADER_VALUES + n:HEADER_VALUES + 2 * n] = record.error
     data[HEADER_VALUES + 2 * n:HEADER_VALUES + 3 * n] = record.reference
     data[HEADER_VALUES + 3 * n:HEADER_VALUES + 4 * n] = record.upstream_pressure
-    data[HEADER_VALUES + 4 * n:] = np.nan if record.mass_flow is None else record.mass_flow
+    data[HEADER_VALUES + 4 * n:HEADER_VALUES + 5 * n] = (np.nan if record.mass_flow is None
+                                                         else record.mass_flow)
+    data[HEADER_VALUES + 5 * n:] = record.current
     msg.data = data.tolist()
     return msg
 
@@ -101,7 +105,7 @@ def unpack_trial(msg):
     """
     dims = msg.layout.dim
     if (len(dims) != 2 or msg.layout.data_offset != HEADER_VALUES
-            or dims[0].size not in (2, 3, 5)
+            or dims[0].size not in (2, 3, 6)
             or not dims[0].label.startswith(_REFERENCE)
             or not dims[1].label.startswith(_SAMPLES)):
         raise ValveConfigError('controller/trial message does not have the trial layout')
@@ -126,7 +130,7 @@ def unpack_trial(msg):
             else empty.copy()
     return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
                        dims[0].label[len(_REFERENCE):], row(2), empty.copy(), err, ff,
-                       empty.copy(), row(3), faults, gains, row(4))
+                       row(5), row(3), faults, gains, row(4))
 
 
 _PROGRAM_HEADER = ('program_id', 'sample_rate_hz', 'kp', 'ki', 'kd', 'td', 'current_limit_a',

@@ -18,6 +18,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 import numpy as np
+from poppet_valve_ros.controllers.air_force import AirForce
 from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
@@ -120,6 +121,13 @@ PARAMETERS = ParameterSpec([
           '>= 0 and non-decreasing', 'm^3/(s Pa)', runtime=True),
     Param('flow.critical_ratio', 'double', 0.4, 'its critical pressure ratio b', '1',
           (0.01, 0.99), runtime=True),
+    Param('air_force.coefficients', 'double_array', [], "the holding current's model "
+          'a_0 [A], a_1 [A/Pa], a_2 [A s/kg], a_3 [A s/m^3] (air_force.py; identified with '
+          'the flow characteristic; []: none)', runtime=True),
+    Param('stiffness_compensation', 'double', 0.0, "gain s on the air's identified negative "
+          'stiffness added to eq. (8) along the reference (1: cancels it as identified; '
+          'needs flow.* and air_force.coefficients; host loop only); 0: eq. (8) alone, the '
+          "paper's loop", '1', (0.0, 20.0), runtime=True),
     Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
           'lockstep)', 'Hz', (1.0, 1.0e6)),
     Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
@@ -178,6 +186,8 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.levels', 'reference.times', 'reference.flow_start',
                               'reference.flow_end'))
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
+_STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation',
+                                  'ambient_pressure_pa'}
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
@@ -398,6 +408,7 @@ class Controller(LifecycleNode):
             settle_time=values['settle_time'], ambient_pressure_pa=values['ambient_pressure_pa'],
             hold_tolerance=values['hold_tolerance'])
         loop.feedforward_override = self._feedforward(values, self.reference)
+        loop.stiffness = self._stiffness(values)
         return loop
 
     def on_activate(self, state):
@@ -528,6 +539,27 @@ class Controller(LifecycleNode):
         return FlowCharacteristic(tuple(v['flow.knots_m']), tuple(v['flow.conductances']),
                                   v['flow.critical_ratio'], v['ambient_pressure_pa'])
 
+    def _stiffness(self, v):
+        """Return the loop's stiffness compensation of the values, or None (ValveConfigError)."""
+        coefficients = list(v['air_force.coefficients'])
+        air = None
+        if coefficients:
+            flow = self._flow(v)
+            if flow is None:
+                raise ValveConfigError('air_force.coefficients need the flow characteristic '
+                                       '(flow.knots_m, flow.conductances)')
+            air = AirForce(tuple(coefficients), flow)
+        scale = v['stiffness_compensation']
+        if scale <= 0.0:
+            return None
+        if air is None:
+            raise ValveConfigError('stiffness_compensation needs air_force.coefficients and '
+                                   'the flow characteristic (flow.*)')
+        if v['loop_mode'] == 'valve':
+            raise ValveConfigError('stiffness_compensation runs in the host loop only: in '
+                                   'valve-loop mode the valve runs eq. (8) itself')
+        return lambda y, p: scale * air.stiffness_gain(y, p)
+
     @staticmethod
     def _gains(v):
         return PidGains(*(float(v[name]) for name in _GAINS))
@@ -586,6 +618,8 @@ class Controller(LifecycleNode):
                            else None)
             if names & _FLOW_NAMES:
                 self._flow(values)
+            if names & _STIFFNESS_NAMES:
+                self._stiffness(values)
             if names & _LOOP_LIVE:
                 Dither(values['dither_amplitude'], values['dither_frequency_hz'],
                        values['sample_rate_hz'])
@@ -624,6 +658,8 @@ class Controller(LifecycleNode):
                 self.table_updates += 1
         if names & _FLOW_NAMES:
             self.flow = self._flow(values)
+        if names & _STIFFNESS_NAMES and loop is not None:
+            loop.stiffness = self._stiffness(values)       # from the next trial (or hold)
         if (names & _FEEDFORWARD_NAMES or new_flow) and loop is not None:
             loop.feedforward_override = checked[3] if fresh and checked[3] is not None \
                 else self._feedforward(values, self.reference)

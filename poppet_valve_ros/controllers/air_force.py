@@ -1,0 +1,138 @@
+r"""
+The static air force on the poppet, identified on the rig, and the feedback it asks for.
+
+The air pushes on the poppet with the pressure force of eq. (3) and the flow force of eq. (4):
+the jet's momentum, closing, and, above about 0.09 MPa, the thrust of the choked jet in the
+seat gap, opening. Both parts of the flow force grow with the flow area, so with the
+opening: where the opening force grows with the opening faster than the feedback's
+stiffness ``K_f K_P`` holds it, the poppet is statically unstable (a negative stiffness)
+and runs off; where it grows nearly that fast, the loop rings. On the emulated rig that
+happens between about 0.05 and 0.25 mm from 0.2 MPa up: the openings a small mass flow at
+a high pressure needs.
+
+The coil current that holds the poppet still at ``y`` against the air, per unit of the
+coil's force constant (:class:`AirForce`, a linear model in four coefficients):
+
+.. math::
+
+    i_s(y, p_1) = a_0 + a_1 (p_1 - p_2) + a_2\, \hat{\dot m}(y, p_1)
+                  + a_3\, C(y) \max(0,\ b^* p_1 - p_2)
+
+with ``\hat{\dot m}`` and ``C`` the identified flow characteristic's mass flow and sonic
+conductance (ISO 6358), ``b* = 0.528`` the ideal nozzle's critical pressure ratio, ``p_2``
+the ambient pressure: ``a_1`` the seat area of the pressure force of eq. (3), ``a_2`` the
+jet's momentum per unit mass flow, ``a_3`` the share of the choked jet's thrust, ``a_0``
+the offset (friction's share on a staircase run upward, a bias of the current). The
+coefficients are fitted by least squares to the steady coil current at the plateaus of the
+flow identification, where the poppet held still on feedback alone (:meth:`AirForce.fit`);
+the model's form carries them to the openings the loop could not hold.
+
+:meth:`AirForce.stiffness_gain` is the slope ``-di_s/dy`` where it is positive [A/m]:
+added to the proportional gain of eq. (8) along the reference, ``s`` times (``u = C_FB e +
+f + s k_s(r, p) e``), it cancels the negative stiffness at ``s = 1`` as identified, so the
+loop keeps the stiffness ``K_f K_P`` the paper's gains give at low pressure, and stiffens
+it beyond where the air destabilises it at ``s > 1`` (stiffness compensation, a gain
+scheduled on the reference and the pressure; feedback, not feedforward: it acts on the
+error). Off unless asked for: the paper's loop is eq. (8) alone.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+from poppet_valve_ros.errors import ValveConfigError
+
+#: Critical pressure ratio of an ideal nozzle (air, kappa = 1.4): a choked jet's exit
+#: pressure is this share of the upstream pressure [1].
+NOZZLE_CRITICAL_RATIO = 0.528
+#: Step of the numerical slope of the model [m].
+SLOPE_STEP_M = 2.0e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class AirForce:
+    """
+    The holding current's model ``i_s(y, p_1)`` (module docstring) and its stiffness gain.
+
+    Attributes
+    ----------
+    coefficients : tuple of float
+        ``(a_0 [A], a_1 [A/Pa], a_2 [A s/kg], a_3 [A/(m^3/s)])``.
+    characteristic : FlowCharacteristic
+        The valve's identified flow characteristic.
+
+    """
+
+    coefficients: tuple
+    characteristic: object
+
+    def __post_init__(self):
+        c = tuple(float(v) for v in self.coefficients)
+        if len(c) != 4 or not all(math.isfinite(v) for v in c):
+            raise ValveConfigError(f'the air force model needs 4 finite coefficients, got '
+                                   f'{self.coefficients!r}')
+        object.__setattr__(self, 'coefficients', c)
+
+    def _columns(self, position_m, upstream_pressure_pa):
+        flow = self.characteristic
+        y = np.asarray(position_m, dtype=float)
+        p1 = np.broadcast_to(np.asarray(upstream_pressure_pa, dtype=float), y.shape)
+        p2 = flow.ambient_pressure_pa
+        return np.stack([np.ones(y.shape), p1 - p2, flow.mass_flow(y, p1),
+                         flow.conductance(y) * np.maximum(NOZZLE_CRITICAL_RATIO * p1 - p2,
+                                                          0.0)], axis=-1)
+
+    def current(self, position_m, upstream_pressure_pa):
+        """Return the current that holds the poppet at the openings [m] [A]."""
+        return self._columns(position_m, upstream_pressure_pa) @ np.asarray(self.coefficients)
+
+    def stiffness_gain(self, position_m, upstream_pressure_pa):
+        """
+        Return the gain that cancels the air's negative stiffness there [A/m], >= 0.
+
+        ``-di_s/dy`` (a central difference over ``SLOPE_STEP_M``) where positive, else 0:
+        where the air already stiffens the poppet nothing is added.
+        """
+        y = np.asarray(position_m, dtype=float)
+        low = np.maximum(y - SLOPE_STEP_M, 0.0)
+        high = y + SLOPE_STEP_M
+        slope = (self.current(high, upstream_pressure_pa)
+                 - self.current(low, upstream_pressure_pa)) / (high - low)
+        return np.maximum(-slope, 0.0)
+
+    @classmethod
+    def fit(cls, characteristic, position_m, upstream_pressure_pa, current_a):
+        """
+        Fit the coefficients to steady samples; return ``(model, rms_a)``.
+
+        Parameters
+        ----------
+        characteristic : FlowCharacteristic
+            The flow characteristic identified from the same samples.
+        position_m, upstream_pressure_pa, current_a : array_like
+            Per steady plateau: opening [m], upstream pressure [Pa] (absolute), mean coil
+            current [A].
+
+        Raises
+        ------
+        ValveConfigError
+            Fewer than 8 samples, or samples that leave a coefficient undetermined (one
+            pressure only, no flow).
+
+        """
+        y, p1, i = (np.asarray(a, dtype=float).ravel()
+                    for a in (position_m, upstream_pressure_pa, current_a))
+        if not (y.size == p1.size == i.size) or y.size < 8:
+            raise ValveConfigError(f'the air force fit needs >= 8 samples of opening, '
+                                   f'pressure and current, got {y.size}')
+        probe = cls((0.0, 0.0, 0.0, 0.0), characteristic)
+        a = probe._columns(y, p1)
+        scale = np.max(np.abs(a), axis=0)
+        scale[scale == 0.0] = 1.0
+        if np.linalg.matrix_rank(a / scale) < 4:
+            raise ValveConfigError('the samples leave the air force model undetermined: '
+                                   'they need several pressures above 0.09 MPa and openings')
+        coefficients, *_ = np.linalg.lstsq(a / scale, i, rcond=None)
+        model = cls(tuple(coefficients / scale), characteristic)
+        rms = float(np.sqrt(np.mean((model.current(y, p1) - i) ** 2)))
+        return model, rms

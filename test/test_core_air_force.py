@@ -1,0 +1,94 @@
+"""The static air force identified from holding currents, and the stiffness gain of it."""
+
+import numpy as np
+from poppet_valve_ros.controllers.air_force import AirForce
+from poppet_valve_ros.controllers.air_force import NOZZLE_CRITICAL_RATIO
+from poppet_valve_ros.controllers.control_loop import ControlLoop
+from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.pid import PidGains
+from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.references import smooth_step
+import pytest
+
+P2 = 101_325.0
+VALVE = FlowCharacteristic((0.0, 0.1e-3, 0.2e-3, 0.3e-3, 1.0e-3),
+                           (1e-12, 1.5e-9, 4.5e-9, 6e-9, 6.3e-9), 0.4, P2)
+#: A valve whose choked jet opens it: pressure force, jet momentum, jet thrust.
+TRUE = (0.02, 7.0e-7, 3.0, -2.5e5)
+
+
+def _samples(rng, noise=1e-4):
+    y = np.tile(np.linspace(0.02e-3, 0.46e-3, 23), 6)
+    p1 = P2 + np.repeat([0.05e6, 0.1e6, 0.15e6, 0.2e6, 0.25e6, 0.3e6], 23)
+    i = AirForce(TRUE, VALVE).current(y, p1) + rng.normal(0.0, noise, y.size)
+    return y, p1, i
+
+
+def test_the_fit_recovers_the_coefficients_from_noisy_holding_currents():
+    rng = np.random.default_rng(5)
+    model, rms = AirForce.fit(VALVE, *_samples(rng))
+    assert rms == pytest.approx(1e-4, rel=0.3)
+    np.testing.assert_allclose(model.coefficients, TRUE, rtol=0.05)
+
+
+def test_the_gain_cancels_the_negative_stiffness_and_nothing_else():
+    air = AirForce(TRUE, VALVE)
+    y = np.linspace(0.01e-3, 0.5e-3, 50)
+    p1 = P2 + 0.3e6
+    gain = air.stiffness_gain(y, p1)
+    # The slope of the conductance times the thrust minus the momentum: positive where
+    # the conductance grows (below 0.3 mm), zero where it is flat.
+    dc = np.interp(y, [0.0, 0.1e-3, 0.2e-3, 0.3e-3, 1.0e-3],
+                   np.gradient([1e-12, 1.5e-9, 4.5e-9, 6e-9, 6.3e-9],
+                               [0.0, 0.1e-3, 0.2e-3, 0.3e-3, 1.0e-3]))
+    assert np.all(gain >= 0.0)
+    assert gain[10] > 1000.0 and gain[-1] < 0.1 * gain[10]
+    # At 0.05 MPa the jet is not choked (b* p1 < p2): the momentum stiffens, no gain.
+    assert NOZZLE_CRITICAL_RATIO * (P2 + 0.05e6) < P2
+    assert np.all(air.stiffness_gain(y, P2 + 0.05e6) == 0.0)
+    assert dc[10] > 0.0
+
+
+@pytest.mark.parametrize('args, match', [
+    (((1.0, 2.0), VALVE), '4 finite coefficients'),
+    (((1.0, 2.0, float('nan'), 0.0), VALVE), '4 finite coefficients'),
+])
+def test_a_broken_model_is_refused(args, match):
+    with pytest.raises(ValveConfigError, match=match):
+        AirForce(*args)
+
+
+def test_samples_of_one_pressure_leave_the_model_undetermined():
+    y = np.linspace(0.02e-3, 0.46e-3, 23)
+    with pytest.raises(ValveConfigError, match='undetermined'):
+        AirForce.fit(VALVE, y, np.full(y.size, P2 + 0.2e6), np.zeros(y.size))
+    with pytest.raises(ValveConfigError, match='>= 8 samples'):
+        AirForce.fit(VALVE, y[:4], y[:4], y[:4])
+
+
+def test_the_loop_adds_the_gain_times_the_error_along_the_reference():
+    rate = 2_000.0
+    ref = smooth_step(4e-5, 3.2e-4, 4e-3, 0.02, 0.05, rate)
+    gains = PidGains(0.0, 0.0, 0.0, 1e-3)          # no PID: what is added shows alone
+
+    def run(stiffness):
+        loop = ControlLoop(ref, gains=gains, dither_amplitude=0.0, hold_time=0.005,
+                           pressure_window=0.005, settle_time=0.005)
+        loop.stiffness = stiffness
+        loop.enable()
+        loop.request_trial()
+        out = {}
+        for _ in range(400):
+            k = loop.trial_sample
+            y = loop.last_reference_m - 1e-5
+            u = loop.step(y, P2 + 0.2e6)
+            if k >= 0:
+                out[k] = (u, ref.positions[k] - y)
+        return out
+
+    plain = run(None)
+    ks = run(lambda y, p: np.full(np.shape(y), 100.0) * (p > P2 + 0.1e6))
+    assert len(plain) == len(ref) and set(plain) == set(ks)
+    assert all(u == 0.0 for u, _ in plain.values())
+    np.testing.assert_allclose([u for u, _ in ks.values()],
+                               [100.0 * e for _, e in ks.values()], rtol=1e-12)
