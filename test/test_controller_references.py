@@ -54,8 +54,13 @@ class Rig:
             self.executor.add_node(node)
         self._k = 0
 
-    def trial(self):
-        """Run one trial, the poppet lagging its reference by 10 %; return its record."""
+    def trial(self, before=None):
+        """
+        Run one trial, the poppet lagging its reference by 10 %; return its record.
+
+        ``before(k, stamp_ns)`` runs ahead of each state sample (k: the trial sample it
+        will be, -1 outside the trial).
+        """
         loop, n = self.controller.loop, len(self.records)
         start = loop.trial_id
         loop.request_trial()
@@ -63,9 +68,11 @@ class Rig:
         for _ in range(MAX_SAMPLES):
             if loop.trial_id > start and loop.trial_sample < 0:
                 break
+            stamp = 1_000_000_000 + 500_000 * self._k
+            if before is not None:
+                before(loop.trial_sample, stamp)
             state.position[0] = 0.9 * loop.last_reference_m
-            state.header.stamp.sec, state.header.stamp.nanosec = divmod(
-                1_000_000_000 + 500_000 * self._k, 1_000_000_000)
+            state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             self.controller.state_callback(state)
             self._k += 1
         for _ in range(400):
@@ -170,34 +177,17 @@ def _flow_trial(rig, pressure_of, flow_every=20):
     bridge sends it, before that sample's state (and so stamped below it). Returns the
     record and the samples that had a reading.
     """
-    controller, n = rig.controller, len(rig.records)
-    loop = controller.loop
-    start = loop.trial_id
-    loop.request_trial()
-    state, flow = JointState(name=['poppet'], position=[0.0]), Vector3Stamped()
-    read = []
-    for _ in range(MAX_SAMPLES):
-        if loop.trial_id > start and loop.trial_sample < 0:
-            break
-        k = loop.trial_sample
+    controller, flow, read = rig.controller, Vector3Stamped(), []
+
+    def before(k, stamp):
         controller.pressure_callback(FluidPressure(fluid_pressure=pressure_of(max(k, 0))))
-        stamp = 1_000_000_000 + 500_000 * rig._k
         if k >= 0 and k % flow_every == 0:
             flow.header.stamp.sec, flow.header.stamp.nanosec = divmod(stamp - 1000,
                                                                       1_000_000_000)
             flow.vector.x = 1e-6 * k
             controller.flow_callback(flow)
             read.append(k)
-        state.position[0] = 0.9 * loop.last_reference_m
-        state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-        controller.state_callback(state)
-        rig._k += 1
-    for _ in range(400):
-        if len(rig.records) > n:
-            break
-        rig.executor.spin_once(timeout_sec=0.05)
-    assert len(rig.records) == n + 1, 'no trial record'
-    return rig.records[-1], read
+    return rig.trial(before), read
 
 
 def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):

@@ -58,10 +58,17 @@ def test_a_broken_model_is_refused(args, match):
         AirForce(*args)
 
 
-def test_samples_of_one_pressure_leave_the_model_undetermined():
+def test_samples_of_too_few_pressures_leave_the_model_undetermined():
     y = np.linspace(0.02e-3, 0.46e-3, 23)
-    with pytest.raises(ValveConfigError, match='undetermined'):
-        AirForce.fit(VALVE, y, np.full(y.size, P2 + 0.2e6), np.zeros(y.size))
+    rng = np.random.default_rng(1)
+    # One pressure, sagging a little with the flow: a fit would run, and mean nothing.
+    sag = P2 + 0.25e6 - 3e3 * rng.random(y.size)
+    with pytest.raises(ValveConfigError, match='1 pressure levels, 1 with a choked jet'):
+        AirForce.fit(VALVE, y, sag, rng.random(y.size))
+    # Three pressures, one of them choked (0.1 MPa is not): the thrust is undetermined.
+    p1 = P2 + np.repeat([0.03e6, 0.06e6, 0.2e6], 23)
+    with pytest.raises(ValveConfigError, match='3 pressure levels, 1 with a choked jet'):
+        AirForce.fit(VALVE, np.tile(y, 3), p1, np.zeros(p1.size))
     with pytest.raises(ValveConfigError, match='>= 8 samples'):
         AirForce.fit(VALVE, y[:4], y[:4], y[:4])
 

@@ -59,7 +59,8 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     assert all(r['reference'] == 'flow_up' and r['rmse_rel'] > 0.0 and r['overshoot_rel'] >= 0
                and 0.0 < r['estimate_rel'] < 1.0 for r in flows)
     flow = results['flow']
-    assert flow['trials'] == 6 and flow['extra_trials'] == 6 + 8 and flow['plateaus'] > 100
+    assert flow['trials'] == 6 and flow['extra_trials'] == 6 + 2 * 8 and flow['plateaus'] > 100
+    assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
     report = (out / 'report.md').read_text()
     assert '## Mass-flow profiles' in report and '| flow_up | 0.050 |' in report

@@ -211,16 +211,13 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
 
     And a reference the table never learned, set on the controller through its
     parameters, on the generalising feedforward the ilc node fitted: far below feedback
-    alone at both table pressures, beside the offline run's rows; a mass-flow profile
-    followed by the controller through the flow characteristic identified through ROS;
-    and the table grown by the ilc node beyond its end.
+    alone at both table pressures, beside the offline run's rows; and the table grown by
+    the ilc node beyond its end.
     """
     out = str(tmp_path / 'ros')
     refs = tmp_path / 'refs.yaml'
     refs.write_text('- {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, '
-                    'rise_time: 4.0e-3}\n'
-                    '- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
-                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
+                    'rise_time: 4.0e-3}\n')
     proc = subprocess.run(_experiment(out, '--references', str(refs), '--grow-pressures',
                                       '0.3'), env=ros_environment(),
                           capture_output=True, text=True, timeout=280)
@@ -230,7 +227,7 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     results = _check_short_run(out)
     assert results['interface'] == 'virtual'
     pairs = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
-             if p['table'] == 'references' and p['reference'] == 'end_0.36mm'}
+             if p['table'] == 'references'}
     print('\n' + '\n'.join('end_0.36mm %.3f MPa %s: ROS %.5f mm, offline %.5f mm (%+.0f %%)'
                            % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
                            for (p, ff), r in sorted(pairs.items())))
@@ -238,25 +235,54 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     for p in (0.0, 0.25, 0.275):
         assert pairs[(p, 'general')]['ros_mm'] < 0.3 * pairs[(p, 'none')]['ros_mm'], pairs
         assert pairs[(p, 'general')]['offline_mm'] is not None
-    # The mass-flow profile: identified with one staircase at 0.25 MPa (the table's only
-    # pressure above 0), followed at 0.25 and 0.275 MPa, the sensor's readings in the
-    # controller's trial records, compared by their flow RMSE.
-    flows = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
-             if p['reference'] == 'flow_up'}
-    print('\n'.join('flow_up %.3f MPa %s: ROS %.4f, offline %.4f (%+.0f %%)'
-                    % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
-                    for (p, ff), r in sorted(flows.items())))
-    assert set(flows) == {(p, ff) for p in (0.25, 0.275) for ff in ('none', 'general')}
-    assert all(r['metric'] == 'rmse_rel' and r['ros_mm'] > 0.0 for r in flows.values())
-    assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
-    rows = [r for r in results['rows'] if r.get('reference') == 'flow_up']
-    assert len(rows) == 4 and all(r['estimate_rel'] > 0.0 for r in rows), rows
     # Beyond the table (0.30 MPa, the table ends at 0.25): the ilc node adds a row there
     # after the second trial and learns it.
     growth = results['growth']['0.300']
     print('0.300 MPa, the table growing:', ' '.join('%.4f' % v for v in growth['rmse_mm']))
     assert growth['grown_at_trial'] == 1 and len(growth['rmse_mm']) == 8
     assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_mass_flow_profile_through_ros(tmp_path):
+    """
+    A mass-flow profile through ROS: identified, followed, compared with the offline run.
+
+    The flow characteristic identified through ROS (one staircase at 0.25 MPa, the
+    table's only pressure above 0), the profile followed by the controller at 0.25 MPa,
+    the sensor's readings in the controller's trial records, compared with the offline
+    run by their flow RMSE.
+    """
+    out = str(tmp_path / 'ros')
+    refs = tmp_path / 'refs.yaml'
+    refs.write_text('- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
+                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
+    cmd = [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
+           '--no-figures', '--no-record', '--table-pressures', '0', '0.25', '--iterations',
+           '1', '--eval-trials', '1', '--eval-pressures', '0.25', '--eval-only',
+           '--no-progress', '--references', str(refs)]
+    proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(os.path.join(out, 'results.json')) as stream:
+        results = json.load(stream)
+    flows = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
+             if p['reference'] == 'flow_up'}
+    print('\n' + '\n'.join('flow_up %.3f MPa %s: ROS %.4f, offline %.4f (%+.0f %%)'
+                           % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                           for (p, ff), r in sorted(flows.items())))
+    assert set(flows) == {(0.25, 'none'), (0.25, 'general')}
+    assert all(r['metric'] == 'rmse_rel' and r['ros_mm'] > 0.0 for r in flows.values())
+    assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
+    # One pressure leaves the air force undetermined: no stiffness compensation, and why.
+    assert results['flow']['air_force'] is None
+    assert 'undetermined' in results['flow']['air_force_error']
+    rows = [r for r in results['rows'] if r.get('reference') == 'flow_up']
+    assert len(rows) == 2 and all(r['estimate_rel'] > 0.0 for r in rows), rows
+    assert all(r['stiffness_compensation'] == 0.0 for r in rows)
+    with open(os.path.join(out, 'report.md')) as stream:
+        assert '## Mass-flow profiles' in stream.read()
 
 
 @pytest.mark.ros

@@ -47,6 +47,8 @@ from poppet_valve_ros.errors import ValveConfigError
 NOZZLE_CRITICAL_RATIO = 0.528
 #: Step of the numerical slope of the model [m].
 SLOPE_STEP_M = 2.0e-6
+#: Upstream pressures this close count as one level of the fit [Pa].
+PRESSURE_LEVEL_PA = 20_000.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,8 +118,9 @@ class AirForce:
         Raises
         ------
         ValveConfigError
-            Fewer than 8 samples, or samples that leave a coefficient undetermined (one
-            pressure only, no flow).
+            Fewer than 8 samples, or samples that leave a coefficient undetermined: the
+            pressure force needs three pressure levels (``PRESSURE_LEVEL_PA`` apart), the
+            thrust two of them with a choked jet (``b* p_1 > p_2``), besides the momentum.
 
         """
         y, p1, i = (np.asarray(a, dtype=float).ravel()
@@ -125,6 +128,14 @@ class AirForce:
         if not (y.size == p1.size == i.size) or y.size < 8:
             raise ValveConfigError(f'the air force fit needs >= 8 samples of opening, '
                                    f'pressure and current, got {y.size}')
+        p2 = characteristic.ambient_pressure_pa
+        levels, choked = _levels(p1), _levels(p1[NOZZLE_CRITICAL_RATIO * p1 > p2])
+        if levels < 3 or choked < 2:
+            raise ValveConfigError(
+                f'the samples leave the air force model undetermined: they hold {levels} '
+                f'pressure levels, {choked} with a choked jet (above '
+                f'{(p2 / NOZZLE_CRITICAL_RATIO - p2) / 1e6:.3f} MPa gauge); the fit needs 3 '
+                'and 2')
         probe = cls((0.0, 0.0, 0.0, 0.0), characteristic)
         a = probe._columns(y, p1)
         scale = np.max(np.abs(a), axis=0)
@@ -136,3 +147,9 @@ class AirForce:
         model = cls(tuple(coefficients / scale), characteristic)
         rms = float(np.sqrt(np.mean((model.current(y, p1) - i) ** 2)))
         return model, rms
+
+
+def _levels(pressures_pa):
+    """Return how many levels the pressures form: runs apart by over ``PRESSURE_LEVEL_PA``."""
+    p = np.sort(np.asarray(pressures_pa, dtype=float))
+    return 0 if p.size == 0 else 1 + int(np.count_nonzero(np.diff(p) > PRESSURE_LEVEL_PA))

@@ -313,12 +313,14 @@ class ControlLoop:
                     and slot % 16 == 0
                     and np.max(np.abs(self._hold_errors)) <= self.hold_tolerance):
                 self._start_trial()
-                return self._command(y_ref, position_m, f, self._ks_hold)
+                return (self._command(y_ref, position_m, f) if self._stiffness is None
+                        else self._stiff_command(y_ref, position_m, f, self._ks_hold))
         elif phase is Phase.TRIAL:
             y_ref = self._ref_array[k]
             f = self._ff[k]
             ks = self._ks
-            u = self._command(y_ref, position_m, f, 0.0 if ks is None else ks[k])
+            u = self._command(y_ref, position_m, f) if ks is None else \
+                self._stiff_command(y_ref, position_m, f, ks[k])
             self._rec_y[k] = position_m
             self._rec_u[k] = u
             self._rec_p[k] = upstream_pressure_pa
@@ -332,14 +334,21 @@ class ControlLoop:
             blend = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
             y_ref = self._settle_from + (self.reference.start - self._settle_from) * blend
             f = self._settle_ff * (1.0 - s)
-
             if k + 1 >= self._settle:
                 self._enter_hold()
-                return self._command(y_ref, position_m, f, self._ks_hold)
+                return (self._command(y_ref, position_m, f) if self._stiffness is None
+                        else self._stiff_command(y_ref, position_m, f, self._ks_hold))
         self._k = k + 1
-        return self._command(y_ref, position_m, f, self._ks_hold)
+        return (self._command(y_ref, position_m, f) if self._stiffness is None
+                else self._stiff_command(y_ref, position_m, f, self._ks_hold))
 
-    def _command(self, y_ref, y, f, ks=0.0):
+    def _command(self, y_ref, y, f):
+        self.last_reference_m = y_ref
+        self.last_feedforward_a = f
+        return self.pid.update(y_ref, y, f + self.dither.next())
+
+    def _stiff_command(self, y_ref, y, f, ks):
+        """Return the command with the stiffness compensation ``ks`` [A/m] on the error."""
         self.last_reference_m = y_ref
         self.last_feedforward_a = f
         return self.pid.update(y_ref, y, f + ks * (y_ref - y) + self.dither.next())

@@ -303,8 +303,10 @@ class RosBench:
                        else [float(x) for x in air_force.coefficients],
                        'stiffness_compensation': 0.0 if air_force is None
                        else float(compensation)})
-        self.set_parameters(self.controller_params,
-                            [Parameter(k, value=v) for k, v in values.items()],
+        # Typed: an empty list would be taken for a byte array.
+        params = [Parameter(k, Parameter.Type.DOUBLE_ARRAY, v) if isinstance(v, list)
+                  else Parameter(k, value=v) for k, v in values.items()]
+        self.set_parameters(self.controller_params, params,
                             f'controller mass-flow profile {spec.get("name")}')
         self._mode, self._table_key = 'none', None
         self.reference = None           # each record carries its own
