@@ -115,3 +115,27 @@ def test_the_offline_bench_keeps_the_flow_readings_the_bus_carries():
     cycle = cantools.database.load_file(default_dbc_path()).get_message_by_name(
         'VALVE_FLOW').cycle_time
     assert ExperimentConfig().flow_period_s == pytest.approx(cycle * 1e-3)
+
+
+def test_the_report_says_how_the_profiles_ran():
+    from poppet_valve_ros.experiment.report import check_targets, render_markdown
+
+    def row(ff, s):
+        return {'table': 'references', 'reference': 'q', 'dp_init_mpa': 0.3, 'ff': ff,
+                'rmse_rel': 0.5 if ff == 'none' else 0.1, 'overshoot_rel': 0.2,
+                'estimate_rel': 0.03, 'rmse_mm': 0.01, 'stiffness_compensation': s}
+    base = {'learning': {}, 'sample_rate_hz': 16_000.0, 'seed': 1, 'iterations': 0,
+            'eval_trials': 1}
+    flow = {'trials': 6, 'plateaus': 200, 'fit_rms_rel': 0.07, 'extra_trials': 10,
+            'air_force_error': None}
+    text = render_markdown(dict(base, rows=[row('none', 5.0), row('general', 5.0)],
+                                flow=flow), 'experiment')
+    assert 'with stiffness compensation s = 5 on the identified air force' in text
+    assert '| q | 0.300 | 0.500 | 0.100 | 80 % |' in text
+    why = dict(flow, air_force_error='the samples leave the air force model undetermined')
+    results = dict(base, rows=[row('none', 0.0), row('general', 0.0)], flow=why)
+    assert 'on eq. (8) alone (no air force: the samples leave' in render_markdown(
+        results, 'experiment')
+    targets = {name: ok for name, ok, _ in check_targets(results)}
+    assert targets['q (mass flow): flow RMSE >= 70 % below feedback alone at every pressure']
+    assert not targets['q (mass flow): overshoot within 5 % of the step at every pressure']

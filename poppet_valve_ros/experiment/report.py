@@ -230,9 +230,10 @@ def _flow_lines(results):
              'flow characteristic identified on the rig '
              f'({flow.get("trials", "-")} staircase trials, {flow.get("plateaus", "-")} '
              f'plateaus, fit RMS {100 * flow.get("fit_rms_rel", float("nan")):.2f} %), at '
-             'the upstream pressure the last trial measured (one anticipation trial per '
-             'profile and pressure), tracked with feedback alone and with the generalising '
-             'feedforward (`doc/mass_flow.md`). Flow RMSE and overshoot against the '
+             'the upstream pressure the last trial of the same mode measured (one '
+             'anticipation trial per mode, profile and pressure), tracked with feedback '
+             'alone and with the generalising feedforward, ' + _compensation_text(by, flow)
+             + ' (`doc/mass_flow.md`). Flow RMSE and overshoot against the '
              "profile's amplitude; estimate: RMS of the characteristic's estimate minus the "
              "sensor against the profile's end.", '',
              '| profile | dP_init [MPa] | flow RMSE, FB only | flow RMSE, general FF | '
@@ -255,6 +256,17 @@ def _flow_lines(results):
                   f'{flow["extra_trials"] - flow["trials"]} anticipation), beside the '
                   "paper's 7 x 8 learning trials."]
     return lines + ['']
+
+
+def _compensation_text(by, flow):
+    """Say with which stiffness compensation the profiles ran (and why none)."""
+    gains = {mode.get('stiffness_compensation', 0.0) for per in by.values()
+             for mode in per.values()}
+    if gains == {0.0}:
+        why = flow.get('air_force_error')
+        return 'on eq. (8) alone' + (f' (no air force: {why})' if why else '')
+    return ('with stiffness compensation s = ' + ', '.join(f'{g:g}' for g in sorted(gains))
+            + ' on the identified air force')
 
 
 def learning_table_dict(table):
