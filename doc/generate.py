@@ -232,12 +232,9 @@ def offline_references():
 
 def offline_flow():
     """Return the mass-flow profiles, offline: flow RMSE and overshoot per pressure."""
-    from poppet_valve_ros.experiment.flow_tracking import flow_summary
+    from poppet_valve_ros.experiment.flow_tracking import flow_rows, flow_summary
     results = _load('offline.json')
-    by = {}
-    for r in results['rows']:
-        if r['table'] == 'references' and 'rmse_rel' in r:
-            by.setdefault((r['reference'], r['dp_init_mpa']), {})[r['ff']] = r
+    by = flow_rows(results)
     if not by or 'flow' not in results:
         raise GenerationError('doc/data/offline.json has no mass-flow rows (a run without '
                               'flow profiles?)')

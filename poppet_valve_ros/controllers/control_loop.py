@@ -152,6 +152,8 @@ class ControlLoop:
         self._stiffness = None
         self._ks = None
         self._ks_hold = 0.0
+        #: The command of the hold and the settle: eq. (8), or with the hold's compensation.
+        self._hold_command = self._command
         self.set_table(table)
         self._table = self._pending_table
         self.trial_id = 0
@@ -184,6 +186,7 @@ class ControlLoop:
     def stiffness(self, gain):
         self._stiffness = gain
         self._ks_hold = 0.0
+        self._hold_command = self._command if gain is None else self._stiff_hold_command
 
     def set_table(self, table):
         """Queue a new table (or ``None``); it applies at the start of the next trial."""
@@ -313,8 +316,7 @@ class ControlLoop:
                     and slot % 16 == 0
                     and np.max(np.abs(self._hold_errors)) <= self.hold_tolerance):
                 self._start_trial()
-                return (self._command(y_ref, position_m, f) if self._stiffness is None
-                        else self._stiff_command(y_ref, position_m, f, self._ks_hold))
+                return self._hold_command(y_ref, position_m, f)
         elif phase is Phase.TRIAL:
             y_ref = self._ref_array[k]
             f = self._ff[k]
@@ -336,16 +338,17 @@ class ControlLoop:
             f = self._settle_ff * (1.0 - s)
             if k + 1 >= self._settle:
                 self._enter_hold()
-                return (self._command(y_ref, position_m, f) if self._stiffness is None
-                        else self._stiff_command(y_ref, position_m, f, self._ks_hold))
+                return self._hold_command(y_ref, position_m, f)
         self._k = k + 1
-        return (self._command(y_ref, position_m, f) if self._stiffness is None
-                else self._stiff_command(y_ref, position_m, f, self._ks_hold))
+        return self._hold_command(y_ref, position_m, f)
 
     def _command(self, y_ref, y, f):
         self.last_reference_m = y_ref
         self.last_feedforward_a = f
         return self.pid.update(y_ref, y, f + self.dither.next())
+
+    def _stiff_hold_command(self, y_ref, y, f):
+        return self._stiff_command(y_ref, y, f, self._ks_hold)
 
     def _stiff_command(self, y_ref, y, f, ks):
         """Return the command with the stiffness compensation ``ks`` [A/m] on the error."""

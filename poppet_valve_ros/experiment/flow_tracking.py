@@ -210,6 +210,15 @@ def run_flow(bench, specs, config, progress=None, rows=None, examples=None):
     return characteristic, summary
 
 
+def flow_rows(results):
+    """Return the mass-flow rows of a run: ``(reference, dp_init_mpa) -> {ff: row}``."""
+    by = {}
+    for r in results['rows']:
+        if r['table'] == 'references' and 'rmse_rel' in r:
+            by.setdefault((r['reference'], r['dp_init_mpa']), {})[r['ff']] = r
+    return by
+
+
 def flow_summary(results):
     """
     Return, per profile, its least cut below feedback alone and its largest overshoot.
@@ -222,9 +231,8 @@ def flow_summary(results):
 
     """
     by = {}
-    for r in results['rows']:
-        if r['table'] == 'references' and 'rmse_rel' in r:
-            by.setdefault(r['reference'], {}).setdefault(r['dp_init_mpa'], {})[r['ff']] = r
+    for (name, p), modes in flow_rows(results).items():
+        by.setdefault(name, {})[p] = modes
     out = []
     for name, per_p in by.items():
         cuts = {p: 1.0 - m['general']['rmse_rel'] / m['none']['rmse_rel']

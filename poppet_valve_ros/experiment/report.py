@@ -14,6 +14,7 @@ import numpy as np
 from poppet_valve_ros.atomic_file import write_atomically
 from poppet_valve_ros.experiment.any_reference import floor_at, floor_for, position_rows
 from poppet_valve_ros.experiment.any_reference import reference_summary
+from poppet_valve_ros.experiment.flow_tracking import flow_rows
 from poppet_valve_ros.experiment.flow_tracking import flow_summary
 from poppet_valve_ros.valve_model.params import parameter_table
 
@@ -218,10 +219,7 @@ def _reference_lines(results):
 
 def _flow_lines(results):
     """Return the report's section on mass-flow profiles (no rows: no lines)."""
-    by = {}
-    for r in results['rows']:
-        if r['table'] == 'references' and 'rmse_rel' in r:
-            by.setdefault((r['reference'], r['dp_init_mpa']), {})[r['ff']] = r
+    by = flow_rows(results)
     if not by:
         return []
     flow = results.get('flow', {})

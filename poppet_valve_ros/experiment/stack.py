@@ -273,13 +273,8 @@ class RosBench:
         the offline bench); :meth:`run_trial` picks the feedforward.
         """
         from poppet_valve_ros.nodes.controller import reference_parameters
-        from rclpy.parameter import Parameter
-        values = dict(reference_parameters(spec), feedforward='none',
-                      stiffness_compensation=0.0)
-        self.set_parameters(self.controller_params,
-                            [Parameter(k, value=v) for k, v in values.items()],
-                            f'controller reference {reference.name}')
-        self._mode, self._table_key = 'none', None
+        self._set_reference_values(dict(reference_parameters(spec), stiffness_compensation=0.0),
+                                   f'controller reference {reference.name}')
         self.reference = reference
         self.last_mass_flow = np.full(len(reference), np.nan)
 
@@ -294,8 +289,7 @@ class RosBench:
         feedforward mode measured, and the trial record carries it.
         """
         from poppet_valve_ros.nodes.controller import reference_parameters
-        from rclpy.parameter import Parameter
-        values = dict(reference_parameters(spec), feedforward='none')
+        values = reference_parameters(spec)
         values.update({'flow.knots_m': [float(x) for x in characteristic.knots_m],
                        'flow.conductances': [float(x) for x in characteristic.conductances],
                        'flow.critical_ratio': float(characteristic.critical_ratio),
@@ -303,13 +297,18 @@ class RosBench:
                        else [float(x) for x in air_force.coefficients],
                        'stiffness_compensation': 0.0 if air_force is None
                        else float(compensation)})
-        # Typed: an empty list would be taken for a byte array.
-        params = [Parameter(k, Parameter.Type.DOUBLE_ARRAY, v) if isinstance(v, list)
-                  else Parameter(k, value=v) for k, v in values.items()]
-        self.set_parameters(self.controller_params, params,
-                            f'controller mass-flow profile {spec.get("name")}')
-        self._mode, self._table_key = 'none', None
+        self._set_reference_values(values, f'controller mass-flow profile {spec.get("name")}')
         self.reference = None           # each record carries its own
+
+    def _set_reference_values(self, values, what):
+        """Set reference values on the controller with ``feedforward: none``, atomically."""
+        from rclpy.parameter import Parameter
+        values = dict(values, feedforward='none')
+        # Lists typed: an empty one would be taken for a byte array.
+        self.set_parameters(self.controller_params, [
+            Parameter(k, Parameter.Type.DOUBLE_ARRAY, v) if isinstance(v, list)
+            else Parameter(k, value=v) for k, v in values.items()], what)
+        self._mode, self._table_key = 'none', None
 
     def run_trial(self, table=None, feedforward=None):
         """

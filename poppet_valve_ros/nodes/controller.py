@@ -186,8 +186,7 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.levels', 'reference.times', 'reference.flow_start',
                               'reference.flow_end'))
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
-_STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation',
-                                  'ambient_pressure_pa'}
+_STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation'}
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
