@@ -11,6 +11,11 @@ interface. :class:`NetNamespace` makes a private network namespace that holds on
 loopback device, with multicast enabled and the route ``224.0.0.0/4 dev lo``, so that such
 traffic never leaves the namespace.
 
+A process started by :func:`spawn_ros_process` ends with its parent: it calls
+:func:`watch_parent` at start, which sends it SIGTERM when the process that started it is
+gone (killed with SIGKILL, say, with no chance to stop its children), so that no node,
+emulator or recorder of the project outlives the run that started it.
+
 :class:`NetNamespace` is product code, not a development tool: the ``experiment`` command
 over ``udp_multicast`` re-executes itself inside one
 (:mod:`poppet_valve_ros.experiment.ros_main`), so it stays here beside
@@ -46,6 +51,12 @@ DOMAIN_ID_MIN = 1
 DOMAIN_ID_MAX = 101
 #: Number of domain ids :func:`default_domain_id` draws from (1..100).
 _DOMAIN_ID_SPAN = 100
+
+#: Environment variable that hands a child the pid of the process that started it
+#: (:func:`spawn_ros_process`, :func:`watch_parent`).
+PARENT_PID_VAR = 'POPPET_VALVE_PARENT_PID'
+#: How often a child checks that its parent lives [s].
+PARENT_WATCH_PERIOD = 0.5
 
 #: Time to wait for a namespace holder to enter its namespace [s].
 NAMESPACE_START_TIMEOUT = 5.0
@@ -203,6 +214,9 @@ def spawn_ros_process(cmd, env, netns=None, **popen_kwargs):
     """
     Start a ROS process, refusing environments that break network hygiene.
 
+    The process gets this process's pid in ``POPPET_VALVE_PARENT_PID``: the project's
+    programs end when it is gone (:func:`watch_parent`).
+
     Parameters
     ----------
     cmd : sequence of str
@@ -231,9 +245,45 @@ def spawn_ros_process(cmd, env, netns=None, **popen_kwargs):
     if 'env' in popen_kwargs:
         raise TypeError("spawn_ros_process() got 'env' twice")
     check_ros_environment(env)
+    env = dict(env, **{PARENT_PID_VAR: str(os.getpid())})
     if netns is not None:
-        return netns.popen(cmd, env=dict(env), **popen_kwargs)
-    return subprocess.Popen(list(cmd), env=dict(env), **popen_kwargs)
+        return netns.popen(cmd, env=env, **popen_kwargs)
+    return subprocess.Popen(list(cmd), env=env, **popen_kwargs)
+
+
+def watch_parent(period_s=PARENT_WATCH_PERIOD):
+    """
+    End this process (SIGTERM to itself) when the process that spawned it is gone.
+
+    For a process started by :func:`spawn_ros_process` (``POPPET_VALVE_PARENT_PID`` set;
+    the variable is removed, so that its own children watch their own parent): a daemon
+    thread compares the parent pid with it every ``period_s`` [s]; an orphan is adopted
+    by init or a subreaper, and its parent pid changes. Started any other way (``ros2
+    run``, a launch file), nothing happens.
+
+    Returns
+    -------
+    threading.Thread or None
+        The watching thread, or None when there is no parent to watch.
+
+    """
+    import threading
+    value = os.environ.pop(PARENT_PID_VAR, None)
+    try:
+        parent = int(value) if value else None
+    except ValueError:
+        parent = None
+    if parent is None or parent <= 1:
+        return None
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    thread = threading.Thread(target=watch, name='parent-watch', daemon=True)
+    thread.start()
+    return thread
 
 
 def _is_sleeping(pid):

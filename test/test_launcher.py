@@ -327,3 +327,56 @@ def test_vcan_round_trip(vcan):
         tx.send(can.Message(arbitration_id=0x7A1, data=b'\x01\x02', is_extended_id=False))
         msg = rx.recv(timeout=2.0)
     assert msg is not None and msg.arbitration_id == 0x7A1 and bytes(msg.data) == b'\x01\x02'
+
+
+#: Starts the valve emulator as the project starts it, prints its pid, sleeps.
+_MIDDLE = textwrap.dedent('''
+    import sys, time
+    from poppet_valve_ros.launcher import ros_environment, spawn_ros_process
+    child = spawn_ros_process(
+        [sys.executable, '-m', 'poppet_valve_ros.firmware.valve_sim', '--interface',
+         'virtual', '--channel', 'orphan_test', '--rate', '100'], ros_environment(),
+        start_new_session=True, stderr=open(sys.argv[1], 'w'))
+    print(child.pid, flush=True)
+    time.sleep(600)
+''')
+
+
+def _gone(pid):
+    """Return True when ``pid`` exited (no process, or a zombie its new parent keeps)."""
+    try:
+        with open(f'/proc/{pid}/stat') as stream:
+            return stream.read().rsplit(')', 1)[1].split()[0] in ('Z', 'X')
+    except FileNotFoundError:
+        return True
+
+
+def test_a_spawned_program_ends_when_its_parent_is_killed(tmp_path):
+    """SIGKILL leaves a parent no chance to stop its children: they watch it themselves."""
+    log = tmp_path / 'valve_sim.log'
+    middle = subprocess.Popen([sys.executable, '-c', _MIDDLE, str(log)],
+                              stdout=subprocess.PIPE, text=True, env=ros_environment())
+    child = int(middle.stdout.readline())
+    try:
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while 'valve_sim' not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.05)            # it runs (its status line), watching its parent
+        assert not _gone(child), log.read_text()
+        middle.kill()
+        middle.wait()
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while not _gone(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(child), 'the emulator outlived the process that started it'
+    finally:
+        if not _gone(child):
+            os.kill(child, 9)
+    print('\n' + log.read_text().strip().splitlines()[-1])
+
+
+def test_a_program_not_started_by_the_project_watches_nothing(monkeypatch):
+    monkeypatch.delenv(launcher.PARENT_PID_VAR, raising=False)
+    assert launcher.watch_parent() is None
+    monkeypatch.setenv(launcher.PARENT_PID_VAR, 'not a pid')
+    assert launcher.watch_parent() is None
+    assert launcher.PARENT_PID_VAR not in os.environ      # its children watch their own

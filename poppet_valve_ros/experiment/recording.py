@@ -330,6 +330,8 @@ def main(argv=None):
         print('usage: python -m poppet_valve_ros.experiment.recording FILE.mcap',
               file=sys.stderr)
         return 2
+    from poppet_valve_ros.launcher import watch_parent
+    watch_parent()          # end with the experiment that started it
     return record(argv[0])
 
 

@@ -26,6 +26,7 @@ from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import LOCKSTEP
 from poppet_valve_ros.firmware.emulator import MODES
 from poppet_valve_ros.firmware.emulator import ValveFirmware
+from poppet_valve_ros.launcher import watch_parent
 from poppet_valve_ros.valve_model.params import ValveParams
 
 #: Default period of the status line on stderr [s].
@@ -138,6 +139,7 @@ def main(argv=None):
 
     """
     args = build_parser().parse_args(argv)
+    watch_parent()          # started by the project: end with the process that did
     _renice(args.nice)
     try:
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()

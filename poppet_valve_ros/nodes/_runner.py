@@ -10,6 +10,7 @@ import gc
 import sys
 
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.launcher import watch_parent
 import rclpy
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
@@ -138,6 +139,7 @@ def run_nodes(node_factories, args, usage, name):
     if '-h' in argv or '--help' in argv:
         print(usage)
         return 0
+    watch_parent()          # started by the project: end with the process that did
     rclpy.init(args=args)
     nodes = []
     try:
