@@ -447,17 +447,24 @@ def test_realtime_ticks_on_clock_newest_command_wins_stale_rejected():
              max_age_ticks=5) as (firmware, host):
         host.wait_for(_is_state, 1.0)
         tick0, t0 = firmware.tick, time.monotonic()
+        missed0, overruns0 = firmware.stats['missed_ticks'], firmware.stats['overruns']
         answered = 0
         while time.monotonic() - t0 < 0.5:
             frame = host.poll(0.01)
             if _is_state(frame):
                 host.send_command(frame.tick, 0.1)
                 answered += 1
-        ticks = firmware.tick - tick0
+        ticks, missed = firmware.tick - tick0, firmware.stats['missed_ticks'] - missed0
+        overruns = firmware.stats['overruns'] - overruns0
         elapsed = time.monotonic() - t0
-        print('\nrealtime 1 kHz: %d ticks in %.3f s (%.0f Hz), %d answered, %d overruns'
-              % (ticks, elapsed, ticks / elapsed, answered, firmware.stats['overruns']))
-        assert 0.7 * elapsed * 1000 <= ticks <= 1.05 * elapsed * 1000 + 2
+        print('\nrealtime 1 kHz: %d ticks in %.3f s (%.0f Hz), %d answered, %d overruns '
+              '(%d ticks missed)' % (ticks, elapsed, ticks / elapsed, answered, overruns,
+                                     missed))
+        # On the clock: never more ticks than periods (no burst to catch up), and every
+        # period either ticked or counted missed (each overrun moves the phase by < 1
+        # period); a loaded machine misses ticks, it does not hide them.
+        assert 0 < ticks <= elapsed * 1000 + 2
+        assert abs(ticks + missed - elapsed * 1000) <= overruns + 3
         assert firmware.state is FirmwareState.ACTIVE
         assert firmware.command_current_a == pytest.approx(0.1, abs=1e-6)
         # Newest wins: a later command for the newest tick replaces the held one.

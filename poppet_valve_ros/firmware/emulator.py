@@ -41,7 +41,9 @@ Timing rules.
   host does; the newest valid command is held. A command is accepted if it names a tick
   at most ``max_age_ticks`` older than the newest sample sent and not older than the command
   held; otherwise it is rejected as stale. A tick late by more than a period is skipped and
-  counted as an overrun (as a timer interrupt would), never caught up in a burst.
+  counted as an overrun (as a timer interrupt would), never caught up in a burst; the
+  periods it skipped are counted too (``missed_ticks``), so that the ticks run and missed
+  add up to the wall time.
 - Watchdog, both modes: ACTIVE with no valid command for ``watchdog_s`` of wall clock ->
   SAFE (default 0.2 s lockstep, 0.05 s realtime). The command E2E stream times out after the
   same time, so the first command after such a gap is E2E INITIAL and not used.
@@ -372,9 +374,9 @@ class ValveFirmware:
         self._tx_ids.add(self._xfer_tx_id)
         self.rx_counts = {node: {c: 0 for c in DiagCounter} for node in self._node_ids}
         self.stats = dict.fromkeys((
-            'rx_frames', 'rx_valid', 'rx_ignored', 'rx_error_frames', 'rx_bus_errors',
-            'tx_frames', 'tx_errors', 'tx_dropped', 'tx_encode_errors', 'resends',
-            'idle_ticks', 'overruns', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent',
+            'rx_frames', 'rx_valid', 'rx_ignored', 'rx_error_frames', 'rx_bus_errors', 'tx_frames',
+            'tx_errors', 'tx_dropped', 'tx_encode_errors', 'resends', 'idle_ticks', 'overruns',
+            'missed_ticks', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent',
             'transfer_frames', 'transfer_errors', 'programs_accepted', 'programs_refused',
             'orders_refused', 'trials_run', 'logs_sent', 'uploads', 'segments_sent',
             'sends_aborted', 'segments_refused', 'start_repeated', 'settle_repeated'), 0)
@@ -606,11 +608,17 @@ class ValveFirmware:
             current = (self._held_current if self.state is FirmwareState.ACTIVE
                        else self.safe_current_a)
             self._advance(current, now)
-            self._t_next_tick += 1.0 / self.rate_hz
-            if self._t_next_tick <= now:
-                self.stats['overruns'] += 1
-                self._t_next_tick = now + 1.0 / self.rate_hz
+            self._next_tick_after(now)
         return self._t_next_tick
+
+    def _next_tick_after(self, now):
+        """Schedule the next realtime tick; a late one is skipped, counted, not caught up."""
+        period = 1.0 / self.rate_hz
+        self._t_next_tick += period
+        if self._t_next_tick <= now:
+            self.stats['overruns'] += 1
+            self.stats['missed_ticks'] += int((now - self._t_next_tick) / period) + 1
+            self._t_next_tick = now + period
 
     def _valve_loop_service(self, now, lockstep):
         """
@@ -624,10 +632,7 @@ class ValveFirmware:
         if not lockstep:
             if now >= self._t_next_tick:
                 self._valve_loop_tick(now)
-                self._t_next_tick += 1.0 / self.rate_hz
-                if self._t_next_tick <= now:
-                    self.stats['overruns'] += 1
-                    self._t_next_tick = now + 1.0 / self.rate_hz
+                self._next_tick_after(now)
             return self._t_next_tick
         for _ in range(VALVE_LOOP_BATCH):
             if not (self.valve_loop_engaged and (self.valve_loop.busy or self._run_ticks
