@@ -12,7 +12,8 @@
                                 # row there (extrapolated seed); 0 = the table never grows
     max_rows: 12                # most rows the table grows to
     general_feedforward: true   # fit the generalising feedforward per row, push general.*
-    general_learning_gain: 0.5  # share of a trial of another reference's fit taken in
+    general_learning_gain: 1.0  # share of the way to the joint fit of all references
+                                # that a trial of another one moves its row
     learning_gain: 1.0          # scale of L e in eq. (5), (0, 2); 1 = the paper's law
     q_cutoff_hz: 300.0          # Q of eq. (9) [Hz]
     current_limit: 2.0          # largest |feedforward| of a learned row [A]: the controller's

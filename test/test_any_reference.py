@@ -150,3 +150,49 @@ def test_the_floor_is_the_tables_own_and_the_larger_neighbour_between():
     assert any_reference.floor_at(curves, 0.35) == 0.003
     assert any_reference.floor_at({}, 0.25) is None
     assert np.isclose(any_reference.floor_at(curves, 0.3), 0.003)
+
+
+def test_training_references_make_the_feedforward_serve_a_new_profile_at_high_pressure():
+    """
+    At 0.30 MPa: the two-step profile (0.28 then 0.36 mm), never trained on.
+
+    Fitted to the paper's reference alone the weights extrapolate the air force to the
+    openings the profile dwells at; one round of the training references (steps to 0.24
+    and 0.40 mm, another two-step profile, a ramp) fitted with it serves the profile.
+    """
+    spec = any_reference.BUILTIN_REFERENCES[5]
+    config = ExperimentConfig(table_pressures_mpa=(0.3,), iterations=4, eval_trials=1,
+                              seed=3, paper_tables=False, references=(spec,),
+                              training_iterations=1)
+    bench = OfflineBench(config)
+    _, _, records = learn_table(bench, config)
+    learning = any_reference.general_learning(
+        any_reference.learned_trials(records, config), config)
+    alone = learning.feedforward()
+    summary = any_reference.train_general(bench, any_reference.LocalGeneral(learning), config)
+    trained = learning.feedforward()
+    assert summary['trials'] == len(any_reference.TRAINING_REFERENCES) >= 4
+    assert summary['references'] == [s['name'] for s in any_reference.TRAINING_REFERENCES]
+    assert set(summary['rmse_mm']['train_two_step']) == {'0.300'}
+    assert learning.references_at(0.3e6) == ('paper',) + tuple(summary['references'])
+    ref = any_reference.build_reference(spec, config.sample_rate_hz)
+    bench.set_reference(ref, spec)
+    rmse = {}
+    for name, general in (('alone', alone), ('trained', trained)):
+        bench.general = general
+        rmse[name] = bench.run_trial(feedforward='general').rmse_mm
+    print(f'\ntwo_step at 0.30 MPa: fitted to the paper reference alone {rmse["alone"]:.4f} '
+          f'mm, with the training references {rmse["trained"]:.4f} mm')
+    assert rmse['trained'] < 0.5 * rmse['alone']
+
+
+def test_no_training_leaves_the_tables_fit():
+    config = ExperimentConfig(table_pressures_mpa=(0.0,), training_iterations=0)
+
+    class Bench:
+        def set_supply(self, p):
+            raise AssertionError('no trial without training rounds')
+    summary = any_reference.train_general(Bench(), None, config)
+    assert summary['trials'] == 0 and summary['iterations'] == 0
+    with pytest.raises(ValveConfigError, match='training_iterations'):
+        ExperimentConfig(training_iterations=-1)

@@ -3,6 +3,7 @@
 import numpy as np
 from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import BasisLearning
 from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
@@ -56,7 +57,9 @@ def test_basis_columns_names_and_the_dead_time_advance():
 @pytest.mark.parametrize('kwargs', [
     {'knots_m': (0.0, 0.1e-3, 0.05e-3)}, {'knots_m': (0.0, float('nan'))},
     {'time_constants_s': (1e-3, 0.0)}, {'friction_velocity_m_s': 0.0},
-    {'sample_rate_hz': -1.0}, {'dynamic_knots_m': (float('inf'),)}])
+    {'sample_rate_hz': -1.0}, {'dynamic_knots_m': (float('inf'),)},
+    {'resonances_hz': (30.0, 9000.0)}, {'resonances_hz': (-1.0,)},
+    {'resonance_damping': 1.0}, {'resonance_damping': 0.0}])
 def test_basis_rejects_bad_settings(kwargs):
     with pytest.raises(ValveConfigError):
         ReferenceBasis(**kwargs)
@@ -126,16 +129,16 @@ def test_the_row_is_clipped_at_the_current_limit():
     assert np.max(np.abs(row)) == pytest.approx(2.0)
 
 
-@pytest.mark.parametrize('pressures, shape', [((0.2e6, 0.1e6), (2, 24)),
-                                              ((0.1e6, 0.1e6), (2, 24)),
-                                              ((0.1e6,), (1, 5)), ((), (0, 24))])
+@pytest.mark.parametrize('pressures, shape', [((0.2e6, 0.1e6), (2, 34)),
+                                              ((0.1e6, 0.1e6), (2, 34)),
+                                              ((0.1e6,), (1, 5)), ((), (0, 34))])
 def test_weights_reject_bad_tables(pressures, shape):
     basis = ReferenceBasis(FS)
-    assert basis.size == 24
+    assert basis.size == 34
     with pytest.raises(ValveConfigError):
         BasisFeedforward(basis, pressures, np.zeros(shape))
     with pytest.raises(ValveConfigError):
-        BasisFeedforward(basis, (0.1e6,), np.full((1, 24), np.nan))
+        BasisFeedforward(basis, (0.1e6,), np.full((1, 34), np.nan))
     with pytest.raises(ValveConfigError):
         _general().weights_at(float('nan'))
 
@@ -159,3 +162,126 @@ def test_the_loop_takes_a_new_reference_from_the_next_trial():
             y = loop.last_reference_m                # a perfect poppet
     record = loop.pop_completed()[0]
     np.testing.assert_array_equal(record.reference, other.positions)
+
+
+def test_the_resonant_columns_ring_at_their_frequency_and_settle_on_the_opening():
+    """A second-order low pass of the opening: unit gain at DC, rings at f sqrt(1-zeta^2)."""
+    basis = ReferenceBasis(FS, resonances_hz=(30.0,), resonance_damping=0.1)
+    assert basis.names[-2:] == ['ring_30Hz_in_phase', 'ring_30Hz_quadrature']
+    step = smooth_step(4e-5, 3.2e-4, 1e-4, duration=1.0, sample_rate_hz=FS)
+    psi = basis.matrix(step.positions)
+    opening = psi[:, basis.names.index('opening_0.000mm')]
+    ring = psi[:, -2]
+    assert ring[-1] == pytest.approx(opening[-1], rel=1e-3)        # DC gain 1
+    assert np.max(ring) > 1.5 * opening[-1]                         # it overshoots, rings
+    over = ring - opening[-1]
+    crossings = np.flatnonzero(np.diff(np.sign(over[int(0.02 * FS):])) > 0)
+    period = np.median(np.diff(crossings)) / FS
+    expected = 1.0 / (30.0 * np.sqrt(1.0 - 0.1 ** 2))
+    print(f'\nring period {1e3 * period:.2f} ms, expected {1e3 * expected:.2f} ms')
+    assert period == pytest.approx(expected, rel=0.01)
+    assert abs(psi[-1, -1]) < 1e-3 * opening[-1]                    # its rate settles at 0
+    assert np.all(psi[0] == 0.0)
+
+
+def _trial_pair(basis, truth):
+    """
+    Return two references with their loops and trials, feedback alone.
+
+    The nominal loop with a disturbance in the span of the basis (the same weights
+    ``truth`` of each reference's functions); it holds 0, so its error is the
+    disturbance's alone.
+    """
+    out = []
+    for ref in (paper_reference(FS), ramp(4e-5, 4e-4, 0.02, sample_rate_hz=FS)):
+        needed = basis.matrix(ref.positions) @ truth
+        zero = np.zeros(len(ref))
+        loop = NominalLoop(zero, -needed)
+        out.append((ref, loop, loop.trial(zero)))
+    return out
+
+
+def test_learning_over_two_references_serves_both_where_one_alone_does_not():
+    """The weights of one row fitted to two references' trials at once."""
+    basis = ReferenceBasis(FS)
+    truth = np.random.default_rng(5).normal(size=basis.size)
+    (ref_a, loop_a, e_a), (ref_b, loop_b, e_b) = _trial_pair(basis, truth)
+    fit = BasisFit(basis, ProcessSensitivity(FS), regularisation=1e-9)
+    learning = BasisLearning(fit, current_limit=1e3)
+    assert learning.observe(0.2e6, 'paper', ref_a.positions, np.zeros(len(ref_a)), e_a,
+                            rmse_mm(e_a), keep_best=True)
+    alone = learning.feedforward()
+    assert learning.observe(0.2e6, 'ramp', ref_b.positions, np.zeros(len(ref_b)), e_b,
+                            rmse_mm(e_b))
+    both = learning.feedforward()
+    assert learning.references_at(0.2e6) == ('paper', 'ramp')
+    assert both.pressures_pa == (0.2e6,)
+    after = {name: rmse_mm(loop.trial(general.row(ref.positions, 0.2e6)))
+             for name, general in (('alone', alone), ('both', both))
+             for ref, loop in ((ref_b, loop_b),)}
+    print(f'\nthe ramp: feedback alone {rmse_mm(e_b):.4f} mm, fitted to the paper\'s '
+          f'reference alone {after["alone"]:.2e} mm, to both {after["both"]:.2e} mm')
+    assert after['both'] < 1e-3 * rmse_mm(e_b)
+    assert after['both'] < 1e-2 * after['alone']
+    # The paper's reference is still served by the joint fit.
+    a = rmse_mm(loop_a.trial(both.row(ref_a.positions, 0.2e6)))
+    assert a < 1e-3 * rmse_mm(e_a)
+
+
+def test_learning_keeps_the_newest_or_the_best_trial_and_moves_by_its_gain():
+    basis = ReferenceBasis(FS)
+    truth = np.random.default_rng(6).normal(size=basis.size)
+    (ref_a, _, e_a), (ref_b, _, e_b) = _trial_pair(basis, truth)
+    fit = BasisFit(basis, ProcessSensitivity(FS))
+    learning = BasisLearning(fit)
+    zero = np.zeros(len(ref_a))
+    assert learning.observe(0.1e6, 'paper', ref_a.positions, zero, e_a, 0.01, keep_best=True)
+    first = learning.feedforward().weights[0].copy()
+    # A worse trial of a reference kept at its best: nothing changes.
+    assert not learning.observe(0.1e6, 'paper', ref_a.positions, zero, 2 * e_a, 0.02,
+                                keep_best=True)
+    np.testing.assert_array_equal(learning.feedforward().weights[0], first)
+    # Newest: the same worse trial replaces the share; half the gain, half the way.
+    target = fit.weights(ref_a.positions, zero, 2 * e_a)
+    assert learning.observe(0.1e6, 'paper', ref_a.positions, zero, 2 * e_a, 0.02, gain=0.5)
+    np.testing.assert_allclose(learning.feedforward().weights[0], 0.5 * (first + target),
+                               rtol=1e-9, atol=1e-12)
+    # Rows at other pressures are their own.
+    learning.observe(0.3e6, 'ramp', ref_b.positions, np.zeros(len(ref_b)), e_b, 0.01)
+    assert learning.pressures_pa == (0.1e6, 0.3e6)
+    assert learning.references_at(0.3e6) == ('ramp',) and learning.references_at(0.2e6) == ()
+
+
+def test_each_reference_counts_by_its_relative_error():
+    """A share is divided by its trial's mean square error: a large error does not rule."""
+    fit = BasisFit(ReferenceBasis(FS), ProcessSensitivity(FS))
+    n = len(REF)
+    error = _smooth_noise(4, n) * 1e-3
+    alone = fit.weights(REF.positions, np.zeros(n), error)
+    learning = BasisLearning(fit)
+    learning.observe(0.1e6, 'small', REF.positions, np.zeros(n), error, 0.01)
+    # The same reference with 10 times the error: its own fit is 10 times the weights;
+    # by mean square error, it weighs 1/100 of the other: (1 + 10/100) / (1 + 1/100).
+    learning.observe(0.1e6, 'large', REF.positions, np.zeros(n), 10 * error, 0.1)
+    np.testing.assert_allclose(learning.feedforward().weights[0], alone * 1.1 / 1.01,
+                               rtol=1e-6, atol=1e-9 * np.max(np.abs(alone)))
+
+
+@pytest.mark.parametrize('change', [{'pressure_pa': float('nan')}, {'rmse_mm': float('inf')},
+                                    {'gain': 0.0}, {'gain': 1.5},
+                                    {'error': np.full(len(REF), np.nan)},
+                                    {'feedforward': np.zeros(3)}])
+def test_learning_rejects_bad_trials_and_keeps_its_rows(change):
+    fit = BasisFit(ReferenceBasis(FS), ProcessSensitivity(FS))
+    learning = BasisLearning(fit)
+    with pytest.raises(ValveConfigError):
+        learning.feedforward()                  # nothing fitted yet
+    n = len(REF)
+    good = {'pressure_pa': 0.1e6, 'key': 'paper', 'reference': REF.positions,
+            'feedforward': np.zeros(n), 'error': _smooth_noise(3, n) * 1e-3, 'rmse_mm': 0.01}
+    learning.observe(**good)
+    before = learning.feedforward().weights.copy()
+    with pytest.raises(ValveConfigError):
+        learning.observe(**dict(good, **change))
+    np.testing.assert_array_equal(learning.feedforward().weights, before)
+    assert learning.references_at(0.1e6) == ('paper',)

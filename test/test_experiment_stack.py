@@ -219,7 +219,8 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     refs.write_text('- {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, '
                     'rise_time: 4.0e-3}\n')
     proc = subprocess.run(_experiment(out, '--references', str(refs), '--grow-pressures',
-                                      '0.3'), env=ros_environment(),
+                                      '0.3', '--training-iterations', '0'),
+                          env=ros_environment(),
                           capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert 'benchmark: startup' in proc.stderr
@@ -243,6 +244,59 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
 
 
+def _references_run(tmp_path, references, iterations, training_iterations):
+    """
+    Run a short experiment through ROS on one reference file; return (process, results).
+
+    Table at 0 and 0.25 MPa, one trial per evaluated row, 0.25 MPa evaluated.
+    """
+    out = str(tmp_path / 'ros')
+    refs = tmp_path / 'refs.yaml'
+    refs.write_text(references + '\n')
+    cmd = [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
+           '--no-figures', '--no-record', '--table-pressures', '0', '0.25', '--iterations',
+           str(iterations), '--eval-trials', '1', '--eval-pressures', '0.25', '--eval-only',
+           '--no-progress', '--references', str(refs), '--training-iterations',
+           str(training_iterations)]
+    proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(os.path.join(out, 'results.json')) as stream:
+        return proc, json.load(stream)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_the_generalising_feedforward_trained_through_the_ilc_node(tmp_path):
+    """
+    Training references through ROS: the ilc node fits every reference's trial at its row.
+
+    One round of the training references at each table pressure, each run by the
+    controller with ``feedforward: general`` and learned by the ilc node, then a
+    reference none of them is: its rows beside the offline run's, which trains the same.
+    """
+    proc, results = _references_run(tmp_path, '- {name: end_0.28mm, type: step, start: '
+                                    '4.0e-5, end: 2.8e-4, rise_time: 4.0e-3}', 2, 1)
+    training = results['training']
+    print(f"\ntraining through ROS: {training['trials']} trials; RMSE [mm] "
+          + '; '.join(f'{name} ' + ', '.join(f'{p} {v[0]:.4f}' for p, v in curves.items())
+                      for name, curves in training['rmse_mm'].items()))
+    assert training['trials'] == 2 * len(training['references']) >= 8
+    # The bench waits for the ilc node's push after each training trial: the node took
+    # every one into its fit (a trial it refused pushes nothing, and the bench warns).
+    assert 'no push from the ilc node' not in proc.stderr, proc.stderr[-3000:]
+    assert training['rmse_mm'].keys() == set(training['references'])
+    pairs = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
+             if p['reference'] == 'end_0.28mm'}
+    print('\n'.join('end_0.28mm %.3f MPa %s: ROS %.5f mm, offline %.5f mm (%+.0f %%)'
+                    % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                    for (p, ff), r in sorted(pairs.items())))
+    assert set(pairs) == {(p, ff) for p in (0.0, 0.25) for ff in ('none', 'general')}
+    for p in (0.0, 0.25):
+        assert pairs[(p, 'general')]['ros_mm'] < 0.3 * pairs[(p, 'none')]['ros_mm'], pairs
+    assert results['offline']['training']['trials'] == training['trials']
+
+
 @pytest.mark.ros
 @pytest.mark.slow
 def test_a_mass_flow_profile_through_ros(tmp_path):
@@ -254,19 +308,9 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     the sensor's readings in the controller's trial records, compared with the offline
     run by their flow RMSE.
     """
-    out = str(tmp_path / 'ros')
-    refs = tmp_path / 'refs.yaml'
-    refs.write_text('- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
-                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
-    cmd = [sys.executable, '-m', 'poppet_valve_ros.experiment.experiment', '--output', out,
-           '--no-figures', '--no-record', '--table-pressures', '0', '0.25', '--iterations',
-           '1', '--eval-trials', '1', '--eval-pressures', '0.25', '--eval-only',
-           '--no-progress', '--references', str(refs)]
-    proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True,
-                          timeout=280)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    with open(os.path.join(out, 'results.json')) as stream:
-        results = json.load(stream)
+    _, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
+                                 '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
+                                 'duration: 0.2}', 1, 0)
     flows = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
              if p['reference'] == 'flow_up'}
     print('\n' + '\n'.join('flow_up %.3f MPa %s: ROS %.4f, offline %.4f (%+.0f %%)'
@@ -281,7 +325,7 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     rows = [r for r in results['rows'] if r.get('reference') == 'flow_up']
     assert len(rows) == 2 and all(r['estimate_rel'] > 0.0 for r in rows), rows
     assert all(r['stiffness_compensation'] == 0.0 for r in rows)
-    with open(os.path.join(out, 'report.md')) as stream:
+    with open(tmp_path / 'ros' / 'report.md') as stream:
         assert '## Mass-flow profiles' in stream.read()
 
 

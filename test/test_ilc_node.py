@@ -335,7 +335,7 @@ def test_the_generalising_feedforward_is_fitted_pushed_saved_and_refined(context
         assert ilc.table_reference == 'paper'
         pressures = list(controller.get_parameter('general.pressures_pa').value)
         weights = np.array(controller.get_parameter('general.weights').value)
-        assert pressures == [250_000.0] and weights.size == 24
+        assert pressures == [250_000.0] and weights.size == ilc.general.basis.size
         np.testing.assert_allclose(weights, ilc.general.weights[0])
         # A worse trial of the table's reference at that row: the fit stays.
         learn(_step_record(250_000.0, 'paper', 3.2e-4, 2.0, trial_id=2))
@@ -348,6 +348,8 @@ def test_the_generalising_feedforward_is_fitted_pushed_saved_and_refined(context
         np.testing.assert_array_equal(ilc.learner.table.rows, rows)
         refined = np.array(controller.get_parameter('general.weights').value)
         assert not np.allclose(refined, weights)
+        # The row is fitted to both references' trials at once.
+        assert ilc.general_learning.references_at(250_000.0) == ('paper', 'end_0.36mm')
         # ... and one far from every fitted row changes nothing.
         assert learn(_step_record(100_000.0, 'end_0.36mm', 3.6e-4, 1.0)).action == \
             'out_of_table'

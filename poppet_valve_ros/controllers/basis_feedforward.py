@@ -21,14 +21,22 @@ by the dead time of eq. (7), each scaled to about 0.05 A for a paper-sized trial
   static force of the opening (flow force and jet thrust grow with the flow area, which
   the flow characteristic shapes), piecewise linear in the opening;
 - first-order low passes, time constants ``T_i``, of ``r - r(0)``: the dynamic part, the
-  inlet pressure dropping and ringing while the flow rises (Fig. 3 (b)) as a linear line
-  and tank make it.
+  inlet pressure dropping while the flow rises (Fig. 3 (b)) as a linear line and tank make
+  it;
+- second-order low passes of ``r - r(0)`` at a bank of frequencies ``f_i`` (damping
+  ``zeta``), each in phase and in quadrature (its derivative over ``2 pi f_i``): the inlet
+  pressure *ringing* after a fast opening. The supply tube and the volume at the valve form
+  a Helmholtz resonator (1.5 m of 6 mm tube into 60 cm^3 ring near 30 Hz), which no sum of
+  first-order lags reproduces; the bank spans 15-75 Hz so that the line need not be known.
 
 Assumptions: (1) the air force along a trial is a causal, time-invariant function of the
 path of the reference (the poppet tracks it; the flow it opens drives a linear supply line);
 (2) each trial starts from a steady hold and supply, as eq. (6) assumes; (3) the weights
 change smoothly with pressure between two table rows. Where it fails: a reference that
-dwells where no training trial went (its knot weights stay near zero there); and openings
+dwells where no training trial went (its knot weights stay near zero there: one reference
+alone, the paper's, visits the openings above its end only in passing, so
+:class:`BasisLearning` fits the weights of a row to trials of several training references
+at once); and openings
 where the air force grows with the opening faster than feedback holds (a negative
 stiffness: in the emulated valve about 0.15-0.25 mm, where the reference-specific ILC
 diverges as well).
@@ -44,7 +52,17 @@ inverse of the learning filter ``L``), ``f`` and ``e`` the trial's feedforward a
 from a converged trial of the table's ILC (no extra trial), or online from each trial with
 this feedforward, ``theta_{j+1} = theta_j + beta (theta_fit - theta_j)`` (``beta`` the
 learning gain; with ``lambda`` = 0 and ``beta`` = 1 this is the basis-function ILC update
-``theta_j + (A^T A)^{-1} A^T e_j``, ``A = J Psi``).
+``theta_j + (A^T A)^{-1} A^T e_j``, ``A = J Psi``). Over several references ``k`` at one
+pressure (:class:`BasisLearning`) the sum of their squares, each relative to its trial's, is
+minimised,
+
+.. math::
+
+    \theta = \arg\min_\theta \sum_k
+    \frac{\|e_k + J (f_k - \Psi(r_k)\theta)\|^2}{\|e_k\|^2} + \lambda \|\theta\|^2,
+
+from one trial of each: ``J f_k + e_k`` is what the loop would track without feedforward,
+whatever feedforward the trial ran, so any trial of a reference serves.
 
 References
 ----------
@@ -70,6 +88,10 @@ from poppet_valve_ros.valve_model.nominal import NominalPlant
 DEFAULT_KNOTS_M = tuple(round(k * 0.04e-3, 12) for k in range(13))
 #: Time constants of the dynamic (pressure) functions [s].
 DEFAULT_TIME_CONSTANTS_S = (0.5e-3, 1e-3, 2e-3, 4e-3, 8e-3, 16e-3, 32e-3, 64e-3)
+#: Frequencies of the resonant (pressure ringing) functions [Hz].
+DEFAULT_RESONANCES_HZ = (15.0, 22.0, 33.0, 50.0, 75.0)
+#: Damping ratio of the resonant functions [1].
+DEFAULT_RESONANCE_DAMPING = 0.3
 #: Velocity of the friction function's smoothing [m/s].
 DEFAULT_FRICTION_VELOCITY_M_S = 1.0e-3
 #: Column scale: this much current [A] ...
@@ -77,6 +99,8 @@ _SCALE_A = 0.05
 #: ... per this much opening [m] (the paper reference's step); friction [A].
 _SCALE_M = 0.28e-3
 _FRICTION_A = 0.01
+#: Smallest mean square error a trial's share is divided by [m^2] (0.1 um RMS).
+MIN_MEAN_SQUARE_M2 = 1.0e-14
 #: Default regularisation ``lambda``, relative to the mean of ``diag(A^T A)``.
 DEFAULT_REGULARISATION = 1.0e-3
 
@@ -101,12 +125,19 @@ class ReferenceBasis:
     dynamic_knots_m : sequence of float
         Knots whose opening function gets the low passes (default: 0, the opening
         ``r - r(0)`` itself for references above the seat).
+    resonances_hz : sequence of float
+        Natural frequencies of the second-order low passes of ``r - r(0)`` [Hz], each
+        below half the rate (none: no resonant columns).
+    resonance_damping : float
+        Their damping ratio, in (0, 1).
 
     """
 
     def __init__(self, sample_rate_hz=16_000.0, plant=NominalPlant(),
                  knots_m=DEFAULT_KNOTS_M, time_constants_s=DEFAULT_TIME_CONSTANTS_S,
-                 friction_velocity_m_s=DEFAULT_FRICTION_VELOCITY_M_S, dynamic_knots_m=(0.0,)):
+                 friction_velocity_m_s=DEFAULT_FRICTION_VELOCITY_M_S, dynamic_knots_m=(0.0,),
+                 resonances_hz=DEFAULT_RESONANCES_HZ,
+                 resonance_damping=DEFAULT_RESONANCE_DAMPING):
         if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
             raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
         knots = [float(k) for k in knots_m]
@@ -118,7 +149,16 @@ class ReferenceBasis:
         if not (math.isfinite(friction_velocity_m_s) and friction_velocity_m_s > 0.0):
             raise ValveConfigError(f'friction_velocity_m_s must be > 0 m/s, got '
                                    f'{friction_velocity_m_s!r}')
+        freqs = [float(f) for f in resonances_hz]
+        if any(not (math.isfinite(f) and 0.0 < f < 0.5 * sample_rate_hz) for f in freqs):
+            raise ValveConfigError(f'resonances must be in (0, {0.5 * sample_rate_hz:g}) Hz, '
+                                   f'got {resonances_hz!r}')
+        if not (math.isfinite(resonance_damping) and 0.0 < resonance_damping < 1.0):
+            raise ValveConfigError(f'resonance_damping must be in (0, 1), got '
+                                   f'{resonance_damping!r}')
         self.sample_rate_hz = float(sample_rate_hz)
+        self.resonances_hz = tuple(freqs)
+        self.resonance_damping = float(resonance_damping)
         self.plant = plant
         self.knots_m = tuple(knots)
         self.time_constants_s = tuple(taus)
@@ -134,12 +174,15 @@ class ReferenceBasis:
         return (['acceleration', 'velocity', 'friction']
                 + ['opening_%.3fmm' % (k * 1e3) for k in self.knots_m]
                 + ['lag_%.1fms_%.3fmm' % (t * 1e3, k * 1e3) for k in self.dynamic_knots_m
-                   for t in self.time_constants_s])
+                   for t in self.time_constants_s]
+                + ['ring_%gHz_%s' % (f, part) for f in self.resonances_hz
+                   for part in ('in_phase', 'quadrature')])
 
     @property
     def size(self):
         """Return the number of columns (int)."""
-        return 3 + len(self.knots_m) + len(self.dynamic_knots_m) * len(self.time_constants_s)
+        return (3 + len(self.knots_m) + len(self.dynamic_knots_m) * len(self.time_constants_s)
+                + 2 * len(self.resonances_hz))
 
     def matrix(self, positions):
         """
@@ -168,6 +211,14 @@ class ReferenceBasis:
             for tau in self.time_constants_s:
                 a = math.exp(-1.0 / (fs * tau))
                 columns.append(lfilter([1.0 - a], [1.0, -a], opening))
+        opening, zeta = self._opening(r, 0.0), self.resonance_damping
+        for f in self.resonances_hz:
+            # The poles of zeta and 2 pi f mapped by z = exp(s T); unit gain at DC.
+            w, t = 2.0 * math.pi * f, 1.0 / fs
+            a1 = -2.0 * math.exp(-zeta * w * t) * math.cos(w * math.sqrt(1.0 - zeta ** 2) * t)
+            a2 = math.exp(-2.0 * zeta * w * t)
+            ring = lfilter([1.0 + a1 + a2], [1.0, a1, a2], opening)
+            columns += [ring, np.gradient(ring) * (fs / w)]
         return np.stack(columns, axis=1)
 
     @staticmethod
@@ -345,6 +396,16 @@ class BasisFit:
             Different lengths or non-finite values.
 
         """
+        return self.solve(*self.normal_equations(reference, feedforward, error))
+
+    def normal_equations(self, reference, feedforward, error):
+        """
+        Return ``(A^T A, A^T (J f + e))`` of one trial, ``A = J Psi(r)``.
+
+        The trial's share of the least-squares problem: sums of them over trials of
+        several references go to :meth:`solve` (:class:`BasisLearning`). Raises as
+        :meth:`weights`.
+        """
         r, f, e = (np.asarray(x, dtype=float) for x in (reference, feedforward, error))
         if not (r.shape == f.shape == e.shape and r.ndim == 1):
             raise ValveConfigError(f'reference, feedforward and error must be 1-D of equal '
@@ -357,11 +418,107 @@ class BasisFit:
             a = self.sensitivity.apply(self.basis.matrix(r))
             normal = a.T @ a
             self._last = (r.copy(), a, normal)
-        target = self.sensitivity.apply(f) + e
+        return normal, a.T @ (self.sensitivity.apply(f) + e)
+
+    def solve(self, normal, rhs):
+        """Return the regularised least-squares weights of summed normal equations."""
         lam = self.regularisation * float(np.mean(np.diag(normal)))
-        m = a.shape[1]
         if lam > 0.0:
-            # Positive definite: a column the reference never excites (a knot above it)
+            # Positive definite: a column no reference excites (a knot above them all)
             # gets weight 0.
-            return np.linalg.solve(normal + lam * np.eye(m), a.T @ target)
-        return np.linalg.lstsq(a, target, rcond=None)[0]     # minimum norm, the same
+            return np.linalg.solve(normal + lam * np.eye(normal.shape[0]), rhs)
+        return np.linalg.lstsq(normal, rhs, rcond=None)[0]
+
+
+class BasisLearning:
+    """
+    The weights of each row fitted to trials of several references at once.
+
+    One reference, the paper's, passes through the openings above and below its end only
+    on its way: weights fitted to it alone extrapolate the static and dynamic air force
+    to where other references dwell. Here each row keeps the share (normal equations,
+    :meth:`BasisFit.normal_equations`) of one trial of every reference run there, keyed by
+    the reference's name, and its weights minimise their sum (module docstring), each
+    share divided by its trial's mean square error: every reference counts by its relative
+    error, so that one the nominal model of ``J`` serves worst (a large error, the air's
+    negative stiffness) does not take the weights from the others. That is
+    basis-function ILC over a set of training references, each new trial of one of them
+    refining the row it ran at. The share kept is the reference's newest trial (a step of
+    basis-function ILC with the weights as they stood), or with ``keep_best`` its best (the
+    table's reference: its ILC ran many trials before it converged).
+
+    Parameters
+    ----------
+    fit : BasisFit
+        The functions, ``J`` and the regularisation.
+    current_limit : float
+        Clip of the feedforward [A].
+
+    """
+
+    def __init__(self, fit, current_limit=2.0):
+        self.fit = fit
+        self.current_limit = float(current_limit)
+        self._shares = {}       # pressure [Pa] -> {reference key: (rmse [mm], A^T A, A^T t)}
+        self._weights = {}      # pressure [Pa] -> weights
+
+    @property
+    def pressures_pa(self):
+        """Return the pressures of the rows fitted so far [Pa], increasing."""
+        return tuple(sorted(self._weights))
+
+    def references_at(self, pressure_pa):
+        """Return the keys of the references a row is fitted to, in order of arrival."""
+        return tuple(self._shares.get(float(pressure_pa), {}))
+
+    def observe(self, pressure_pa, key, reference, feedforward, error, rmse_mm, gain=1.0,
+                keep_best=False):
+        """
+        Take one trial of reference ``key`` at the row of ``pressure_pa`` [Pa].
+
+        It replaces that reference's share (with ``keep_best`` only when its RMSE
+        ``rmse_mm`` [mm] is lower than the kept trial's); the row's weights then move
+        ``gain`` of the way (0, 1] to the joint fit (1: the fit itself). Returns True if
+        the row changed.
+
+        Raises
+        ------
+        ValveConfigError
+            A non-finite pressure or RMSE, a gain outside (0, 1], or a trial the fit
+            refuses (lengths, non-finite values).
+
+        """
+        p = float(pressure_pa)
+        if not (math.isfinite(p) and math.isfinite(rmse_mm)):
+            raise ValveConfigError(f'pressure and RMSE must be finite, got {pressure_pa!r}, '
+                                   f'{rmse_mm!r}')
+        if not (math.isfinite(gain) and 0.0 < gain <= 1.0):
+            raise ValveConfigError(f'gain must be in (0, 1], got {gain!r}')
+        kept = self._shares.get(p, {}).get(key)
+        if keep_best and kept is not None and kept[0] <= rmse_mm:
+            return False
+        normal, rhs = self.fit.normal_equations(reference, feedforward, error)
+        weight = 1.0 / max(float(np.mean(np.square(error))), MIN_MEAN_SQUARE_M2)
+        shares = self._shares.setdefault(p, {})
+        shares[key] = (float(rmse_mm), weight * normal, weight * rhs)
+        fitted = self.fit.solve(sum(s[1] for s in shares.values()),
+                                sum(s[2] for s in shares.values()))
+        before = self._weights.get(p)
+        self._weights[p] = fitted if before is None else before + gain * (fitted - before)
+        return True
+
+    def feedforward(self):
+        """
+        Return the rows fitted so far as a :class:`BasisFeedforward`.
+
+        Raises
+        ------
+        ValveConfigError
+            No row fitted yet.
+
+        """
+        p = self.pressures_pa
+        if not p:
+            raise ValveConfigError('no row of the generalising feedforward fitted yet')
+        return BasisFeedforward(self.fit.basis, p, np.array([self._weights[x] for x in p]),
+                                self.current_limit)

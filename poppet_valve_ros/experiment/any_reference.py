@@ -3,8 +3,10 @@ Feedforward for references the table never learned: fit, evaluation, reference f
 
 After the table is learned on the paper's reference, the generalising feedforward of
 :mod:`poppet_valve_ros.controllers.basis_feedforward` is fitted at every row from the best
-of the trials the table learned from there (:func:`learned_trials`): no extra trial (the
-ilc node does the same through ROS). Every reference of a file
+of the trials the table learned from there (:func:`learned_trials`), then refined by
+trials of a few training references at every table pressure (:data:`TRAINING_REFERENCES`,
+:func:`train_general`: basis-function ILC over several references; the ilc node does the
+same through ROS). No evaluated reference is among them. Every reference of a file
 (or the built-in set) is then run at every evaluated pressure with feedback alone
 (``ff: none``) and with the generalising feedforward (``ff: general``), with no learning
 trial on it: rows ``{"table": "references", "reference": NAME, "dp_init_mpa": P,
@@ -23,8 +25,8 @@ flow_tracking`, whose rows add ``rmse_rel``)::
 
 import numpy as np
 
-from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import BasisLearning
 from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.ilc import IlcUpdate
@@ -52,6 +54,25 @@ BUILTIN_REFERENCES = (
     {'name': 'ramp_10ms', 'type': 'ramp', 'start': 4.0e-5, 'end': 3.2e-4, 'ramp_time': 0.01},
     {'name': 'two_step', 'type': 'multi', 'levels': [4.0e-5, 2.8e-4, 3.6e-4],
      'times': [0.02, 0.1], 'rise_time': 4.0e-3, 'duration': 0.2},
+)
+#: The references the generalising feedforward is trained on beside the paper's, none of
+#: them evaluated: end positions below and above the evaluated ones, a two-step profile of
+#: other levels and times, a slower ramp to a higher opening, and a small step and a slow
+#: ramp where mass-flow profiles at high pressure dwell; together they cover the stroke the
+#: evaluated references use (0.04-0.40 mm).
+TRAINING_REFERENCES = (
+    {'name': 'train_end_0.24mm', 'type': 'step', 'start': 4.0e-5, 'end': 2.4e-4,
+     'rise_time': 4.0e-3},
+    {'name': 'train_end_0.40mm', 'type': 'step', 'start': 4.0e-5, 'end': 4.0e-4,
+     'rise_time': 4.0e-3},
+    {'name': 'train_two_step', 'type': 'multi', 'levels': [4.0e-5, 2.2e-4, 4.0e-4],
+     'times': [0.02, 0.1], 'rise_time': 4.0e-3, 'duration': 0.2},
+    {'name': 'train_ramp_20ms', 'type': 'ramp', 'start': 4.0e-5, 'end': 4.0e-4,
+     'ramp_time': 0.02},
+    {'name': 'train_end_0.12mm', 'type': 'step', 'start': 4.0e-5, 'end': 1.2e-4,
+     'rise_time': 4.0e-3},
+    {'name': 'train_ramp_40ms', 'type': 'ramp', 'start': 4.0e-5, 'end': 2.4e-4,
+     'ramp_time': 0.04},
 )
 #: What ``experiment --offline`` runs by default: those and the built-in mass-flow profiles.
 BUILTIN_SET = BUILTIN_REFERENCES + BUILTIN_FLOW_PROFILES
@@ -142,9 +163,9 @@ def learned_trials(records, config, growth=None, growth_records=None):
     return out
 
 
-def fit_general(records, config, basis=None):
+def general_learning(records, config, basis=None):
     """
-    Fit the generalising feedforward at every row from the trials the table learned from.
+    Start the generalising feedforward at every row from the trials the table learned from.
 
     Parameters
     ----------
@@ -156,6 +177,11 @@ def fit_general(records, config, basis=None):
     basis : ReferenceBasis, optional
         The functions (default: :class:`ReferenceBasis` at the run's rate).
 
+    Returns
+    -------
+    BasisLearning
+        Its rows fitted to the table's reference; :func:`train_general` adds others.
+
     Raises
     ------
     ValveConfigError
@@ -164,17 +190,75 @@ def fit_general(records, config, basis=None):
     """
     rate = config.sample_rate_hz
     basis = basis if basis is not None else ReferenceBasis(rate, NominalPlant())
-    fit = BasisFit(basis, ProcessSensitivity(rate, PidGains(), basis.plant))
-    pressures, weights = [], []
+    learning = BasisLearning(BasisFit(basis, ProcessSensitivity(rate, PidGains(), basis.plant)),
+                             config.params.poppet.current_limit)
     for key, trials in sorted(records.items(), key=lambda item: float(item[0])):
         valid = [r for r in trials if r.is_valid]
         if not valid:
             raise ValveConfigError(f'no valid trial at {key} MPa to fit the feedforward')
         best = min(valid, key=lambda r: r.rmse_mm)
-        pressures.append(float(key) * MPA)
-        weights.append(fit.weights(best.reference, best.feedforward, best.error))
-    return BasisFeedforward(basis, tuple(pressures), np.array(weights),
-                            config.params.poppet.current_limit)
+        learning.observe(float(key) * MPA, best.reference_name, best.reference,
+                         best.feedforward, best.error, best.rmse_mm, keep_best=True)
+    return learning
+
+
+def fit_general(records, config, basis=None):
+    """Return :func:`general_learning`'s feedforward: the table's reference alone."""
+    return general_learning(records, config, basis).feedforward()
+
+
+def train_general(bench, trainer, config, progress=None):
+    """
+    Refine the generalising feedforward on :data:`TRAINING_REFERENCES` at every table row.
+
+    At each table pressure, ``config.training_iterations`` rounds of one trial of every
+    training reference with the generalising feedforward as it stands; ``trainer.trial(
+    bench, pressure_pa)`` runs one and learns from it (offline :class:`LocalGeneral`,
+    through ROS the ilc node). Returns the summary for ``results.json``: ``references``
+    (names), ``iterations``, ``trials`` (all of them, beside the table's) and ``rmse_mm``
+    (``name -> {p: [RMSE of each round]}``).
+    """
+    rate = config.sample_rate_hz
+    references = [(build_reference(spec, rate), spec) for spec in TRAINING_REFERENCES]
+    curves = {spec['name']: {} for spec in TRAINING_REFERENCES}
+    trials = 0
+    rounds = config.training_iterations
+    for p_mpa in (sorted(config.table_pressures_mpa, reverse=True) if rounds else ()):
+        bench.set_supply(p_mpa * MPA)
+        for j in range(rounds):
+            for ref, spec in references:
+                bench.set_reference(ref, spec)
+                record = trainer.trial(bench, p_mpa * MPA)
+                trials += 1
+                curves[spec['name']].setdefault(f'{p_mpa:.3f}', []).append(
+                    float(record.rmse_mm))
+                if progress:
+                    progress(f'train {ref.name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+    return {'references': [spec['name'] for spec in TRAINING_REFERENCES],
+            'iterations': rounds, 'trials': trials, 'rmse_mm': curves}
+
+
+class LocalGeneral:
+    """
+    Training in this process: each trial with the feedforward as learned, then learned from.
+
+    The bench's ``general`` is set from ``learning`` (a
+    :class:`~poppet_valve_ros.controllers.basis_feedforward.BasisLearning`) before every
+    trial; a valid trial refines the row nearest its measured ``dP_init``.
+    """
+
+    def __init__(self, learning):
+        self.learning = learning
+
+    def trial(self, bench, pressure_pa):
+        """Run one trial of the bench's reference and learn from it at ``pressure_pa`` [Pa]."""
+        bench.general = self.learning.feedforward()
+        record = bench.run_trial(feedforward='general')
+        if record.is_valid:
+            self.learning.observe(pressure_pa, record.reference_name, record.reference,
+                                  record.feedforward, record.error, record.rmse_mm)
+        bench.general = self.learning.feedforward()
+        return record
 
 
 def evaluation_pressures(config):

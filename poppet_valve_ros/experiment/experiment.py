@@ -82,6 +82,10 @@ def build_parser():
                         help='offline: also learn a row on each reference alone at every '
                         'table pressure, the floor its generalising feedforward is judged by '
                         '(--iterations updates each)')
+    parser.add_argument('--training-iterations', type=int, default=None, metavar='N',
+                        help='with references: rounds of the training references at every '
+                        'table pressure that refine the generalising feedforward before they '
+                        'are evaluated (default 2; 0: the table\'s reference alone)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
                         metavar='MPA', help='pressures beyond the table where, after the '
                         'evaluation, 8 trials run and the table grows a row (default: '
@@ -105,6 +109,12 @@ def reference_specs(args, default):
     if args.references == 'builtin':
         return BUILTIN_SET
     return tuple(load_references(args.references))
+
+
+def training(args):
+    """Return the ExperimentConfig keywords of ``--training-iterations``."""
+    return {} if args.training_iterations is None else {
+        'training_iterations': args.training_iterations}
 
 
 def grow_pressures(args, default):
@@ -164,7 +174,7 @@ def main(argv=None):
                                   reference_floors=args.reference_floors,
                                   grow_pressures_mpa=grow_pressures(
                                       args, DEFAULT_GROW_PRESSURES_MPA),
-                                  **table_pressures(args))
+                                  **table_pressures(args), **training(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)
         return 2

@@ -285,8 +285,10 @@ def main(argv=None):
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
-    bench.general = any_reference.fit_general(any_reference.learned_trials(records, config),
-                                              config)
+    learned = any_reference.general_learning(any_reference.learned_trials(records, config),
+                                             config)
+    any_reference.train_general(bench, any_reference.LocalGeneral(learned), config)
+    bench.general = learned.feedforward()
     characteristic, air_force, summary = identify_on(bench, config)
     print(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
           f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '

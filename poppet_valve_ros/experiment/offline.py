@@ -82,6 +82,11 @@ class ExperimentConfig:
     flow_period_s : float
         The flow sensor's reading reaches the host every this [s] (VALVE_FLOW's cycle time
         on the bus): the bench keeps the readings of those ticks only, as the host has them.
+    training_iterations : int
+        Rounds of the training references (:data:`~poppet_valve_ros.experiment.
+        any_reference.TRAINING_REFERENCES`) at every table pressure that refine the
+        generalising feedforward before the references are evaluated (0: the table's
+        reference alone).
     stiffness_compensation : float
         Mass-flow profiles: the gain ``s`` on the air's identified negative stiffness that
         the feedback adds (:mod:`~poppet_valve_ros.controllers.air_force`; 1 cancels it as
@@ -108,8 +113,12 @@ class ExperimentConfig:
     reference_floors: bool = False
     flow_period_s: float = 0.01
     stiffness_compensation: float = 5.0
+    training_iterations: int = 2
 
     def __post_init__(self):
+        if self.training_iterations < 0:
+            raise ValveConfigError(f'training_iterations must be >= 0, got '
+                                   f'{self.training_iterations}')
         if self.iterations < 0 or self.eval_trials < 1:
             raise ValveConfigError(f'iterations must be >= 0 and eval_trials >= 1, got '
                                    f'{self.iterations} and {self.eval_trials}')
@@ -486,8 +495,11 @@ def run_offline(config=ExperimentConfig(), progress=None):
     if config.references:
         from poppet_valve_ros.experiment import any_reference
         from poppet_valve_ros.experiment import flow_tracking
-        general = bench.general = any_reference.fit_general(
+        learned = any_reference.general_learning(
             any_reference.learned_trials(records, config, growth, growth_records), config)
+        training = any_reference.train_general(
+            bench, any_reference.LocalGeneral(learned), config, progress)
+        general = bench.general = learned.feedforward()
         any_reference.evaluate_references(bench, config.references, config, progress, rows,
                                           reference_examples)
         profiles = any_reference.flow_specs(config.references)
@@ -499,6 +511,8 @@ def run_offline(config=ExperimentConfig(), progress=None):
     results = results_dict(config, rows, curves)
     if growth:
         results['growth'] = growth
+    if config.references:
+        results['training'] = training
     if flow:
         results['flow'] = flow
     return {'results': results, 'table': table, 'examples': examples,

@@ -197,7 +197,8 @@ def _reference_lines(results):
     lines = ['## References the table never learned', '',
              'Each run with no learning trial on it: feedback alone and the generalising '
              'feedforward (basis functions of the reference, weights fitted per table '
-             'pressure from the table\'s own trials and interpolated by eq. (6); '
+             'pressure to the table\'s own trials' + _training_text(results.get('training'))
+             + ', interpolated by eq. (6); '
              '`doc/general_feedforward.md`). Floor: the RMSE a table learned on that '
              'reference alone reached (`--reference-floors`; `specific`), else the one the '
              'table reached on the paper\'s reference, at that pressure (between two table '
@@ -215,6 +216,16 @@ def _reference_lines(results):
         lines.append(f'| {name} | {p:.3f} | {_fmt(none)} | {_fmt(general)} | {cut} | '
                      f'{_fmt(floor)} | {ratio} |')
     return lines + ['']
+
+
+def _training_text(training):
+    """Say which training trials the generalising feedforward took (none: no text)."""
+    if not training or not training.get('trials'):
+        return ' alone'
+    return (f' and to {training["trials"]} trials of {len(training["references"])} training '
+            f'references ({", ".join(training["references"])}; '
+            f'{training["iterations"]} round(s) at every table pressure) beside the paper\'s '
+            '7 x 8 learning trials')
 
 
 def _flow_lines(results):

@@ -81,6 +81,7 @@ def main_ros(args, argv):
     from poppet_valve_ros.experiment.experiment import grow_pressures
     from poppet_valve_ros.experiment.experiment import reference_specs
     from poppet_valve_ros.experiment.experiment import table_pressures
+    from poppet_valve_ros.experiment.experiment import training
     from poppet_valve_ros.experiment.figures import write_figures
     from poppet_valve_ros.experiment.offline import ExperimentConfig
     from poppet_valve_ros.experiment.offline import run_offline
@@ -102,7 +103,7 @@ def main_ros(args, argv):
                                       else DEFAULT_ROS_RATE_HZ),
                                   references=reference_specs(args, ()),
                                   grow_pressures_mpa=grow_pressures(args, ()),
-                                  **table_pressures(args))
+                                  **table_pressures(args), **training(args))
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)
         return 2

@@ -23,8 +23,8 @@ ROW_TOLERANCE = 0.15
 def new_state():
     """Return an empty run state (filled by :func:`run_through_stack`)."""
     return {'curves': {}, 'records': {}, 'rows': [], 'examples': {}, 'table': None,
-            'growth': {}, 'flow': None, 'flow_examples': {}, 'phases': {}, 'transport': None,
-            'completed': False}
+            'growth': {}, 'training': None, 'flow': None, 'flow_examples': {}, 'phases': {},
+            'transport': None, 'completed': False}
 
 
 def run_through_stack(config, make_stack, state, progress=None, before_close=None):
@@ -73,6 +73,13 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
             phases['growth_s'] = time.perf_counter() - t
         if config.references:
             t = time.perf_counter()
+            from poppet_valve_ros.experiment.any_reference import train_general
+            from poppet_valve_ros.experiment.stack import RosGeneralTraining
+            state['training'] = train_general(bench, RosGeneralTraining(learning), config,
+                                              progress)
+            learning.enable(False)      # no evaluated trial reaches the ilc node
+            phases['training_s'] = time.perf_counter() - t
+            t = time.perf_counter()
             from poppet_valve_ros.experiment.any_reference import evaluate_references
             evaluate_references(bench, config.references, config, progress, state['rows'])
             phases['references_s'] = time.perf_counter() - t
@@ -98,6 +105,8 @@ def as_run(config, state):
     results = results_dict(config, state['rows'], state['curves'])
     if state['growth']:
         results['growth'] = state['growth']
+    if state.get('training'):
+        results['training'] = state['training']
     if state.get('flow'):
         results['flow'] = state['flow']
     return {'results': results,
@@ -116,11 +125,15 @@ def n_progress_steps(config):
     """
     from poppet_valve_ros.experiment.any_reference import evaluation_pressures, flow_specs
     from poppet_valve_ros.experiment.any_reference import position_specs
+    from poppet_valve_ros.experiment.any_reference import TRAINING_REFERENCES
     from poppet_valve_ros.experiment.flow_tracking import flow_pressures
     profiles = flow_specs(config.references)
     references = (2 * len(position_specs(config.references)) * len(evaluation_pressures(config))
                   + 2 * len(profiles) * len(flow_pressures(config))
                   + (1 if profiles else 0))
+    if config.references:
+        references += (len(config.table_pressures_mpa) * config.training_iterations
+                       * len(TRAINING_REFERENCES))
     return (len(config.table_pressures_mpa) * (config.iterations + 1)
             + len(conditions_of(config)) + references
             + len(config.grow_pressures_mpa) * config.grow_trials)

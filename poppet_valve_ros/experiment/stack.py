@@ -409,6 +409,38 @@ class RosLearning:
         return record, types.SimpleNamespace(action='pushed')
 
 
+class RosGeneralTraining:
+    """
+    Training of the generalising feedforward by the ilc node (basis-function ILC).
+
+    Each trial runs the controller's ``feedforward: general`` on the reference set on it,
+    with the ilc node's learning on; the node fits the trial into the row nearest its
+    ``dP_init`` and pushes the weights, which are on the controller before the next trial.
+
+    Parameters
+    ----------
+    learning : RosLearning
+        Switches the ilc node's learning.
+
+    """
+
+    def __init__(self, learning):
+        self.learning = learning
+
+    def trial(self, bench, pressure_pa):
+        """Run one trial with the generalising feedforward; the ilc node learns from it."""
+        self.learning.enable(True)
+        events = bench.table_events
+        record = bench.run_trial(feedforward='general')
+        if record.is_valid:
+            try:
+                bench.wait(lambda: bench.table_events > events, PUSH_TIMEOUT, 'ilc push')
+            except ValveTimeoutError:
+                bench.node.get_logger().warn('no push from the ilc node after a trial of '
+                                             f'{record.reference_name}')
+        return record
+
+
 def _node_parameters(config, loop='host'):
     """Return ``(controller, ilc, bridge)`` parameter dicts for the run's settings."""
     rate = float(config.sample_rate_hz)

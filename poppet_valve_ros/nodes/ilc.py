@@ -19,8 +19,11 @@ The generalising feedforward (:mod:`~poppet_valve_ros.controllers.basis_feedforw
 ``general_feedforward``): at each row, the weights fitted from the best trial of the
 table's reference there (no extra trial), pushed to the controller's ``general.*`` with
 the table; a trial of another reference (the controller's ``reference.*`` changed, its
-``feedforward`` ``general``) is not learned into the table but refines the weights of its
-row, ``theta += general_learning_gain * (theta_fit - theta)`` (basis-function ILC).
+``feedforward`` ``general``) is not learned into the table but joins the fit of its row:
+the weights fit the newest trial of every reference run there at once (the table's
+reference: its best)
+(:class:`~poppet_valve_ros.controllers.basis_feedforward.BasisLearning`), and move
+``general_learning_gain`` of the way to that fit (basis-function ILC over references).
 
 The learning filter L of eq. (10) holds the controller's PID ``C_FB``: it is built from the
 gains each trial record carries (the gains that trial ran with), so a controller retuned
@@ -42,8 +45,8 @@ import sys
 
 import numpy as np
 
-from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import BasisLearning
 from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
@@ -87,8 +90,9 @@ PARAMETERS = ParameterSpec([
           range=(1, 64)),
     Param('general_feedforward', 'bool', True, 'fit the generalising feedforward at each '
           "row and push it to the controller's general.* (false: table only)"),
-    Param('general_learning_gain', 'double', 0.5, 'share of the fit of a trial of another '
-          'reference taken into the weights of its row (basis-function ILC)',
+    Param('general_learning_gain', 'double', 1.0, 'share of the way to the joint fit of '
+          'the trials of every reference run at a row that a trial of another reference '
+          'moves its weights (1: the fit; basis-function ILC)',
           range=(1.0e-3, 1.0)),
     Param('learning_gain', 'double', float(_ILC['learning_gain']), 'scale of L e in eq. (5), '
           'within (0, 2); 1 is the paper\'s law', range=(1.0e-6, 1.999)),
@@ -154,9 +158,10 @@ class Ilc(Node):
         self.save_failures = 0
         #: Name of the reference the table learns (the first record's).
         self.table_reference = None
-        #: Generalising feedforward: row pressure [Pa] -> (RMSE of the trial fitted [mm],
-        #: weights); the BasisFeedforward made of them (None before the first fit).
-        self.general_rows = {}
+        #: Generalising feedforward: the rows' fits to one trial of every reference run
+        #: there (BasisLearning of the last record's rate and gains, None before the first),
+        #: and the BasisFeedforward made of them (None before the first fit).
+        self.general_learning = None
         self.general = None
         #: (rate [Hz], PidGains) -> BasisFit (J of eq. 7, 8 with those gains).
         self.fits = {}
@@ -290,52 +295,59 @@ class Ilc(Node):
         return _cached(self.fits, (rate, record.gains), lambda: BasisFit(
             ReferenceBasis(rate), ProcessSensitivity(rate, record.gains)))
 
+    def _general_learning(self, record):
+        """Return the rows' fits for the record's rate and gains (new ones: start again)."""
+        fit = self._fitter(record)
+        learning = self.general_learning
+        if learning is None or learning.fit is not fit:
+            if learning is not None and learning.pressures_pa:
+                self.get_logger().warn(
+                    f'trial {record.trial_id}: the controller runs other gains or another '
+                    'rate: the generalising feedforward is fitted again from the trials to '
+                    'come (the controller keeps the weights it has until then)')
+            learning = self.general_learning = BasisLearning(fit, self.values['current_limit'])
+        return learning
+
     def _fit_general(self, record, outcome):
         """Fit the weights of the trial's row from its best trial of the table's reference."""
         if not self.values['general_feedforward'] or outcome.row_index is None \
                 or not record.is_valid or not np.all(np.isfinite(record.reference)):
             return
         pressure = float(self.learner.table.pressures_pa[outcome.row_index])
-        best = self.general_rows.get(pressure)
-        if best is not None and best[0] <= record.rmse_mm:
-            return
-        weights = self._fitter(record).weights(record.reference, record.feedforward,
-                                               record.error)
-        self.general_rows[pressure] = (record.rmse_mm, weights)
-        self._make_general(record)
+        learning = self._general_learning(record)
+        if learning.observe(pressure, record.reference_name, record.reference,
+                            record.feedforward, record.error, record.rmse_mm, keep_best=True):
+            self.general = learning.feedforward()
 
     def _refine_general(self, record):
-        """Refine the weights of the row of a trial of another reference (no table update)."""
+        """Take a trial of another reference into the fit of its row (no table update)."""
         rmse = record.rmse_mm
         other = (f'a trial of reference {record.reference_name}; the table learns '
                  f'{self.table_reference}')
         if not record.is_valid:
             return LearnOutcome('rejected', None, rmse,
                                 'trial saw a fault: ' + '; '.join(record.faults))
-        if not self.values['general_feedforward'] or not self.general_rows \
-                or not np.all(np.isfinite(record.reference)):
+        learning = self.general_learning
+        if not self.values['general_feedforward'] or learning is None \
+                or not learning.pressures_pa or not np.all(np.isfinite(record.reference)):
             return LearnOutcome('rejected', None, rmse, other + ': not learned')
-        pressures = sorted(self.general_rows)
+        learning = self._general_learning(record)
+        pressures = learning.pressures_pa
+        if not pressures:
+            return LearnOutcome('rejected', None, rmse, other + ': not learned (no row fitted '
+                                'with these gains yet)')
         nearest = min(pressures, key=lambda p: abs(p - record.dp_init_pa))
         if abs(nearest - record.dp_init_pa) > self.values['tolerance_pa']:
             return LearnOutcome('out_of_table', None, rmse, other + f': dP_init '
                                 f'{record.dp_init_pa:.0f} Pa is farther than '
                                 f'{self.values["tolerance_pa"]:.0f} Pa from every row of '
                                 'the generalising feedforward')
-        fitted = self._fitter(record).weights(record.reference, record.feedforward,
-                                              record.error)
-        best, weights = self.general_rows[nearest]
-        gain = self.values['general_learning_gain']
-        self.general_rows[nearest] = (best, weights + gain * (fitted - weights))
-        self._make_general(record)
+        learning.observe(nearest, record.reference_name, record.reference, record.feedforward,
+                         record.error, rmse, gain=self.values['general_learning_gain'])
+        self.general = learning.feedforward()
         return LearnOutcome('general_updated', pressures.index(nearest), rmse, other + ': the '
-                            f'generalising feedforward at {nearest:.0f} Pa refined')
-
-    def _make_general(self, record):
-        pressures = sorted(self.general_rows)
-        self.general = BasisFeedforward(
-            self._fitter(record).basis, tuple(pressures),
-            np.array([self.general_rows[p][1] for p in pressures]), self.values['current_limit'])
+                            f'generalising feedforward at {nearest:.0f} Pa refined (fitted to '
+                            f'{len(learning.references_at(nearest))} references)')
 
     def _publish_table(self, table, general_changed=False):
         parameters = _messages.table_parameters(table_to_parameters(table))
