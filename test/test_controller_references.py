@@ -130,7 +130,8 @@ def test_changes_that_cannot_work_are_refused_and_change_nothing(context):
         reasons = rig.set(feedforward='general')
         assert reasons and 'needs general.pressures_pa' in reasons[0], reasons
         reasons = rig.set(**{'general.pressures_pa': [0.0], 'general.weights': [1.0, 2.0]})
-        assert reasons and 'general.weights must hold 24 weights' in reasons[0], reasons
+        size = ReferenceBasis(RATE).size
+        assert reasons and f'general.weights must hold {size} weights' in reasons[0], reasons
         assert rig.controller.reference is before
         record = rig.trial()
         np.testing.assert_allclose(record.feedforward, 0.01)       # the table still
