@@ -244,7 +244,8 @@ class LocalGeneral:
 
     The bench's ``general`` is set from ``learning`` (a
     :class:`~poppet_valve_ros.controllers.basis_feedforward.BasisLearning`) before every
-    trial; a valid trial refines the row nearest its measured ``dP_init``.
+    trial; a valid trial refines the row of the table pressure it ran at (the row the ilc
+    node takes too: the nearest to the trial's measured ``dP_init``).
     """
 
     def __init__(self, learning):
