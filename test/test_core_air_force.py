@@ -3,6 +3,7 @@
 import numpy as np
 from poppet_valve_ros.controllers.air_force import AirForce
 from poppet_valve_ros.controllers.air_force import NOZZLE_CRITICAL_RATIO
+from poppet_valve_ros.controllers.air_force import SLOPE_STEP_M
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.pid import PidGains
@@ -36,17 +37,23 @@ def test_the_gain_cancels_the_negative_stiffness_and_nothing_else():
     y = np.linspace(0.01e-3, 0.5e-3, 50)
     p1 = P2 + 0.3e6
     gain = air.stiffness_gain(y, p1)
-    # The slope of the conductance times the thrust minus the momentum: positive where
-    # the conductance grows (below 0.3 mm), zero where it is flat.
-    dc = np.interp(y, [0.0, 0.1e-3, 0.2e-3, 0.3e-3, 1.0e-3],
-                   np.gradient([1e-12, 1.5e-9, 4.5e-9, 6e-9, 6.3e-9],
-                               [0.0, 0.1e-3, 0.2e-3, 0.3e-3, 1.0e-3]))
+    # Inside a segment of the conductance map (0.11 mm: 0.1-0.2 mm) the slope of the
+    # thrust minus the momentum: the conductance's slope times the thrust's pressure
+    # term, plus the momentum's (the flow at a choked p1 is the conductance times a
+    # constant of p1).
+    assert 0.1e-3 < y[10] - SLOPE_STEP_M and y[10] + SLOPE_STEP_M < 0.2e-3
+    slope_c = (4.5e-9 - 1.5e-9) / 0.1e-3
+    flow_per_c = VALVE.mass_flow(y[10], p1) / VALVE.conductance(y[10])
+    expected = -(TRUE[2] * slope_c * flow_per_c
+                 + TRUE[3] * slope_c * (NOZZLE_CRITICAL_RATIO * p1 - P2))
+    print(f'\nstiffness gain at 0.11 mm, 0.30 MPa: {gain[10]:.0f} A/m (expected '
+          f'{expected:.0f})')
+    assert gain[10] == pytest.approx(expected, rel=1e-6)
     assert np.all(gain >= 0.0)
-    assert gain[10] > 1000.0 and gain[-1] < 0.1 * gain[10]
+    assert gain[-1] < 0.1 * gain[10]               # flat map above 0.3 mm: little slope
     # At 0.05 MPa the jet is not choked (b* p1 < p2): the momentum stiffens, no gain.
     assert NOZZLE_CRITICAL_RATIO * (P2 + 0.05e6) < P2
     assert np.all(air.stiffness_gain(y, P2 + 0.05e6) == 0.0)
-    assert dc[10] > 0.0
 
 
 @pytest.mark.parametrize('args, match', [
