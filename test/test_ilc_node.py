@@ -350,6 +350,13 @@ def test_the_generalising_feedforward_is_fitted_pushed_saved_and_refined(context
         assert not np.allclose(refined, weights)
         # The row is fitted to both references' trials at once.
         assert ilc.general_learning.references_at(250_000.0) == ('paper', 'end_0.36mm')
+        # The fit cache evicting that fit (other gains came and went) keeps the rows.
+        ilc.fits.clear()
+        assert learn(_step_record(250_000.0, 'end_0.28mm', 2.8e-4, 1.0, trial_id=4)).action \
+            == 'general_updated'
+        assert ilc.general_learning.references_at(250_000.0) == (
+            'paper', 'end_0.36mm', 'end_0.28mm')
+        refined = np.array(controller.get_parameter('general.weights').value)
         # ... and one far from every fitted row changes nothing.
         assert learn(_step_record(100_000.0, 'end_0.36mm', 3.6e-4, 1.0)).action == \
             'out_of_table'

@@ -258,8 +258,22 @@ class LocalGeneral:
         if record.is_valid:
             self.learning.observe(pressure_pa, record.reference_name, record.reference,
                                   record.feedforward, record.error, record.rmse_mm)
-        bench.general = self.learning.feedforward()
         return record
+
+
+def learn_general_locally(bench, records, config, progress=None):
+    """
+    Fit the generalising feedforward to the table's trials, train it on ``bench`` here.
+
+    ``records`` are the learned trials (:func:`learned_trials`); the fit is
+    :func:`general_learning`'s, the training :func:`train_general`'s through
+    :class:`LocalGeneral`. Sets ``bench.general`` to the result and returns ``(feedforward,
+    training summary)``.
+    """
+    learned = general_learning(records, config)
+    training = train_general(bench, LocalGeneral(learned), config, progress)
+    bench.general = learned.feedforward()
+    return bench.general, training
 
 
 def evaluation_pressures(config):

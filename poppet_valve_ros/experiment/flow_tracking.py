@@ -285,10 +285,8 @@ def main(argv=None):
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
-    learned = any_reference.general_learning(any_reference.learned_trials(records, config),
-                                             config)
-    any_reference.train_general(bench, any_reference.LocalGeneral(learned), config)
-    bench.general = learned.feedforward()
+    any_reference.learn_general_locally(bench, any_reference.learned_trials(records, config),
+                                        config)
     characteristic, air_force, summary = identify_on(bench, config)
     print(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
           f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '

@@ -495,11 +495,9 @@ def run_offline(config=ExperimentConfig(), progress=None):
     if config.references:
         from poppet_valve_ros.experiment import any_reference
         from poppet_valve_ros.experiment import flow_tracking
-        learned = any_reference.general_learning(
-            any_reference.learned_trials(records, config, growth, growth_records), config)
-        training = any_reference.train_general(
-            bench, any_reference.LocalGeneral(learned), config, progress)
-        general = bench.general = learned.feedforward()
+        general, training = any_reference.learn_general_locally(
+            bench, any_reference.learned_trials(records, config, growth, growth_records),
+            config, progress)
         any_reference.evaluate_references(bench, config.references, config, progress, rows,
                                           reference_examples)
         profiles = any_reference.flow_specs(config.references)

@@ -392,11 +392,16 @@ class RosLearning:
         """LookupTable: the table the ilc node learned so far."""
         return self.bench.learned_table('ilc')
 
-    def trial(self, bench, learn):
-        """Run one trial with the controller's table; the ilc node learns if ``learn``."""
+    def trial(self, bench, learn, feedforward=None):
+        """
+        Run one trial; the ilc node learns if ``learn``; wait for its push to the controller.
+
+        ``feedforward`` is the controller's kind for this trial (None: as set); the trial
+        record and the outcome (``action``: pushed, not pushed, rejected) are returned.
+        """
         self.enable(learn)
         events = bench.table_events
-        record = bench.run_trial()
+        record = bench.run_trial(feedforward=feedforward)
         if not learn:
             return record, None
         if not record.is_valid:
@@ -404,7 +409,8 @@ class RosLearning:
         try:
             bench.wait(lambda: bench.table_events > events, PUSH_TIMEOUT, 'ilc table push')
         except ValveTimeoutError:
-            bench.node.get_logger().warn('no table push from the ilc node after a trial')
+            bench.node.get_logger().warn('no push from the ilc node after a trial of '
+                                         f'{record.reference_name}')
             return record, types.SimpleNamespace(action='not pushed')
         return record, types.SimpleNamespace(action='pushed')
 
@@ -420,7 +426,7 @@ class RosGeneralTraining:
     Parameters
     ----------
     learning : RosLearning
-        Switches the ilc node's learning.
+        Switches the ilc node's learning and waits for its pushes.
 
     """
 
@@ -429,16 +435,7 @@ class RosGeneralTraining:
 
     def trial(self, bench, pressure_pa):
         """Run one trial with the generalising feedforward; the ilc node learns from it."""
-        self.learning.enable(True)
-        events = bench.table_events
-        record = bench.run_trial(feedforward='general')
-        if record.is_valid:
-            try:
-                bench.wait(lambda: bench.table_events > events, PUSH_TIMEOUT, 'ilc push')
-            except ValveTimeoutError:
-                bench.node.get_logger().warn('no push from the ilc node after a trial of '
-                                             f'{record.reference_name}')
-        return record
+        return self.learning.trial(bench, True, feedforward='general')[0]
 
 
 def _node_parameters(config, loop='host'):

@@ -162,6 +162,7 @@ class Ilc(Node):
         #: there (BasisLearning of the last record's rate and gains, None before the first),
         #: and the BasisFeedforward made of them (None before the first fit).
         self.general_learning = None
+        self._general_key = None            # (rate [Hz], PidGains) of general_learning
         self.general = None
         #: (rate [Hz], PidGains) -> BasisFit (J of eq. 7, 8 with those gains).
         self.fits = {}
@@ -297,15 +298,19 @@ class Ilc(Node):
 
     def _general_learning(self, record):
         """Return the rows' fits for the record's rate and gains (new ones: start again)."""
-        fit = self._fitter(record)
+        key = (float(record.sample_rate_hz), record.gains)
         learning = self.general_learning
-        if learning is None or learning.fit is not fit:
+        if learning is None or self._general_key != key:
+            # By rate and gains, not by the fit object: the fit cache may have evicted and
+            # rebuilt the same fit, which must not throw the fitted rows away.
             if learning is not None and learning.pressures_pa:
                 self.get_logger().warn(
                     f'trial {record.trial_id}: the controller runs other gains or another '
                     'rate: the generalising feedforward is fitted again from the trials to '
                     'come (the controller keeps the weights it has until then)')
-            learning = self.general_learning = BasisLearning(fit, self.values['current_limit'])
+            learning = self.general_learning = BasisLearning(self._fitter(record),
+                                                             self.values['current_limit'])
+            self._general_key = key
         return learning
 
     def _fit_general(self, record, outcome):
@@ -327,9 +332,7 @@ class Ilc(Node):
         if not record.is_valid:
             return LearnOutcome('rejected', None, rmse,
                                 'trial saw a fault: ' + '; '.join(record.faults))
-        learning = self.general_learning
-        if not self.values['general_feedforward'] or learning is None \
-                or not learning.pressures_pa or not np.all(np.isfinite(record.reference)):
+        if not self.values['general_feedforward'] or not np.all(np.isfinite(record.reference)):
             return LearnOutcome('rejected', None, rmse, other + ': not learned')
         learning = self._general_learning(record)
         pressures = learning.pressures_pa
