@@ -69,7 +69,10 @@ MULTICAST_ROUTE = '224.0.0.0/4'
 #: What the namespace holder runs inside its new network and mount namespaces: an empty,
 #: read-only tmpfs on /dev/shm (see :class:`NetNamespace`), then sleep until it is killed.
 _HOLDER_SCRIPT = ('mount -t tmpfs -o ro,size=4k,mode=755 poppet_valve_no_shm /dev/shm '
-                  '&& exec sleep infinity')
+                  '&& exec %ssleep infinity')
+#: The holder's sleep ends with the process that opened the namespace (a test run killed by
+#: its timeout left it behind): util-linux's setpriv sets the parent-death signal, if here.
+_PARENT_DEATH = 'setpriv --pdeathsig KILL -- '
 
 
 class RosEnvironmentError(RuntimeError):
@@ -391,7 +394,8 @@ class NetNamespace:
     """
     A private network namespace holding only loopback, with multicast on it.
 
-    The namespace is held by ``unshare -n -m -- sleep infinity``; processes enter it with
+    The namespace is held by ``unshare -n -m -- sleep infinity`` (its sleep ends with the
+    process that opened it, where util-linux's ``setpriv`` is); processes enter it with
     ``nsenter -t <holder pid> -n -m``. Inside, ``lo`` is up with multicast on and
     ``224.0.0.0/4`` is routed to it, so IPv4 multicast (python-can ``udp_multicast``)
     works between processes of the namespace and reaches nothing else. Making one needs
@@ -512,7 +516,8 @@ class NetNamespace:
         try:
             self._holder = subprocess.Popen(
                 ['unshare', '-n', '-m', '--propagation', 'private', '--', 'sh', '-c',
-                 _HOLDER_SCRIPT], stdin=subprocess.DEVNULL,
+                 _HOLDER_SCRIPT % (_PARENT_DEATH if shutil.which('setpriv') else '')],
+                stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
         except OSError as err:
             raise NetNamespaceError('cannot start unshare: %s' % err) from err

@@ -133,8 +133,8 @@ def pytest_addoption(parser):
 #: Stash key of the watchdog's stream: the terminal's stderr, outside pytest's capture.
 _WATCHDOG_STREAM = pytest.StashKey[object]()
 #: A test still running this long after its start is ended by the watchdog [s]: beyond the
-#: ``timeout`` of pytest.ini, which pytest-timeout's thread cannot enforce on a hang that
-#: holds the GIL.
+#: ``timeout`` of pytest.ini (300 s), which pytest-timeout's thread cannot enforce on a hang
+#: that holds the GIL; a test with a ``timeout`` mark of its own gets as much beyond that.
 WATCHDOG_SECONDS = 420.0
 
 
@@ -167,7 +167,10 @@ def pytest_runtest_protocol(item, nextitem):
     the run hangs until CI kills it, silent. faulthandler's watchdog is a C thread: it dumps
     the stacks without the GIL and exits the process.
     """
-    faulthandler.dump_traceback_later(WATCHDOG_SECONDS, exit=True,
+    marker = item.get_closest_marker('timeout')     # a longer pytest-timeout of its own
+    seconds = WATCHDOG_SECONDS if marker is None or not marker.args else max(
+        WATCHDOG_SECONDS, float(marker.args[0]) + WATCHDOG_SECONDS - 300.0)
+    faulthandler.dump_traceback_later(seconds, exit=True,
                                       file=item.config.stash[_WATCHDOG_STREAM])
     try:
         yield

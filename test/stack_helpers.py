@@ -10,16 +10,20 @@ Imports no rclpy at module level.
 """
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
 
+from poppet_valve_ros.launcher import PARENT_PID_VAR
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
+from poppet_valve_ros.launcher import watch_parent
 from poppet_valve_ros.testing.rig import call_client
 from poppet_valve_ros.testing.rig import spin_until
 from poppet_valve_ros.testing.rig import stop_process
+from poppet_valve_ros.testing.rig import TickProgress
 
 
 # -- the harness ---------------------------------------------------------------------------
@@ -57,10 +61,12 @@ class Processes:
         kwargs.setdefault('stderr', subprocess.STDOUT if kwargs['stdout'] is log else log)
         if ros:
             proc = spawn_ros_process(cmd, self.env, netns=self.netns, **kwargs)
-        elif self.netns is not None:
-            proc = self.netns.popen(cmd, **kwargs)
         else:
-            proc = subprocess.Popen(cmd, **kwargs)
+            # Told its parent, as spawn_ros_process tells it (watch_parent): a test run its
+            # timeout killed leaves it behind no more than the ROS processes.
+            kwargs.setdefault('env', dict(os.environ, **{PARENT_PID_VAR: str(os.getpid())}))
+            proc = (self.netns.popen(cmd, **kwargs) if self.netns is not None
+                    else subprocess.Popen(cmd, **kwargs))
         log.close()
         self.procs[name] = proc
         return proc
@@ -97,6 +103,19 @@ class Processes:
 MODE_TIMEOUT = 30.0
 #: Longest wait for the bridge to send the controller's answers (discovery after a restart) [s].
 LOOP_TIMEOUT = 60.0
+#: pytest-timeout of a test of the stack across processes [s]: a guard against a test that
+#: hangs, not a limit of its speed (the pytest.ini default, 300 s, ended a whole run on a
+#: slowed machine while every process still made progress). The checker's waits are in
+#: the valve's ticks and fail within STALL_S of a stall.
+TEST_TIMEOUT = 1200.0
+#: Waits that last as long as the valve's ticks take (a trial, the supply settling): the
+#: longest wall time without a new tick of the valve [s] (a stall) ...
+STALL_S = 30.0
+#: ... and the valve time the awaited event may take at most [s of ticks]: a trial of the
+#: paper reference with its hold and settling takes 0.35 s of it, the supply's settling
+#: about as long. On a slow machine the lockstep loop crawled at 25-50 ticks/s (2 kHz): a
+#: trial then took 20 s and more of wall time, which a wall-clock limit took for a failure.
+TRIAL_BUDGET_S = 5.0
 
 
 # -- the checker process ----------------------------------------------------------------
@@ -127,6 +146,8 @@ class _Checker:
         namespace = self.node.get_namespace().rstrip('/')
         self._controller_name = namespace + '/controller'
         self.diag_state = self.mode = self.commands_out = None
+        self.progress = TickProgress(STALL_S)     # the valve's ticks, from /diagnostics
+        self.budget_ticks = int(TRIAL_BUDGET_S * args.rate)
         self.diag_values = {}           # the bridge's last /diagnostics, key -> value
         node = self.node
         node.create_subscription(Float64, 'controller/trial_rmse',
@@ -167,9 +188,27 @@ class _Checker:
                     self.diag_state = kv.value
                 elif kv.key == 'frames/out VALVE_COMMAND':
                     self.commands_out = int(kv.value)
+                elif kv.key == 'valve/tick' and kv.value.isdigit():
+                    self.progress.see(int(kv.value))
 
     def spin_until(self, predicate, timeout):
         return bool(spin_until(self.executor, predicate, timeout, 0.02))
+
+    def spin_while_ticking(self, predicate, what):
+        """
+        Spin until ``predicate()``, as long as the valve's ticks advance (:class:`TickProgress`).
+
+        Raises TimeoutError, with the controller's mode and the bridge's last
+        ``/diagnostics``, on a stall or when the trial budget of ticks passed first.
+        """
+        since = self.progress.mark()
+        while not predicate():
+            self.executor.spin_once(timeout_sec=0.02)
+            try:
+                self.progress.check(what, since, self.budget_ticks)
+            except TimeoutError as exc:
+                raise TimeoutError('%s; controller/mode %r, the bridge\'s /diagnostics: %s'
+                                   % (exc, self.mode, self.diag_values)) from None
 
     def call(self, client, request, timeout=20.0):
         return call_client(client, request, timeout, self.executor)
@@ -191,9 +230,9 @@ class _Checker:
         assert self.call(self.valve_enable, set_bool.Request(data=True)).success
         target = self.args.supply_pa
         self.setpoint_pub.publish(pressure(fluid_pressure=target))
-        if not self.spin_until(lambda: self.supply is not None
-                               and abs(self.supply - target) < 1_500.0, 30.0):
-            raise TimeoutError('supply %r Pa did not reach %r Pa' % (self.supply, target))
+        self.spin_while_ticking(lambda: self.supply is not None
+                                and abs(self.supply - target) < 1_500.0,
+                                'the supply to reach %.0f Pa' % target)
 
     def _wait_loop_closed(self):
         """
@@ -225,15 +264,13 @@ class _Checker:
             response = self.call(self.reset_fault, self._types[1].Request())
             assert response.success, response.message
 
-    def trial(self, timeout=40.0):
+    def trial(self):
         """Start one trial and return its RMSE [mm]."""
         _, trigger, _, _ = self._types
         n = len(self.rmse_mm)
         response = self.call(self.start, trigger.Request())
         assert response.success, response.message
-        if not self.spin_until(lambda: len(self.rmse_mm) > n, timeout):
-            raise TimeoutError('no trial RMSE within %g s; controller/mode %r, the bridge\'s '
-                               '/diagnostics: %s' % (timeout, self.mode, self.diag_values))
+        self.spin_while_ticking(lambda: len(self.rmse_mm) > n, 'a trial RMSE')
         return self.rmse_mm[-1]
 
     def learn(self, trials):
@@ -272,17 +309,20 @@ class _Checker:
 TRIGGER_M = 5e-5
 
 
-def _sniff_watchdog(args, checker, bus, on_trigger, trigger_timeout=60.0, timeout=10.0):
+def _sniff_watchdog(args, checker, bus, on_trigger, timeout=10.0):
     """
     Watch the bus (and ``/diagnostics``) from the step of a trial until the valve is SAFE.
 
     ``bus`` was opened before the trial was started, so the sniffer sees the loop from the
     start. ``on_trigger()`` is called at the first VALVE_STATE whose position is more than
     :data:`TRIGGER_M` beyond ``args.start`` (the trial's step is under way: the test kills a
-    node then). Returns the epoch times of the last VALVE_COMMAND seen and of the first
-    EMCY WATCHDOG frame and SAFE heartbeat after the trigger, ``ticks_after_trigger`` (ticks
-    from the trigger to the last tick a command answered: how far the trial got) and the
-    firmware state the bridge's diagnostics reported.
+    node then); until then the wait lasts as long as the valve's ticks on the bus advance
+    (:class:`TickProgress`, as :meth:`_Checker.spin_while_ticking`); after it, ``timeout``
+    [s] of wall time for the watchdog, which trips in wall time. Returns the epoch times of
+    the last VALVE_COMMAND seen and of the first EMCY WATCHDOG frame and SAFE heartbeat
+    after the trigger, ``ticks_after_trigger`` (ticks from the trigger to the last tick a
+    command answered: how far the trial got) and the firmware state the bridge's diagnostics
+    reported.
     """
     from poppet_valve_ros.can_codec import Emergency
     from poppet_valve_ros.can_codec import ErrorCode
@@ -296,8 +336,14 @@ def _sniff_watchdog(args, checker, bus, on_trigger, trigger_timeout=60.0, timeou
     out = {'last_command': None, 'emcy_watchdog': None, 'safe_heartbeat': None,
            'diag_state': None, 'ticks_after_trigger': None}
     trigger_tick = last_tick = None
-    deadline = time.monotonic() + trigger_timeout
-    while time.monotonic() < deadline and out['safe_heartbeat'] is None:
+    progress = TickProgress(STALL_S)
+    since = progress.mark()
+    deadline = None
+    while out['safe_heartbeat'] is None:
+        if deadline is None:
+            progress.check('the step of the trial on the bus', since, checker.budget_ticks)
+        elif time.monotonic() > deadline:
+            break
         msg = bus.recv(0.01)
         if msg is None:
             continue
@@ -309,17 +355,17 @@ def _sniff_watchdog(args, checker, bus, on_trigger, trigger_timeout=60.0, timeou
         if isinstance(frame, ValveCommand):
             out['last_command'], last_tick = stamp, frame.tick
         elif trigger_tick is None:
-            if isinstance(frame, ValveState) and frame.position_m > args.start + TRIGGER_M:
-                trigger_tick = frame.tick
-                deadline = time.monotonic() + timeout
-                on_trigger()
+            if isinstance(frame, ValveState):
+                progress.see(frame.tick)
+                if frame.position_m > args.start + TRIGGER_M:
+                    trigger_tick = frame.tick
+                    deadline = time.monotonic() + timeout
+                    on_trigger()
         elif isinstance(frame, Emergency) and frame.error_code == ErrorCode.WATCHDOG:
             out['emcy_watchdog'] = out['emcy_watchdog'] or stamp
         elif isinstance(frame, Heartbeat) and frame.node_id == 1 and \
                 frame.state == FirmwareState.SAFE:
             out['safe_heartbeat'] = stamp
-    if trigger_tick is None:
-        raise TimeoutError('the trial did not start (no step seen on the bus)')
     if last_tick is not None:
         out['ticks_after_trigger'] = tick_delta(last_tick, trigger_tick)
     checker.spin_until(lambda: checker.diag_state == 'SAFE', args.diag_timeout)
@@ -360,10 +406,13 @@ def checker_main(argv=None):
                         help='valve whose bridge diagnostics count (1)')
     parser.add_argument('--valve-loop', action='store_true',
                         help='the nodes run in valve-loop mode (no per-tick commands)')
+    parser.add_argument('--rate', type=float, default=2_000.0,
+                        help='control tick rate of the valve [Hz] (its ticks measure waits)')
     if argv is None:
         from rclpy.utilities import remove_ros_args
         argv = remove_ros_args(sys.argv)[1:]
     args = parser.parse_args(argv)
+    watch_parent()          # started by Processes: it ends with the test run
     checker = _Checker(args)
     try:
         checker.prepare()

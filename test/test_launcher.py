@@ -374,6 +374,38 @@ def test_a_spawned_program_ends_when_its_parent_is_killed(tmp_path):
     print('\n' + log.read_text().strip().splitlines()[-1])
 
 
+#: Opens a private network namespace, prints its holder's pid, sleeps.
+_NAMESPACE_OPENER = textwrap.dedent('''
+    import time
+    from poppet_valve_ros.launcher import NetNamespace
+    namespace = NetNamespace().open()
+    print(namespace.holder_pid, flush=True)
+    time.sleep(600)
+''')
+
+
+@pytest.mark.netns
+def test_a_namespace_holder_ends_when_its_opener_is_killed():
+    """A test run killed by its timeout closes no namespace: its holder must not stay."""
+    reason = NetNamespace.unavailable_reason()
+    if reason is not None:
+        pytest.skip('cannot make a private network namespace: %s' % reason)
+    opener = subprocess.Popen([sys.executable, '-c', _NAMESPACE_OPENER],
+                              stdout=subprocess.PIPE, text=True)
+    holder = int(opener.stdout.readline())
+    try:
+        assert not _gone(holder)
+        opener.kill()
+        opener.wait()
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while not _gone(holder) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(holder), 'the namespace holder outlived the process that opened it'
+    finally:
+        if not _gone(holder):
+            os.kill(holder, 9)
+
+
 def test_a_program_not_started_by_the_project_watches_nothing(monkeypatch):
     monkeypatch.delenv(launcher.PARENT_PID_VAR, raising=False)
     assert launcher.watch_parent() is None

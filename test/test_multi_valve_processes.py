@@ -76,8 +76,10 @@ VALVE_LOOP_RETRIES = 10
 #: Valve-loop mode: the valves' slow random drifts (friction, regulator; Ornstein-Uhlenbeck
 #: with 1-2 s correlation) off: what this test compares is isolation.
 NO_DRIFT_YAML = 'variation:\n  supply_drift: 0.0\n  friction_drift: 0.0\n'
-#: Longest checker run [s] (two valves share 2 cores: slower than one).
-CHECK_TIMEOUT = 240.0
+#: Longest checker run [s]: a guard against a checker that hangs, no more. Its waits last
+#: as long as the valve's ticks advance (``testing.rig.TickProgress``): on a slow machine
+#: the lockstep crawled at 25-50 ticks/s, and a run then takes minutes, not seconds.
+CHECK_TIMEOUT = 900.0
 #: Largest relative difference of a trial's RMSE from the valve's run alone.
 CURVE_TOLERANCE = 0.15
 #: Rejects that a frame of the other valve decoded as one's own would cause, at the bridge
@@ -94,6 +96,8 @@ _SNIFFER = textwrap.dedent('''
     import json, signal, sys
     import can
     from poppet_valve_ros.can_codec.bus_budget import classic_frame_bits
+    from poppet_valve_ros.launcher import watch_parent
+    watch_parent()
     SAMPLE = 16
     stop = []
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
@@ -174,7 +178,9 @@ def _run(tmp_path, netns, slots, loop='host'):
         checkers = [p.checker('learn', '--trials', str(TRIALS), '--supply-pa',
                               str(101_325.0 + pressures[slot.node_id] * 1e6),
                               '--node-id', str(slot.node_id), '--interface', 'udp_multicast',
-                              '--channel', GROUP, *(['--valve-loop'] if loop == 'valve' else []),
+                              '--channel', GROUP, '--rate',
+                              str(VALVE_LOOP_RATE if loop == 'valve' else RATE),
+                              *(['--valve-loop'] if loop == 'valve' else []),
                               stream=True, name='checker_' + slot.namespace,
                               namespace=slot.namespace)
                     for slot in slots]
@@ -261,6 +267,7 @@ def _check(slots, together_dir, together, alone, bus, what, curves_asserted):
 
 @pytest.mark.netns
 @pytest.mark.slow
+@pytest.mark.timeout(stack_helpers.TEST_TIMEOUT)
 def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
     slots = bus_layout('2')
     assert [(s.namespace, s.node_id, s.supply_node_id) for s in slots] == [
@@ -273,6 +280,7 @@ def test_two_valves_on_one_bus_learn_their_own_tables(tmp_path, netns):
 
 @pytest.mark.netns
 @pytest.mark.slow
+@pytest.mark.timeout(stack_helpers.TEST_TIMEOUT)
 def test_two_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
     """The two valves of the host-loop case in valve-loop mode: every trial within 15 %."""
     slots = bus_layout('2')
@@ -284,6 +292,7 @@ def test_two_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
 
 @pytest.mark.netns
 @pytest.mark.slow
+@pytest.mark.timeout(stack_helpers.TEST_TIMEOUT)
 def test_three_valves_in_valve_loop_mode_learn_their_own_tables(tmp_path, netns):
     """
     Learn in valve-loop mode: isolation and learning as above, every trial within 15 %.

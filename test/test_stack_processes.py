@@ -65,8 +65,9 @@ WATCHDOG_MARGIN_S = 0.1
 #: starved for up to 0.3 s at the moment of a kill (trip 0.63 and 0.80 s after the last
 #: command, watchdog 0.5 s, with a second test run loading the machine).
 VALVE_SIM_NICE = -10
-#: Longest checker run [s].
-CHECK_TIMEOUT = 120.0
+#: Longest checker run [s]: a guard against a checker that hangs; its waits are in the
+#: valve's ticks (``stack_helpers.STALL_S``, ``TRIAL_BUDGET_S``), not in wall time.
+CHECK_TIMEOUT = 600.0
 #: Times the controller, then the bridge, is killed mid-trial and restarted (reliability case 7).
 REPETITIONS = 5
 #: Ticks of a trial after the step of the paper reference starts (a kill before the last of
@@ -264,6 +265,7 @@ def _stack(tmp_path, netns, interface, channel, reliability_figure):
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.reliability
+@pytest.mark.timeout(stack_helpers.TEST_TIMEOUT)
 @pytest.mark.parametrize('transport', [
     pytest.param('udp_multicast', marks=pytest.mark.netns),
     pytest.param('vcan', marks=pytest.mark.vcan)])
