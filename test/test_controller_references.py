@@ -13,6 +13,7 @@ from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_reference import flow_profile
+from poppet_valve_ros.controllers.flow_reference import smoothed_pressure
 from poppet_valve_ros.references import multi_step
 import pytest
 
@@ -216,8 +217,9 @@ def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):
         np.testing.assert_allclose(first.mass_flow[read], 1e-6 * np.array(read))
         # The next trial of the same mode opens further where the last one's pressure sagged.
         second, _ = _flow_trial(rig, sag)
-        np.testing.assert_allclose(VALVE.mass_flow(second.reference, first.upstream_pressure),
-                                   profile, rtol=1e-9)
+        predicted = smoothed_pressure(first.upstream_pressure, RATE)
+        np.testing.assert_allclose(VALVE.mass_flow(second.reference, predicted), profile,
+                                   rtol=1e-9)
         assert second.reference[30] > first.reference[30] * 1.02
         # Another mode has no trace of its own yet: the pressure now.
         assert rig.set(feedforward='table') == []
@@ -252,5 +254,33 @@ def test_stiffness_compensation_needs_the_air_force_and_acts_on_the_error(contex
         assert rig.set(stiffness_compensation=0.0) == [] and loop.stiffness is None
         rig.trial()
         assert loop._ks is None
+    finally:
+        rig.close()
+
+
+def test_pressure_feedforward_needs_the_air_force_and_feeds_a_trial_with_a_feedforward(context):
+    rig = Rig(context)
+    try:
+        loop = rig.controller.loop
+        reasons = rig.set(pressure_feedforward=1.0)
+        assert reasons and 'needs air_force.coefficients' in reasons[0], reasons
+        assert loop.pressure_feedforward is None
+        air = AirForce((0.0, 1.7e-6, 3.0, -1.1e5), VALVE)
+        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
+                          'flow.conductances': list(VALVE.conductances),
+                          'air_force.coefficients': list(air.coefficients),
+                          'pressure_feedforward': 0.8}) == []
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=4.0e5))
+        record = rig.trial()
+        # The trial took the gain along its reference at its dP_init: 0.8 x di_s/dp_1.
+        expected = 0.8 * air.pressure_gain(record.reference, 101_325.0 + record.dp_init_pa)
+        assert np.min(np.abs(expected)) > 1.0e-6   # [A/Pa]
+        np.testing.assert_allclose(loop._kp, expected)
+        # Feedback alone has no feedforward, this one neither.
+        assert rig.set(feedforward='none') == [] and loop.pressure_feedforward is None
+        rig.trial()
+        assert loop._kp is None
+        assert rig.set(feedforward='table') == [] and loop.pressure_feedforward is not None
+        assert rig.set(pressure_feedforward=0.0) == [] and loop.pressure_feedforward is None
     finally:
         rig.close()

@@ -56,6 +56,29 @@ def test_the_gain_cancels_the_negative_stiffness_and_nothing_else():
     assert np.all(air.stiffness_gain(y, P2 + 0.05e6) == 0.0)
 
 
+def test_the_pressure_gain_is_the_holding_currents_slope_in_the_upstream_pressure():
+    air = AirForce(TRUE, VALVE)
+    y = np.array([0.05e-3, 0.15e-3, 0.4e-3])
+    p1 = P2 + 0.3e6
+    gain = air.pressure_gain(y, p1)
+    # Choked (p2/p1 below b), the flow is the conductance times rho_0 p_1: linear in p_1.
+    # The slope is the seat's pressure force, the momentum's share and the thrust's.
+    assert P2 / p1 < VALVE.critical_ratio
+    flow_per_p = VALVE.mass_flow(y, p1) / p1
+    expected = (TRUE[1] + TRUE[2] * flow_per_p
+                + TRUE[3] * VALVE.conductance(y) * NOZZLE_CRITICAL_RATIO)
+    print(f'\npressure gain at 0.05/0.15/0.40 mm, 0.30 MPa: {1e6 * gain} mA/kPa')
+    np.testing.assert_allclose(gain, expected, rtol=1e-6)
+    # Below the choke of the nozzle's thrust (b* p1 < p2) only the seat and the momentum.
+    p_low = P2 + 0.05e6
+    assert NOZZLE_CRITICAL_RATIO * (p_low + 1e3) < P2
+    low = air.pressure_gain(y, p_low)
+    delta = 1e3
+    momentum = TRUE[2] * (VALVE.mass_flow(y, p_low + delta)
+                          - VALVE.mass_flow(y, p_low - delta)) / (2 * delta)
+    np.testing.assert_allclose(low, TRUE[1] + momentum, rtol=1e-9)
+
+
 @pytest.mark.parametrize('args, match', [
     (((1.0, 2.0), VALVE), '4 finite coefficients'),
     (((1.0, 2.0, float('nan'), 0.0), VALVE), '4 finite coefficients'),

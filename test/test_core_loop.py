@@ -111,6 +111,42 @@ def test_table_set_during_a_trial_applies_to_the_next():
     assert loop.table.rows[0, 0] == -0.01
 
 
+def test_pressure_feedforward_adds_the_measured_pressures_change_times_its_gain():
+    """
+    Feed two loops the same samples, one with the pressure feedforward.
+
+    Their commands differ by ``gain(r, p_init) (p_k - p_init)`` at every trial sample, and
+    by nothing before.
+    """
+    reference = paper_reference(FS)
+    plain, fed = ControlLoop(reference), ControlLoop(reference)
+    fed.pressure_feedforward = lambda y, p: 1.0e-6 * (1.0 + y / 1.0e-4) * (p / 3.0e5)
+    p_hold = P_ATM + 0.2e6
+    for loop in (plain, fed):
+        loop.enable()
+        loop.request_trial()
+    u_plain, u_fed, pressures = [], [], []
+    k = 0
+    while not plain.completed:
+        trial = plain.phase is Phase.TRIAL
+        p = p_hold - (3.0e3 * np.sin(k / 20.0) if trial else 0.0)   # it rings in the trial
+        y = reference.start if not trial else reference.positions[plain.trial_sample]
+        u_plain.append(plain.step(y, p))
+        u_fed.append(fed.step(y, p))
+        pressures.append((trial, p, y))
+        k += 1
+    assert fed.completed and plain.completed[0].dp_init_pa == fed.completed[0].dp_init_pa
+    trial = np.array([t for t, _, _ in pressures])
+    p = np.array([q for _, q, _ in pressures])
+    r = reference.positions
+    gain = fed.pressure_feedforward(r, p_hold)
+    np.testing.assert_allclose((np.array(u_fed) - np.array(u_plain))[trial],
+                               gain * (p[trial] - p_hold), rtol=1e-6, atol=1e-12)
+    np.testing.assert_array_equal(np.array(u_fed)[~trial], np.array(u_plain)[~trial])
+    # The record keeps the learned feedforward alone (the ILC learns the row, not this term).
+    np.testing.assert_array_equal(fed.completed[0].feedforward, plain.completed[0].feedforward)
+
+
 def test_disable_mid_trial_gives_faulty_record():
     bench = Bench(gauge_pa=0.0)
     loop = bench.loop

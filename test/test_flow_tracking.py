@@ -5,6 +5,7 @@ from poppet_valve_ros.controllers.control_loop import TrialRecord
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_reference import flow_profile
 from poppet_valve_ros.controllers.flow_reference import FlowReference
+from poppet_valve_ros.controllers.flow_reference import smoothed_pressure
 from poppet_valve_ros.controllers.flow_reference import position_reference
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
@@ -103,9 +104,29 @@ def test_each_mode_anticipates_from_its_own_last_valid_trial():
     short = TrialRecord(3, 2e5, RATE, spec['name'], first.positions[:10], zeros[:10],
                         zeros[:10], zeros[:10], zeros[:10], np.full(10, 2.0e5))
     assert not flow.observe('general', faulty) and not flow.observe('general', short)
-    assert flow.predicted_pressure('general', now) == pytest.approx(sag)
+    assert flow.predicted_pressure('general', now) == pytest.approx(sag, abs=0.01 * 4.0e4)
     flow.forget()
     assert flow.predicted_pressure('general', now) == pytest.approx(np.full(3200, now))
+
+
+def test_the_predicting_trace_keeps_the_sag_and_drops_the_sensors_noise():
+    rng = np.random.default_rng(4)
+    k = np.arange(3200)
+    sag = 3.0e5 - 4.0e4 * np.exp(-((k - 700) / 300.0) ** 2)    # ~10 Hz wide at 16 kHz
+    measured = sag + rng.normal(0.0, 150.0, k.size)             # the sensor's noise
+    smooth = smoothed_pressure(measured, RATE)
+    # No delay: the deepest point stays where it was; the sag within 1 % of its depth ...
+    assert abs(int(np.argmin(smooth)) - 700) <= 5
+    assert np.max(np.abs(smoothed_pressure(sag, RATE) - sag)) < 0.01 * 4.0e4
+    # ... and the noise nearly all gone (the filter is linear: what is left of it).
+    assert np.std(smooth - smoothed_pressure(sag, RATE)) < 0.15 * np.std(measured - sag)
+    # A trial's record predicts with the smoothed trace.
+    spec = dict(BUILTIN_FLOW_PROFILES[0])
+    flow = FlowReference.from_spec(spec, VALVE, RATE)
+    zeros = np.zeros(3200)
+    assert flow.observe('general', TrialRecord(1, 2e5, RATE, spec['name'], zeros, zeros,
+                                               zeros, zeros, zeros, measured))
+    np.testing.assert_allclose(flow.predicted_pressure('general', 3.0e5), smooth)
 
 
 def test_the_offline_bench_keeps_the_flow_readings_the_bus_carries():

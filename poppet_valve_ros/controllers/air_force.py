@@ -34,6 +34,12 @@ loop keeps the stiffness ``K_f K_P`` the paper's gains give at low pressure, and
 it beyond where the air destabilises it at ``s > 1`` (stiffness compensation, a gain
 scheduled on the reference and the pressure; feedback, not feedforward: it acts on the
 error). Off unless asked for: the paper's loop is eq. (8) alone.
+
+:meth:`AirForce.pressure_gain` is ``di_s/dp_1`` [A/Pa]: the pressure feedforward adds
+``g (di_s/dp_1)(r, p_init) (p_1 - p_init)`` to the feedforward of a trial, from the upstream
+pressure measured at each sample (a measured disturbance, fed forward: the pressure sags
+and rings at the supply line's resonance as the valve opens, Fig. 3 (b), and moved the
+poppet by tens of micrometres at 0.15 MPa before the feedback answered).
 """
 
 import dataclasses
@@ -47,6 +53,8 @@ from poppet_valve_ros.errors import ValveConfigError
 NOZZLE_CRITICAL_RATIO = 0.528
 #: Step of the numerical slope of the model [m].
 SLOPE_STEP_M = 2.0e-6
+#: Half step of the central difference of the holding current in the upstream pressure [Pa].
+PRESSURE_STEP_PA = 1.0e3
 #: Upstream pressures this close count as one level of the fit [Pa].
 PRESSURE_LEVEL_PA = 20_000.0
 
@@ -101,6 +109,18 @@ class AirForce:
         slope = (self.current(high, upstream_pressure_pa)
                  - self.current(low, upstream_pressure_pa)) / (high - low)
         return np.maximum(-slope, 0.0)
+
+    def pressure_gain(self, position_m, upstream_pressure_pa):
+        """
+        Return the holding current's sensitivity to the upstream pressure there [A/Pa].
+
+        ``di_s/dp_1`` (a central difference over ``PRESSURE_STEP_PA``): the pressure force of
+        eq. (3) and the jet's terms as the upstream pressure moves at a fixed opening. The
+        controller's pressure feedforward adds it times the measured pressure's change.
+        """
+        p1 = np.asarray(upstream_pressure_pa, dtype=float)
+        return (self.current(position_m, p1 + PRESSURE_STEP_PA)
+                - self.current(position_m, p1 - PRESSURE_STEP_PA)) / (2.0 * PRESSURE_STEP_PA)
 
     @classmethod
     def fit(cls, characteristic, position_m, upstream_pressure_pa, current_a):

@@ -152,6 +152,10 @@ class ControlLoop:
         self._stiffness = None
         self._ks = None
         self._ks_hold = 0.0
+        #: Pressure feedforward: gain(positions_m, upstream_pressure_pa) -> [A/Pa], or None.
+        self.pressure_feedforward = None
+        self._kp = None
+        self._p_init = 0.0
         #: The command of the hold and the settle: eq. (8), or with the hold's compensation.
         self._hold_command = self._command
         self.set_table(table)
@@ -181,6 +185,14 @@ class ControlLoop:
         256 ticks at the newest pressure.
         """
         return self._stiffness
+
+    # ``pressure_feedforward`` (an attribute): None, or ``gain(positions_m,
+    # upstream_pressure_pa) -> [A/Pa]``, the holding current's sensitivity to the upstream
+    # pressure along the reference. A trial takes it at its start, at its dP_init, and adds
+    # ``gain_k (p_k - p_init)`` to its feedforward at every sample: the change of the air
+    # force that the measured upstream pressure makes (it sags and rings as the valve opens,
+    # Fig. 3 (b)) is met as it comes, not after it moved the poppet. The trial's record keeps
+    # the feedforward without it (the ILC learns the row, not this term).
 
     @stiffness.setter
     def stiffness(self, gain):
@@ -320,6 +332,8 @@ class ControlLoop:
         elif phase is Phase.TRIAL:
             y_ref = self._ref_array[k]
             f = self._ff[k]
+            if self._kp is not None:
+                f += self._kp[k] * (upstream_pressure_pa - self._p_init)
             ks = self._ks
             u = self._command(y_ref, position_m, f) if ks is None else \
                 self._stiff_command(y_ref, position_m, f, ks[k])
@@ -393,9 +407,13 @@ class ControlLoop:
         self._ref_array = self.reference.positions
         self._ref_name = self.reference.name
         self._ff = ff
+        p_init = self.ambient_pressure_pa + self._dp_init
         self._ks = None if self.stiffness is None else np.asarray(
-            self.stiffness(self._ref_array, self.ambient_pressure_pa + self._dp_init),
-            dtype=float)
+            self.stiffness(self._ref_array, p_init), dtype=float)
+        gain = self.pressure_feedforward
+        self._kp = None if gain is None else np.asarray(gain(self._ref_array, p_init),
+                                                        dtype=float)
+        self._p_init = p_init
         self._rec_y = np.empty(n)
         self._rec_u = np.empty(n)
         self._rec_p = np.empty(n)

@@ -8,12 +8,20 @@ drops and rings when the valve opens fast (Fig. 3 (b) of the paper): :class:`Flo
 predicts it from the pressure the last valid trial of the same feedforward mode measured,
 sample by sample, so the reference opens further exactly where the pressure will sag
 (anticipated a trial ahead, like the ILC itself); with no such trial yet, from the
-pressure measured now. The controller node and the offline bench both use it.
+pressure measured now. The trace is smoothed first (:func:`smoothed_pressure`): what the
+pressure sensor's noise and the supply line's ringing put into it would make the reference
+chatter at frequencies the poppet does not follow (at 0.05 MPa, where the opening's flow
+gain is small, the raw trace doubled the position error of the next trial and its flow
+overshot by 6 %); the ringing's force on the poppet is the pressure feedforward's part
+(:meth:`~poppet_valve_ros.controllers.air_force.AirForce.pressure_gain`). The controller
+node and the offline bench both use it.
 """
 
 import math
 
 import numpy as np
+from scipy.signal import butter
+from scipy.signal import filtfilt
 
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.references import ramp
@@ -24,6 +32,26 @@ from poppet_valve_ros.references import smooth_step
 FLOW_TYPES = frozenset(('flow_step', 'flow_ramp'))
 #: A mass-flow profile runs within [0, this) [kg/s].
 MAX_FLOW_KG_S = 0.1
+#: Cutoff of the zero-phase low pass on a predicting pressure trace [Hz] (2nd-order
+#: Butterworth, forward and back): the sag of an opening passes, sensor noise does not.
+PREDICTION_CUTOFF_HZ = 50.0
+
+
+def smoothed_pressure(trace_pa, sample_rate_hz, cutoff_hz=PREDICTION_CUTOFF_HZ):
+    """
+    Return a measured pressure trace low-passed without delay (zero phase) [Pa].
+
+    ``filtfilt`` of a 2nd-order Butterworth at ``cutoff_hz``: 4th-order magnitude, no
+    phase lag, so the smoothed sag stays where the measured one was. The ends are padded
+    with the trace mirrored over three periods of the cutoff (not with a reflection about
+    the first and last sample, whose noise would then set the ends).
+    """
+    trace = np.asarray(trace_pa, dtype=float)
+    b, a = butter(2, cutoff_hz / (0.5 * float(sample_rate_hz)))
+    if trace.size <= 3 * max(len(a), len(b)):
+        return trace.copy()             # too short to filter: as measured
+    pad = min(trace.size - 1, int(round(3.0 * sample_rate_hz / cutoff_hz)))
+    return filtfilt(b, a, trace, padtype='even', padlen=pad)
 
 
 def is_flow(spec):
@@ -128,7 +156,9 @@ class FlowReference:
 
     def observe(self, mode, record):
         """
-        Take a finished trial of ``mode``: its pressure trace predicts the next one's.
+        Take a finished trial of ``mode``: its smoothed pressure predicts the next one's.
+
+        The trace is smoothed by :func:`smoothed_pressure`.
 
         A trial with faults, or cut short, predicts nothing (returns False).
         """
@@ -136,7 +166,7 @@ class FlowReference:
         if not record.is_valid or trace.size != self.profile.size \
                 or not np.all(np.isfinite(trace)):
             return False
-        self._traces[mode] = trace.copy()
+        self._traces[mode] = smoothed_pressure(trace, self.sample_rate_hz)
         return True
 
     def forget(self):

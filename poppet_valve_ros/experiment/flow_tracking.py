@@ -87,8 +87,10 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
     Track every profile at every pressure: feedback alone and the generalising feedforward.
 
     At each pressure and for each profile the bench takes the profile
-    (``set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation)``:
-    with ``air_force`` the feedback compensates the air's negative stiffness); for each mode
+    (``set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation,
+    config.pressure_feedforward)``: with ``air_force`` the feedback compensates the air's
+    negative stiffness, and the feedforward mode feeds the measured upstream pressure's
+    change of the air force forward); for each mode
     (``ff: none``, feedback alone, and ``ff: general``) ``anticipation_trials`` trials run
     first (their pressure traces predict the next trial's, counted as
     ``anticipation_trials`` in the rows), then ``config.eval_trials`` trials, each
@@ -107,7 +109,7 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
         for spec in specs:
             profile = flow_profile(spec, rate)
             bench.set_flow_profile(spec, characteristic, air_force,
-                                   config.stiffness_compensation)
+                                   config.stiffness_compensation, config.pressure_feedforward)
             for ff in ('none', 'general'):
                 for _ in range(anticipation_trials):
                     bench.run_trial(feedforward=ff)
@@ -128,7 +130,9 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'rmse_rel_trials': [float(e[0]) for e in errors],
                              'anticipation_trials': anticipation_trials,
                              'stiffness_compensation': config.stiffness_compensation
-                             if air_force is not None else 0.0})
+                             if air_force is not None else 0.0,
+                             'pressure_feedforward': config.pressure_feedforward
+                             if air_force is not None and ff != 'none' else 0.0})
                 if progress:
                     progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0,
                              rows[-1]['rmse_mm'], None)
@@ -278,11 +282,16 @@ def main(argv=None):
                         default=ExperimentConfig.stiffness_compensation,
                         help="gain s on the air's identified negative stiffness (default "
                         '%(default)s; 0: eq. (8) alone)')
+    parser.add_argument('--pressure-feedforward', type=float,
+                        default=ExperimentConfig.pressure_feedforward,
+                        help="gain on the air force's change with the measured upstream "
+                        'pressure, fed forward (default %(default)s; 0: none)')
     parser.add_argument('--pressures', type=float, nargs='+', default=FLOW_PRESSURES_MPA,
                         metavar='MPA', help='pressures of the profiles')
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
-    config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation)
+    config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation,
+                              pressure_feedforward=args.pressure_feedforward)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
     any_reference.learn_general_locally(bench, any_reference.learned_trials(records, config),

@@ -91,6 +91,10 @@ class ExperimentConfig:
         Mass-flow profiles: the gain ``s`` on the air's identified negative stiffness that
         the feedback adds (:mod:`~poppet_valve_ros.controllers.air_force`; 1 cancels it as
         identified, 0 is eq. (8) alone; 5 measured best, doc/mass_flow.md) [1].
+    pressure_feedforward : float
+        Mass-flow profiles with a feedforward: the gain on the identified air force's change
+        with the measured upstream pressure that the feedforward adds (``pressure_gain`` of
+        :mod:`~poppet_valve_ros.controllers.air_force`; 1 as identified, 0 none) [1].
 
     """
 
@@ -113,6 +117,7 @@ class ExperimentConfig:
     reference_floors: bool = False
     flow_period_s: float = 0.01
     stiffness_compensation: float = 5.0
+    pressure_feedforward: float = 1.0
     training_iterations: int = 2
 
     def __post_init__(self):
@@ -138,6 +143,10 @@ class ExperimentConfig:
                 and 0.0 <= self.stiffness_compensation <= 20.0):
             raise ValveConfigError(f'stiffness_compensation must be within [0, 20], got '
                                    f'{self.stiffness_compensation!r}')
+        if not (math.isfinite(self.pressure_feedforward)
+                and 0.0 <= self.pressure_feedforward <= 2.0):
+            raise ValveConfigError(f'pressure_feedforward must be within [0, 2], got '
+                                   f'{self.pressure_feedforward!r}')
         if self.references:
             from poppet_valve_ros.experiment.any_reference import check_references
             check_references(self.references, sample_rate_hz=self.sample_rate_hz)
@@ -179,6 +188,7 @@ class OfflineBench:
         self.general = None
         #: The mass-flow profile followed (:meth:`set_flow_profile`), or None.
         self.flow_reference = None
+        self._pressure_feedforward = None
 
     def set_reference(self, reference, spec=None):
         """
@@ -198,8 +208,10 @@ class OfflineBench:
         self.loop.stiffness = None
         self.reference = reference
         self.flow_reference = None
+        self._pressure_feedforward = None
 
-    def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0):
+    def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0,
+                         pressure_feedforward=0.0):
         """
         Follow a mass-flow profile from the next trial on, as the controller does.
 
@@ -207,12 +219,17 @@ class OfflineBench:
         ``characteristic`` at the pressure the last trial of the same feedforward mode
         measured (:class:`~poppet_valve_ros.controllers.flow_reference.FlowReference`);
         with ``air_force`` (an :class:`~poppet_valve_ros.controllers.air_force.AirForce`)
-        the feedback cancels ``compensation`` times the air's negative stiffness.
+        the feedback cancels ``compensation`` times the air's negative stiffness, and a
+        trial with a feedforward adds ``pressure_feedforward`` times the air force's change
+        with the measured upstream pressure (the loop's ``pressure_feedforward``).
         """
         self.flow_reference = FlowReference.from_spec(spec, characteristic,
                                                       self.config.sample_rate_hz)
         self.loop.stiffness = None if air_force is None or compensation <= 0.0 else (
             lambda y, p: compensation * air_force.stiffness_gain(y, p))
+        self._pressure_feedforward = (
+            None if air_force is None or pressure_feedforward <= 0.0
+            else lambda y, p: pressure_feedforward * air_force.pressure_gain(y, p))
 
     def use_table(self, table):
         """Run the next trials with ``table`` (a learning run passes its own each trial)."""
@@ -280,6 +297,7 @@ class OfflineBench:
             row = np.asarray(feedforward, dtype=float)
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
         loop.feedforward_override = feedforward
+        loop.pressure_feedforward = None if mode == 'none' else self._pressure_feedforward
         loop.request_trial()
         flow = np.full(len(self.reference), np.nan)
         flow_ticks = max(1, int(round(self.config.flow_period_s * self.config.sample_rate_hz)))

@@ -274,8 +274,12 @@ def _compensation_text(by, flow):
     if gains == {0.0}:
         why = flow.get('air_force_error')
         return 'on eq. (8) alone' + (f' (no air force: {why})' if why else '')
+    fed = {mode.get('pressure_feedforward', 0.0) for per in by.values()
+           for mode in per.values()} - {0.0}
     return ('with stiffness compensation s = ' + ', '.join(f'{g:g}' for g in sorted(gains))
-            + ' on the identified air force')
+            + ' on the identified air force'
+            + (', the feedforward with the pressure feedforward of gain '
+               + ', '.join(f'{g:g}' for g in sorted(fed)) if fed else ''))
 
 
 def learning_table_dict(table):

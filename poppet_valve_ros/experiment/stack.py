@@ -269,24 +269,28 @@ class RosBench:
         Run the next trials on ``reference``: the controller's ``reference.*`` from ``spec``.
 
         Set in one atomic call with ``feedforward: none`` (a learned table of another
-        length would refuse the change) and no stiffness compensation (eq. (8) alone, as
-        the offline bench); :meth:`run_trial` picks the feedforward.
+        length would refuse the change), no stiffness compensation and no pressure
+        feedforward (eq. (8) alone, as the offline bench); :meth:`run_trial` picks the
+        feedforward.
         """
         from poppet_valve_ros.nodes.controller import reference_parameters
-        self._set_reference_values(dict(reference_parameters(spec), stiffness_compensation=0.0),
+        self._set_reference_values(dict(reference_parameters(spec), stiffness_compensation=0.0,
+                                        pressure_feedforward=0.0),
                                    f'controller reference {reference.name}')
         self.reference = reference
         self.last_mass_flow = np.full(len(reference), np.nan)
 
-    def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0):
+    def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0,
+                         pressure_feedforward=0.0):
         """
         Follow a mass-flow profile from the next trial on: the controller's flow mode.
 
         The characteristic (``flow.*``), the air force (``air_force.coefficients``,
-        ``stiffness_compensation``) and the profile (``reference.*`` of type ``flow_step``
-        or ``flow_ramp``) in one atomic call with ``feedforward: none``; the controller
-        makes each trial's position reference from the pressure the last trial of the same
-        feedforward mode measured, and the trial record carries it.
+        ``stiffness_compensation``, ``pressure_feedforward``) and the profile
+        (``reference.*`` of type ``flow_step`` or ``flow_ramp``) in one atomic call with
+        ``feedforward: none``; the controller makes each trial's position reference from
+        the pressure the last trial of the same feedforward mode measured, and the trial
+        record carries it.
         """
         from poppet_valve_ros.nodes.controller import reference_parameters
         values = reference_parameters(spec)
@@ -296,7 +300,9 @@ class RosBench:
                        'air_force.coefficients': [] if air_force is None
                        else [float(x) for x in air_force.coefficients],
                        'stiffness_compensation': 0.0 if air_force is None
-                       else float(compensation)})
+                       else float(compensation),
+                       'pressure_feedforward': 0.0 if air_force is None
+                       else float(pressure_feedforward)})
         self._set_reference_values(values, f'controller mass-flow profile {spec.get("name")}')
         self.reference = None           # each record carries its own
 

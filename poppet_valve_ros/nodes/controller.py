@@ -128,6 +128,10 @@ PARAMETERS = ParameterSpec([
           'stiffness added to eq. (8) along the reference (1: cancels it as identified; '
           'needs flow.* and air_force.coefficients; host loop only); 0: eq. (8) alone, the '
           "paper's loop", '1', (0.0, 20.0), runtime=True),
+    Param('pressure_feedforward', 'double', 0.0, "gain on the identified air force's change "
+          'with the measured upstream pressure, added to the feedforward of a trial '
+          "(feedforward 'table' or 'general'; 1: as identified; needs flow.* and "
+          'air_force.coefficients; host loop only); 0: none', '1', (0.0, 2.0), runtime=True),
     Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
           'lockstep)', 'Hz', (1.0, 1.0e6)),
     Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
@@ -187,6 +191,8 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.flow_end'))
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
 _STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation'}
+_PRESSURE_FF_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'pressure_feedforward',
+                                    'feedforward', 'loop_mode'}
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
@@ -408,6 +414,7 @@ class Controller(LifecycleNode):
             hold_tolerance=values['hold_tolerance'])
         loop.feedforward_override = self._feedforward(values, self.reference)
         loop.stiffness = self._stiffness(values)
+        loop.pressure_feedforward = self._pressure_feedforward(values)
         return loop
 
     def on_activate(self, state):
@@ -538,25 +545,49 @@ class Controller(LifecycleNode):
         return FlowCharacteristic(tuple(v['flow.knots_m']), tuple(v['flow.conductances']),
                                   v['flow.critical_ratio'], v['ambient_pressure_pa'])
 
-    def _stiffness(self, v):
-        """Return the loop's stiffness compensation of the values, or None (ValveConfigError)."""
+    def _air_force(self, v):
+        """Return the AirForce of the values, or None (ValveConfigError)."""
         coefficients = list(v['air_force.coefficients'])
-        air = None
-        if coefficients:
-            flow = self._flow(v)
-            if flow is None:
-                raise ValveConfigError('air_force.coefficients need the flow characteristic '
-                                       '(flow.knots_m, flow.conductances)')
-            air = AirForce(tuple(coefficients), flow)
-        scale = v['stiffness_compensation']
+        if not coefficients:
+            return None
+        flow = self._flow(v)
+        if flow is None:
+            raise ValveConfigError('air_force.coefficients need the flow characteristic '
+                                   '(flow.knots_m, flow.conductances)')
+        return AirForce(tuple(coefficients), flow)
+
+    def _air_scale(self, v, name):
+        """
+        Return ``(AirForce, scale)`` of the air-force term ``name``, or None when it is off.
+
+        Raises ValveConfigError when it is on without the air force, or in valve-loop mode.
+        """
+        air = self._air_force(v)
+        scale = v[name]
         if scale <= 0.0:
             return None
         if air is None:
-            raise ValveConfigError('stiffness_compensation needs air_force.coefficients and '
-                                   'the flow characteristic (flow.*)')
+            raise ValveConfigError(f'{name} needs air_force.coefficients and the flow '
+                                   'characteristic (flow.*)')
         if v['loop_mode'] == 'valve':
-            raise ValveConfigError('stiffness_compensation runs in the host loop only: in '
-                                   'valve-loop mode the valve runs eq. (8) itself')
+            raise ValveConfigError(f'{name} runs in the host loop only: in valve-loop mode '
+                                   'the valve runs eq. (8) itself')
+        return air, scale
+
+    def _pressure_feedforward(self, v):
+        """Return the loop's pressure feedforward of the values, or None (ValveConfigError)."""
+        term = self._air_scale(v, 'pressure_feedforward')
+        if term is None or v['feedforward'] == 'none':    # off, or feedback alone
+            return None
+        air, scale = term
+        return lambda y, p: scale * air.pressure_gain(y, p)
+
+    def _stiffness(self, v):
+        """Return the loop's stiffness compensation of the values, or None (ValveConfigError)."""
+        term = self._air_scale(v, 'stiffness_compensation')
+        if term is None:
+            return None
+        air, scale = term
         return lambda y, p: scale * air.stiffness_gain(y, p)
 
     @staticmethod
@@ -619,6 +650,8 @@ class Controller(LifecycleNode):
                 self._flow(values)
             if names & _STIFFNESS_NAMES:
                 self._stiffness(values)
+            if names & _PRESSURE_FF_NAMES:
+                self._pressure_feedforward(values)
             if names & _LOOP_LIVE:
                 Dither(values['dither_amplitude'], values['dither_frequency_hz'],
                        values['sample_rate_hz'])
@@ -659,6 +692,8 @@ class Controller(LifecycleNode):
             self.flow = self._flow(values)
         if names & _STIFFNESS_NAMES and loop is not None:
             loop.stiffness = self._stiffness(values)       # from the next trial (or hold)
+        if names & _PRESSURE_FF_NAMES and loop is not None:
+            loop.pressure_feedforward = self._pressure_feedforward(values)  # next trial
         if (names & _FEEDFORWARD_NAMES or new_flow) and loop is not None:
             loop.feedforward_override = checked[3] if fresh and checked[3] is not None \
                 else self._feedforward(values, self.reference)
