@@ -152,7 +152,13 @@ class ControlLoop:
         self._stiffness = None
         self._ks = None
         self._ks_hold = 0.0
-        #: Pressure feedforward: gain(positions_m, upstream_pressure_pa) -> [A/Pa], or None.
+        #: Pressure feedforward: None, or ``gain(positions_m, upstream_pressure_pa) -> [A/Pa]``,
+        #: the holding current's sensitivity to the upstream pressure along the reference. A
+        #: trial takes it at its start, at its dP_init, and adds ``gain_k (p_k - p_init)`` to
+        #: its feedforward at every sample: the change of the air force the measured pressure
+        #: makes (it sags and rings as the valve opens, Fig. 3 (b)) is met as it comes, not
+        #: after it moved the poppet. The trial's record keeps the feedforward without it (the
+        #: ILC learns the row, not this term).
         self.pressure_feedforward = None
         self._kp = None
         self._p_init = 0.0
@@ -185,14 +191,6 @@ class ControlLoop:
         256 ticks at the newest pressure.
         """
         return self._stiffness
-
-    # ``pressure_feedforward`` (an attribute): None, or ``gain(positions_m,
-    # upstream_pressure_pa) -> [A/Pa]``, the holding current's sensitivity to the upstream
-    # pressure along the reference. A trial takes it at its start, at its dP_init, and adds
-    # ``gain_k (p_k - p_init)`` to its feedforward at every sample: the change of the air
-    # force that the measured upstream pressure makes (it sags and rings as the valve opens,
-    # Fig. 3 (b)) is met as it comes, not after it moved the poppet. The trial's record keeps
-    # the feedforward without it (the ILC learns the row, not this term).
 
     @stiffness.setter
     def stiffness(self, gain):
