@@ -236,8 +236,6 @@ def set_parameters(client, parameters, atomically=False, timeout=CALL_TIMEOUT, e
     return [response.result] if atomically else list(response.results)
 
 
-# -- the offline reference --------------------------------------------------------------
-
 class TickProgress:
     """
     How far a valve's control ticks advanced, and since when they stand still.
@@ -295,6 +293,8 @@ class TickProgress:
             raise TimeoutError(f'{what}: not within {max_ticks} ticks of the valve '
                                f'({self.ticks - since} passed)')
 
+
+# -- the offline reference --------------------------------------------------------------
 
 def offline_trial(seed=SEED, dp_pa=0.0, sample_rate_hz=16_000.0):
     """
