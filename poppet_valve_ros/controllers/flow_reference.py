@@ -11,8 +11,8 @@ sample by sample, so the reference opens further exactly where the pressure will
 pressure measured now. The trace is smoothed first (:func:`smoothed_pressure`): what the
 pressure sensor's noise and the supply line's ringing put into it would make the reference
 chatter at frequencies the poppet does not follow (at 0.05 MPa, where the opening's flow
-gain is small, the raw trace doubled the position error of the next trial and its flow
-overshot by 6 %); the ringing's force on the poppet is the pressure feedforward's part
+gain is small, the default offline run's flow step had 11.5 um of position error and 8.8 %
+overshoot with the raw trace, 6.4 um and 2.7 % smoothed); the ringing's force on the poppet is the pressure feedforward's part
 (:meth:`~poppet_valve_ros.controllers.air_force.AirForce.pressure_gain`). The controller
 node and the offline bench both use it.
 """
