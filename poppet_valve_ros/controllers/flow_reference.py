@@ -12,7 +12,8 @@ pressure measured now. The trace is smoothed first (:func:`smoothed_pressure`): 
 pressure sensor's noise and the supply line's ringing put into it would make the reference
 chatter at frequencies the poppet does not follow (at 0.05 MPa, where the opening's flow
 gain is small, the default offline run's flow step had 11.5 um of position error and 8.8 %
-overshoot with the raw trace, 6.4 um and 2.7 % smoothed); the ringing's force on the poppet is the pressure feedforward's part
+overshoot with the raw trace, 6.4 um and 2.7 % smoothed); the ringing's force on the
+poppet is the pressure feedforward's part
 (:meth:`~poppet_valve_ros.controllers.air_force.AirForce.pressure_gain`). The controller
 node and the offline bench both use it.
 """
