@@ -229,6 +229,17 @@ def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):
         rig.close()
 
 
+#: Coefficients of a made-up air force (test_core_air_force checks the model itself).
+AIR = AirForce((0.0, 1.7e-6, 3.0, -1.1e5), VALVE)
+
+
+def _set_air_force(rig, **values):
+    """Set the flow characteristic and AIR on the controller with ``values``; the reasons."""
+    return rig.set(**{'flow.knots_m': list(VALVE.knots_m),
+                      'flow.conductances': list(VALVE.conductances),
+                      'air_force.coefficients': list(AIR.coefficients), **values})
+
+
 def test_stiffness_compensation_needs_the_air_force_and_acts_on_the_error(context):
     rig = Rig(context)
     try:
@@ -238,17 +249,13 @@ def test_stiffness_compensation_needs_the_air_force_and_acts_on_the_error(contex
         reasons = rig.set(**{'air_force.coefficients': [0.0, 1.7e-6, 3.0, -110.0]})
         assert reasons and 'need the flow characteristic' in reasons[0], reasons
         assert loop.stiffness is None
-        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
-                          'flow.conductances': list(VALVE.conductances),
-                          'air_force.coefficients': [0.0, 1.7e-6, 3.0, -1.1e5],
-                          'stiffness_compensation': 1.5}) == []
+        assert _set_air_force(rig, stiffness_compensation=1.5) == []
         gain = loop.stiffness(np.array([0.05e-3, 0.15e-3]), 4.0e5)
         assert np.all(gain > 0.0)
         rig.controller.pressure_callback(FluidPressure(fluid_pressure=4.0e5))
         record = rig.trial()
         # The trial took the gain along its reference at its dP_init: 1.5 x the air's.
-        air = AirForce((0.0, 1.7e-6, 3.0, -1.1e5), VALVE)
-        expected = 1.5 * air.stiffness_gain(record.reference, 101_325.0 + record.dp_init_pa)
+        expected = 1.5 * AIR.stiffness_gain(record.reference, 101_325.0 + record.dp_init_pa)
         assert np.max(expected) > 100.0
         np.testing.assert_allclose(loop._ks, expected)
         assert rig.set(stiffness_compensation=0.0) == [] and loop.stiffness is None
@@ -265,15 +272,11 @@ def test_pressure_feedforward_needs_the_air_force_and_feeds_a_trial_with_a_feedf
         reasons = rig.set(pressure_feedforward=1.0)
         assert reasons and 'needs air_force.coefficients' in reasons[0], reasons
         assert loop.pressure_feedforward is None
-        air = AirForce((0.0, 1.7e-6, 3.0, -1.1e5), VALVE)
-        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
-                          'flow.conductances': list(VALVE.conductances),
-                          'air_force.coefficients': list(air.coefficients),
-                          'pressure_feedforward': 0.8}) == []
+        assert _set_air_force(rig, pressure_feedforward=0.8) == []
         rig.controller.pressure_callback(FluidPressure(fluid_pressure=4.0e5))
         record = rig.trial()
         # The trial took the gain along its reference at its dP_init: 0.8 x di_s/dp_1.
-        expected = 0.8 * air.pressure_gain(record.reference, 101_325.0 + record.dp_init_pa)
+        expected = 0.8 * AIR.pressure_gain(record.reference, 101_325.0 + record.dp_init_pa)
         assert np.min(np.abs(expected)) > 1.0e-6   # [A/Pa]
         np.testing.assert_allclose(loop._kp, expected)
         # Feedback alone has no feedforward, this one neither.

@@ -351,6 +351,20 @@ def _gone(pid):
         return True
 
 
+def _kill_and_expect_gone(parent, pid, what):
+    """SIGKILL ``parent``; assert ``pid`` ends within PROCESS_TIMEOUT (else kill it)."""
+    try:
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while not _gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(pid), what
+    finally:
+        if not _gone(pid):
+            os.kill(pid, 9)
+
+
 def test_a_spawned_program_ends_when_its_parent_is_killed(tmp_path):
     """SIGKILL leaves a parent no chance to stop its children: they watch it themselves."""
     log = tmp_path / 'valve_sim.log'
@@ -362,15 +376,8 @@ def test_a_spawned_program_ends_when_its_parent_is_killed(tmp_path):
         while 'valve_sim' not in log.read_text() and time.monotonic() < deadline:
             time.sleep(0.05)            # it runs (its status line), watching its parent
         assert not _gone(child), log.read_text()
-        middle.kill()
-        middle.wait()
-        deadline = time.monotonic() + PROCESS_TIMEOUT
-        while not _gone(child) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert _gone(child), 'the emulator outlived the process that started it'
     finally:
-        if not _gone(child):
-            os.kill(child, 9)
+        _kill_and_expect_gone(middle, child, 'the emulator outlived the process that started it')
     print('\n' + log.read_text().strip().splitlines()[-1])
 
 
@@ -395,15 +402,9 @@ def test_a_namespace_holder_ends_when_its_opener_is_killed():
     holder = int(opener.stdout.readline())
     try:
         assert not _gone(holder)
-        opener.kill()
-        opener.wait()
-        deadline = time.monotonic() + PROCESS_TIMEOUT
-        while not _gone(holder) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert _gone(holder), 'the namespace holder outlived the process that opened it'
     finally:
-        if not _gone(holder):
-            os.kill(holder, 9)
+        _kill_and_expect_gone(opener, holder,
+                              'the namespace holder outlived the process that opened it')
 
 
 def test_a_program_not_started_by_the_project_watches_nothing(monkeypatch):
