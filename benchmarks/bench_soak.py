@@ -34,8 +34,8 @@ TARGETS = {('realtime', 1000.0): (0.001, 1.0), ('realtime', 2000.0): (0.01, None
 def parse_status(line):
     """Return the figures of one emulator status line (dict), or None."""
     match = re.search(r' tick (\d+) state (\w+) .*wd_trips (\d+) rx (\d+) valid (\d+) '
-                      r'rejects \{([^}]*)\}.*overruns (\d+) command_gaps (\d+) max_ms (\S+) '
-                      r'p999_ms (\S+) over_100ms (\d+)', line)
+                      r'(?:ignored \d+ )?rejects \{([^}]*)\}.*overruns (\d+) '
+                      r'command_gaps (\d+) max_ms (\S+) p999_ms (\S+) over_100ms (\d+)', line)
     if match is None:
         return None
     rejects = dict((k, int(v)) for k, v in (item.split('=') for item in

@@ -7,11 +7,18 @@ records the wall-clock gap between consecutive ticks of one loop, keeps the larg
 exactly and the rest in a logarithmic histogram (ten bins per decade from 10 us to 10 s),
 from which percentiles are read to the resolution of a bin (a factor of 1.26).
 
-It knows neither ROS nor CAN; the emulated firmware, the bridge and the controller each own
-one for the ticks they handle.
+It knows no ROS; the emulated firmware, the bridge and the controller each own one for the
+ticks they handle.
+
+:class:`TickProgress` measures a wait across processes in a lockstep valve's ticks instead
+of wall time (the experiment's driver and the tests across processes), so that a slow
+machine makes it longer, not failed; it unwraps the 16-bit tick of the CAN protocol.
 """
 
 import bisect
+import time
+
+from poppet_valve_ros.can_codec.frames import tick_delta
 
 #: Upper edges of the histogram bins [s]: ten per decade from 10 us to 10 s; a last bin
 #: holds the gaps beyond.
@@ -133,3 +140,61 @@ class TickGaps:
         return {'count': self.count, 'max_ms': ms(self.max_s if self.count else None),
                 'p99_ms': ms(self.percentile(99.0)), 'p999_ms': ms(self.percentile(99.9)),
                 'over_10ms': self.longest(0.01), 'over_100ms': self.longest(0.1)}
+
+
+class TickProgress:
+    """
+    How far a valve's control ticks advanced, and since when they stand still.
+
+    A lockstep valve's ticks, and with them a trial or the supply's settling, advance only
+    as fast as the processes around it answer: a wait across processes bounded in wall time
+    fails on a slow machine what a fast one passes. This one is bounded in ticks. Feed it
+    every 16-bit wire tick of the valve seen (:meth:`see`: a VALVE_STATE on the bus, the
+    bridge's ``valve/tick`` diagnostic); :meth:`check` raises when the ticks stood still for
+    ``stall_s`` of wall time (a process stopped answering: a stall) or advanced more than a
+    budget since :meth:`mark` without the awaited event (it does not come, however fast the
+    machine).
+
+    Parameters
+    ----------
+    stall_s : float
+        Longest wall time without a new tick [s].
+
+    """
+
+    def __init__(self, stall_s):
+        self.stall_s = stall_s
+        #: Ticks advanced since the first one seen (wire ticks unwrapped).
+        self.ticks = 0
+        self._wire = None
+        self._moved = time.monotonic()
+
+    def see(self, wire_tick):
+        """Take one wire tick of the valve (an older or repeated one changes nothing)."""
+        if self._wire is not None:
+            step = tick_delta(wire_tick, self._wire)
+            if step <= 0:
+                return
+            self.ticks += step
+        self._wire = wire_tick
+        self._moved = time.monotonic()
+
+    def mark(self):
+        """Start a wait: restart the stall clock; return :attr:`ticks` now."""
+        self._moved = time.monotonic()
+        return self.ticks
+
+    def check(self, what, since, max_ticks):
+        """
+        Raise TimeoutError (saying ``what`` was awaited) on a stall or beyond the budget.
+
+        ``since`` is the value :meth:`mark` returned when the wait began, ``max_ticks`` the
+        ticks the awaited event may take at most.
+        """
+        stood = time.monotonic() - self._moved
+        if stood > self.stall_s:
+            raise TimeoutError(f'{what}: the valve\'s tick stood still for {stood:.1f} s '
+                               f'(last tick seen {self._wire}): a stall')
+        if self.ticks - since > max_ticks:
+            raise TimeoutError(f'{what}: not within {max_ticks} ticks of the valve '
+                               f'({self.ticks - since} passed)')

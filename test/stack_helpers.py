@@ -23,7 +23,7 @@ from poppet_valve_ros.launcher import watch_parent
 from poppet_valve_ros.testing.rig import call_client
 from poppet_valve_ros.testing.rig import spin_until
 from poppet_valve_ros.testing.rig import stop_process
-from poppet_valve_ros.testing.rig import TickProgress
+from poppet_valve_ros.tick_timing import TickProgress
 
 
 # -- the harness ---------------------------------------------------------------------------

@@ -167,6 +167,24 @@ def test_disable_mid_trial_gives_faulty_record():
     assert loop.phase is Phase.DISABLED
 
 
+def test_disable_withdraws_a_trial_request_not_started():
+    """A request pending when the loop is disabled (a safe state) does not start later."""
+    bench = Bench(gauge_pa=0.0)
+    loop = bench.loop
+    loop.enable()
+    loop.request_trial()
+    bench.step(100)                     # holding: the hold time is not over yet
+    assert loop.phase is Phase.HOLD
+    loop.enable(False)
+    assert loop.pop_completed() == []
+    loop.enable()
+    bench.phases.clear()
+    bench.step(4000)                    # well past the hold time
+    assert all(p is Phase.HOLD for p in bench.phases)
+    loop.request_trial()                # asked again: it starts
+    assert bench.run_until_record().is_valid
+
+
 @pytest.mark.parametrize('table', [_const_table(0.0, n=1600),
                                    _const_table(0.0, n=200, rate=1_000.0),
                                    _const_table(0.0, n=3200, rate=1_000.0)],

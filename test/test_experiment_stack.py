@@ -174,6 +174,23 @@ def test_recorder_gets_trials_published_before_it_matched(ros, tmp_path):
     assert got == [[0.0], [1.0], [2.0], [3.0]]
 
 
+def _process_logs(out, lines=12):
+    """
+    Return the last ``lines`` lines of each process's log in ``out`` (for a failure).
+
+    Fast DDS's complaints about shared memory (a read-only /dev/shm here) are left out.
+    """
+    text = []
+    for name in ('valve_sim', 'can_bridge', 'controller', 'ilc'):
+        try:
+            with open(os.path.join(out, f'{name}.log'), errors='replace') as stream:
+                kept = [line for line in stream if 'RTPS_' not in line]
+        except OSError as exc:
+            kept = [f'({exc})\n']
+        text.append(f'\n--- {name}.log, last {lines} lines\n' + ''.join(kept[-lines:]))
+    return ''.join(text)
+
+
 def _check_short_run(out, rate=2000.0, per_tick=PER_TICK):
     """Check the ordering of the cases and the outputs of a short run in ``out``."""
     with open(os.path.join(out, 'results.json')) as stream:
@@ -348,6 +365,15 @@ def test_short_embedded_run_in_valve_loop_mode(tmp_path):
         for r in results['comparison']))
 
 
+def _run_script(script, timeout=240):
+    """Run ``script`` in a Python process of its own (ROS environment); print its output."""
+    proc = subprocess.run([sys.executable, '-c', script], env=ros_environment(),
+                          capture_output=True, text=True, timeout=timeout)
+    print(proc.stdout, proc.stderr[-3000:])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
 #: Opens the embedded stack, runs one trial and closes it: a normal shutdown.
 _OPEN_AND_CLOSE = """
 from poppet_valve_ros.experiment.offline import ExperimentConfig
@@ -363,13 +389,94 @@ print('CLOSED', flush=True)
 @pytest.mark.ros
 def test_normal_shutdown_of_the_embedded_stack_warns_nothing():
     """Closing the stack (the end of every run) logs no warning: no bus gone, no valve lost."""
-    proc = subprocess.run([sys.executable, '-c', _OPEN_AND_CLOSE], env=ros_environment(),
-                          capture_output=True, text=True, timeout=120)
-    print(proc.stdout, proc.stderr[-3000:])
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = _run_script(_OPEN_AND_CLOSE)
     assert 'RMSE' in proc.stdout and 'CLOSED' in proc.stdout
     # The nodes log at WARN and above during a run (EmbeddedStack.open).
     assert '[WARN]' not in proc.stderr and '[ERROR]' not in proc.stderr, proc.stderr
+
+
+#: The embedded stack with a trial that cannot start soon (a hold of 60 s of valve time),
+#: the bridge's parameters updated with BRIDGE, and the run's max_wait (valve time) MAX_WAIT.
+_LONG_HOLD = """
+import time
+from poppet_valve_ros.errors import ValveTimeoutError
+from poppet_valve_ros.experiment import stack as stack_mod
+from poppet_valve_ros.experiment.offline import ExperimentConfig
+base = stack_mod._node_parameters
+
+
+def long_hold(config, loop='host'):
+    controller, ilc, bridge = base(config, loop)
+    controller['hold_time'] = 60.0
+    bridge.update(BRIDGE)
+    return controller, ilc, bridge
+
+
+stack_mod._node_parameters = long_hold
+config = ExperimentConfig(table_pressures_mpa=(0.0,), iterations=1, eval_trials=1,
+                          paper_tables=False, sample_rate_hz=2000.0, max_wait=MAX_WAIT)
+"""
+
+#: The trial pending, the valve's heartbeat stops: the controller latches its safe state
+#: (valve lost).
+_SAFE_WHILE_PENDING = "BRIDGE, MAX_WAIT = {}, 20.0" + _LONG_HOLD + """
+with stack_mod.EmbeddedStack(config) as stack:
+    bench = stack.bench
+    call = bench.call
+
+    def call_then_silence(client, request, what):
+        response = call(client, request, what)
+        if what == 'start_trial':
+            print('START', response.success, response.message, flush=True)
+            stack.firmware.heartbeats_enabled = False
+        return response
+
+    bench.call = call_then_silence
+    start = time.monotonic()
+    try:
+        bench.run_trial()
+        print('RECORD', flush=True)
+    except stack_mod.StackError as exc:
+        print('RAISED after %.1f s (timeout %.0f s): %s' % (time.monotonic() - start,
+                                                          bench.timeout, exc), flush=True)
+"""
+
+#: The wait for the pending trial's record ends after max_wait of valve time; then the
+#: valve's ticks stop (its loop, heartbeat and watchdog go on; watchdog and valve-lost limits
+#: of 60 s): the wait ends on the stall.
+_TICK_BOUNDS = "BRIDGE, MAX_WAIT = {'valve_lost_timeout': 60.0}, 2.0" + _LONG_HOLD + """
+stack_mod.STALL_S = 3.0
+stack_mod.EXPERIMENT_WATCHDOG_S = 60.0
+with stack_mod.EmbeddedStack(config) as stack:
+    for case in ('budget', 'stall'):
+        if case == 'stall':     # the lockstep service no longer advances
+            stack.firmware._lockstep_service = lambda now: now + 0.01
+        start = time.monotonic()
+        try:
+            stack.bench.run_trial()
+            print(case.upper(), 'RECORD', flush=True)
+        except ValveTimeoutError as exc:
+            print(case.upper(), 'RAISED after %.1f s: %s' % (time.monotonic() - start, exc),
+                  flush=True)
+"""
+
+
+@pytest.mark.ros
+def test_the_driver_waits_in_the_valve_ticks():
+    """A trial wait ends after its budget of valve time, or when the ticks stand still."""
+    proc = _run_script(_TICK_BOUNDS)
+    assert 'BUDGET RAISED' in proc.stdout and 'not within 4000 ticks' in proc.stdout, \
+        proc.stdout
+    assert 'STALL RAISED' in proc.stdout and 'stood still for' in proc.stdout, proc.stdout
+
+
+@pytest.mark.ros
+def test_a_safe_state_latched_while_a_trial_is_pending_ends_the_wait():
+    """The driver stops waiting for a record that will never come, and says why."""
+    proc = _run_script(_SAFE_WHILE_PENDING)
+    assert 'START True' in proc.stdout, proc.stdout
+    assert 'RAISED' in proc.stdout and 'while a trial was pending' in proc.stdout, proc.stdout
+    assert 'safe state latched: valve lost' in proc.stderr
 
 
 @pytest.mark.ros
@@ -386,7 +493,7 @@ def test_short_run_across_processes_over_udp_multicast(netns, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 0, err[-3000:]
+    assert proc.returncode == 0, err[-3000:] + _process_logs(out)
     results = _check_short_run(out)
     assert results['interface'] == 'udp_multicast' and 'processes' in results['transport']
     for name in ('valve_sim', 'can_bridge', 'controller', 'ilc'):

@@ -8,6 +8,7 @@ same channel. Figures (times, counts) are printed; run with ``-s`` to see them.
 
 import contextlib
 import itertools
+import math
 import os
 import random
 import subprocess
@@ -27,6 +28,7 @@ from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
 from poppet_valve_ros.can_codec import ValveState
 from poppet_valve_ros.errors import ValveConfigError
+from poppet_valve_ros.firmware import emulator
 from poppet_valve_ros.firmware import valve_sim
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
@@ -106,11 +108,73 @@ def test_lockstep_ticks_advance_only_when_answered():
         resends = firmware.stats['resends'] - resends_before
         print('\nunanswered for 0.1 s: ticks seen %s, %d resends' % (sorted(seen), resends))
         assert seen == {last + 1}, 'no tick advances while unanswered'
-        assert resends >= 10
+        assert resends >= 3             # after 5, 15, 35, 75 ms (backing off)
         assert firmware.state is FirmwareState.ACTIVE
         # Answering again resumes from that very tick.
         more = host.run_lockstep(50)
         assert more[0][0] == last + 1 and more[-1][0] == last + 50
+
+
+def _idle_firmware(**config):
+    """Return a firmware on a fresh virtual channel, its loop not running, and a host bus."""
+    channel = 'valve_sim_test_%d' % next(_channels)
+    fw_bus = can.Bus(interface='virtual', channel=channel)
+    host_bus = can.Bus(interface='virtual', channel=channel)
+    return ValveFirmware(fw_bus, FirmwareConfig(**config)), fw_bus, host_bus
+
+
+def test_lockstep_resends_of_one_sample_back_off():
+    """The waits between resends of one sample double up to RETRY_MAX_S; a new tick resets."""
+    firmware, fw_bus, host_bus = _idle_firmware(seed=1, retry_s=0.005, idle_rate_hz=0.0)
+    try:
+        firmware._advance(0.0, 0.0)                 # tick 1 sent at t = 0
+        times = []
+        for k in range(1, 401):                     # 0.4 s in steps of 1 ms
+            t = k * 1e-3
+            before = firmware.stats['resends']
+            firmware._lockstep_service(t)
+            if firmware.stats['resends'] > before:
+                times.append(round(t, 3))
+        print('\nresends of one unanswered sample at %s s' % times)
+        assert np.allclose(times[:5], [0.005, 0.015, 0.035, 0.075, 0.115], atol=1.01e-3)
+        gaps = np.diff(times)
+        assert np.all(gaps <= emulator.RETRY_MAX_S + 1.01e-3) and gaps[-1] == pytest.approx(
+            emulator.RETRY_MAX_S, abs=1.01e-3)
+        firmware._advance(0.0, 0.5)                 # the next tick: the first wait again
+        firmware._lockstep_service(0.5045)
+        assert firmware.stats['resends'] == len(times)
+        firmware._lockstep_service(0.505)
+        assert firmware.stats['resends'] == len(times) + 1
+    finally:
+        fw_bus.shutdown()
+        host_bus.shutdown()
+
+
+def test_a_command_queued_while_the_firmware_loop_stalled_is_no_silence():
+    """The watchdog judges the frames queued during a stall of its own loop first."""
+    firmware, fw_bus, host_bus = _idle_firmware(seed=1, watchdog_s=0.2, idle_rate_hz=0.0)
+    host = EchoHost(host_bus)
+    try:
+        firmware._advance(0.0, time.monotonic())
+        firmware._t_heartbeat = firmware._t_supply = math.inf   # the watchdog alone
+        firmware.state = FirmwareState.ACTIVE       # as after an ENABLE it took
+        firmware._t_last_valid = time.monotonic()
+        tick = firmware.tick
+        # The host answers at once (its first frame primes the E2E stream, the second is
+        # used); the firmware's loop then does not run for 0.3 s.
+        host.send_command(tick, 0.1)
+        host.send_command(tick, 0.1)
+        time.sleep(0.3)
+        firmware._housekeeping(time.monotonic())
+        assert firmware.state is FirmwareState.ACTIVE and firmware.watchdog_trips == 0
+        assert firmware.stats['drained_late'] == 2 and firmware.stats['rx_valid'] == 1
+        # Silence of the host: nothing queued, the watchdog trips.
+        firmware._housekeeping(time.monotonic() + 0.3)
+        assert firmware.state is FirmwareState.SAFE and firmware.watchdog_trips == 1
+        assert ' last_trip tick %d silent_ms ' % firmware.tick in firmware.status_line()
+    finally:
+        fw_bus.shutdown()
+        host_bus.shutdown()
 
 
 def test_lockstep_first_tick_resend_after_initial():

@@ -264,7 +264,12 @@ class ControlLoop:
         self._requested = False
 
     def enable(self, enabled=True):
-        """Enable (start holding) or disable (zero current, trial aborted)."""
+        """
+        Enable (start holding) or disable (zero current, trial aborted).
+
+        Disabling also withdraws a trial requested and not started: enabled again, the
+        loop holds until the next request.
+        """
         if enabled and self.phase is Phase.DISABLED:
             self.pid.reset()
             self._enter_hold()
@@ -272,6 +277,7 @@ class ControlLoop:
             if self.phase is Phase.TRIAL:
                 self.mark_fault('disabled during the trial')
                 self._finish_trial(self._k)
+            self._requested = False
             self.phase = Phase.DISABLED
 
     def record_flow(self, mass_flow_kg_s, steps_back=0):

@@ -10,7 +10,10 @@ its learning through ROS:
   in 10 ms SUPPLY_STATE samples of simulated time); a trial is ``controller/start_trial``
   and its record comes back on ``controller/trial``. A fixed feedforward row is set on the
   controller as a one-row table (a one-row table clamps to that row at every pressure), the
-  table as the learned table (``set_parameters_atomically``).
+  table as the learned table (``set_parameters_atomically``). The waits for the supply and
+  for a trial are bounded in the valve's ticks (the bridge's ``valve/tick`` diagnostic), not
+  in wall time: they end on a stall of ``STALL_S`` or after the offline time of valve time
+  without the event; a safe state the controller latched ends a trial's wait at once.
 - :class:`RosLearning`: the ilc node learns; the driver switches its ``learning_enabled``
   parameter per trial (the last trial at each pressure is not learned from, as offline)
   and waits until the controller accepted the table the ilc node pushed.
@@ -21,6 +24,7 @@ its learning through ROS:
   (:func:`~poppet_valve_ros.launcher.spawn_ros_process`), the driver in this one.
 """
 
+import math
 import os
 import socket
 import subprocess
@@ -40,6 +44,7 @@ from poppet_valve_ros.errors import ValveTimeoutError
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
 from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.tick_timing import TickProgress
 
 #: SUPPLY_STATE period of simulated time in lockstep (DBC cycle time) [s].
 SUPPLY_PERIOD_S = 0.01
@@ -50,6 +55,9 @@ VALVE_LOOP_IDLE_RATE_HZ = 0.0
 CALL_TIMEOUT = 30.0
 #: Longest wall time for a table push of the ilc node to reach the controller [s].
 PUSH_TIMEOUT = 10.0
+#: Longest wall time the valve's tick may stand still while the driver waits for the
+#: supply or a trial [s]: a stall (the bridge reports the tick once a second).
+STALL_S = 30.0
 _POLL = 0.002
 
 
@@ -58,8 +66,14 @@ class StackError(ValveError):
 
 
 def wall_timeout(config):
-    """Return the wall-clock limit [s] of one supply wait or trial (the stack is slower)."""
-    # config.max_wait is simulated time; the stack runs >= ~300 lockstep ticks/s.
+    """
+    Return the wall-clock limit [s] of one supply wait or trial in valve-loop mode.
+
+    There the valve runs only for its orders (its ticks stand still between them), so the
+    waits are bounded in wall time; ``config.max_wait`` is simulated time, and the stack runs
+    at least about 300 ticks/s. In the host loop they are bounded in ticks
+    (:meth:`RosBench.wait_ticking`).
+    """
     return max(60.0, config.max_wait * config.sample_rate_hz / 300.0)
 
 
@@ -99,10 +113,15 @@ class RosBench:
 
     def __init__(self, node, config, alive=None, recorder=False, loop='host'):
         from poppet_valve_ros.nodes import _messages
+        from diagnostic_msgs.msg import DiagnosticArray
         from rcl_interfaces.msg import ParameterEvent
         from rclpy.parameter_client import AsyncParameterClient
+        from rclpy.qos import DurabilityPolicy
+        from rclpy.qos import QoSProfile
+        from rclpy.qos import ReliabilityPolicy
         from sensor_msgs.msg import FluidPressure
         from std_msgs.msg import Float64MultiArray
+        from std_msgs.msg import String
         from std_srvs.srv import SetBool
         from std_srvs.srv import Trigger
         self._messages, self._fluid, self._trigger, self._set_bool = \
@@ -113,8 +132,6 @@ class RosBench:
         self._settled = None        # valve-loop mode: setpoints the bridge saw settle [Pa]
         if self.valve_loop:
             from diagnostic_msgs.msg import DiagnosticStatus
-            from rclpy.qos import QoSProfile
-            from rclpy.qos import ReliabilityPolicy
             self._settled = []
             node.create_subscription(
                 DiagnosticStatus, 'valve/trial_status', self._on_trial_status,
@@ -130,7 +147,17 @@ class RosBench:
         self._table_key = None
         self._mode = 'table'        # the controller's feedforward parameter
         node.create_subscription(Float64MultiArray, 'controller/trial', self._on_trial, 10)
+        #: The controller's last ``controller/mode`` (latched), or None before the first.
+        self.controller_mode = None
+        node.create_subscription(String, 'controller/mode', self._on_mode, QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
         node.create_subscription(FluidPressure, 'supply/pressure', self._on_supply, 100)
+        #: The valve's ticks from the bridge's ``valve/tick`` diagnostic: what bounds the
+        #: waits for the supply and for a trial (lockstep: they advance as fast as the
+        #: machine lets the loop run, so wall time would fail a slow machine).
+        self.progress = TickProgress(STALL_S)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 10)
         node.create_subscription(ParameterEvent, '/parameter_events', self._on_event, 100)
         self._setpoint = node.create_publisher(FluidPressure, 'supply/setpoint', 10)
         self._enable = node.create_client(SetBool, 'controller/enable')
@@ -151,6 +178,17 @@ class RosBench:
         with self._lock:
             self.records.append(msg)
 
+    def _on_diagnostics(self, msg):
+        for status in msg.status:
+            if status.hardware_id.startswith('valve '):      # the bridge's (one valve)
+                for kv in status.values:
+                    if kv.key == 'valve/tick' and kv.value.isdigit():
+                        with self._lock:
+                            self.progress.see(int(kv.value))
+
+    def _on_mode(self, msg):
+        self.controller_mode = msg.data
+
     def _on_supply(self, msg):
         with self._lock:
             self._supply.append(msg.fluid_pressure)
@@ -166,6 +204,33 @@ class RosBench:
     def wait(self, predicate, timeout, what):
         """Wait until ``predicate()`` (raises ValveTimeoutError, or when the stack died)."""
         _wait(predicate, timeout, what, self._alive)
+
+    def wait_ticking(self, predicate, valve_s, what):
+        """
+        Wait until ``predicate()`` while the valve's ticks advance.
+
+        Raises ValveTimeoutError when the tick stood still for :data:`STALL_S` of wall time
+        (a stall: a part stopped answering) or advanced by more than ``valve_s`` of valve
+        time [s] without the event (it does not come, however fast the machine); or when
+        the stack died. In valve-loop mode, bounded by :attr:`timeout` of wall time instead.
+        """
+        if self.valve_loop:
+            return self.wait(predicate, self.timeout, what)
+        with self._lock:
+            since = self.progress.mark()
+        budget = int(valve_s * self.config.sample_rate_hz)
+
+        def done():
+            if predicate():
+                return True
+            with self._lock:
+                try:
+                    self.progress.check(what, since, budget)
+                except TimeoutError as exc:
+                    raise ValveTimeoutError(str(exc)) from None
+            return False
+
+        _wait(done, math.inf, what, self._alive)
 
     def result(self, future, what, timeout=CALL_TIMEOUT):
         """Wait for ``future`` and return its result."""
@@ -241,7 +306,7 @@ class RosBench:
                     else 0
             return state['ok'] >= need
 
-        self.wait(settled, self.timeout, f'supply settling at {dp_pa:.0f} Pa')
+        self.wait_ticking(settled, cfg.max_wait, f'supply settling at {dp_pa:.0f} Pa')
 
     def _set_table(self, table):
         key = (tuple(table.pressures_pa), table.rows.tobytes())
@@ -341,7 +406,7 @@ class RosBench:
         response = self.call(self._start, self._trigger.Request(), 'start_trial')
         if not response.success:
             raise StackError(f'controller/start_trial: {response.message}')
-        self.wait(lambda: len(self.records) > n, self.timeout, 'trial record')
+        self.wait_ticking(lambda: self._recorded(n), self.config.max_wait, 'trial record')
         with self._lock:
             msg = self.records[n]
         record = self._messages.unpack_trial(msg)
@@ -352,6 +417,22 @@ class RosBench:
         self.last_mass_flow = (record.mass_flow if record.mass_flow is not None
                                else np.full(len(record.error), np.nan))
         return record
+
+    def _recorded(self, n):
+        """
+        Tell whether record ``n`` came; raise StackError once the controller latched safe.
+
+        A safe state latched before the trial started withdraws the request (no record
+        ever comes); one latched during the trial cuts it short (an invalid record). Either
+        way the run cannot go on until someone resets the fault.
+        """
+        with self._lock:
+            if len(self.records) > n:
+                return True
+        if self.controller_mode == 'safe':
+            raise StackError('controller latched its safe state while a trial was pending '
+                             '(controller/mode safe; the controller\'s log says why)')
+        return False
 
     def learned_table(self, node='controller'):
         """
@@ -457,8 +538,10 @@ def _node_parameters(config, loop='host'):
            'current_limit': float(config.params.poppet.current_limit),
            'grow_after': int(config.grow_after),
            'max_rows': config.max_rows}
-    # Lockstep: a command is never late, whatever the wall clock says; and a host stall is
-    # no danger to a simulated poppet, so heartbeat loss (which latches the controller's
+    # Lockstep: the simulated poppet waits for each command, so a late one harms nothing;
+    # the deadline (50 ms by default, for a realtime valve) is 1 s here, half the valve's
+    # watchdog, which leaves the bridge time to have a refused sample answered again. A
+    # host stall is no danger either, so heartbeat loss (which latches the controller's
     # safe state) waits as long as the valve's watchdog (EXPERIMENT_WATCHDOG_S).
     bridge = {'tick_rate': rate, 'command_deadline': 1.0,
               'valve_lost_timeout': EXPERIMENT_WATCHDOG_S}

@@ -28,7 +28,8 @@ Timing rules.
 - Lockstep: the sample of tick k (VALVE_PRESSURE, then VALVE_STATE) is sent, the firmware waits
   for the VALVE_COMMAND naming tick k, applies it for one tick (zero-order hold) and
   advances the physics. A sample left unanswered for ``retry_s`` is sent again with new E2E
-  counters (a receiver does not use the first frame after start or timeout, E2E INITIAL).
+  counters (a receiver does not use the first frame after start or timeout, E2E INITIAL);
+  each further resend of it waits twice as long, up to ``RETRY_MAX_S`` (40 ms).
   While not ACTIVE the firmware does not wait forever: it advances with the safe current
   after ``1 / idle_rate_hz`` of wall clock (default min(rate, 1 kHz)), or at once when the
   host answers, so pressures keep evolving and the host sees fresh states; a command then
@@ -111,8 +112,13 @@ DEFAULT_IDLE_RATE_HZ = 1_000.0
 #: Lockstep while not ACTIVE: oldest answered sample still taken for its mode [s of idle
 #: pace] (a host slower than the idle pace must still get DISABLE/ENABLE/RESET through).
 IDLE_ACCEPT_S = 0.1
-#: Default lockstep resend interval of an unanswered sample [s].
+#: Default lockstep resend interval of an unanswered sample [s]: the first resend's delay.
 DEFAULT_RETRY_S = 0.005
+#: Longest lockstep resend interval [s]. Each resend of the same sample doubles the wait
+#: before the next (5, 10, 20, 40, 40 ms ...): a lost frame is recovered after retry_s,
+#: while a host that is only slow (a loaded machine) is not sent a copy every retry_s:
+#: those copies, each received, decoded and judged by the host, made it slower still.
+RETRY_MAX_S = 0.04
 #: Default largest age of an accepted realtime command [ticks].
 DEFAULT_MAX_AGE_TICKS = 5
 #: Default margin of the position limits beyond seat and stroke [m].
@@ -194,7 +200,8 @@ class FirmwareConfig:
         its orders and trials: the ticks of a run do not depend on how long the host took
         to engage it).
     retry_s : float > 0
-        Lockstep resend interval of an unanswered sample [s] (default 0.005).
+        Lockstep wait before the first resend of an unanswered sample [s] (default 0.005);
+        each further resend of it waits twice as long, up to :data:`RETRY_MAX_S`.
     max_age_ticks : int >= 0
         Realtime: oldest accepted command, in ticks before the newest sample (default 5).
     safe_current_a : float
@@ -379,7 +386,8 @@ class ValveFirmware:
             'missed_ticks', 'emcy_sent', 'heartbeats_sent', 'supply_states_sent',
             'transfer_frames', 'transfer_errors', 'programs_accepted', 'programs_refused',
             'orders_refused', 'trials_run', 'logs_sent', 'uploads', 'segments_sent',
-            'sends_aborted', 'segments_refused', 'start_repeated', 'settle_repeated'), 0)
+            'sends_aborted', 'segments_refused', 'start_repeated', 'settle_repeated',
+            'drained_late'), 0)
         self.state = FirmwareState.BOOT
         self.fault_code = ErrorCode.NO_ERROR
         self.last_watchdog_latency_s = None
@@ -392,6 +400,7 @@ class ValveFirmware:
         self._held_tick = None
         self._answer = None
         self._answered_tick = None       # lockstep: the tick named by the last answer taken
+        self._retry_interval_s = self.config.retry_s   # lockstep: the wait before a resend
         self._t_last_valid = None
         self._diag_index = {node: 0 for node in self._node_ids}
         self.command_gaps = TickGaps()
@@ -472,7 +481,9 @@ class ValveFirmware:
         """
         Return a one-line summary: tick, state, frames, rejects by cause, bus errors.
 
-        ``ignored`` counts the frames not for it: extended ids, other nodes', its own.
+        ``ignored`` counts the frames not for it: extended ids, other nodes', its own. After a
+        watchdog trip the line ends with the tick of the last one and the silence of the host
+        before it [ms].
 
         Returns
         -------
@@ -497,7 +508,10 @@ class ValveFirmware:
                    stats['tx_frames'],
                    stats['tx_errors'] + stats['rx_bus_errors'], stats['resends'],
                    stats['overruns'], gaps['count'], gaps['max_ms'], gaps['p999_ms'],
-                   gaps['over_100ms']))
+                   gaps['over_100ms'])
+                + ('' if self.last_watchdog_latency_s is None else
+                   ' last_trip tick %d silent_ms %.1f'
+                   % (self._trip_tick, 1e3 * self.last_watchdog_latency_s)))
 
     def run(self, duration_s=None, status_callback=None, status_period_s=2.0):
         """
@@ -574,6 +588,11 @@ class ValveFirmware:
             if now >= self._t_supply:
                 self._send_supply_state()
             deadline = min(deadline, self._t_supply)
+        if self.state is FirmwareState.ACTIVE and now > self._t_last_valid + self.watchdog_s:
+            # A firmware takes each frame in its receive interrupt; this loop takes them when
+            # it runs. Frames queued while it did not (its process descheduled on a loaded
+            # machine) are judged before the host is blamed for a silence that was ours.
+            self._drain_queued()
         if self.state is FirmwareState.ACTIVE:
             t_trip = self._t_last_valid + self.watchdog_s
             if now > t_trip:
@@ -581,6 +600,15 @@ class ValveFirmware:
             else:
                 deadline = min(deadline, t_trip + 1e-4)
         return deadline
+
+    def _drain_queued(self):
+        """Handle the frames already queued on the bus (up to RECV_DRAIN_LIMIT)."""
+        for _ in range(RECV_DRAIN_LIMIT):
+            message = self._recv(0.0)
+            if message is None:
+                return
+            self.stats['drained_late'] += 1
+            self._on_message(message, time.monotonic())
 
     def _lockstep_service(self, now):
         answer = self._answer
@@ -596,11 +624,11 @@ class ValveFirmware:
                 return now
         else:
             t_idle = math.inf
-        t_retry = self._t_sent + self.config.retry_s
+        t_retry = self._t_sent + self._retry_interval_s
         if now >= t_retry:
             self.stats['resends'] += 1
-            self._send_sample(now)
-            t_retry = now + self.config.retry_s
+            self._send_sample(now, resend=True)
+            t_retry = now + self._retry_interval_s
         return min(t_idle, t_retry)
 
     def _realtime_service(self, now):
@@ -787,6 +815,7 @@ class ValveFirmware:
     def _trip_watchdog(self, now):
         self._disengage_valve_loop()
         self.last_watchdog_latency_s = now - self._t_last_valid
+        self._trip_tick = self.tick
         self.command_gaps.tick(now)      # the gap that tripped it
         self.command_gaps.pause()
         self.state = FirmwareState.SAFE
@@ -1093,7 +1122,7 @@ class ValveFirmware:
             return False
         return self._send(encoded)
 
-    def _send_sample(self, now):
+    def _send_sample(self, now, resend=False):
         # VALVE_PRESSURE first: a host that answers each VALVE_STATE at once then has the
         # upstream pressure of the same tick (and reads both frames in one wake-up).
         sample, ranges, state = self._sample, self._ranges, self.state
@@ -1107,6 +1136,10 @@ class ValveFirmware:
             enabled=state is FirmwareState.ACTIVE, saturated=self._saturated,
             watchdog_tripped=state is FirmwareState.SAFE, fault=state is FirmwareState.FAULT)
         self._t_sent = now
+        # A new sample waits retry_s for its answer; each resend of it doubles the wait.
+        self._retry_interval_s = (max(self.config.retry_s, min(2.0 * self._retry_interval_s,
+                                                               RETRY_MAX_S))
+                                  if resend else self.config.retry_s)
 
     def _send_supply_state(self):
         # Realtime: every supply period of wall clock. Lockstep: every supply period of

@@ -25,6 +25,7 @@ from poppet_valve_ros.firmware.emulator import DEFAULT_WATCHDOG_S
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import LOCKSTEP
 from poppet_valve_ros.firmware.emulator import MODES
+from poppet_valve_ros.firmware.emulator import RETRY_MAX_S
 from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.launcher import watch_parent
 from poppet_valve_ros.valve_model.params import ValveParams
@@ -78,8 +79,9 @@ def build_parser():
                         help='lockstep ticks/s while not enabled and unanswered '
                         '(min(rate, %g); 0: none, for valve-loop mode)' % DEFAULT_IDLE_RATE_HZ)
     parser.add_argument('--retry', type=float, default=DEFAULT_RETRY_S,
-                        help='lockstep resend interval of an unanswered state [s] (%g)'
-                        % DEFAULT_RETRY_S)
+                        help='lockstep wait before the first resend of an unanswered state '
+                        '[s] (%g; doubled at each resend of it, up to %g)'
+                        % (DEFAULT_RETRY_S, RETRY_MAX_S))
     parser.add_argument('--max-age', type=int, default=DEFAULT_MAX_AGE_TICKS,
                         help='realtime: oldest accepted command [ticks] (%d)'
                         % DEFAULT_MAX_AGE_TICKS)

@@ -13,8 +13,6 @@ Imports no rclpy at module level, so ROS-free tests may use it too.
   :class:`~poppet_valve_ros.experiment.stack.EmbeddedStack`.
 - :class:`LockstepValve`: an in-process valve node around ``SimulatedValve`` that publishes
   one sample, spins until the command answering it arrives, then steps the valve.
-- :class:`TickProgress`: a wait across processes measured in the valve's ticks, not in
-  wall time, so that a slow machine makes it longer, not failed.
 - :func:`offline_trial`, :func:`offline_curve`: the offline bench's figures to compare to.
 - :func:`script`, :func:`stop_process`, :func:`read_line`, :func:`run_ros_process`:
   processes of the stack and of the tests.
@@ -30,7 +28,6 @@ import time
 import uuid
 import weakref
 
-from poppet_valve_ros.can_codec import tick_delta
 from poppet_valve_ros.experiment.stack import EmbeddedStack
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
@@ -234,64 +231,6 @@ def set_parameters(client, parameters, atomically=False, timeout=CALL_TIMEOUT, e
     call = client.set_parameters_atomically if atomically else client.set_parameters
     response = wait_future(call(parameters), timeout, executor, what)
     return [response.result] if atomically else list(response.results)
-
-
-class TickProgress:
-    """
-    How far a valve's control ticks advanced, and since when they stand still.
-
-    A lockstep valve's ticks, and with them a trial or the supply's settling, advance only
-    as fast as the processes around it answer: a wait across processes bounded in wall time
-    fails on a slow machine what a fast one passes. This one is bounded in ticks. Feed it
-    every 16-bit wire tick of the valve seen (:meth:`see`: a VALVE_STATE on the bus, the
-    bridge's ``valve/tick`` diagnostic); :meth:`check` raises when the ticks stood still for
-    ``stall_s`` of wall time (a process stopped answering: a stall) or advanced more than a
-    budget since :meth:`mark` without the awaited event (it does not come, however fast the
-    machine).
-
-    Parameters
-    ----------
-    stall_s : float
-        Longest wall time without a new tick [s].
-
-    """
-
-    def __init__(self, stall_s):
-        self.stall_s = stall_s
-        #: Ticks advanced since the first one seen (wire ticks unwrapped).
-        self.ticks = 0
-        self._wire = None
-        self._moved = time.monotonic()
-
-    def see(self, wire_tick):
-        """Take one wire tick of the valve (an older or repeated one changes nothing)."""
-        if self._wire is not None:
-            step = tick_delta(wire_tick, self._wire)
-            if step <= 0:
-                return
-            self.ticks += step
-        self._wire = wire_tick
-        self._moved = time.monotonic()
-
-    def mark(self):
-        """Start a wait: restart the stall clock; return :attr:`ticks` now."""
-        self._moved = time.monotonic()
-        return self.ticks
-
-    def check(self, what, since, max_ticks):
-        """
-        Raise TimeoutError (saying ``what`` was awaited) on a stall or beyond the budget.
-
-        ``since`` is the value :meth:`mark` returned when the wait began, ``max_ticks`` the
-        ticks the awaited event may take at most.
-        """
-        stood = time.monotonic() - self._moved
-        if stood > self.stall_s:
-            raise TimeoutError(f'{what}: the valve\'s tick stood still for {stood:.1f} s '
-                               f'(last tick seen {self._wire}): a stall')
-        if self.ticks - since > max_ticks:
-            raise TimeoutError(f'{what}: not within {max_ticks} ticks of the valve '
-                               f'({self.ticks - since} passed)')
 
 
 # -- the offline reference --------------------------------------------------------------
