@@ -43,14 +43,24 @@ _channels = itertools.count()
 WATCHDOG_MARGIN_S = 0.05
 
 
-@contextlib.contextmanager
-def rig(**config):
-    """Yield (firmware, host) on a fresh virtual channel; stop and shut down afterwards."""
+def _idle_firmware(**config):
+    """Return a firmware on a fresh virtual channel, its loop not running, and a host bus."""
     channel = 'valve_sim_test_%d' % next(_channels)
     fw_bus = can.Bus(interface='virtual', channel=channel)
     host_bus = can.Bus(interface='virtual', channel=channel)
     try:
-        firmware = ValveFirmware(fw_bus, FirmwareConfig(**config))
+        return ValveFirmware(fw_bus, FirmwareConfig(**config)), fw_bus, host_bus
+    except BaseException:
+        fw_bus.shutdown()
+        host_bus.shutdown()
+        raise
+
+
+@contextlib.contextmanager
+def rig(**config):
+    """Yield (firmware, host) on a fresh virtual channel; stop and shut down afterwards."""
+    firmware, fw_bus, host_bus = _idle_firmware(**config)
+    try:
         thread = threading.Thread(target=firmware.run, daemon=True,
                                   name='valve_sim_rig_%d' % id(firmware))
         thread.start()
@@ -70,8 +80,9 @@ def _is_state(frame):
 
 
 def _lockstep_trace(seed, enable_tick=20, n_ticks=1200):
-    # idle 20 Hz: the host answers within 50 ms, so pacing never decides a tick's command.
-    with rig(seed=seed, idle_rate_hz=20.0) as (firmware, host):
+    # Idle 2 Hz and a 10 s watchdog: the wall clock never decides a tick's command (at 20 Hz
+    # and the default 0.2 s watchdog a host stalled by a loaded machine got 554 of 1200).
+    with rig(seed=seed, idle_rate_hz=2.0, watchdog_s=10.0) as (firmware, host):
         stop_tick = enable_tick + n_ticks - 1
         trace = host.run_lockstep(stop_tick + 1, sine_policy(enable_tick), stop_tick=stop_tick)
         pressures = dict(host.pressures)
@@ -113,14 +124,6 @@ def test_lockstep_ticks_advance_only_when_answered():
         # Answering again resumes from that very tick.
         more = host.run_lockstep(50)
         assert more[0][0] == last + 1 and more[-1][0] == last + 50
-
-
-def _idle_firmware(**config):
-    """Return a firmware on a fresh virtual channel, its loop not running, and a host bus."""
-    channel = 'valve_sim_test_%d' % next(_channels)
-    fw_bus = can.Bus(interface='virtual', channel=channel)
-    host_bus = can.Bus(interface='virtual', channel=channel)
-    return ValveFirmware(fw_bus, FirmwareConfig(**config)), fw_bus, host_bus
 
 
 def test_lockstep_resends_of_one_sample_back_off():

@@ -401,6 +401,7 @@ class ValveFirmware:
         self._answer = None
         self._answered_tick = None       # lockstep: the tick named by the last answer taken
         self._retry_interval_s = self.config.retry_s   # lockstep: the wait before a resend
+        self._trip_tick = None           # the tick of the last watchdog trip
         self._t_last_valid = None
         self._diag_index = {node: 0 for node in self._node_ids}
         self.command_gaps = TickGaps()
@@ -588,14 +589,15 @@ class ValveFirmware:
             if now >= self._t_supply:
                 self._send_supply_state()
             deadline = min(deadline, self._t_supply)
-        if self.state is FirmwareState.ACTIVE and now > self._t_last_valid + self.watchdog_s:
-            # A firmware takes each frame in its receive interrupt; this loop takes them when
-            # it runs. Frames queued while it did not (its process descheduled on a loaded
-            # machine) are judged before the host is blamed for a silence that was ours.
-            self._drain_queued()
         if self.state is FirmwareState.ACTIVE:
             t_trip = self._t_last_valid + self.watchdog_s
             if now > t_trip:
+                # A firmware takes each frame in its receive interrupt; this loop takes them
+                # when it runs. Frames queued while it did not (its process descheduled on a
+                # loaded machine) are judged before the host is blamed for our silence.
+                self._drain_queued()
+                t_trip = self._t_last_valid + self.watchdog_s
+            if now > t_trip and self.state is FirmwareState.ACTIVE:
                 self._trip_watchdog(now)
             else:
                 deadline = min(deadline, t_trip + 1e-4)
