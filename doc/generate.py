@@ -255,14 +255,26 @@ def offline_flow():
                     'estimate vs sensor'], rows)
             + f'\nFlow RMSE and overshoot against the profile\'s amplitude, from the sensor\'s '
             f'readings as the host has them (every {1e3 * flow["flow_period_s"]:.0f} ms); '
-            f'estimate: RMS of the characteristic\'s estimate minus the reading against the '
-            f'profile\'s end. Identification: {flow["trials"]} staircase trials, '
+            f'estimate: RMS of the characteristic\'s estimate, through the sensor\'s lag '
+            f'identified on the same trials ({1e3 * flow["sensor_time_constant_s"]:.1f} ms), '
+            f'minus the reading against the profile\'s end. Identification: '
+            f'{flow["trials"]} staircase trials, '
             f'{flow["plateaus"]} plateaus ({flow["left_out"]} left out), fit RMS '
             f'{100 * flow["fit_rms_rel"]:.1f} %, b {flow["critical_ratio"]:.2f}; '
-            f'{flow["extra_trials"]} trials beyond the evaluation in all. At least 70 % below '
+            f'{_flow_learning(flow)}{flow["extra_trials"]} trials beyond the evaluation in all. '
+            f'At least 70 % below '
             f'feedback alone at every pressure: {len(cut)} of {len(summary)}; overshoot within '
             f'5 % at every pressure: {len(over)} of {len(summary)}. Seed {results["seed"]}, each '
             f'row the mean of {results["eval_trials"]} trials.\n')
+
+
+def _flow_learning(flow):
+    """Say how the generalising feedforward learned on the profiles (the run's summary)."""
+    learning = flow.get('learning')
+    if not learning:
+        return 'the feedforward not refined on the profiles; '
+    return (f'the feedforward refined on each profile by {learning["trials_per_profile"]} '
+            f'trials at every table pressure above 0 ({learning["trials"]} trials); ')
 
 
 def offline_growth():

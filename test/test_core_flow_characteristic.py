@@ -56,6 +56,41 @@ def test_a_broken_characteristic_is_refused_with_a_reason(args, match):
         FlowCharacteristic.fit([1e-4], [2e5], [1e-3], KNOTS_M)
 
 
+def test_the_sensor_lag_is_fitted_from_sparse_readings_of_steps():
+    """
+    A staircase of openings read at 100 Hz through a 1.5 ms lag: the fit finds the lag.
+
+    Steps every 50 ms, so at 16 kHz the readings fall at every phase of their rises; the
+    estimate through the fitted lag follows the readings better than the bare one.
+    """
+    from poppet_valve_ros.controllers.flow_characteristic import fit_sensor_lag
+    rng = np.random.default_rng(5)
+    rate = 16_000.0
+    lagged = FlowCharacteristic(KNOWN.knots_m, KNOWN.conductances, 0.35,
+                                sensor_time_constant_s=1.5e-3)
+    traces = []
+    for p1 in (2.0e5, 3.0e5):
+        steps = np.repeat(rng.uniform(0.0, 0.3e-3, 30), 800)        # 50 ms plateaus
+        y = np.convolve(steps, np.ones(48) / 48, mode='full')[:steps.size]   # 3 ms rises
+        pressure = np.full(y.size, p1)
+        reading = lagged.sensed(y, pressure, rate) + rng.normal(0.0, 2e-6, y.size)
+        kept = np.full(y.size, np.nan)
+        start = int(rng.integers(0, 160))
+        kept[start::160] = reading[start::160]                       # every 10 ms
+        traces.append((y, pressure, kept))
+    lag, rms = fit_sensor_lag(KNOWN, traces, rate)
+    assert lag == pytest.approx(1.5e-3, abs=0.2e-3)
+    assert rms < 4e-6
+    _, bare = fit_sensor_lag(KNOWN, traces, rate, lags_s=(0.0,))
+    assert bare > 2 * rms
+    np.testing.assert_allclose(KNOWN.sensed(y, pressure, rate), KNOWN.mass_flow(y, pressure))
+    with pytest.raises(ValveConfigError, match='no flow reading'):
+        fit_sensor_lag(KNOWN, [(y, pressure, np.full(y.size, np.nan))], rate)
+    with pytest.raises(ValveConfigError, match='sensor_time_constant_s'):
+        FlowCharacteristic(KNOWN.knots_m, KNOWN.conductances, 0.35,
+                           sensor_time_constant_s=-1e-3)
+
+
 @pytest.mark.slow
 def test_identified_on_the_rig_the_estimate_is_within_5_percent_of_the_sensor():
     # Identified with staircases at the six table pressures above 0 (the valve passes no
@@ -84,3 +119,8 @@ def test_identified_on_the_rig_the_estimate_is_within_5_percent_of_the_sensor():
         assert n >= 3, p
         assert rel_max <= 0.05, p          # within 5 % of the reading, above 10 % FS
         assert small_max <= 0.005, p       # and within 0.5 % FS below
+    # The same trials' transients give the sensor's lag (the emulated sensor's is 1 ms).
+    from poppet_valve_ros.controllers.flow_characteristic import fit_sensor_lag
+    lag, _ = fit_sensor_lag(fitted, samples.traces, bench.config.sample_rate_hz)
+    print(f'sensor lag fitted: {1e3 * lag:.1f} ms')
+    assert lag == pytest.approx(1.0e-3, abs=0.3e-3)

@@ -59,12 +59,19 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     assert all(r['reference'] == 'flow_up' and r['rmse_rel'] > 0.0 and r['overshoot_rel'] >= 0
                and 0.0 < r['estimate_rel'] < 1.0 for r in flows)
     flow = results['flow']
-    assert flow['trials'] == 6 and flow['extra_trials'] == 6 + 2 * 8 and flow['plateaus'] > 100
+    # 3 trials of the profile at each of the six pressures refined the feedforward first.
+    assert flow['learning_trials'] == flow['learning']['trials'] == 6 * 3
+    assert sorted(flow['learning']['rmse_mm']['flow_up']) == [
+        '0.050', '0.100', '0.150', '0.200', '0.250', '0.300']
+    assert flow['trials'] == 6 and flow['extra_trials'] == 6 + 6 * 3 + 2 * 8
+    assert flow['plateaus'] > 100 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
     assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
     report = (out / 'report.md').read_text()
     assert '## Mass-flow profiles' in report and '| flow_up | 0.050 |' in report
     assert 'flow_up (mass flow): overshoot within 5 %' in report
+    assert 'refined on each profile by 3 trials at every table pressure' in report
+    assert "through the sensor's identified lag" in report
     assert '0.0546' in report and 'Table III' in report and '## Targets' in report
     assert '| ramp_6ms | 0.275 |' in report and 'ramp_6ms (never learned)' in report
     # Beyond the table (0.35 MPa by default): 8 trials, a row added after the second.

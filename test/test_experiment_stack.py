@@ -323,11 +323,13 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     The flow characteristic identified through ROS (one staircase at 0.25 MPa, the
     table's only pressure above 0), the profile followed by the controller at 0.25 MPa,
     the sensor's readings in the controller's trial records, compared with the offline
-    run by their flow RMSE.
+    run by their flow RMSE. Before the evaluation, three trials of the profile at 0.25 MPa
+    refine the generalising feedforward: the ilc node takes each into the row's fit and
+    pushes the weights.
     """
-    _, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
-                                 '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
-                                 'duration: 0.2}', 1, 0)
+    proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
+                                    '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
+                                    'duration: 0.2}', 1, 0)
     flows = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
              if p['reference'] == 'flow_up'}
     print('\n' + '\n'.join('flow_up %.3f MPa %s: ROS %.4f, offline %.4f (%+.0f %%)'
@@ -336,6 +338,11 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     assert set(flows) == {(0.25, 'none'), (0.25, 'general')}
     assert all(r['metric'] == 'rmse_rel' and r['ros_mm'] > 0.0 for r in flows.values())
     assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
+    learning = results['flow']['learning']
+    print('learning trials through ROS [mm]:', learning['rmse_mm'])
+    assert learning['trials'] == 3 and list(learning['rmse_mm']['flow_up']) == ['0.250']
+    assert 'no push from the ilc node' not in proc.stderr, proc.stderr[-3000:]
+    assert results['offline']['flow']['learning']['trials'] == 3
     # One pressure leaves the air force undetermined: no stiffness compensation, and why.
     assert results['flow']['air_force'] is None
     assert 'undetermined' in results['flow']['air_force_error']

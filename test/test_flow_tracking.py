@@ -160,3 +160,53 @@ def test_the_report_says_how_the_profiles_ran():
     targets = {name: ok for name, ok, _ in check_targets(results)}
     assert targets['q (mass flow): flow RMSE >= 70 % below feedback alone at every pressure']
     assert not targets['q (mass flow): overshoot within 5 % of the step at every pressure']
+
+
+@pytest.mark.slow
+def test_the_feedforward_learns_a_profile_online_and_the_rows_stay_counted():
+    """
+    The flow step at 0.05 MPa, before and after three trials of it at each table pressure.
+
+    A table at 0.05, 0.10 and 0.15 MPa (three pressures, two with a choked jet: the air
+    force is identified, and the profile runs with the pressure feedforward, whose static
+    slope the generalising feedforward fitted to the paper's reference does not know to
+    correct). After the profile's trials joined each row's fit (basis-function ILC), trials
+    with the refined feedforward track the step's position reference better than trials
+    with the one before, and the summary counts the trials.
+    """
+    from poppet_valve_ros.experiment import any_reference
+    from poppet_valve_ros.experiment.flow_tracking import identify_on, learn_profiles
+    from poppet_valve_ros.experiment.offline import ExperimentConfig, learn_table
+    from poppet_valve_ros.experiment.offline import OfflineBench
+    spec = BUILTIN_FLOW_PROFILES[0]
+    config = ExperimentConfig(table_pressures_mpa=(0.05, 0.1, 0.15), iterations=3,
+                              eval_trials=1, seed=3, paper_tables=False,
+                              training_iterations=0, flow_learning_trials=3)
+    bench = OfflineBench(config)
+    _, _, records = learn_table(bench, config)
+    trainer, _ = any_reference.learn_general_locally(
+        bench, any_reference.learned_trials(records, config), config)
+    before = bench.general
+    characteristic, air_force, _ = identify_on(bench, config)
+    assert air_force is not None
+    summary = learn_profiles(bench, [spec], characteristic, air_force, trainer, config)
+    assert summary['trials'] == 9 and summary['trials_per_profile'] == 3
+    curves = summary['rmse_mm'][spec['name']]
+    assert sorted(curves) == ['0.050', '0.100', '0.150']
+    assert all(len(curve) == 3 for curve in curves.values())
+    for p in (0.05e6, 0.1e6, 0.15e6):
+        assert trainer.learning.references_at(p) == ('paper', spec['name'])
+    assert bench.general is not before      # finish() left the bench with the refined one
+    bench.set_supply(0.05e6)
+    rmse = {}
+    for name, general in (('before', before), ('learned', bench.general)):
+        bench.set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation,
+                               config.pressure_feedforward)
+        bench.general = general
+        bench.run_trial(feedforward='general')      # anticipation: the pressure's trace
+        rmse[name] = [bench.run_trial(feedforward='general').rmse_mm for _ in range(3)]
+    print(f'\nflow step at 0.05 MPa: learning trials {curves["0.050"]} mm; after '
+          f'{rmse["learned"]} mm, before {rmse["before"]} mm')
+    assert np.mean(rmse['learned']) < 0.7 * np.mean(rmse['before'])
+    with pytest.raises(ValveConfigError, match='flow_learning_trials'):
+        ExperimentConfig(flow_learning_trials=-1)

@@ -29,6 +29,7 @@ from poppet_valve_ros.references import multi_step
 from poppet_valve_ros.valve_model.pneumatics import iso6358_flow_factor
 from poppet_valve_ros.valve_model.pneumatics import RHO_0
 from scipy.optimize import nnls
+from scipy.signal import lfilter
 
 #: Critical pressure ratios the fit tries (ISO 6358 values of valves lie within).
 CRITICAL_RATIOS = tuple(np.round(np.linspace(0.10, 0.70, 61), 3))
@@ -47,6 +48,8 @@ UP_DOWN_OPENINGS_M = OPENINGS_M + tuple(reversed(OPENINGS_M[:-1]))
 #: Knots of the conductance map [m]: every 25 um where the conductance bends most.
 KNOTS_M = tuple(np.round(np.arange(0.0, 0.26, 0.025), 5) * 1e-3) + (
     0.3e-3, 0.35e-3, 0.4e-3, 0.5e-3, 0.7e-3, 1.0e-3)
+#: Time constants of the flow sensor's lag that :func:`fit_sensor_lag` tries [s].
+SENSOR_LAGS_S = tuple(np.round(np.arange(0.0, 5.01e-3, 1.0e-4), 6))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +67,10 @@ class FlowCharacteristic:
         ISO 6358 ``b`` [1].
     ambient_pressure_pa : float
         Downstream (exhaust) pressure [Pa] (absolute).
+    sensor_time_constant_s : float
+        First-order lag of the flow sensor the characteristic is compared with [s]
+        (:meth:`sensed`, :func:`fit_sensor_lag`; 0: none). The characteristic itself is
+        the steady flow through the valve; the lag only says how the sensor reads it.
 
     """
 
@@ -71,6 +78,7 @@ class FlowCharacteristic:
     conductances: tuple
     critical_ratio: float
     ambient_pressure_pa: float = 101_325.0
+    sensor_time_constant_s: float = 0.0
 
     def __post_init__(self):
         y = np.asarray(self.knots_m, dtype=float)
@@ -89,6 +97,10 @@ class FlowCharacteristic:
         if not (math.isfinite(self.ambient_pressure_pa) and self.ambient_pressure_pa > 0.0):
             raise ValveConfigError(f'ambient_pressure_pa must be > 0 Pa, got '
                                    f'{self.ambient_pressure_pa!r}')
+        if not (math.isfinite(self.sensor_time_constant_s)
+                and self.sensor_time_constant_s >= 0.0):
+            raise ValveConfigError(f'sensor_time_constant_s must be >= 0 s, got '
+                                   f'{self.sensor_time_constant_s!r}')
         object.__setattr__(self, 'knots_m', tuple(float(v) for v in y))
         object.__setattr__(self, 'conductances', tuple(float(v) for v in c))
 
@@ -106,6 +118,17 @@ class FlowCharacteristic:
     def mass_flow(self, position_m, upstream_pressure_pa):
         """Return the mass flow [kg/s] at the openings [m] and upstream pressures [Pa]."""
         return self.conductance(position_m) * self._pressure_term(upstream_pressure_pa)
+
+    def sensed(self, position_m, upstream_pressure_pa, sample_rate_hz):
+        """
+        Return the flow sensor's reading the characteristic predicts along a trace [kg/s].
+
+        :meth:`mass_flow` at every sample of the openings [m] and upstream pressures [Pa]
+        (sampled at ``sample_rate_hz`` [Hz]), through the sensor's first-order lag
+        ``sensor_time_constant_s`` (steady at the first sample; no lag: the estimate).
+        """
+        flow = np.asarray(self.mass_flow(position_m, upstream_pressure_pa), dtype=float)
+        return _lagged(flow, self.sensor_time_constant_s, sample_rate_hz)
 
     def opening(self, mass_flow_kg_s, upstream_pressure_pa):
         """
@@ -178,6 +201,60 @@ class FlowCharacteristic:
         return cls(tuple(knots), tuple(c), b, ambient_pressure_pa), err
 
 
+def _lagged(signal, time_constant_s, sample_rate_hz):
+    """Return ``signal`` through a first-order lag, steady at its first sample."""
+    if time_constant_s <= 0.0 or signal.size == 0:
+        return signal
+    a = math.exp(-1.0 / (sample_rate_hz * time_constant_s))
+    return lfilter([1.0 - a], [1.0, -a], signal, zi=[a * signal[0]])[0]
+
+
+def fit_sensor_lag(characteristic, traces, sample_rate_hz, lags_s=SENSOR_LAGS_S):
+    """
+    Fit the flow sensor's first-order lag to whole trials; return ``(lag_s, rms_kg_s)``.
+
+    For each lag of ``lags_s`` [s], the RMS over every reading of the trials of the
+    characteristic's :meth:`~FlowCharacteristic.sensed` flow minus the reading; the lag of
+    the least wins. The steady plateaus fitted the characteristic; the transients between
+    them, where the flow changes faster than the sensor follows, fit the lag (the readings
+    are sparse, 100 Hz on the bus, but each trial has dozens of steps at every phase).
+
+    Parameters
+    ----------
+    characteristic : FlowCharacteristic
+        The fitted characteristic (its own lag is ignored).
+    traces : sequence of (position_m, upstream_pressure_pa, mass_flow_kg_s)
+        Per trial, per sample: opening [m], upstream pressure [Pa], the sensor's reading
+        [kg/s] (NaN where none reached the host).
+    sample_rate_hz : float
+        Rate of the traces [Hz].
+    lags_s : sequence of float
+        The lags tried [s], each >= 0.
+
+    Raises
+    ------
+    ValveConfigError
+        No reading in the traces.
+
+    """
+    estimates, readings = [], []
+    for y, p1, q in traces:
+        q = np.asarray(q, dtype=float)
+        estimates.append(np.asarray(characteristic.mass_flow(y, p1), dtype=float))
+        readings.append(q)
+    if not any(np.any(np.isfinite(q)) for q in readings):
+        raise ValveConfigError('no flow reading in the traces: the sensor lag is not '
+                               'identified')
+    best = None
+    for lag in lags_s:
+        err = np.concatenate([(_lagged(e, float(lag), sample_rate_hz) - q)[np.isfinite(q)]
+                              for e, q in zip(estimates, readings)])
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        if best is None or rms < best[1]:
+            best = (float(lag), rms)
+    return best
+
+
 @dataclasses.dataclass(frozen=True)
 class FlowSamples:
     """
@@ -199,6 +276,10 @@ class FlowSamples:
         Mean coil current over the same window [A] (what holds the poppet there: the
         :class:`~poppet_valve_ros.controllers.air_force.AirForce` fit); NaN where the
         bench's records do not carry it.
+    traces : tuple
+        Per trial ``(position_m, upstream_pressure_pa, mass_flow_kg_s)``, every sample
+        (the readings NaN where none came): the transients that fit the sensor's lag
+        (:func:`fit_sensor_lag`).
 
     """
 
@@ -209,6 +290,7 @@ class FlowSamples:
     trials: int
     unsteady: int = 0
     current_a: np.ndarray = None
+    traces: tuple = ()
 
 
 def staircase_spec(openings_m, plateau_s, rise_s):
@@ -243,7 +325,7 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
     staircase with feedback alone; the last ``average_s`` of every plateau gives one
     sample: the means of the opening, the upstream pressure, the readings and the coil
     current there. A plateau whose opening still drifts, or without a reading, is left
-    out.
+    out. The whole trials are kept too (``traces``: the sensor's lag).
 
     Returns
     -------
@@ -255,11 +337,14 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
     bench.set_reference(reference, staircase_spec(openings_m, plateau_s, rise_s))
     n_avg = max(1, int(round(average_s * rate)))
     ends = [int(round(plateau_s * (i + 2) * rate)) for i in range(len(openings_m))]
-    rows, unsteady = [], 0
+    rows, unsteady, traces = [], 0, []
     for p in supply_mpa:
         bench.set_supply(p * 1e6)
         record = bench.run_trial(table=None, feedforward=np.zeros(len(reference)))
         flow = np.asarray(bench.last_mass_flow, dtype=float)
+        n = min(flow.size, len(record.position))
+        traces.append((np.asarray(record.position[:n]),
+                       np.asarray(record.upstream_pressure[:n]), flow[:n]))
         for end in ends:
             window = slice(end - n_avg, end)
             first, second = np.array_split(record.position[window], 2)
@@ -274,4 +359,4 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
                          float(np.mean(record.current[window]))))
     y, p1, q, supply, i = (np.array(col) for col in zip(*rows)) if rows \
         else [np.zeros(0)] * 5
-    return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady, i)
+    return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady, i, tuple(traces))

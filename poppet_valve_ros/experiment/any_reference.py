@@ -214,9 +214,11 @@ def train_general(bench, trainer, config, progress=None):
     At each table pressure, ``config.training_iterations`` rounds of one trial of every
     training reference with the generalising feedforward as it stands; ``trainer.trial(
     bench, pressure_pa)`` runs one and learns from it (offline :class:`LocalGeneral`,
-    through ROS the ilc node). Returns the summary for ``results.json``: ``references``
-    (names), ``iterations``, ``trials`` (all of them, beside the table's) and ``rmse_mm``
-    (``name -> {p: [RMSE of each round]}``).
+    through ROS the ilc node), then ``trainer.finish(bench)`` ends the learning (the
+    bench's feedforward is the one learned; through ROS the ilc node learns no more).
+    Returns the summary for ``results.json``: ``references`` (names), ``iterations``,
+    ``trials`` (all of them, beside the table's) and ``rmse_mm`` (``name -> {p: [RMSE of
+    each round]}``).
     """
     rate = config.sample_rate_hz
     references = [(build_reference(spec, rate), spec) for spec in TRAINING_REFERENCES]
@@ -234,6 +236,8 @@ def train_general(bench, trainer, config, progress=None):
                     float(record.rmse_mm))
                 if progress:
                     progress(f'train {ref.name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+    if trials:
+        trainer.finish(bench)
     return {'references': [spec['name'] for spec in TRAINING_REFERENCES],
             'iterations': rounds, 'trials': trials, 'rmse_mm': curves}
 
@@ -260,6 +264,10 @@ class LocalGeneral:
                                   record.feedforward, record.error, record.rmse_mm)
         return record
 
+    def finish(self, bench):
+        """Leave the bench with the feedforward as learned."""
+        bench.general = self.learning.feedforward()
+
 
 def learn_general_locally(bench, records, config, progress=None):
     """
@@ -267,13 +275,14 @@ def learn_general_locally(bench, records, config, progress=None):
 
     ``records`` are the learned trials (:func:`learned_trials`); the fit is
     :func:`general_learning`'s, the training :func:`train_general`'s through
-    :class:`LocalGeneral`. Sets ``bench.general`` to the result and returns ``(feedforward,
-    training summary)``.
+    :class:`LocalGeneral`. Sets ``bench.general`` to the result and returns ``(trainer,
+    training summary)``: the :class:`LocalGeneral` that goes on learning (the mass-flow
+    profiles, :func:`~poppet_valve_ros.experiment.flow_tracking.run_flow`).
     """
-    learned = general_learning(records, config)
-    training = train_general(bench, LocalGeneral(learned), config, progress)
-    bench.general = learned.feedforward()
-    return bench.general, training
+    trainer = LocalGeneral(general_learning(records, config))
+    training = train_general(bench, trainer, config, progress)
+    trainer.finish(bench)       # also without training rounds: the table's fit
+    return trainer, training
 
 
 def evaluation_pressures(config):

@@ -86,6 +86,10 @@ def build_parser():
                         help='with references: rounds of the training references at every '
                         'table pressure that refine the generalising feedforward before they '
                         'are evaluated (default 2; 0: the table\'s reference alone)')
+    parser.add_argument('--flow-learning-trials', type=int, default=None, metavar='N',
+                        help='with mass-flow profiles: trials of each at every table pressure '
+                        'above 0 that refine the generalising feedforward on the profile '
+                        'before it is evaluated (default 3; 0: none)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
                         metavar='MPA', help='pressures beyond the table where, after the '
                         'evaluation, 8 trials run and the table grows a row (default: '
@@ -112,9 +116,12 @@ def reference_specs(args, default):
 
 
 def training(args):
-    """Return the ExperimentConfig keywords of ``--training-iterations``."""
-    return {} if args.training_iterations is None else {
+    """Return the ExperimentConfig keywords of ``--training-iterations`` and its kin."""
+    out = {} if args.training_iterations is None else {
         'training_iterations': args.training_iterations}
+    if args.flow_learning_trials is not None:
+        out['flow_learning_trials'] = args.flow_learning_trials
+    return out
 
 
 def grow_pressures(args, default):

@@ -17,9 +17,12 @@ profile's end, ``rmse_mm`` the position tracking of the position reference the p
 became.
 """
 
+import dataclasses
+
 import numpy as np
 
 from poppet_valve_ros.controllers.air_force import AirForce
+from poppet_valve_ros.controllers.flow_characteristic import fit_sensor_lag
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
 from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_OPENINGS_M
@@ -68,11 +71,14 @@ def estimate_error(characteristic, record, measured_kg_s, profile_kg_s):
     Return the RMS of the flow estimate minus the sensor over a trial, against the profile's end.
 
     The estimate of the characteristic at the trial's measured opening and upstream
-    pressure, sample by sample; samples without a reading (NaN) left out [1].
+    pressure, sample by sample, as the sensor reads it (through its identified lag,
+    :meth:`~poppet_valve_ros.controllers.flow_characteristic.FlowCharacteristic.sensed`);
+    samples without a reading (NaN) left out [1].
     """
     measured = np.asarray(measured_kg_s, dtype=float)
     n = min(measured.size, len(record.position))
-    estimate = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
+    estimate = characteristic.sensed(record.position[:n], record.upstream_pressure[:n],
+                                     record.sample_rate_hz)
     seen = np.isfinite(measured[:n]) & np.isfinite(estimate)
     if not np.any(seen):
         return float('nan')
@@ -161,8 +167,10 @@ def identify_on(bench, config, progress=None):
     (FlowCharacteristic, AirForce or None, dict)
         The characteristic, the air force and their summary for ``results.json``:
         ``trials``, ``plateaus``, ``left_out``, ``fit_rms_rel``, ``critical_ratio``,
-        ``knots_m``, ``conductances``, ``air_force`` (coefficients), ``air_force_rms_a`` and
-        ``air_force_error``.
+        ``knots_m``, ``conductances``, ``sensor_time_constant_s`` (the sensor's lag,
+        fitted to the same trials: :func:`~poppet_valve_ros.controllers.
+        flow_characteristic.fit_sensor_lag`), ``sensor_lag_rms_kg_s`` (its residual),
+        ``air_force`` (coefficients), ``air_force_rms_a`` and ``air_force_error``.
 
     """
     pressures = [p for p in sorted(config.table_pressures_mpa) if p > 0.0]
@@ -172,6 +180,8 @@ def identify_on(bench, config, progress=None):
     characteristic, rms_rel = FlowCharacteristic.fit(
         samples.position_m, samples.upstream_pressure_pa, samples.mass_flow_kg_s,
         ambient_pressure_pa=config.params.supply.ambient_pressure)
+    lag_s, lag_rms = fit_sensor_lag(characteristic, samples.traces, config.sample_rate_hz)
+    characteristic = dataclasses.replace(characteristic, sensor_time_constant_s=lag_s)
     air_force, air_rms, air_error = None, None, None
     if samples.current_a is None or not np.all(np.isfinite(samples.current_a)):
         air_error = 'the records carry no coil current'
@@ -187,30 +197,76 @@ def identify_on(bench, config, progress=None):
         'trials': samples.trials, 'plateaus': int(samples.position_m.size),
         'left_out': samples.unsteady, 'fit_rms_rel': float(rms_rel),
         'critical_ratio': characteristic.critical_ratio,
+        'sensor_time_constant_s': lag_s, 'sensor_lag_rms_kg_s': lag_rms,
         'knots_m': [float(x) for x in characteristic.knots_m],
         'conductances': [float(x) for x in characteristic.conductances],
         'air_force': None if air_force is None else list(air_force.coefficients),
         'air_force_rms_a': air_rms, 'air_force_error': air_error}
 
 
-def run_flow(bench, specs, config, progress=None, rows=None, examples=None):
+def learn_profiles(bench, specs, characteristic, air_force, trainer, config, progress=None):
     """
-    Identify the characteristic, then track every profile at :func:`flow_pressures`.
+    Refine the generalising feedforward on the profiles themselves at every table pressure.
 
-    The bench's ``general`` feedforward must be fitted. Returns ``(characteristic,
-    summary)``: the summary of :func:`identify_on` with ``extra_trials``, every trial the
-    mass flow took beyond the evaluation itself (identification, and the anticipation trials
-    of each mode).
+    Basis-function ILC online, as the ilc node does for any reference that is not the
+    table's: at each table pressure above 0 and for each profile,
+    ``config.flow_learning_trials`` trials with the generalising feedforward as it stands
+    (the first anticipated from the pressure now, the others from the trial before), each
+    fitted into the row of that pressure with the references it already holds
+    (``trainer.trial(bench, pressure_pa)``: offline
+    :class:`~poppet_valve_ros.experiment.any_reference.LocalGeneral`, through ROS the ilc
+    node), then ``trainer.finish(bench)``. Pressures between two rows are served by the
+    interpolation of eq. (6), with no trial there.
+
+    Returns the summary for ``results.json`` ``"flow"`` ``"learning"``: ``trials``,
+    ``trials_per_profile`` and ``rmse_mm`` (``name -> {p: [position RMSE of each trial]}``).
+    """
+    curves = {spec['name']: {} for spec in specs}
+    trials = 0
+    for p_mpa in sorted(p for p in config.table_pressures_mpa if p > 0.0):
+        bench.set_supply(p_mpa * MPA)
+        for spec in specs:
+            bench.set_flow_profile(spec, characteristic, air_force,
+                                   config.stiffness_compensation, config.pressure_feedforward)
+            for j in range(config.flow_learning_trials):
+                record = trainer.trial(bench, p_mpa * MPA)
+                trials += 1
+                curves[spec['name']].setdefault(f'{p_mpa:.3f}', []).append(
+                    float(record.rmse_mm))
+                if progress:
+                    progress(f'learn {spec["name"]} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+    trainer.finish(bench)
+    return {'trials': trials, 'trials_per_profile': config.flow_learning_trials,
+            'rmse_mm': curves}
+
+
+def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trainer=None):
+    """
+    Identify the characteristic, learn the profiles, track each at :func:`flow_pressures`.
+
+    The bench's ``general`` feedforward must be fitted. With a ``trainer`` (the one that
+    trained the generalising feedforward) and ``config.flow_learning_trials``, the
+    feedforward is first refined on the profiles (:func:`learn_profiles`). Returns
+    ``(characteristic, summary)``: the summary of :func:`identify_on` with ``learning``
+    (None without), ``learning_trials`` and ``extra_trials``, every trial the mass flow
+    took beyond the evaluation itself (identification, learning, and the anticipation
+    trials of each mode).
     """
     characteristic, air_force, summary = identify_on(bench, config, progress)
+    learning = None
+    if trainer is not None and config.flow_learning_trials:
+        learning = learn_profiles(bench, specs, characteristic, air_force, trainer, config,
+                                  progress)
     pressures = flow_pressures(config)
     evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=pressures,
                            progress=progress, rows=rows, examples=examples,
                            air_force=air_force)
     summary['pressures_mpa'] = list(pressures)
     summary['flow_period_s'] = config.flow_period_s
-    summary['extra_trials'] = summary['trials'] + 2 * ANTICIPATION_TRIALS * len(pressures) \
-        * len(specs)
+    summary['learning'] = learning
+    summary['learning_trials'] = learning['trials'] if learning else 0
+    summary['extra_trials'] = summary['trials'] + summary['learning_trials'] \
+        + 2 * ANTICIPATION_TRIALS * len(pressures) * len(specs)
     return characteristic, summary
 
 
@@ -262,8 +318,8 @@ def main(argv=None):
     Learn the table offline, identify the flow characteristic, track the built-in profiles.
 
     ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]
-    [--compensation S] [--pressures MPA ...]``: prints the identification and one line per
-    row (each the mean of 3 trials).
+    [--compensation S] [--learning-trials N] [--pressures MPA ...]``: prints the
+    identification, the learning and one line per row (each the mean of 3 trials).
     """
     import argparse
     import time
@@ -288,15 +344,28 @@ def main(argv=None):
                         'pressure, fed forward (default %(default)s; 0: none)')
     parser.add_argument('--pressures', type=float, nargs='+', default=FLOW_PRESSURES_MPA,
                         metavar='MPA', help='pressures of the profiles')
+    parser.add_argument('--learning-trials', type=int,
+                        default=ExperimentConfig.flow_learning_trials,
+                        help='trials of each profile at every table pressure that refine the '
+                        'generalising feedforward before the evaluation (default '
+                        '%(default)s; 0: none)')
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation,
-                              pressure_feedforward=args.pressure_feedforward)
+                              pressure_feedforward=args.pressure_feedforward,
+                              flow_learning_trials=args.learning_trials)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
-    any_reference.learn_general_locally(bench, any_reference.learned_trials(records, config),
-                                        config)
+    trainer, _ = any_reference.learn_general_locally(
+        bench, any_reference.learned_trials(records, config), config)
     characteristic, air_force, summary = identify_on(bench, config)
+    if config.flow_learning_trials:
+        learning = learn_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic, air_force,
+                                  trainer, config)
+        for name, per_p in learning['rmse_mm'].items():
+            print(f'learned {name}: ' + ', '.join(
+                f'{p} MPa ' + ' '.join(f'{1e3 * v:.1f}' for v in curve) + ' um'
+                for p, curve in per_p.items()))
     print(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
           f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '
           f'%, b {characteristic.critical_ratio:.2f}')

@@ -87,6 +87,10 @@ class ExperimentConfig:
         any_reference.TRAINING_REFERENCES`) at every table pressure that refine the
         generalising feedforward before the references are evaluated (0: the table's
         reference alone).
+    flow_learning_trials : int
+        Trials of each mass-flow profile at every table pressure above 0 that refine the
+        generalising feedforward on the profile itself before it is evaluated
+        (:func:`~poppet_valve_ros.experiment.flow_tracking.learn_profiles`; 0: none).
     stiffness_compensation : float
         Mass-flow profiles: the gain ``s`` on the air's identified negative stiffness that
         the feedback adds (:mod:`~poppet_valve_ros.controllers.air_force`; 1 cancels it as
@@ -119,11 +123,13 @@ class ExperimentConfig:
     stiffness_compensation: float = 5.0
     pressure_feedforward: float = 1.0
     training_iterations: int = 2
+    flow_learning_trials: int = 3
 
     def __post_init__(self):
-        if self.training_iterations < 0:
-            raise ValveConfigError(f'training_iterations must be >= 0, got '
-                                   f'{self.training_iterations}')
+        if self.training_iterations < 0 or self.flow_learning_trials < 0:
+            raise ValveConfigError(f'training_iterations and flow_learning_trials must be '
+                                   f'>= 0, got {self.training_iterations} and '
+                                   f'{self.flow_learning_trials}')
         if self.iterations < 0 or self.eval_trials < 1:
             raise ValveConfigError(f'iterations must be >= 0 and eval_trials >= 1, got '
                                    f'{self.iterations} and {self.eval_trials}')
@@ -513,15 +519,16 @@ def run_offline(config=ExperimentConfig(), progress=None):
     if config.references:
         from poppet_valve_ros.experiment import any_reference
         from poppet_valve_ros.experiment import flow_tracking
-        general, training = any_reference.learn_general_locally(
+        trainer, training = any_reference.learn_general_locally(
             bench, any_reference.learned_trials(records, config, growth, growth_records),
             config, progress)
+        general = bench.general     # what the references ran; the flow profiles refine it
         any_reference.evaluate_references(bench, config.references, config, progress, rows,
                                           reference_examples)
         profiles = any_reference.flow_specs(config.references)
         if profiles:
             _, flow = flow_tracking.run_flow(bench, profiles, config, progress, rows,
-                                             flow_examples)
+                                             flow_examples, trainer)
         if config.reference_floors:
             any_reference.learn_floors(bench, config.references, config, progress, rows)
     results = results_dict(config, rows, curves)

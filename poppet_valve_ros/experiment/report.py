@@ -241,10 +241,11 @@ def _flow_lines(results):
              f'plateaus, fit RMS {100 * flow.get("fit_rms_rel", float("nan")):.2f} %), at '
              'the upstream pressure the last trial of the same mode measured (one '
              'anticipation trial per mode, profile and pressure), tracked with feedback '
-             'alone and with the generalising feedforward, ' + _compensation_text(by, flow)
+             'alone and with the generalising feedforward' + _learning_text(flow) + ', '
+             + _compensation_text(by, flow)
              + ' (`doc/mass_flow.md`). Flow RMSE and overshoot against the '
-             "profile's amplitude; estimate: RMS of the characteristic's estimate minus the "
-             "sensor against the profile's end.", '',
+             "profile's amplitude; estimate: RMS of the characteristic's estimate"
+             + _lag_text(flow) + " minus the sensor against the profile's end.", '',
              '| profile | dP_init [MPa] | flow RMSE, FB only | flow RMSE, general FF | '
              'below FB | overshoot, FB only | overshoot, general FF | estimate | '
              'position RMSE, general [mm] |', '|---|---|---|---|---|---|---|---|---|']
@@ -260,11 +261,27 @@ def _flow_lines(results):
                      f'{100 * general["overshoot_rel"]:.1f} % | '
                      f'{100 * general["estimate_rel"]:.1f} % | {_fmt(general["rmse_mm"])} |')
     if 'extra_trials' in flow:
+        learned = flow.get('learning_trials', 0)
         lines += ['', f'Trials the mass flow took beyond the evaluation: '
-                  f'{flow["extra_trials"]} ({flow["trials"]} identification, '
-                  f'{flow["extra_trials"] - flow["trials"]} anticipation), beside the '
-                  "paper's 7 x 8 learning trials."]
+                  f'{flow["extra_trials"]} ({flow["trials"]} identification, {learned} '
+                  f'learning, {flow["extra_trials"] - flow["trials"] - learned} '
+                  "anticipation), beside the paper's 7 x 8 learning trials."]
     return lines + ['']
+
+
+def _lag_text(flow):
+    """Say through which identified sensor lag the estimate is compared (none: nothing)."""
+    lag = flow.get('sensor_time_constant_s')
+    return f' (through the sensor\'s identified lag, {1e3 * lag:.1f} ms)' if lag else ''
+
+
+def _learning_text(flow):
+    """Say how many trials of each profile refined the generalising feedforward."""
+    learning = flow.get('learning')
+    if not learning:
+        return ' (not refined on the profiles)'
+    return (f' refined on each profile by {learning["trials_per_profile"]} trials at every '
+            'table pressure above 0 (basis-function ILC online)')
 
 
 def _compensation_text(by, flow):

@@ -75,9 +75,8 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
             t = time.perf_counter()
             from poppet_valve_ros.experiment.any_reference import train_general
             from poppet_valve_ros.experiment.stack import RosGeneralTraining
-            state['training'] = train_general(bench, RosGeneralTraining(learning), config,
-                                              progress)
-            learning.enable(False)      # no evaluated trial reaches the ilc node
+            trainer = RosGeneralTraining(learning)
+            state['training'] = train_general(bench, trainer, config, progress)
             phases['training_s'] = time.perf_counter() - t
             t = time.perf_counter()
             from poppet_valve_ros.experiment.any_reference import evaluate_references
@@ -89,7 +88,7 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
                 t = time.perf_counter()
                 from poppet_valve_ros.experiment.flow_tracking import run_flow
                 _, state['flow'] = run_flow(bench, profiles, config, progress, state['rows'],
-                                            state['flow_examples'])
+                                            state['flow_examples'], trainer)
                 phases['mass_flow_s'] = time.perf_counter() - t
         state['completed'] = True
         if before_close is not None:
@@ -130,7 +129,9 @@ def n_progress_steps(config):
     profiles = flow_specs(config.references)
     references = (2 * len(position_specs(config.references)) * len(evaluation_pressures(config))
                   + 2 * len(profiles) * len(flow_pressures(config))
-                  + (1 if profiles else 0))
+                  + (1 if profiles else 0)
+                  + len(profiles) * len([p for p in config.table_pressures_mpa if p > 0.0])
+                  * config.flow_learning_trials)
     if config.references:
         references += (len(config.table_pressures_mpa) * config.training_iterations
                        * len(TRAINING_REFERENCES))

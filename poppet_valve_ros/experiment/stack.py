@@ -524,6 +524,10 @@ class RosGeneralTraining:
         """Run one trial with the generalising feedforward; the ilc node learns from it."""
         return self.learning.trial(bench, True, feedforward='general')[0]
 
+    def finish(self, bench):
+        """Switch the ilc node's learning off: no later trial reaches it."""
+        self.learning.enable(False)
+
 
 def _node_parameters(config, loop='host'):
     """Return ``(controller, ilc, bridge)`` parameter dicts for the run's settings."""
