@@ -77,7 +77,7 @@ VALVE_LOOP_RETRIES = 10
 #: with 1-2 s correlation) off: what this test compares is isolation.
 NO_DRIFT_YAML = 'variation:\n  supply_drift: 0.0\n  friction_drift: 0.0\n'
 #: Longest checker run [s]: a guard against a checker that hangs, no more. Its waits last
-#: as long as the valve's ticks advance (``testing.rig.TickProgress``): on a slow machine
+#: as long as the valve's ticks advance (``tick_timing.TickProgress``): on a slow machine
 #: the lockstep crawled at 25-50 ticks/s, and a run then takes minutes, not seconds.
 CHECK_TIMEOUT = 900.0
 #: Largest relative difference of a trial's RMSE from the valve's run alone.
