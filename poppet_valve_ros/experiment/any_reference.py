@@ -230,16 +230,28 @@ def train_general(bench, trainer, config, progress=None):
         for j in range(rounds):
             for ref, spec in references:
                 bench.set_reference(ref, spec)
-                record = trainer.trial(bench, p_mpa * MPA)
+                learning_trial(bench, trainer, p_mpa, spec['name'], j, curves, progress,
+                               'train')
                 trials += 1
-                curves[spec['name']].setdefault(f'{p_mpa:.3f}', []).append(
-                    float(record.rmse_mm))
-                if progress:
-                    progress(f'train {ref.name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
     if trials:
         trainer.finish(bench)
     return {'references': [spec['name'] for spec in TRAINING_REFERENCES],
             'iterations': rounds, 'trials': trials, 'rmse_mm': curves}
+
+
+def learning_trial(bench, trainer, p_mpa, name, j, curves, progress=None, phase='train'):
+    """
+    Run one learning trial at ``p_mpa`` [MPa] through ``trainer``; keep its RMSE in ``curves``.
+
+    ``curves[name]['%.3f' % p_mpa]`` gets the trial's position RMSE [mm]; ``progress`` (if
+    given) a line ``'{phase} {name} {p} MPa'`` with the trial's index ``j``. Returns the
+    record.
+    """
+    record = trainer.trial(bench, p_mpa * MPA)
+    curves[name].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
+    if progress:
+        progress(f'{phase} {name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+    return record
 
 
 class LocalGeneral:

@@ -221,6 +221,7 @@ def learn_profiles(bench, specs, characteristic, air_force, trainer, config, pro
     Returns the summary for ``results.json`` ``"flow"`` ``"learning"``: ``trials``,
     ``trials_per_profile`` and ``rmse_mm`` (``name -> {p: [position RMSE of each trial]}``).
     """
+    from poppet_valve_ros.experiment.any_reference import learning_trial
     curves = {spec['name']: {} for spec in specs}
     trials = 0
     for p_mpa in sorted(p for p in config.table_pressures_mpa if p > 0.0):
@@ -229,12 +230,9 @@ def learn_profiles(bench, specs, characteristic, air_force, trainer, config, pro
             bench.set_flow_profile(spec, characteristic, air_force,
                                    config.stiffness_compensation, config.pressure_feedforward)
             for j in range(config.flow_learning_trials):
-                record = trainer.trial(bench, p_mpa * MPA)
+                learning_trial(bench, trainer, p_mpa, spec['name'], j, curves, progress,
+                               'learn')
                 trials += 1
-                curves[spec['name']].setdefault(f'{p_mpa:.3f}', []).append(
-                    float(record.rmse_mm))
-                if progress:
-                    progress(f'learn {spec["name"]} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
     trainer.finish(bench)
     return {'trials': trials, 'trials_per_profile': config.flow_learning_trials,
             'rmse_mm': curves}
