@@ -1,6 +1,9 @@
 """References the table never learned: reference files, the fit from the table's trials."""
 
 import numpy as np
+from poppet_valve_ros.controllers.basis_feedforward import BasisFit
+from poppet_valve_ros.controllers.basis_feedforward import DEFAULT_PRESSURE_KNOTS_M
+from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment import any_reference
 from poppet_valve_ros.experiment.offline import ExperimentConfig
@@ -186,6 +189,38 @@ def test_training_references_make_the_feedforward_serve_a_new_profile_at_high_pr
     assert rmse['trained'] < 0.5 * rmse['alone']
 
 
+def test_learned_pressure_gains_are_fitted_and_fed_forward_in_the_trial():
+    """
+    With ``learned_pressure`` the row has pressure columns, fitted from the table's trials.
+
+    A trial with that feedforward adds their gains times the measured pressure's deviation
+    from its start to the row at every sample, and its record keeps the sum (what the fit
+    takes).
+    """
+    config = ExperimentConfig(table_pressures_mpa=(0.3,), iterations=2, eval_trials=1,
+                              seed=3, paper_tables=False, learned_pressure=True)
+    bench = OfflineBench(config)
+    _, _, records = learn_table(bench, config)
+    general = bench.general = any_reference.fit_general(
+        any_reference.learned_trials(records, config), config)
+    m = general.basis.pressure_size
+    assert m == 1 + len(DEFAULT_PRESSURE_KNOTS_M)
+    assert general.basis.names[-m] == 'pressure' and np.any(general.weights[0, -m:] != 0.0)
+    record = bench.run_trial(feedforward='general')
+    positions = bench.reference.positions
+    deviation = any_reference.pressure_deviation(
+        record, config.params.supply.ambient_pressure)
+    fed = general.pressure_gains_of(positions)(record.dp_init_pa) * deviation
+    print(f'\npressure weights at 0.30 MPa {np.round(general.weights[0, -m:], 3)}; the '
+          f'pressure part of the trial up to {1e3 * np.max(np.abs(fed)):.1f} mA')
+    assert np.max(np.abs(fed)) > 1e-3                       # the inlet rings: it acts
+    np.testing.assert_allclose(record.feedforward,
+                               general.row(positions, record.dp_init_pa) + fed, atol=1e-12)
+    with pytest.raises(ValveConfigError, match='pressure columns'):
+        BasisFit(general.basis, ProcessSensitivity(config.sample_rate_hz)).weights(
+            record.reference, record.feedforward, record.error)
+
+
 def test_no_training_leaves_the_tables_fit():
     config = ExperimentConfig(table_pressures_mpa=(0.0,), training_iterations=0)
 
@@ -196,3 +231,12 @@ def test_no_training_leaves_the_tables_fit():
     assert summary['trials'] == 0 and summary['iterations'] == 0
     with pytest.raises(ValveConfigError, match='training_iterations'):
         ExperimentConfig(training_iterations=-1)
+
+
+def test_learned_pressure_is_refused_through_ros():
+    from poppet_valve_ros.experiment.ros_run import new_state, run_through_stack
+
+    def make_stack():
+        raise AssertionError('no stack is started for a plan it cannot run')
+    with pytest.raises(ValveConfigError, match='offline only'):
+        run_through_stack(ExperimentConfig(learned_pressure=True), make_stack, new_state())

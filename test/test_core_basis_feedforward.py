@@ -285,3 +285,72 @@ def test_learning_rejects_bad_trials_and_keeps_its_rows(change):
         learning.observe(**dict(good, **change))
     np.testing.assert_array_equal(learning.feedforward().weights, before)
     assert learning.references_at(0.1e6) == ('paper',)
+
+
+def _ringing(n, amplitude_pa=8.0e3):
+    """Return a pressure deviation that sags and rings at 30 Hz, as the inlet after an opening."""
+    t = np.arange(n) / FS
+    return -amplitude_pa * (1.0 - np.exp(-t / 5e-3) * np.cos(2 * np.pi * 30.0 * t))
+
+
+def test_pressure_columns_come_from_the_measured_deviation_not_the_reference():
+    basis = ReferenceBasis(FS, pressure_knots_m=(0.0, 0.1e-3))
+    plain = ReferenceBasis(FS)
+    assert basis.pressure_size == 3 and plain.pressure_size == 0
+    assert basis.size == plain.size + 3 and basis.names[-3:] == [
+        'pressure', 'pressure_opening_0.000mm', 'pressure_opening_0.100mm']
+    dp = _ringing(len(REF))
+    known = basis.matrix(REF.positions)
+    measured = basis.matrix(REF.positions, dp)
+    np.testing.assert_array_equal(known[:, :plain.size], plain.matrix(REF.positions))
+    assert np.all(known[:, -3:] == 0.0)          # before the trial: no pressure yet
+    gains = basis.pressure_gains(REF.positions)
+    np.testing.assert_allclose(measured[:, -3:], gains * dp[:, None])
+    assert gains[0, 0] == pytest.approx(0.05 / 10e3)        # 0.05 A per 10 kPa
+    assert gains[0, 2] == 0.0 and gains[-1, 2] > 0.0        # above its knot only
+    weights = np.zeros((2, basis.size))
+    weights[:, -3:] = [[1.0, 0.0, 0.0], [3.0, 0.0, 2.0]]
+    general = BasisFeedforward(basis, (0.1e6, 0.3e6), weights)
+    np.testing.assert_array_equal(general.row(REF.positions, 0.2e6), 0.0)
+    np.testing.assert_allclose(general.pressure_gains_of(REF.positions)(0.2e6),
+                               2.0 * gains[:, 0] + 1.0 * gains[:, 2])
+    assert BasisFeedforward.zeros(plain, (0.1e6,)).pressure_gains_of(REF.positions) is None
+    for bad in (dp[:-1], np.full(len(REF), np.nan)):
+        with pytest.raises(ValveConfigError, match='pressure deviation'):
+            basis.matrix(REF.positions, bad)
+    with pytest.raises(ValveConfigError, match='pressure_knots_m'):
+        ReferenceBasis(FS, pressure_knots_m=(0.1e-3, 0.0))
+
+
+def test_the_fit_learns_the_pressure_gains_from_the_trials_measured_pressure():
+    """
+    A disturbance that follows the measured pressure: the fit finds its gains.
+
+    The nominal loop is disturbed by the pressure columns of a known deviation times known
+    weights (and reference columns); fitted from one trial with that deviation, the
+    weights cancel it, and a fit without the deviation is refused.
+    """
+    basis = ReferenceBasis(FS, pressure_knots_m=(0.0, 0.1e-3))
+    truth = np.random.default_rng(4).normal(size=basis.size)
+    dp = _ringing(len(REF))
+    needed = basis.matrix(REF.positions, dp) @ truth
+    zero = np.zeros(len(REF))
+    loop = NominalLoop(zero, -needed)
+    fit = BasisFit(basis, ProcessSensitivity(FS), regularisation=0.0)
+    e0 = loop.trial(zero)
+    weights = fit.weights(REF.positions, zero, e0, dp)
+    after = loop.trial(basis.matrix(REF.positions, dp) @ weights)
+    print(f'\nfeedback alone {rmse_mm(e0):.5f} mm, fitted weights {rmse_mm(after):.2e} mm; '
+          f'pressure weights {weights[-3:]} of {truth[-3:]}')
+    assert rmse_mm(after) < 1e-6 * rmse_mm(e0)
+    np.testing.assert_allclose(basis.matrix(REF.positions, dp) @ weights, needed,
+                               atol=1e-4 * np.max(np.abs(needed)))
+    # Without the pressure columns the reference's ring columns approximate it only.
+    plain = ReferenceBasis(FS)
+    w_plain = BasisFit(plain, ProcessSensitivity(FS), regularisation=0.0).weights(
+        REF.positions, zero, e0)
+    left = rmse_mm(loop.trial(plain.matrix(REF.positions) @ w_plain))
+    print(f'without the pressure columns {left:.2e} mm')
+    assert left > 1e3 * rmse_mm(after)
+    with pytest.raises(ValveConfigError, match='pressure deviation'):
+        fit.weights(REF.positions, zero, e0)

@@ -147,6 +147,47 @@ def test_pressure_feedforward_adds_the_measured_pressures_change_times_its_gain(
     np.testing.assert_array_equal(fed.completed[0].feedforward, plain.completed[0].feedforward)
 
 
+def test_the_learned_pressure_gain_is_fed_forward_and_kept_in_the_record():
+    """
+    The learned pressure feedforward adds ``gain_k (p_k - p_init)`` like the identified one.
+
+    Unlike the identified one it is part of the learned feedforward: the record's
+    feedforward holds the row plus it, what a fit of its gains needs.
+    """
+    reference = paper_reference(FS)
+    plain, fed = ControlLoop(reference), ControlLoop(reference)
+    n = len(reference)
+    asked = []
+    fed.learned_pressure_gain = lambda dp: asked.append(dp) or np.linspace(1e-6, 3e-6, n)
+    p_hold = P_ATM + 0.2e6
+    for loop in (plain, fed):
+        loop.enable()
+        loop.request_trial()
+    u_plain, u_fed, trial, p = [], [], [], []
+    k = 0
+    while not plain.completed:
+        in_trial = plain.phase is Phase.TRIAL
+        pk = p_hold - (3.0e3 * np.sin(k / 20.0) if in_trial else 0.0)
+        y = reference.start if not in_trial else reference.positions[plain.trial_sample]
+        u_plain.append(plain.step(y, pk))
+        u_fed.append(fed.step(y, pk))
+        trial.append(in_trial)
+        p.append(pk)
+        k += 1
+    trial, p = np.array(trial), np.array(p)
+    assert asked == [pytest.approx(0.2e6)]      # asked once, at the trial's dP_init
+    term = np.linspace(1e-6, 3e-6, n) * (p[trial] - p_hold)
+    np.testing.assert_allclose((np.array(u_fed) - np.array(u_plain))[trial], term,
+                               rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(fed.completed[0].feedforward,
+                               plain.completed[0].feedforward + term, atol=1e-15)
+    fed.learned_pressure_gain = lambda dp: np.zeros(n - 1)       # a gain of another length
+    fed.request_trial()
+    with pytest.raises(ValveConfigError, match='learned pressure gain'):
+        for _ in range(4 * n):
+            fed.step(reference.start, p_hold)
+
+
 def test_disable_mid_trial_gives_faulty_record():
     bench = Bench(gauge_pa=0.0)
     loop = bench.loop

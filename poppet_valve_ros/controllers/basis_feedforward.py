@@ -103,6 +103,12 @@ _FRICTION_A = 0.01
 MIN_MEAN_SQUARE_M2 = 1.0e-14
 #: Default regularisation ``lambda``, relative to the mean of ``diag(A^T A)``.
 DEFAULT_REGULARISATION = 1.0e-3
+#: Knots of the opening functions that multiply the pressure's deviation [m] (besides the
+#: constant), when a basis has pressure columns.
+DEFAULT_PRESSURE_KNOTS_M = (0.0, 0.1e-3, 0.2e-3)
+#: Pressure column scale: this much current [A] per unit weight per pascal of deviation
+#: (0.05 A for 10 kPa, about the inlet's sag at 0.15 MPa) [A/Pa].
+_PRESSURE_SCALE_A_PA = 0.05 / 10.0e3
 
 
 class ReferenceBasis:
@@ -130,6 +136,10 @@ class ReferenceBasis:
         below half the rate (none: no resonant columns).
     resonance_damping : float
         Their damping ratio, in (0, 1).
+    pressure_knots_m : sequence of float or None
+        None (the default): no pressure columns. Otherwise the knots [m] of the opening
+        functions that multiply the measured pressure's deviation, beside the constant
+        (e.g. :data:`DEFAULT_PRESSURE_KNOTS_M`); the last columns of the basis.
 
     """
 
@@ -137,7 +147,7 @@ class ReferenceBasis:
                  knots_m=DEFAULT_KNOTS_M, time_constants_s=DEFAULT_TIME_CONSTANTS_S,
                  friction_velocity_m_s=DEFAULT_FRICTION_VELOCITY_M_S, dynamic_knots_m=(0.0,),
                  resonances_hz=DEFAULT_RESONANCES_HZ,
-                 resonance_damping=DEFAULT_RESONANCE_DAMPING):
+                 resonance_damping=DEFAULT_RESONANCE_DAMPING, pressure_knots_m=None):
         if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
             raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
         knots = [float(k) for k in knots_m]
@@ -166,6 +176,14 @@ class ReferenceBasis:
         self.dynamic_knots_m = tuple(float(k) for k in dynamic_knots_m)
         if any(not math.isfinite(k) for k in self.dynamic_knots_m):
             raise ValveConfigError(f'dynamic_knots_m must be finite, got {dynamic_knots_m!r}')
+        if pressure_knots_m is None:
+            self.pressure_knots_m = None
+        else:
+            pk = [float(k) for k in pressure_knots_m]
+            if any(not math.isfinite(k) for k in pk) or pk != sorted(set(pk)):
+                raise ValveConfigError(f'pressure_knots_m must be finite and increasing, got '
+                                       f'{pressure_knots_m!r}')
+            self.pressure_knots_m = tuple(pk)
         self.delay_samples = plant.delay_samples(sample_rate_hz)
 
     @property
@@ -176,27 +194,55 @@ class ReferenceBasis:
                 + ['lag_%.1fms_%.3fmm' % (t * 1e3, k * 1e3) for k in self.dynamic_knots_m
                    for t in self.time_constants_s]
                 + ['ring_%gHz_%s' % (f, part) for f in self.resonances_hz
-                   for part in ('in_phase', 'quadrature')])
+                   for part in ('in_phase', 'quadrature')]
+                + ([] if self.pressure_knots_m is None else
+                   ['pressure'] + ['pressure_opening_%.3fmm' % (k * 1e3)
+                                   for k in self.pressure_knots_m]))
+
+    @property
+    def pressure_size(self):
+        """Return the number of pressure columns, the last of the basis (int, 0 without)."""
+        return 0 if self.pressure_knots_m is None else 1 + len(self.pressure_knots_m)
 
     @property
     def size(self):
         """Return the number of columns (int)."""
         return (3 + len(self.knots_m) + len(self.dynamic_knots_m) * len(self.time_constants_s)
-                + 2 * len(self.resonances_hz))
+                + 2 * len(self.resonances_hz) + self.pressure_size)
 
-    def matrix(self, positions):
+    def pressure_gains(self, positions):
+        """
+        Return the pressure columns' gains along a reference, shape ``(n, pressure_size)``.
+
+        Column ``j`` at sample ``k`` times the deviation ``p_1 - p_init`` [Pa] is the
+        column's current per unit weight [A]: the constant, then ``max(r_k - y_j, 0)`` of
+        each pressure knot (the reference as it is, not advanced: the pressure is fed
+        forward as it is measured) [A/Pa per unit weight].
+        """
+        r = np.asarray(positions, dtype=float)
+        gains = [np.ones(r.size)] + [np.maximum(r - k, 0.0) / _SCALE_M
+                                     for k in (self.pressure_knots_m or ())]
+        return np.stack(gains, axis=1)[:, :self.pressure_size] * _PRESSURE_SCALE_A_PA
+
+    def matrix(self, positions, pressure_deviation_pa=None):
         """
         Return ``Psi(r)``, shape ``(len(positions), size)`` [A per unit weight].
+
+        The pressure columns (if any) are those of ``pressure_deviation_pa``, the measured
+        ``p_1 - p_init`` of a trial per sample [Pa], or zeros without it (the part of the
+        feedforward known before the trial: :meth:`BasisFeedforward.rows_of`).
 
         Raises
         ------
         ValveConfigError
-            For fewer than 3 samples or non-finite positions.
+            For fewer than 3 samples, non-finite positions, or a pressure deviation of
+            another length or not finite.
 
         """
         r = np.asarray(positions, dtype=float)
         if r.ndim != 1 or r.size < 3 or not np.all(np.isfinite(r)):
             raise ValveConfigError(f'a reference needs >= 3 finite samples, got {r.shape}')
+        pressure = self.pressure_columns(r, pressure_deviation_pa)
         fs, n = self.sample_rate_hz, min(self.delay_samples, r.size - 1)
         r = np.concatenate([r[n:], np.full(n, r[-1])])   # advanced by the dead time
         velocity = np.gradient(r) * fs
@@ -219,7 +265,27 @@ class ReferenceBasis:
             a2 = math.exp(-2.0 * zeta * w * t)
             ring = lfilter([1.0 + a1 + a2], [1.0, a1, a2], opening)
             columns += [ring, np.gradient(ring) * (fs / w)]
-        return np.stack(columns, axis=1)
+        matrix = np.stack(columns, axis=1)
+        return matrix if pressure is None else np.concatenate([matrix, pressure], axis=1)
+
+    def pressure_columns(self, positions, pressure_deviation_pa):
+        """
+        Return the pressure columns of a trial, shape ``(n, pressure_size)``, or None.
+
+        :meth:`pressure_gains` of ``positions`` [m] times the measured deviation
+        ``pressure_deviation_pa`` [Pa] per sample (zeros when it is None); None for a
+        basis without pressure columns.
+        """
+        r = np.asarray(positions, dtype=float)
+        if not self.pressure_size:
+            return None
+        if pressure_deviation_pa is None:
+            return np.zeros((r.size, self.pressure_size))
+        dp = np.asarray(pressure_deviation_pa, dtype=float)
+        if dp.shape != r.shape or not np.all(np.isfinite(dp)):
+            raise ValveConfigError(f'the pressure deviation must be finite, {r.shape}, got '
+                                   f'{dp.shape}')
+        return self.pressure_gains(r) * dp[:, None]
 
     @staticmethod
     def _opening(r, knot):
@@ -352,6 +418,23 @@ class BasisFeedforward:
             return np.clip(psi @ self.weights_at(pressure_pa), -limit, limit)
         return row_at
 
+    def pressure_gains_of(self, positions):
+        """
+        Return ``gain_at(pressure_pa)``, the pressure columns' gain per sample [A/Pa], or None.
+
+        None for a basis without pressure columns. A trial at ``dP_init`` adds
+        ``gain_k (p_k - p_init)`` to the row of :meth:`rows_of` at every sample ``k``, ``p_k``
+        the measured upstream pressure (``ControlLoop.learned_pressure_gain``).
+        """
+        m = self.basis.pressure_size
+        if not m:
+            return None
+        gains = self.basis.pressure_gains(positions)
+
+        def gain_at(pressure_pa):
+            return gains @ self.weights_at(pressure_pa)[-m:]
+        return gain_at
+
     def with_weights(self, index, weights):
         """Return a copy with row ``index`` replaced by ``weights``."""
         w = np.array(self.weights)
@@ -381,24 +464,30 @@ class BasisFit:
         self.regularisation = float(regularisation)
         self._last = None       # (reference, A = J Psi, A^T A) of the last trial
 
-    def weights(self, reference, feedforward, error):
+    def weights(self, reference, feedforward, error, pressure_deviation_pa=None):
         """
         Return the weights that would have left the least error in this trial.
 
         Parameters
         ----------
         reference, feedforward, error : array_like
-            The trial's reference [m], feedforward [A] and error ``r - y`` [m].
+            The trial's reference [m], feedforward [A] (all it applied, the pressure
+            columns' part included) and error ``r - y`` [m].
+        pressure_deviation_pa : array_like, optional
+            The trial's measured ``p_1 - p_init`` [Pa]; needed when the basis has pressure
+            columns.
 
         Raises
         ------
         ValveConfigError
-            Different lengths or non-finite values.
+            Different lengths, non-finite values, or no pressure deviation for a basis
+            with pressure columns.
 
         """
-        return self.solve(*self.normal_equations(reference, feedforward, error))
+        return self.solve(*self.normal_equations(reference, feedforward, error,
+                                                 pressure_deviation_pa))
 
-    def normal_equations(self, reference, feedforward, error):
+    def normal_equations(self, reference, feedforward, error, pressure_deviation_pa=None):
         """
         Return ``(A^T A, A^T (J f + e))`` of one trial, ``A = J Psi(r)``.
 
@@ -406,6 +495,10 @@ class BasisFit:
         several references go to :meth:`solve` (:class:`BasisLearning`). Raises as
         :meth:`weights`.
         """
+        m = self.basis.pressure_size
+        if m and pressure_deviation_pa is None:
+            raise ValveConfigError("this basis has pressure columns: the fit needs the "
+                                   "trial's pressure deviation")
         r, f, e = (np.asarray(x, dtype=float) for x in (reference, feedforward, error))
         if not (r.shape == f.shape == e.shape and r.ndim == 1):
             raise ValveConfigError(f'reference, feedforward and error must be 1-D of equal '
@@ -418,6 +511,11 @@ class BasisFit:
             a = self.sensitivity.apply(self.basis.matrix(r))
             normal = a.T @ a
             self._last = (r.copy(), a, normal)
+        if m:       # the pressure columns change with every trial's measured pressure
+            a = a.copy()
+            a[:, -m:] = self.sensitivity.apply(self.basis.pressure_columns(
+                r, pressure_deviation_pa))
+            normal = a.T @ a
         return normal, a.T @ (self.sensitivity.apply(f) + e)
 
     def solve(self, normal, rhs):
@@ -472,9 +570,12 @@ class BasisLearning:
         return tuple(self._shares.get(float(pressure_pa), {}))
 
     def observe(self, pressure_pa, key, reference, feedforward, error, rmse_mm, gain=1.0,
-                keep_best=False):
+                keep_best=False, pressure_deviation_pa=None):
         """
         Take one trial of reference ``key`` at the row of ``pressure_pa`` [Pa].
+
+        ``pressure_deviation_pa``: the trial's measured ``p_1 - p_init`` per sample [Pa]
+        (needed by a basis with pressure columns, :meth:`BasisFit.normal_equations`).
 
         It replaces that reference's share (with ``keep_best`` only when its RMSE
         ``rmse_mm`` [mm] is lower than the kept trial's); the row's weights then move
@@ -497,7 +598,8 @@ class BasisLearning:
         kept = self._shares.get(p, {}).get(key)
         if keep_best and kept is not None and kept[0] <= rmse_mm:
             return False
-        normal, rhs = self.fit.normal_equations(reference, feedforward, error)
+        normal, rhs = self.fit.normal_equations(reference, feedforward, error,
+                                                pressure_deviation_pa)
         weight = 1.0 / max(float(np.mean(np.square(error))), MIN_MEAN_SQUARE_M2)
         shares = self._shares.setdefault(p, {})
         shares[key] = (float(rmse_mm), weight * normal, weight * rhs)

@@ -51,7 +51,8 @@ class TrialRecord:
         Name of the reference followed.
     reference, position, error, feedforward, current : numpy.ndarray
         Per sample: ``y_ref`` [m], measured ``y`` [m], ``e = y_ref - y`` [m],
-        feedforward ``f`` [A] and total commanded current [A].
+        feedforward ``f`` [A] (with the learned pressure part, ``learned_pressure_gain``;
+        without the identified ``pressure_feedforward``) and total commanded current [A].
     upstream_pressure : numpy.ndarray
         Measured upstream absolute pressure [Pa] per sample.
     faults : list of str
@@ -161,6 +162,13 @@ class ControlLoop:
         #: ILC learns the row, not this term).
         self.pressure_feedforward = None
         self._kp = None
+        #: Learned pressure feedforward: None, or ``gain(dp_init_pa) -> [A/Pa]`` per sample
+        #: (:meth:`~poppet_valve_ros.controllers.basis_feedforward.BasisFeedforward.
+        #: pressure_gains_of`): like :attr:`pressure_feedforward` it adds ``gain_k (p_k -
+        #: p_init)`` at every sample, but it is part of the learned feedforward, so the
+        #: trial's record keeps it in its feedforward (the fit learns its gains).
+        self.learned_pressure_gain = None
+        self._kl = None
         self._p_init = 0.0
         #: The command of the hold and the settle: eq. (8), or with the hold's compensation.
         self._hold_command = self._command
@@ -336,6 +344,9 @@ class ControlLoop:
         elif phase is Phase.TRIAL:
             y_ref = self._ref_array[k]
             f = self._ff[k]
+            if self._kl is not None:
+                f += self._kl[k] * (upstream_pressure_pa - self._p_init)
+                self._rec_f[k] = f
             if self._kp is not None:
                 f += self._kp[k] * (upstream_pressure_pa - self._p_init)
             ks = self._ks
@@ -417,6 +428,13 @@ class ControlLoop:
         gain = self.pressure_feedforward
         self._kp = None if gain is None else np.asarray(gain(self._ref_array, p_init),
                                                         dtype=float)
+        learned = self.learned_pressure_gain
+        self._kl = None if learned is None else np.asarray(learned(self._dp_init),
+                                                           dtype=float)
+        if self._kl is not None and self._kl.shape != (n,):
+            raise ValveConfigError(f'the learned pressure gain must have {n} samples, got '
+                                   f'{self._kl.shape}')
+        self._rec_f = None if self._kl is None else ff.astype(float)
         self._p_init = p_init
         self._rec_y = np.empty(n)
         self._rec_u = np.empty(n)
@@ -434,7 +452,9 @@ class ControlLoop:
             self.mark_fault(f'trial cut short after {k} of {self._ref_array.size} samples')
         self.completed.append(TrialRecord(
             self.trial_id, self._dp_init, self.sample_rate_hz, self._ref_name,
-            ref.copy(), y.copy(), ref - y, self._ff[:k].copy(), self._rec_u[:k].copy(),
+            ref.copy(), y.copy(), ref - y,
+            (self._ff if self._rec_f is None else self._rec_f)[:k].copy(),
+            self._rec_u[:k].copy(),
             self._rec_p[:k].copy(), list(self._faults), self.pid.gains,
             self._rec_q[:k].copy()))
         self._settle_from = float(ref[-1]) if k else self.reference.start

@@ -27,6 +27,7 @@ import numpy as np
 
 from poppet_valve_ros.controllers.basis_feedforward import BasisFit
 from poppet_valve_ros.controllers.basis_feedforward import BasisLearning
+from poppet_valve_ros.controllers.basis_feedforward import DEFAULT_PRESSURE_KNOTS_M
 from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.ilc import IlcUpdate
@@ -188,8 +189,10 @@ def general_learning(records, config, basis=None):
         No valid trial at some pressure.
 
     """
-    rate = config.sample_rate_hz
-    basis = basis if basis is not None else ReferenceBasis(rate, NominalPlant())
+    rate, ambient = config.sample_rate_hz, config.params.supply.ambient_pressure
+    basis = basis if basis is not None else ReferenceBasis(
+        rate, NominalPlant(),
+        pressure_knots_m=DEFAULT_PRESSURE_KNOTS_M if config.learned_pressure else None)
     learning = BasisLearning(BasisFit(basis, ProcessSensitivity(rate, PidGains(), basis.plant)),
                              config.params.poppet.current_limit)
     for key, trials in sorted(records.items(), key=lambda item: float(item[0])):
@@ -198,7 +201,8 @@ def general_learning(records, config, basis=None):
             raise ValveConfigError(f'no valid trial at {key} MPa to fit the feedforward')
         best = min(valid, key=lambda r: r.rmse_mm)
         learning.observe(float(key) * MPA, best.reference_name, best.reference,
-                         best.feedforward, best.error, best.rmse_mm, keep_best=True)
+                         best.feedforward, best.error, best.rmse_mm, keep_best=True,
+                         pressure_deviation_pa=pressure_deviation(best, ambient))
     return learning
 
 
@@ -254,6 +258,18 @@ def learning_trial(bench, trainer, p_mpa, name, j, curves, progress=None, phase=
     return record
 
 
+def pressure_deviation(record, ambient_pressure_pa):
+    """
+    Return a trial's measured ``p_1 - p_init`` per sample [Pa] (``p_init`` of its dP_init).
+
+    What the pressure columns of the generalising feedforward multiply
+    (:meth:`~poppet_valve_ros.controllers.basis_feedforward.ReferenceBasis.matrix`), as the
+    loop does: ``p_init = ambient + dP_init``, ``ambient_pressure_pa`` [Pa].
+    """
+    return np.asarray(record.upstream_pressure, dtype=float) - (
+        ambient_pressure_pa + record.dp_init_pa)
+
+
 class LocalGeneral:
     """
     Training in this process: each trial with the feedforward as learned, then learned from.
@@ -272,8 +288,10 @@ class LocalGeneral:
         bench.general = self.learning.feedforward()
         record = bench.run_trial(feedforward='general')
         if record.is_valid:
-            self.learning.observe(pressure_pa, record.reference_name, record.reference,
-                                  record.feedforward, record.error, record.rmse_mm)
+            self.learning.observe(
+                pressure_pa, record.reference_name, record.reference, record.feedforward,
+                record.error, record.rmse_mm, pressure_deviation_pa=pressure_deviation(
+                    record, bench.config.params.supply.ambient_pressure))
         return record
 
     def finish(self, bench):

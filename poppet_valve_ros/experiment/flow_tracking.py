@@ -316,7 +316,8 @@ def main(argv=None):
     Learn the table offline, identify the flow characteristic, track the built-in profiles.
 
     ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]
-    [--compensation S] [--learning-trials N] [--pressures MPA ...]``: prints the
+    [--compensation S] [--pressure-feedforward G] [--learning-trials N] [--learned-pressure]
+    [--pressures MPA ...]``: prints the
     identification, the learning and one line per row (each the mean of 3 trials).
     """
     import argparse
@@ -347,11 +348,15 @@ def main(argv=None):
                         help='trials of each profile at every table pressure that refine the '
                         'generalising feedforward before the evaluation (default '
                         '%(default)s; 0: none)')
+    parser.add_argument('--learned-pressure', action='store_true',
+                        help="the generalising feedforward's pressure columns: the measured "
+                        "pressure's deviation fed forward with gains learned per row")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation,
                               pressure_feedforward=args.pressure_feedforward,
-                              flow_learning_trials=args.learning_trials)
+                              flow_learning_trials=args.learning_trials,
+                              learned_pressure=args.learned_pressure)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
     trainer, _ = any_reference.learn_general_locally(

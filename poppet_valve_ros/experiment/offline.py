@@ -99,6 +99,11 @@ class ExperimentConfig:
         Mass-flow profiles with a feedforward: the gain on the identified air force's change
         with the measured upstream pressure that the feedforward adds (``pressure_gain`` of
         :mod:`~poppet_valve_ros.controllers.air_force`; 1 as identified, 0 none) [1].
+    learned_pressure : bool
+        The generalising feedforward has pressure columns
+        (:data:`~poppet_valve_ros.controllers.basis_feedforward.DEFAULT_PRESSURE_KNOTS_M`):
+        the measured pressure's deviation fed forward with gains learned per row, in every
+        trial with that feedforward (offline only: the controller's basis has none).
 
     """
 
@@ -124,6 +129,7 @@ class ExperimentConfig:
     pressure_feedforward: float = 1.0
     training_iterations: int = 2
     flow_learning_trials: int = 3
+    learned_pressure: bool = False
 
     def __post_init__(self):
         if self.training_iterations < 0 or self.flow_learning_trials < 0:
@@ -304,6 +310,8 @@ class OfflineBench:
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
         loop.feedforward_override = feedforward
         loop.pressure_feedforward = None if mode == 'none' else self._pressure_feedforward
+        loop.learned_pressure_gain = self.general.pressure_gains_of(self.reference.positions) \
+            if mode == 'general' else None
         loop.request_trial()
         flow = np.full(len(self.reference), np.nan)
         flow_ticks = max(1, int(round(self.config.flow_period_s * self.config.sample_rate_hz)))

@@ -10,6 +10,7 @@ offline run at the same rate and seed, and the paper.
 
 import time
 
+from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.offline import conditions_of
 from poppet_valve_ros.experiment.offline import evaluate
 from poppet_valve_ros.experiment.offline import grow_table
@@ -48,6 +49,9 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
 
     """
     from poppet_valve_ros.experiment.stack import RosLearning
+    if config.learned_pressure:
+        raise ValveConfigError("learned_pressure is offline only: the controller's "
+                               'generalising feedforward has no pressure columns')
     phases = state['phases']
     t = time.perf_counter()
     stack = make_stack()
