@@ -57,7 +57,8 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
         (p, ff) for p in (0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3)
         for ff in ('none', 'general')}
     assert all(r['reference'] == 'flow_up' and r['rmse_rel'] > 0.0 and r['overshoot_rel'] >= 0
-               and 0.0 < r['estimate_rel'] < 1.0 for r in flows)
+               and 0.0 < r['estimate_rel'] < 1.0 and r['rmse_rel_estimated'] > 0.0
+               and r['overshoot_rel_estimated'] >= 0.0 for r in flows)
     flow = results['flow']
     # 3 trials of the profile at each of the six pressures refined the feedforward first.
     assert flow['learning_trials'] == flow['learning']['trials'] == 6 * 3

@@ -59,6 +59,22 @@ def test_compare_rows_flags_rows_beyond_15_percent():
     assert 'learning 1.0 s' in text
 
 
+def test_a_flow_row_is_compared_from_the_sensor_and_at_every_sample():
+    def flow(rel, every):
+        return dict(_row('references', 0.2, 'general', 0.002), reference='q', rmse_rel=rel,
+                    rmse_rel_estimated=every)
+    ros = {'rows': [flow(0.050, 0.031), _row('II', 0.25, 'table', 0.0050)],
+           'sample_rate_hz': 2000.0, 'seed': 1, 'learning': {}}
+    offline = {'rows': [flow(0.030, 0.030), _row('II', 0.25, 'table', 0.0050)]}
+    pairs = compare_rows(ros, offline)
+    assert [(p['metric'], p['flagged']) for p in pairs] == [
+        ('rmse_rel', True), ('rmse_rel_estimated', False), ('rmse_mm', False)]
+    text = render_comparison(ros, offline)
+    assert ('2 of 3 rows within 15 % of the offline run (flow from the sensor 0 of 1, flow at '
+            'every sample 1 of 1, position 1 of 1)') in text
+    assert 'references q (flow RMSE / amplitude, every sample) | 0.200' in text
+
+
 def test_feedforward_rows_of_each_mode():
     rows = np.vstack([np.full(4, 0.1), np.full(4, 0.3)])
     table = LookupTable([0.0, 0.2e6], rows, 2000.0)

@@ -9,6 +9,7 @@ from poppet_valve_ros.controllers.flow_reference import smoothed_pressure
 from poppet_valve_ros.controllers.flow_reference import position_reference
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
+from poppet_valve_ros.experiment.flow_tracking import estimated_flow_errors
 from poppet_valve_ros.experiment.flow_tracking import flow_errors
 from poppet_valve_ros.experiment.flow_tracking import flow_summary
 import pytest
@@ -68,6 +69,35 @@ def test_flow_errors_leave_out_samples_without_a_reading():
         flow_errors(np.full(200, np.nan), profile)
 
 
+def test_the_flow_at_every_sample_is_the_characteristics_at_the_measured_opening():
+    """
+    A trial that holds the reference: no error; 5 % of the step short of it: 5 %.
+
+    (To the zero-phase low pass's smoothing of the 8 ms rise.) The low pass takes the
+    position sensor's noise out of the largest excess.
+    """
+    spec = dict(BUILTIN_FLOW_PROFILES[0])
+    q = flow_profile(spec, RATE)
+    p = np.full(q.size, 3.0e5)
+    ref = position_reference('s', q, p, VALVE, RATE).positions
+    zeros = np.zeros(q.size)
+
+    def record(position):
+        return TrialRecord(1, 2e5, RATE, 's', ref, position, ref - position, zeros, zeros, p)
+    rmse, over = estimated_flow_errors(VALVE, record(ref), q)
+    assert rmse == pytest.approx(0.0, abs=1e-3) and over == pytest.approx(0.0, abs=1e-3)
+    short = VALVE.opening(q - 0.05 * (q[-1] - q[0]), p)
+    rmse, over = estimated_flow_errors(VALVE, record(short), q)
+    assert rmse == pytest.approx(0.05, rel=0.05) and over == 0.0
+    above = VALVE.opening(q + 0.05 * (q[-1] - q[0]), p)
+    assert estimated_flow_errors(VALVE, record(above), q)[1] == pytest.approx(0.05, rel=0.05)
+    noisy = ref + np.random.default_rng(5).normal(0.0, 0.4e-6, ref.size)
+    raw = np.max(VALVE.mass_flow(noisy, p) - q[-1]) / (q[-1] - q[0])
+    over = estimated_flow_errors(VALVE, record(noisy), q)[1]
+    print(f'\nexcess of the noisy estimate: {100 * raw:.1f} % raw, {100 * over:.1f} % low-passed')
+    assert over < 0.5 * raw
+
+
 def test_the_flow_summary_takes_the_worst_pressure_of_each_profile():
     def row(p, ff, rmse, over):
         return {'table': 'references', 'reference': 'q', 'dp_init_mpa': p, 'ff': ff,
@@ -82,6 +112,14 @@ def test_the_flow_summary_takes_the_worst_pressure_of_each_profile():
     assert summary['least_cut'] == pytest.approx(0.5)
     assert summary['worst_overshoot'] == 0.4 and summary['overshoot_at_mpa'] == 0.3
     assert summary['worst_estimate'] == pytest.approx(0.003)
+    assert 'least_cut_estimated' not in summary         # rows without the full-rate figures
+    for r in results['rows'][:4]:
+        r['rmse_rel_estimated'], r['overshoot_rel_estimated'] = 0.5 * r['rmse_rel'], 0.01
+    results['rows'][1]['rmse_rel_estimated'] = 0.09     # at 0.1 MPa: 0.09 against 0.1
+    (summary,) = flow_summary(results)
+    assert summary['least_cut_estimated'] == pytest.approx(0.1)
+    assert summary['cut_estimated_at_mpa'] == 0.1 and summary['least_cut'] == pytest.approx(0.5)
+    assert summary['worst_overshoot_estimated'] == 0.01
 
 
 def test_each_mode_anticipates_from_its_own_last_valid_trial():
@@ -153,6 +191,22 @@ def test_the_report_says_how_the_profiles_ran():
                                 flow=flow), 'experiment')
     assert 'with stiffness compensation s = 5 on the identified air force' in text
     assert '| q | 0.300 | 0.500 | 0.100 | 80 % |' in text
+    assert '| 3.0 % | - |' in text          # rows without the estimate at every sample
+    full = [dict(row(ff, 5.0), rmse_rel_estimated=0.4 if ff == 'none' else 0.1,
+                 overshoot_rel_estimated=0.07) for ff in ('none', 'general')]
+    text = render_markdown(dict(base, rows=full, flow=flow), 'experiment')
+    assert '| 3.0 % | 0.400 / 0.100, 75 %, 7.0 % |' in text
+    (_, _, detail), = [t for t in check_targets(dict(base, rows=full, flow=flow))
+                       if 'overshoot' in t[0]]
+    assert detail.endswith('(the estimate at every sample: worst 7.0 % at 0.300 MPa)')
+    # Met only when the readings and the flow at every sample say so.
+    within = [dict(r, overshoot_rel=0.01) for r in full]
+    targets = {name: ok for name, ok, _ in check_targets(dict(base, rows=within, flow=flow))}
+    assert not targets['q (mass flow): overshoot within 5 % of the step at every pressure']
+    assert targets['q (mass flow): flow RMSE >= 70 % below feedback alone at every pressure']
+    within = [dict(r, overshoot_rel_estimated=0.03) for r in within]
+    targets = {name: ok for name, ok, _ in check_targets(dict(base, rows=within, flow=flow))}
+    assert targets['q (mass flow): overshoot within 5 % of the step at every pressure']
     why = dict(flow, air_force_error='the samples leave the air force model undetermined')
     results = dict(base, rows=[row('none', 0.0), row('general', 0.0)], flow=why)
     assert 'on eq. (8) alone (no air force: the samples leave' in render_markdown(

@@ -13,8 +13,10 @@ Rows of ``results.json``: ``{"table": "references", "reference": NAME, "dp_init_
 trial against the profile's amplitude, ``overshoot_rel`` the reading's largest excess over
 the profile's end against the amplitude (a step up; 0 when it stays below),
 ``estimate_rel`` the RMS of the characteristic's estimate minus the reading against the
-profile's end, ``rmse_mm`` the position tracking of the position reference the profile
-became.
+profile's end, ``rmse_rel_estimated`` and ``overshoot_rel_estimated`` the same two errors of
+the characteristic's estimate at every sample instead of the sparse readings
+(:func:`estimated_flow_errors`), ``rmse_mm`` the position tracking of the position
+reference the profile became.
 """
 
 import dataclasses
@@ -27,6 +29,7 @@ from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
 from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_OPENINGS_M
 from poppet_valve_ros.controllers.flow_reference import flow_profile
+from poppet_valve_ros.controllers.flow_reference import smoothed_pressure
 from poppet_valve_ros.errors import ValveConfigError
 
 MPA = 1.0e6
@@ -40,6 +43,12 @@ BUILTIN_FLOW_PROFILES = (
     {'name': 'flow_ramp_0.8gs', 'type': 'flow_ramp', 'start': 0.1e-3, 'end': 0.8e-3,
      'ramp_time': 0.03, 'delay': 0.02, 'duration': 0.2},
 )
+#: Cutoff of the zero-phase low pass on the flow estimated at every sample [Hz]: the
+#: position sensor's noise (0.4 um RMS on the emulated rig, some 5 mg/s of flow at
+#: 0.30 MPa) would otherwise set a trial's largest excess (about 2 % of the step above the
+#: simulated flow's, in a study at 0.20 and 0.30 MPa); the 8 ms rise and the supply line's
+#: ringing near 30 Hz pass (the peak then about 1 % of the step below the simulated one).
+ESTIMATE_CUTOFF_HZ = 500.0
 #: Pressures of the mass-flow evaluation [MPa].
 FLOW_PRESSURES_MPA = (0.05, 0.10, 0.15, 0.20, 0.25, 0.30)
 #: Trials of each feedforward mode before those evaluated: their pressure traces predict
@@ -86,6 +95,25 @@ def estimate_error(characteristic, record, measured_kg_s, profile_kg_s):
     return float(np.sqrt(np.mean(diff ** 2)) / (abs(float(profile_kg_s[-1])) or 1.0))
 
 
+def estimated_flow_errors(characteristic, record, profile_kg_s):
+    """
+    Return ``(rmse_rel, overshoot_rel)`` of the flow the characteristic gives at every sample.
+
+    :func:`flow_errors` of the characteristic's estimate at the trial's measured opening
+    and upstream pressure, sample by sample (the flow through the valve, not lagged),
+    against the profile: what the sensor's sparse readings cannot resolve (at 100 Hz an
+    8 ms rise falls between two readings, and where they fall decides much of the
+    readings' RMSE and whether they catch the peak), as good as the estimate
+    (:func:`estimate_error`). The estimate is low-passed without delay at
+    :data:`ESTIMATE_CUTOFF_HZ` first (the zero-phase filter of the pressure prediction,
+    :func:`~poppet_valve_ros.controllers.flow_reference.smoothed_pressure`) [1].
+    """
+    n = min(len(profile_kg_s), len(record.position))
+    flow = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
+    flow = smoothed_pressure(flow, record.sample_rate_hz, ESTIMATE_CUTOFF_HZ)
+    return flow_errors(flow, np.asarray(profile_kg_s)[:n])
+
+
 def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=None,
                            anticipation_trials=ANTICIPATION_TRIALS, progress=None, rows=None,
                            examples=None, air_force=None):
@@ -119,12 +147,13 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
             for ff in ('none', 'general'):
                 for _ in range(anticipation_trials):
                     bench.run_trial(feedforward=ff)
-                errors, estimates, rmse_mm = [], [], []
+                errors, estimates, rmse_mm, through = [], [], [], []
                 for _ in range(config.eval_trials):
                     record = bench.run_trial(feedforward=ff)
                     flow = np.array(bench.last_mass_flow, dtype=float)
                     errors.append(flow_errors(flow, profile))
                     estimates.append(estimate_error(characteristic, record, flow, profile))
+                    through.append(estimated_flow_errors(characteristic, record, profile))
                     rmse_mm.append(record.rmse_mm)
                 examples[(spec['name'], p_mpa, ff)] = (record, flow, profile)
                 rows.append({'table': 'references', 'reference': spec['name'],
@@ -132,6 +161,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'rmse_rel': float(np.mean([e[0] for e in errors])),
                              'overshoot_rel': float(max(e[1] for e in errors)),
                              'estimate_rel': float(np.mean(estimates)),
+                             'rmse_rel_estimated': float(np.mean([e[0] for e in through])),
+                             'overshoot_rel_estimated': float(max(e[1] for e in through)),
                              'rmse_mm': float(np.mean(rmse_mm)),
                              'rmse_rel_trials': [float(e[0]) for e in errors],
                              'anticipation_trials': anticipation_trials,
@@ -285,7 +316,9 @@ def flow_summary(results):
     -------
     list of dict
         ``{'reference', 'least_cut', 'cut_at_mpa', 'worst_overshoot', 'overshoot_at_mpa',
-        'worst_estimate', 'estimate_at_mpa'}`` in the order of the rows.
+        'worst_estimate', 'estimate_at_mpa'}`` in the order of the rows; where the rows have
+        them, the same of the estimate at every sample: ``'least_cut_estimated',
+        'cut_estimated_at_mpa', 'worst_overshoot_estimated', 'overshoot_estimated_at_mpa'``.
 
     """
     by = {}
@@ -307,6 +340,15 @@ def flow_summary(results):
         if est:
             w = max(est, key=est.get)
             entry.update(worst_estimate=est[w], estimate_at_mpa=w)
+        full = {p: m for p, m in per_p.items() if 'rmse_rel_estimated' in m.get('general', {})
+                and m.get('none', {}).get('rmse_rel_estimated')}
+        if full:
+            cut_e = {p: 1.0 - m['general']['rmse_rel_estimated'] / m['none'][
+                'rmse_rel_estimated'] for p, m in full.items()}
+            over_e = {p: m['general']['overshoot_rel_estimated'] for p, m in full.items()}
+            c, o = min(cut_e, key=cut_e.get), max(over_e, key=over_e.get)
+            entry.update(least_cut_estimated=cut_e[c], cut_estimated_at_mpa=c,
+                         worst_overshoot_estimated=over_e[o], overshoot_estimated_at_mpa=o)
         out.append(entry)
     return out
 
@@ -382,7 +424,9 @@ def main(argv=None):
     for row in rows:
         print(f'{row["reference"]:<16} {row["dp_init_mpa"]:.2f} MPa {row["ff"]:<8} rmse_rel '
               f'{row["rmse_rel"]:.4f} overshoot {row["overshoot_rel"]:.4f} estimate '
-              f'{row["estimate_rel"]:.4f} position RMSE {row["rmse_mm"]:.4f} mm')
+              f'{row["estimate_rel"]:.4f} position RMSE {row["rmse_mm"]:.4f} mm; every sample: '
+              f'rmse_rel {row["rmse_rel_estimated"]:.4f} overshoot '
+              f'{row["overshoot_rel_estimated"]:.4f}')
     print(f'{time.perf_counter() - t0:.0f} s')
     return 0
 

@@ -103,12 +103,21 @@ def check_targets(results):
             'alone at every pressure', ref['least_cut'] >= 0.7,
             f'least {100 * ref["least_cut"]:.0f} % at {ref["cut_at_mpa"]:.3f} MPa')
     for ref in flow_summary(results):
+        # Met when the readings and, where the run has it, the flow at every sample say so.
+        full = 'least_cut_estimated' in ref
         add(f'{ref["reference"]} (mass flow): flow RMSE >= 70 % below feedback alone at '
-            'every pressure', ref['least_cut'] >= 0.7,
-            f'least {100 * ref["least_cut"]:.0f} % at {ref["cut_at_mpa"]:.3f} MPa')
+            'every pressure',
+            ref['least_cut'] >= 0.7 and (not full or ref['least_cut_estimated'] >= 0.7),
+            f'least {100 * ref["least_cut"]:.0f} % at {ref["cut_at_mpa"]:.3f} MPa'
+            + (f' (the estimate at every sample: least {100 * ref["least_cut_estimated"]:.0f} '
+               f'% at {ref["cut_estimated_at_mpa"]:.3f} MPa)' if full else ''))
         add(f'{ref["reference"]} (mass flow): overshoot within 5 % of the step at every '
-            'pressure', ref['worst_overshoot'] <= 0.05,
-            f'worst {100 * ref["worst_overshoot"]:.1f} % at {ref["overshoot_at_mpa"]:.3f} MPa')
+            'pressure', ref['worst_overshoot'] <= 0.05
+            and (not full or ref['worst_overshoot_estimated'] <= 0.05),
+            f'worst {100 * ref["worst_overshoot"]:.1f} % at {ref["overshoot_at_mpa"]:.3f} MPa'
+            + (f' (the estimate at every sample: worst '
+               f'{100 * ref["worst_overshoot_estimated"]:.1f} % at '
+               f'{ref["overshoot_estimated_at_mpa"]:.3f} MPa)' if full else ''))
         if 'worst_estimate' in ref:
             add(f'{ref["reference"]} (mass flow): estimate within 5 % of the sensor at every '
                 'pressure', ref['worst_estimate'] <= 0.05,
@@ -245,10 +254,13 @@ def _flow_lines(results):
              + _compensation_text(by, flow)
              + ' (`doc/mass_flow.md`). Flow RMSE and overshoot against the '
              "profile's amplitude; estimate: RMS of the characteristic's estimate"
-             + _lag_text(flow) + " minus the sensor against the profile's end.", '',
-             '| profile | dP_init [MPa] | flow RMSE, FB only | flow RMSE, general FF | '
+             + _lag_text(flow) + " minus the sensor against the profile's end; every "
+             "sample: the flow RMSE (FB only / general FF) and overshoot of the "
+             "characteristic's estimate at each sample instead of the sensor's readings.",
+             '', '| profile | dP_init [MPa] | flow RMSE, FB only | flow RMSE, general FF | '
              'below FB | overshoot, FB only | overshoot, general FF | estimate | '
-             'position RMSE, general [mm] |', '|---|---|---|---|---|---|---|---|---|']
+             'every sample: RMSE, below FB, overshoot | position RMSE, general [mm] |',
+             '|---|---|---|---|---|---|---|---|---|---|']
     for (name, p), mode in by.items():
         none, general = mode.get('none'), mode.get('general')
         if none is None or general is None:
@@ -259,7 +271,8 @@ def _flow_lines(results):
                      f'{"-" if cut is None else f"{100 * cut:.0f} %"} | '
                      f'{100 * none["overshoot_rel"]:.1f} % | '
                      f'{100 * general["overshoot_rel"]:.1f} % | '
-                     f'{100 * general["estimate_rel"]:.1f} % | {_fmt(general["rmse_mm"])} |')
+                     f'{100 * general["estimate_rel"]:.1f} % | {_every_sample(none, general)} | '
+                     f'{_fmt(general["rmse_mm"])} |')
     if 'extra_trials' in flow:
         learned = flow.get('learning_trials', 0)
         lines += ['', f'Trials the mass flow took beyond the evaluation: '
@@ -267,6 +280,15 @@ def _flow_lines(results):
                   f'learning, {flow["extra_trials"] - flow["trials"] - learned} '
                   "anticipation), beside the paper's 7 x 8 learning trials."]
     return lines + ['']
+
+
+def _every_sample(none, general):
+    """Return the estimate at every sample: ``'FB / FF, cut, FF overshoot'`` (``-`` without)."""
+    if 'rmse_rel_estimated' not in general or not none.get('rmse_rel_estimated'):
+        return '-'
+    cut = 1.0 - general['rmse_rel_estimated'] / none['rmse_rel_estimated']
+    return (f'{none["rmse_rel_estimated"]:.3f} / {general["rmse_rel_estimated"]:.3f}, '
+            f'{100 * cut:.0f} %, {100 * general["overshoot_rel_estimated"]:.1f} %')
 
 
 def _lag_text(flow):

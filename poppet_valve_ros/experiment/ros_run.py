@@ -152,36 +152,55 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
     """
     Pair the rows of two results by (table, reference, pressure, ff).
 
-    A mass-flow row is compared by its relative flow RMSE (``rmse_rel``), every other
-    by its position RMSE.
+    A mass-flow row is compared by its relative flow RMSE (``rmse_rel``, from the sensor's
+    readings) and, where it has it, by that of the characteristic's estimate at every
+    sample (``rmse_rel_estimated``, a pair of its own); every other row by its position
+    RMSE.
 
     Returns
     -------
     list of dict
         ``table, dp_init_mpa, ff, case, ros_mm, offline_mm, paper_mm, diff`` (relative
         difference ROS - offline over offline, ``None`` without an offline row),
-        ``metric`` (``'rmse_mm'`` or ``'rmse_rel'``: what ``ros_mm`` and ``offline_mm``
-        hold) and ``flagged`` (``|diff| > tolerance``).
+        ``metric`` (``'rmse_mm'``, ``'rmse_rel'`` or ``'rmse_rel_estimated'``: what
+        ``ros_mm`` and ``offline_mm`` hold) and ``flagged`` (``|diff| > tolerance``).
 
     """
     off = {_key(r): r for r in (offline or {}).get('rows', [])}
     out = []
     for r in ros['rows']:
         o = off.get(_key(r))
-        metric = 'rmse_rel' if 'rmse_rel' in r else 'rmse_mm'
-        value = None if o is None else o.get(metric)
-        diff = None if not value else (r[metric] - value) / value
-        out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
-                    'case': r.get('case'), 'reference': r.get('reference'),
-                    'metric': metric, 'ros_mm': r[metric], 'offline_mm': value,
-                    'paper_mm': r.get('paper_rmse_mm'), 'diff': diff,
-                    'flagged': diff is not None and abs(diff) > tolerance})
+        metrics = ['rmse_rel'] + (['rmse_rel_estimated'] if 'rmse_rel_estimated' in r else []) \
+            if 'rmse_rel' in r else ['rmse_mm']
+        for metric in metrics:
+            value = None if o is None else o.get(metric)
+            diff = None if not value else (r[metric] - value) / value
+            out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
+                        'case': r.get('case'), 'reference': r.get('reference'),
+                        'metric': metric, 'ros_mm': r[metric], 'offline_mm': value,
+                        'paper_mm': r.get('paper_rmse_mm'), 'diff': diff,
+                        'flagged': diff is not None and abs(diff) > tolerance})
     return out
+
+
+def _by_metric(pairs):
+    """Say, for runs with mass-flow rows, how many of each metric are within the tolerance."""
+    names = {'rmse_mm': 'position', 'rmse_rel': 'flow from the sensor',
+             'rmse_rel_estimated': 'flow at every sample'}
+    counts = {}
+    for p in pairs:
+        ok, n = counts.get(p['metric'], (0, 0))
+        counts[p['metric']] = (ok + (not p['flagged']), n + 1)
+    if set(counts) <= {'rmse_mm'}:
+        return ''
+    return ' (' + ', '.join(f'{names[m]} {ok} of {n}' for m, (ok, n) in counts.items()) + ')'
 
 
 def _table_name(pair):
     """Return the table of a row, with the reference of a references row (and its metric)."""
-    flow = ' (flow RMSE / amplitude)' if pair.get('metric') == 'rmse_rel' else ''
+    flow = {'rmse_rel': ' (flow RMSE / amplitude)',
+            'rmse_rel_estimated': ' (flow RMSE / amplitude, every sample)'}.get(
+                pair.get('metric'), '')
     return pair['table'] + (f' {pair["reference"]}' if pair.get('reference') else '') + flow
 
 
@@ -212,7 +231,7 @@ def render_comparison(ros, offline, phases=None, transport=None):
                      f'{p["case"] if p["case"] is not None else ""} | {_fmt(p["ros_mm"])} | '
                      f'{_fmt(p["offline_mm"])} | {diff} | {_fmt(p["paper_mm"])} |')
     lines += ['', f'{len(pairs) - len(flagged)} of {len(pairs)} rows within '
-              f'{100 * ROW_TOLERANCE:.0f} % of the offline run'
+              f'{100 * ROW_TOLERANCE:.0f} % of the offline run' + _by_metric(pairs)
               + (': flagged ' + ', '.join(f'{_table_name(p)} {p["dp_init_mpa"]:.3f} {p["ff"]}'
                                           for p in flagged) if flagged else '') + '.', '']
     if ros.get('growth'):
