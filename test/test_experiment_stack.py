@@ -346,13 +346,15 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
                                     '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
                                     'duration: 0.2}', 1, 0)
-    flows = {(p['dp_init_mpa'], p['ff']): p for p in results['comparison']
+    flows = {(p['dp_init_mpa'], p['ff'], p['metric']): p for p in results['comparison']
              if p['reference'] == 'flow_up'}
-    print('\n' + '\n'.join('flow_up %.3f MPa %s: ROS %.4f, offline %.4f (%+.0f %%)'
-                           % (p, ff, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
-                           for (p, ff), r in sorted(flows.items())))
-    assert set(flows) == {(0.25, 'none'), (0.25, 'general')}
-    assert all(r['metric'] == 'rmse_rel' and r['ros_mm'] > 0.0 for r in flows.values())
+    print('\n' + '\n'.join('flow_up %.3f MPa %s %s: ROS %.4f, offline %.4f (%+.0f %%)'
+                           % (p, ff, m, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                           for (p, ff, m), r in sorted(flows.items())))
+    # Each row compared by the sensor's readings and by the flow at every sample.
+    assert set(flows) == {(0.25, ff, m) for ff in ('none', 'general')
+                          for m in ('rmse_rel', 'rmse_rel_estimated')}
+    assert all(r['ros_mm'] > 0.0 and r['offline_mm'] > 0.0 for r in flows.values())
     assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
     learning = results['flow']['learning']
     print('learning trials through ROS [mm]:', learning['rmse_mm'])
@@ -364,6 +366,8 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     assert 'undetermined' in results['flow']['air_force_error']
     rows = [r for r in results['rows'] if r.get('reference') == 'flow_up']
     assert len(rows) == 2 and all(r['estimate_rel'] > 0.0 for r in rows), rows
+    assert all(r['rmse_rel_estimated'] > 0.0 and r['overshoot_rel_estimated'] >= 0.0
+               for r in rows)
     assert all(r['stiffness_compensation'] == 0.0 for r in rows)
     with open(tmp_path / 'ros' / 'report.md') as stream:
         assert '## Mass-flow profiles' in stream.read()
