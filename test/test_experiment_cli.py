@@ -17,73 +17,104 @@ def run_experiment(*args, timeout=300):
                            *args], capture_output=True, text=True, timeout=timeout)
 
 
+def png(path):
+    """Assert that ``path`` is a PNG with something drawn in it."""
+    data = path.read_bytes()
+    assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000, path.name
+
+
+# The whole run takes some 12 minutes; these two runs cover its parts with fewer pressures
+# and trials (each pressure change waits some 2 s of simulated time for the tank to settle,
+# which sets most of their run time).
 @pytest.mark.slow
 def test_offline_run_writes_results_report_and_figures(tmp_path):
+    """The tables, a reference never learned, its own floors: four table pressures."""
     out = tmp_path / 'run'
     refs = tmp_path / 'refs.yaml'
     refs.write_text('- {name: ramp_6ms, type: ramp, start: 4.0e-5, end: 3.0e-4, '
-                    'ramp_time: 6.0e-3}\n'
-                    '- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
-                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
+                    'ramp_time: 6.0e-3}\n')
     proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
                           '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3',
-                          '--references', str(refs), '--reference-floors')
+                          '--table-pressures', '0', '0.1', '0.2', '0.3',
+                          '--references', str(refs), '--reference-floors', '--grow-pressures')
     print(proc.stderr[-600:])
     assert proc.returncode == 0, proc.stderr
     results = json.loads((out / 'results.json').read_text())
     assert results['sample_rate_hz'] == 16_000.0
-    assert set(results['learning']) == {'0.000', '0.050', '0.100', '0.150', '0.200',
-                                        '0.250', '0.300'}
+    assert set(results['learning']) == {'0.000', '0.100', '0.200', '0.300'}
     assert all(len(curve) == 3 for curve in results['learning'].values())
     tables = [r['table'] for r in results['rows']]
     assert tables.count('II') == 7 and tables.count('III') == 5 and tables.count('eval') == 3
     for row in results['rows']:
         assert (REFERENCE_KEYS if row['table'] == 'references' else ROW_KEYS) <= set(row)
         assert row['rmse_mm'] > 0.0
-    # The reference of the file at the 7 table pressures, 0.125 and 0.275 MPa, both ways.
+    # The reference of the file at the 4 table pressures, 0.125 and 0.275 MPa, both ways.
     refs = [(r['reference'], r['dp_init_mpa'], r['ff']) for r in results['rows']
-            if r['table'] == 'references' and r['ff'] != 'specific' and 'rmse_rel' not in r]
-    assert len(refs) == len(set(refs)) == 9 * 2
+            if r['table'] == 'references' and r['ff'] != 'specific']
+    assert len(refs) == len(set(refs)) == 6 * 2
     assert {name for name, _, _ in refs} == {'ramp_6ms'}
+    assert {p for _, p, _ in refs} == {0.0, 0.1, 0.125, 0.2, 0.275, 0.3}
     # --reference-floors: a row learned on the reference alone at each table pressure.
     own = [r for r in results['rows'] if r['ff'] == 'specific']
-    assert sorted(r['dp_init_mpa'] for r in own) == [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3]
+    assert sorted(r['dp_init_mpa'] for r in own) == [0.0, 0.1, 0.2, 0.3]
     assert all(len(r['rmse_trials_mm']) == 3 for r in own)
-    assert {p for _, p, _ in refs} == {0.0, 0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3}
-    # The mass-flow profile at every evaluated pressure above 0, both ways, after an
-    # identification of the flow characteristic at the six table pressures above 0.
-    flows = [r for r in results['rows'] if 'rmse_rel' in r]
+    # No mass-flow profile in the file, no pressure to grow the table at.
+    assert not [r for r in results['rows'] if 'rmse_rel' in r]
+    assert not results.get('growth')
+    report = (out / 'report.md').read_text()
+    assert '0.0546' in report and 'Table III' in report and '## Targets' in report
+    assert '| ramp_6ms | 0.275 |' in report and 'ramp_6ms (never learned)' in report
+    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png', 'fig_references.png'):
+        png(out / name)
+    assert not (out / 'fig_flow.png').exists()
+    assert not [f for f in os.listdir(out) if f.startswith('.tmp-')]
+
+
+@pytest.mark.slow
+def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
+    """A mass-flow profile and the table grown beyond its end: three table pressures."""
+    out = tmp_path / 'run'
+    refs = tmp_path / 'refs.yaml'
+    refs.write_text('- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
+                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
+    proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
+                          '--eval-trials', '1', '--eval-only', '--eval-pressures', '0.15',
+                          '--table-pressures', '0.1', '0.2', '0.3', '--seed', '3',
+                          '--references', str(refs), '--flow-learning-trials', '1')
+    print(proc.stderr[-600:])
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads((out / 'results.json').read_text())
+    assert set(results['learning']) == {'0.100', '0.200', '0.300'}
+    # --eval-only: no Table II or III, and no position reference in the file.
+    assert {r['table'] for r in results['rows']} == {'eval', 'references'}
+    # The mass-flow profile at every evaluated pressure, both ways, after an
+    # identification of the flow characteristic at the three table pressures.
+    flows = [r for r in results['rows'] if r['table'] == 'references']
+    assert all('rmse_rel' in r for r in flows)
     assert {(r['dp_init_mpa'], r['ff']) for r in flows} == {
-        (p, ff) for p in (0.05, 0.1, 0.125, 0.15, 0.2, 0.25, 0.275, 0.3)
-        for ff in ('none', 'general')}
+        (p, ff) for p in (0.1, 0.15, 0.2, 0.3) for ff in ('none', 'general')}
     assert all(r['reference'] == 'flow_up' and r['rmse_rel'] > 0.0 and r['overshoot_rel'] >= 0
                and 0.0 < r['estimate_rel'] < 1.0 and r['rmse_rel_estimated'] > 0.0
                and r['overshoot_rel_estimated'] >= 0.0 for r in flows)
     flow = results['flow']
-    # 3 trials of the profile at each of the six pressures refined the feedforward first.
-    assert flow['learning_trials'] == flow['learning']['trials'] == 6 * 3
-    assert sorted(flow['learning']['rmse_mm']['flow_up']) == [
-        '0.050', '0.100', '0.150', '0.200', '0.250', '0.300']
-    assert flow['trials'] == 6 and flow['extra_trials'] == 6 + 6 * 3 + 2 * 8
-    assert flow['plateaus'] > 100 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
+    # 1 trial of the profile at each of the three pressures refined the feedforward first.
+    assert flow['learning_trials'] == flow['learning']['trials'] == 3 * 1
+    assert sorted(flow['learning']['rmse_mm']['flow_up']) == ['0.100', '0.200', '0.300']
+    assert flow['trials'] == 3 and flow['extra_trials'] == 3 + 3 * 1 + 2 * 4
+    assert flow['plateaus'] > 50 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
     assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
     report = (out / 'report.md').read_text()
-    assert '## Mass-flow profiles' in report and '| flow_up | 0.050 |' in report
+    assert '## Mass-flow profiles' in report and '| flow_up | 0.150 |' in report
     assert 'flow_up (mass flow): overshoot within 5 %' in report
-    assert 'refined on each profile by 3 trials at every table pressure' in report
+    assert 'refined on each profile by 1 trial at every table pressure' in report
     assert "through the sensor's identified lag" in report
-    assert '0.0546' in report and 'Table III' in report and '## Targets' in report
-    assert '| ramp_6ms | 0.275 |' in report and 'ramp_6ms (never learned)' in report
     # Beyond the table (0.35 MPa by default): 8 trials, a row added after the second.
     growth = results['growth']['0.350']
     assert len(growth['rmse_mm']) == 8 and growth['grown_at_trial'] == 1
     assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
     assert '## Beyond the table' in report and 'grown table at 0.350 MPa' in report
-    for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png', 'fig_references.png',
-                 'fig_flow.png'):
-        data = (out / name).read_bytes()
-        assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000, name
+    png(out / 'fig_flow.png')
     assert not [f for f in os.listdir(out) if f.startswith('.tmp-')]
 
 

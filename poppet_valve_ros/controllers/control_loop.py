@@ -169,6 +169,8 @@ class ControlLoop:
         #: trial's record keeps it in its feedforward (the fit learns its gains).
         self.learned_pressure_gain = None
         self._kl = None
+        #: The trial's feedforward as recorded (with the learned term): None without one.
+        self._rec_f = None
         self._p_init = 0.0
         #: The command of the hold and the settle: eq. (8), or with the hold's compensation.
         self._hold_command = self._command

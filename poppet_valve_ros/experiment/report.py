@@ -302,7 +302,8 @@ def _learning_text(flow):
     learning = flow.get('learning')
     if not learning:
         return ' (not refined on the profiles)'
-    return (f' refined on each profile by {learning["trials_per_profile"]} trials at every '
+    n = learning['trials_per_profile']
+    return (f' refined on each profile by {n} trial{"" if n == 1 else "s"} at every '
             'table pressure above 0 (basis-function ILC online)')
 
 

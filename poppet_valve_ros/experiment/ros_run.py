@@ -148,6 +148,10 @@ def _key(row):
     return (row['table'], row.get('reference'), round(row['dp_init_mpa'], 6), row['ff'])
 
 
+#: What a mass-flow row is compared by, where it has it: the readings' and every sample's.
+_FLOW_METRICS = ('rmse_rel', 'rmse_rel_estimated')
+
+
 def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
     """
     Pair the rows of two results by (table, reference, pressure, ff).
@@ -170,8 +174,7 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
     out = []
     for r in ros['rows']:
         o = off.get(_key(r))
-        metrics = ['rmse_rel'] + (['rmse_rel_estimated'] if 'rmse_rel_estimated' in r else []) \
-            if 'rmse_rel' in r else ['rmse_mm']
+        metrics = [m for m in _FLOW_METRICS if m in r] if 'rmse_rel' in r else ['rmse_mm']
         for metric in metrics:
             value = None if o is None else o.get(metric)
             diff = None if not value else (r[metric] - value) / value
