@@ -231,12 +231,18 @@ def test_no_training_leaves_the_tables_fit():
     assert summary['trials'] == 0 and summary['iterations'] == 0
     with pytest.raises(ValveConfigError, match='training_iterations'):
         ExperimentConfig(training_iterations=-1)
+    with pytest.raises(ValveConfigError, match='flow_row_trials must be >= 0'):
+        ExperimentConfig(flow_row_trials=-1)
 
 
-def test_learned_pressure_is_refused_through_ros():
+@pytest.mark.parametrize('option, message', [
+    ({'learned_pressure': True}, 'learned_pressure is offline only'),
+    ({'flow_row_trials': 2}, 'flow_row_trials is offline only'),
+])
+def test_offline_only_options_are_refused_through_ros(option, message):
     from poppet_valve_ros.experiment.ros_run import new_state, run_through_stack
 
     def make_stack():
         raise AssertionError('no stack is started for a plan it cannot run')
-    with pytest.raises(ValveConfigError, match='offline only'):
-        run_through_stack(ExperimentConfig(learned_pressure=True), make_stack, new_state())
+    with pytest.raises(ValveConfigError, match=message):
+        run_through_stack(ExperimentConfig(**option), make_stack, new_state())

@@ -101,6 +101,7 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     assert flow['learning_trials'] == flow['learning']['trials'] == 3 * 1
     assert sorted(flow['learning']['rmse_mm']['flow_up']) == ['0.100', '0.200', '0.300']
     assert flow['trials'] == 3 and flow['extra_trials'] == 3 + 3 * 1 + 2 * 4
+    assert flow['rows'] is None             # no rows of the profile's own by default
     assert flow['plateaus'] > 50 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
     assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
@@ -108,6 +109,7 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     assert '## Mass-flow profiles' in report and '| flow_up | 0.150 |' in report
     assert 'flow_up (mass flow): overshoot within 5 %' in report
     assert 'refined on each profile by 1 trial at every table pressure' in report
+    assert "own rows" not in report
     assert "through the sensor's identified lag" in report
     # Beyond the table (0.35 MPa by default): 8 trials, a row added after the second.
     growth = results['growth']['0.350']
@@ -116,6 +118,15 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     assert '## Beyond the table' in report and 'grown table at 0.350 MPa' in report
     png(out / 'fig_flow.png')
     assert not [f for f in os.listdir(out) if f.startswith('.tmp-')]
+
+
+def test_the_learning_options_reach_the_run_settings():
+    from poppet_valve_ros.experiment.experiment import build_parser, training
+    args = build_parser().parse_args(['--offline', '--training-iterations', '0',
+                                      '--flow-learning-trials', '1', '--flow-row-trials', '4'])
+    assert training(args) == {'training_iterations': 0, 'flow_learning_trials': 1,
+                              'flow_row_trials': 4}
+    assert training(build_parser().parse_args(['--offline'])) == {}
 
 
 @pytest.mark.parametrize('args, message', [

@@ -1,5 +1,7 @@
 """Mass-flow profiles, their position references and the flow's errors against them."""
 
+import dataclasses
+
 import numpy as np
 from poppet_valve_ros.controllers.control_loop import TrialRecord
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
@@ -214,6 +216,24 @@ def test_the_report_says_how_the_profiles_ran():
     targets = {name: ok for name, ok, _ in check_targets(results)}
     assert targets['q (mass flow): flow RMSE >= 70 % below feedback alone at every pressure']
     assert not targets['q (mass flow): overshoot within 5 % of the step at every pressure']
+    # The profiles' own rows, where they were learned, are said with their trials.
+    assert 'own rows' not in text
+    rows = {'trials': 4, 'trials_per_profile': 2, 'rmse_mm': {}}
+    for learning, said in (({'trials': 6, 'trials_per_profile': 3},
+                            'refined on each profile by 3 trials at every table pressure '
+                            'above 0 (basis-function ILC online)'),
+                           (None, 'not refined on the profiles)')):
+        text = render_markdown(dict(base, rows=full, flow=dict(flow, learning=learning,
+                                                               rows=rows)), 'experiment')
+        assert said + ", plus each profile's own rows, learned by 2 more trials" in text
+
+
+def tracked(bench, spec, characteristic, air_force, config, trials=3):
+    """Return the position RMSE [mm] of ``trials`` trials of a profile, feedforward 'general'."""
+    bench.set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation,
+                           config.pressure_feedforward)
+    bench.run_trial(feedforward='general')      # anticipation: the pressure's trace
+    return [bench.run_trial(feedforward='general').rmse_mm for _ in range(trials)]
 
 
 @pytest.mark.slow
@@ -254,13 +274,82 @@ def test_the_feedforward_learns_a_profile_online_and_the_rows_stay_counted():
     bench.set_supply(0.05e6)
     rmse = {}
     for name, general in (('before', before), ('learned', bench.general)):
-        bench.set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation,
-                               config.pressure_feedforward)
         bench.general = general
-        bench.run_trial(feedforward='general')      # anticipation: the pressure's trace
-        rmse[name] = [bench.run_trial(feedforward='general').rmse_mm for _ in range(3)]
+        rmse[name] = tracked(bench, spec, characteristic, air_force, config)
     print(f'\nflow step at 0.05 MPa: learning trials {curves["0.050"]} mm; after '
           f'{rmse["learned"]} mm, before {rmse["before"]} mm')
     assert np.mean(rmse['learned']) < 0.7 * np.mean(rmse['before'])
     with pytest.raises(ValveConfigError, match='flow_learning_trials'):
         ExperimentConfig(flow_learning_trials=-1)
+
+
+@pytest.mark.slow
+def test_each_profile_learns_rows_of_its_own_over_the_generalising_feedforward():
+    """
+    The flow ramp's own rows at 0.10 and 0.20 MPa, learned by three trials at each.
+
+    A table at 0.10, 0.15 and 0.20 MPa; the generalising feedforward is fitted to the
+    paper's reference alone. The ramp learns rows of its own at each table pressure (the
+    ILC of eq. (5) on what the feedforward leaves); then, at 0.15 MPa, trials with the rows
+    track the ramp's position reference better than trials without them, the rows
+    counted, and the generalising feedforward itself is left as it was.
+    """
+    from poppet_valve_ros.experiment import any_reference
+    from poppet_valve_ros.experiment.flow_tracking import identify_on, learn_profile_rows
+    from poppet_valve_ros.experiment.offline import ExperimentConfig, learn_table
+    from poppet_valve_ros.experiment.offline import OfflineBench
+    spec = BUILTIN_FLOW_PROFILES[1]
+    config = ExperimentConfig(table_pressures_mpa=(0.1, 0.15, 0.2), iterations=3,
+                              eval_trials=1, seed=3, paper_tables=False,
+                              training_iterations=0, flow_learning_trials=0,
+                              flow_row_trials=3)
+    bench = OfflineBench(config)
+    _, _, records = learn_table(bench, config)
+    any_reference.learn_general_locally(
+        bench, any_reference.learned_trials(records, config), config)
+    general = bench.general
+    characteristic, air_force, _ = identify_on(bench, config)
+    summary = learn_profile_rows(bench, [spec], characteristic, air_force, config)
+    assert summary['trials'] == 9 and summary['trials_per_profile'] == 3
+    curves = summary['rmse_mm'][spec['name']]
+    assert sorted(curves) == ['0.100', '0.150', '0.200']
+    assert all(len(curve) == 3 for curve in curves.values())
+    assert bench.general is general
+    rows = bench.profile_rows[spec['name']]
+    assert rows.pressures_pa.tolist() == [0.1e6, 0.15e6, 0.2e6]
+    assert np.all(np.abs(rows.rows).max(axis=1) > 0.0)     # every row learned
+    bench.set_supply(0.15e6)
+    rmse = {}
+    for name, own in (('without', {}), ('with', {spec['name']: rows})):
+        bench.profile_rows = own
+        rmse[name] = tracked(bench, spec, characteristic, air_force, config)
+    print(f'\nflow ramp at 0.15 MPa: row trials {curves} mm; with the rows {rmse["with"]} '
+          f'mm, without {rmse["without"]} mm')
+    assert np.mean(rmse['with']) < 0.8 * np.mean(rmse['without'])
+
+
+def test_the_flow_summary_counts_the_profiles_own_rows(monkeypatch):
+    """run_flow's wiring: the rows' trials join the extra trials, and the summary has them."""
+    from poppet_valve_ros.experiment import flow_tracking
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    calls = []
+    monkeypatch.setattr(flow_tracking, 'identify_on',
+                        lambda bench, config, progress=None: (VALVE, None, {'trials': 6}))
+    monkeypatch.setattr(flow_tracking, 'learn_profiles', lambda *a, **k: calls.append(
+        'learn') or {'trials': 12, 'trials_per_profile': 3})
+    monkeypatch.setattr(flow_tracking, 'learn_profile_rows', lambda *a, **k: calls.append(
+        'rows') or {'trials': 8, 'trials_per_profile': 2})
+    monkeypatch.setattr(flow_tracking, 'evaluate_flow_profiles',
+                        lambda *a, **k: calls.append('evaluate'))
+    specs = BUILTIN_FLOW_PROFILES
+    config = ExperimentConfig(table_pressures_mpa=(0.1, 0.2), flow_row_trials=2)
+    _, summary = flow_tracking.run_flow(object(), specs, config, trainer=object())
+    assert calls == ['learn', 'rows', 'evaluate']
+    assert summary['rows']['trials'] == 8 and summary['learning_trials'] == 12
+    # 2 pressures (0.1, 0.2; the paper's evaluation ones besides), 2 profiles, 2 modes.
+    n = len(summary['pressures_mpa'])
+    assert summary['extra_trials'] == 6 + 12 + 8 + 2 * n * len(specs)
+    _, summary = flow_tracking.run_flow(object(), specs, dataclasses.replace(
+        config, flow_row_trials=0), trainer=object())
+    assert summary['rows'] is None and calls[-2:] == ['learn', 'evaluate']
+    assert summary['extra_trials'] == 6 + 12 + 2 * n * len(specs)

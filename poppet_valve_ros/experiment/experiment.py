@@ -90,6 +90,10 @@ def build_parser():
                         help='with mass-flow profiles: trials of each at every table pressure '
                         'above 0 that refine the generalising feedforward on the profile '
                         'before it is evaluated (default 3; 0: none)')
+    parser.add_argument('--flow-row-trials', type=int, default=None, metavar='N',
+                        help="offline, with mass-flow profiles: trials of each at every table "
+                        "pressure above 0, after those, that learn the profile's own rows "
+                        '(ILC on what the generalising feedforward leaves; default 0: none)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
                         metavar='MPA', help='pressures beyond the table where, after the '
                         'evaluation, 8 trials run and the table grows a row (default: '
@@ -121,6 +125,8 @@ def training(args):
         'training_iterations': args.training_iterations}
     if args.flow_learning_trials is not None:
         out['flow_learning_trials'] = args.flow_learning_trials
+    if args.flow_row_trials is not None:
+        out['flow_row_trials'] = args.flow_row_trials
     return out
 
 

@@ -269,23 +269,84 @@ def learn_profiles(bench, specs, characteristic, air_force, trainer, config, pro
             'rmse_mm': curves}
 
 
+def learn_profile_rows(bench, specs, characteristic, air_force, config, progress=None):
+    """
+    Learn each profile's own row at every table pressure above 0: ILC on what is left.
+
+    The generalising feedforward serves any reference, but what its basis cannot express
+    stays in every trial: on a flow profile, the position error where the supply line
+    rings after the opening and at the end of the rise, which (at some 12 mg/s per
+    micrometre of opening at 0.30 MPa) overshoots the flow. Here each profile gets rows of
+    its own over the table pressures above 0 (a :class:`~poppet_valve_ros.controllers.
+    lookup_table.LookupTable` of zeros at first), added to the generalising feedforward
+    in its trials (``bench.profile_rows``) and interpolated at the trial's ``dP_init`` by
+    eq. (6). At each pressure ``config.flow_row_trials`` trials run; after each, the row
+    takes the update of eq. (5), ``r_{j+1} = Q (r_j + L e_j)``, of the part it added
+    (:class:`~poppet_valve_ros.controllers.table_learning.TableLearner`, with its
+    roll-back and convergence). The generalising feedforward itself does not change.
+
+    The paper's method (one row per pressure for one reference) on each profile: the
+    profile must be the one evaluated, and a changed profile needs rows of its own.
+
+    Returns the summary for ``results.json`` ``"flow"`` ``"rows"``: ``trials``,
+    ``trials_per_profile``, ``rmse_mm`` (``name -> {p: [position RMSE of each trial]}``).
+    """
+    from poppet_valve_ros.controllers.ilc import IlcUpdate
+    from poppet_valve_ros.controllers.lookup_table import LookupTable
+    from poppet_valve_ros.controllers.table_learning import TableLearner
+    rate = config.sample_rate_hz
+    pressures = sorted(p for p in config.table_pressures_mpa if p > 0.0)
+    ilc = IlcUpdate(rate, learning_gain=config.learning_gain)
+    curves = {spec['name']: {} for spec in specs}
+    learners, trials = {}, 0
+    for spec in specs:
+        rows = LookupTable.zeros([p * MPA for p in pressures],
+                                 len(flow_profile(spec, rate)), rate,
+                                 current_limit=config.params.poppet.current_limit)
+        learners[spec['name']] = TableLearner(rows, ilc)
+        bench.profile_rows[spec['name']] = rows
+    for p_mpa in pressures:
+        bench.set_supply(p_mpa * MPA)
+        for spec in specs:
+            name, learner = spec['name'], learners[spec['name']]
+            bench.set_flow_profile(spec, characteristic, air_force,
+                                   config.stiffness_compensation, config.pressure_feedforward)
+            for j in range(config.flow_row_trials):
+                record = bench.run_trial(feedforward='general')
+                own = dataclasses.replace(
+                    record, feedforward=learner.table.interpolate(record.dp_init_pa))
+                learner.learn(own)
+                bench.profile_rows[name] = learner.table
+                curves[name].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
+                trials += 1
+                if progress:
+                    progress(f'row {name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+    return {'trials': trials, 'trials_per_profile': config.flow_row_trials, 'rmse_mm': curves}
+
+
 def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trainer=None):
     """
     Identify the characteristic, learn the profiles, track each at :func:`flow_pressures`.
 
     The bench's ``general`` feedforward must be fitted. With a ``trainer`` (the one that
     trained the generalising feedforward) and ``config.flow_learning_trials``, the
-    feedforward is first refined on the profiles (:func:`learn_profiles`). Returns
-    ``(characteristic, summary)``: the summary of :func:`identify_on` with ``learning``
-    (None without), ``learning_trials`` and ``extra_trials``, every trial the mass flow
-    took beyond the evaluation itself (identification, learning, and the anticipation
-    trials of each mode).
+    feedforward is first refined on the profiles (:func:`learn_profiles`); with
+    ``config.flow_row_trials``, each profile then learns rows of its own
+    (:func:`learn_profile_rows`). Returns ``(characteristic, summary)``: the summary of
+    :func:`identify_on` with ``learning`` (None without), ``learning_trials``, ``rows``
+    (the profiles' own rows, None without) and ``extra_trials``, every trial the mass flow
+    took beyond the evaluation itself (identification, learning, the profiles' rows and
+    the anticipation trials of each mode).
     """
     characteristic, air_force, summary = identify_on(bench, config, progress)
     learning = None
     if trainer is not None and config.flow_learning_trials:
         learning = learn_profiles(bench, specs, characteristic, air_force, trainer, config,
                                   progress)
+    own_rows = None
+    if config.flow_row_trials:
+        own_rows = learn_profile_rows(bench, specs, characteristic, air_force, config,
+                                      progress)
     pressures = flow_pressures(config)
     evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=pressures,
                            progress=progress, rows=rows, examples=examples,
@@ -294,7 +355,9 @@ def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trai
     summary['flow_period_s'] = config.flow_period_s
     summary['learning'] = learning
     summary['learning_trials'] = learning['trials'] if learning else 0
+    summary['rows'] = own_rows
     summary['extra_trials'] = summary['trials'] + summary['learning_trials'] \
+        + (own_rows['trials'] if own_rows else 0) \
         + 2 * ANTICIPATION_TRIALS * len(pressures) * len(specs)
     return characteristic, summary
 
@@ -353,22 +416,60 @@ def flow_summary(results):
     return out
 
 
+def prepare(config, say=None):
+    """
+    Make an offline bench ready for the built-in profiles, as a study of them needs it.
+
+    Learns the table (:func:`~poppet_valve_ros.experiment.offline.learn_table`) and the
+    generalising feedforward from its trials, identifies the characteristic and the air
+    force (:func:`identify_on`), refines the feedforward on the profiles
+    (``config.flow_learning_trials``, :func:`learn_profiles`) and learns their own rows
+    (``config.flow_row_trials``, :func:`learn_profile_rows`). ``say`` (e.g. ``print``)
+    gets a line on each step. Returns ``(bench, characteristic, air_force)``.
+    """
+    from poppet_valve_ros.experiment import any_reference
+    from poppet_valve_ros.experiment.offline import learn_table
+    from poppet_valve_ros.experiment.offline import OfflineBench
+    say = say or (lambda line: None)
+    bench = OfflineBench(config)
+    _, _, records = learn_table(bench, config)
+    trainer, _ = any_reference.learn_general_locally(
+        bench, any_reference.learned_trials(records, config), config)
+    characteristic, air_force, summary = identify_on(bench, config)
+    learned = []
+    if config.flow_learning_trials:
+        learned.append(('learned', learn_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic,
+                                                  air_force, trainer, config)))
+    if config.flow_row_trials:
+        learned.append(('own rows of', learn_profile_rows(
+            bench, BUILTIN_FLOW_PROFILES, characteristic, air_force, config)))
+    for what, learning in learned:
+        for name, per_p in learning['rmse_mm'].items():
+            say(f'{what} {name}: ' + ', '.join(
+                f'{p} MPa ' + ' '.join(f'{1e3 * v:.1f}' for v in curve) + ' um'
+                for p, curve in per_p.items()))
+    say(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
+        f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '
+        f'%, b {characteristic.critical_ratio:.2f}')
+    if air_force is not None:
+        say(f'air force: coefficients {air_force.coefficients}, RMS '
+            f'{1e3 * summary["air_force_rms_a"]:.2f} mA')
+    return bench, characteristic, air_force
+
+
 def main(argv=None):
     """
     Learn the table offline, identify the flow characteristic, track the built-in profiles.
 
     ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]
-    [--compensation S] [--pressure-feedforward G] [--learning-trials N] [--learned-pressure]
-    [--pressures MPA ...]``: prints the
+    [--compensation S] [--pressure-feedforward G] [--learning-trials N] [--row-trials N]
+    [--learned-pressure] [--pressures MPA ...]``: prints the
     identification, the learning and one line per row (each the mean of 3 trials).
     """
     import argparse
     import time
 
-    from poppet_valve_ros.experiment import any_reference
     from poppet_valve_ros.experiment.offline import ExperimentConfig
-    from poppet_valve_ros.experiment.offline import learn_table
-    from poppet_valve_ros.experiment.offline import OfflineBench
 
     parser = argparse.ArgumentParser(description=main.__doc__.strip().splitlines()[0])
     parser.add_argument('--seed', type=int, default=3)
@@ -390,6 +491,9 @@ def main(argv=None):
                         help='trials of each profile at every table pressure that refine the '
                         'generalising feedforward before the evaluation (default '
                         '%(default)s; 0: none)')
+    parser.add_argument('--row-trials', type=int, default=ExperimentConfig.flow_row_trials,
+                        help="trials of each profile at every table pressure that learn the "
+                        "profile's own rows after those (default %(default)s; 0: none)")
     parser.add_argument('--learned-pressure', action='store_true',
                         help="the generalising feedforward's pressure columns: the measured "
                         "pressure's deviation fed forward with gains learned per row")
@@ -398,25 +502,9 @@ def main(argv=None):
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation,
                               pressure_feedforward=args.pressure_feedforward,
                               flow_learning_trials=args.learning_trials,
+                              flow_row_trials=args.row_trials,
                               learned_pressure=args.learned_pressure)
-    bench = OfflineBench(config)
-    _, _, records = learn_table(bench, config)
-    trainer, _ = any_reference.learn_general_locally(
-        bench, any_reference.learned_trials(records, config), config)
-    characteristic, air_force, summary = identify_on(bench, config)
-    if config.flow_learning_trials:
-        learning = learn_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic, air_force,
-                                  trainer, config)
-        for name, per_p in learning['rmse_mm'].items():
-            print(f'learned {name}: ' + ', '.join(
-                f'{p} MPa ' + ' '.join(f'{1e3 * v:.1f}' for v in curve) + ' um'
-                for p, curve in per_p.items()))
-    print(f'flow characteristic: {summary["trials"]} trials, {summary["plateaus"]} steady '
-          f'plateaus ({summary["left_out"]} left out), RMS {100 * summary["fit_rms_rel"]:.2f} '
-          f'%, b {characteristic.critical_ratio:.2f}')
-    if air_force is not None:
-        print(f'air force: coefficients {air_force.coefficients}, RMS '
-              f'{1e3 * summary["air_force_rms_a"]:.2f} mA')
+    bench, characteristic, air_force = prepare(config, print)
     rows = evaluate_flow_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic, config,
                                   pressures_mpa=tuple(args.pressures),
                                   anticipation_trials=args.anticipation,

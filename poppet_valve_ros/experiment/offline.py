@@ -99,6 +99,12 @@ class ExperimentConfig:
         Mass-flow profiles with a feedforward: the gain on the identified air force's change
         with the measured upstream pressure that the feedforward adds (``pressure_gain`` of
         :mod:`~poppet_valve_ros.controllers.air_force`; 1 as identified, 0 none) [1].
+    flow_row_trials : int
+        Trials of each mass-flow profile at every table pressure above 0, after those of
+        ``flow_learning_trials``, that learn the profile's own row there: the ILC of eq. (5)
+        on what the generalising feedforward leaves, the rows interpolated over
+        ``dP_init`` by eq. (6) (:func:`~poppet_valve_ros.experiment.flow_tracking.
+        learn_profile_rows`; 0: none; offline only: the ilc node keeps no such rows).
     learned_pressure : bool
         The generalising feedforward has pressure columns
         (:data:`~poppet_valve_ros.controllers.basis_feedforward.DEFAULT_PRESSURE_KNOTS_M`):
@@ -129,13 +135,15 @@ class ExperimentConfig:
     pressure_feedforward: float = 1.0
     training_iterations: int = 2
     flow_learning_trials: int = 3
+    flow_row_trials: int = 0
     learned_pressure: bool = False
 
     def __post_init__(self):
-        if self.training_iterations < 0 or self.flow_learning_trials < 0:
-            raise ValveConfigError(f'training_iterations and flow_learning_trials must be '
-                                   f'>= 0, got {self.training_iterations} and '
-                                   f'{self.flow_learning_trials}')
+        if min(self.training_iterations, self.flow_learning_trials, self.flow_row_trials) < 0:
+            raise ValveConfigError(f'training_iterations, flow_learning_trials and '
+                                   f'flow_row_trials must be >= 0, got '
+                                   f'{self.training_iterations}, {self.flow_learning_trials} '
+                                   f'and {self.flow_row_trials}')
         if self.iterations < 0 or self.eval_trials < 1:
             raise ValveConfigError(f'iterations must be >= 0 and eval_trials >= 1, got '
                                    f'{self.iterations} and {self.eval_trials}')
@@ -200,6 +208,10 @@ class OfflineBench:
         self.general = None
         #: The mass-flow profile followed (:meth:`set_flow_profile`), or None.
         self.flow_reference = None
+        #: Each profile's own rows (name -> LookupTable, :func:`~poppet_valve_ros.
+        #: experiment.flow_tracking.learn_profile_rows`), added to the generalising
+        #: feedforward in its trials, interpolated at their ``dP_init`` (eq. 6).
+        self.profile_rows = {}
         self._pressure_feedforward = None
 
     def set_reference(self, reference, spec=None):
@@ -305,6 +317,11 @@ class OfflineBench:
             if self.general is None:
                 raise ValveConfigError('no generalising feedforward fitted yet')
             feedforward = self.general.rows_of(self.reference.positions)
+            own = None if self.flow_reference is None else self.profile_rows.get(
+                self.flow_reference.name)
+            if own is not None:
+                general = feedforward
+                feedforward = lambda dp: general(dp) + own.interpolate(dp)  # noqa: E731
         elif feedforward is not None and not callable(feedforward):
             row = np.asarray(feedforward, dtype=float)
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)

@@ -301,10 +301,20 @@ def _learning_text(flow):
     """Say how many trials of each profile refined the generalising feedforward."""
     learning = flow.get('learning')
     if not learning:
-        return ' (not refined on the profiles)'
+        return ' (not refined on the profiles)' + _rows_text(flow)
     n = learning['trials_per_profile']
     return (f' refined on each profile by {n} trial{"" if n == 1 else "s"} at every '
-            'table pressure above 0 (basis-function ILC online)')
+            'table pressure above 0 (basis-function ILC online)' + _rows_text(flow))
+
+
+def _rows_text(flow):
+    """Say how many trials of each profile learned its own rows (nothing without)."""
+    rows = flow.get('rows')
+    if not rows:
+        return ''
+    n = rows['trials_per_profile']
+    return (f", plus each profile's own rows, learned by {n} more trial{'' if n == 1 else 's'}"
+            ' at every table pressure above 0 (ILC, eq. (5), on what the feedforward left)')
 
 
 def _compensation_text(by, flow):

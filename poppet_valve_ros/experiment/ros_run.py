@@ -52,6 +52,9 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
     if config.learned_pressure:
         raise ValveConfigError("learned_pressure is offline only: the controller's "
                                'generalising feedforward has no pressure columns')
+    if config.flow_row_trials:
+        raise ValveConfigError('flow_row_trials is offline only: the ilc node keeps no '
+                               "rows of a profile's own")
     phases = state['phases']
     t = time.perf_counter()
     stack = make_stack()
