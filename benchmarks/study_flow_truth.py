@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 from poppet_valve_ros.controllers.flow_reference import flow_profile
-from poppet_valve_ros.controllers.flow_reference import smoothed_pressure
+from poppet_valve_ros.controllers.flow_reference import zero_phase_low_pass
 from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
 from poppet_valve_ros.experiment.flow_tracking import ESTIMATE_CUTOFF_HZ
 from poppet_valve_ros.experiment.flow_tracking import estimated_flow_errors
@@ -70,7 +70,7 @@ def split_at_peak(characteristic, record, profile, rate_hz):
     estimate = characteristic.mass_flow(record.position, p)
 
     def low(x):
-        return smoothed_pressure(x, rate_hz, ESTIMATE_CUTOFF_HZ)
+        return zero_phase_low_pass(x, rate_hz, ESTIMATE_CUTOFF_HZ)
     k = int(np.argmax(low(estimate)))
     reference_part = low(at_reference - profile)[k] / amplitude
     tracking_part = low(estimate - at_reference)[k] / amplitude

@@ -38,21 +38,27 @@ MAX_FLOW_KG_S = 0.1
 PREDICTION_CUTOFF_HZ = 50.0
 
 
-def smoothed_pressure(trace_pa, sample_rate_hz, cutoff_hz=PREDICTION_CUTOFF_HZ):
+def zero_phase_low_pass(trace, sample_rate_hz, cutoff_hz):
     """
-    Return a measured pressure trace low-passed without delay (zero phase) [Pa].
+    Return a measured trace low-passed without delay (zero phase), in its own unit.
 
-    ``filtfilt`` of a 2nd-order Butterworth at ``cutoff_hz``: 4th-order magnitude, no
-    phase lag, so the smoothed sag stays where the measured one was. The ends are padded
-    with the trace mirrored over three periods of the cutoff (not with a reflection about
-    the first and last sample, whose noise would then set the ends).
+    ``filtfilt`` of a 2nd-order Butterworth at ``cutoff_hz`` [Hz]: 4th-order magnitude, no
+    phase lag, so a sag or a peak stays where it was measured. The ends are padded with the
+    trace mirrored over three periods of the cutoff (not with a reflection about the first
+    and last sample, whose noise would then set the ends). A trace too short to filter
+    comes back as it was.
     """
-    trace = np.asarray(trace_pa, dtype=float)
+    trace = np.asarray(trace, dtype=float)
     b, a = butter(2, cutoff_hz / (0.5 * float(sample_rate_hz)))
     if trace.size <= 3 * max(len(a), len(b)):
-        return trace.copy()             # too short to filter: as measured
+        return trace.copy()
     pad = min(trace.size - 1, int(round(3.0 * sample_rate_hz / cutoff_hz)))
     return filtfilt(b, a, trace, padtype='even', padlen=pad)
+
+
+def smoothed_pressure(trace_pa, sample_rate_hz):
+    """Return a pressure trace [Pa] smoothed to predict with (at PREDICTION_CUTOFF_HZ)."""
+    return zero_phase_low_pass(trace_pa, sample_rate_hz, PREDICTION_CUTOFF_HZ)
 
 
 def is_flow(spec):

@@ -29,7 +29,7 @@ from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
 from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_OPENINGS_M
 from poppet_valve_ros.controllers.flow_reference import flow_profile
-from poppet_valve_ros.controllers.flow_reference import smoothed_pressure
+from poppet_valve_ros.controllers.flow_reference import zero_phase_low_pass
 from poppet_valve_ros.errors import ValveConfigError
 
 MPA = 1.0e6
@@ -105,12 +105,12 @@ def estimated_flow_errors(characteristic, record, profile_kg_s):
     8 ms rise falls between two readings, and where they fall decides much of the
     readings' RMSE and whether they catch the peak), as good as the estimate
     (:func:`estimate_error`). The estimate is low-passed without delay at
-    :data:`ESTIMATE_CUTOFF_HZ` first (the zero-phase filter of the pressure prediction,
-    :func:`~poppet_valve_ros.controllers.flow_reference.smoothed_pressure`) [1].
+    :data:`ESTIMATE_CUTOFF_HZ` first (the zero-phase filter the pressure prediction uses
+    too, :func:`~poppet_valve_ros.controllers.flow_reference.zero_phase_low_pass`) [1].
     """
     n = min(len(profile_kg_s), len(record.position))
     flow = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
-    flow = smoothed_pressure(flow, record.sample_rate_hz, ESTIMATE_CUTOFF_HZ)
+    flow = zero_phase_low_pass(flow, record.sample_rate_hz, ESTIMATE_CUTOFF_HZ)
     return flow_errors(flow, np.asarray(profile_kg_s)[:n])
 
 
