@@ -315,12 +315,12 @@ def learn_profile_rows(bench, specs, characteristic, air_force, config, progress
                 record = bench.run_trial(feedforward='general')
                 own = dataclasses.replace(
                     record, feedforward=learner.table.interpolate(record.dp_init_pa))
-                learner.learn(own)
+                outcome = learner.learn(own)
                 bench.profile_rows[name] = learner.table
                 curves[name].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
                 trials += 1
                 if progress:
-                    progress(f'row {name} {p_mpa:.3f} MPa', j, record.rmse_mm, None)
+                    progress(f'row {name} {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
     return {'trials': trials, 'trials_per_profile': config.flow_row_trials, 'rmse_mm': curves}
 
 
