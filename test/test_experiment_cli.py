@@ -83,6 +83,7 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
                           '--references', str(refs), '--flow-learning-trials', '1')
     print(proc.stderr[-600:])
     assert proc.returncode == 0, proc.stderr
+    assert 'No artists with labels' not in proc.stderr    # the panels of runs not made
     results = json.loads((out / 'results.json').read_text())
     assert set(results['learning']) == {'0.100', '0.200', '0.300'}
     # --eval-only: no Table II or III, and no position reference in the file.
@@ -138,6 +139,7 @@ def test_the_learning_options_reach_the_run_settings():
     (['--offline', '--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--loop', 'both'], 'invalid choice'),
+    (['--flow-row-trials', '2'], 'flow_row_trials is offline only'),
 ])
 def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):
     proc = run_experiment(*args, '--output', str(tmp_path / 'x'), timeout=60)

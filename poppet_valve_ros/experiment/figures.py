@@ -43,8 +43,17 @@ def _position_panel(ax, examples, p_mpa, modes, title):
         ax.plot(t, rec.position * 1e3, lw=1.2, label=f'{label} ({rec.rmse_mm:.4f} mm)')
     ax.set_title(title, fontsize=9)
     ax.set_ylabel('poppet position [mm]')
-    ax.legend(fontsize=7)
+    _legend_or_note(ax, ref_drawn)
     ax.grid(alpha=0.3)
+
+
+def _legend_or_note(ax, drawn):
+    """Give a panel its legend, or say that its trials were not run (``--eval-only``)."""
+    if drawn:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, 'not run in this experiment', ha='center', va='center',
+                transform=ax.transAxes, fontsize=8)
 
 
 def write_figures(run, output_dir):
@@ -96,14 +105,16 @@ def write_figures(run, output_dir):
                     'Fig. 9 (a): 0.000 MPa')
     cases = [('none', 'Case 1'), ('ilc_no_air', 'Case 2'), ('interpolated', 'Case 3')]
     _position_panel(axes[1], examples, 0.275, cases, 'Fig. 9 (b): 0.275 MPa')
+    drawn = False
     for ff, label in cases:
         item = examples.get((0.275, ff))
         if item is not None:
             _flow_line(axes[2], _t_ms(item[0]), item[1], lw=1, label=label)
+            drawn = True
     axes[2].set_ylabel('mass flow [g/s]')
     axes[2].set_xlabel('time [ms]')
     axes[2].set_title('Fig. 9 (c): mass flow at 0.275 MPa', fontsize=9)
-    axes[2].legend(fontsize=7)
+    _legend_or_note(axes[2], drawn)
     axes[2].grid(alpha=0.3)
     paths.append(_save(fig, output_dir, 'fig9.png'))
     if run.get('reference_examples'):

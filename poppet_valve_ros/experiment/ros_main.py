@@ -104,6 +104,7 @@ def main_ros(args, argv):
                                   references=reference_specs(args, ()),
                                   grow_pressures_mpa=grow_pressures(args, ()),
                                   **table_pressures(args), **training(args))
+        ros_run.check_runs_through_ros(config)
     except ValveError as exc:
         print(f'experiment: {exc}', file=sys.stderr)
         return 2

@@ -28,6 +28,27 @@ def new_state():
             'transport': None, 'completed': False}
 
 
+def check_runs_through_ros(config):
+    """
+    Refuse the settings of a run that only the offline run has.
+
+    ``config`` is an :class:`~poppet_valve_ros.experiment.offline.ExperimentConfig`.
+
+    Raises
+    ------
+    ValveConfigError
+        ``learned_pressure`` (the controller's generalising feedforward has no pressure
+        columns) or ``flow_row_trials`` (the ilc node keeps no rows of a profile's own).
+
+    """
+    if config.learned_pressure:
+        raise ValveConfigError("learned_pressure is offline only: the controller's "
+                               'generalising feedforward has no pressure columns')
+    if config.flow_row_trials:
+        raise ValveConfigError('flow_row_trials is offline only: the ilc node keeps no '
+                               "rows of a profile's own")
+
+
 def run_through_stack(config, make_stack, state, progress=None, before_close=None):
     """
     Learn and evaluate the plan through a stack; fill ``state`` on the way.
@@ -49,12 +70,7 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
 
     """
     from poppet_valve_ros.experiment.stack import RosLearning
-    if config.learned_pressure:
-        raise ValveConfigError("learned_pressure is offline only: the controller's "
-                               'generalising feedforward has no pressure columns')
-    if config.flow_row_trials:
-        raise ValveConfigError('flow_row_trials is offline only: the ilc node keeps no '
-                               "rows of a profile's own")
+    check_runs_through_ros(config)
     phases = state['phases']
     t = time.perf_counter()
     stack = make_stack()
