@@ -46,19 +46,16 @@ def keep_true_flow(bench):
 
     The holder's ``trace`` (reset it before a trial to NaN of the trial's length) gets, at
     each sample ``k``, the valve's true flow at the measurement the loop answers there
-    (the one the bench reads its sensor's sample ``k`` from).
+    (the one the bench reads its sensor's sample ``k`` from), through the bench's
+    ``on_sample`` hook.
     """
     class Holder:
         trace = np.zeros(0)
 
-    step = bench._step
-
-    def traced():
-        k = bench.loop.trial_sample
-        if 0 <= k < Holder.trace.size:
-            Holder.trace[k] = bench.valve.mass_flow_kg_s
-        return step()
-    bench._step = traced
+    def keep(k, valve):
+        if k < Holder.trace.size:
+            Holder.trace[k] = valve.mass_flow_kg_s
+    bench.on_sample = keep
     return Holder
 
 

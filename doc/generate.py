@@ -50,6 +50,12 @@ def _load(name):
         raise GenerationError(f'cannot read doc/data/{name}: {exc}') from exc
 
 
+def _trials(n):
+    """Return ``'1 trial'`` or ``'N trials'``, as the experiment's report words it."""
+    from poppet_valve_ros.experiment.report import trials_text
+    return trials_text(n)
+
+
 def _num(x):
     return f'{x:g}'
 
@@ -157,7 +163,7 @@ def demo_phases(name='demo.json'):
                   [[k[:-2], f'{v:.1f}'] for k, v in phases.items()]) + (
         f'\n{results["transport"]}; lockstep at {results["rate"]:.0f} Hz, seed '
         f'{results["seed"]}, {results["iterations"]} ILC updates per table pressure, each '
-        f'row the mean of {results["eval_trials"]} trials; completed: '
+        f'row the mean of {_trials(results["eval_trials"])}; completed: '
         f'{"yes" if results["completed"] else "no"}.\n')
 
 
@@ -189,7 +195,7 @@ def offline_rows():
                   rows) + (
         f'\nSeed {results["seed"]}, {results["sample_rate_hz"]:.0f} Hz, '
         f'{results["iterations"]} ILC updates per table pressure, each row the mean of '
-        f'{results["eval_trials"]} trials; this run took {results["elapsed_s"]:.1f} s.\n')
+        f'{_trials(results["eval_trials"])}; this run took {results["elapsed_s"]:.1f} s.\n')
 
 
 def offline_references():
@@ -227,7 +233,7 @@ def offline_references():
             f'{len(summary)} ({", ".join(met) or "none"}); at least 70 % below feedback alone '
             f'at every '
             f'pressure: {len(cut)} of {len(summary)}. Seed {results["seed"]}, each cell the '
-            f'mean of {results["eval_trials"]} trials.\n')
+            f'mean of {_trials(results["eval_trials"])}.\n')
 
 
 def offline_flow():
@@ -279,16 +285,16 @@ def offline_flow():
             f'At least 70 % below '
             f'feedback alone at every pressure: {len(cut)} of {len(summary)}; overshoot within '
             f'5 % at every pressure: {len(over)} of {len(summary)}. Seed {results["seed"]}, each '
-            f'row the mean of {results["eval_trials"]} trials.\n')
+            f'row the mean of {_trials(results["eval_trials"])}.\n')
 
 
 def _flow_learning(flow):
     """Say how the generalising feedforward learned on the profiles (the run's summary)."""
-    learning = flow.get('learning')
-    if not learning:
+    from poppet_valve_ros.experiment.report import learning_phrase
+    phrase = learning_phrase(flow)
+    if phrase is None:
         return 'the feedforward not refined on the profiles; '
-    return (f'the feedforward refined on each profile by {learning["trials_per_profile"]} '
-            f'trials at every table pressure above 0 ({learning["trials"]} trials); ')
+    return f'the feedforward {phrase} ({_trials(flow["learning"]["trials"])}); '
 
 
 def offline_growth():

@@ -23,23 +23,37 @@ def png(path):
     assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000, path.name
 
 
+def offline_run(tmp_path, refs_text, *args):
+    """
+    Run ``experiment --offline`` with a references file of ``refs_text`` and ``args``.
+
+    Two updates per row and one evaluation trial; asserts it succeeded and the stderr has
+    no matplotlib warning about empty legends (the panels of runs not made). Returns
+    ``(output folder, results.json, report.md's text)``.
+    """
+    out = tmp_path / 'run'
+    refs = tmp_path / 'refs.yaml'
+    refs.write_text(refs_text)
+    proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
+                          '--eval-trials', '1', '--seed', '3', '--references', str(refs),
+                          *args)
+    print(proc.stderr[-600:])
+    assert proc.returncode == 0, proc.stderr
+    assert 'No artists with labels' not in proc.stderr
+    return (out, json.loads((out / 'results.json').read_text()),
+            (out / 'report.md').read_text())
+
+
 # The whole run takes some 12 minutes; these two runs cover its parts with fewer pressures
 # and trials (each pressure change waits some 2 s of simulated time for the tank to settle,
 # which sets most of their run time).
 @pytest.mark.slow
 def test_offline_run_writes_results_report_and_figures(tmp_path):
     """The tables, a reference never learned, its own floors: four table pressures."""
-    out = tmp_path / 'run'
-    refs = tmp_path / 'refs.yaml'
-    refs.write_text('- {name: ramp_6ms, type: ramp, start: 4.0e-5, end: 3.0e-4, '
-                    'ramp_time: 6.0e-3}\n')
-    proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
-                          '--eval-trials', '1', '--eval-pressures', '0.125', '--seed', '3',
-                          '--table-pressures', '0', '0.1', '0.2', '0.3',
-                          '--references', str(refs), '--reference-floors', '--grow-pressures')
-    print(proc.stderr[-600:])
-    assert proc.returncode == 0, proc.stderr
-    results = json.loads((out / 'results.json').read_text())
+    out, results, report = offline_run(
+        tmp_path, '- {name: ramp_6ms, type: ramp, start: 4.0e-5, end: 3.0e-4, '
+        'ramp_time: 6.0e-3}\n', '--eval-pressures', '0.125',
+        '--table-pressures', '0', '0.1', '0.2', '0.3', '--reference-floors', '--grow-pressures')
     assert results['sample_rate_hz'] == 16_000.0
     assert set(results['learning']) == {'0.000', '0.100', '0.200', '0.300'}
     assert all(len(curve) == 3 for curve in results['learning'].values())
@@ -61,7 +75,6 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
     # No mass-flow profile in the file, no pressure to grow the table at.
     assert not [r for r in results['rows'] if 'rmse_rel' in r]
     assert not results.get('growth')
-    report = (out / 'report.md').read_text()
     assert '0.0546' in report and 'Table III' in report and '## Targets' in report
     assert '| ramp_6ms | 0.275 |' in report and 'ramp_6ms (never learned)' in report
     for name in ('fig3.png', 'fig6.png', 'fig7.png', 'fig9.png', 'fig_references.png'):
@@ -73,18 +86,11 @@ def test_offline_run_writes_results_report_and_figures(tmp_path):
 @pytest.mark.slow
 def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     """A mass-flow profile and the table grown beyond its end: three table pressures."""
-    out = tmp_path / 'run'
-    refs = tmp_path / 'refs.yaml'
-    refs.write_text('- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
-                    'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n')
-    proc = run_experiment('--offline', '--output', str(out), '--iterations', '2',
-                          '--eval-trials', '1', '--eval-only', '--eval-pressures', '0.15',
-                          '--table-pressures', '0.1', '0.2', '0.3', '--seed', '3',
-                          '--references', str(refs), '--flow-learning-trials', '1')
-    print(proc.stderr[-600:])
-    assert proc.returncode == 0, proc.stderr
-    assert 'No artists with labels' not in proc.stderr    # the panels of runs not made
-    results = json.loads((out / 'results.json').read_text())
+    out, results, report = offline_run(
+        tmp_path, '- {name: flow_up, type: flow_ramp, start: 1.0e-4, end: 5.0e-4, '
+        'ramp_time: 0.03, delay: 0.02, duration: 0.2}\n', '--eval-only',
+        '--eval-pressures', '0.15', '--table-pressures', '0.1', '0.2', '0.3',
+        '--flow-learning-trials', '1')
     assert set(results['learning']) == {'0.100', '0.200', '0.300'}
     # --eval-only: no Table II or III, and no position reference in the file.
     assert {r['table'] for r in results['rows']} == {'eval', 'references'}
@@ -106,7 +112,6 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     assert flow['plateaus'] > 50 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
     assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
-    report = (out / 'report.md').read_text()
     assert '## Mass-flow profiles' in report and '| flow_up | 0.150 |' in report
     assert 'flow_up (mass flow): overshoot within 5 %' in report
     assert 'refined on each profile by 1 trial at every table pressure' in report

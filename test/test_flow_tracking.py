@@ -178,6 +178,25 @@ def test_the_offline_bench_keeps_the_flow_readings_the_bus_carries():
     assert ExperimentConfig().flow_period_s == pytest.approx(cycle * 1e-3)
 
 
+def test_a_study_sees_the_simulated_valve_at_every_sample_of_a_trial():
+    from poppet_valve_ros.experiment.offline import ExperimentConfig, OfflineBench
+    bench = OfflineBench(ExperimentConfig(seed=2))
+    bench.set_supply(0.2e6)
+    seen = []
+    bench.on_sample = lambda k, valve: seen.append((k, valve.mass_flow_kg_s))
+    record = bench.run_trial(feedforward='none')
+    assert [k for k, _ in seen] == list(range(len(record.position)))
+    true = np.array([q for _, q in seen])
+    read = np.isfinite(bench.last_mass_flow)
+    assert 10 <= np.count_nonzero(read) and np.all(true >= 0.0)
+    # The sensor reads the valve's flow through its lag and noise: close, not equal.
+    diff = bench.last_mass_flow[read] - true[read]
+    assert np.any(diff != 0.0) and np.max(np.abs(diff)) < 0.2 * np.max(true)
+    bench.on_sample = None
+    bench.run_trial(feedforward='none')
+    assert len(seen) == len(record.position)
+
+
 def test_the_report_says_how_the_profiles_ran():
     from poppet_valve_ros.experiment.report import check_targets, render_markdown
 
@@ -226,6 +245,22 @@ def test_the_report_says_how_the_profiles_ran():
         text = render_markdown(dict(base, rows=full, flow=dict(flow, learning=learning,
                                                                rows=rows)), 'experiment')
         assert said + ", plus each profile's own rows, learned by 2 more trials" in text
+    # One trial is said in the singular.
+    one = dict(flow, learning={'trials': 2, 'trials_per_profile': 1},
+               rows=dict(rows, trials_per_profile=1))
+    text = render_markdown(dict(base, rows=full, flow=one), 'experiment')
+    assert ('refined on each profile by 1 trial at every table pressure above 0 '
+            "(basis-function ILC online), plus each profile's own rows, learned by 1 more "
+            'trial at') in text
+
+
+def test_trials_are_counted_in_words():
+    from poppet_valve_ros.experiment.report import learning_phrase, trials_text
+    assert [trials_text(n) for n in (0, 1, 2)] == ['0 trials', '1 trial', '2 trials']
+    assert trials_text(1, 'more') == '1 more trial' and trials_text(3, 'more') == '3 more trials'
+    assert learning_phrase({'learning': None}) is None and learning_phrase({}) is None
+    assert learning_phrase({'learning': {'trials': 6, 'trials_per_profile': 3}}) == (
+        'refined on each profile by 3 trials at every table pressure above 0')
 
 
 def tracked(bench, spec, characteristic, air_force, config, trials=3):
@@ -237,6 +272,32 @@ def tracked(bench, spec, characteristic, air_force, config, trials=3):
 
 
 @pytest.mark.slow
+def test_the_profiles_learn_at_each_table_pressure_above_zero_in_turn():
+    from poppet_valve_ros.experiment.flow_tracking import profile_trials
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+
+    class Bench:
+        def __init__(self):
+            self.calls = []
+
+        def set_supply(self, pa):
+            self.calls.append(('supply', round(pa)))
+
+        def set_flow_profile(self, spec, *args):
+            self.calls.append(('profile', spec['name'], args))
+
+    bench, specs = Bench(), [{'name': 'a'}, {'name': 'b'}]
+    config = ExperimentConfig(table_pressures_mpa=(0.2, 0.0, 0.1), stiffness_compensation=2.0,
+                              pressure_feedforward=0.5)
+    got = [(p, spec['name'], j) for p, spec, j in profile_trials(bench, specs, 'C', 'A',
+                                                                 config, 2)]
+    assert got == [(p, n, j) for p in (0.1, 0.2) for n in 'ab' for j in range(2)]
+    settings = ('C', 'A', 2.0, 0.5)
+    assert bench.calls == [('supply', 100_000), ('profile', 'a', settings),
+                           ('profile', 'b', settings), ('supply', 200_000),
+                           ('profile', 'a', settings), ('profile', 'b', settings)]
+
+
 def test_the_feedforward_learns_a_profile_online_and_the_rows_stay_counted():
     """
     The flow step at 0.05 MPa, before and after three trials of it at each table pressure.

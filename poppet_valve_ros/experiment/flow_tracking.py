@@ -182,6 +182,16 @@ def flow_pressures(config):
     return tuple(p for p in evaluation_pressures(config) if p > 0.0)
 
 
+def flow_table_pressures(config):
+    """
+    Return the table pressures above 0 [MPa], ascending.
+
+    Where the flow characteristic is identified and the profiles learn: at 0 MPa no air
+    flows.
+    """
+    return sorted(p for p in config.table_pressures_mpa if p > 0.0)
+
+
 def identify_on(bench, config, progress=None):
     """
     Identify the flow characteristic on a bench at the table pressures above 0.
@@ -204,7 +214,7 @@ def identify_on(bench, config, progress=None):
         ``air_force`` (coefficients), ``air_force_rms_a`` and ``air_force_error``.
 
     """
-    pressures = [p for p in sorted(config.table_pressures_mpa) if p > 0.0]
+    pressures = flow_table_pressures(config)
     if not pressures:
         raise ValveConfigError('the flow characteristic needs a table pressure above 0')
     samples = identify(bench, pressures, UP_DOWN_OPENINGS_M)
@@ -235,6 +245,25 @@ def identify_on(bench, config, progress=None):
         'air_force_rms_a': air_rms, 'air_force_error': air_error}
 
 
+def profile_trials(bench, specs, characteristic, air_force, config, trials):
+    """
+    Yield ``(p_mpa, spec, j)`` for ``trials`` trials of each profile at each table pressure.
+
+    The table pressures above 0, in ascending order [MPa]: before the first trial of a
+    pressure the bench's supply is set to it, before the first of a profile the bench takes
+    the profile (``set_flow_profile(spec, characteristic, air_force,
+    config.stiffness_compensation, config.pressure_feedforward)``); ``j`` counts the trials
+    of that profile at that pressure from 0. The caller runs the trial.
+    """
+    for p_mpa in flow_table_pressures(config):
+        bench.set_supply(p_mpa * MPA)
+        for spec in specs:
+            bench.set_flow_profile(spec, characteristic, air_force,
+                                   config.stiffness_compensation, config.pressure_feedforward)
+            for j in range(trials):
+                yield p_mpa, spec, j
+
+
 def learn_profiles(bench, specs, characteristic, air_force, trainer, config, progress=None):
     """
     Refine the generalising feedforward on the profiles themselves at every table pressure.
@@ -255,15 +284,10 @@ def learn_profiles(bench, specs, characteristic, air_force, trainer, config, pro
     from poppet_valve_ros.experiment.any_reference import learning_trial
     curves = {spec['name']: {} for spec in specs}
     trials = 0
-    for p_mpa in sorted(p for p in config.table_pressures_mpa if p > 0.0):
-        bench.set_supply(p_mpa * MPA)
-        for spec in specs:
-            bench.set_flow_profile(spec, characteristic, air_force,
-                                   config.stiffness_compensation, config.pressure_feedforward)
-            for j in range(config.flow_learning_trials):
-                learning_trial(bench, trainer, p_mpa, spec['name'], j, curves, progress,
-                               'learn')
-                trials += 1
+    for p_mpa, spec, j in profile_trials(bench, specs, characteristic, air_force, config,
+                                         config.flow_learning_trials):
+        learning_trial(bench, trainer, p_mpa, spec['name'], j, curves, progress, 'learn')
+        trials += 1
     trainer.finish(bench)
     return {'trials': trials, 'trials_per_profile': config.flow_learning_trials,
             'rmse_mm': curves}
@@ -295,7 +319,7 @@ def learn_profile_rows(bench, specs, characteristic, air_force, config, progress
     from poppet_valve_ros.controllers.lookup_table import LookupTable
     from poppet_valve_ros.controllers.table_learning import TableLearner
     rate = config.sample_rate_hz
-    pressures = sorted(p for p in config.table_pressures_mpa if p > 0.0)
+    pressures = flow_table_pressures(config)
     ilc = IlcUpdate(rate, learning_gain=config.learning_gain)
     curves = {spec['name']: {} for spec in specs}
     learners, trials = {}, 0
@@ -305,22 +329,18 @@ def learn_profile_rows(bench, specs, characteristic, air_force, config, progress
                                  current_limit=config.params.poppet.current_limit)
         learners[spec['name']] = TableLearner(rows, ilc)
         bench.profile_rows[spec['name']] = rows
-    for p_mpa in pressures:
-        bench.set_supply(p_mpa * MPA)
-        for spec in specs:
-            name, learner = spec['name'], learners[spec['name']]
-            bench.set_flow_profile(spec, characteristic, air_force,
-                                   config.stiffness_compensation, config.pressure_feedforward)
-            for j in range(config.flow_row_trials):
-                record = bench.run_trial(feedforward='general')
-                own = dataclasses.replace(
-                    record, feedforward=learner.table.interpolate(record.dp_init_pa))
-                outcome = learner.learn(own)
-                bench.profile_rows[name] = learner.table
-                curves[name].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
-                trials += 1
-                if progress:
-                    progress(f'row {name} {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
+    for p_mpa, spec, j in profile_trials(bench, specs, characteristic, air_force, config,
+                                         config.flow_row_trials):
+        name, learner = spec['name'], learners[spec['name']]
+        record = bench.run_trial(feedforward='general')
+        own = dataclasses.replace(
+            record, feedforward=learner.table.interpolate(record.dp_init_pa))
+        outcome = learner.learn(own)
+        bench.profile_rows[name] = learner.table
+        curves[name].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
+        trials += 1
+        if progress:
+            progress(f'row {name} {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
     return {'trials': trials, 'trials_per_profile': config.flow_row_trials, 'rmse_mm': curves}
 
 

@@ -212,6 +212,10 @@ class OfflineBench:
         #: experiment.flow_tracking.learn_profile_rows`), added to the generalising
         #: feedforward in its trials, interpolated at their ``dP_init`` (eq. 6).
         self.profile_rows = {}
+        #: Called as ``on_sample(k, valve)`` at each sample ``k`` of a trial, before the
+        #: step that answers it (the simulated valve in the state the loop measured there:
+        #: a study may read what the rig has no sensor for), or None.
+        self.on_sample = None
         self._pressure_feedforward = None
 
     def set_reference(self, reference, spec=None):
@@ -332,8 +336,11 @@ class OfflineBench:
         loop.request_trial()
         flow = np.full(len(self.reference), np.nan)
         flow_ticks = max(1, int(round(self.config.flow_period_s * self.config.sample_rate_hz)))
+        on_sample = self.on_sample
         for _ in range(int(self.config.max_wait * self.config.sample_rate_hz)):
             k, m = loop.trial_sample, self._m       # the sample this step answers
+            if on_sample is not None and k >= 0:
+                on_sample(k, self.valve)
             self._step()
             if k >= 0 and m.tick % flow_ticks == 0:
                 flow[k] = m.mass_flow_kg_s        # the rig's flow sensor, as the host has it

@@ -91,8 +91,8 @@ def check_targets(results):
     for key, entry in results.get('growth', {}).items():
         curve, floor = entry['rmse_mm'], floor_at(learning, float(key))
         if curve and floor:
-            add(f'grown table at {key} MPa within 1.5x the floor after <= {len(curve)} trials '
-                'there', curve[-1] <= 1.5 * floor,
+            add(f'grown table at {key} MPa within 1.5x the floor after <= '
+                f'{trials_text(len(curve))} there', curve[-1] <= 1.5 * floor,
                 f'{curve[-1]:.4f} mm against 1.5 x {floor:.4f} mm (first trial, the end row '
                 f'clamped: {curve[0]:.4f} mm)')
     for ref in reference_summary(results):
@@ -142,8 +142,8 @@ def render_markdown(results, command, elapsed_s=None, figures=()):
              f'Made by `{command}`' + (f' in {elapsed_s:.1f} s.' if elapsed_s else '.'), '',
              f'Control rate {results["sample_rate_hz"]:.0f} Hz, seed {results["seed"]}, '
              f'{results["iterations"]} ILC updates per table pressure, each evaluated RMSE the '
-             f'mean of {results["eval_trials"]} trials. RMSE of the measured poppet position '
-             'over the 0.2 s trial, in mm (the paper\'s unit; SI inside).', '']
+             f'mean of {trials_text(results["eval_trials"])}. RMSE of the measured poppet '
+             'position over the 0.2 s trial, in mm (the paper\'s unit; SI inside).', '']
     for table, title in (('II', 'Table II: FF control with pressure dependency'),
                          ('III', 'Table III: three FF controllers'),
                          ('eval', 'Extra pressures')):
@@ -231,7 +231,7 @@ def _training_text(training):
     """Say which training trials the generalising feedforward took (none: no text)."""
     if not training or not training.get('trials'):
         return ' alone'
-    return (f' and to {training["trials"]} trials of {len(training["references"])} training '
+    return (f' and to {trials_text(training["trials"])} of {len(training["references"])} training '
             f'references ({", ".join(training["references"])}; '
             f'{training["iterations"]} round(s) at every table pressure) beside the paper\'s '
             '7 x 8 learning trials')
@@ -297,14 +297,31 @@ def _lag_text(flow):
     return f' (through the sensor\'s identified lag, {1e3 * lag:.1f} ms)' if lag else ''
 
 
-def _learning_text(flow):
-    """Say how many trials of each profile refined the generalising feedforward."""
+def trials_text(n, qualifier=''):
+    """Return ``'1 trial'`` or ``'N trials'`` (``'N more trials'`` with ``qualifier`` more)."""
+    return f'{n} {qualifier + " " if qualifier else ""}trial{"" if n == 1 else "s"}'
+
+
+def learning_phrase(flow):
+    """
+    Say how the generalising feedforward learned on the profiles, or return None.
+
+    From a run's ``"flow"`` summary, e.g. ``'refined on each profile by 3 trials at every
+    table pressure above 0'``; None when it was not refined on them.
+    """
     learning = flow.get('learning')
     if not learning:
+        return None
+    return (f'refined on each profile by {trials_text(learning["trials_per_profile"])} at '
+            'every table pressure above 0')
+
+
+def _learning_text(flow):
+    """Say how many trials of each profile refined the generalising feedforward."""
+    phrase = learning_phrase(flow)
+    if phrase is None:
         return ' (not refined on the profiles)' + _rows_text(flow)
-    n = learning['trials_per_profile']
-    return (f' refined on each profile by {n} trial{"" if n == 1 else "s"} at every '
-            'table pressure above 0 (basis-function ILC online)' + _rows_text(flow))
+    return f' {phrase} (basis-function ILC online)' + _rows_text(flow)
 
 
 def _rows_text(flow):
@@ -312,9 +329,9 @@ def _rows_text(flow):
     rows = flow.get('rows')
     if not rows:
         return ''
-    n = rows['trials_per_profile']
-    return (f", plus each profile's own rows, learned by {n} more trial{'' if n == 1 else 's'}"
-            ' at every table pressure above 0 (ILC, eq. (5), on what the feedforward left)')
+    return (f", plus each profile's own rows, learned by "
+            f"{trials_text(rows['trials_per_profile'], 'more')} at every table pressure above 0 "
+            '(ILC, eq. (5), on what the feedforward left)')
 
 
 def _compensation_text(by, flow):

@@ -148,12 +148,12 @@ def n_progress_steps(config):
     from poppet_valve_ros.experiment.any_reference import evaluation_pressures, flow_specs
     from poppet_valve_ros.experiment.any_reference import position_specs
     from poppet_valve_ros.experiment.any_reference import TRAINING_REFERENCES
-    from poppet_valve_ros.experiment.flow_tracking import flow_pressures
+    from poppet_valve_ros.experiment.flow_tracking import flow_pressures, flow_table_pressures
     profiles = flow_specs(config.references)
     references = (2 * len(position_specs(config.references)) * len(evaluation_pressures(config))
                   + 2 * len(profiles) * len(flow_pressures(config))
                   + (1 if profiles else 0)
-                  + len(profiles) * len([p for p in config.table_pressures_mpa if p > 0.0])
+                  + len(profiles) * len(flow_table_pressures(config))
                   * config.flow_learning_trials)
     if config.references:
         references += (len(config.table_pressures_mpa) * config.training_iterations
