@@ -24,7 +24,8 @@ and, where the estimate peaks, its error split in two (both low-passed the same 
 ``reference``, the characteristic at the position reference and the measured pressure
 against the profile (what the anticipated pressure got wrong), and ``tracking``, the
 characteristic at the measured opening against that at the reference (what the poppet's
-position error makes of it), with the position error there [um].
+position error makes of it), with the position error there (reference minus position:
+negative where the poppet is above its reference) [um].
 
 ``dither mean`` is the overshoot of the true flow and of the estimate averaged over one
 period of the loop's dither (400 Hz; centred): the dither moves the poppet by some

@@ -206,6 +206,13 @@ def test_learned_pressure_gains_are_fitted_and_fed_forward_in_the_trial():
     m = general.basis.pressure_size
     assert m == 1 + len(DEFAULT_PRESSURE_KNOTS_M)
     assert general.basis.names[-m] == 'pressure' and np.any(general.weights[0, -m:] != 0.0)
+    # The learned gain is the pressure force's: about the seat area of eq. (3) over K_f
+    # (1.8 mA/kPa on the emulated rig; the jet's terms move it once open), 1.6-2.4 mA/kPa
+    # along the reference here. A wrong sign or scale of the columns would miss it.
+    gain = general.pressure_gains_of(bench.reference.positions)(0.3e6)
+    poppet = config.params.poppet
+    seat = np.pi * poppet.seat_radius ** 2 / poppet.force_constant
+    assert np.all((0.5 * seat < gain) & (gain < 2.0 * seat))
     record = bench.run_trial(feedforward='general')
     positions = bench.reference.positions
     deviation = any_reference.pressure_deviation(

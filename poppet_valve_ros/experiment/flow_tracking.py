@@ -409,10 +409,7 @@ def flow_summary(results):
         by.setdefault(name, {})[p] = modes
     out = []
     for name, per_p in by.items():
-        cuts = {p: 1.0 - m['general']['rmse_rel'] / m['none']['rmse_rel']
-                for p, m in per_p.items() if 'general' in m and m.get('none', {}).get(
-                    'rmse_rel')}
-        over = {p: m['general']['overshoot_rel'] for p, m in per_p.items() if 'general' in m}
+        cuts, over = _cuts_and_overshoots(per_p, 'rmse_rel', 'overshoot_rel')
         est = {p: m['general']['estimate_rel'] for p, m in per_p.items()
                if 'general' in m and np.isfinite(m['general'].get('estimate_rel', np.nan))}
         if not cuts or not over:
@@ -423,17 +420,29 @@ def flow_summary(results):
         if est:
             w = max(est, key=est.get)
             entry.update(worst_estimate=est[w], estimate_at_mpa=w)
-        full = {p: m for p, m in per_p.items() if 'rmse_rel_estimated' in m.get('general', {})
-                and m.get('none', {}).get('rmse_rel_estimated')}
-        if full:
-            cut_e = {p: 1.0 - m['general']['rmse_rel_estimated'] / m['none'][
-                'rmse_rel_estimated'] for p, m in full.items()}
-            over_e = {p: m['general']['overshoot_rel_estimated'] for p, m in full.items()}
+        cut_e, over_e = _cuts_and_overshoots(per_p, 'rmse_rel_estimated',
+                                             'overshoot_rel_estimated')
+        if cut_e and over_e:
             c, o = min(cut_e, key=cut_e.get), max(over_e, key=over_e.get)
             entry.update(least_cut_estimated=cut_e[c], cut_estimated_at_mpa=c,
                          worst_overshoot_estimated=over_e[o], overshoot_estimated_at_mpa=o)
         out.append(entry)
     return out
+
+
+def _cuts_and_overshoots(per_p, rmse_key, overshoot_key):
+    """
+    Return ``({p: cut}, {p: overshoot})`` of one profile's rows, by one pair of keys [1].
+
+    ``per_p`` maps a pressure to the rows ``{ff: row}``; the cut of the feedforward's
+    flow RMSE below feedback alone where both have ``rmse_key`` (and feedback alone's is
+    not 0), the feedforward's ``overshoot_key`` where it has one.
+    """
+    cuts = {p: 1.0 - m['general'][rmse_key] / m['none'][rmse_key] for p, m in per_p.items()
+            if rmse_key in m.get('general', {}) and m.get('none', {}).get(rmse_key)}
+    over = {p: m['general'][overshoot_key] for p, m in per_p.items()
+            if overshoot_key in m.get('general', {})}
+    return cuts, over
 
 
 def prepare(config, say=None):

@@ -192,7 +192,7 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
 _STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation'}
 _PRESSURE_FF_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'pressure_feedforward',
-                                    'feedforward', 'loop_mode'}
+                                    'feedforward'}
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
