@@ -47,6 +47,7 @@ import time
 import numpy as np
 
 from poppet_valve_ros.controllers.flow_reference import flow_profile
+from poppet_valve_ros.controllers.flow_reference import period_mean
 from poppet_valve_ros.controllers.flow_reference import zero_phase_low_pass
 from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
 from poppet_valve_ros.experiment.flow_tracking import ESTIMATE_CUTOFF_HZ
@@ -102,15 +103,6 @@ def quiet_params():
         supply_drift=0.0, friction_drift=0.0))
 
 
-def dither_mean(trace, rate_hz, dither_hz):
-    """Return a trace averaged over one dither period, centred (its ends held) [its unit]."""
-    n = max(1, int(round(rate_hz / dither_hz)))
-    out = np.convolve(trace, np.ones(n) / n, mode='same')
-    out[:n] = out[n]
-    out[-n:] = out[-n - 1]
-    return out
-
-
 def run_mode(bench, characteristic, profile, truth, feedforward, trials, rate):
     """Run an anticipation trial and ``trials`` more in a mode; return their figures."""
     bench.run_trial(feedforward=feedforward)          # anticipation
@@ -123,9 +115,9 @@ def run_mode(bench, characteristic, profile, truth, feedforward, trials, rate):
         out.append({
             'record': record,
             'true': flow_errors(truth.trace, profile)[1],
-            'true_mean': flow_errors(dither_mean(truth.trace, rate, dither_hz), profile)[1],
+            'true_mean': flow_errors(period_mean(truth.trace, rate, dither_hz), profile)[1],
             'every': estimated_flow_errors(characteristic, record, profile),
-            'mean': flow_errors(dither_mean(estimate, rate, dither_hz), profile),
+            'mean': flow_errors(period_mean(estimate, rate, dither_hz), profile),
             'readings': flow_errors(bench.last_mass_flow, profile)})
     return out
 

@@ -23,7 +23,8 @@
       # multi: levels [m] (the first the start) and step times [s]: set levels and times,
       # then type (or all at once); ignored for the other types.
     feedforward: table          # table (eq. 6) | general (any reference; general.* below,
-                                # fitted by the ilc node) | none
+                                # fitted by the ilc node, plus profile_rows.* of the
+                                # reference's own where the ilc node learned them) | none
     sample_rate_hz: 16000.0     # rate of valve/state [Hz]: 16000 in lockstep
     hold_time: 0.1              # [s]
     pressure_window: 0.05       # [s], <= hold_time

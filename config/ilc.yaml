@@ -14,6 +14,9 @@
     general_feedforward: true   # fit the generalising feedforward per row, push general.*
     general_learning_gain: 1.0  # share of the way to the joint fit of all references
                                 # that a trial of another one moves its row
+    profile_rows: false         # true: a trial of another reference learns rows of its
+                                # own (pushed as the controller's profile_rows.*) instead
+    max_profiles: 8             # most references with rows of their own
     learning_gain: 1.0          # scale of L e in eq. (5), (0, 2); 1 = the paper's law
     q_cutoff_hz: 300.0          # Q of eq. (9) [Hz]
     current_limit: 2.0          # largest |feedforward| of a learned row [A]: the controller's

@@ -238,7 +238,7 @@ def offline_references():
 
 def offline_flow():
     """Return the mass-flow profiles, offline: flow RMSE and overshoot per pressure."""
-    from poppet_valve_ros.experiment.flow_tracking import flow_rows, flow_summary
+    from poppet_valve_ros.experiment.flow_tracking import DITHER_HZ, flow_rows, flow_summary
     results = _load('offline.json')
     by = flow_rows(results)
     if not by or 'flow' not in results:
@@ -251,32 +251,40 @@ def offline_flow():
         if 'rmse_rel_estimated' not in general:
             raise GenerationError('doc/data/offline.json has no flow at every sample (a run '
                                   'of before rmse_rel_estimated?): run it again')
+        if 'overshoot_rel_period' not in general:
+            raise GenerationError('doc/data/offline.json has no overshoot over a dither period '
+                                  '(a run of before overshoot_rel_period?): run it again')
         every = 1.0 - general['rmse_rel_estimated'] / none['rmse_rel_estimated']
         rows.append([name, f'{p:.3f}', f'{none["rmse_rel"]:.3f}', f'{general["rmse_rel"]:.3f}',
                      f'{100 * cut:.0f} %', f'{100 * none["overshoot_rel"]:.0f} %',
                      f'{100 * general["overshoot_rel"]:.0f} %',
                      f'{100 * general["estimate_rel"]:.1f} %',
                      f'{none["rmse_rel_estimated"]:.3f} / {general["rmse_rel_estimated"]:.3f}',
-                     f'{100 * every:.0f} %', f'{100 * general["overshoot_rel_estimated"]:.0f} %'])
+                     f'{100 * every:.0f} %', f'{100 * general["overshoot_rel_estimated"]:.0f} %',
+                     f'{100 * general["overshoot_rel_period"]:.0f} %'])
     flow = results['flow']
     summary = flow_summary(results)
     cut = [s['reference'] for s in summary if s['least_cut'] >= 0.7]
     over = [s['reference'] for s in summary if s['worst_overshoot'] <= 0.05]
     cut_e = [s['reference'] for s in summary if s['least_cut_estimated'] >= 0.7]
     over_e = [s['reference'] for s in summary if s['worst_overshoot_estimated'] <= 0.05]
+    over_p = [s['reference'] for s in summary if s['worst_overshoot_period'] <= 0.05]
     return (_table(['profile', 'dP_init [MPa]', 'flow RMSE, FB only', 'flow RMSE, general',
                     'below FB', 'overshoot, FB only', 'overshoot, general',
                     'estimate vs sensor', 'every sample: FB / general', 'below FB',
-                    'overshoot, general'], rows)
+                    'overshoot, general', 'over a dither period'], rows)
             + f'\nFlow RMSE and overshoot against the profile\'s amplitude, from the sensor\'s '
             f'readings as the host has them (every {1e3 * flow["flow_period_s"]:.0f} ms); '
             f'estimate: RMS of the characteristic\'s estimate, through the sensor\'s lag '
             f'identified on the same trials ({1e3 * flow["sensor_time_constant_s"]:.1f} ms), '
             f'minus the reading against the profile\'s end; every sample: the same errors of '
             f'the characteristic\'s estimate at every sample (the flow through the valve at '
-            f'the measured opening and pressure) instead of the readings. At every sample, at '
+            f'the measured opening and pressure) instead of the readings; over a dither '
+            f'period: that estimate\'s overshoot averaged over one period of the dither '
+            f'(1/{DITHER_HZ:.0f} s, without its ripple). At every sample, at '
             f'least 70 % below feedback alone at every pressure: {len(cut_e)} of '
-            f'{len(summary)}; overshoot within 5 %: {len(over_e)} of {len(summary)}. '
+            f'{len(summary)}; overshoot within 5 %: {len(over_e)} of {len(summary)}, '
+            f'over a dither period: {len(over_p)} of {len(summary)}. '
             f'Identification: '
             f'{flow["trials"]} staircase trials, '
             f'{flow["plateaus"]} plateaus ({flow["left_out"]} left out), fit RMS '

@@ -131,6 +131,28 @@ def paper_reference(sample_rate_hz=16_000.0):
     return Reference('paper', ref.positions, ref.sample_rate_hz)
 
 
+def spec_name(spec):
+    """
+    Return a name that tells a reference mapping apart from any other: its type and keys.
+
+    ``{'type': 'ramp', 'start': 4e-05, 'end': 0.00032, 'ramp_time': 0.01}`` is
+    ``'ramp(end=0.00032, ramp_time=0.01, start=4e-05)'`` (keys sorted, values to 6
+    significant digits, SI units; ``name`` left out); ``{'type': 'paper'}`` is ``'paper'``.
+    Two mappings with one name make the same reference (at one rate), so what is learned
+    for one reference (its own rows) can be kept under it.
+    """
+    spec = {k: v for k, v in dict(spec).items() if k != 'name'}
+    kind = spec.pop('type', 'paper')
+
+    def text(value):
+        if isinstance(value, (list, tuple)):
+            return '[' + ' '.join(text(v) for v in value) + ']'
+        return f'{float(value):.6g}'
+    if not spec:
+        return str(kind)
+    return f'{kind}(' + ', '.join(f'{k}={text(spec[k])}' for k in sorted(spec)) + ')'
+
+
 def from_spec(spec, sample_rate_hz=16_000.0):
     """
     Build a reference from a mapping such as a ROS parameter or YAML entry.

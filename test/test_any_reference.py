@@ -242,14 +242,10 @@ def test_no_training_leaves_the_tables_fit():
         ExperimentConfig(flow_row_trials=-1)
 
 
-@pytest.mark.parametrize('option, message', [
-    ({'learned_pressure': True}, 'learned_pressure is offline only'),
-    ({'flow_row_trials': 2}, 'flow_row_trials is offline only'),
-])
-def test_offline_only_options_are_refused_through_ros(option, message):
+def test_offline_only_options_are_refused_through_ros():
     from poppet_valve_ros.experiment.ros_run import new_state, run_through_stack
 
     def make_stack():
         raise AssertionError('no stack is started for a plan it cannot run')
-    with pytest.raises(ValveConfigError, match=message):
-        run_through_stack(ExperimentConfig(**option), make_stack, new_state())
+    with pytest.raises(ValveConfigError, match='learned_pressure is offline only'):
+        run_through_stack(ExperimentConfig(learned_pressure=True), make_stack, new_state())

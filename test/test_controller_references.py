@@ -287,3 +287,63 @@ def test_pressure_feedforward_needs_the_air_force_and_feeds_a_trial_with_a_feedf
         assert rig.set(pressure_feedforward=0.0) == [] and loop.pressure_feedforward is None
     finally:
         rig.close()
+
+
+def test_rows_of_the_references_own_are_added_in_its_general_trials(context):
+    """
+    ``profile_rows.*`` under the reference's name: added to feedforward ``general``.
+
+    The record keeps the sum in its feedforward and the rows' part in ``profile_part``
+    (what the ilc node learns them from); rows under another name, or feedforward
+    ``none``, add nothing; broken rows, or rows of another length than the reference in
+    use, are refused with their reason and change nothing.
+    """
+    rig = Rig(context)
+    basis = ReferenceBasis(RATE)
+    weights = np.zeros((1, basis.size))
+    weights[0, 1] = 2.0
+    n = int(0.05 * RATE)
+    own = np.vstack([np.full(n, 0.01), np.linspace(0.0, 0.04, n)])
+    name = rig.controller.reference.name
+    rows = {'profile_rows.references': [name], 'profile_rows.pressures_pa': [0.0, 2.0e5],
+            'profile_rows.samples': [n], 'profile_rows.rows': list(own.ravel())}
+    try:
+        from poppet_valve_ros.nodes.controller import reference_name
+        assert name == reference_name({'type': 'step', 'start': 4e-5, 'end': 3.2e-4,
+                                       'rise_time': 4e-3, 'delay': 0.01, 'duration': 0.05})
+        assert rig.set(**{'general.pressures_pa': [0.0], 'general.weights':
+                          list(weights.ravel()), 'feedforward': 'general', **rows}) == []
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=101_325.0 + 1.0e5))
+        record = rig.trial()
+        assert record.reference_name == name
+        part = own[0] + (own[1] - own[0]) * record.dp_init_pa / 2.0e5      # eq. (6)
+        assert record.dp_init_pa == pytest.approx(1.0e5)
+        np.testing.assert_allclose(record.profile_part, part)
+        general = BasisFeedforward(basis, (0.0,), weights)
+        np.testing.assert_allclose(record.feedforward,
+                                   general.row(record.reference, record.dp_init_pa) + part)
+        # Broken rows are refused, and the rows in use stay.
+        for bad, reason in [
+                ({'profile_rows.rows': list(own.ravel())[:-1]}, 'holds 199 values'),
+                ({'profile_rows.references': [name, name], 'profile_rows.samples': [n, n]},
+                 'name each reference once'),
+                ({'profile_rows.rows': [float('nan')] + list(own.ravel())[1:]}, 'finite'),
+                ({'profile_rows.rows': list(own.ravel() * 100.0)}, 'limit'),
+                ({'profile_rows.samples': [n + 1], 'profile_rows.rows':
+                  list(np.zeros(2 * (n + 1)))}, f'have {n + 1} samples, the reference {n}')]:
+            reasons = rig.set(**bad)
+            assert reasons and reason in reasons[0], (bad.keys(), reasons)
+        np.testing.assert_allclose(rig.trial().profile_part, part)
+        # Rows of another reference only: none added, and the record says so.
+        assert rig.set(**{'profile_rows.references': ['ramp(end=0.0003)']}) == []
+        record = rig.trial()
+        assert record.profile_part is None
+        np.testing.assert_allclose(record.feedforward,
+                                   general.row(record.reference, record.dp_init_pa))
+        # Its own again, but feedback alone: nothing added.
+        assert rig.set(**{'profile_rows.references': [name], 'feedforward': 'none'}) == []
+        record = rig.trial()
+        assert record.profile_part is None
+        np.testing.assert_array_equal(record.feedforward, 0.0)
+    finally:
+        rig.close()

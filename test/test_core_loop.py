@@ -188,6 +188,29 @@ def test_the_learned_pressure_gain_is_fed_forward_and_kept_in_the_record():
             fed.step(reference.start, p_hold)
 
 
+def test_the_rows_of_the_references_own_add_to_the_feedforward_and_their_part_is_kept():
+    """``profile_rows``: added at the trial's start, the sum recorded, the part beside it."""
+    bench = Bench(gauge_pa=0.2e6, table=_const_table(0.05))
+    loop = bench.loop
+    own = LookupTable([0.1e6, 0.3e6], [np.full(3200, 0.01), np.full(3200, 0.03)], FS)
+    loop.profile_rows = own.interpolate
+    loop.enable()
+    loop.request_trial()
+    record = bench.run_until_record()
+    part = 0.01 + 0.02 * (record.dp_init_pa - 0.1e6) / 0.2e6          # eq. (6)
+    np.testing.assert_allclose(record.profile_part, part)
+    np.testing.assert_allclose(record.feedforward, 0.05 + part)
+    np.testing.assert_array_equal(loop.last_profile_part, record.profile_part)
+    loop.profile_rows = None
+    loop.request_trial()
+    record = bench.run_until_record()
+    assert record.profile_part is None and loop.last_profile_part is None
+    np.testing.assert_allclose(record.feedforward, 0.05)
+    loop.profile_rows = lambda dp: np.zeros(100)
+    with pytest.raises(ValveConfigError, match='rows of the reference must have 3200'):
+        loop.next_feedforward(0.2e6)
+
+
 def test_disable_mid_trial_gives_faulty_record():
     bench = Bench(gauge_pa=0.0)
     loop = bench.loop

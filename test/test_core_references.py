@@ -175,3 +175,15 @@ def test_metrics_reject_flat_reference():
         overshoot(flat, flat)
     with pytest.raises(ValveConfigError):
         settling_time(flat, flat, FS)
+
+
+def test_a_specs_name_tells_it_apart_by_its_type_and_keys():
+    from poppet_valve_ros.references import spec_name
+    ramp_10 = {'type': 'ramp', 'start': 4e-05, 'end': 0.00032, 'ramp_time': 0.01}
+    assert spec_name(ramp_10) == 'ramp(end=0.00032, ramp_time=0.01, start=4e-05)'
+    assert spec_name(dict(ramp_10, name='mine')) == spec_name(ramp_10)
+    assert spec_name(dict(ramp_10, ramp_time=0.02)) != spec_name(ramp_10)
+    assert spec_name({'type': 'paper'}) == 'paper'
+    assert spec_name({'type': 'multi', 'levels': [1e-4, 2e-4], 'times': [0.02],
+                      'rise_time': 4e-3, 'duration': 0.2}) == \
+        'multi(duration=0.2, levels=[0.0001 0.0002], rise_time=0.004, times=[0.02])'

@@ -288,3 +288,50 @@ def test_with_pressure_inserts_a_seeded_row_in_order():
     for bad in (0.25e6, -1.0, float('inf')):
         with pytest.raises(ValveConfigError):
             t.with_pressure(bad)
+
+
+def test_rows_of_references_own_round_trip_as_parameters_and_in_a_file(tmp_path):
+    from poppet_valve_ros.controllers import table_file as tf
+    rng = np.random.default_rng(5)
+    rows = {'ramp(end=0.0003)': LookupTable([0.1e6, 0.2e6], rng.uniform(-1, 1, (2, 5)), 2e3),
+            'paper': LookupTable([0.1e6, 0.2e6], rng.uniform(-1, 1, (2, 3)), 2e3)}
+    values = tf.profile_rows_to_parameters(rows)
+    assert values[tf.PROFILE_REFERENCES] == ['ramp(end=0.0003)', 'paper']
+    assert values[tf.PROFILE_SAMPLES] == [5, 3] and len(values[tf.PROFILE_ROWS]) == 16
+    back = tf.profile_rows_from_parameters(
+        values[tf.PROFILE_REFERENCES], values[tf.PROFILE_PRESSURES], values[tf.PROFILE_SAMPLES],
+        values[tf.PROFILE_ROWS], 2e3, current_limit=1.0)
+    assert list(back) == list(rows)
+    for name, table in rows.items():
+        np.testing.assert_array_equal(back[name].rows, table.rows)
+    path = str(tmp_path / 'learned.yaml')
+    table = LookupTable([0.0], np.zeros((1, 4)), 2e3)
+    tf.write_table_file(path, table)
+    assert tf.read_profile_rows(path, 'controller', 2e3) == {}
+    tf.write_table_file(path, table, profile_rows=rows)
+    again = tf.read_profile_rows(path, 'controller', 2e3)
+    for name, table in rows.items():
+        np.testing.assert_array_equal(again[name].rows, table.rows)
+    with pytest.raises(ValveConfigError, match='has no other'):
+        tf.read_profile_rows(path, 'other', 2e3)
+    with pytest.raises(ValveConfigError, match='not at the pressures'):
+        tf.profile_rows_to_parameters({'a': rows['paper'], 'b': LookupTable([0.0], [[0.0]], 2e3)})
+
+
+@pytest.mark.parametrize('references, pressures, samples, rows, reason', [
+    ([], [], [], [1.0], 'is empty but'),
+    (['a', 'a'], [0.0], [1, 1], [0.0, 0.0], 'name each reference once'),
+    ([''], [0.0], [1], [0.0], 'name each reference once'),
+    (['a'], [0.0], [], [0.0], 'length >= 1 for each'),
+    (['a'], [0.0], [0], [], 'length >= 1 for each'),
+    (['a'], [], [1], [0.0], 'pressures_pa is empty'),
+    (['a', 'b'], [0.0, 1.0], [2, 1], [0.0] * 5, 'expected 2 pressures x 3 samples = 6'),
+    (['a'], [1.0, 0.0], [1], [0.0, 0.0], 'the rows of a'),
+    (['a'], [0.0], [2], [0.0, 3.0], 'current limit'),
+])
+def test_broken_rows_of_references_own_are_refused_with_the_reason(references, pressures,
+                                                                   samples, rows, reason):
+    from poppet_valve_ros.controllers.table_file import profile_rows_from_parameters
+    with pytest.raises(ValveConfigError, match=reason):
+        profile_rows_from_parameters(references, pressures, samples, rows, 2e3,
+                                     current_limit=2.0)

@@ -144,7 +144,6 @@ def test_the_learning_options_reach_the_run_settings():
     (['--offline', '--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--loop', 'both'], 'invalid choice'),
-    (['--flow-row-trials', '2'], 'flow_row_trials is offline only'),
 ])
 def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):
     proc = run_experiment(*args, '--output', str(tmp_path / 'x'), timeout=60)

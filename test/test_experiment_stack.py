@@ -277,11 +277,12 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     assert growth['rmse_mm'][-1] < 0.5 * growth['rmse_mm'][0]
 
 
-def _references_run(tmp_path, references, iterations, training_iterations):
+def _references_run(tmp_path, references, iterations, training_iterations, *extra):
     """
     Run a short experiment through ROS on one reference file; return (process, results).
 
-    Table at 0 and 0.25 MPa, one trial per evaluated row, 0.25 MPa evaluated.
+    Table at 0 and 0.25 MPa, one trial per evaluated row, 0.25 MPa evaluated; ``extra``
+    arguments go to ``experiment`` too.
     """
     out = str(tmp_path / 'ros')
     refs = tmp_path / 'refs.yaml'
@@ -290,7 +291,7 @@ def _references_run(tmp_path, references, iterations, training_iterations):
            '--no-figures', '--no-record', '--table-pressures', '0', '0.25', '--iterations',
            str(iterations), '--eval-trials', '1', '--eval-pressures', '0.25', '--eval-only',
            '--no-progress', '--references', str(refs), '--training-iterations',
-           str(training_iterations)]
+           str(training_iterations), *extra]
     proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True,
                           timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -341,11 +342,14 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     the sensor's readings in the controller's trial records, compared with the offline
     run by their flow RMSE. Before the evaluation, three trials of the profile at 0.25 MPa
     refine the generalising feedforward: the ilc node takes each into the row's fit and
-    pushes the weights.
+    pushes the weights; then one learns the profile's own row there (the ilc node's
+    ``profile_rows``), which the evaluation runs with. (One: without the air force, which
+    one pressure leaves undetermined, the loop holding this opening at 0.25 MPa rings at
+    some 13 Hz, which a second update only feeds, offline as through ROS.)
     """
     proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
                                     '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
-                                    'duration: 0.2}', 1, 0)
+                                    'duration: 0.2}', 1, 0, '--flow-row-trials', '1')
     flows = {(p['dp_init_mpa'], p['ff'], p['metric']): p for p in results['comparison']
              if p['reference'] == 'flow_up'}
     print('\n' + '\n'.join('flow_up %.3f MPa %s %s: ROS %.4f, offline %.4f (%+.0f %%)'
@@ -361,6 +365,19 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     assert learning['trials'] == 3 and list(learning['rmse_mm']['flow_up']) == ['0.250']
     assert 'no push from the ilc node' not in proc.stderr, proc.stderr[-3000:]
     assert results['offline']['flow']['learning']['trials'] == 3
+    rows = results['flow']['rows']
+    print('own rows\' trials through ROS / offline [mm]:', rows['rmse_mm'],
+          results['offline']['flow']['rows']['rmse_mm'])
+    assert rows['trials'] == 1 and list(rows['rmse_mm']['flow_up']) == ['0.250']
+    assert results['offline']['flow']['rows']['trials'] == 1
+    # The ilc node learned the row as the profile's own and pushed it to the controller,
+    # which holds it under the profile's name, of the size of the offline run's (one
+    # update, L e of a trial whose error is of the same size).
+    peak, offline_peak = rows['peak_a']['flow_up'], \
+        results['offline']['flow']['rows']['peak_a']['flow_up']
+    print(f'its largest current through ROS {peak:.4f} A, offline {offline_peak:.4f} A')
+    assert 0.2 * offline_peak < peak < 5.0 * offline_peak and offline_peak > 1e-3
+    assert results['flow']['extra_trials'] == results['offline']['flow']['extra_trials']
     # One pressure leaves the air force undetermined: no stiffness compensation, and why.
     assert results['flow']['air_force'] is None
     assert 'undetermined' in results['flow']['air_force_error']

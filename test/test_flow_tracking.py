@@ -122,6 +122,44 @@ def test_the_flow_summary_takes_the_worst_pressure_of_each_profile():
     assert summary['least_cut_estimated'] == pytest.approx(0.1)
     assert summary['cut_estimated_at_mpa'] == 0.1 and summary['least_cut'] == pytest.approx(0.5)
     assert summary['worst_overshoot_estimated'] == 0.01
+    assert 'worst_overshoot_period' not in summary
+    results['rows'][1]['overshoot_rel_period'] = 0.02
+    results['rows'][3]['overshoot_rel_period'] = 0.03
+    (summary,) = flow_summary(results)
+    assert summary['worst_overshoot_period'] == 0.03 and summary['overshoot_period_at_mpa'] == 0.3
+
+
+def test_averaged_over_a_dither_period_the_ripple_is_gone_and_the_step_left():
+    """
+    A 400 Hz ripple of 5 % of the step on a flow that holds its end: 3.5 % at every sample.
+
+    Averaged over one period of the dither (40 samples at 16 kHz) it is gone: what is left
+    is the response (here none beyond the end), and an overshoot of the response stays.
+    """
+    from poppet_valve_ros.controllers.flow_reference import period_mean
+    from poppet_valve_ros.experiment.flow_tracking import DITHER_HZ, period_overshoot
+    assert DITHER_HZ == 400.0
+    spec = dict(BUILTIN_FLOW_PROFILES[0])
+    q = flow_profile(spec, RATE)
+    k = np.arange(q.size)
+    ripple = 0.05 * (q[-1] - q[0]) * np.sin(2.0 * np.pi * DITHER_HZ * k / RATE)
+    np.testing.assert_allclose(period_mean(q + ripple, RATE, DITHER_HZ)[100:-100],
+                               period_mean(q, RATE, DITHER_HZ)[100:-100], atol=1e-12)
+    p = np.full(q.size, 3.0e5)
+    zeros = np.zeros(q.size)
+
+    def record(flow):
+        position = VALVE.opening(flow, p)
+        return TrialRecord(1, 2e5, RATE, 's', position, position, zeros, zeros, zeros, p)
+    # The 500 Hz low pass (filtfilt: 1 / (1 + (f / 500 Hz)^4) at f) keeps most of it.
+    kept = 0.05 / (1.0 + (DITHER_HZ / 500.0) ** 4)
+    every = estimated_flow_errors(VALVE, record(q + ripple), q)[1]
+    assert every == pytest.approx(kept, rel=0.05)
+    assert period_overshoot(VALVE, record(q + ripple), q) < 0.002
+    bump = 0.04 * (q[-1] - q[0]) * np.exp(-((k - 700) / 80.0) ** 2)     # a slow overshoot
+    assert period_overshoot(VALVE, record(q + ripple + bump), q) == pytest.approx(0.04,
+                                                                                  rel=0.05)
+    assert np.array_equal(period_mean(q[:60], RATE, DITHER_HZ), q[:60])    # too short
 
 
 def test_each_mode_anticipates_from_its_own_last_valid_trial():
@@ -228,6 +266,22 @@ def test_the_report_says_how_the_profiles_ran():
     within = [dict(r, overshoot_rel_estimated=0.03) for r in within]
     targets = {name: ok for name, ok, _ in check_targets(dict(base, rows=within, flow=flow))}
     assert targets['q (mass flow): overshoot within 5 % of the step at every pressure']
+    # The overshoot over a dither period is a target line of its own, and a column.
+    period = 'q (mass flow): overshoot of the flow averaged over one dither period within 5 % ' \
+        'of the step at every pressure'
+    assert period not in targets
+    rows = [dict(r, overshoot_rel_period=0.06) for r in within]
+    results = dict(base, rows=rows, flow=flow)
+    checked = {name: (ok, why) for name, ok, why in check_targets(results)}
+    assert not checked[period][0] and checked[period][1].startswith('worst 6.0 % at 0.300')
+    assert checked['q (mass flow): overshoot within 5 % of the step at every pressure'][0]
+    text = render_markdown(dict(base, rows=rows, flow=flow), 'experiment')
+    assert '| 0.400 / 0.100, 75 %, 3.0 %, 6.0 % |' in text
+    # The trials beyond the evaluation, the profiles' own rows among them.
+    assert '10 (6 identification, 0 learning, 4 anticipation)' in text
+    own = dict(flow, rows={'trials': 3, 'trials_per_profile': 3})
+    assert '10 (6 identification, 0 learning, 3 for the profiles\' own rows, 1 anticipation)' \
+        in render_markdown(dict(base, rows=rows, flow=own), 'experiment')
     why = dict(flow, air_force_error='the samples leave the air force model undetermined')
     results = dict(base, rows=[row('none', 0.0), row('general', 0.0)], flow=why)
     assert 'on eq. (8) alone (no air force: the samples leave' in render_markdown(

@@ -374,3 +374,87 @@ def test_the_generalising_feedforward_is_fitted_pushed_saved_and_refined(context
         again.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_rows_of_a_references_own_are_learned_pushed_saved_and_resumed(context, tmp_path):
+    """
+    ``profile_rows``: a trial of another reference learns rows of that reference's own.
+
+    From the part its rows added (none yet: zeros), by eq. (5) with the L of the record's
+    gains, at the table's pressures above 0; pushed as the controller's
+    ``profile_rows.*``, saved in the table file, resumed by a restarted ilc node; the
+    generalising feedforward and the table do not move; ``max_profiles`` bounds them.
+    """
+    path = str(tmp_path / 'learned.yaml')
+    controller = Controller(context=context)
+    ilc = Ilc(context=context, parameter_overrides=_overrides({
+        'table_file': path, 'profile_rows': True, 'max_profiles': 1}))
+    executor = SingleThreadedExecutor(context=context)
+    for node in (controller, ilc):
+        executor.add_node(node)
+    flow = 'flow_step(delay=0.02, duration=0.2, end=0.0008, rise_time=0.004, start=0.0001)'
+
+    def learn(record):
+        return _learn_pushed(executor, ilc, record)
+
+    try:
+        assert learn(_step_record(250_000.0, 'paper', 3.2e-4, 1.0)).action == 'updated'
+        general, table = ilc.general, ilc.learner.table
+        first = _step_record(251_000.0, flow, 3.6e-4, 1.0, trial_id=2)
+        outcome = learn(first)
+        print('\n' + outcome.message)
+        assert outcome.action == 'updated' and outcome.row_index == 4
+        assert outcome.message.startswith(f'rows of reference {flow}')
+        assert ilc.general is general and ilc.learner.table is table
+        rows = ilc.profile_learners[flow].table
+        assert rows.pressures_pa.tolist() == list(ilc.learner.table.pressures_pa[1:])
+        law = ilc.law(16_000.0, PidGains())
+        learned = law.update(np.zeros(first.error.size), first.error)
+        np.testing.assert_array_equal(rows.rows[4], learned)
+        assert not np.any(np.delete(rows.rows, 4, axis=0))
+        assert list(controller.get_parameter('profile_rows.references').value) == [flow]
+        assert list(controller.get_parameter('profile_rows.samples').value) == [3200]
+        np.testing.assert_array_equal(controller.get_parameter('profile_rows.rows').value,
+                                      rows.rows.ravel())
+        # The next trial ran with them: it learns from the part they added.
+        second = _step_record(249_000.0, flow, 3.6e-4, 0.5, trial_id=3)
+        second.profile_part = rows.interpolate(249_000.0)
+        assert learn(second).action == 'updated'
+        np.testing.assert_array_equal(ilc.profile_learners[flow].table.rows[4],
+                                      law.update(second.profile_part, second.error))
+        assert ilc.general is general and ilc.learner.table is table
+        # A second reference is beyond max_profiles = 1: refused, with the reason.
+        outcome = learn(_step_record(250_000.0, 'ramp(end=0.0003)', 3.0e-4, 1.0, trial_id=4))
+        assert outcome.action == 'rejected' and 'max_profiles = 1' in outcome.message
+        saved = ilc.profile_learners[flow].table
+    finally:
+        teardown_stack(executor, controller, ilc)
+    from poppet_valve_ros.controllers.table_file import read_profile_rows
+    np.testing.assert_array_equal(read_profile_rows(path, '/controller', 16_000.0)[flow].rows,
+                                  saved.rows)
+    # A controller started from the file has them; a restarted ilc node resumes them.
+    ctx = rclpy.Context()
+    rclpy.init(args=['--ros-args', '--params-file', path], context=ctx)
+    try:
+        again = Controller(context=ctx)
+        assert list(again.get_parameter('profile_rows.references').value) == [flow]
+        np.testing.assert_array_equal(again.get_parameter('profile_rows.rows').value,
+                                      saved.rows.ravel())
+        again.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    resumed = Ilc(context=context, parameter_overrides=_overrides({'table_file': path}))
+    try:
+        resumed.trial_callback(_messages.pack_trial(_record(250_000.0)))
+        np.testing.assert_array_equal(resumed.profile_learners[flow].table.rows, saved.rows)
+    finally:
+        resumed.destroy_node()
+
+
+def test_a_trial_message_carries_the_part_of_the_references_own_rows():
+    record = _record(250_000.0)
+    record.profile_part = np.linspace(0.0, 0.1, len(record.error))
+    msg = _messages.pack_trial(record)
+    assert msg.layout.dim[0].size == 7
+    np.testing.assert_array_equal(_messages.unpack_trial(msg).profile_part, record.profile_part)
+    assert _messages.unpack_trial(_messages.pack_trial(_record(250_000.0))).profile_part is None

@@ -62,6 +62,9 @@ class TrialRecord:
     mass_flow : numpy.ndarray or None
         The flow sensor's reading per sample [kg/s], NaN where none arrived (the sensor
         sends at its own, lower rate); None where no reading is kept.
+    profile_part : numpy.ndarray or None
+        The part of ``feedforward`` that rows of the reference's own added [A]
+        (:attr:`ControlLoop.profile_rows`); None where the trial ran without them.
 
     """
 
@@ -78,6 +81,7 @@ class TrialRecord:
     faults: list = field(default_factory=list)
     gains: PidGains = PidGains()
     mass_flow: np.ndarray = None
+    profile_part: np.ndarray = None
 
     @property
     def is_valid(self):
@@ -150,6 +154,14 @@ class ControlLoop:
         self._table = None
         self._pending_table = None
         self.feedforward_override = None
+        #: Rows of the reference's own: None, or ``rows(dp_init_pa) -> row`` [A] added to the
+        #: feedforward of a trial at its start (eq. 6 on a table learned for this one
+        #: reference on top of the generalising feedforward). The record keeps the sum in
+        #: ``feedforward`` and this part in ``profile_part``, so the rows learn from the
+        #: part they added (eq. 5).
+        self.profile_rows = None
+        #: The part the rows added to the last trial's feedforward [A] (None: none).
+        self.last_profile_part = None
         self._stiffness = None
         self._ks = None
         self._ks_hold = 0.0
@@ -399,7 +411,8 @@ class ControlLoop:
         Begin the next trial's bookkeeping: take a queued table into use, count the trial.
 
         Returns the trial's feedforward row [A] at ``dp_init_pa`` [Pa] (eq. 6): the
-        override's, the table's interpolation, or zeros. The host loop calls it at the
+        override's, the table's interpolation, or zeros, plus the :attr:`profile_rows`
+        where set (that part kept in :attr:`last_profile_part`). The host loop calls it at the
         start of a trial; in valve-loop mode the controller calls it before it sends the
         row to the valve.
         """
@@ -414,6 +427,14 @@ class ControlLoop:
             ff = np.zeros(n)
         if ff.shape != (n,):
             raise ValveConfigError(f'feedforward must have {n} samples, got {ff.shape}')
+        part = None
+        if self.profile_rows is not None:
+            part = np.asarray(self.profile_rows(dp_init_pa), dtype=float)
+            if part.shape != (n,):
+                raise ValveConfigError(f'the rows of the reference must have {n} samples, '
+                                       f'got {part.shape}')
+            ff = ff + part
+        self.last_profile_part = part
         self.trial_id += 1
         return ff
 
@@ -458,7 +479,8 @@ class ControlLoop:
             (self._ff if self._rec_f is None else self._rec_f)[:k].copy(),
             self._rec_u[:k].copy(),
             self._rec_p[:k].copy(), list(self._faults), self.pid.gains,
-            self._rec_q[:k].copy()))
+            self._rec_q[:k].copy(),
+            None if self.last_profile_part is None else self.last_profile_part[:k].copy()))
         self._settle_from = float(ref[-1]) if k else self.reference.start
         self._settle_ff = float(self._ff[k - 1]) if k else 0.0
         self.phase = Phase.SETTLE

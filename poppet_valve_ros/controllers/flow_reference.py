@@ -56,6 +56,26 @@ def zero_phase_low_pass(trace, sample_rate_hz, cutoff_hz):
     return filtfilt(b, a, trace, padtype='even', padlen=pad)
 
 
+def period_mean(trace, sample_rate_hz, frequency_hz):
+    """
+    Return a trace averaged over one period of ``frequency_hz`` [Hz], centred, in its unit.
+
+    A moving average over ``round(sample_rate_hz / frequency_hz)`` samples: no delay, and no
+    gain at that frequency and its harmonics, so a zero-mean ripple of that period (the
+    dither's) is gone and the response under it is left. The ends, where the window would
+    leave the trace, are held at the nearest full average; a trace too short comes back as
+    it was.
+    """
+    trace = np.asarray(trace, dtype=float)
+    n = max(1, int(round(float(sample_rate_hz) / float(frequency_hz))))
+    if trace.size <= 2 * n + 1:
+        return trace.copy()
+    out = np.convolve(trace, np.ones(n) / n, mode='same')
+    out[:n] = out[n]
+    out[-n:] = out[-n - 1]
+    return out
+
+
 def smoothed_pressure(trace_pa, sample_rate_hz):
     """Return a pressure trace [Pa] smoothed to predict with (at PREDICTION_CUTOFF_HZ)."""
     return zero_phase_low_pass(trace_pa, sample_rate_hz, PREDICTION_CUTOFF_HZ)

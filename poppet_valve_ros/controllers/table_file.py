@@ -2,7 +2,8 @@
 Lookup tables as ROS parameter values and as ROS 2 parameter files, without ROS.
 
 A table travels as three parameters (``table.pressures_pa``, ``table.rows`` row-major,
-``table.sample_rate_hz``) and is saved as a parameter file in the standard form
+``table.sample_rate_hz``), the rows of references' own as four (``profile_rows.*``,
+:func:`profile_rows_from_parameters`), and they are saved as a parameter file in the standard form
 ``<node>: ros__parameters: table: {...}`` that ``controller --ros-args --params-file``
 loads. Files are written atomically (temporary file in the same directory, fsync,
 rename, fsync of the directory), so a reader (or a restart after ``kill -9``) sees either
@@ -181,9 +182,104 @@ def general_to_parameters(general):
             'general.weights': [float(w) for w in np.asarray(general.weights).ravel()]}
 
 
-def write_table_file(path, table, node_name='controller', general=None):
+#: Parameter names of the rows of references' own (prefix ``profile_rows.``).
+PROFILE_REFERENCES = 'profile_rows.references'
+PROFILE_PRESSURES = 'profile_rows.pressures_pa'
+PROFILE_SAMPLES = 'profile_rows.samples'
+PROFILE_ROWS = 'profile_rows.rows'
+
+
+def profile_rows_from_parameters(references, pressures_pa, samples, rows, sample_rate_hz,
+                                 current_limit=None):
     """
-    Save ``table`` (and a generalising feedforward) atomically as a parameter file.
+    Build the rows of references' own from their parameter values.
+
+    Each named reference has a :class:`LookupTable` of its own over the shared pressures,
+    learned by eq. (5) on what the generalising feedforward leaves in that reference's
+    trials and interpolated by eq. (6).
+
+    Parameters
+    ----------
+    references : sequence of str
+        Names of the references (as in their trial records), unique; empty means none.
+    pressures_pa : sequence of float
+        Row pressures [Pa], strictly increasing, shared by every reference.
+    samples : sequence of int
+        Samples per row of each reference.
+    rows : sequence of float
+        For each reference in turn, its ``len(pressures_pa) x samples[i]`` rows row-major [A].
+    sample_rate_hz : float
+        Rate of the rows [Hz].
+    current_limit : float, optional
+        Largest allowed ``|value|`` [A].
+
+    Returns
+    -------
+    dict
+        ``name -> LookupTable`` (empty without references).
+
+    Raises
+    ------
+    ValveConfigError
+        With the reason: names repeated or empty, lengths that do not add up, and what
+        :class:`LookupTable` refuses (unsorted pressures, NaN, beyond the current limit).
+
+    """
+    names = [str(name) for name in references]
+    counts = [int(n) for n in samples]
+    flat = np.asarray(list(rows), dtype=float)
+    if not names:
+        if counts or flat.size or list(pressures_pa):
+            raise ValveConfigError(f'{PROFILE_REFERENCES} is empty but {PROFILE_SAMPLES}, '
+                                   f'{PROFILE_ROWS} or {PROFILE_PRESSURES} are not')
+        return {}
+    if len(set(names)) != len(names) or not all(names):
+        raise ValveConfigError(f'{PROFILE_REFERENCES} must name each reference once: {names}')
+    if len(counts) != len(names) or min(counts) < 1:
+        raise ValveConfigError(f'{PROFILE_SAMPLES} must give a length >= 1 for each of the '
+                               f'{len(names)} references, got {counts}')
+    p = [float(x) for x in pressures_pa]
+    if not p:
+        raise ValveConfigError(f'{PROFILE_PRESSURES} is empty')
+    expected = len(p) * sum(counts)
+    if flat.size != expected:
+        raise ValveConfigError(f'{PROFILE_ROWS} holds {flat.size} values, expected '
+                               f'{len(p)} pressures x {sum(counts)} samples = {expected}')
+    out, start = {}, 0
+    for name, n in zip(names, counts):
+        block = flat[start:start + len(p) * n].reshape(len(p), n)
+        start += len(p) * n
+        try:
+            out[name] = LookupTable(p, block, float(sample_rate_hz), current_limit=current_limit)
+        except ValveConfigError as exc:
+            raise ValveConfigError(f'the rows of {name}: {exc}') from exc
+    return out
+
+
+def profile_rows_to_parameters(profile_rows):
+    """
+    Return the four ``profile_rows.*`` values of ``{name: LookupTable}`` (shared pressures).
+
+    Raises
+    ------
+    ValveConfigError
+        When the tables do not share their pressures.
+
+    """
+    tables = list(profile_rows.values())
+    pressures = [float(x) for x in tables[0].pressures_pa] if tables else []
+    for name, table in profile_rows.items():
+        if [float(x) for x in table.pressures_pa] != pressures:
+            raise ValveConfigError(f'the rows of {name} are not at the pressures {pressures}')
+    return {PROFILE_REFERENCES: [str(name) for name in profile_rows],
+            PROFILE_PRESSURES: pressures,
+            PROFILE_SAMPLES: [int(t.n_samples) for t in tables],
+            PROFILE_ROWS: [float(x) for t in tables for x in t.rows.reshape(-1)]}
+
+
+def write_table_file(path, table, node_name='controller', general=None, profile_rows=None):
+    """
+    Save ``table`` (and a generalising feedforward, rows of references' own) atomically.
 
     Parameters
     ----------
@@ -195,11 +291,15 @@ def write_table_file(path, table, node_name='controller', general=None):
         Key of the node in the file (the controller's name).
     general : BasisFeedforward, optional
         Saved as the controller's ``general.*`` too.
+    profile_rows : dict, optional
+        ``name -> LookupTable``, saved as the controller's ``profile_rows.*`` (none if empty).
 
     """
     parameters = table_to_parameters(table)
     if general is not None:
         parameters.update(general_to_parameters(general))
+    if profile_rows:
+        parameters.update(profile_rows_to_parameters(profile_rows))
     write_atomically(path, parameter_file_text(node_name, parameters))
 
 
@@ -251,3 +351,26 @@ def read_table_file(path, node_name=None, current_limit=None):
     return table_from_parameters(table.get('pressures_pa', []), table['rows'],
                                  float(table.get('sample_rate_hz', 16_000.0)),
                                  current_limit=current_limit)
+
+
+def read_profile_rows(path, node_name, sample_rate_hz, current_limit=None):
+    """
+    Load the rows of references' own of a file written by :func:`write_table_file`.
+
+    Returns ``name -> LookupTable`` at ``sample_rate_hz`` [Hz] (empty when the file holds
+    none); raises ValveConfigError when they are broken (or the file is not one of
+    ``node_name``).
+    """
+    import yaml
+
+    with open(path, encoding='utf-8') as stream:
+        content = yaml.safe_load(stream)
+    try:
+        rows = content[node_name]['ros__parameters'].get('profile_rows') or {}
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValveConfigError(f'{path} has no {node_name}: ros__parameters') from exc
+    if not isinstance(rows, dict):
+        raise ValveConfigError(f'{path}: profile_rows is not a mapping')
+    return profile_rows_from_parameters(rows.get('references', []), rows.get('pressures_pa', []),
+                                        rows.get('samples', []), rows.get('rows', []),
+                                        sample_rate_hz, current_limit)

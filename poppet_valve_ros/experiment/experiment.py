@@ -91,7 +91,7 @@ def build_parser():
                         'above 0 that refine the generalising feedforward on the profile '
                         'before it is evaluated (default 3; 0: none)')
     parser.add_argument('--flow-row-trials', type=int, default=None, metavar='N',
-                        help="offline, with mass-flow profiles: trials of each at every table "
+                        help="with mass-flow profiles: trials of each at every table "
                         "pressure above 0, after those, that learn the profile's own rows "
                         '(ILC on what the generalising feedforward leaves; default 0: none)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,

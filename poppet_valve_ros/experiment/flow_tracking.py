@@ -15,20 +15,25 @@ the profile's end against the amplitude (a step up; 0 when it stays below),
 ``estimate_rel`` the RMS of the characteristic's estimate minus the reading against the
 profile's end, ``rmse_rel_estimated`` and ``overshoot_rel_estimated`` the same two errors of
 the characteristic's estimate at every sample instead of the sparse readings
-(:func:`estimated_flow_errors`), ``rmse_mm`` the position tracking of the position
+(:func:`estimated_flow_errors`), ``overshoot_rel_period`` the overshoot of that estimate
+averaged over one period of the dither instead (:func:`period_overshoot`: the flow's
+response without the dither's ripple), ``rmse_mm`` the position tracking of the position
 reference the profile became.
 """
 
 import dataclasses
+import inspect
 
 import numpy as np
 
 from poppet_valve_ros.controllers.air_force import AirForce
+from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_characteristic import fit_sensor_lag
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
 from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_OPENINGS_M
 from poppet_valve_ros.controllers.flow_reference import flow_profile
+from poppet_valve_ros.controllers.flow_reference import period_mean
 from poppet_valve_ros.controllers.flow_reference import zero_phase_low_pass
 from poppet_valve_ros.errors import ValveConfigError
 
@@ -49,6 +54,9 @@ BUILTIN_FLOW_PROFILES = (
 #: simulated flow's, in a study at 0.20 and 0.30 MPa); the 8 ms rise and the supply line's
 #: ringing near 30 Hz pass (the peak then about 1 % of the step below the simulated one).
 ESTIMATE_CUTOFF_HZ = 500.0
+#: Frequency of the loop's dither [Hz] (the paper's 400 Hz, ControlLoop's default, which
+#: both benches run): over one of its periods :func:`period_overshoot` averages.
+DITHER_HZ = float(inspect.signature(ControlLoop).parameters['dither_frequency_hz'].default)
 #: Pressures of the mass-flow evaluation [MPa].
 FLOW_PRESSURES_MPA = (0.05, 0.10, 0.15, 0.20, 0.25, 0.30)
 #: Trials of each feedforward mode before those evaluated: their pressure traces predict
@@ -114,6 +122,24 @@ def estimated_flow_errors(characteristic, record, profile_kg_s):
     return flow_errors(flow, np.asarray(profile_kg_s)[:n])
 
 
+def period_overshoot(characteristic, record, profile_kg_s, frequency_hz=DITHER_HZ):
+    """
+    Return the overshoot of the flow estimated at every sample, over one dither period [1].
+
+    The characteristic's estimate at the trial's measured opening and upstream pressure
+    (as :func:`estimated_flow_errors`), averaged over one period of ``frequency_hz``
+    [Hz] (:func:`~poppet_valve_ros.controllers.flow_reference.period_mean`) instead of
+    low-passed at :data:`ESTIMATE_CUTOFF_HZ`: the dither moves the 2.7 g poppet by a few
+    micrometres at its frequency, a zero-mean ripple of the flow that the 500 Hz low pass
+    keeps; averaged over its period, what is left is the flow's response to the profile.
+    Its largest excess over the profile's end against the amplitude (:func:`flow_errors`).
+    """
+    n = min(len(profile_kg_s), len(record.position))
+    flow = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
+    return flow_errors(period_mean(flow, record.sample_rate_hz, frequency_hz),
+                       np.asarray(profile_kg_s)[:n])[1]
+
+
 def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=None,
                            anticipation_trials=ANTICIPATION_TRIALS, progress=None, rows=None,
                            examples=None, air_force=None):
@@ -147,13 +173,14 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
             for ff in ('none', 'general'):
                 for _ in range(anticipation_trials):
                     bench.run_trial(feedforward=ff)
-                errors, estimates, rmse_mm, through = [], [], [], []
+                errors, estimates, rmse_mm, through, period = [], [], [], [], []
                 for _ in range(config.eval_trials):
                     record = bench.run_trial(feedforward=ff)
                     flow = np.array(bench.last_mass_flow, dtype=float)
                     errors.append(flow_errors(flow, profile))
                     estimates.append(estimate_error(characteristic, record, flow, profile))
                     through.append(estimated_flow_errors(characteristic, record, profile))
+                    period.append(period_overshoot(characteristic, record, profile))
                     rmse_mm.append(record.rmse_mm)
                 examples[(spec['name'], p_mpa, ff)] = (record, flow, profile)
                 rows.append({'table': 'references', 'reference': spec['name'],
@@ -163,6 +190,7 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'estimate_rel': float(np.mean(estimates)),
                              'rmse_rel_estimated': float(np.mean([e[0] for e in through])),
                              'overshoot_rel_estimated': float(max(e[1] for e in through)),
+                             'overshoot_rel_period': float(max(period)),
                              'rmse_mm': float(np.mean(rmse_mm)),
                              'rmse_rel_trials': [float(e[0]) for e in errors],
                              'anticipation_trials': anticipation_trials,
@@ -293,7 +321,57 @@ def learn_profiles(bench, specs, characteristic, air_force, trainer, config, pro
             'rmse_mm': curves}
 
 
-def learn_profile_rows(bench, specs, characteristic, air_force, config, progress=None):
+class LocalProfileRows:
+    """
+    The profiles' own rows learned in this process, on an offline bench.
+
+    Each profile gets a :class:`~poppet_valve_ros.controllers.lookup_table.LookupTable` of
+    zeros over the table pressures above 0 (a mass flow needs a pressure difference), put
+    in ``bench.profile_rows``; each trial's record keeps the part they added
+    (``profile_part``), which :class:`~poppet_valve_ros.controllers.table_learning.
+    TableLearner` updates by eq. (5), with its roll-back and convergence, as the ilc node
+    does with ``profile_rows`` (:class:`~poppet_valve_ros.experiment.stack.RosProfileRows`).
+
+    Parameters
+    ----------
+    config : ExperimentConfig
+        Rate, learning gain, current limit and table pressures.
+
+    """
+
+    def __init__(self, config):
+        from poppet_valve_ros.controllers.ilc import IlcUpdate
+        self.config = config
+        self.ilc = IlcUpdate(config.sample_rate_hz, learning_gain=config.learning_gain)
+        self.learners = {}
+
+    def start(self, bench, specs):
+        """Give each profile zero rows of its own, in ``bench.profile_rows``."""
+        from poppet_valve_ros.controllers.lookup_table import LookupTable
+        from poppet_valve_ros.controllers.table_learning import TableLearner
+        rate = self.config.sample_rate_hz
+        pressures = [p * MPA for p in flow_table_pressures(self.config)]
+        for spec in specs:
+            rows = LookupTable.zeros(pressures, len(flow_profile(spec, rate)), rate,
+                                     current_limit=self.config.params.poppet.current_limit)
+            self.learners[spec['name']] = TableLearner(rows, self.ilc)
+            bench.profile_rows[spec['name']] = rows
+
+    def trial(self, bench, name):
+        """Run a trial of profile ``name``; learn its rows; return (record, outcome)."""
+        learner = self.learners[name]
+        record = bench.run_trial(feedforward='general')
+        outcome = learner.learn(dataclasses.replace(record, feedforward=record.profile_part))
+        bench.profile_rows[name] = learner.table        # a new table after each update
+        return record, outcome
+
+    def finish(self, bench):
+        """Return the rows learned (name -> LookupTable); they stay in ``bench.profile_rows``."""
+        return {name: learner.table for name, learner in self.learners.items()}
+
+
+def learn_profile_rows(bench, specs, characteristic, air_force, config, progress=None,
+                       learning=None):
     """
     Learn each profile's own row at every table pressure above 0: ILC on what is left.
 
@@ -301,50 +379,41 @@ def learn_profile_rows(bench, specs, characteristic, air_force, config, progress
     stays in every trial: on a flow profile, the position error where the supply line
     rings after the opening and at the end of the rise, which (at some 12 mg/s per
     micrometre of opening at 0.30 MPa) overshoots the flow. Here each profile gets rows of
-    its own over the table pressures above 0 (a :class:`~poppet_valve_ros.controllers.
-    lookup_table.LookupTable` of zeros at first), added to the generalising feedforward
-    in its trials (``bench.profile_rows``) and interpolated at the trial's ``dP_init`` by
-    eq. (6). At each pressure ``config.flow_row_trials`` trials run; after each, the row
-    takes the update of eq. (5), ``r_{j+1} = Q (r_j + L e_j)``, of the part it added
-    (:class:`~poppet_valve_ros.controllers.table_learning.TableLearner`, with its
-    roll-back and convergence). The generalising feedforward itself does not change.
+    its own over the table pressures above 0, added to the generalising feedforward in its
+    trials and interpolated at the trial's ``dP_init`` by eq. (6). At each pressure
+    ``config.flow_row_trials`` trials run; after each, the row takes the update of eq. (5),
+    ``r_{j+1} = Q (r_j + L e_j)``, of the part it added. The generalising feedforward
+    itself does not change. ``learning`` learns them: :class:`LocalProfileRows` (the
+    default, in this process) or :class:`~poppet_valve_ros.experiment.stack.
+    RosProfileRows` (the ilc node, through ROS).
 
     The paper's method (one row per pressure for one reference) on each profile: the
     profile must be the one evaluated, and a changed profile needs rows of its own.
 
     Returns the summary for ``results.json`` ``"flow"`` ``"rows"``: ``trials``,
-    ``trials_per_profile``, ``rmse_mm`` (``name -> {p: [position RMSE of each trial]}``).
+    ``trials_per_profile``, ``rmse_mm`` (``name -> {p: [position RMSE of each trial]}``)
+    and ``peak_a`` (name -> the largest ``|current|`` its rows hold at the end [A], as the
+    bench adds them: offline its own, through ROS the controller's).
     """
-    from poppet_valve_ros.controllers.ilc import IlcUpdate
-    from poppet_valve_ros.controllers.lookup_table import LookupTable
-    from poppet_valve_ros.controllers.table_learning import TableLearner
-    rate = config.sample_rate_hz
-    pressures = flow_table_pressures(config)
-    ilc = IlcUpdate(rate, learning_gain=config.learning_gain)
+    learning = learning or LocalProfileRows(config)
     curves = {spec['name']: {} for spec in specs}
-    learners, trials = {}, 0
-    for spec in specs:
-        rows = LookupTable.zeros([p * MPA for p in pressures],
-                                 len(flow_profile(spec, rate)), rate,
-                                 current_limit=config.params.poppet.current_limit)
-        learners[spec['name']] = TableLearner(rows, ilc)
-        bench.profile_rows[spec['name']] = rows
+    trials = 0
+    learning.start(bench, specs)
     for p_mpa, spec, j in profile_trials(bench, specs, characteristic, air_force, config,
                                          config.flow_row_trials):
-        name, learner = spec['name'], learners[spec['name']]
-        record = bench.run_trial(feedforward='general')
-        own = dataclasses.replace(
-            record, feedforward=learner.table.interpolate(record.dp_init_pa))
-        outcome = learner.learn(own)
-        bench.profile_rows[name] = learner.table
-        curves[name].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
+        record, outcome = learning.trial(bench, spec['name'])
+        curves[spec['name']].setdefault(f'{p_mpa:.3f}', []).append(float(record.rmse_mm))
         trials += 1
         if progress:
-            progress(f'row {name} {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
-    return {'trials': trials, 'trials_per_profile': config.flow_row_trials, 'rmse_mm': curves}
+            progress(f'row {spec["name"]} {p_mpa:.3f} MPa', j, record.rmse_mm, outcome)
+    learned = learning.finish(bench)
+    return {'trials': trials, 'trials_per_profile': config.flow_row_trials, 'rmse_mm': curves,
+            'peak_a': {name: float(np.max(np.abs(rows.rows)))
+                       for name, rows in learned.items()}}
 
 
-def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trainer=None):
+def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trainer=None,
+             row_learning=None):
     """
     Identify the characteristic, learn the profiles, track each at :func:`flow_pressures`.
 
@@ -352,11 +421,12 @@ def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trai
     trained the generalising feedforward) and ``config.flow_learning_trials``, the
     feedforward is first refined on the profiles (:func:`learn_profiles`); with
     ``config.flow_row_trials``, each profile then learns rows of its own
-    (:func:`learn_profile_rows`). Returns ``(characteristic, summary)``: the summary of
-    :func:`identify_on` with ``learning`` (None without), ``learning_trials``, ``rows``
-    (the profiles' own rows, None without) and ``extra_trials``, every trial the mass flow
-    took beyond the evaluation itself (identification, learning, the profiles' rows and
-    the anticipation trials of each mode).
+    (:func:`learn_profile_rows` with ``row_learning``, by default in this process).
+    Returns ``(characteristic, summary)``: the summary of :func:`identify_on` with
+    ``learning`` (None without), ``learning_trials``, ``rows`` (the profiles' own rows,
+    None without) and ``extra_trials``, every trial the mass flow took beyond the
+    evaluation itself (identification, learning, the profiles' rows and the anticipation
+    trials of each mode).
     """
     characteristic, air_force, summary = identify_on(bench, config, progress)
     learning = None
@@ -366,7 +436,7 @@ def run_flow(bench, specs, config, progress=None, rows=None, examples=None, trai
     own_rows = None
     if config.flow_row_trials:
         own_rows = learn_profile_rows(bench, specs, characteristic, air_force, config,
-                                      progress)
+                                      progress, row_learning)
     pressures = flow_pressures(config)
     evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=pressures,
                            progress=progress, rows=rows, examples=examples,
@@ -401,7 +471,9 @@ def flow_summary(results):
         ``{'reference', 'least_cut', 'cut_at_mpa', 'worst_overshoot', 'overshoot_at_mpa',
         'worst_estimate', 'estimate_at_mpa'}`` in the order of the rows; where the rows have
         them, the same of the estimate at every sample: ``'least_cut_estimated',
-        'cut_estimated_at_mpa', 'worst_overshoot_estimated', 'overshoot_estimated_at_mpa'``.
+        'cut_estimated_at_mpa', 'worst_overshoot_estimated', 'overshoot_estimated_at_mpa'``,
+        and of it over one dither period: ``'worst_overshoot_period',
+        'overshoot_period_at_mpa'``.
 
     """
     by = {}
@@ -426,6 +498,10 @@ def flow_summary(results):
             c, o = min(cut_e, key=cut_e.get), max(over_e, key=over_e.get)
             entry.update(least_cut_estimated=cut_e[c], cut_estimated_at_mpa=c,
                          worst_overshoot_estimated=over_e[o], overshoot_estimated_at_mpa=o)
+        _, over_p = _cuts_and_overshoots(per_p, 'rmse_rel_estimated', 'overshoot_rel_period')
+        if over_p:
+            o = max(over_p, key=over_p.get)
+            entry.update(worst_overshoot_period=over_p[o], overshoot_period_at_mpa=o)
         out.append(entry)
     return out
 

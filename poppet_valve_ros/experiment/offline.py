@@ -104,7 +104,7 @@ class ExperimentConfig:
         ``flow_learning_trials``, that learn the profile's own row there: the ILC of eq. (5)
         on what the generalising feedforward leaves, the rows interpolated over
         ``dP_init`` by eq. (6) (:func:`~poppet_valve_ros.experiment.flow_tracking.
-        learn_profile_rows`; 0: none; offline only: the ilc node keeps no such rows).
+        learn_profile_rows`; 0: none; through ROS the ilc node learns them, its ``profile_rows``).
     learned_pressure : bool
         The generalising feedforward has pressure columns
         (:data:`~poppet_valve_ros.controllers.basis_feedforward.DEFAULT_PRESSURE_KNOTS_M`):
@@ -317,19 +317,18 @@ class OfflineBench:
             loop.set_reference(self.reference)
         if mode == 'none':
             feedforward = np.zeros(len(self.reference))
+        own = None
         if mode == 'general':
             if self.general is None:
                 raise ValveConfigError('no generalising feedforward fitted yet')
             feedforward = self.general.rows_of(self.reference.positions)
             own = None if self.flow_reference is None else self.profile_rows.get(
                 self.flow_reference.name)
-            if own is not None:
-                general = feedforward
-                feedforward = lambda dp: general(dp) + own.interpolate(dp)  # noqa: E731
         elif feedforward is not None and not callable(feedforward):
             row = np.asarray(feedforward, dtype=float)
             feedforward = lambda dp: row  # noqa: E731 (a fixed row at every pressure)
         loop.feedforward_override = feedforward
+        loop.profile_rows = None if own is None else own.interpolate     # the record's part
         loop.pressure_feedforward = None if mode == 'none' else self._pressure_feedforward
         loop.learned_pressure_gain = self.general.pressure_gains_of(self.reference.positions) \
             if mode == 'general' else None

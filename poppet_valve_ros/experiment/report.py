@@ -14,6 +14,7 @@ import numpy as np
 from poppet_valve_ros.atomic_file import write_atomically
 from poppet_valve_ros.experiment.any_reference import floor_at, floor_for, position_rows
 from poppet_valve_ros.experiment.any_reference import reference_summary
+from poppet_valve_ros.experiment.flow_tracking import DITHER_HZ
 from poppet_valve_ros.experiment.flow_tracking import flow_rows
 from poppet_valve_ros.experiment.flow_tracking import flow_summary
 from poppet_valve_ros.valve_model.params import parameter_table
@@ -118,6 +119,14 @@ def check_targets(results):
             + (f' (the estimate at every sample: worst '
                f'{100 * ref["worst_overshoot_estimated"]:.1f} % at '
                f'{ref["overshoot_estimated_at_mpa"]:.3f} MPa)' if full else ''))
+        if 'worst_overshoot_period' in ref:
+            # The same flow without the dither's ripple: judged apart, the line above stays.
+            add(f'{ref["reference"]} (mass flow): overshoot of the flow averaged over one '
+                'dither period within 5 % of the step at every pressure',
+                ref['worst_overshoot_period'] <= 0.05,
+                f'worst {100 * ref["worst_overshoot_period"]:.1f} % at '
+                f'{ref["overshoot_period_at_mpa"]:.3f} MPa (the estimate at every sample, '
+                f'averaged over 1/{DITHER_HZ:.0f} s)')
         if 'worst_estimate' in ref:
             add(f'{ref["reference"]} (mass flow): estimate within 5 % of the sensor at every '
                 'pressure', ref['worst_estimate'] <= 0.05,
@@ -256,10 +265,13 @@ def _flow_lines(results):
              "profile's amplitude; estimate: RMS of the characteristic's estimate"
              + _lag_text(flow) + " minus the sensor against the profile's end; every "
              "sample: the flow RMSE (FB only / general FF) and overshoot of the "
-             "characteristic's estimate at each sample instead of the sensor's readings.",
+             "characteristic's estimate at each sample instead of the sensor's readings, "
+             'and its overshoot averaged over one period of the dither (without its '
+             'ripple).',
              '', '| profile | dP_init [MPa] | flow RMSE, FB only | flow RMSE, general FF | '
              'below FB | overshoot, FB only | overshoot, general FF | estimate | '
-             'every sample: RMSE, below FB, overshoot | position RMSE, general [mm] |',
+             'every sample: RMSE, below FB, overshoot, over a dither period | position RMSE, '
+             'general [mm] |',
              '|---|---|---|---|---|---|---|---|---|---|']
     for (name, p), mode in by.items():
         none, general = mode.get('none'), mode.get('general')
@@ -275,9 +287,11 @@ def _flow_lines(results):
                      f'{_fmt(general["rmse_mm"])} |')
     if 'extra_trials' in flow:
         learned = flow.get('learning_trials', 0)
+        rows = (flow.get('rows') or {}).get('trials', 0)
         lines += ['', f'Trials the mass flow took beyond the evaluation: '
                   f'{flow["extra_trials"]} ({flow["trials"]} identification, {learned} '
-                  f'learning, {flow["extra_trials"] - flow["trials"] - learned} '
+                  + (f'learning, {rows} for the profiles\' own rows, ' if rows else 'learning, ')
+                  + f'{flow["extra_trials"] - flow["trials"] - learned - rows} '
                   "anticipation), beside the paper's 7 x 8 learning trials."]
     return lines + ['']
 
@@ -287,8 +301,10 @@ def _every_sample(none, general):
     if 'rmse_rel_estimated' not in general or not none.get('rmse_rel_estimated'):
         return '-'
     cut = 1.0 - general['rmse_rel_estimated'] / none['rmse_rel_estimated']
+    period = general.get('overshoot_rel_period')
     return (f'{none["rmse_rel_estimated"]:.3f} / {general["rmse_rel_estimated"]:.3f}, '
-            f'{100 * cut:.0f} %, {100 * general["overshoot_rel_estimated"]:.1f} %')
+            f'{100 * cut:.0f} %, {100 * general["overshoot_rel_estimated"]:.1f} %'
+            + ('' if period is None else f', {100 * period:.1f} %'))
 
 
 def _lag_text(flow):

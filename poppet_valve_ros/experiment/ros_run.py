@@ -38,15 +38,12 @@ def check_runs_through_ros(config):
     ------
     ValveConfigError
         ``learned_pressure`` (the controller's generalising feedforward has no pressure
-        columns) or ``flow_row_trials`` (the ilc node keeps no rows of a profile's own).
+        columns).
 
     """
     if config.learned_pressure:
         raise ValveConfigError("learned_pressure is offline only: the controller's "
                                'generalising feedforward has no pressure columns')
-    if config.flow_row_trials:
-        raise ValveConfigError('flow_row_trials is offline only: the ilc node keeps no '
-                               "rows of a profile's own")
 
 
 def run_through_stack(config, make_stack, state, progress=None, before_close=None):
@@ -70,6 +67,7 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
 
     """
     from poppet_valve_ros.experiment.stack import RosLearning
+    from poppet_valve_ros.experiment.stack import RosProfileRows
     check_runs_through_ros(config)
     phases = state['phases']
     t = time.perf_counter()
@@ -111,7 +109,8 @@ def run_through_stack(config, make_stack, state, progress=None, before_close=Non
                 t = time.perf_counter()
                 from poppet_valve_ros.experiment.flow_tracking import run_flow
                 _, state['flow'] = run_flow(bench, profiles, config, progress, state['rows'],
-                                            state['flow_examples'], trainer)
+                                            state['flow_examples'], trainer,
+                                            RosProfileRows(learning))
                 phases['mass_flow_s'] = time.perf_counter() - t
         state['completed'] = True
         if before_close is not None:
@@ -154,7 +153,7 @@ def n_progress_steps(config):
                   + 2 * len(profiles) * len(flow_pressures(config))
                   + (1 if profiles else 0)
                   + len(profiles) * len(flow_table_pressures(config))
-                  * config.flow_learning_trials)
+                  * (config.flow_learning_trials + config.flow_row_trials))
     if config.references:
         references += (len(config.table_pressures_mpa) * config.training_iterations
                        * len(TRAINING_REFERENCES))

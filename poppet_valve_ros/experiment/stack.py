@@ -195,7 +195,8 @@ class RosBench:
 
     def _on_event(self, msg):
         if msg.node.rstrip('/').split('/')[-1] == 'controller' and any(
-                p.name == 'table.rows' for p in msg.changed_parameters + msg.new_parameters):
+                p.name in ('table.rows', 'profile_rows.rows')
+                for p in msg.changed_parameters + msg.new_parameters):
             with self._lock:
                 self.table_events += 1
 
@@ -527,6 +528,59 @@ class RosGeneralTraining:
     def finish(self, bench):
         """Switch the ilc node's learning off: no later trial reaches it."""
         self.learning.enable(False)
+
+
+class RosProfileRows:
+    """
+    The profiles' own rows learned by the ilc node (its ``profile_rows``), through ROS.
+
+    Each trial runs the controller's ``feedforward: general`` on the profile set on it, with
+    the ilc node's learning on: the node learns the rows of the trial's reference from the
+    part they added and pushes them as the controller's ``profile_rows.*``, which are on
+    the controller before the next trial (the offline twin:
+    :class:`~poppet_valve_ros.experiment.flow_tracking.LocalProfileRows`). ``learning``, a
+    :class:`RosLearning`, switches the ilc node's learning and waits for its pushes.
+    """
+
+    def __init__(self, learning):
+        self.learning = learning
+        self._names = {}            # the controller's name of each profile -> the entry's
+
+    def _rows_mode(self, bench, on):
+        from rclpy.parameter import Parameter
+        bench.set_parameters(bench.ilc_params, [Parameter('profile_rows', value=bool(on))],
+                             'ilc profile_rows')
+
+    def start(self, bench, specs):
+        """Switch the ilc node to learning rows of the references' own."""
+        from poppet_valve_ros.nodes.controller import reference_name
+        self._names = {reference_name(spec): spec['name'] for spec in specs}
+        self._rows_mode(bench, True)
+
+    def trial(self, bench, name):
+        """Run one trial with the generalising feedforward; the ilc node learns its rows."""
+        return self.learning.trial(bench, True, feedforward='general')
+
+    def finish(self, bench):
+        """
+        Switch the ilc node's learning off, and back to refining the feedforward.
+
+        Returns the profiles' rows on the controller (name -> LookupTable, the entries'
+        names): what the ilc node pushed.
+        """
+        from poppet_valve_ros.controllers.table_file import profile_rows_from_parameters
+        self.learning.enable(False)
+        self._rows_mode(bench, False)
+        names = ['profile_rows.references', 'profile_rows.pressures_pa',
+                 'profile_rows.samples', 'profile_rows.rows']
+        refs, pressures, samples, rows = bench.get_parameters(
+            bench.controller_params, names, 'controller profile_rows')
+        tables = profile_rows_from_parameters(
+            list(refs.string_array_value), list(pressures.double_array_value),
+            list(samples.integer_array_value), list(rows.double_array_value),
+            bench.config.sample_rate_hz)
+        return {self._names[name]: table for name, table in tables.items()
+                if name in self._names}
 
 
 def _node_parameters(config, loop='host'):

@@ -5,8 +5,9 @@ Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one messa
 (rclpy has no intra-process path or loaned messages)::
 
     data[0]  trial id                      layout.data_offset = 8 (these header values)
-    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 6,
-    data[2]  sample period [s]                         stride 6 n (rows: f, e, r, p, q, u)
+    data[1]  dP_init [Pa]                  layout.dim[0]: label 'reference:<name>', size 6
+    data[2]  sample period [s]                         or 7, stride 6 n or 7 n (rows: f, e,
+                                                       r, p, q, u and g)
     data[3]  valid flag (1.0 valid, 0.0)   layout.dim[1]: label 'samples' or
     data[4]  kp [A/m]                                     'samples;faults:<r1>; <r2>',
     data[5]  ki [A/(m s)]                                 size n, stride n
@@ -18,13 +19,15 @@ Trial record on ``controller/trial`` (``std_msgs/Float64MultiArray``), one messa
     data[8 + 3n : 8 + 4n]  upstream pressure p [Pa] (absolute)
     data[8 + 4n : 8 + 5n]  mass flow q [kg/s], the flow sensor's reading (NaN: none)
     data[8 + 5n : 8 + 6n]  coil current command u [A]
+    data[8 + 6n : 8 + 7n]  the part g of f that rows of the reference's own added [A]
+                           (size 7 only: a trial that ran with them)
 
-so ``data[8:]`` is the 6 x n row-major array of the trial (the reference lets the ilc
-node fit the generalising feedforward of any reference; pressure, flow and current serve
-the identification of the flow characteristic and the air force, and the mass-flow
-evaluation; the flow sensor sends at its own rate, so most samples of q are NaN). A
-message of size 3 (without p, q and u) or 2 (without the reference too) is read with
-those unknown (NaN). The faults
+so ``data[8:]`` is the 6 x n (or 7 x n) row-major array of the trial (the reference lets
+the ilc node fit the generalising feedforward of any reference; pressure, flow and current
+serve the identification of the flow characteristic and the air force, and the mass-flow
+evaluation; the flow sensor sends at its own rate, so most samples of q are NaN; g lets
+the ilc node learn those rows from the part they added). A message of size 3 (without p,
+q and u) or 2 (without the reference too) is read with those unknown (NaN). The faults
 that made the trial invalid travel with it in the label of ``dim[1]``, and the PID gains
 of eq. (8) the trial ran with (``data[4:8]``) tell the ilc node which ``C_FB`` enters its
 learning filter L of eq. (10). A message of another header length (an older layout) is
@@ -71,13 +74,15 @@ _FAULTS = ';faults:'
 def pack_trial(record):
     """Return the ``Float64MultiArray`` of a :class:`TrialRecord` (layout above)."""
     n = len(record.error)
+    rows = 6 if record.profile_part is None else 7
     msg = Float64MultiArray()
     msg.layout.data_offset = HEADER_VALUES
     faults = (_FAULTS + '; '.join(record.faults)) if record.faults else ''
     msg.layout.dim = [
-        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=6, stride=6 * n),
+        MultiArrayDimension(label=_REFERENCE + record.reference_name, size=rows,
+                            stride=rows * n),
         MultiArrayDimension(label=_SAMPLES + faults, size=n, stride=n)]
-    data = np.empty(HEADER_VALUES + 6 * n)
+    data = np.empty(HEADER_VALUES + rows * n)
     gains = record.gains
     data[:HEADER_VALUES] = (record.trial_id, record.dp_init_pa,
                             1.0 / record.sample_rate_hz, 1.0 if record.is_valid else 0.0,
@@ -88,7 +93,9 @@ def pack_trial(record):
     data[HEADER_VALUES + 3 * n:HEADER_VALUES + 4 * n] = record.upstream_pressure
     data[HEADER_VALUES + 4 * n:HEADER_VALUES + 5 * n] = (np.nan if record.mass_flow is None
                                                          else record.mass_flow)
-    data[HEADER_VALUES + 5 * n:] = record.current
+    data[HEADER_VALUES + 5 * n:HEADER_VALUES + 6 * n] = record.current
+    if rows == 7:
+        data[HEADER_VALUES + 6 * n:] = record.profile_part
     msg.data = data.tolist()
     return msg
 
@@ -105,7 +112,7 @@ def unpack_trial(msg):
     """
     dims = msg.layout.dim
     if (len(dims) != 2 or msg.layout.data_offset != HEADER_VALUES
-            or dims[0].size not in (2, 3, 6)
+            or dims[0].size not in (2, 3, 6, 7)
             or not dims[0].label.startswith(_REFERENCE)
             or not dims[1].label.startswith(_SAMPLES)):
         raise ValveConfigError('controller/trial message does not have the trial layout')
@@ -130,7 +137,7 @@ def unpack_trial(msg):
             else empty.copy()
     return TrialRecord(int(trial_id), float(dp_init), 1.0 / float(period),
                        dims[0].label[len(_REFERENCE):], row(2), empty.copy(), err, ff,
-                       row(5), row(3), faults, gains, row(4))
+                       row(5), row(3), faults, gains, row(4), row(6) if rows == 7 else None)
 
 
 _PROGRAM_HEADER = ('program_id', 'sample_rate_hz', 'kp', 'ki', 'kd', 'td', 'current_limit_a',
@@ -233,11 +240,24 @@ def joint_state(stamp, position, effort=None):
 
 
 def table_parameters(values):
-    """Return rclpy ``Parameter`` objects of ``{name: value}`` (floats or float lists)."""
+    """
+    Return rclpy ``Parameter`` objects of ``{name: value}``.
+
+    Values are floats, or lists of floats, of ints or of strings (typed by their first
+    element; an empty list is a double array).
+    """
     out = []
     for name, value in values.items():
         if isinstance(value, (list, tuple)):
-            out.append(Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in value]))
+            first = value[0] if len(value) else 0.0
+            if isinstance(first, str):
+                out.append(Parameter(name, Parameter.Type.STRING_ARRAY, [str(v) for v in value]))
+            elif isinstance(first, (int, np.integer)) and not isinstance(first, bool):
+                out.append(Parameter(name, Parameter.Type.INTEGER_ARRAY,
+                                     [int(v) for v in value]))
+            else:
+                out.append(Parameter(name, Parameter.Type.DOUBLE_ARRAY,
+                                     [float(v) for v in value]))
         else:
             out.append(Parameter(name, Parameter.Type.DOUBLE, float(value)))
     return out

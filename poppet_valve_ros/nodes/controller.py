@@ -33,6 +33,7 @@ from poppet_valve_ros.controllers.pid import PidController
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.controllers.supervision import StatusSnapshot
 from poppet_valve_ros.controllers.supervision import Supervisor
+from poppet_valve_ros.controllers.table_file import profile_rows_from_parameters
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.nodes import _messages
@@ -47,7 +48,9 @@ from poppet_valve_ros.references import from_spec
 from poppet_valve_ros.references import multi_step
 from poppet_valve_ros.references import PAPER_REFERENCE
 from poppet_valve_ros.references import ramp
+from poppet_valve_ros.references import Reference
 from poppet_valve_ros.references import smooth_step
+from poppet_valve_ros.references import spec_name
 from poppet_valve_ros.valve_loop.records import program_for
 from poppet_valve_ros.valve_loop.records import record_of
 from rclpy.lifecycle import LifecycleNode
@@ -115,6 +118,15 @@ PARAMETERS = ParameterSpec([
           runtime=True),
     Param('general.weights', 'double_array', [], 'its weights, row-major (one row of '
           'ReferenceBasis.size per pressure)', runtime=True),
+    Param('profile_rows.references', 'string_array', [], "names of references (as in their "
+          "trial records) with rows of their own, added to feedforward 'general' in their "
+          'trials ([]: none; the ilc node learns them with its profile_rows)', runtime=True),
+    Param('profile_rows.pressures_pa', 'double_array', [], 'pressures of those rows, shared '
+          'by every reference', 'Pa', runtime=True),
+    Param('profile_rows.samples', 'int_array', [], 'samples per row of each reference (its '
+          'length at sample_rate_hz)', runtime=True),
+    Param('profile_rows.rows', 'double_array', [], 'the rows: for each reference in turn, '
+          'n_pressures x samples row-major', 'A', runtime=True),
     Param('flow.knots_m', 'double_array', [], "openings of the valve's identified flow "
           "characteristic (ISO 6358 form; []: no flow estimate)", 'm', runtime=True),
     Param('flow.conductances', 'double_array', [], 'its sonic conductance at each knot, '
@@ -196,6 +208,9 @@ _PRESSURE_FF_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'pressure_feedforw
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
+#: Parameters of the rows of references' own.
+_PROFILE_NAMES = frozenset(('profile_rows.references', 'profile_rows.pressures_pa',
+                            'profile_rows.samples', 'profile_rows.rows'))
 
 
 def reference_parameters(spec):
@@ -238,6 +253,17 @@ def reference_parameters(spec):
         out['reference.' + key] = ([float(x) for x in value] if key in ('levels', 'times')
                                    else float(value))
     return out
+
+
+def reference_name(spec):
+    """
+    Return the name the controller gives the reference of a mapping (in its trial records).
+
+    :func:`~poppet_valve_ros.references.spec_name` of the ``reference.*`` values the
+    mapping makes (:func:`reference_parameters`), the builders' defaults filled in: the
+    name under which ``profile_rows.*`` hold the reference's own rows.
+    """
+    return spec_name(Controller._reference_spec(reference_parameters(spec)))
 
 
 class Controller(LifecycleNode):
@@ -413,6 +439,7 @@ class Controller(LifecycleNode):
             settle_time=values['settle_time'], ambient_pressure_pa=values['ambient_pressure_pa'],
             hold_tolerance=values['hold_tolerance'])
         loop.feedforward_override = self._feedforward(values, self.reference)
+        loop.profile_rows = self._profile_rows_for(values, self.reference)
         loop.stiffness = self._stiffness(values)
         loop.pressure_feedforward = self._pressure_feedforward(values)
         return loop
@@ -497,13 +524,16 @@ class Controller(LifecycleNode):
         """
         spec = self._reference_spec(v)
         if spec['type'] not in FLOW_TYPES:
-            return from_spec(spec, v['sample_rate_hz']), None
+            reference = from_spec(spec, v['sample_rate_hz'])
+            return Reference(spec_name(spec), reference.positions,
+                             reference.sample_rate_hz), None
         if flow_reference is None:
             characteristic = self._flow(v)
             if characteristic is None:
                 raise ValveConfigError(f"reference type {spec['type']!r} needs the valve's "
                                        'flow characteristic (flow.knots_m, flow.conductances)')
-            flow_reference = FlowReference.from_spec(spec, characteristic, v['sample_rate_hz'])
+            flow_reference = FlowReference.from_spec(dict(spec, name=spec_name(spec)),
+                                                     characteristic, v['sample_rate_hz'])
         return flow_reference.reference(v['feedforward'], self._pressure), flow_reference
 
     def _feedforward(self, v, reference):
@@ -523,6 +553,30 @@ class Controller(LifecycleNode):
                                    'general.weights (the ilc node fits them from the table\'s '
                                    'trials)')
         return general.rows_of(reference.positions)     # Psi(r) now, not at a trial's start
+
+    @staticmethod
+    def _profile_rows(v):
+        """Return ``name -> LookupTable`` of ``profile_rows.*`` (or ValveConfigError)."""
+        return profile_rows_from_parameters(
+            v['profile_rows.references'], v['profile_rows.pressures_pa'],
+            v['profile_rows.samples'], v['profile_rows.rows'], v['sample_rate_hz'],
+            v['current_limit'])
+
+    def _profile_rows_for(self, v, reference):
+        """
+        Return the loop's ``profile_rows`` for ``reference``: its own rows' eq. (6), or None.
+
+        Only with feedforward ``general`` and rows under the reference's name; rows of
+        another length than the reference raise ValveConfigError.
+        """
+        rows = self._profile_rows(v)    # checked whenever given, used or not
+        table = rows.get(reference.name) if v['feedforward'] == 'general' else None
+        if table is None:
+            return None
+        if table.n_samples != len(reference):
+            raise ValveConfigError(f'the rows of {reference.name} have {table.n_samples} '
+                                   f'samples, the reference {len(reference)}')
+        return table.interpolate
 
     def _general(self, v):
         """Return the BasisFeedforward of ``general.*``, None if empty (or ValveConfigError)."""
@@ -646,6 +700,8 @@ class Controller(LifecycleNode):
                      if names & (_TABLE_NAMES | _REFERENCE_NAMES | {'feedforward'}) else None)
             feedforward = (self._feedforward(values, reference) if names & _FEEDFORWARD_NAMES
                            else None)
+            if names & (_FEEDFORWARD_NAMES | _PROFILE_NAMES):
+                self._profile_rows_for(values, reference)
             if names & _FLOW_NAMES:
                 self._flow(values)
             if names & _STIFFNESS_NAMES:
@@ -697,6 +753,8 @@ class Controller(LifecycleNode):
         if (names & _FEEDFORWARD_NAMES or new_flow) and loop is not None:
             loop.feedforward_override = checked[3] if fresh and checked[3] is not None \
                 else self._feedforward(values, self.reference)
+        if (names & (_FEEDFORWARD_NAMES | _PROFILE_NAMES) or new_flow) and loop is not None:
+            loop.profile_rows = self._profile_rows_for(values, self.reference)  # next trial
         if loop is None:
             return
         if names & _LOOP_LIVE:
@@ -922,6 +980,7 @@ class Controller(LifecycleNode):
         if self.loop is not None:
             self.loop.set_reference(self.reference)
             self.loop.feedforward_override = self._feedforward(values, self.reference)
+            self.loop.profile_rows = self._profile_rows_for(values, self.reference)
 
     # -- services -----------------------------------------------------------------------
 
@@ -972,7 +1031,7 @@ class Controller(LifecycleNode):
             self.get_logger().error(f'trial program not made: {exc}')
             return
         self._program = (program.program_id, loop.trial_id, loop.pid.gains,
-                         self.reference.name)
+                         self.reference.name, loop.last_profile_part)
         self._program_pub.publish(message)
         self._publish_mode()
 
@@ -987,9 +1046,12 @@ class Controller(LifecycleNode):
             self.get_logger().warn(f'valve/trial_log of program {log.program_id} ignored: '
                                    'not the trial in flight')
             return
-        _, trial_id, gains, reference_name = self._program
+        _, trial_id, gains, reference_name, part = self._program
         self._program = None
-        self._publish_trial(record_of(log, trial_id, reference_name, gains))
+        record = record_of(log, trial_id, reference_name, gains)
+        if part is not None:
+            record.profile_part = part[:len(record.error)].copy()
+        self._publish_trial(record)
         self._publish_mode()
 
     def trial_status_callback(self, msg):

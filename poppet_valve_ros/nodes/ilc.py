@@ -25,6 +25,17 @@ reference: its best)
 (:class:`~poppet_valve_ros.controllers.basis_feedforward.BasisLearning`), and move
 ``general_learning_gain`` of the way to that fit (basis-function ILC over references).
 
+Rows of a reference's own (``profile_rows`` true): a trial of another reference (run, as
+above, with the controller's ``feedforward`` ``general``) is not fitted into the
+generalising feedforward but learned, by eq. (5), into rows of that reference's own (one
+:class:`TableLearner` per reference name, zero rows at the table's pressures above 0 at
+first: a mass flow needs a pressure difference) from the part those rows added to its
+feedforward (the record's ``profile_part``; none: zeros). They take what the basis cannot
+express on that one reference (on a mass-flow profile, the poppet pushed by the supply
+line's ringing), are pushed as the controller's ``profile_rows.*`` (which adds them in
+that reference's trials with feedforward ``general``) and saved in the table file, at
+most ``max_profiles`` references.
+
 The learning filter L of eq. (10) holds the controller's PID ``C_FB``: it is built from the
 gains each trial record carries (the gains that trial ran with), so a controller retuned
 at run time is learned for with its new gains from its next trial on; one law is built per
@@ -39,6 +50,7 @@ name, so a controller in a namespace (several valves on one bus) finds its table
 Topics and parameters: ``doc/nodes.md``.
 """
 
+import dataclasses
 import inspect
 import os
 import sys
@@ -51,8 +63,11 @@ from poppet_valve_ros.controllers.basis_feedforward import ProcessSensitivity
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.ilc import IlcUpdate
+from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.table_file import general_to_parameters
+from poppet_valve_ros.controllers.table_file import profile_rows_to_parameters
+from poppet_valve_ros.controllers.table_file import read_profile_rows
 from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.controllers.table_file import table_from_parameters
 from poppet_valve_ros.controllers.table_file import table_to_parameters
@@ -94,6 +109,11 @@ PARAMETERS = ParameterSpec([
           'the trials of every reference run at a row that a trial of another reference '
           'moves its weights (1: the fit; basis-function ILC)',
           range=(1.0e-3, 1.0)),
+    Param('profile_rows', 'bool', False, 'trials of a reference other than the table\'s '
+          'learn rows of that reference\'s own (pushed as the controller\'s profile_rows.*) '
+          'instead of refining the generalising feedforward', runtime=True),
+    Param('max_profiles', 'int', 8, 'most references with rows of their own',
+          range=(1, 64)),
     Param('learning_gain', 'double', float(_ILC['learning_gain']), 'scale of L e in eq. (5), '
           'within (0, 2); 1 is the paper\'s law', range=(1.0e-6, 1.999)),
     Param('q_cutoff_hz', 'double', float(_ILC['q_cutoff_hz']), 'cut-off of the robustness '
@@ -166,6 +186,8 @@ class Ilc(Node):
         self.general = None
         #: (rate [Hz], PidGains) -> BasisFit (J of eq. 7, 8 with those gains).
         self.fits = {}
+        #: Rows of references' own: reference name -> TableLearner (``profile_rows``).
+        self.profile_learners = {}
         self._own_change = False
         PARAMETERS.attach(self, self.values, check=self._parameters_callback)
         self._controller = AsyncParameterClient(self, v['controller_node'])
@@ -241,6 +263,28 @@ class Ilc(Node):
         table.check_compatible(n_samples, rate)
         return table
 
+    def _initial_profiles(self, rate):
+        """
+        Return the rows of references' own in the table file (``name -> LookupTable``).
+
+        Empty without a file to resume from (or with ``table.rows`` given); broken rows raise
+        ValveConfigError, so that nothing is learned (and the file not overwritten) until
+        they are mended.
+        """
+        v, path = self.values, self.values['table_file']
+        if v['table.rows'] or not path or not os.path.exists(path):
+            return {}
+        rows = read_profile_rows(path, self._file_key(path), rate, v['current_limit'])
+        if rows:
+            self.get_logger().info(f'resuming the rows of {len(rows)} references of their '
+                                   f'own from {path}')
+        return rows
+
+    def _profile_learner(self, table, law):
+        v = self.values
+        return TableLearner(table, law, v['tolerance_pa'], v['convergence_tol'],
+                            v['patience'], v['rollback_margin'], 0, v['max_rows'])
+
     def trial_callback(self, msg):
         """Learn from one trial record; push and save the table if it changed."""
         if not self.get_parameter('learning_enabled').value:
@@ -253,6 +297,9 @@ class Ilc(Node):
             if self.learner is None:
                 v = self.values
                 table = self._initial_table(record.error.size, record.sample_rate_hz)
+                profiles = self._initial_profiles(record.sample_rate_hz)
+                self.profile_learners = {name: self._profile_learner(rows, law)
+                                         for name, rows in profiles.items()}
                 self.learner = TableLearner(table, law, v['tolerance_pa'], v['convergence_tol'],
                                             v['patience'], v['rollback_margin'],
                                             v['grow_after'], v['max_rows'])
@@ -262,7 +309,10 @@ class Ilc(Node):
                 self.get_logger().info(f'trial {record.trial_id}: learning filter L of the '
                                        f'controller gains {record.gains}')
             before, general_before = self.learner.table, self.general
-            if record.reference_name != self.table_reference:
+            profiles_before = self._profile_tables()
+            if record.reference_name != self.table_reference and self.values['profile_rows']:
+                outcome = self._learn_profile(record, law)
+            elif record.reference_name != self.table_reference:
                 outcome = self._refine_general(record)
             else:
                 outcome = self.learner.learn(record)
@@ -282,8 +332,12 @@ class Ilc(Node):
             log.warn(text)
         else:
             log.info(text)
+        profiles_changed = self._profile_tables() != profiles_before
         if self.learner.table is not before or self.general is not general_before:
-            self._publish_table(self.learner.table, self.general is not general_before)
+            self._publish_table(self.learner.table, self.general is not general_before,
+                                profiles_changed)
+        elif profiles_changed:
+            self._publish_table(self.learner.table, table_changed=False, profiles_changed=True)
         # Recorded last, so that an observer who sees this outcome also sees its push in
         # ``pushed`` (an executor thread may run this while another thread reads both).
         self.outcomes.append(outcome)
@@ -352,16 +406,63 @@ class Ilc(Node):
                             f'generalising feedforward at {nearest:.0f} Pa refined (fitted to '
                             f'{len(learning.references_at(nearest))} references)')
 
-    def _publish_table(self, table, general_changed=False):
-        parameters = _messages.table_parameters(table_to_parameters(table))
-        self._own_change = True
-        try:
-            self.set_parameters(parameters)
-        finally:
-            self._own_change = False
+    # -- rows of references' own ---------------------------------------------------------
+
+    def _profile_tables(self):
+        """Return ``name -> LookupTable`` of the rows of references' own (in learning order)."""
+        return {name: learner.table for name, learner in self.profile_learners.items()}
+
+    def _learn_profile(self, record, law):
+        """Learn a trial of another reference into rows of its own (eq. 5 on their part)."""
+        name, rmse = record.reference_name, record.rmse_mm
+        if not record.is_valid:
+            return LearnOutcome('rejected', None, rmse,
+                                'trial saw a fault: ' + '; '.join(record.faults))
+        learner = self.profile_learners.get(name)
+        if learner is None:
+            if len(self.profile_learners) >= self.values['max_profiles']:
+                return LearnOutcome('rejected', None, rmse, f'a trial of reference {name}: '
+                                    f'max_profiles = {self.values["max_profiles"]} references '
+                                    'have rows of their own already: not learned')
+            shared = next(iter(self.profile_learners.values()), None)
+            pressures = shared.table.pressures_pa if shared is not None else [
+                p for p in self.learner.table.pressures_pa if p > 0.0]
+            if len(pressures) == 0:
+                return LearnOutcome('rejected', None, rmse, f'a trial of reference {name}: '
+                                    'the table has no pressure above 0 for its own rows')
+            learner = self._profile_learner(LookupTable.zeros(
+                pressures, record.error.size, record.sample_rate_hz,
+                current_limit=self.values['current_limit']), law)
+            self.profile_learners[name] = learner
+            self.get_logger().info(f'reference {name}: rows of its own at '
+                                   f'{len(pressures)} pressures')
+        rate = learner.table.sample_rate_hz
+        if abs(rate - record.sample_rate_hz) > 1e-9 * rate:
+            return LearnOutcome('rejected', None, rmse, f'a trial of reference {name} at '
+                                f'{record.sample_rate_hz} Hz; its rows are at {rate} Hz')
+        part = record.profile_part if record.profile_part is not None \
+            else np.zeros(record.error.size)          # the controller added none
+        learner.ilc = law
+        outcome = learner.learn(dataclasses.replace(record, feedforward=part))
+        return dataclasses.replace(outcome, message=f'rows of reference {name}: '
+                                   + outcome.message)
+
+    def _publish_table(self, table, general_changed=False, profiles_changed=False,
+                       table_changed=True):
+        parameters = []
+        if table_changed:
+            parameters = _messages.table_parameters(table_to_parameters(table))
+            self._own_change = True
+            try:
+                self.set_parameters(parameters)
+            finally:
+                self._own_change = False
         if general_changed:
             parameters = parameters + _messages.table_parameters(
                 general_to_parameters(self.general))
+        if profiles_changed:
+            parameters = parameters + _messages.table_parameters(
+                profile_rows_to_parameters(self._profile_tables()))
         if self._controller.services_are_ready():
             self.pushed += 1
             self._controller.set_parameters_atomically(parameters, self._pushed_callback)
@@ -371,7 +472,8 @@ class Ilc(Node):
         path = self.values['table_file']
         if path:
             try:
-                write_table_file(path, table, self.table_key, self.general)
+                write_table_file(path, table, self.table_key, self.general,
+                                 self._profile_tables())
             except OSError as exc:  # keep learning; the last good file stays as it was
                 self.save_failures += 1
                 self.get_logger().error(f'table not saved to {path}: {exc} (the last good '
