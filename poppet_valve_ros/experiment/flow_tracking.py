@@ -103,6 +103,13 @@ def estimate_error(characteristic, record, measured_kg_s, profile_kg_s):
     return float(np.sqrt(np.mean(diff ** 2)) / (abs(float(profile_kg_s[-1])) or 1.0))
 
 
+def _estimated_flow(characteristic, record, profile_kg_s):
+    """Return ``(flow, profile)``: the estimate at every sample [kg/s], the profile as long."""
+    n = min(len(profile_kg_s), len(record.position))
+    flow = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
+    return flow, np.asarray(profile_kg_s)[:n]
+
+
 def estimated_flow_errors(characteristic, record, profile_kg_s):
     """
     Return ``(rmse_rel, overshoot_rel)`` of the flow the characteristic gives at every sample.
@@ -116,10 +123,9 @@ def estimated_flow_errors(characteristic, record, profile_kg_s):
     :data:`ESTIMATE_CUTOFF_HZ` first (the zero-phase filter the pressure prediction uses
     too, :func:`~poppet_valve_ros.controllers.flow_reference.zero_phase_low_pass`) [1].
     """
-    n = min(len(profile_kg_s), len(record.position))
-    flow = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
-    flow = zero_phase_low_pass(flow, record.sample_rate_hz, ESTIMATE_CUTOFF_HZ)
-    return flow_errors(flow, np.asarray(profile_kg_s)[:n])
+    flow, profile = _estimated_flow(characteristic, record, profile_kg_s)
+    return flow_errors(zero_phase_low_pass(flow, record.sample_rate_hz, ESTIMATE_CUTOFF_HZ),
+                       profile)
 
 
 def period_overshoot(characteristic, record, profile_kg_s, frequency_hz=DITHER_HZ):
@@ -134,10 +140,8 @@ def period_overshoot(characteristic, record, profile_kg_s, frequency_hz=DITHER_H
     keeps; averaged over its period, what is left is the flow's response to the profile.
     Its largest excess over the profile's end against the amplitude (:func:`flow_errors`).
     """
-    n = min(len(profile_kg_s), len(record.position))
-    flow = characteristic.mass_flow(record.position[:n], record.upstream_pressure[:n])
-    return flow_errors(period_mean(flow, record.sample_rate_hz, frequency_hz),
-                       np.asarray(profile_kg_s)[:n])[1]
+    flow, profile = _estimated_flow(characteristic, record, profile_kg_s)
+    return flow_errors(period_mean(flow, record.sample_rate_hz, frequency_hz), profile)[1]
 
 
 def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=None,
