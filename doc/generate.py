@@ -296,6 +296,44 @@ def offline_flow():
             f'row the mean of {_trials(results["eval_trials"])}.\n')
 
 
+def offline_flow_gain():
+    """Return what 5 % of the built-in flow step asks of the position, per pressure."""
+    from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+    from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES, flow_rows
+    from poppet_valve_ros.valve_model.params import ValveParams
+    results = _load('offline.json')
+    step = next(s for s in BUILTIN_FLOW_PROFILES if s['type'] == 'flow_step')
+    by = {p: modes for (name, p), modes in flow_rows(results).items() if name == step['name']}
+    flow = results.get('flow') or {}
+    if not by or 'conductances' not in flow:
+        raise GenerationError(f'doc/data/offline.json has no rows of {step["name"]} or no '
+                              'identified characteristic (a run without the built-in set?)')
+    characteristic = FlowCharacteristic(tuple(flow['knots_m']), tuple(flow['conductances']),
+                                        flow['critical_ratio'],
+                                        ValveParams().supply.ambient_pressure)
+    amplitude = step['end'] - step['start']
+    rows = []
+    for p, modes in sorted(by.items()):
+        upstream = characteristic.ambient_pressure_pa + p * 1e6
+        opening = float(characteristic.opening(step['end'], upstream))
+        gain = float(characteristic.flow_gain(opening, upstream)) * 1e-6   # kg/s per um
+        general = modes['general']
+        over = general['overshoot_rel_period'] * amplitude / gain
+        rows.append([f'{p:.3f}', f'{1e3 * opening:.3f}', f'{1e6 * gain:.1f}',
+                     f'{0.05 * amplitude / gain:.1f}', f'{1e3 * general["rmse_mm"]:.1f}',
+                     f'{100 * general["overshoot_rel_period"]:.1f} % ({over:.1f} um)'])
+    return (_table(['dP_init [MPa]', f'opening at {1e3 * step["end"]:g} g/s [mm]',
+                    'flow gain there [mg/s per um]', '5 % of the step as position [um]',
+                    'position RMSE, general [um]',
+                    'overshoot over a dither period (as position)'], rows)
+            + f'\nThe identified characteristic of the run of doc/data/offline.json (seed '
+            f'{results["seed"]}) at the step\'s end ({1e3 * step["end"]:g} g/s, amplitude '
+            f'{1e3 * amplitude:g} g/s) and dP_init; the position RMSE and the overshoot of '
+            f'the same run\'s rows with the generalising feedforward (mean of '
+            f'{_trials(results["eval_trials"])}); as position: the overshoot over the flow '
+            f'gain.\n')
+
+
 def _flow_learning(flow):
     """Say how the generalising feedforward learned on the profiles (the run's summary)."""
     from poppet_valve_ros.experiment.report import learning_phrase
@@ -467,6 +505,7 @@ GENERATORS = {
     'parameters-ilc': node_parameters('ilc'),
     'offline-references': offline_references,
     'offline-flow': offline_flow,
+    'offline-flow-gain': offline_flow_gain,
     'offline-growth': offline_growth,
     'demo-rows': demo_rows,
     'demo-phases': demo_phases,

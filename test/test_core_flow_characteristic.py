@@ -29,6 +29,18 @@ def test_opening_inverts_the_characteristic_and_clips_at_its_ends():
     assert KNOWN.opening(-1.0, 2.5e5) == 0.0 and KNOWN.opening(1e-3, 101_325.0) == 0.0
 
 
+def test_the_flow_gain_is_the_slope_of_the_characteristic():
+    y = np.array([0.02e-3, 0.15e-3, 0.6e-3])            # inside the first three stretches
+    p1 = np.array([1.5e5, 2.5e5, 4.0e5])
+    h = 1.0e-9
+    slope = (KNOWN.mass_flow(y + h, p1) - KNOWN.mass_flow(y - h, p1)) / (2 * h)
+    assert KNOWN.flow_gain(y, p1) == pytest.approx(slope, rel=1e-6)
+    assert KNOWN.flow_gain(0.1e-3, 2.5e5) == pytest.approx(     # at a knot: the stretch above
+        float(KNOWN.flow_gain(0.2e-3, 2.5e5)))
+    assert KNOWN.flow_gain(1.2e-3, 2.5e5) == 0.0            # beyond the last knot: flat
+    assert KNOWN.flow_gain(0.15e-3, 101_325.0) == 0.0       # no air flows
+
+
 def test_fit_recovers_a_known_characteristic_from_noisy_samples():
     rng = np.random.default_rng(2)
     y = rng.uniform(0.0, 0.9e-3, 400)

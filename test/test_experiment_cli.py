@@ -144,6 +144,10 @@ def test_the_learning_options_reach_the_run_settings():
     (['--offline', '--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--references', '/nonexistent/refs.yaml'], 'cannot read reference file'),
     (['--loop', 'both'], 'invalid choice'),
+    (['--offline', '--offline-seeds', '2'], 'drop --offline and --no-offline'),
+    (['--no-offline', '--offline-seeds', '2'], 'drop --offline and --no-offline'),
+    (['--seed', '2', '--offline-seeds', '2'], 'seeds other than --seed'),
+    (['--offline-seeds', '2', '3', '2'], 'each once'),
 ])
 def test_bad_arguments_are_rejected_with_a_reason(tmp_path, args, message):
     proc = run_experiment(*args, '--output', str(tmp_path / 'x'), timeout=60)

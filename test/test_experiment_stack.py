@@ -75,6 +75,42 @@ def test_a_flow_row_is_compared_from_the_sensor_and_at_every_sample():
     assert 'references q (flow RMSE / amplitude, every sample) | 0.200' in text
 
 
+def test_the_offline_runs_range_over_seeds_beside_the_flag():
+    """A row beyond 15 % of the offline run can lie within the offline runs' own spread."""
+    def flow(rel, every, p=0.2):
+        return dict(_row('references', p, 'general', 0.002), reference='q', rmse_rel=rel,
+                    rmse_rel_estimated=every)
+    ros = {'rows': [flow(0.050, 0.031), flow(0.047, 0.080, 0.1),
+                    _row('II', 0.25, 'table', 0.0050)],
+           'sample_rate_hz': 2000.0, 'seed': 1, 'learning': {}}
+    offline = {'rows': [flow(0.030, 0.030), flow(0.040, 0.040, 0.1),
+                        _row('II', 0.25, 'table', 0.0050)]}
+    others = [{'seed': 2, 'rows': [flow(0.044, 0.029), flow(0.041, 0.050, 0.1)]},
+              {'seed': 3, 'rows': [flow(0.036, 0.033), flow(0.039, 0.045, 0.1),
+                                   _row('II', 0.25, 'table', 0.0047)]}]
+    pairs = compare_rows(ros, offline, others=others)
+    assert [(p['metric'], p['flagged'], p['within_range']) for p in pairs] == [
+        ('rmse_rel', True, True),                # 0.050 <= 0.044 x 1.15
+        ('rmse_rel_estimated', False, True),
+        ('rmse_rel', True, True),
+        ('rmse_rel_estimated', True, False),     # 0.080 > 0.050 x 1.15
+        ('rmse_mm', False, None)]                # seed 2 lacks the row: no range
+    assert pairs[0]['offline_range'] == [0.030, 0.044]
+    assert pairs[4]['offline_range'] is None
+    assert all(p['offline_range'] is None for p in compare_rows(ros, offline))
+    text = render_comparison(ros, offline, others=others)
+    assert '| offline, seeds 1, 2, 3 [mm] |' in text
+    assert '| 0.0300 to 0.0440 |' in text
+    assert ('Over the offline runs at seeds 1, 2, 3: 3 of 4 rows through ROS within their '
+            'range widened by 15 % either side') in text
+    assert ('(flow from the sensor 2 of 2, flow at every sample 1 of 2); of the 3 rows '
+            'flagged above, 1 beyond it: references q (flow RMSE / amplitude, every sample) '
+            '0.100 general.') in text
+    assert ('The offline runs at seeds 2, 3 against the one at seed 1: 2 of 4 and 4 of 5 '
+            'rows within 15 % (the run through ROS: 2 of 5).') in text
+    assert 'Over the offline runs' not in render_comparison(ros, offline)
+
+
 def test_feedforward_rows_of_each_mode():
     rows = np.vstack([np.full(4, 0.1), np.full(4, 0.3)])
     table = LookupTable([0.0, 0.2e6], rows, 2000.0)
@@ -252,7 +288,8 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
     refs.write_text('- {name: end_0.36mm, type: step, start: 4.0e-5, end: 3.6e-4, '
                     'rise_time: 4.0e-3}\n')
     proc = subprocess.run(_experiment(out, '--references', str(refs), '--grow-pressures',
-                                      '0.3', '--training-iterations', '0'),
+                                      '0.3', '--training-iterations', '0',
+                                      '--offline-seeds', '2'),
                           env=ros_environment(),
                           capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -271,6 +308,15 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
         assert pairs[(p, 'general')]['offline_mm'] is not None
     # Beyond the table (0.30 MPa, the table ends at 0.25): the ilc node adds a row there
     # after the second trial and learns it.
+    # The offline run at seed 2 beside the one at seed 1: every row has its range.
+    assert [o['seed'] for o in results['offline_seeds']] == [2]
+    assert len(results['offline_seeds'][0]['rows']) == len(results['offline']['rows'])
+    for p in results['comparison']:
+        low, high = p['offline_range']
+        assert low <= p['offline_mm'] <= high and isinstance(p['within_range'], bool), p
+    assert results['offline_seeds'][0]['rows'] != results['offline']['rows']
+    with open(os.path.join(out, 'report.md')) as stream:
+        assert 'Over the offline runs at seeds 1, 2:' in stream.read()
     growth = results['growth']['0.300']
     print('0.300 MPa, the table growing:', ' '.join('%.4f' % v for v in growth['rmse_mm']))
     assert growth['grown_at_trial'] == 1 and len(growth['rmse_mm']) == 8

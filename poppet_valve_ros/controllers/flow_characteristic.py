@@ -119,6 +119,20 @@ class FlowCharacteristic:
         """Return the mass flow [kg/s] at the openings [m] and upstream pressures [Pa]."""
         return self.conductance(position_m) * self._pressure_term(upstream_pressure_pa)
 
+    def flow_gain(self, position_m, upstream_pressure_pa):
+        """
+        Return ``d q_m / d y`` [kg/s per m] at the openings [m] and upstream pressures [Pa].
+
+        The slope of the conductance map (linear between knots: the slope of the stretch
+        that starts at or below the opening; 0 beyond the last knot) times the pressure term:
+        how much flow a micrometre of position error costs there.
+        """
+        y, c = np.asarray(self.knots_m), np.asarray(self.conductances)
+        slopes = np.append(np.diff(c) / np.diff(y), 0.0)
+        at = np.clip(np.searchsorted(y, np.asarray(position_m, dtype=float), side='right') - 1,
+                     0, y.size - 1)
+        return slopes[at] * self._pressure_term(upstream_pressure_pa)
+
     def sensed(self, position_m, upstream_pressure_pa, sample_rate_hz):
         """
         Return the flow sensor's reading the characteristic predicts along a trace [kg/s].

@@ -69,6 +69,10 @@ def build_parser():
     parser.add_argument('--no-record', action='store_true', help='do not write run.mcap')
     parser.add_argument('--no-offline', action='store_true',
                         help='through ROS: skip the offline run beside it')
+    parser.add_argument('--offline-seeds', type=int, nargs='+', default=[], metavar='SEED',
+                        help='through ROS: offline runs of the same plan at these seeds too, '
+                        'whose range over the seeds the comparison gives beside the run at '
+                        '--seed (how far the method lands from itself with other noise)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
     parser.add_argument('--references', default=None, metavar='FILE',
                         help='YAML list of references the table never learned ({name, type: '
@@ -164,6 +168,13 @@ def main(argv=None):
     if args.offline and args.loop != 'host':
         print('experiment: --loop valve runs through ROS and CAN; drop --offline',
               file=sys.stderr)
+        return 2
+    if args.offline_seeds and (args.offline or args.no_offline
+                               or args.seed in args.offline_seeds
+                               or len(set(args.offline_seeds)) < len(args.offline_seeds)):
+        print('experiment: --offline-seeds runs offline beside a run through ROS and its '
+              'offline run: drop --offline and --no-offline, and give seeds other than '
+              '--seed, each once', file=sys.stderr)
         return 2
     if not args.offline:
         from poppet_valve_ros.experiment.ros_main import main_ros

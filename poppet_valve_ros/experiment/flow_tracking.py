@@ -623,7 +623,8 @@ def main(argv=None):
               f'{row["rmse_rel"]:.4f} overshoot {row["overshoot_rel"]:.4f} estimate '
               f'{row["estimate_rel"]:.4f} position RMSE {row["rmse_mm"]:.4f} mm; every sample: '
               f'rmse_rel {row["rmse_rel_estimated"]:.4f} overshoot '
-              f'{row["overshoot_rel_estimated"]:.4f}')
+              f'{row["overshoot_rel_estimated"]:.4f} over a dither period '
+              f'{row["overshoot_rel_period"]:.4f}')
     print(f'{time.perf_counter() - t0:.0f} s')
     return 0
 

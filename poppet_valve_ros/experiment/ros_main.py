@@ -2,13 +2,16 @@
 ``experiment`` without ``--offline``: the run through ROS and CAN, its outputs and timing.
 
 Writes ``results.json`` (the offline schema plus ``transport``, ``rate``, ``phases_s``,
-``offline`` and ``completed``), ``report.md`` (the offline report's sections for this run,
+``offline``, ``offline_seeds`` (seed and rows of each run at ``--offline-seeds``),
+``comparison`` and ``completed``), ``report.md`` (the offline report's sections for this run,
 then this run beside the offline run at the same rate and seed and the paper, rows
-differing by more than 15 % flagged), the PNG figures (``offline/`` holds the offline
+differing by more than 15 % flagged, and with ``--offline-seeds`` the offline runs' range
+over those seeds too), the PNG figures (``offline/`` holds the offline
 run's), and ``run.mcap`` (the run's topics). Ctrl-C (or SIGTERM) stops the stack cleanly
 and writes what finished, marked ``"completed": false``.
 """
 
+import dataclasses
 import os
 import signal
 import sys
@@ -117,7 +120,7 @@ def main_ros(args, argv):
     os.makedirs(out, exist_ok=True)
     command = 'experiment ' + ' '.join(argv)
     previous = signal.signal(signal.SIGTERM, _sigterm)
-    phases, offline = {}, None
+    phases, offline, others = {}, None, []
     state = ros_run.new_state()
     bar = _progress_bar(ros_run.n_progress_steps(config), not args.no_progress)
 
@@ -170,6 +173,11 @@ def main_ros(args, argv):
         off_run = run_offline(config)
         offline = off_run['results']
         phases['offline_s'] = time.perf_counter() - t
+        t = time.perf_counter()
+        others = [dict(run_offline(dataclasses.replace(config, seed=seed))['results'],
+                       seed=seed) for seed in args.offline_seeds]
+        if others:
+            phases['offline_seeds_s'] = time.perf_counter() - t
         if not args.no_figures:
             os.makedirs(os.path.join(out, 'offline'), exist_ok=True)
             write_figures(off_run, os.path.join(out, 'offline'))
@@ -179,7 +187,9 @@ def main_ros(args, argv):
     results.update({'transport': state['transport'], 'rate': config.sample_rate_hz,
                     'interface': interface, 'channel': channel if interface != 'virtual'
                     else None, 'completed': state['completed'], 'offline': offline,
-                    'comparison': ros_run.compare_rows(results, offline) if offline else [],
+                    'comparison': ros_run.compare_rows(results, offline, others=others)
+                    if offline else [],
+                    'offline_seeds': [{'seed': o['seed'], 'rows': o['rows']} for o in others],
                     'mcap': None if counts is None else {'path': mcap_path,
                                                          'messages': counts}})
     figures = []
@@ -193,7 +203,8 @@ def main_ros(args, argv):
     write_json(os.path.join(out, 'results.json'), results)
     text = render_markdown(results, command, elapsed, figures) if results['learning'] \
         else f'# Reproduction through ROS\n\nMade by `{command}`: nothing finished.\n'
-    text += '\n' + ros_run.render_comparison(results, offline, phases, state['transport'])
+    text += '\n' + ros_run.render_comparison(results, offline, phases, state['transport'],
+                                             others)
     with open(os.path.join(out, 'report.md'), 'w', encoding='utf-8') as stream:
         stream.write(text)
     bench = ', '.join(f'{k[:-2]} {v:.1f} s' for k, v in phases.items())

@@ -170,7 +170,7 @@ def _key(row):
 _FLOW_METRICS = ('rmse_rel', 'rmse_rel_estimated')
 
 
-def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
+def compare_rows(ros, offline, tolerance=ROW_TOLERANCE, others=()):
     """
     Pair the rows of two results by (table, reference, pressure, ff).
 
@@ -179,16 +179,26 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
     sample (``rmse_rel_estimated``, a pair of its own); every other row by its position
     RMSE.
 
+    ``others`` are offline results of the same plan at other seeds. Two offline runs differ
+    by their noise (sensors, drifts) and so by what they learned from it, and a row's figure
+    can differ between seeds by more than the tolerance: the range of the offline runs over
+    all their seeds says how far the same method, run again, lands from itself.
+
     Returns
     -------
     list of dict
         ``table, dp_init_mpa, ff, case, ros_mm, offline_mm, paper_mm, diff`` (relative
         difference ROS - offline over offline, ``None`` without an offline row),
         ``metric`` (``'rmse_mm'``, ``'rmse_rel'`` or ``'rmse_rel_estimated'``: what
-        ``ros_mm`` and ``offline_mm`` hold) and ``flagged`` (``|diff| > tolerance``).
+        ``ros_mm`` and ``offline_mm`` hold), ``flagged`` (``|diff| > tolerance``),
+        ``offline_range`` (``[least, largest]`` of the row over the offline run and
+        ``others``; ``None`` without ``others`` or where one of them lacks the row) and
+        ``within_range`` (the ROS figure within that range widened by the tolerance on
+        either side; ``None`` without a range).
 
     """
     off = {_key(r): r for r in (offline or {}).get('rows', [])}
+    other_rows = [{_key(r): r for r in other.get('rows', [])} for other in others]
     out = []
     for r in ros['rows']:
         o = off.get(_key(r))
@@ -196,25 +206,55 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE):
         for metric in metrics:
             value = None if o is None else o.get(metric)
             diff = None if not value else (r[metric] - value) / value
+            span = _offline_range(value, [rows.get(_key(r), {}).get(metric)
+                                          for rows in other_rows])
             out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
                         'case': r.get('case'), 'reference': r.get('reference'),
                         'metric': metric, 'ros_mm': r[metric], 'offline_mm': value,
                         'paper_mm': r.get('paper_rmse_mm'), 'diff': diff,
-                        'flagged': diff is not None and abs(diff) > tolerance})
+                        'flagged': diff is not None and abs(diff) > tolerance,
+                        'offline_range': span,
+                        'within_range': None if span is None else bool(
+                            span[0] * (1.0 - tolerance) <= r[metric]
+                            <= span[1] * (1.0 + tolerance))})
     return out
 
 
-def _by_metric(pairs):
-    """Say, for runs with mass-flow rows, how many of each metric are within the tolerance."""
+def _offline_range(value, others):
+    """Return ``[least, largest]`` of a row's offline figures over the seeds, or None."""
+    values = [value] + list(others)
+    if len(values) < 2 or any(v is None for v in values):
+        return None
+    return [min(values), max(values)]
+
+
+def _by_metric(pairs, good=lambda p: not p['flagged']):
+    """Say, for runs with mass-flow rows, how many of each metric are ``good``."""
     names = {'rmse_mm': 'position', 'rmse_rel': 'flow from the sensor',
              'rmse_rel_estimated': 'flow at every sample'}
     counts = {}
     for p in pairs:
         ok, n = counts.get(p['metric'], (0, 0))
-        counts[p['metric']] = (ok + (not p['flagged']), n + 1)
+        counts[p['metric']] = (ok + bool(good(p)), n + 1)
     if set(counts) <= {'rmse_mm'}:
         return ''
     return ' (' + ', '.join(f'{names[m]} {ok} of {n}' for m, (ok, n) in counts.items()) + ')'
+
+
+def _range_text(pairs, flagged, seeds):
+    """Say how the ROS rows fall within the offline runs' range over the seeds."""
+    ranged = [p for p in pairs if p['within_range'] is not None]
+    inside = [p for p in ranged if p['within_range']]
+    beyond = [p for p in flagged if p['within_range'] is False]
+    text = (f'Over the offline runs at seeds {seeds}: {len(inside)} of {len(ranged)} rows '
+            f'through ROS within their range widened by {100 * ROW_TOLERANCE:.0f} % either '
+            'side (the same method run again with other noise)'
+            + _by_metric(ranged, lambda p: p['within_range'])
+            + f'; of the {len(flagged)} rows flagged above, {len(beyond)} beyond it')
+    if beyond:
+        text += ': ' + ', '.join(f'{_table_name(p)} {p["dp_init_mpa"]:.3f} {p["ff"]}'
+                                 for p in beyond)
+    return text + '.'
 
 
 def _table_name(pair):
@@ -229,8 +269,13 @@ def _fmt(x, digits=4):
     return '-' if x is None else f'{x:.{digits}f}'
 
 
-def render_comparison(ros, offline, phases=None, transport=None):
-    """Return the markdown section: ROS beside the offline run and the paper."""
+def render_comparison(ros, offline, phases=None, transport=None, others=()):
+    """
+    Return the markdown section: ROS beside the offline run and the paper.
+
+    ``others``: offline results of the same plan at other seeds (each with its ``seed``),
+    whose range over the seeds a column and a count give (:func:`compare_rows`).
+    """
     lines = ['## Through ROS beside the offline run and the paper', '']
     if transport:
         lines += [f'Transport: {transport}. Lockstep control rate '
@@ -240,21 +285,36 @@ def render_comparison(ros, offline, phases=None, transport=None):
     if phases:
         lines += ['Benchmark (wall time): ' + ', '.join(
             f'{k[:-2]} {v:.1f} s' for k, v in phases.items()) + '.', '']
-    pairs = compare_rows(ros, offline)
+    pairs = compare_rows(ros, offline, others=others)
     flagged = [p for p in pairs if p['flagged']]
+    seeds = ', '.join(str(s) for s in [ros['seed']] + [o.get('seed') for o in others])
+    spread = (f' offline, seeds {seeds} [mm] |', '---|') if others else ('', '')
     lines += ['| Table | dP_init [MPa] | FF | case | ROS [mm] | offline [mm] | ROS vs offline '
-              '| paper [mm] |', '|---|---|---|---|---|---|---|---|']
+              f'|{spread[0]} paper [mm] |', f'|---|---|---|---|---|---|---|{spread[1]}---|']
     for p in pairs:
         diff = '-' if p['diff'] is None else f'{100 * p["diff"]:+.0f} %'
         if p['flagged']:
             diff = f'**{diff} (> {100 * ROW_TOLERANCE:.0f} %)**'
+        span = ''
+        if others:
+            span = ' - |' if p['offline_range'] is None else (
+                f' {_fmt(p["offline_range"][0])} to {_fmt(p["offline_range"][1])} |')
         lines.append(f'| {_table_name(p)} | {p["dp_init_mpa"]:.3f} | {p["ff"]} | '
                      f'{p["case"] if p["case"] is not None else ""} | {_fmt(p["ros_mm"])} | '
-                     f'{_fmt(p["offline_mm"])} | {diff} | {_fmt(p["paper_mm"])} |')
+                     f'{_fmt(p["offline_mm"])} | {diff} |{span} {_fmt(p["paper_mm"])} |')
     lines += ['', f'{len(pairs) - len(flagged)} of {len(pairs)} rows within '
               f'{100 * ROW_TOLERANCE:.0f} % of the offline run' + _by_metric(pairs)
               + (': flagged ' + ', '.join(f'{_table_name(p)} {p["dp_init_mpa"]:.3f} {p["ff"]}'
                                           for p in flagged) if flagged else '') + '.', '']
+    if others:
+        lines += [_range_text(pairs, flagged, seeds), '']
+        itself = [compare_rows(other, offline) for other in others]
+        lines += [f'The offline runs at seeds {", ".join(str(o.get("seed")) for o in others)} '
+                  f'against the one at seed {ros["seed"]}: '
+                  + ' and '.join(f'{sum(not p["flagged"] for p in c)} of {len(c)}'
+                                 for c in itself)
+                  + f' rows within {100 * ROW_TOLERANCE:.0f} % (the run through ROS: '
+                  f'{len(pairs) - len(flagged)} of {len(pairs)}).', '']
     if ros.get('growth'):
         lines += ['Beyond the table, the table growing (RMSE per trial [mm]), ROS / offline:', '']
         for key, entry in ros['growth'].items():
