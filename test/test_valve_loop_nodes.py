@@ -12,6 +12,7 @@ from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.references import paper_reference
 from poppet_valve_ros.testing.rig import InProcessStack
 from poppet_valve_ros.testing.rig import offline_trial
+from poppet_valve_ros.testing.rig import STALL_LOST_TIMEOUT_S
 from poppet_valve_ros.testing.rig import wait_for
 from poppet_valve_ros.valve_loop.records import program_for
 import pytest
@@ -30,6 +31,7 @@ pytestmark = pytest.mark.ros
 
 RATE = 16_000.0
 VALVE_LOOP = {'loop_mode': 'valve'}
+BRIDGE = dict(VALVE_LOOP, valve_lost_timeout=STALL_LOST_TIMEOUT_S)
 
 
 class Heard:
@@ -55,7 +57,7 @@ class Heard:
 @pytest.fixture
 def stack():
     heard = Heard()
-    with InProcessStack(RATE, controller_params=VALVE_LOOP, bridge_params=VALVE_LOOP,
+    with InProcessStack(RATE, controller_params=VALVE_LOOP, bridge_params=BRIDGE,
                         checker_setup=heard.setup) as s:
         s.heard = heard
         yield s

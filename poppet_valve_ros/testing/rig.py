@@ -41,6 +41,15 @@ STOP_TIMEOUT = 10.0
 CALL_TIMEOUT = 10.0
 #: Absolute ambient pressure of the emulator and the controller [Pa].
 AMBIENT_PA = 101_325.0
+#: The bridge's ``valve_lost_timeout`` [s] for an in-process stack whose test is not about
+#: heartbeat loss (3 s rather than the 0.35 s default). The emulator is a thread of the test
+#: process, so a stall of the process (its garbage collector, or the process descheduled on
+#: a loaded 2-core machine) silences the valve's heartbeats with it: a fresh-clone CI run
+#: with a study beside it saw 0.585 s without one at the start of a valve-loop test, the
+#: loss latched the controller's safe state and no trial ran. Heartbeat loss is reliability
+#: case 4 (``test_reliability_safety``, at the default); the cross-process stacks of the
+#: tests use 3 s for the same reason.
+STALL_LOST_TIMEOUT_S = 3.0
 #: Seed of the simulated valve in the stacks of the tests.
 SEED = 3
 #: Longest wall time a single lockstep answer may take in one process [s].
