@@ -449,15 +449,16 @@ def bus_budget_host():
 def bus_budget_valve_loop():
     """Tabulate the block transfers of one valve-loop trial and the trials per minute."""
     from poppet_valve_ros.can_codec import bus_budget
-    transfers = bus_budget.valve_loop_transfers(TRIAL_SAMPLES)
-    rows = [[t.name, f'{t.length:,}', f'{t.frames:,}', f'{t.bits:,}']
-            + [f'{t.seconds(r):.3f} s' for r in bus_budget.CLASSIC_BITRATES]
-            for t in transfers]
-    per_minute = [60.0 / (TRIAL_CYCLE_S + sum(t.seconds(r) for t in transfers))
-                  for r in bus_budget.CLASSIC_BITRATES]
-    rows.append(['trials per minute (transfers + 0.35 s of trial, settle and hold)', '', '',
-                 '']
-                + [f'{x:.0f}' for x in per_minute])
+    rows = []
+    for optional, what in ((False, "the paper's trial"), (True, 'a mass-flow trial')):
+        transfers = bus_budget.valve_loop_transfers(TRIAL_SAMPLES, optional=optional)
+        rows += [[t.name, f'{t.length:,}', f'{t.frames:,}', f'{t.bits:,}']
+                 + [f'{t.seconds(r):.3f} s' for r in bus_budget.CLASSIC_BITRATES]
+                 for t in transfers]
+        per_minute = [60.0 / (TRIAL_CYCLE_S + sum(t.seconds(r) for t in transfers))
+                      for r in bus_budget.CLASSIC_BITRATES]
+        rows.append([f'{what}: trials per minute (transfers + 0.35 s of trial, settle and '
+                     'hold)', '', '', ''] + [f'{x:.0f}' for x in per_minute])
     return _table(['Transfer', 'bytes', 'frames', 'bits (worst)']
                   + [f'at {_rate(r)}' for r in bus_budget.CLASSIC_BITRATES], rows)
 

@@ -23,6 +23,7 @@ import threading
 import time
 
 import can
+from poppet_valve_ros.bridge.core import BridgeConfig
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
@@ -37,6 +38,9 @@ from std_srvs.srv import Trigger
 RATE_HZ = 2_000.0
 #: Command deadline of the bridge in this run [s] (lockstep in one process: generous).
 DEADLINE_S = 0.2
+#: Heartbeat silence after which the bridge declares the valve lost [s]: its default (the
+#: test stack's own is longer), so that the outage is declared a loss.
+LOST_TIMEOUT_S = BridgeConfig.valve_lost_timeout
 
 
 class Recorder:
@@ -107,7 +111,8 @@ def run(args):
     # missed heartbeats (valve lost at start, in a full test run).
     stack = InProcessStack(RATE_HZ, interface=args.interface, channel=args.channel,
                            firmware_config={'watchdog_s': 1.0, 'idle_rate_hz': 200.0},
-                           bridge_params={'command_deadline': DEADLINE_S},
+                           bridge_params={'command_deadline': DEADLINE_S,
+                                          'valve_lost_timeout': LOST_TIMEOUT_S},
                            events_executor=True, checker_setup=make_checker)
     listener = can.Bus(interface=args.interface, channel=args.channel)
     recorder = Recorder(listener)

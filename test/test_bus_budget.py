@@ -150,9 +150,9 @@ def test_isotp_frames_match_can_isotp_on_a_virtual_bus(length, block_size):
 
 def test_valve_loop_transfers_of_the_papers_trial():
     down, up = bus_budget.valve_loop_transfers(3200, block_size=0)
-    # Blocks: headers of 54 and 38 bytes, int16 channels (2 down, 5 up), CRC-32; in
+    # Blocks: headers of 62 and 43 bytes, int16 channels (2 down, 5 up), CRC-32; in
     # segments of 1,024 bytes, each with a 9-byte header and a CRC-32 of its own.
-    program, log = 54 + 2 * 2 * 3200 + 4, 38 + 5 * 2 * 3200 + 4
+    program, log = 62 + 2 * 2 * 3200 + 4, 43 + 5 * 2 * 3200 + 4
     assert (-(-program // 1024), -(-log // 1024)) == (13, 32)
     assert down.length == program + 13 * 13 and up.length == log + 32 * 13
     # A full segment, 1,037 bytes: a first frame of 6 bytes, 148 consecutive frames of 7.
@@ -163,6 +163,12 @@ def test_valve_loop_transfers_of_the_papers_trial():
     linked, _ = bus_budget.valve_loop_transfers(3200)
     assert linked.frames == 12 * (full + -(-(full - 1) // 16)) + last + -(-(last - 1) // 16)
     assert up.bits == up.frames * 135
+    # A mass-flow trial: two more channels down (the air-force terms), one more up.
+    down, up = bus_budget.valve_loop_transfers(3200, block_size=0, optional=True)
+    program, log = program + 2 * 2 * 3200, log + 2 * 3200
+    assert down.length == program + -(-program // 1024) * 13
+    assert up.length == log + -(-log // 1024) * 13
+    assert 'stiffness, pressure gain' in down.name and 'log of 6 channels' in up.name
     assert up.seconds(1_000_000) == pytest.approx(up.bits * 1e-6)
     with pytest.raises(ValueError, match='at least one sample'):
         bus_budget.valve_loop_transfers(0)

@@ -229,6 +229,36 @@ def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):
         rig.close()
 
 
+def test_a_requested_trial_makes_the_profile_at_the_pressure_now(context):
+    """A profile set while the supply was off: its first trial opens for the pressure now."""
+    from std_srvs.srv import Trigger
+    rig = Rig(context)
+    try:
+        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
+                          'flow.conductances': list(VALVE.conductances),
+                          'flow.critical_ratio': VALVE.critical_ratio}) == []
+        assert rig.set(**dict(FLOW, feedforward='none')) == []     # at the ambient pressure
+        assert np.all(rig.controller.reference.positions == 0.0)  # no flow without one
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+        answer = rig.controller.start_trial_callback(Trigger.Request(), Trigger.Response())
+        assert answer.success, answer.message
+        profile = flow_profile({'type': 'flow_step', 'start': 1.0e-4, 'end': 8.0e-4,
+                                'rise_time': 8.0e-3, 'delay': 0.01, 'duration': 0.05}, RATE)
+        made = rig.controller.reference.positions.copy()
+        np.testing.assert_allclose(VALVE.mass_flow(made, 3.0e5), profile, rtol=1e-9)
+        record = rig.trial()
+        np.testing.assert_array_equal(record.reference, made)
+        assert np.max(record.reference) > 1e-4
+        # Once a trial of the mode left its trace, a request keeps that trace's reference.
+        after = rig.controller.reference.positions.copy()
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=2.0e5))
+        assert rig.controller.start_trial_callback(Trigger.Request(),
+                                                   Trigger.Response()).success
+        np.testing.assert_array_equal(rig.controller.reference.positions, after)
+    finally:
+        rig.close()
+
+
 #: Coefficients of a made-up air force (test_core_air_force checks the model itself).
 AIR = AirForce((0.0, 1.7e-6, 3.0, -1.1e5), VALVE)
 

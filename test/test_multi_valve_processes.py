@@ -46,6 +46,7 @@ from poppet_valve_ros.bus_layout import bus_layout
 from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.experiment.paper import TABLE_PRESSURES_MPA
 from poppet_valve_ros.testing.rig import script
+from poppet_valve_ros.testing.rig import STALL_LOST_TIMEOUT_S
 import pytest
 import stack_helpers
 
@@ -63,7 +64,6 @@ TRIALS = 4
 #: row tripped a 2 s watchdog. The watchdog is not what this test is about (its trip is
 #: test_stack_processes'); lockstep, the learning does not depend on it.
 WATCHDOG_S = 5.0
-VALVE_LOST_TIMEOUT_S = 3.0
 #: Nice value change of each valve_sim (see test_stack_processes.VALVE_SIM_NICE); none in
 #: valve-loop mode, where an emulator computes flat out while it has work and, ahead of the
 #: others, starved the bridges' receivers until datagrams were dropped.
@@ -129,7 +129,7 @@ def _start_valve(p, tmp_path, slot, supply_pa, loop):
             'can_interface': 'udp_multicast', 'can_channel': GROUP, 'tick_rate': rate,
             'node_id': slot.node_id, 'supply_node_id': slot.supply_node_id,
             'command_deadline': 1.0, 'diagnostics_period': 0.1,
-            'valve_lost_timeout': VALVE_LOST_TIMEOUT_S, 'loop_mode': loop,
+            'valve_lost_timeout': STALL_LOST_TIMEOUT_S, 'loop_mode': loop,
             **({'transfer_retries': VALVE_LOOP_RETRIES} if loop == 'valve' else {})},
         'controller': {'sample_rate_hz': rate, 'loop_mode': loop,
                        **({'telemetry_decimation': VALVE_LOOP_DECIMATION}

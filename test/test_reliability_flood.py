@@ -18,7 +18,6 @@ import time
 
 import can
 from poppet_valve_ros.testing.rig import InProcessStack
-from poppet_valve_ros.testing.rig import STALL_LOST_TIMEOUT_S
 from poppet_valve_ros.testing.rig import wait_for
 import pytest
 
@@ -71,8 +70,7 @@ def test_flood_during_a_trial_marks_it_invalid(tmp_path, reliability_figure):
     """Baseline trial learned from; the flooded one has late commands and is refused."""
     p_mpa = 0.25
     stack = InProcessStack(2_000.0, supply_gauge_pa=p_mpa * 1e6, ilc=True, ilc_params={
-        'table_file': str(tmp_path / 'learned.yaml')},
-        bridge_params={'valve_lost_timeout': STALL_LOST_TIMEOUT_S}).open()
+        'table_file': str(tmp_path / 'learned.yaml')}).open()
     bridge = stack.bridge
     flood = None
     try:

@@ -19,6 +19,7 @@ import time
 import uuid
 
 import can
+from poppet_valve_ros.bridge.core import BridgeConfig
 from poppet_valve_ros.can_codec import ValveProtocol
 from poppet_valve_ros.launcher import ros_environment
 from poppet_valve_ros.launcher import spawn_ros_process
@@ -39,8 +40,9 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.reliability]
 
-#: Heartbeat silence after which the bridge declares the valve lost [s] (its default).
-LOST_TIMEOUT = 0.35
+#: Heartbeat silence after which the bridge declares the valve lost [s]: its default, asked
+#: for explicitly (the test stack's own is longer).
+LOST_TIMEOUT = BridgeConfig.valve_lost_timeout
 #: Margin for detection beyond the timeout: the bridge's poll period plus scheduling [s].
 DETECT_MARGIN = 0.1
 #: Margin from the loss declaration to the controller's safe state (one valve/status) [s].
@@ -49,7 +51,7 @@ SAFE_MARGIN = 0.25
 
 def test_heartbeat_loss_latches_the_controller_safe_until_reset(reliability_figure):
     """Heartbeats stop (samples go on): valve lost, controller safe at 0 A, reset resumes."""
-    stack = InProcessStack(2_000.0).open()
+    stack = InProcessStack(2_000.0, bridge_params={'valve_lost_timeout': LOST_TIMEOUT}).open()
     modes = []
     stack.checker.create_subscription(
         String, 'controller/mode', lambda m: modes.append((time.monotonic(), m.data)),

@@ -20,7 +20,6 @@ from poppet_valve_ros.testing.rig import InProcessStack
 from poppet_valve_ros.testing.rig import offline_curve
 from poppet_valve_ros.testing.rig import offline_trial
 from poppet_valve_ros.testing.rig import SEED
-from poppet_valve_ros.testing.rig import STALL_LOST_TIMEOUT_S
 from poppet_valve_ros.testing.rig import wait_for
 import pytest
 
@@ -32,8 +31,7 @@ pytestmark = pytest.mark.ros
 @pytest.mark.slow
 def test_trial_through_bridge_at_16khz_matches_offline():
     """One feedback-only trial at 16 kHz through emulator, CAN, bridge and DDS."""
-    stack = InProcessStack(16_000.0, bridge_params={
-        'valve_lost_timeout': STALL_LOST_TIMEOUT_S}).open()
+    stack = InProcessStack(16_000.0).open()
     try:
         stack.enable()
         ticks, started = stack.firmware.tick, time.monotonic()
@@ -67,8 +65,7 @@ def test_ilc_node_learns_a_row_through_bridge_at_2khz(tmp_path):
     rate, p_mpa, trials = 2_000.0, 0.25, 4
     table_file = str(tmp_path / 'learned.yaml')
     stack = InProcessStack(rate, supply_gauge_pa=p_mpa * 1e6, ilc=True, ilc_params={
-        'table_file': table_file, 'patience': trials + 1},
-        bridge_params={'valve_lost_timeout': STALL_LOST_TIMEOUT_S}).open()
+        'table_file': table_file, 'patience': trials + 1}).open()
     curve = []
     try:
         stack.enable(AMBIENT_PA + p_mpa * 1e6)

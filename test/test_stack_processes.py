@@ -36,6 +36,7 @@ import numpy as np
 from poppet_valve_ros.controllers.table_file import read_table_file
 from poppet_valve_ros.references import PAPER_REFERENCE
 from poppet_valve_ros.testing.rig import read_line
+from poppet_valve_ros.testing.rig import STALL_LOST_TIMEOUT_S
 from poppet_valve_ros.testing.rig import script
 from poppet_valve_ros.testing.rig import stop_process
 from poppet_valve_ros.testing.rig import wait_for
@@ -51,13 +52,13 @@ TRIALS = 4
 #: Command watchdog of valve_sim [s]: 0.5 rather than the lockstep default 0.2, so that a
 #: scheduling stall of a loaded 2-core machine does not trip it while learning.
 WATCHDOG_S = 0.5
-#: Heartbeat silence before the bridge declares the valve lost [s]: 3 rather than the 0.35
-#: default, for the same reason (a loss latches the controller's safe state and ends the
-#: learning; heartbeat loss is reliability case 4, not this one). With 1 s, a run on this
-#: machine under 75 % CPU pressure (/proc/pressure/cpu) still saw 1 s without a heartbeat
-#: mid-learning (a stall of valve_sim, or of the bridge: it dates a heartbeat when it reads
-#: it, not by its receive stamp).
-VALVE_LOST_TIMEOUT_S = 3.0
+#: Heartbeat silence before the bridge declares the valve lost [s]: the rig's 3 s rather
+#: than the 0.35 s default, for the same reason (a loss latches the controller's safe state
+#: and ends the learning; heartbeat loss is reliability case 4, not this one). With 1 s, a
+#: run on this machine under 75 % CPU pressure (/proc/pressure/cpu) still saw 1 s without
+#: a heartbeat mid-learning (a stall of valve_sim, or of the bridge: it dates a heartbeat
+#: when it reads it, not by its receive stamp).
+VALVE_LOST_TIMEOUT_S = STALL_LOST_TIMEOUT_S
 #: Allowance beyond the watchdog for scheduling on a loaded 2-core machine [s].
 WATCHDOG_MARGIN_S = 0.1
 #: Nice value change of valve_sim. It stands in for a valve, which runs its watchdog on a

@@ -45,7 +45,7 @@ def reseal(block):
 
 def test_program_round_trip_within_half_a_step_of_its_scale():
     block = program().encode()
-    assert len(block) == blocks.program_size(REFERENCE.size) == 12_858
+    assert len(block) == blocks.program_size(REFERENCE.size) == 12_866
     back = blocks.TrialProgram.decode(block)
     assert (back.program_id, back.boot_id, back.telemetry_decimation) == (513, 77, 16)
     ref_step = np.max(np.abs(REFERENCE)) / blocks.RAW_MAX
@@ -59,7 +59,7 @@ def test_program_round_trip_within_half_a_step_of_its_scale():
 def test_log_round_trip_and_faults():
     original = log(faults=blocks.LogFault.CUT_SHORT | blocks.LogFault.SATURATED)
     block = original.encode()
-    assert len(block) == blocks.log_size(REFERENCE.size) == 32_042
+    assert len(block) == blocks.log_size(REFERENCE.size) == 32_047
     back = blocks.TrialLog.decode(block)
     assert back.faults == blocks.LogFault.CUT_SHORT | blocks.LogFault.SATURATED
     for name in blocks.LOG_CHANNELS:
@@ -71,12 +71,112 @@ def test_log_round_trip_and_faults():
     assert np.sqrt(np.mean(error ** 2)) < 0.05e-6
 
 
+#: The air-force terms of a mass-flow trial: a stiffness row [A/m] and a pressure gain [A/Pa].
+STIFFNESS = 900.0 + 300.0 * np.cos(np.arange(REFERENCE.size) / 400.0)
+PRESSURE_GAIN = -2.0e-6 * (1.0 + REFERENCE / np.max(REFERENCE))
+
+
+def test_program_with_the_air_terms_round_trip_and_each_alone():
+    both = program(stiffness=STIFFNESS, pressure_gain=PRESSURE_GAIN)
+    block = both.encode()
+    assert len(block) == blocks.program_size(REFERENCE.size, 2)
+    back = blocks.TrialProgram.decode(block)
+    for name, values in (('stiffness', STIFFNESS), ('pressure_gain', PRESSURE_GAIN)):
+        step = np.max(np.abs(values)) / blocks.RAW_MAX
+        assert np.max(np.abs(getattr(back, name) - values)) <= 0.5 * step * (1 + 1e-6)
+    assert np.array_equal(back.reference, blocks.TrialProgram.decode(
+        program().encode()).reference)
+    for name, values in (('stiffness', STIFFNESS), ('pressure_gain', PRESSURE_GAIN)):
+        alone = blocks.TrialProgram.decode(program(**{name: values}).encode())
+        assert getattr(alone, name) is not None
+        other = 'pressure_gain' if name == 'stiffness' else 'stiffness'
+        assert getattr(alone, other) is None
+    assert blocks.TrialProgram.decode(program().encode()).stiffness is None
+    # Asking for the log's mass flow adds no channel.
+    asked = program(log_mass_flow=True).encode()
+    assert len(asked) == len(program().encode())
+    assert blocks.TrialProgram.decode(asked).log_mass_flow
+    assert not blocks.TrialProgram.decode(program().encode()).log_mass_flow
+
+
+def test_log_mass_flow_keeps_its_gaps():
+    n = REFERENCE.size
+    flow = np.full(n, np.nan)
+    flow[::160] = np.linspace(1.0e-4, 8.0e-4, flow[::160].size)    # every 10 ms
+    original = log(mass_flow=flow)
+    block = original.encode()
+    assert len(block) == blocks.log_size(n, 1)
+    back = blocks.TrialLog.decode(block)
+    assert np.array_equal(np.isnan(back.mass_flow), np.isnan(flow))
+    step = np.nanmax(flow) / blocks.RAW_MAX
+    assert np.nanmax(np.abs(back.mass_flow - flow)) <= 0.5 * step * (1 + 1e-6)
+    # No reading at all: every sample marked, none invented.
+    none = blocks.TrialLog.decode(log(mass_flow=np.full(n, np.nan)).encode())
+    assert np.all(np.isnan(none.mass_flow))
+    assert blocks.TrialLog.decode(log().encode()).mass_flow is None
+
+
+def _hostile_flagged():
+    with_terms = program(stiffness=STIFFNESS).encode()
+    unknown = bytearray(program().encode())
+    unknown[5] |= 0x08                          # a flag nothing answers to
+    missing = bytearray(program().encode())
+    missing[5] |= 0x01                          # stiffness named, its samples absent
+    zero_scale = bytearray(with_terms)
+    header = list(valve_loop_layout.PROGRAM_HEADER.unpack_from(zero_scale))
+    header[-2] = 0.0                            # the stiffness scale
+    zero_scale[:valve_loop_layout.PROGRAM_HEADER.size] = \
+        valve_loop_layout.PROGRAM_HEADER.pack(*header)
+    negative = program(stiffness=-STIFFNESS).encode()
+    log_unknown = bytearray(log().encode())
+    log_unknown[6] |= 0x02
+    log_missing = bytearray(log().encode())
+    log_missing[6] |= 0x01
+    return [
+        ('program: unknown flag bit', blocks.TrialProgram, reseal(unknown),
+         TransferCause.OUT_OF_RANGE),
+        ('program: a flagged channel missing', blocks.TrialProgram, reseal(missing),
+         TransferCause.WRONG_LENGTH),
+        ('program: a flagged channel of scale 0', blocks.TrialProgram, reseal(zero_scale),
+         TransferCause.OUT_OF_RANGE),
+        ('program: a negative stiffness', blocks.TrialProgram, negative,
+         TransferCause.OUT_OF_RANGE),
+        ('log: unknown flag bit', blocks.TrialLog, reseal(log_unknown),
+         TransferCause.OUT_OF_RANGE),
+        ('log: the mass flow flagged, missing', blocks.TrialLog, reseal(log_missing),
+         TransferCause.WRONG_LENGTH),
+    ]
+
+
+@pytest.mark.parametrize('case, kind, block, cause', _hostile_flagged(),
+                         ids=[c[0] for c in _hostile_flagged()])
+def test_hostile_optional_channels_refused_with_their_cause(case, kind, block, cause):
+    with pytest.raises(blocks.TransferError) as info:
+        kind.decode(block)
+    assert info.value.cause is cause, str(info.value)
+
+
+def test_unencodable_optional_channels_refused():
+    nan_at_5 = np.where(np.arange(REFERENCE.size) == 5, np.nan, STIFFNESS)
+    for changes in ({'stiffness': nan_at_5}, {'pressure_gain': PRESSURE_GAIN[:-1]}):
+        with pytest.raises(blocks.TransferError):
+            program(**changes).encode()
+    with pytest.raises(blocks.TransferError) as info:
+        log(mass_flow=np.where(np.arange(REFERENCE.size) == 5, np.inf, np.nan)).encode()
+    assert info.value.cause is TransferCause.OUT_OF_RANGE
+
+
 def test_sizes_agree_with_the_bus_budget():
     down, up = bus_budget.valve_loop_transfers(REFERENCE.size)
     assert up.length == sum(len(m) for m in blocks.log_segments(log()))
     assert down.length == sum(len(m) for m in blocks.program_segments(program()))
     assert up.length - len(log().encode()) == 32 * 13      # 32 segments: header, CRC
     assert down.length - len(program().encode()) == 13 * 13
+    down, up = bus_budget.valve_loop_transfers(REFERENCE.size, optional=True)
+    flow = np.where(np.arange(REFERENCE.size) % 160 == 0, 4e-4, np.nan)
+    assert up.length == sum(len(m) for m in blocks.log_segments(log(mass_flow=flow)))
+    assert down.length == sum(len(m) for m in blocks.program_segments(
+        program(stiffness=STIFFNESS, pressure_gain=PRESSURE_GAIN)))
     assert valve_loop_layout.transfer_ids(3) == (0x603, 0x583)
     with pytest.raises(ValueError):
         valve_loop_layout.transfer_ids(0)

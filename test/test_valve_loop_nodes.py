@@ -7,12 +7,14 @@ publishes the record on ``controller/trial`` as in the host loop. Per-tick comma
 malformed or unfit programs are refused with a reason and reach nothing.
 """
 
+import dataclasses
+
 import numpy as np
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.references import paper_reference
+from poppet_valve_ros.testing.rig import AMBIENT_PA
 from poppet_valve_ros.testing.rig import InProcessStack
 from poppet_valve_ros.testing.rig import offline_trial
-from poppet_valve_ros.testing.rig import STALL_LOST_TIMEOUT_S
 from poppet_valve_ros.testing.rig import wait_for
 from poppet_valve_ros.valve_loop.records import program_for
 import pytest
@@ -31,7 +33,6 @@ pytestmark = pytest.mark.ros
 
 RATE = 16_000.0
 VALVE_LOOP = {'loop_mode': 'valve'}
-BRIDGE = dict(VALVE_LOOP, valve_lost_timeout=STALL_LOST_TIMEOUT_S)
 
 
 class Heard:
@@ -57,7 +58,7 @@ class Heard:
 @pytest.fixture
 def stack():
     heard = Heard()
-    with InProcessStack(RATE, controller_params=VALVE_LOOP, bridge_params=BRIDGE,
+    with InProcessStack(RATE, controller_params=VALVE_LOOP, bridge_params=VALVE_LOOP,
                         checker_setup=heard.setup) as s:
         s.heard = heard
         yield s
@@ -179,3 +180,97 @@ def test_a_held_status_without_a_pressure_is_refused(stack):
         KeyValue(key='program_id', value='None'), KeyValue(key='dp_init_pa', value='1.0e5')]))
     assert wait_for(lambda: len(stack.rmse_mm) > n, 90.0), 'the good one sent no trial'
     assert worker.counts['programs'] == programs + 1    # the bad ones sent nothing
+
+
+def test_program_and_log_messages_carry_the_optional_rows():
+    """The air-force rows and the log's flow readings through the ROS messages, and back."""
+    from poppet_valve_ros.valve_loop import blocks
+    reference = paper_reference(RATE)
+    n = len(reference)
+    stiffness = np.linspace(50.0, 350.0, n)
+    program = program_for(4, 0, reference, np.zeros(n), 2.5e5, PidGains(), 2.0,
+                          stiffness=stiffness, log_mass_flow=True)
+    back = _messages.unpack_program(_messages.pack_program(program), boot_id=9)
+    assert back.boot_id == 9 and back.log_mass_flow and back.pressure_gain is None
+    np.testing.assert_array_equal(back.stiffness, stiffness)
+    plain = _messages.unpack_program(_messages.pack_program(
+        program_for(5, 0, reference, np.zeros(n), 2.5e5, PidGains(), 2.0)), boot_id=9)
+    assert plain.stiffness is None and plain.pressure_gain is None and not plain.log_mass_flow
+    msg = _messages.pack_program(program)
+    msg.data[11] = 2.0                                  # log_mass_flow neither 0 nor 1
+    with pytest.raises(ValueError, match='log_mass_flow'):
+        _messages.unpack_program(msg, boot_id=9)
+    flow = np.where(np.arange(n) % 160 == 0, 4.0e-4, np.nan)
+    log = blocks.TrialLog(4, 9, blocks.LogFault.NONE, 1, RATE, 2.5e5, reference.positions,
+                          reference.positions, np.zeros(n), np.zeros(n), np.full(n, 3.5e5),
+                          flow)
+    back = _messages.unpack_log(_messages.pack_log(log))
+    np.testing.assert_array_equal(back.mass_flow, flow)
+    assert _messages.unpack_log(_messages.pack_log(
+        dataclasses.replace(log, mass_flow=None))).mass_flow is None
+
+
+#: A flow characteristic and an air force of the size the identification finds on the
+#: emulated valve (rounded from a run's), and a mass-flow step from 0.1 to 0.8 g/s.
+FLOW_PARAMS = {'flow.knots_m': [0.0, 50e-6, 100e-6, 150e-6, 200e-6, 300e-6],
+               'flow.conductances': [0.0, 1.3e-10, 1.06e-9, 3.16e-9, 5.1e-9, 6.18e-9],
+               'flow.critical_ratio': 0.39,
+               'air_force.coefficients': [-0.0087, 1.70e-6, 14.4, -120.2],
+               'reference.type': 'flow_step', 'reference.flow_start': 1.0e-4,
+               'reference.flow_end': 8.0e-4, 'reference.rise_time': 8.0e-3,
+               'stiffness_compensation': 2.0, 'pressure_feedforward': 0.8,
+               'feedforward': 'table'}
+
+
+def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
+    """
+    The controller follows a mass-flow profile in valve-loop mode, as in the host loop.
+
+    Its program carries the stiffness compensation and the pressure feedforward's gain
+    along the trial's reference at the dP_init the valve reported when it held, and asks
+    for the flow readings: the record has the sensor's readings where they arrived, and
+    the next trial's reference comes from this one's pressure trace.
+    """
+    from rclpy.parameter import Parameter
+    controller, firmware = stack.controller, stack.firmware
+    stack.enable(supply_pa=AMBIENT_PA + 0.25e6)     # the profile is made at this pressure
+    results = controller.set_parameters_atomically([
+        Parameter(name, Parameter.Type.DOUBLE_ARRAY, value) if isinstance(value, list)
+        else Parameter(name, value=value) for name, value in FLOW_PARAMS.items()])
+    assert results.successful, results.reason
+    stack.trial()
+    assert wait_for(lambda: stack.heard.trials, 5.0)
+    first = _messages.unpack_trial(stack.heard.trials[-1])
+    # The second trial goes at the dP_init the valve reported once it held (the first, no
+    # program loaded yet, at the newest telemetry pressure).
+    stack.trial()
+    assert wait_for(lambda: len(stack.heard.trials) >= 2, 5.0)
+    second = _messages.unpack_trial(stack.heard.trials[-1])
+    held = [s for s in stack.heard.statuses if s.message == 'held']
+    reported = float({kv.key: kv.value for kv in held[-1].values}['dp_init_pa'])
+    loop = controller.loop
+    stiffness = loop.stiffness(second.reference, AMBIENT_PA + reported)
+    pressure_gain = loop.pressure_feedforward(second.reference, AMBIENT_PA + reported)
+    assert 10.0 < np.max(stiffness) < 1e3 and np.all(pressure_gain > 0.0)
+    # What the valve ran: the rows of the program, as the bus carried them (int16). The
+    # record's reference came back quantised too, and the gain steps at the characteristic's
+    # knots: a sample within a quantisation step of a knot may take the other stretch.
+    ran = firmware.valve_loop._stiffness
+    same = np.isclose(ran, stiffness, rtol=0.0, atol=np.max(stiffness) / 32767)
+    assert np.mean(same) > 0.99, np.flatnonzero(~same)[:10]
+    assert firmware.valve_loop.loop.pressure_feedforward is not None
+    readings = np.isfinite(first.mass_flow)
+    print(f'\nflow step in the valve at {first.dp_init_pa * 1e-6:.3f} MPa: RMSE '
+          f'{first.rmse_mm * 1e3:.1f} um, {np.sum(readings)} flow readings, the largest '
+          f'{np.nanmax(first.mass_flow) * 1e3:.3f} g/s; stiffness up to '
+          f'{np.max(stiffness):.0f} A/m')
+    assert first.is_valid and second.is_valid
+    assert stack.bridge.worker.counts['logs'] == 2
+    n = len(first.reference)
+    assert round(0.8 * n / 160) <= np.sum(readings) <= n // 160 + 1   # every 10 ms
+    # The readings rise toward the step's end (the rounded characteristic is not the
+    # valve's: its flow there is larger than the profile's 0.8 g/s).
+    assert 5e-4 < np.nanmax(first.mass_flow) < 2e-3
+    assert np.nanmax(first.mass_flow) > 3 * np.nanmin(first.mass_flow)
+    # The second trial's reference: the profile at the first one's pressure trace.
+    assert not np.allclose(second.reference, first.reference)

@@ -14,7 +14,9 @@ import uuid
 import can
 import numpy as np
 from poppet_valve_ros.can_codec import FirmwareState
+from poppet_valve_ros.can_codec import valve_loop_layout
 from poppet_valve_ros.can_codec import ValveMode
+from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.errors import ValveTimeoutError
@@ -32,6 +34,8 @@ from poppet_valve_ros.valve_loop.host import TransferRefused
 from poppet_valve_ros.valve_loop.host import ValveLoopHost
 from poppet_valve_ros.valve_loop.host import ValveRebooted
 from poppet_valve_ros.valve_loop.records import program_for
+from poppet_valve_ros.valve_model.params import ValveParams
+from poppet_valve_ros.valve_model.valve import SimulatedValve
 import pytest
 
 RATE = 16_000.0
@@ -349,6 +353,91 @@ def test_leaving_valve_loop_mid_trial_gives_an_interrupted_log():
     assert loop.start(2, 5, engaged=True) is TransferCause.NO_PROGRAM
 
 
+def _host_trial(stiffness, pressure_gain, supply_gauge_pa=0.2e6, flow_ticks=160):
+    """
+    Run one trial of the host loop with the air-force terms on a simulated valve.
+
+    Returns ``(inputs, commands, flows, record)``: every tick's ``(position, pressure)`` the
+    loop took from its start, its command, the flow readings it was given (tick -> kg/s,
+    every ``flow_ticks`` ticks, before that tick's step) and the trial's record.
+    """
+    params = ValveParams()
+    valve = SimulatedValve(params, RATE, seed=3)
+    valve.reset(supply_gauge_pa=supply_gauge_pa, position_m=REFERENCE.start)
+    loop = ControlLoop(REFERENCE, gains=PidGains(), current_limit=2.0,
+                       ambient_pressure_pa=params.supply.ambient_pressure)
+    loop.stiffness = lambda positions, pressure: stiffness(np.asarray(positions))
+    loop.pressure_feedforward = lambda positions, pressure: pressure_gain(
+        np.asarray(positions))
+    loop.enable()
+    loop.request_trial()
+    m = valve.step(0.0)
+    inputs, commands, flows = [], [], {}
+    for tick in range(40_000):
+        if tick % flow_ticks == 0:
+            flows[tick] = m.mass_flow_kg_s
+            loop.record_flow(m.mass_flow_kg_s)
+        inputs.append((m.position_m, m.upstream_pressure_pa))
+        commands.append(loop.step(m.position_m, m.upstream_pressure_pa))
+        m = valve.step(commands[-1])
+        done = loop.pop_completed()
+        if done:
+            return inputs, np.array(commands), flows, done[-1]
+    raise AssertionError('the host loop ran no trial')
+
+
+def _replay(program, inputs, flows):
+    """Feed the valve's loop the host loop's inputs; return its commands and its log."""
+    loop = FirmwareLoop(RATE, 5, ValveParams().supply.ambient_pressure, (-2e-4, 5e-3))
+    assert loop.load(blocks.TrialProgram.decode(program.encode()), engaged=True) \
+        is TransferCause.NONE                   # as the valve has it: through its block
+    loop.engage()
+    assert loop.start(program.program_id, 5, engaged=True) is TransferCause.NONE
+    commands = []
+    for tick, (position, pressure) in enumerate(inputs):
+        if tick in flows:
+            loop.record_flow(flows[tick])
+        commands.append(loop.step(position, pressure))
+    return np.array(commands), loop.finished()
+
+
+def test_the_valves_loop_runs_a_programs_air_force_terms_as_the_host_loop():
+    """
+    The valve's loop runs a program's stiffness and pressure-gain rows as the host's loop.
+
+    Tick for tick it commands what the host's loop commanded with those terms, and logs the
+    flow readings it was asked for where they arrived.
+    """
+    def stiffness(y):
+        return 300.0 + 1.0e6 * y                        # [A/m]
+
+    def pressure_gain(y):
+        return -1.0e-6 * (1.0 + y / 3.2e-4)             # [A/Pa]
+
+    inputs, host, flows, record = _host_trial(stiffness, pressure_gain)
+    positions = REFERENCE.positions
+    terms = program_for(1, 5, REFERENCE, np.zeros(len(REFERENCE)), record.dp_init_pa,
+                        PidGains(), 2.0, stiffness=stiffness(positions),
+                        pressure_gain=pressure_gain(positions), log_mass_flow=True)
+    valve, log = _replay(terms, inputs, flows)
+    print(f'\nlargest command difference {np.max(np.abs(valve - host)):.2e} A over '
+          f'{len(host)} ticks')
+    assert np.max(np.abs(valve - host)) < 1e-4
+    assert log.dp_init_pa == pytest.approx(record.dp_init_pa)
+    assert np.allclose(log.current, record.current, atol=1e-4)
+    # The readings of the trial's samples, where they arrived, and nothing between.
+    assert np.array_equal(np.isnan(log.mass_flow), np.isnan(record.mass_flow))
+    assert np.allclose(log.mass_flow[np.isfinite(log.mass_flow)],
+                       record.mass_flow[np.isfinite(record.mass_flow)])
+    assert 10 <= np.sum(np.isfinite(log.mass_flow)) <= 30
+    # Without the rows the same inputs give other commands: the terms are what differs.
+    plain = program_for(1, 5, REFERENCE, np.zeros(len(REFERENCE)), record.dp_init_pa,
+                        PidGains(), 2.0)
+    without, plain_log = _replay(plain, inputs, flows)
+    assert np.max(np.abs(without - host)) > 1e-2
+    assert plain_log.mass_flow is None              # not asked for
+
+
 def test_hold_reports_the_valves_dp_init_and_parks():
     """HOLD: a lockstep valve runs the ticks still missing, reports dP_init, then waits."""
     config = ExperimentConfig(table_pressures_mpa=(0.15,), seed=2)
@@ -478,9 +567,12 @@ def test_a_lost_log_sent_is_followed_by_a_request_after_the_timeout(rig):
     program = r.program()
     r.host.download(program)
     r.host.start(program.program_id)
-    # The valve's log: TRIAL_DONE (1), 32 segments of 149 frames but the last (45), then
-    # LOG_SENT: dropping the end of the last segment and LOG_SENT leaves the host waiting.
-    end = r.tamper.counts[UP] + 1 + 31 * 149 + 45
+    # The valve's log: TRIAL_DONE (1), 32 segments of 149 frames but the last (a first frame
+    # and 7 bytes a consecutive frame), then LOG_SENT: dropping the end of the last segment
+    # and LOG_SENT leaves the host waiting.
+    sizes = valve_loop_layout.segment_sizes(blocks.log_size(len(program.reference)))
+    assert len(sizes) == 32
+    end = r.tamper.counts[UP] + 1 + 31 * 149 + 1 + -(-(sizes[-1] - 6) // 7)
     r.tamper.plans[UP] = {end: 'drop', end + 1: 'drop'}
     log = r.host.wait_log(program.program_id)
     host = r.host.stats

@@ -344,7 +344,7 @@ def isotp_transfer(name, length, block_size=0):
     return Transfer(name, int(length), frames, frames * classic_frame_bits_worst(8))
 
 
-def valve_loop_transfers(samples, block_size=valve_loop_layout.BLOCK_SIZE):
+def valve_loop_transfers(samples, block_size=valve_loop_layout.BLOCK_SIZE, optional=False):
     """
     Return the two block transfers of one valve-loop trial (ISO-TP over classic CAN).
 
@@ -354,22 +354,33 @@ def valve_loop_transfers(samples, block_size=valve_loop_layout.BLOCK_SIZE):
         Samples of the trial (3,200 for the paper's 0.2 s at 16 kHz).
     block_size : int, optional
         Receiver block size, as for :func:`isotp_frames` (default: the valve-loop link's).
+    optional : bool, optional
+        With every optional channel (a mass-flow profile's trial: the program's air-force
+        terms, the log's mass flow); default: none (the paper's trial).
 
     Returns
     -------
     tuple of Transfer
         ``(download, upload)``: the trial program before the trial (header with gains,
-        reference and feedforward), the five-channel log after it (its segments, each
-        an ISO-TP message); sizes from
+        reference and feedforward, and the optional channels), the log after it (its
+        segments, each an ISO-TP message); sizes from
         :mod:`~poppet_valve_ros.can_codec.valve_loop_layout`.
 
     """
     if samples < 1:
         raise ValueError('a trial has at least one sample, got %r' % (samples,))
-    return (_segmented('download: program (gains, reference, feedforward)',
-                       valve_loop_layout.program_size(samples), block_size),
-            _segmented('upload: log of 5 channels',
-                       valve_loop_layout.log_size(samples), block_size))
+    down = valve_loop_layout.PROGRAM_CHANNELS + (
+        valve_loop_layout.PROGRAM_OPTIONAL if optional else ())
+    up = valve_loop_layout.LOG_CHANNELS + (valve_loop_layout.LOG_OPTIONAL if optional else ())
+    return (_segmented('download: program (gains, %s)' % ', '.join(
+                           name.replace('_', ' ') for name in down),
+                       valve_loop_layout.program_size(
+                           samples, len(down) - len(valve_loop_layout.PROGRAM_CHANNELS)),
+                       block_size),
+            _segmented('upload: log of %d channels' % len(up),
+                       valve_loop_layout.log_size(
+                           samples, len(up) - len(valve_loop_layout.LOG_CHANNELS)),
+                       block_size))
 
 
 def _segmented(name, size, block_size):

@@ -175,6 +175,10 @@ class FlowReference:
             return trace
         return np.full(self.profile.size, float(upstream_pressure_pa))
 
+    def has_trace(self, mode):
+        """Tell whether a trial of ``mode`` left a trace that predicts the next one's."""
+        return mode in self._traces
+
     def reference(self, mode, upstream_pressure_pa):
         """Return the position reference of the next trial of ``mode`` (Reference)."""
         return position_reference(self.name, self.profile,

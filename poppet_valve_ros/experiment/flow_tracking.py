@@ -146,7 +146,7 @@ def period_overshoot(characteristic, record, profile_kg_s, frequency_hz=DITHER_H
 
 def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=None,
                            anticipation_trials=ANTICIPATION_TRIALS, progress=None, rows=None,
-                           examples=None, air_force=None):
+                           examples=None, air_force=None, dither_hz=DITHER_HZ):
     """
     Track every profile at every pressure: feedback alone and the generalising feedforward.
 
@@ -163,7 +163,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
     The bench takes ``set_supply``, ``set_flow_profile``, ``run_trial(feedforward=...)`` and
     gives ``last_mass_flow`` (the flow sensor per sample of the last trial, NaN where it
     sent none). Returns the rows (filled into ``rows`` when given); ``examples`` gets
-    ``(name, p_mpa, ff) -> (TrialRecord, measured flow, profile)``.
+    ``(name, p_mpa, ff) -> (TrialRecord, measured flow, profile)``. ``dither_hz`` [Hz]:
+    the loop's dither frequency, over whose period ``overshoot_rel_period`` averages.
     """
     rows = [] if rows is None else rows
     examples = {} if examples is None else examples
@@ -184,7 +185,7 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                     errors.append(flow_errors(flow, profile))
                     estimates.append(estimate_error(characteristic, record, flow, profile))
                     through.append(estimated_flow_errors(characteristic, record, profile))
-                    period.append(period_overshoot(characteristic, record, profile))
+                    period.append(period_overshoot(characteristic, record, profile, dither_hz))
                     rmse_mm.append(record.rmse_mm)
                 examples[(spec['name'], p_mpa, ff)] = (record, flow, profile)
                 rows.append({'table': 'references', 'reference': spec['name'],
@@ -525,26 +526,38 @@ def _cuts_and_overshoots(per_p, rmse_key, overshoot_key):
     return cuts, over
 
 
-def prepare(config, say=None):
+def prepare_general(config):
     """
-    Make an offline bench ready for the built-in profiles, as a study of them needs it.
+    Make an offline bench with the generalising feedforward and the flow identified.
 
     Learns the table (:func:`~poppet_valve_ros.experiment.offline.learn_table`) and the
-    generalising feedforward from its trials, identifies the characteristic and the air
-    force (:func:`identify_on`), refines the feedforward on the profiles
-    (``config.flow_learning_trials``, :func:`learn_profiles`) and learns their own rows
-    (``config.flow_row_trials``, :func:`learn_profile_rows`). ``say`` (e.g. ``print``)
-    gets a line on each step. Returns ``(bench, characteristic, air_force)``.
+    generalising feedforward from its trials, and identifies the characteristic and the
+    air force (:func:`identify_on`). Returns ``(bench, trainer, characteristic, air_force,
+    summary)``: ``trainer`` the one that trained the feedforward (for
+    :func:`learn_profiles`), ``summary`` that of :func:`identify_on`.
     """
     from poppet_valve_ros.experiment import any_reference
     from poppet_valve_ros.experiment.offline import learn_table
     from poppet_valve_ros.experiment.offline import OfflineBench
-    say = say or (lambda line: None)
     bench = OfflineBench(config)
     _, _, records = learn_table(bench, config)
     trainer, _ = any_reference.learn_general_locally(
         bench, any_reference.learned_trials(records, config), config)
     characteristic, air_force, summary = identify_on(bench, config)
+    return bench, trainer, characteristic, air_force, summary
+
+
+def prepare(config, say=None):
+    """
+    Make an offline bench ready for the built-in profiles, as a study of them needs it.
+
+    :func:`prepare_general`, then the feedforward refined on the profiles
+    (``config.flow_learning_trials``, :func:`learn_profiles`) and their own rows
+    (``config.flow_row_trials``, :func:`learn_profile_rows`). ``say`` (e.g. ``print``)
+    gets a line on each step. Returns ``(bench, characteristic, air_force)``.
+    """
+    say = say or (lambda line: None)
+    bench, trainer, characteristic, air_force, summary = prepare_general(config)
     learned = []
     if config.flow_learning_trials:
         learned.append(('learned', learn_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic,

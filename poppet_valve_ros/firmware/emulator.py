@@ -780,10 +780,12 @@ class ValveFirmware:
             elif abs(sample.coil_current_a) > self.over_current_a:
                 self._enter_fault(ErrorCode.OVER_CURRENT, ERR_REG_GENERIC | ERR_REG_CURRENT)
         if sample.tick % self.flow_ticks == 0:
-            # The flow sensor streams on its own cycle, before the tick's VALVE_STATE.
-            self._encode_and_send(self.protocol.encode_flow,
-                                  _bound(sample.mass_flow_kg_s, self._ranges['mass_flow']),
-                                  wrap_tick(sample.tick))
+            # The flow sensor streams on its own cycle, before the tick's VALVE_STATE; in
+            # valve-loop mode the running trial keeps the reading too (the log's channel).
+            flow = _bound(sample.mass_flow_kg_s, self._ranges['mass_flow'])
+            self._encode_and_send(self.protocol.encode_flow, flow, wrap_tick(sample.tick))
+            if self.valve_loop_engaged:
+                self.valve_loop.record_flow(flow)
         if send:
             self._send_sample(now)
         if (self.config.mode == LOCKSTEP and self._supply_cmd_id is not None

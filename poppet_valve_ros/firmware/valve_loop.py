@@ -5,8 +5,11 @@ The valve's own loop in valve-loop mode: eq. (8) plus a downloaded feedforward, 
 the one :class:`~poppet_valve_ros.valve_loop.blocks.TrialProgram` that was loaded and
 checked, runs it when a START names it (the core's
 :class:`~poppet_valve_ros.controllers.control_loop.ControlLoop`: hold at the reference's
-start, the trial, the settle back, exactly as the host loop does), and turns each
-finished trial into a :class:`~poppet_valve_ros.valve_loop.blocks.TrialLog`. A program is
+start, the trial, the settle back, exactly as the host loop does, with the host loop's
+air-force terms where the program carries them), keeps the flow sensor's readings in the
+running trial (:meth:`FirmwareLoop.record_flow`, in the log where the program asks for
+them), and turns each finished trial into a
+:class:`~poppet_valve_ros.valve_loop.blocks.TrialLog`. A program is
 used by one trial at most; a program, START or UPLOAD that does not fit is refused with a
 :class:`~poppet_valve_ros.valve_loop.blocks.TransferCause` and changes nothing.
 """
@@ -69,6 +72,7 @@ class FirmwareLoop:
         self.loop = None
         self._reference = None
         self._saturated = False
+        self._stiffness = None      # the running program's stiffness row [A/m], or None
 
     # -- orders of the host ----------------------------------------------------------
 
@@ -193,6 +197,11 @@ class FirmwareLoop:
             return None
         return self.loop.step(position_m, upstream_pressure_pa)
 
+    def record_flow(self, mass_flow_kg_s):
+        """Keep a reading of the flow sensor of the sample the next :meth:`step` takes."""
+        if self.loop is not None and self.running is not None:
+            self.loop.record_flow(mass_flow_kg_s)
+
     def note_saturated(self):
         """Record that the firmware limited a command of the running trial."""
         if self.loop is not None and self.loop.phase is Phase.TRIAL:
@@ -228,7 +237,8 @@ class FirmwareLoop:
         self.log = TrialLog(program.program_id, self.boot_id, faults, self.trials,
                             self.rate_hz, record.dp_init_pa, record.reference,
                             record.position, record.feedforward, record.current,
-                            record.upstream_pressure)
+                            record.upstream_pressure,
+                            record.mass_flow if program.log_mass_flow else None)
         return self.log
 
     # -- helpers -----------------------------------------------------------------------
@@ -246,6 +256,7 @@ class FirmwareLoop:
                                 current_limit=program.current_limit_a,
                                 ambient_pressure_pa=self.ambient_pressure_pa)
         self.loop.dither = _dither(program, self.rate_hz)
+        self._air_terms(program)
         self.loop.enable(True)
 
     def _configure(self, program):
@@ -266,6 +277,30 @@ class FirmwareLoop:
         feedforward = np.asarray(program.feedforward, dtype=float)
         loop.set_table(None)
         loop.feedforward_override = lambda dp_init_pa: feedforward
+        self._air_terms(program)
+
+    def _air_terms(self, program):
+        """
+        Give the loop the program's stiffness compensation and pressure feedforward.
+
+        The rows are the host's, along the reference at the trial's ``dP_init``; the hold
+        takes the stiffness row's first sample. The loop's stiffness changes only where a
+        program turns it on or off (setting it restarts the hold's value).
+        """
+        loop = self.loop
+        self._stiffness = None if program.stiffness is None else np.asarray(
+            program.stiffness, dtype=float)
+        gain = None if self._stiffness is None else self._stiffness_row
+        if (loop.stiffness is None) != (gain is None):
+            loop.stiffness = gain
+        pressure_gain = None if program.pressure_gain is None else np.asarray(
+            program.pressure_gain, dtype=float)
+        loop.pressure_feedforward = None if pressure_gain is None else (
+            lambda positions_m, pressure_pa: pressure_gain)
+
+    def _stiffness_row(self, positions_m, pressure_pa):
+        """Return the loop's stiffness gain [A/m]: the program's row (the host computed it)."""
+        return self._stiffness
 
 
 def _gains(program):

@@ -38,13 +38,16 @@ log on ``valve/trial_log`` (both ``Float64MultiArray``, the fields of
 :class:`~poppet_valve_ros.valve_loop.blocks.TrialProgram` and
 :class:`~poppet_valve_ros.valve_loop.blocks.TrialLog` in SI units)::
 
-    program: data_offset 11: program_id, sample_rate_hz, kp, ki, kd, td, current_limit_a,
-             dither_amplitude_a, dither_frequency_hz, dp_init_pa, telemetry_decimation;
-             dim[0] 'program' size 2 (rows: reference [m], feedforward [A]), dim[1]
-             'samples' size n (the bridge adds the valve's boot id)
+    program: data_offset 12: program_id, sample_rate_hz, kp, ki, kd, td, current_limit_a,
+             dither_amplitude_a, dither_frequency_hz, dp_init_pa, telemetry_decimation,
+             log_mass_flow (1: the log is to carry the flow sensor's readings, else 0);
+             dim[0] 'program' size 2 (rows: reference [m], feedforward [A]) or 4 (and
+             stiffness [A/m], pressure gain [A/Pa]; a row all NaN: that term off),
+             dim[1] 'samples' size n (the bridge adds the valve's boot id)
     log:     data_offset 6: program_id, boot_id, faults, trial_counter, sample_rate_hz,
              dp_init_pa; dim[0] 'log' size 5 (rows: reference [m], position [m],
-             feedforward [A], current [A], upstream pressure [Pa]), dim[1] 'samples' size n
+             feedforward [A], current [A], upstream pressure [Pa]) or 6 (and the flow
+             sensor's readings [kg/s], NaN where none arrived), dim[1] 'samples' size n
 """
 
 import math
@@ -142,10 +145,11 @@ def unpack_trial(msg):
 
 _PROGRAM_HEADER = ('program_id', 'sample_rate_hz', 'kp', 'ki', 'kd', 'td', 'current_limit_a',
                    'dither_amplitude_a', 'dither_frequency_hz', 'dp_init_pa',
-                   'telemetry_decimation')
+                   'telemetry_decimation', 'log_mass_flow')
 _LOG_HEADER = ('program_id', 'boot_id', 'faults', 'trial_counter', 'sample_rate_hz',
                'dp_init_pa')
-_INTEGER_FIELDS = ('program_id', 'boot_id', 'faults', 'trial_counter', 'telemetry_decimation')
+_INTEGER_FIELDS = ('program_id', 'boot_id', 'faults', 'trial_counter', 'telemetry_decimation',
+                   'log_mass_flow')
 
 
 def _pack_rows(label, header, rows):
@@ -161,12 +165,13 @@ def _pack_rows(label, header, rows):
     return msg
 
 
-def _unpack_rows(msg, label, names, rows):
+def _unpack_rows(msg, label, names, sizes):
+    """Return ``(header, rows)`` of a message of ``label`` with one of ``sizes`` rows."""
     dims = msg.layout.dim
-    if (len(dims) != 2 or dims[0].label != label or dims[0].size != rows
+    if (len(dims) != 2 or dims[0].label != label or dims[0].size not in sizes
             or dims[1].label != _SAMPLES or msg.layout.data_offset != len(names)):
         raise ValveConfigError(f'message does not have the {label} layout')
-    n = dims[1].size
+    rows, n = dims[0].size, dims[1].size
     data = np.asarray(msg.data, dtype=float)
     if data.size != len(names) + rows * n or n == 0:
         raise ValveConfigError(f'{label} message holds {data.size} values, expected '
@@ -183,8 +188,13 @@ def _unpack_rows(msg, label, names, rows):
 
 def pack_program(program):
     """Return the ``valve/trial_program`` message of a TrialProgram (boot id left out)."""
-    return _pack_rows('program', [getattr(program, name) for name in _PROGRAM_HEADER],
-                      [program.reference, program.feedforward])
+    rows = [program.reference, program.feedforward]
+    optional = [getattr(program, name) for name in blocks.PROGRAM_OPTIONAL]
+    if any(row is not None for row in optional):
+        rows += [np.full(len(program.reference), np.nan) if row is None else row
+                 for row in optional]
+    return _pack_rows('program', [float(getattr(program, name)) for name in _PROGRAM_HEADER],
+                      rows)
 
 
 def unpack_program(msg, boot_id):
@@ -197,16 +207,23 @@ def unpack_program(msg, boot_id):
         When the layout is not the one above or a count is not one.
 
     """
-    header, (reference, feedforward) = _unpack_rows(msg, 'program', _PROGRAM_HEADER, 2)
-    return blocks.TrialProgram(boot_id=boot_id, reference=reference, feedforward=feedforward,
-                               **header)
+    header, rows = _unpack_rows(msg, 'program', _PROGRAM_HEADER,
+                                (2, 2 + len(blocks.PROGRAM_OPTIONAL)))
+    if header['log_mass_flow'] > 1:
+        raise ValveConfigError(f'program log_mass_flow={header["log_mass_flow"]} is not 0 or 1')
+    header['log_mass_flow'] = bool(header['log_mass_flow'])
+    optional = {name: None if np.all(np.isnan(row)) else row
+                for name, row in zip(blocks.PROGRAM_OPTIONAL, rows[2:])}
+    return blocks.TrialProgram(boot_id=boot_id, reference=rows[0], feedforward=rows[1],
+                               **header, **optional)
 
 
 def pack_log(log):
     """Return the ``valve/trial_log`` message of a TrialLog."""
     header = [log.program_id, log.boot_id, int(log.faults), log.trial_counter,
               log.sample_rate_hz, log.dp_init_pa]
-    return _pack_rows('log', header, [getattr(log, name) for name in blocks.LOG_CHANNELS])
+    names = blocks.LOG_CHANNELS + (() if log.mass_flow is None else blocks.LOG_OPTIONAL)
+    return _pack_rows('log', header, [getattr(log, name) for name in names])
 
 
 def unpack_log(msg):
@@ -219,12 +236,15 @@ def unpack_log(msg):
         When the layout is not the one above, a count is not one or the fault bits unknown.
 
     """
-    header, rows = _unpack_rows(msg, 'log', _LOG_HEADER, len(blocks.LOG_CHANNELS))
+    n_fixed = len(blocks.LOG_CHANNELS)
+    header, rows = _unpack_rows(msg, 'log', _LOG_HEADER,
+                                (n_fixed, n_fixed + len(blocks.LOG_OPTIONAL)))
     try:
         header['faults'] = blocks.LogFault(header['faults'])
     except ValueError:
         raise ValveConfigError(f'log fault bits {header["faults"]} unknown') from None
-    return blocks.TrialLog(**header, **dict(zip(blocks.LOG_CHANNELS, rows)))
+    return blocks.TrialLog(**header, **dict(zip(blocks.LOG_CHANNELS + blocks.LOG_OPTIONAL,
+                                                rows)))
 
 
 def joint_state(stamp, position, effort=None):

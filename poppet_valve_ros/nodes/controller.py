@@ -138,12 +138,14 @@ PARAMETERS = ParameterSpec([
           'the flow characteristic; []: none)', runtime=True),
     Param('stiffness_compensation', 'double', 0.0, "gain s on the air's identified negative "
           'stiffness added to eq. (8) along the reference (1: cancels it as identified; '
-          'needs flow.* and air_force.coefficients; host loop only); 0: eq. (8) alone, the '
-          "paper's loop", '1', (0.0, 20.0), runtime=True),
+          'needs flow.* and air_force.coefficients; in valve-loop mode the program carries '
+          "it per sample); 0: eq. (8) alone, the paper's loop", '1', (0.0, 20.0),
+          runtime=True),
     Param('pressure_feedforward', 'double', 0.0, "gain on the identified air force's change "
           'with the measured upstream pressure, added to the feedforward of a trial '
           "(feedforward 'table' or 'general'; 1: as identified; needs flow.* and "
-          'air_force.coefficients; host loop only); 0: none', '1', (0.0, 2.0), runtime=True),
+          'air_force.coefficients; in valve-loop mode the program carries it per sample); '
+          '0: none', '1', (0.0, 2.0), runtime=True),
     Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
           'lockstep)', 'Hz', (1.0, 1.0e6)),
     Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
@@ -614,7 +616,7 @@ class Controller(LifecycleNode):
         """
         Return ``(AirForce, scale)`` of the air-force term ``name``, or None when it is off.
 
-        Raises ValveConfigError when it is on without the air force, or in valve-loop mode.
+        Raises ValveConfigError when it is on without the air force.
         """
         air = self._air_force(v)
         scale = v[name]
@@ -623,9 +625,6 @@ class Controller(LifecycleNode):
         if air is None:
             raise ValveConfigError(f'{name} needs air_force.coefficients and the flow '
                                    'characteristic (flow.*)')
-        if v['loop_mode'] == 'valve':
-            raise ValveConfigError(f'{name} runs in the host loop only: in valve-loop mode '
-                                   'the valve runs eq. (8) itself')
         return air, scale
 
     def _pressure_feedforward(self, v):
@@ -976,6 +975,23 @@ class Controller(LifecycleNode):
         if flow is None or record.reference_name != flow.name \
                 or not flow.observe(values['feedforward'], record):
             return
+        self._use_flow_reference(flow)
+
+    def _refresh_flow_reference(self):
+        """
+        Make a flow profile's next reference at the pressure now, where no trace predicts it.
+
+        The reference of a mode without a trial of its own was made when the profile was
+        set, at the pressure of then (the supply may have been off); a requested trial
+        takes the newest upstream pressure instead.
+        """
+        flow = self.flow_reference
+        if flow is not None and not flow.has_trace(self._values['feedforward']):
+            self._use_flow_reference(flow)
+
+    def _use_flow_reference(self, flow):
+        """Follow the flow profile's next reference (its mode's trace, else the pressure now)."""
+        values = self._values
         self.reference, _ = self._make_reference(values, flow)
         if self.loop is not None:
             self.loop.set_reference(self.reference)
@@ -993,6 +1009,7 @@ class Controller(LifecycleNode):
                 response.success = False
                 response.message = f'trial {self._program[1]} is still running in the valve'
             else:
+                self._refresh_flow_reference()
                 self._trial_requested = True
                 ticks = max(1, round(self._values['hold_time'] * self._values['sample_rate_hz']))
                 self._hold_pub.publish(UInt32(data=min(ticks, 0xFFFF)))
@@ -1000,6 +1017,7 @@ class Controller(LifecycleNode):
                                     f'valve once it held {ticks} ticks (hold_time) and '
                                     'reported its dP_init')
         elif decision.accepted:
+            self._refresh_flow_reference()
             self.loop.request_trial()
             response.message = f'trial {self.loop.trial_id + 1} requested'
         else:
@@ -1022,10 +1040,17 @@ class Controller(LifecycleNode):
         loop, values = self.loop, self._values
         try:
             feedforward = loop.next_feedforward(dp)
+            # The air-force terms as the host loop takes them at a trial's start: along the
+            # reference at the absolute pressure of dP_init.
+            positions, p_init = self.reference.positions, loop.ambient_pressure_pa + dp
             program = program_for(
                 loop.trial_id & 0xFFFF, 0, self.reference, feedforward, dp, loop.pid.gains,
                 loop.pid.current_limit, values['telemetry_decimation'],
-                loop.dither.amplitude, loop.dither.frequency_hz)
+                loop.dither.amplitude, loop.dither.frequency_hz,
+                None if loop.stiffness is None else loop.stiffness(positions, p_init),
+                None if loop.pressure_feedforward is None
+                else loop.pressure_feedforward(positions, p_init),
+                log_mass_flow=True)     # the record carries the readings, as the host loop's
             message = _messages.pack_program(program)
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().error(f'trial program not made: {exc}')

@@ -41,14 +41,14 @@ STOP_TIMEOUT = 10.0
 CALL_TIMEOUT = 10.0
 #: Absolute ambient pressure of the emulator and the controller [Pa].
 AMBIENT_PA = 101_325.0
-#: The bridge's ``valve_lost_timeout`` [s] for an in-process stack whose test is not about
-#: heartbeat loss (3 s rather than the 0.35 s default). The emulator is a thread of the test
-#: process, so a stall of the process (its garbage collector, or the process descheduled on
-#: a loaded 2-core machine) silences the valve's heartbeats with it: a fresh-clone CI run
-#: with a study beside it saw 0.585 s without one at the start of a valve-loop test, the
-#: loss latched the controller's safe state and no trial ran. Heartbeat loss is reliability
-#: case 4 (``test_reliability_safety``, at the default); the cross-process stacks of the
-#: tests use 3 s for the same reason.
+#: The bridge's ``valve_lost_timeout`` [s] of the test stacks (3 s rather than the 0.35 s
+#: default), :class:`InProcessStack`'s own. In an in-process stack the emulator is a thread
+#: of the test process, so a stall of the process (its garbage collector, or the process
+#: descheduled on a loaded 2-core machine) silences the valve's heartbeats with it: a
+#: fresh-clone CI run with a study beside it saw 0.585 s without one at the start of a
+#: valve-loop test, the loss latched the controller's safe state and no trial ran. The
+#: cross-process stacks of the tests use it for the same reason. Tests of heartbeat loss
+#: (reliability cases 4 and 6) ask for the bridge's default explicitly.
 STALL_LOST_TIMEOUT_S = 3.0
 #: Seed of the simulated valve in the stacks of the tests.
 SEED = 3
@@ -441,7 +441,9 @@ class InProcessStack(EmbeddedStack):
     ilc : bool, optional
         Also run the ilc node.
     controller_params, ilc_params, bridge_params : dict of str to object, optional
-        Parameter overrides of the nodes (added to the stack's own).
+        Parameter overrides of the nodes (added to the stack's own; the bridge's own are
+        the tick rate, ``command_deadline`` 1 s and ``valve_lost_timeout``
+        :data:`STALL_LOST_TIMEOUT_S`).
     firmware : bool, optional
         Run the emulator; ``False``: the caller runs firmware on :attr:`channel`.
     firmware_config : dict of str to object, optional
@@ -515,7 +517,8 @@ class InProcessStack(EmbeddedStack):
                 config.update(self._firmware_config)
                 self.firmware = ValveFirmware(self.bus, FirmwareConfig(**config))
             bridge = {'can_interface': self.interface, 'can_channel': self.channel,
-                      'tick_rate': rate, 'command_deadline': 1.0}   # lockstep: never late
+                      'tick_rate': rate, 'command_deadline': 1.0,   # lockstep: never late
+                      'valve_lost_timeout': STALL_LOST_TIMEOUT_S}
             bridge.update(self._params['bridge'])
             self.bridge = CanBridge(context=ctx, parameter_overrides=_overrides(bridge))
             self.nodes.append(self.bridge)

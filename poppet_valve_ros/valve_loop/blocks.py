@@ -3,8 +3,10 @@ Blocks of the valve-loop mode: the trial program the host downloads, the log it 
 
 In valve-loop mode the valve runs eq. (8) plus the feedforward at its own rate; the host
 sends it, before each trial, a :class:`TrialProgram` (gains, reference and feedforward
-row interpolated at the measured ``dP_init``, eq. 6) and gets back a :class:`TrialLog`
-(reference, position, feedforward, current and upstream pressure of every sample). Each
+row interpolated at the measured ``dP_init``, eq. 6, and optionally the host loop's
+air-force terms per sample) and gets back a :class:`TrialLog` (reference, position,
+feedforward, current and upstream pressure of every sample, and optionally the flow
+sensor's readings). Each
 block travels as :class:`Segment` messages of 1 KiB, ISO-TP (ISO 15765-2) messages on a
 pair of identifiers per node (:func:`transfer_ids`), that the receiver gathers
 (:class:`Assembly`): the valve acknowledges each program segment it took, the host asks
@@ -15,7 +17,8 @@ ISO-TP single frames on the same pair.
 Layout, little-endian (:mod:`poppet_valve_ros.can_codec.valve_loop_layout`). A block is a
 header (``PROGRAM_HEADER``, ``LOG_HEADER``), then each channel as int16 samples
 (``value = raw * scale``, one scale per channel in the header, chosen so the largest
-magnitude is 32767), then a CRC-32 (ISO-HDLC, ``zlib.crc32``)
+magnitude is 32767; -32768 marks a mass-flow sample without a reading), the optional
+channels where the header's flags name them, then a CRC-32 (ISO-HDLC, ``zlib.crc32``)
 of all the bytes before it. ISO-TP's 4-bit sequence numbers catch a lost or reordered
 consecutive frame (the receiver drops the message), the CRC-32 a corrupted one, the
 ``boot_id`` a block meant for an earlier boot of the valve, the ``program_id`` a stale
@@ -35,12 +38,16 @@ from poppet_valve_ros.can_codec.valve_loop_layout import CRC_BYTES
 from poppet_valve_ros.can_codec.valve_loop_layout import DP_UNIT_PA
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_CHANNELS
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_HEADER
+from poppet_valve_ros.can_codec.valve_loop_layout import LOG_MASS_FLOW
+from poppet_valve_ros.can_codec.valve_loop_layout import LOG_OPTIONAL
 from poppet_valve_ros.can_codec.valve_loop_layout import log_size  # noqa: F401 (re-export)
 from poppet_valve_ros.can_codec.valve_loop_layout import MAX_SAMPLES
 from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_CHANNELS
 from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_HEADER
+from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_OPTIONAL
 from poppet_valve_ros.can_codec.valve_loop_layout import program_size  # noqa: F401
 from poppet_valve_ros.can_codec.valve_loop_layout import RAW_MAX
+from poppet_valve_ros.can_codec.valve_loop_layout import RAW_NONE
 from poppet_valve_ros.can_codec.valve_loop_layout import SAMPLE_BYTES
 from poppet_valve_ros.can_codec.valve_loop_layout import SEGMENT_HEADER
 from poppet_valve_ros.can_codec.valve_loop_layout import SEGMENT_BYTES
@@ -155,11 +162,16 @@ class TransferError(ValveCommError):
         self.cause = TransferCause(cause)
 
 
-def _scale(values, name):
+def _scale(values, name, gaps=False):
+    """Return the scale of a channel; ``gaps``: NaN samples are allowed (no value)."""
     values = np.asarray(values, dtype=float)
     if values.ndim != 1:
         raise TransferError(TransferCause.WRONG_LENGTH, '%s must be one row' % name)
-    if not np.all(np.isfinite(values)):
+    if gaps:
+        if np.any(np.isinf(values)):
+            raise TransferError(TransferCause.OUT_OF_RANGE, '%s has infinite samples' % name)
+        values = values[np.isfinite(values)]
+    elif not np.all(np.isfinite(values)):
         raise TransferError(TransferCause.OUT_OF_RANGE, '%s has non-finite samples' % name)
     peak = float(np.max(np.abs(values))) if values.size else 0.0
     scale = peak / RAW_MAX if peak > 0.0 else 1.0
@@ -170,16 +182,38 @@ def _scale(values, name):
 
 
 def _quantise(values, scale):
-    raw = np.rint(np.asarray(values, dtype=float) / scale)
-    return np.clip(raw, -RAW_MAX, RAW_MAX).astype('<i2')
+    """Return the int16 samples of a channel; a NaN sample becomes :data:`RAW_NONE`."""
+    values = np.asarray(values, dtype=float)
+    gap = np.isnan(values)
+    raw = np.clip(np.rint(np.where(gap, 0.0, values) / scale), -RAW_MAX, RAW_MAX)
+    raw[gap] = RAW_NONE
+    return raw.astype('<i2')
+
+
+def _flags(block, names):
+    """Return the flag bits of the optional channels ``names`` a block has (not None)."""
+    return sum(1 << i for i, name in enumerate(names) if getattr(block, name) is not None)
+
+
+def _optional(flags, names, what):
+    """Return the optional channels the flag bits name (TransferError on unknown bits)."""
+    if flags >> len(names):
+        raise TransferError(TransferCause.OUT_OF_RANGE, 'unknown %s flag bits 0x%02X'
+                            % (what, flags))
+    return [name for i, name in enumerate(names) if flags & (1 << i)]
 
 
 def _seal(body):
     return body + struct.pack('<I', zlib.crc32(body))
 
 
-def _open(block, kind, header, channels):
-    """Check CRC, kind, version and length; return (header fields, channel arrays)."""
+def _open(block, kind, header, samples_field, channels):
+    """
+    Check CRC, kind, version and length; return (header fields, channel arrays).
+
+    ``samples_field``: index of the sample count in the header; ``channels(fields)``:
+    the block's channel names (its optional ones from the flags).
+    """
     block = bytes(block)
     if len(block) < header.size + CRC_BYTES:
         raise TransferError(TransferCause.WRONG_LENGTH, 'block of %d bytes is shorter '
@@ -195,7 +229,8 @@ def _open(block, kind, header, channels):
     if fields[1] != VERSION:
         raise TransferError(TransferCause.WRONG_VERSION, 'layout version %d, this codec '
                             'reads %d' % (fields[1], VERSION))
-    samples = fields[5]
+    channels = channels(fields)
+    samples = fields[samples_field]
     expected = header.size + len(channels) * SAMPLE_BYTES * samples
     if len(body) != expected:
         raise TransferError(TransferCause.WRONG_LENGTH, 'block of %d bytes for %d samples '
@@ -237,6 +272,17 @@ class TrialProgram:
         Feedforward current per sample [A], the table row at ``dp_init_pa`` (eq. 6).
     telemetry_decimation : int within [1, 65535]
         The valve sends VALVE_STATE and VALVE_PRESSURE every this many ticks.
+    stiffness : numpy.ndarray or None
+        Stiffness compensation per sample [A/m], >= 0, added to the command times the error
+        ``y_ref - y`` (the host loop's ``ControlLoop.stiffness`` at the reference and
+        ``dP_init``; its first sample also while the valve holds); None: eq. (8) alone.
+    pressure_gain : numpy.ndarray or None
+        Pressure feedforward per sample [A/Pa], added to the feedforward times the measured
+        upstream pressure's change since the trial's start (the host loop's
+        ``ControlLoop.pressure_feedforward``); None: none.
+    log_mass_flow : bool
+        Ask the valve to log its flow sensor's readings in the trial (the log's
+        ``mass_flow``; a sixth channel on the bus).
 
     """
 
@@ -254,6 +300,9 @@ class TrialProgram:
     reference: np.ndarray
     feedforward: np.ndarray
     telemetry_decimation: int = 16
+    stiffness: np.ndarray = None
+    pressure_gain: np.ndarray = None
+    log_mass_flow: bool = False
 
     def encode(self):
         """
@@ -266,24 +315,25 @@ class TrialProgram:
 
         """
         n = len(self.reference)
-        if len(self.feedforward) != n or not 1 <= n <= MAX_SAMPLES:
-            raise TransferError(TransferCause.WRONG_LENGTH, 'reference (%d) and feedforward '
-                                '(%d) must have the same 1..%d samples' % (
-                                    n, len(self.feedforward), MAX_SAMPLES))
+        rows = [getattr(self, name) for name in PROGRAM_CHANNELS + PROGRAM_OPTIONAL]
+        if any(r is not None and len(r) != n for r in rows) or not 1 <= n <= MAX_SAMPLES:
+            raise TransferError(TransferCause.WRONG_LENGTH, 'reference (%d), feedforward and '
+                                'the optional channels must have the same 1..%d samples'
+                                % (n, MAX_SAMPLES))
         if not (0 <= self.program_id <= 0xFFFF and 0 <= self.boot_id <= 0xFF
                 and 1 <= self.telemetry_decimation <= 0xFFFF):
             raise TransferError(TransferCause.OUT_OF_RANGE, 'program_id, boot_id or '
                                 'telemetry_decimation out of range')
-        ref_scale = _scale(self.reference, 'reference')
-        ff_scale = _scale(self.feedforward, 'feedforward')
+        names = PROGRAM_CHANNELS + PROGRAM_OPTIONAL
+        scales = [0.0 if r is None else _scale(r, name) for r, name in zip(rows, names)]
         header = PROGRAM_HEADER.pack(
-            Kind.PROGRAM, VERSION, self.program_id, self.boot_id, 0, n,
-            self.telemetry_decimation, self.sample_rate_hz, self.kp, self.ki, self.kd,
-            self.td, self.current_limit_a, self.dither_amplitude_a, self.dither_frequency_hz,
-            self.dp_init_pa, ref_scale, ff_scale)
-        body = (header + _quantise(self.reference, ref_scale).tobytes()
-                + _quantise(self.feedforward, ff_scale).tobytes())
-        return _seal(body)
+            Kind.PROGRAM, VERSION, self.program_id, self.boot_id,
+            _flags(self, PROGRAM_OPTIONAL) | (LOG_MASS_FLOW if self.log_mass_flow else 0),
+            n, self.telemetry_decimation,
+            self.sample_rate_hz, self.kp, self.ki, self.kd, self.td, self.current_limit_a,
+            self.dither_amplitude_a, self.dither_frequency_hz, self.dp_init_pa, *scales)
+        return _seal(header + b''.join(_quantise(r, scale).tobytes()
+                                       for r, scale in zip(rows, scales) if r is not None))
 
     @classmethod
     def decode(cls, block):
@@ -296,9 +346,17 @@ class TrialProgram:
             On a bad CRC, a wrong kind, version or length, or values out of range.
 
         """
-        fields, raw = _open(block, Kind.PROGRAM, PROGRAM_HEADER, PROGRAM_CHANNELS)
-        (_, _, program_id, boot_id, _flags, _n, decimation, rate, kp, ki, kd, td, limit,
-         dither_a, dither_f, dp_init, ref_scale, ff_scale) = fields
+        fields, raw = _open(block, Kind.PROGRAM, PROGRAM_HEADER, 5, lambda f: (
+            PROGRAM_CHANNELS + tuple(_optional(f[4] & ~LOG_MASS_FLOW, PROGRAM_OPTIONAL,
+                                               'program'))))
+        (_, _, program_id, boot_id, flags, _n, decimation, rate, kp, ki, kd, td, limit,
+         dither_a, dither_f, dp_init, ref_scale, ff_scale) = fields[:18]
+        optional = {'log_mass_flow': bool(flags & LOG_MASS_FLOW)}
+        present = _optional(flags & ~LOG_MASS_FLOW, PROGRAM_OPTIONAL, 'program')
+        for name, scale in zip(PROGRAM_OPTIONAL, fields[18:]):
+            if name in present:
+                _finite_positive('%s scale' % name, scale, '')
+                optional[name] = raw[len(PROGRAM_CHANNELS) + len(optional) - 1] * scale
         _finite_positive('sample_rate_hz', rate, 'Hz')
         for name, value in (('kp', kp), ('ki', ki), ('kd', kd)):
             _finite_positive(name, value, '', allow_zero=True)
@@ -316,8 +374,12 @@ class TrialProgram:
             raise TransferError(TransferCause.OUT_OF_RANGE, 'feedforward peak %.4f A beyond '
                                 'the current limit %.4f A' % (
                                     np.max(np.abs(feedforward)), limit))
+        stiffness = optional.get('stiffness')
+        if stiffness is not None and np.min(stiffness) < 0.0:
+            raise TransferError(TransferCause.OUT_OF_RANGE, 'stiffness %.4g A/m < 0: it '
+                                'would weaken eq. (8)' % np.min(stiffness))
         return cls(program_id, boot_id, rate, kp, ki, kd, td, limit, dither_a, dither_f,
-                   dp_init, raw[0] * ref_scale, feedforward, decimation)
+                   dp_init, raw[0] * ref_scale, feedforward, decimation, **optional)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,6 +403,9 @@ class TrialLog:
         Initial pressure difference the valve measured at the trial's start [Pa].
     reference, position, feedforward, current, upstream_pressure : numpy.ndarray
         Per sample [m], [m], [A], [A] (total command), [Pa] (absolute).
+    mass_flow : numpy.ndarray or None
+        The flow sensor's reading per sample [kg/s], NaN where none arrived (the sensor
+        sends at its own, lower rate); None: the valve kept none.
 
     """
 
@@ -355,20 +420,25 @@ class TrialLog:
     feedforward: np.ndarray
     current: np.ndarray
     upstream_pressure: np.ndarray
+    mass_flow: np.ndarray = None
 
     def encode(self):
         """Return the block (bytes, :func:`log_size` of the samples)."""
-        channels = [np.asarray(getattr(self, name), dtype=float) for name in LOG_CHANNELS]
+        names = LOG_CHANNELS + LOG_OPTIONAL
+        channels = [None if getattr(self, name) is None
+                    else np.asarray(getattr(self, name), dtype=float) for name in names]
         n = len(channels[0])
-        if any(len(c) != n for c in channels) or not n <= MAX_SAMPLES:
+        if any(c is not None and len(c) != n for c in channels) or not n <= MAX_SAMPLES:
             raise TransferError(TransferCause.WRONG_LENGTH, 'log channels must have the '
                                 'same 0..%d samples' % MAX_SAMPLES)
-        scales = [_scale(c, name) for c, name in zip(channels, LOG_CHANNELS)]
+        scales = [0.0 if c is None else _scale(c, name, gaps=name in LOG_OPTIONAL)
+                  for c, name in zip(channels, names)]
         header = LOG_HEADER.pack(Kind.LOG, VERSION, self.program_id, self.boot_id,
-                                 int(self.faults), n, self.trial_counter & 0xFFFF,
-                                 self.sample_rate_hz, self.dp_init_pa, *scales)
+                                 int(self.faults), _flags(self, LOG_OPTIONAL), n,
+                                 self.trial_counter & 0xFFFF, self.sample_rate_hz,
+                                 self.dp_init_pa, *scales)
         return _seal(header + b''.join(_quantise(c, s).tobytes()
-                                       for c, s in zip(channels, scales)))
+                                       for c, s in zip(channels, scales) if c is not None))
 
     @classmethod
     def decode(cls, block):
@@ -381,20 +451,26 @@ class TrialLog:
             On a bad CRC, a wrong kind, version or length, or values out of range.
 
         """
-        fields, raw = _open(block, Kind.LOG, LOG_HEADER, LOG_CHANNELS)
-        _, _, program_id, boot_id, faults, _n, counter, rate, dp_init = fields[:9]
-        scales = fields[9:]
+        def channels(f):
+            return LOG_CHANNELS + tuple(_optional(f[5], LOG_OPTIONAL, 'log'))
+        fields, raw = _open(block, Kind.LOG, LOG_HEADER, 6, channels)
+        _, _, program_id, boot_id, faults, _layout, _n, counter, rate, dp_init = fields[:10]
+        names = channels(fields)
+        scales = [scale for name, scale in zip(LOG_CHANNELS + LOG_OPTIONAL, fields[10:])
+                  if name in names]
         _finite_positive('sample_rate_hz', rate, 'Hz')
         _finite_positive('dp_init_pa', dp_init, 'Pa', allow_zero=True)
-        for name, scale in zip(LOG_CHANNELS, scales):
+        for name, scale in zip(names, scales):
             _finite_positive('%s scale' % name, scale, '')
         try:
             faults = LogFault(faults)
         except ValueError:
             raise TransferError(TransferCause.OUT_OF_RANGE, 'unknown fault bits 0x%02X'
                                 % faults) from None
-        channels = [row * scale for row, scale in zip(raw, scales)]
-        return cls(program_id, boot_id, faults, counter, rate, dp_init, *channels)
+        rows = {name: np.where(row == RAW_NONE, np.nan, row * scale)
+                if name in LOG_OPTIONAL else row * scale
+                for name, row, scale in zip(names, raw, scales)}
+        return cls(program_id, boot_id, faults, counter, rate, dp_init, **rows)
 
 
 _SEGMENT_KINDS = (Kind.LOG_SEGMENT, Kind.PROGRAM_SEGMENT)
