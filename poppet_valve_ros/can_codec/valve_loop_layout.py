@@ -35,10 +35,9 @@ BLOCK_SIZE = 16
 
 #: Program header: kind, version, program_id, boot_id, flags (bit ``i``: optional channel
 #: ``i`` of :data:`PROGRAM_OPTIONAL` follows; :data:`LOG_MASS_FLOW`), samples,
-#: telemetry_decimation, then float32
-#: sample_rate_hz, kp, ki, kd, td, current_limit_a, dither_amplitude_a,
-#: dither_frequency_hz, dp_init_pa, and the scales of reference [m], feedforward [A],
-#: stiffness [A/m] and pressure gain [A/Pa] (0 for a channel left out).
+#: telemetry_decimation, then float32 sample_rate_hz, kp, ki, kd, td, current_limit_a,
+#: dither_amplitude_a, dither_frequency_hz, dp_init_pa, and the scales of reference [m],
+#: feedforward [A], stiffness [A/m] and pressure gain [A/Pa] (0 for a channel left out).
 PROGRAM_HEADER = struct.Struct('<BBHBBHH13f')
 #: Log header: kind, version, program_id, boot_id, faults (bits of
 #: :class:`~poppet_valve_ros.valve_loop.blocks.LogFault`), flags (bit ``i``: optional
