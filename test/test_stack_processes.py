@@ -52,13 +52,13 @@ TRIALS = 4
 #: Command watchdog of valve_sim [s]: 0.5 rather than the lockstep default 0.2, so that a
 #: scheduling stall of a loaded 2-core machine does not trip it while learning.
 WATCHDOG_S = 0.5
-#: Heartbeat silence before the bridge declares the valve lost [s]: the rig's 3 s rather
-#: than the 0.35 s default, for the same reason (a loss latches the controller's safe state
-#: and ends the learning; heartbeat loss is reliability case 4, not this one). With 1 s, a
-#: run on this machine under 75 % CPU pressure (/proc/pressure/cpu) still saw 1 s without
-#: a heartbeat mid-learning (a stall of valve_sim, or of the bridge: it dates a heartbeat
-#: when it reads it, not by its receive stamp).
-VALVE_LOST_TIMEOUT_S = STALL_LOST_TIMEOUT_S
+# The bridge's heartbeat silence before it declares the valve lost is the rig's
+# STALL_LOST_TIMEOUT_S (3 s) rather than the 0.35 s default, for the same reason (a loss
+# latches the controller's safe state and ends the learning; heartbeat loss is reliability
+# case 4, not this one). With 1 s, a run on this machine under 75 % CPU pressure
+# (/proc/pressure/cpu) still saw 1 s without a heartbeat mid-learning (a stall of
+# valve_sim, or of the bridge: it dates a heartbeat when it reads it, not by its receive
+# stamp).
 #: Allowance beyond the watchdog for scheduling on a loaded 2-core machine [s].
 WATCHDOG_MARGIN_S = 0.1
 #: Nice value change of valve_sim. It stands in for a valve, which runs its watchdog on a
@@ -81,7 +81,7 @@ def _write_params(tmp_path, interface, channel):
         'can_bridge': {
             'can_interface': interface, 'can_channel': channel, 'tick_rate': RATE,
             'command_deadline': 1.0, 'diagnostics_period': 0.1,
-            'valve_lost_timeout': VALVE_LOST_TIMEOUT_S},
+            'valve_lost_timeout': STALL_LOST_TIMEOUT_S},
         'controller': {'sample_rate_hz': RATE},
         'ilc': {'table_file': str(tmp_path / 'learned.yaml'), 'patience': TRIALS + 2}})
 

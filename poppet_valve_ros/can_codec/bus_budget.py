@@ -369,18 +369,14 @@ def valve_loop_transfers(samples, block_size=valve_loop_layout.BLOCK_SIZE, optio
     """
     if samples < 1:
         raise ValueError('a trial has at least one sample, got %r' % (samples,))
-    down = valve_loop_layout.PROGRAM_CHANNELS + (
-        valve_loop_layout.PROGRAM_OPTIONAL if optional else ())
-    up = valve_loop_layout.LOG_CHANNELS + (valve_loop_layout.LOG_OPTIONAL if optional else ())
+    layout = valve_loop_layout
+    down = layout.PROGRAM_OPTIONAL if optional else ()
+    up = layout.LOG_OPTIONAL if optional else ()
     return (_segmented('download: program (gains, %s)' % ', '.join(
-                           name.replace('_', ' ') for name in down),
-                       valve_loop_layout.program_size(
-                           samples, len(down) - len(valve_loop_layout.PROGRAM_CHANNELS)),
-                       block_size),
-            _segmented('upload: log of %d channels' % len(up),
-                       valve_loop_layout.log_size(
-                           samples, len(up) - len(valve_loop_layout.LOG_CHANNELS)),
-                       block_size))
+                           name.replace('_', ' ') for name in layout.PROGRAM_CHANNELS + down),
+                       layout.program_size(samples, len(down)), block_size),
+            _segmented('upload: log of %d channels' % (len(layout.LOG_CHANNELS) + len(up)),
+                       layout.log_size(samples, len(up)), block_size))
 
 
 def _segmented(name, size, block_size):

@@ -209,10 +209,10 @@ def _seal(body):
 
 def _open(block, kind, header, samples_field, channels):
     """
-    Check CRC, kind, version and length; return (header fields, channel arrays).
+    Check CRC, kind, version and length; return (header fields, {channel: int16 row}).
 
     ``samples_field``: index of the sample count in the header; ``channels(fields)``:
-    the block's channel names (its optional ones from the flags).
+    the block's channel names in their order (its optional ones from the flags).
     """
     block = bytes(block)
     if len(block) < header.size + CRC_BYTES:
@@ -236,7 +236,7 @@ def _open(block, kind, header, samples_field, channels):
         raise TransferError(TransferCause.WRONG_LENGTH, 'block of %d bytes for %d samples '
                             '(%d expected)' % (len(block), samples, expected + CRC_BYTES))
     raw = np.frombuffer(body, dtype='<i2', offset=header.size).reshape(len(channels), samples)
-    return fields, raw
+    return fields, dict(zip(channels, raw))
 
 
 def _finite_positive(name, value, unit, allow_zero=False):
@@ -352,11 +352,10 @@ class TrialProgram:
         (_, _, program_id, boot_id, flags, _n, decimation, rate, kp, ki, kd, td, limit,
          dither_a, dither_f, dp_init, ref_scale, ff_scale) = fields[:18]
         optional = {'log_mass_flow': bool(flags & LOG_MASS_FLOW)}
-        present = _optional(flags & ~LOG_MASS_FLOW, PROGRAM_OPTIONAL, 'program')
         for name, scale in zip(PROGRAM_OPTIONAL, fields[18:]):
-            if name in present:
+            if name in raw:
                 _finite_positive('%s scale' % name, scale, '')
-                optional[name] = raw[len(PROGRAM_CHANNELS) + len(optional) - 1] * scale
+                optional[name] = raw[name] * scale
         _finite_positive('sample_rate_hz', rate, 'Hz')
         for name, value in (('kp', kp), ('ki', ki), ('kd', kd)):
             _finite_positive(name, value, '', allow_zero=True)
@@ -369,7 +368,7 @@ class TrialProgram:
         _finite_positive('feedforward scale', ff_scale, 'A')
         if decimation < 1:
             raise TransferError(TransferCause.OUT_OF_RANGE, 'telemetry_decimation 0')
-        feedforward = raw[1] * ff_scale
+        feedforward = raw['feedforward'] * ff_scale
         if np.max(np.abs(feedforward)) > limit * (1.0 + 1e-6):
             raise TransferError(TransferCause.OUT_OF_RANGE, 'feedforward peak %.4f A beyond '
                                 'the current limit %.4f A' % (
@@ -379,7 +378,7 @@ class TrialProgram:
             raise TransferError(TransferCause.OUT_OF_RANGE, 'stiffness %.4g A/m < 0: it '
                                 'would weaken eq. (8)' % np.min(stiffness))
         return cls(program_id, boot_id, rate, kp, ki, kd, td, limit, dither_a, dither_f,
-                   dp_init, raw[0] * ref_scale, feedforward, decimation, **optional)
+                   dp_init, raw['reference'] * ref_scale, feedforward, decimation, **optional)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -451,25 +450,23 @@ class TrialLog:
             On a bad CRC, a wrong kind, version or length, or values out of range.
 
         """
-        def channels(f):
-            return LOG_CHANNELS + tuple(_optional(f[5], LOG_OPTIONAL, 'log'))
-        fields, raw = _open(block, Kind.LOG, LOG_HEADER, 6, channels)
+        fields, raw = _open(block, Kind.LOG, LOG_HEADER, 6, lambda f: (
+            LOG_CHANNELS + tuple(_optional(f[5], LOG_OPTIONAL, 'log'))))
         _, _, program_id, boot_id, faults, _layout, _n, counter, rate, dp_init = fields[:10]
-        names = channels(fields)
-        scales = [scale for name, scale in zip(LOG_CHANNELS + LOG_OPTIONAL, fields[10:])
-                  if name in names]
+        scales = {name: scale for name, scale in zip(LOG_CHANNELS + LOG_OPTIONAL, fields[10:])
+                  if name in raw}
         _finite_positive('sample_rate_hz', rate, 'Hz')
         _finite_positive('dp_init_pa', dp_init, 'Pa', allow_zero=True)
-        for name, scale in zip(names, scales):
+        for name, scale in scales.items():
             _finite_positive('%s scale' % name, scale, '')
         try:
             faults = LogFault(faults)
         except ValueError:
             raise TransferError(TransferCause.OUT_OF_RANGE, 'unknown fault bits 0x%02X'
                                 % faults) from None
-        rows = {name: np.where(row == RAW_NONE, np.nan, row * scale)
-                if name in LOG_OPTIONAL else row * scale
-                for name, row, scale in zip(names, raw, scales)}
+        rows = {name: np.where(row == RAW_NONE, np.nan, row * scales[name])
+                if name in LOG_OPTIONAL else row * scales[name]
+                for name, row in raw.items()}
         return cls(program_id, boot_id, faults, counter, rate, dp_init, **rows)
 
 
