@@ -438,6 +438,48 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
 
 @pytest.mark.ros
 @pytest.mark.slow
+def test_a_mass_flow_profile_through_ros_in_valve_loop_mode(tmp_path):
+    """
+    A mass-flow profile in valve-loop mode: identified and followed by the valve's loop.
+
+    As above, with the valve running every trial at 16 kHz from the programs the
+    controller downloads: the staircase's log brings the flow readings the
+    identification fits, the profile's programs carry its reference at the pressure
+    trace of the trial before, and the ilc node learns the profile's own row from the
+    logs (the record's part of the row, as the controller kept it with the program).
+    """
+    proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
+                                    '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
+                                    'duration: 0.2}', 1, 0, '--flow-row-trials', '1',
+                                    '--loop', 'valve')
+    assert '[ERROR]' not in proc.stderr, proc.stderr[-3000:]
+    assert 'valve-loop mode' in results['transport'] and results['sample_rate_hz'] == 16000.0
+    flows = {(p['dp_init_mpa'], p['ff'], p['metric']): p for p in results['comparison']
+             if p['reference'] == 'flow_up'}
+    print('\n' + '\n'.join('flow_up %.3f MPa %s %s: ROS %.4f, offline %.4f (%+.0f %%)'
+                           % (p, ff, m, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                           for (p, ff, m), r in sorted(flows.items())))
+    assert set(flows) == {(0.25, ff, m) for ff in ('none', 'general')
+                          for m in ('rmse_rel', 'rmse_rel_estimated')}
+    # The identification had the valve's flow readings: steady plateaus to fit.
+    assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
+    assert results['flow']['learning']['trials'] == 3
+    rows = results['flow']['rows']
+    assert rows['trials'] == 1 and list(rows['rmse_mm']['flow_up']) == ['0.250']
+    peak, offline_peak = rows['peak_a']['flow_up'], \
+        results['offline']['flow']['rows']['peak_a']['flow_up']
+    print(f'own row: its largest current through ROS {peak:.4f} A, offline '
+          f'{offline_peak:.4f} A')
+    assert 0.2 * offline_peak < peak < 5.0 * offline_peak and offline_peak > 1e-3
+    evaluated = [r for r in results['rows'] if r.get('reference') == 'flow_up']
+    assert len(evaluated) == 2, evaluated
+    # The readings came back in the logs: the flow is judged from them and at every sample.
+    assert all(r['rmse_rel'] > 0.0 and r['estimate_rel'] > 0.0
+               and r['rmse_rel_estimated'] > 0.0 for r in evaluated), evaluated
+
+
+@pytest.mark.ros
+@pytest.mark.slow
 def test_short_embedded_run_in_valve_loop_mode(tmp_path):
     """The valve closes the loop at 16 kHz; the nodes move programs and logs over ISO-TP."""
     out = str(tmp_path / 'ros')

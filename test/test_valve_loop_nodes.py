@@ -83,6 +83,26 @@ def test_trial_in_the_valve_through_ros_matches_the_offline_trial(stack):
     assert stack.bridge.core.lost_samples == 0 and stack.bridge.core.last_state.tick % 16 == 0
 
 
+def test_the_flow_readings_come_in_the_log_only_when_asked_for(stack):
+    """``log_mass_flow`` false: the program does not ask, the log and record carry none."""
+    from rclpy.parameter import Parameter
+    stack.enable()
+    assert stack.controller.set_parameters(
+        [Parameter('log_mass_flow', value=False)])[0].successful
+    stack.trial()
+    assert stack.controller.set_parameters(
+        [Parameter('log_mass_flow', value=True)])[0].successful
+    stack.trial()
+    assert wait_for(lambda: len(stack.heard.trials) >= 2, 5.0)
+    without, asked = (_messages.unpack_trial(m) for m in stack.heard.trials[-2:])
+    assert without.is_valid and asked.is_valid
+    n = len(asked.reference)
+    print(f'\nflow readings in the record: {np.sum(np.isfinite(without.mass_flow))} not '
+          f'asked for, {np.sum(np.isfinite(asked.mass_flow))} asked for ({n} samples)')
+    assert not np.any(np.isfinite(without.mass_flow))
+    assert round(0.8 * n / 160) <= np.sum(np.isfinite(asked.mass_flow)) <= n // 160 + 1
+
+
 def test_per_tick_commands_and_bad_programs_are_refused(stack):
     stack.enable()
     heard, firmware = stack.heard, stack.firmware

@@ -190,6 +190,11 @@ PARAMETERS = ParameterSpec([
     Param('telemetry_decimation', 'int', 16, 'valve-loop mode: the valve sends valve/state '
           'and valve/upstream_pressure every this many ticks (during a trial too)', 'ticks',
           (1, 65_535)),
+    Param('log_mass_flow', 'bool', True, "valve-loop mode: each trial's program asks the "
+          "valve for its flow sensor's readings in the log, as the host loop's records "
+          'carry them (false: a sixth less to upload, for a valve without a flow sensor or '
+          'where nobody reads the flow; the records then have none, so a flow profile can '
+          'be neither identified nor judged by its readings)', runtime=True),
 ])
 #: Period of the check whether the monitor topics have subscribers [s] (a subscriber that
 #: comes is served within this).
@@ -1050,7 +1055,7 @@ class Controller(LifecycleNode):
                 None if loop.stiffness is None else loop.stiffness(positions, p_init),
                 None if loop.pressure_feedforward is None
                 else loop.pressure_feedforward(positions, p_init),
-                log_mass_flow=True)     # the record carries the readings, as the host loop's
+                log_mass_flow=values['log_mass_flow'])
             message = _messages.pack_program(program)
         except (ValveConfigError, ValueError) as exc:
             self.get_logger().error(f'trial program not made: {exc}')
