@@ -2,14 +2,17 @@
 Study of the dither's amplitude and frequency on the mass-flow profiles; prints figures.
 
 Run: ``.venv/bin/python benchmarks/study_flow_dither.py [--seed 1] [--amplitudes 0.04 0.02
-0.01] [--frequencies 400] [--pressures 0.05 0.15 0.3] [--row-trials 0]``. It learns as
-``python -m poppet_valve_ros.experiment.flow_tracking`` does, with the loop's dither
-(400 Hz, 0.04 A, the controller's default) for the table, the generalising feedforward and
-the identification; then, for each frequency [Hz] and amplitude [A] from the same learned
-state, the dither of the loop is that one for the learning on the profiles
-(``flow_learning_trials``), for the profiles' own rows (``--row-trials``, none by default)
-and for their evaluation (``flow_tracking.evaluate_flow_profiles``: feedback alone and the
-generalising feedforward, each one anticipation trial, then 3 trials averaged).
+0.01] [--frequencies 400] [--pressures 0.05 0.15 0.3] [--row-trials 0] [--whole]``. It
+learns as ``python -m poppet_valve_ros.experiment.flow_tracking`` does, with the loop's
+dither (400 Hz, 0.04 A, the controller's default) for the table, the generalising
+feedforward and the identification; then, for each frequency [Hz] and amplitude [A] from
+the same learned state, the dither of the loop is that one for the learning on the
+profiles (``flow_learning_trials``), for the profiles' own rows (``--row-trials``, none by
+default) and for their evaluation (``flow_tracking.evaluate_flow_profiles``: feedback
+alone and the generalising feedforward, each one anticipation trial, then 3 trials
+averaged). ``--whole``: each setting learns all of it with its own dither instead, the
+table, the generalising feedforward and the identification included (a run as long as
+the first part per setting).
 
 One line per row: the flow RMSE against the profile's amplitude and the overshoot from the
 sensor's readings, the position RMSE, and at every sample (the characteristic's estimate
@@ -44,15 +47,22 @@ def main(argv=None):
                         help="trials of each profile at every table pressure that learn the "
                         "profile's own rows after the learning on the profiles (default "
                         "%(default)s)")
+    parser.add_argument('--whole', action='store_true',
+                        help='each setting learns the table, the generalising feedforward '
+                        'and the identification with its own dither too')
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     config = ExperimentConfig(seed=args.seed, flow_row_trials=args.row_trials)
-    learned = prepare_general(config)[:4]
+    learned = None if args.whole else prepare_general(config)[:4]
     for frequency in args.frequencies:
         for amplitude in args.amplitudes:
-            # Every setting from the same learned state.
-            bench, trainer, characteristic, air_force = copy.deepcopy(learned)
-            bench.loop.dither = Dither(amplitude, frequency, config.sample_rate_hz)
+            dither = Dither(amplitude, frequency, config.sample_rate_hz)
+            if args.whole:
+                bench, trainer, characteristic, air_force = prepare_general(
+                    config, dither)[:4]
+            else:       # every setting from the same learned state
+                bench, trainer, characteristic, air_force = copy.deepcopy(learned)
+                bench.loop.dither = dither
             learn_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic, air_force, trainer,
                            config)
             if config.flow_row_trials:

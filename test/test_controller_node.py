@@ -198,3 +198,64 @@ def test_flow_estimate_published_beside_each_sensor_reading(ros):
     assert out.vector.x == pytest.approx(expected, rel=1e-9)
     assert out.vector.y == 1.5e-3 and out.vector.z == pytest.approx(expected - 1.5e-3)
     assert out.header.stamp.sec == 7
+
+
+def test_the_flow_estimates_error_is_taken_through_the_sensors_lag(ros):
+    """
+    With ``flow.sensor_time_constant``, a reading is compared with what the sensor reads.
+
+    The poppet opens by 0.1 mm two samples before a reading: the estimate (``vector.x``)
+    is the flow at the new opening, the error (``vector.z``) the sensed flow (the lag over
+    the samples the controller answered) minus the reading, as the offline evaluation
+    compares them.
+    """
+    from geometry_msgs.msg import Vector3Stamped
+    from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import FluidPressure
+    from sensor_msgs.msg import JointState
+    rate, lag = 16_000.0, 1e-3
+    valve = FlowCharacteristic((0.0, 0.1e-3, 0.3e-3, 1.0e-3), (1e-12, 1e-9, 6e-9, 6.3e-9),
+                               0.4, sensor_time_constant_s=lag)
+    controller = Controller()
+    assert controller.set_parameters_atomically([
+        Parameter('flow.knots_m', value=list(valve.knots_m)),
+        Parameter('flow.conductances', value=list(valve.conductances)),
+        Parameter('flow.sensor_time_constant', value=lag)]).successful
+    assert controller.flow == valve
+    bad = controller.set_parameters([Parameter('flow.sensor_time_constant', value=-1e-3)])
+    assert not bad[0].successful
+    node = rclpy.create_node('flow_lag_checker')
+    got = []
+    node.create_subscription(Vector3Stamped, 'controller/mass_flow_estimate', got.append, 10)
+    executor = SingleThreadedExecutor()
+    executor.add_node(controller)
+    executor.add_node(node)
+    positions = [0.1e-3] * 200 + [0.2e-3] * 2
+    try:
+        # In this order, as the callbacks come (the executor's order across topics is not).
+        controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+        for k, y in enumerate(positions):
+            state = JointState(position=[y], velocity=[0.0], effort=[0.0])
+            state.header.stamp.nanosec = 1000 + k * 62_500
+            controller.state_callback(state)
+        reading = Vector3Stamped()
+        reading.vector.x = 1.0e-3
+        controller.flow_callback(reading)
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        controller.destroy_node()
+    assert got, 'no estimate published'
+    out = got[-1]
+    y = np.array(positions)
+    sensed = float(valve.sensed(y, np.full(y.size, 3.0e5), rate)[-1])
+    estimate = float(valve.mass_flow(0.2e-3, 3.0e5))
+    print(f'\nestimate {estimate * 1e3:.4f} g/s, through the lag {sensed * 1e3:.4f} g/s, '
+          f'error {out.vector.z * 1e3:.4f} g/s')
+    assert out.vector.x == pytest.approx(estimate, rel=1e-9)
+    assert out.vector.z == pytest.approx(sensed - 1.0e-3, rel=1e-6)
+    assert sensed < estimate - 0.5 * (estimate - float(valve.mass_flow(0.1e-3, 3.0e5)))

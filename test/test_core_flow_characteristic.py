@@ -1,5 +1,7 @@
 """The flow characteristic: ISO 6358 form, its fit, its inverse, and its identification."""
 
+import math
+
 import numpy as np
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
@@ -101,6 +103,40 @@ def test_the_sensor_lag_is_fitted_from_sparse_readings_of_steps():
     with pytest.raises(ValveConfigError, match='sensor_time_constant_s'):
         FlowCharacteristic(KNOWN.knots_m, KNOWN.conductances, 0.35,
                            sensor_time_constant_s=-1e-3)
+
+
+def test_the_running_estimate_reads_as_the_sensor_over_the_newest_samples():
+    """
+    SensedEstimate, sample by sample, is the whole trace's sensed flow at each sample.
+
+    Within the share of a change its history leaves out (exp(-8) of it); NaN before the
+    first sample and while a non-finite sample is in its history; without a lag the
+    newest sample's estimate.
+    """
+    from poppet_valve_ros.controllers.flow_characteristic import SensedEstimate
+    rate = 2_000.0
+    lagged = FlowCharacteristic(KNOWN.knots_m, KNOWN.conductances, 0.35,
+                                sensor_time_constant_s=1e-3)
+    y = np.concatenate([np.full(40, 0.05e-3), np.linspace(0.05e-3, 0.25e-3, 16),
+                        np.full(40, 0.25e-3)])
+    pressure = 3.0e5 + 2.0e3 * np.sin(np.arange(y.size) / 5.0)
+    whole = lagged.sensed(y, pressure, rate)
+    running = SensedEstimate(lagged, rate)
+    assert np.isnan(running.value())
+    values = []
+    for position, p1 in zip(y, pressure):
+        running.add(position, p1)
+        values.append(running.value())
+    change = np.ptp(whole)
+    np.testing.assert_allclose(values, whole, rtol=0.0, atol=4e-4 * change)
+    assert np.max(np.abs(np.asarray(values) - KNOWN.mass_flow(y, pressure))) > 0.1 * change
+    running.add(math.nan, 3.0e5)
+    assert np.isnan(running.value())
+    bare = SensedEstimate(KNOWN, rate)
+    bare.add(0.2e-3, 3.0e5)
+    assert bare.value() == pytest.approx(float(KNOWN.mass_flow(0.2e-3, 3.0e5)))
+    with pytest.raises(ValveConfigError, match='sample_rate_hz'):
+        SensedEstimate(lagged, 0.0)
 
 
 @pytest.mark.slow

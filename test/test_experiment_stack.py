@@ -32,6 +32,10 @@ import pytest
 SHORT = ['--table-pressures', '0', '0.25', '--iterations', '2', '--eval-trials', '1',
          '--eval-pressures', '0.25', '0.275', '--eval-only', '--no-progress']
 PER_TICK = ('/valve/state', '/valve/current_command', '/controller/reference')
+#: Longest run of an experiment process [s]: a guard against a run that hangs, not a limit
+#: of its speed (the runs here take 80-210 s, the longest on this 2-core machine with two
+#: studies beside the suite); each test that runs one has a pytest-timeout above it.
+RUN_TIMEOUT_S = 900.0
 
 
 def _experiment(out, *extra):
@@ -272,6 +276,7 @@ def _check_short_run(out, rate=2000.0, per_tick=PER_TICK):
     return results
 
 
+@pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
 def test_short_embedded_run_orders_the_cases(tmp_path):
@@ -291,7 +296,7 @@ def test_short_embedded_run_orders_the_cases(tmp_path):
                                       '0.3', '--training-iterations', '0',
                                       '--offline-seeds', '2'),
                           env=ros_environment(),
-                          capture_output=True, text=True, timeout=280)
+                          capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert 'benchmark: startup' in proc.stderr
     assert 'CAN bus state gone' not in proc.stderr   # the stack closed the bus itself
@@ -339,12 +344,13 @@ def _references_run(tmp_path, references, iterations, training_iterations, *extr
            '--no-progress', '--references', str(refs), '--training-iterations',
            str(training_iterations), *extra]
     proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True,
-                          timeout=280)
+                          timeout=RUN_TIMEOUT_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(os.path.join(out, 'results.json')) as stream:
         return proc, json.load(stream)
 
 
+@pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
 def test_the_generalising_feedforward_trained_through_the_ilc_node(tmp_path):
@@ -377,6 +383,7 @@ def test_the_generalising_feedforward_trained_through_the_ilc_node(tmp_path):
     assert results['offline']['training']['trials'] == training['trials']
 
 
+@pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
 def test_a_mass_flow_profile_through_ros(tmp_path):
@@ -436,6 +443,7 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
         assert '## Mass-flow profiles' in stream.read()
 
 
+@pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
 def test_a_mass_flow_profile_through_ros_in_valve_loop_mode(tmp_path):
@@ -478,13 +486,14 @@ def test_a_mass_flow_profile_through_ros_in_valve_loop_mode(tmp_path):
                and r['rmse_rel_estimated'] > 0.0 for r in evaluated), evaluated
 
 
+@pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
 def test_short_embedded_run_in_valve_loop_mode(tmp_path):
     """The valve closes the loop at 16 kHz; the nodes move programs and logs over ISO-TP."""
     out = str(tmp_path / 'ros')
     proc = subprocess.run(_experiment(out, '--loop', 'valve'), env=ros_environment(),
-                          capture_output=True, text=True, timeout=280)
+                          capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert '[ERROR]' not in proc.stderr and '[WARN]' not in proc.stderr, proc.stderr[-3000:]
     results = _check_short_run(out, rate=16_000.0, per_tick=('/valve/state',))
@@ -611,6 +620,7 @@ def test_a_safe_state_latched_while_a_trial_is_pending_ends_the_wait():
     assert 'safe state latched: valve lost' in proc.stderr
 
 
+@pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.netns
@@ -620,7 +630,7 @@ def test_short_run_across_processes_over_udp_multicast(netns, tmp_path):
     proc = netns.popen(_experiment(out, '--interface', 'udp_multicast'), env=ros_environment(),
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        _, err = proc.communicate(timeout=280)
+        _, err = proc.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         if proc.poll() is None:
             proc.kill()

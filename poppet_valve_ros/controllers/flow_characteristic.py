@@ -215,6 +215,70 @@ class FlowCharacteristic:
         return cls(tuple(knots), tuple(c), b, ambient_pressure_pa), err
 
 
+#: Lags of the flow sensor a :class:`SensedEstimate` keeps samples for: what it leaves out
+#: of the history weighs exp(-8), 3e-4, of a change.
+HISTORY_LAGS = 8
+#: Longest history a :class:`SensedEstimate` keeps [samples].
+MAX_HISTORY = 65_536
+
+
+class SensedEstimate:
+    """
+    The reading the flow sensor should show now, from the newest samples [kg/s].
+
+    A running :meth:`FlowCharacteristic.sensed`: :meth:`add` takes each sample of the
+    opening and the upstream pressure as it comes (the loop's, or the valve's telemetry),
+    :meth:`value` is the characteristic's estimate through the sensor's lag at the newest
+    of them, what a reading of that moment is compared with. The history spans
+    :data:`HISTORY_LAGS` lags; without a lag it is the newest sample's estimate.
+
+    Parameters
+    ----------
+    characteristic : FlowCharacteristic
+        The identified characteristic, with the sensor's lag
+        (``sensor_time_constant_s`` [s]).
+    sample_rate_hz : float
+        Rate of the samples :meth:`add` takes [Hz].
+
+    """
+
+    def __init__(self, characteristic, sample_rate_hz):
+        if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
+            raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
+        self.characteristic = characteristic
+        self.sample_rate_hz = float(sample_rate_hz)
+        n = min(MAX_HISTORY, 1 + math.ceil(
+            HISTORY_LAGS * characteristic.sensor_time_constant_s * sample_rate_hz))
+        self._positions = np.full(n, math.nan)
+        self._pressures = np.full(n, math.nan)
+        self._next = 0
+        self._count = 0
+
+    def add(self, position_m, upstream_pressure_pa):
+        """Take the newest sample: opening [m], upstream pressure [Pa] (absolute)."""
+        i = self._next
+        self._positions[i] = position_m
+        self._pressures[i] = upstream_pressure_pa
+        self._next = (i + 1) % self._positions.size
+        if self._count < self._positions.size:
+            self._count += 1
+
+    def value(self):
+        """
+        Return the sensor's expected reading at the newest sample [kg/s].
+
+        NaN before the first sample, or while a sample of the history is not finite.
+        """
+        n = self._positions.size
+        if self._count == 0:
+            return math.nan
+        order = np.arange(self._next - self._count, self._next) % n
+        y, p = self._positions[order], self._pressures[order]
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(p))):
+            return math.nan
+        return float(self.characteristic.sensed(y, p, self.sample_rate_hz)[-1])
+
+
 def _lagged(signal, time_constant_s, sample_rate_hz):
     """Return ``signal`` through a first-order lag, steady at its first sample."""
     if time_constant_s <= 0.0 or signal.size == 0:

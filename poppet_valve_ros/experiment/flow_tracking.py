@@ -526,7 +526,7 @@ def _cuts_and_overshoots(per_p, rmse_key, overshoot_key):
     return cuts, over
 
 
-def prepare_general(config):
+def prepare_general(config, dither=None):
     """
     Make an offline bench with the generalising feedforward and the flow identified.
 
@@ -534,12 +534,16 @@ def prepare_general(config):
     generalising feedforward from its trials, and identifies the characteristic and the
     air force (:func:`identify_on`). Returns ``(bench, trainer, characteristic, air_force,
     summary)``: ``trainer`` the one that trained the feedforward (for
-    :func:`learn_profiles`), ``summary`` that of :func:`identify_on`.
+    :func:`learn_profiles`), ``summary`` that of :func:`identify_on`. ``dither``: the
+    loop's :class:`~poppet_valve_ros.controllers.dither.Dither` for all of it (default:
+    the loop's own, 400 Hz and 0.04 A).
     """
     from poppet_valve_ros.experiment import any_reference
     from poppet_valve_ros.experiment.offline import learn_table
     from poppet_valve_ros.experiment.offline import OfflineBench
     bench = OfflineBench(config)
+    if dither is not None:
+        bench.loop.dither = dither
     _, _, records = learn_table(bench, config)
     trainer, _ = any_reference.learn_general_locally(
         bench, any_reference.learned_trials(records, config), config)

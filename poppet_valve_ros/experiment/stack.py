@@ -363,6 +363,8 @@ class RosBench:
         values.update({'flow.knots_m': [float(x) for x in characteristic.knots_m],
                        'flow.conductances': [float(x) for x in characteristic.conductances],
                        'flow.critical_ratio': float(characteristic.critical_ratio),
+                       'flow.sensor_time_constant': float(
+                           characteristic.sensor_time_constant_s),
                        'air_force.coefficients': [] if air_force is None
                        else [float(x) for x in air_force.coefficients],
                        'stiffness_compensation': 0.0 if air_force is None

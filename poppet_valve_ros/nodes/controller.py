@@ -25,6 +25,7 @@ from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
+from poppet_valve_ros.controllers.flow_characteristic import SensedEstimate
 from poppet_valve_ros.controllers.flow_reference import FLOW_TYPES
 from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.flow_reference import MAX_FLOW_KG_S
@@ -133,6 +134,10 @@ PARAMETERS = ParameterSpec([
           '>= 0 and non-decreasing', 'm^3/(s Pa)', runtime=True),
     Param('flow.critical_ratio', 'double', 0.4, 'its critical pressure ratio b', '1',
           (0.01, 0.99), runtime=True),
+    Param('flow.sensor_time_constant', 'double', 0.0, "the flow sensor's first-order lag, "
+          'identified with the characteristic: controller/mass_flow_estimate compares each '
+          'reading with the estimate through it (0: with the estimate itself)', 's',
+          (0.0, 1.0), runtime=True),
     Param('air_force.coefficients', 'double_array', [], "the holding current's model "
           'a_0 [A], a_1 [A/Pa], a_2 [A s/kg], a_3 [A s/m^3] (air_force.py; identified with '
           'the flow characteristic; []: none)', runtime=True),
@@ -208,7 +213,8 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.rise_time', 'reference.delay', 'reference.duration',
                               'reference.levels', 'reference.times', 'reference.flow_start',
                               'reference.flow_end'))
-_FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
+_FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio',
+                         'flow.sensor_time_constant'))
 _STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation'}
 _PRESSURE_FF_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'pressure_feedforward',
                                     'feedforward'}
@@ -364,6 +370,7 @@ class Controller(LifecycleNode):
         self._rmse_pub = self.create_publisher(Float64, 'controller/trial_rmse', qos_depth)
         #: The identified flow characteristic (flow.*), or None; the newest position [m].
         self.flow = self._flow(values)
+        self._sensed = self._sensed_estimate(values)
         self._position = math.nan
         self._flow_msg = Vector3Stamped()
         self._flow_pub = self.create_publisher(Vector3Stamped, 'controller/mass_flow_estimate',
@@ -604,7 +611,21 @@ class Controller(LifecycleNode):
         if not v['flow.knots_m'] and not v['flow.conductances']:
             return None
         return FlowCharacteristic(tuple(v['flow.knots_m']), tuple(v['flow.conductances']),
-                                  v['flow.critical_ratio'], v['ambient_pressure_pa'])
+                                  v['flow.critical_ratio'], v['ambient_pressure_pa'],
+                                  v['flow.sensor_time_constant'])
+
+    def _sensed_estimate(self, v):
+        """
+        Return the running estimate through the sensor's lag, or None (no lag, no flow.*).
+
+        Its samples are the loop's (host loop) or the valve's telemetry (valve-loop mode).
+        """
+        if self.flow is None or self.flow.sensor_time_constant_s <= 0.0:
+            return None
+        rate = v['sample_rate_hz']
+        if v['loop_mode'] == 'valve':
+            rate /= v['telemetry_decimation']
+        return SensedEstimate(self.flow, rate)
 
     def _air_force(self, v):
         """Return the AirForce of the values, or None (ValveConfigError)."""
@@ -750,6 +771,7 @@ class Controller(LifecycleNode):
                 self.table_updates += 1
         if names & _FLOW_NAMES:
             self.flow = self._flow(values)
+            self._sensed = self._sensed_estimate(values)
         if names & _STIFFNESS_NAMES and loop is not None:
             loop.stiffness = self._stiffness(values)       # from the next trial (or hold)
         if names & _PRESSURE_FF_NAMES and loop is not None:
@@ -801,9 +823,11 @@ class Controller(LifecycleNode):
         Keep each reading of the flow sensor in the trial's record; publish the estimate.
 
         ``controller/mass_flow_estimate``: ``vector.x`` the estimate of the identified
-        characteristic at the newest position and upstream pressure [kg/s], ``vector.y``
-        the sensor's reading it is compared with, ``vector.z`` their difference, stamped
-        like the reading. Nothing without a characteristic (``flow.*``) or samples.
+        characteristic at the newest position and upstream pressure [kg/s] (the flow
+        through the valve), ``vector.y`` the sensor's reading, ``vector.z`` the reading's
+        error: the estimate through the sensor's lag (``flow.sensor_time_constant``, over
+        the newest samples; 0: the estimate itself) minus the reading; stamped like the
+        reading. Nothing without a characteristic (``flow.*``) or samples.
         """
         if self._active and not self.valve_loop and self.loop is not None:
             # Kept in the running trial's record at its sample: the sensor's frame of a tick
@@ -822,7 +846,8 @@ class Controller(LifecycleNode):
         out.header.stamp = msg.header.stamp
         out.vector.x = float(flow.mass_flow(self._position, self._pressure))
         out.vector.y = msg.vector.x
-        out.vector.z = out.vector.x - out.vector.y
+        sensed = out.vector.x if self._sensed is None else self._sensed.value()
+        out.vector.z = sensed - out.vector.y
         self._flow_pub.publish(out)
 
     def state_callback(self, msg):
@@ -832,6 +857,8 @@ class Controller(LifecycleNode):
             return
         if self.valve_loop:         # telemetry: the valve closes the loop itself
             self._position = msg.position[0] if len(msg.position) else math.nan
+            if self._sensed is not None:
+                self._sensed.add(self._position, self._pressure)
             return
         stamp = msg.header.stamp
         stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
@@ -866,6 +893,8 @@ class Controller(LifecycleNode):
         self._last_stamp, self._last_command, self._position = stamp_ns, u, y
         command.effort[0] = u
         self._command_pub.publish(command)
+        if self._sensed is not None:
+            self._sensed.add(y, self._pressure)
         deadline = self._values['command_deadline']
         if deadline > 0.0:      # 0: off (as above)
             fault = self.supervisor.command_deadline_fault(stamp_ns, time.time_ns(), deadline)
