@@ -350,6 +350,26 @@ def _references_run(tmp_path, references, iterations, training_iterations, *extr
         return proc, json.load(stream)
 
 
+def _flow_up_run(tmp_path, *extra):
+    """
+    Run a flow ramp at 0.25 MPa through ROS (``_references_run``, one learned row of its own).
+
+    Returns (process, results, its comparison rows by (pressure, mode, metric)), printed and
+    checked to be each mode by the readings and at every sample.
+    """
+    proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
+                                    '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
+                                    'duration: 0.2}', 1, 0, '--flow-row-trials', '1', *extra)
+    flows = {(p['dp_init_mpa'], p['ff'], p['metric']): p for p in results['comparison']
+             if p['reference'] == 'flow_up'}
+    print('\n' + '\n'.join('flow_up %.3f MPa %s %s: ROS %.4f, offline %.4f (%+.0f %%)'
+                           % (p, ff, m, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
+                           for (p, ff, m), r in sorted(flows.items())))
+    assert set(flows) == {(0.25, ff, m) for ff in ('none', 'general')
+                          for m in ('rmse_rel', 'rmse_rel_estimated')}
+    return proc, results, flows
+
+
 @pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)
 @pytest.mark.ros
 @pytest.mark.slow
@@ -400,17 +420,8 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     one pressure leaves undetermined, the loop holding this opening at 0.25 MPa rings at
     some 13 Hz, which a second update only feeds, offline as through ROS.)
     """
-    proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
-                                    '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
-                                    'duration: 0.2}', 1, 0, '--flow-row-trials', '1')
-    flows = {(p['dp_init_mpa'], p['ff'], p['metric']): p for p in results['comparison']
-             if p['reference'] == 'flow_up'}
-    print('\n' + '\n'.join('flow_up %.3f MPa %s %s: ROS %.4f, offline %.4f (%+.0f %%)'
-                           % (p, ff, m, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
-                           for (p, ff, m), r in sorted(flows.items())))
     # Each row compared by the sensor's readings and by the flow at every sample.
-    assert set(flows) == {(0.25, ff, m) for ff in ('none', 'general')
-                          for m in ('rmse_rel', 'rmse_rel_estimated')}
+    proc, results, flows = _flow_up_run(tmp_path)
     assert all(r['ros_mm'] > 0.0 and r['offline_mm'] > 0.0 for r in flows.values())
     assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
     learning = results['flow']['learning']
@@ -456,19 +467,9 @@ def test_a_mass_flow_profile_through_ros_in_valve_loop_mode(tmp_path):
     trace of the trial before, and the ilc node learns the profile's own row from the
     logs (the record's part of the row, as the controller kept it with the program).
     """
-    proc, results = _references_run(tmp_path, '- {name: flow_up, type: flow_ramp, start: '
-                                    '1.0e-4, end: 5.0e-4, ramp_time: 0.03, delay: 0.02, '
-                                    'duration: 0.2}', 1, 0, '--flow-row-trials', '1',
-                                    '--loop', 'valve')
+    proc, results, _ = _flow_up_run(tmp_path, '--loop', 'valve')
     assert '[ERROR]' not in proc.stderr, proc.stderr[-3000:]
     assert 'valve-loop mode' in results['transport'] and results['sample_rate_hz'] == 16000.0
-    flows = {(p['dp_init_mpa'], p['ff'], p['metric']): p for p in results['comparison']
-             if p['reference'] == 'flow_up'}
-    print('\n' + '\n'.join('flow_up %.3f MPa %s %s: ROS %.4f, offline %.4f (%+.0f %%)'
-                           % (p, ff, m, r['ros_mm'], r['offline_mm'], 100 * r['diff'])
-                           for (p, ff, m), r in sorted(flows.items())))
-    assert set(flows) == {(0.25, ff, m) for ff in ('none', 'general')
-                          for m in ('rmse_rel', 'rmse_rel_estimated')}
     # The identification had the valve's flow readings: steady plateaus to fit.
     assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
     assert results['flow']['learning']['trials'] == 3
