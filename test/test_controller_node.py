@@ -189,9 +189,7 @@ def test_flow_estimate_published_beside_each_sensor_reading(ros):
             for _ in range(20):
                 executor.spin_once(timeout_sec=0.01)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        controller.destroy_node()
+        teardown_stack(executor, node, controller)
     assert got, 'no estimate published'
     out = got[-1]
     expected = float(valve.mass_flow(0.2e-3, 3.0e5))
@@ -246,9 +244,7 @@ def test_the_flow_estimates_error_is_taken_through_the_sensors_lag(ros):
         while not got and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        controller.destroy_node()
+        teardown_stack(executor, node, controller)
     assert got, 'no estimate published'
     out = got[-1]
     y = np.array(positions)

@@ -221,6 +221,19 @@ def test_a_mass_flow_profile_is_followed_and_anticipates_the_pressure(context):
         np.testing.assert_allclose(VALVE.mass_flow(second.reference, predicted), profile,
                                    rtol=1e-9)
         assert second.reference[30] > first.reference[30] * 1.02
+        # The sensor's lag only says how the estimate meets the readings: the profile, its
+        # trace and the reference made from it stay.
+        made, kept = rig.controller.reference, rig.controller.flow_reference
+        assert rig.controller._sensed is None
+        assert rig.set(**{'flow.sensor_time_constant': 1.0e-3}) == []
+        assert rig.controller.flow.sensor_time_constant_s == 1.0e-3
+        assert rig.controller._sensed is not None
+        assert rig.controller.flow_reference is kept and rig.controller.reference is made
+        assert rig.controller.loop.reference is made
+        third, _ = _flow_trial(rig, sag)
+        np.testing.assert_allclose(
+            VALVE.mass_flow(third.reference, smoothed_pressure(second.upstream_pressure, RATE)),
+            profile, rtol=1e-9)
         # Another mode has no trace of its own yet: the pressure now.
         assert rig.set(feedforward='table') == []
         np.testing.assert_allclose(VALVE.mass_flow(rig.controller.reference.positions,

@@ -527,9 +527,11 @@ def test_a_lost_settle_or_its_answer_is_sent_again_without_more_ticks(rig, direc
     repeats = r.host.stats['settle_repeats']
     assert repeats >= 1
     assert r.firmware.stats['settle_repeated'] == (repeats if direction == UP else repeats - 1)
-    # The settle ran once: the valve's ticks since it parked are the time it reported.
+    # The settle ran once: the valve's ticks since it parked are the time it reported, in
+    # its whole milliseconds (rounded; a tolerance of half of one would sit on the rounding's
+    # own bound, where a tick count of n + 0.5 ms fails by the float error of n + 1 ms).
     ticks = r.firmware.tick - parked
-    assert ticks == pytest.approx(took_s * r.firmware.rate_hz, abs=r.firmware.rate_hz / 2e3)
+    assert round(took_s * 1e3) == round(ticks * 1e3 / r.firmware.rate_hz)
     assert took_s >= 0.3
     assert r.host.settle(1500.0, 0.3) == took_s and r.firmware.tick == parked + ticks
 

@@ -213,8 +213,10 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.rise_time', 'reference.delay', 'reference.duration',
                               'reference.levels', 'reference.times', 'reference.flow_start',
                               'reference.flow_end'))
-_FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio',
-                         'flow.sensor_time_constant'))
+_FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
+#: The sensor's lag: how the estimate is compared with the readings, nothing else (the
+#: flow reference, feedforward and stiffness stay).
+_SENSOR_NAMES = frozenset(('flow.sensor_time_constant',))
 _STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation'}
 _PRESSURE_FF_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'pressure_feedforward',
                                     'feedforward'}
@@ -727,7 +729,7 @@ class Controller(LifecycleNode):
                            else None)
             if names & (_FEEDFORWARD_NAMES | _PROFILE_NAMES):
                 self._profile_rows_for(values, reference)
-            if names & _FLOW_NAMES:
+            if names & (_FLOW_NAMES | _SENSOR_NAMES):
                 self._flow(values)
             if names & _STIFFNESS_NAMES:
                 self._stiffness(values)
@@ -769,7 +771,7 @@ class Controller(LifecycleNode):
                     self.get_logger().info('new table queued: takes effect at the next trial')
             if names & _TABLE_NAMES:
                 self.table_updates += 1
-        if names & _FLOW_NAMES:
+        if names & (_FLOW_NAMES | _SENSOR_NAMES):
             self.flow = self._flow(values)
             self._sensed = self._sensed_estimate(values)
         if names & _STIFFNESS_NAMES and loop is not None:
