@@ -64,6 +64,11 @@ def _row(cells):
     return '| ' + ' | '.join(str(c).replace('|', '\\|') for c in cells) + ' |'
 
 
+def _every(period_s):
+    """Say how often a reading came: every N ms, or every sample (a valve-loop log)."""
+    return f'every {1e3 * period_s:.0f} ms' if period_s >= 1e-3 else 'every sample'
+
+
 def _table(header, rows):
     lines = [_row(header), '|' + '---|' * len(header)]
     lines += [_row(r) for r in rows]
@@ -274,7 +279,7 @@ def offline_flow():
                     'estimate vs sensor', 'every sample: FB / general', 'below FB',
                     'overshoot, general', 'over a dither period'], rows)
             + f'\nFlow RMSE and overshoot against the profile\'s amplitude, from the sensor\'s '
-            f'readings as the host has them (every {1e3 * flow["flow_period_s"]:.0f} ms); '
+            f'readings as the host has them ({_every(flow["flow_period_s"])}); '
             f'estimate: RMS of the characteristic\'s estimate, through the sensor\'s lag '
             f'identified on the same trials ({1e3 * flow["sensor_time_constant_s"]:.1f} ms), '
             f'minus the reading against the profile\'s end; every sample: the same errors of '

@@ -450,6 +450,9 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     assert all(r['rmse_rel_estimated'] > 0.0 and r['overshoot_rel_estimated'] >= 0.0
                for r in rows)
     assert all(r['stiffness_compensation'] == 0.0 for r in rows)
+    # The host has the readings VALVE_FLOW brought, and the offline run the same ticks'.
+    assert results['flow']['flow_period_s'] == results['offline']['flow']['flow_period_s'] \
+        == pytest.approx(0.01)
     with open(tmp_path / 'ros' / 'report.md') as stream:
         assert '## Mass-flow profiles' in stream.read()
 
@@ -485,6 +488,9 @@ def test_a_mass_flow_profile_through_ros_in_valve_loop_mode(tmp_path):
     # The readings came back in the logs: the flow is judged from them and at every sample.
     assert all(r['rmse_rel'] > 0.0 and r['estimate_rel'] > 0.0
                and r['rmse_rel_estimated'] > 0.0 for r in evaluated), evaluated
+    # The logs carry every tick's reading, and the offline run beside it keeps as many.
+    assert results['flow']['flow_period_s'] == results['offline']['flow']['flow_period_s'] \
+        == 1.0 / 16_000.0
 
 
 @pytest.mark.timeout(RUN_TIMEOUT_S + 60.0)

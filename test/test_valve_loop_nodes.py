@@ -100,7 +100,7 @@ def test_the_flow_readings_come_in_the_log_only_when_asked_for(stack):
     print(f'\nflow readings in the record: {np.sum(np.isfinite(without.mass_flow))} not '
           f'asked for, {np.sum(np.isfinite(asked.mass_flow))} asked for ({n} samples)')
     assert not np.any(np.isfinite(without.mass_flow))
-    assert round(0.8 * n / 160) <= np.sum(np.isfinite(asked.mass_flow)) <= n // 160 + 1
+    assert np.all(np.isfinite(asked.mass_flow))            # every tick's, the valve's own
 
 
 def test_per_tick_commands_and_bad_programs_are_refused(stack):
@@ -248,7 +248,7 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
 
     Its program carries the stiffness compensation and the pressure feedforward's gain
     along the trial's reference at the dP_init the valve reported when it held, and asks
-    for the flow readings: the record has the sensor's readings where they arrived, and
+    for the flow readings: the record has the sensor's reading of every tick, and
     the next trial's reference comes from this one's pressure trace.
     """
     from rclpy.parameter import Parameter
@@ -287,7 +287,7 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     assert first.is_valid and second.is_valid
     assert stack.bridge.worker.counts['logs'] == 2
     n = len(first.reference)
-    assert round(0.8 * n / 160) <= np.sum(readings) <= n // 160 + 1   # every 10 ms
+    assert np.sum(readings) == n          # the valve's reading of every tick of the trial
     # The readings rise toward the step's end (the rounded characteristic is not the
     # valve's: its flow there is larger than the profile's 0.8 g/s).
     assert 5e-4 < np.nanmax(first.mass_flow) < 2e-3

@@ -536,6 +536,48 @@ def test_a_lost_settle_or_its_answer_is_sent_again_without_more_ticks(rig, direc
     assert r.host.settle(1500.0, 0.3) == took_s and r.firmware.tick == parked + ticks
 
 
+def test_the_log_keeps_the_flow_reading_of_every_tick_and_the_bus_every_tenth_ms(rig):
+    """
+    A program that asks for the flow: its log has the valve's reading of every tick.
+
+    The readings VALVE_FLOW carried on the bus during the trial, every 160 ticks, are
+    those of the log's samples 160 apart (to the log's int16 and the frame's quanta).
+    """
+    from poppet_valve_ros.can_codec.errors import FrameDecodeError
+    from poppet_valve_ros.can_codec.frames import ValveFlow
+    r = rig()
+    tap = can.Bus(interface='virtual', channel=r.channel, receive_own_messages=False)
+    try:
+        r.host.download(r.program())
+        r.host.engage()
+        program = r.program(log_mass_flow=True)
+        r.host.download(program)
+        r.host.start(program.program_id)
+        log = r.host.wait_log(program.program_id)
+        frames = []
+        while (message := tap.recv(0.0)) is not None:
+            try:
+                frame = r.host.protocol.decode(message.arbitration_id, message.data)
+            except FrameDecodeError:
+                continue
+            if isinstance(frame, ValveFlow):
+                frames.append(frame.mass_flow_kg_s)
+    finally:
+        tap.shutdown()
+    flow = log.mass_flow
+    n = flow.size
+    assert n == len(REFERENCE) and np.all(np.isfinite(flow))
+    assert np.std(np.diff(flow)) > 1e-6         # the sensor's noise: each tick its own
+    # Where in the frames and at which sample of the log the trial's readings line up.
+    quantum = np.max(np.abs(flow)) / 32767 + 1e-8
+    frames = np.array(frames)
+    found = [(s, k) for k in range(160) for s in range(frames.size - (n - k - 1) // 160)
+             if np.all(np.abs(frames[s:s + len(flow[k::160])] - flow[k::160]) <= quantum)]
+    print(f'\n{n} readings in the log, {frames.size} VALVE_FLOW frames; lined up at '
+          f'(frame, sample) {found}')
+    assert len(found) == 1 and len(flow[found[0][1]::160]) >= n // 160
+
+
 def test_a_log_through_a_lossy_link_arrives_whole_by_its_lost_segments(rig):
     # One frame in 60 of the valve's dropped (seeded): 76 of the log's 4,800 frames, so
     # hardly one segment in a row of 149 frames comes through the first time.

@@ -383,7 +383,14 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
     20,000 more while a host runs the lockstep loop (2 s watchdog: the flood shares two
     cores with the host thread): the frames received are exactly the hostile ones plus the
     host's commands, each counted once, the stateless causes still match the oracle and the
-    loop keeps every tick. Afterwards the firmware thread is alive and serves 200 more ticks.
+    loop keeps every tick, ACTIVE. Afterwards the firmware thread is alive and serves 200
+    more ticks.
+
+    The valve is ACTIVE in lockstep before the flood starts, and the host answers until the
+    firmware has taken every hostile frame: a lockstep valve waits for each answer then,
+    however far behind the flood leaves it. (A flood that began while it idled in READY
+    could hold back every ENABLE beyond the idle pace's 0.1 s: the valve then stayed READY,
+    ticking at its idle pace, and the host answered stale states.)
     """
     rng = random.Random(12345)
     count = 20_000
@@ -406,7 +413,7 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
             wire_1, elapsed_1 = hostile_frames.send_paced(attacker, floods[0])
             received = _settle(firmware, count)
             phase_1 = _buckets(firmware)
-            # Phase 2: the same while the host runs the lockstep loop.
+            # Phase 2: the same while the host runs the lockstep loop, the valve ACTIVE.
             while host.bus.recv(0) is not None:
                 pass
             host_sent = [0]
@@ -417,15 +424,33 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
                 host_send(message, timeout)
 
             host.bus.send = counting_send
-            result = {}
-            loop = threading.Thread(target=lambda: result.update(
-                trace=host.run_lockstep(1500, timeout=60.0)))
+            warm = host.run_lockstep(20)
+            assert len(warm) == 20 and firmware.state is FirmwareState.ACTIVE, warm[-3:]
+            before_2 = firmware.stats['rx_frames'] - host_sent[0]   # all but the flood's
+            result, flooded, enable, answered = {}, threading.Event(), sine_policy(), []
+
+            def paced(state):       # a host loop of about 1 kHz, not one spinning flat out
+                answered.append(time.monotonic())
+                time.sleep(1e-3)
+                return enable(state)
+
+            loop = threading.Thread(target=lambda: result.update(trace=host.run_lockstep(
+                10 ** 9, paced, timeout=120.0, until=flooded.is_set)))
             loop.start()
-            wire_2, elapsed_2 = hostile_frames.send_paced(attacker, floods[1])
-            loop.join()
+            try:
+                wire_2, elapsed_2 = hostile_frames.send_paced(attacker, floods[1])
+                # Answer until every hostile frame was taken (with each command sent so far).
+                deadline = time.monotonic() + 60.0
+                while (firmware.stats['rx_frames'] - before_2 - host_sent[0] < count
+                       and time.monotonic() < deadline):
+                    time.sleep(0.01)
+            finally:
+                flooded.set()
+                loop.join()
         finally:
             attacker.shutdown()
         trace = result['trace']
+        longest_wait = float(np.max(np.diff(answered))) if len(answered) > 1 else math.nan
         received_2 = _settle(firmware, received + count + host_sent[0]) - received
         host_commands = host_sent[0]
         phase_2 = {k: v - phase_1.get(k, 0) for k, v in _buckets(firmware).items()}
@@ -441,14 +466,16 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
           'frames/s, the most the bus carries for these frames), sent in %.2f s; phase 1 '
           'received %d, by cause %s (oracle %s); phase 2 received %d (the host sent %d '
           'commands), by cause %s (oracle of the hostile ones %s); lockstep kept %d ticks '
-          'during the flood and %d after'
+          'during the flood (the longest wait for the next tick %.3f s: the flood ahead of '
+          'the command in the valve\'s queue; watchdog 2 s) and %d after'
           % (sent, wire_s, rate, elapsed_1 + elapsed_2, received,
              {k: v for k, v in phase_1.items() if v}, oracle[0], received_2, host_commands,
-             {k: v for k, v in phase_2.items() if v}, oracle[1], len(trace), len(after)))
+             {k: v for k, v in phase_2.items() if v}, oracle[1], len(trace), longest_wait,
+             len(after)))
     reliability_figure(
         1, 'hostile frames at the emulator (ValveFirmware.run thread, virtual bus)',
         '%d frames paced to 1 Mbit/s classic CAN (%.0f frames/s, wire %.2f s); 0 crashes '
-        '(thread alive, lockstep %d/1500 ticks during the flood, %d/200 after); idle '
+        '(thread alive, lockstep %d ticks during the flood, each ACTIVE, %d/200 after); idle '
         'flood of %d: %d rejected by cause %s + %d ignored by design (extended, other '
         'nodes, own ids) + %d error frames + %d to the valve-loop ISO-TP link + %d accepted '
         '= %d; flood during lockstep: %d hostile + %d host commands = %d counted; '
@@ -467,8 +494,10 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
                                        (phase_2, stateless[1], crc_ok[1], host_commands)):
         assert {k: phase.get(k, 0) for k in expected} == expected
         assert sum(phase.get(k, 0) for k in _CRC_OK_BUCKETS) == ok + extra
-    assert len(trace) == 1500 and trace[-1][0] - trace[0][0] == 1499
-    assert after[-1][0] - after[0][0] == 199
+    # Every tick of the flood answered, in order, the valve ACTIVE (enabled) throughout.
+    assert len(trace) >= 2 and all(row[3] for row in trace)
+    assert (trace[-1][0] - trace[0][0]) % 65536 == len(trace) - 1
+    assert (after[-1][0] - after[0][0]) % 65536 == 199
 
 
 def test_supply_command_moves_tank_pressure_and_supply_state_reports_it():

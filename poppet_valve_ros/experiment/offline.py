@@ -81,7 +81,8 @@ class ExperimentConfig:
         floor its generalising feedforward is judged by (``iterations`` updates each).
     flow_period_s : float
         The flow sensor's reading reaches the host every this [s] (VALVE_FLOW's cycle time
-        on the bus): the bench keeps the readings of those ticks only, as the host has them.
+        on the bus; one tick beside a valve-loop run, whose logs bring every tick's
+        reading): the bench keeps the readings of those ticks only, as the host has them.
     training_iterations : int
         Rounds of the training references (:data:`~poppet_valve_ros.experiment.
         any_reference.TRAINING_REFERENCES`) at every table pressure that refine the

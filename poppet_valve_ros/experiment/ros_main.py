@@ -34,6 +34,18 @@ DEFAULT_CHANNELS = {'socketcan': 'vcan0', 'udp_multicast': '239.74.163.2'}
 _REEXEC_MARK = 'POPPET_VALVE_EXPERIMENT_IN_NETNS'
 
 
+def valve_loop_flow(loop, sample_rate_hz):
+    """
+    Return the ``ExperimentConfig`` fields of the flow readings a run's records carry.
+
+    In valve-loop mode the valve reads its flow sensor every tick and a trial's log brings
+    every reading back, so the offline run beside it keeps every tick's reading too
+    (``flow_period_s`` one tick); in the host loop the 10 ms of VALVE_FLOW on the bus (the
+    default).
+    """
+    return {'flow_period_s': 1.0 / sample_rate_hz} if loop == 'valve' else {}
+
+
 def _sigterm(signum, frame):
     raise KeyboardInterrupt
 
@@ -95,15 +107,16 @@ def main_ros(args, argv):
     from poppet_valve_ros.valve_model.params import ValveParams
     try:
         params = ValveParams.from_yaml(args.config) if args.config else ValveParams()
+        rate = args.rate or (VALVE_LOOP_RATE_HZ if args.loop == 'valve'
+                             else DEFAULT_ROS_RATE_HZ)
         config = ExperimentConfig(iterations=DEFAULT_ROS_ITERATIONS if args.iterations is None
                                   else args.iterations,
                                   eval_trials=DEFAULT_ROS_EVAL_TRIALS if args.eval_trials is None
                                   else args.eval_trials,
                                   eval_pressures_mpa=tuple(args.eval_pressures),
                                   seed=args.seed, params=params,
-                                  sample_rate_hz=args.rate or (
-                                      VALVE_LOOP_RATE_HZ if args.loop == 'valve'
-                                      else DEFAULT_ROS_RATE_HZ),
+                                  sample_rate_hz=rate,
+                                  **valve_loop_flow(args.loop, rate),
                                   references=reference_specs(args, ()),
                                   grow_pressures_mpa=grow_pressures(args, ()),
                                   **table_pressures(args), **training(args))

@@ -56,7 +56,8 @@ Timing rules.
   in lockstep also after 100 ms of wall clock without one (the simulation idling).
 - VALVE_FLOW, the rig's mass-flow sensor, every 10 ms of simulated time (DBC
   GenMsgCycleTime: every ``round(0.01 * rate_hz)`` ticks), in every mode, before the
-  tick's VALVE_PRESSURE and VALVE_STATE.
+  tick's VALVE_PRESSURE and VALVE_STATE. In valve-loop mode a trial's log keeps the
+  sensor's reading of every tick besides (the valve reads it each tick).
 
 Receive rules: a frame whose node id (the low 7 bits of the identifier) is neither the
 valve's nor the regulator's is ignored silently; so are extended identifiers and frames at
@@ -779,12 +780,14 @@ class ValveFirmware:
                                   ERR_REG_GENERIC | ERR_REG_DEVICE_PROFILE)
             elif abs(sample.coil_current_a) > self.over_current_a:
                 self._enter_fault(ErrorCode.OVER_CURRENT, ERR_REG_GENERIC | ERR_REG_CURRENT)
-        if sample.tick % self.flow_ticks == 0:
-            # The flow sensor streams on its own cycle, before the tick's VALVE_STATE; in
-            # valve-loop mode the running trial keeps the reading too (the log's channel).
+        flow_due = sample.tick % self.flow_ticks == 0
+        if flow_due or self.valve_loop_engaged:
             flow = _bound(sample.mass_flow_kg_s, self._ranges['mass_flow'])
-            self._encode_and_send(self.protocol.encode_flow, flow, wrap_tick(sample.tick))
+            if flow_due:       # the sensor streams on its own cycle, before VALVE_STATE
+                self._encode_and_send(self.protocol.encode_flow, flow, wrap_tick(sample.tick))
             if self.valve_loop_engaged:
+                # The valve reads its sensor every tick: the running trial keeps each
+                # reading (the log's channel has a sample for every tick anyway).
                 self.valve_loop.record_flow(flow)
         if send:
             self._send_sample(now)

@@ -196,8 +196,9 @@ PARAMETERS = ParameterSpec([
           'and valve/upstream_pressure every this many ticks (during a trial too)', 'ticks',
           (1, 65_535)),
     Param('log_mass_flow', 'bool', True, "valve-loop mode: each trial's program asks the "
-          "valve for its flow sensor's readings in the log, as the host loop's records "
-          'carry them (false: a sixth less to upload, for a valve without a flow sensor or '
+          "valve for its flow sensor's readings in the log, the valve's reading of every "
+          "tick (the host loop's records have those VALVE_FLOW brought, every 10 ms) "
+          '(false: a sixth less to upload, for a valve without a flow sensor or '
           'where nobody reads the flow; the records then have none, so a flow profile can '
           'be neither identified nor judged by its readings)', runtime=True),
 ])

@@ -245,7 +245,7 @@ class EchoHost:
             if frame is not None and predicate(frame):
                 return frame
 
-    def run_lockstep(self, n_ticks, policy=None, timeout=10.0, stop_tick=None):
+    def run_lockstep(self, n_ticks, policy=None, timeout=10.0, stop_tick=None, until=None):
         """
         Answer valid states until ``n_ticks`` distinct ticks (or ``stop_tick``) were seen.
 
@@ -263,6 +263,9 @@ class EchoHost:
             Longest run time [s].
         stop_tick : int, optional
             Also stop once a state of this wire tick or later is recorded.
+        until : callable, optional
+            Also stop once ``until()`` is true (asked after each answer, and at least
+            every 50 ms), e.g. ``threading.Event.is_set`` of another thread.
 
         Returns
         -------
@@ -274,11 +277,11 @@ class EchoHost:
         policy = policy or sine_policy()
         trace = []
         deadline = time.monotonic() + timeout
-        while len(trace) < n_ticks:
+        while len(trace) < n_ticks and not (until is not None and until()):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            frame = self.poll(remaining)
+            frame = self.poll(remaining if until is None else min(remaining, 0.05))
             if not isinstance(frame, ValveState):
                 continue
             if not trace or trace[-1][0] != frame.tick:
