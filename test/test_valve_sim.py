@@ -424,10 +424,19 @@ def test_hostile_frames_and_wire_rate_flood_counted_by_cause(reliability_figure)
                 host_send(message, timeout)
 
             host.bus.send = counting_send
-            warm = host.run_lockstep(20)
-            assert len(warm) == 20 and firmware.state is FirmwareState.ACTIVE, warm[-3:]
+            # Answered until 20 states of an ACTIVE valve were: a host that stalled answers
+            # the idle pace's older states first (stale), and none of them is left queued.
+            enable, active = sine_policy(), []
+
+            def warming(state):
+                if state.enabled:
+                    active.append(state.tick)
+                return enable(state)
+
+            host.run_lockstep(10 ** 6, warming, timeout=30.0, until=lambda: len(active) >= 20)
+            assert len(active) >= 20 and firmware.state is FirmwareState.ACTIVE, active
             before_2 = firmware.stats['rx_frames'] - host_sent[0]   # all but the flood's
-            result, flooded, enable, answered = {}, threading.Event(), sine_policy(), []
+            result, flooded, answered = {}, threading.Event(), []
 
             def paced(state):       # a host loop of about 1 kHz, not one spinning flat out
                 answered.append(time.monotonic())
