@@ -216,11 +216,30 @@ def _wait_state(host, predicate, timeout):
     return host.wait_for(lambda f: _is_state(f) and predicate(f), timeout)
 
 
+def _answer_until(host, mode, done, current=0.0, timeout=5.0):
+    """
+    Answer every state with ``mode`` until ``done(state)`` of a state seen; return it.
+
+    For a change of mode the test waits for, not a time it must take: a host that
+    stalled answers the states queued meanwhile first, and those are stale. None when
+    ``timeout`` [s] passed first.
+    """
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        frame = host.poll(0.01)
+        if _is_state(frame):
+            host.send_command(frame.tick, current, mode)
+            if done(frame):
+                return frame
+    return None
+
+
 def _answer_for(host, seconds, mode, current=0.0):
-    """Answer every state for some time; return the last state seen."""
+    """Answer every state for some time, and one at least (within 5 s); return the last."""
     last = None
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    give_up = end + 5.0
+    while time.monotonic() < end or (last is None and time.monotonic() < give_up):
         frame = host.poll(0.01)
         if _is_state(frame):
             host.send_command(frame.tick, current, mode)
@@ -254,10 +273,11 @@ def test_watchdog_trips_and_needs_explicit_enable(mode, watchdog_s, rearm):
         assert state.watchdog_tripped and not state.enabled
         assert firmware.state is FirmwareState.SAFE
         # DISABLE (or RESET_FAULT) then ENABLE does.
-        _answer_for(host, 0.03, rearm)
+        # Until the valve's EMCY NO_ERROR (it sends it as it leaves SAFE) reached the host.
+        _answer_until(host, rearm, lambda f: host.emcys[-1].error_code is ErrorCode.NO_ERROR)
         assert firmware.state is FirmwareState.READY
-        state = _answer_for(host, 0.03, ValveMode.ENABLE, 0.01)
-        assert state.enabled and not state.watchdog_tripped
+        state = _answer_until(host, ValveMode.ENABLE, lambda f: f.enabled, 0.01)
+        assert state is not None and state.enabled and not state.watchdog_tripped
         assert firmware.watchdog_trips == 1
         assert [e.error_code for e in host.emcys] == [ErrorCode.WATCHDOG, ErrorCode.NO_ERROR]
 
@@ -265,19 +285,20 @@ def test_watchdog_trips_and_needs_explicit_enable(mode, watchdog_s, rearm):
 def test_position_limit_fault_latches_until_reset_fault():
     # A closing safe current brings the poppet (no spring) back within the limit in FAULT.
     with rig(seed=3, position_max_m=2e-4, safe_current_a=-0.2) as (firmware, host):
-        state = _answer_for(host, 0.3, ValveMode.ENABLE, 0.5)
-        assert state.fault and not state.enabled
+        state = _answer_until(host, ValveMode.ENABLE, lambda f: f.fault, 0.5)
+        assert state is not None and state.fault and not state.enabled
         assert [e.error_code for e in host.emcys] == [ErrorCode.POSITION_LIMIT]
         assert firmware.fault_code is ErrorCode.POSITION_LIMIT
         for mode in (ValveMode.ENABLE, ValveMode.DISABLE, ValveMode.ENABLE):
             assert _answer_for(host, 0.03, mode, 0.0).fault
         hb = host.wait_for(lambda f: isinstance(f, Heartbeat) and f.node_id == 1, 1.0)
         assert hb.state is FirmwareState.FAULT and hb.fault_code is ErrorCode.POSITION_LIMIT
-        _answer_for(host, 0.03, ValveMode.RESET_FAULT)
+        _answer_until(host, ValveMode.RESET_FAULT,      # until its EMCY NO_ERROR came
+                      lambda f: host.emcys[-1].error_code is ErrorCode.NO_ERROR)
         assert firmware.state is FirmwareState.READY
         assert host.emcys[-1].error_code is ErrorCode.NO_ERROR
-        state = _answer_for(host, 0.03, ValveMode.ENABLE, -0.2)   # closing: within limits
-        assert state.enabled and not state.fault
+        state = _answer_until(host, ValveMode.ENABLE, lambda f: f.enabled, -0.2)  # closing
+        assert state is not None and state.enabled and not state.fault
 
 
 def _craft_command(protocol, counter, *, mode=1, tick=0, current_raw=0):
