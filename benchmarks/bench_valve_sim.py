@@ -12,9 +12,12 @@ to show where the time goes. Run::
 import argparse
 import time
 
+import can
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
+from poppet_valve_ros.firmware.emulator import FirmwareConfig
+from poppet_valve_ros.firmware.emulator import ValveFirmware
 from poppet_valve_ros.testing.echo_host import emulated_valve
 from poppet_valve_ros.testing.echo_host import sine_policy
 from poppet_valve_ros.valve_model.valve import SimulatedValve
@@ -56,13 +59,43 @@ def bench_pieces(rate_hz, repeat=5000):
         except FrameDecodeError:   # the first is INITIAL
             pass
 
-    return {
+    pieces = {
         'physics step': _per_call_us(lambda i: valve.step(0.01), repeat),
         'encode state + pressure': _per_call_us(
             lambda i: (protocol.encode_state(1e-4, 0.01, i % 65536),
                        protocol.encode_pressure(2e5, i % 65536)), repeat),
         'receive command (decode + E2E)': _per_call_us(receive, repeat),
     }
+    pieces.update(bench_valve_tick(rate_hz, repeat))
+    return pieces
+
+
+def bench_valve_tick(rate_hz, repeat=5000):
+    """
+    Time the valve's own tick (physics, limits, flow sensor) without sending its state.
+
+    Host-loop mode and valve-loop mode with no trial running (a hold or settle between
+    trials, where the flow sensor's readings are kept by nobody).
+
+    Returns
+    -------
+    dict of str to float
+        Microseconds per tick of each mode.
+
+    """
+    bus = can.Bus(interface='virtual', channel='bench_valve_tick')
+    try:
+        firmware = ValveFirmware(bus, FirmwareConfig(seed=1, rate_hz=rate_hz))
+        figures = {}
+        for name, engaged in (('valve tick, host-loop mode', False),
+                              ('valve tick, valve loop, no trial', True)):
+            firmware.valve_loop_engaged = engaged
+            figures[name] = _per_call_us(
+                lambda i: firmware._advance(0.0, float(i), send=False), repeat)
+        firmware.valve_loop_engaged = False
+        return figures
+    finally:
+        bus.shutdown()
 
 
 def bench_lockstep(ticks, rate_hz):

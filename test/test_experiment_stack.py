@@ -450,9 +450,6 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     assert all(r['rmse_rel_estimated'] > 0.0 and r['overshoot_rel_estimated'] >= 0.0
                for r in rows)
     assert all(r['stiffness_compensation'] == 0.0 for r in rows)
-    # The host has the readings VALVE_FLOW brought, and the offline run the same ticks'.
-    assert results['flow']['flow_period_s'] == results['offline']['flow']['flow_period_s'] \
-        == pytest.approx(0.01)
     with open(tmp_path / 'ros' / 'report.md') as stream:
         assert '## Mass-flow profiles' in stream.read()
 

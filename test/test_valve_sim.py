@@ -224,27 +224,27 @@ def _answer_until(host, mode, done, current=0.0, timeout=5.0):
     stalled answers the states queued meanwhile first, and those are stale. None when
     ``timeout`` [s] passed first.
     """
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        frame = host.poll(0.01)
-        if _is_state(frame):
-            host.send_command(frame.tick, current, mode)
-            if done(frame):
-                return frame
-    return None
+    seen = []
+    host.run_lockstep(10 ** 9, _keeping(seen, mode, current), timeout=timeout,
+                      until=lambda: bool(seen) and done(seen[-1]))
+    return seen[-1] if seen and done(seen[-1]) else None
 
 
 def _answer_for(host, seconds, mode, current=0.0):
     """Answer every state for some time, and one at least (within 5 s); return the last."""
-    last = None
+    seen = []
     end = time.monotonic() + seconds
-    give_up = end + 5.0
-    while time.monotonic() < end or (last is None and time.monotonic() < give_up):
-        frame = host.poll(0.01)
-        if _is_state(frame):
-            host.send_command(frame.tick, current, mode)
-            last = frame
-    return last
+    host.run_lockstep(10 ** 9, _keeping(seen, mode, current), timeout=seconds + 5.0,
+                      until=lambda: bool(seen) and time.monotonic() >= end)
+    return seen[-1] if seen else None
+
+
+def _keeping(seen, mode, current):
+    """Return a lockstep policy answering ``mode``, ``current`` [A], keeping each state."""
+    def policy(state):
+        seen.append(state)
+        return mode, current
+    return policy
 
 
 @pytest.mark.parametrize('mode, watchdog_s', [('lockstep', 0.2), ('realtime', 0.05)])

@@ -38,12 +38,14 @@ def valve_loop_flow(loop, sample_rate_hz):
     """
     Return the ``ExperimentConfig`` fields of the flow readings a run's records carry.
 
-    In valve-loop mode the valve reads its flow sensor every tick and a trial's log brings
-    every reading back, so the offline run beside it keeps every tick's reading too
-    (``flow_period_s`` one tick); in the host loop the 10 ms of VALVE_FLOW on the bus (the
-    default).
+    In valve-loop mode a trial's log brings back the flow sensor's reading of every
+    ``LOG_FLOW_TICKS`` ticks (every tick), so the offline run beside it keeps the same
+    readings; in the host loop the 10 ms of VALVE_FLOW on the bus (the default).
     """
-    return {'flow_period_s': 1.0 / sample_rate_hz} if loop == 'valve' else {}
+    if loop != 'valve':
+        return {}
+    from poppet_valve_ros.valve_loop.blocks import LOG_FLOW_TICKS
+    return {'flow_period_s': LOG_FLOW_TICKS / sample_rate_hz}
 
 
 def _sigterm(signum, frame):

@@ -781,13 +781,15 @@ class ValveFirmware:
             elif abs(sample.coil_current_a) > self.over_current_a:
                 self._enter_fault(ErrorCode.OVER_CURRENT, ERR_REG_GENERIC | ERR_REG_CURRENT)
         flow_due = sample.tick % self.flow_ticks == 0
-        if flow_due or self.valve_loop_engaged:
+        # The valve reads its sensor every tick: a running trial that logs the flow keeps
+        # a reading every LOG_FLOW_TICKS (the log's channel has a sample for every tick).
+        keep_flow = (self.valve_loop_engaged and self.valve_loop.keeps_flow
+                     and sample.tick % blocks.LOG_FLOW_TICKS == 0)
+        if flow_due or keep_flow:
             flow = _bound(sample.mass_flow_kg_s, self._ranges['mass_flow'])
             if flow_due:       # the sensor streams on its own cycle, before VALVE_STATE
                 self._encode_and_send(self.protocol.encode_flow, flow, wrap_tick(sample.tick))
-            if self.valve_loop_engaged:
-                # The valve reads its sensor every tick: the running trial keeps each
-                # reading (the log's channel has a sample for every tick anyway).
+            if keep_flow:
                 self.valve_loop.record_flow(flow)
         if send:
             self._send_sample(now)

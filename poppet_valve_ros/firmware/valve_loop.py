@@ -197,9 +197,15 @@ class FirmwareLoop:
             return None
         return self.loop.step(position_m, upstream_pressure_pa)
 
+    @property
+    def keeps_flow(self):
+        """Tell whether a trial whose program logs the flow is running (its samples)."""
+        return (self.running is not None and self.running.log_mass_flow
+                and self.loop is not None and self.loop.phase is Phase.TRIAL)
+
     def record_flow(self, mass_flow_kg_s):
         """Keep a reading of the flow sensor of the sample the next :meth:`step` takes."""
-        if self.loop is not None and self.running is not None:
+        if self.keeps_flow:
             self.loop.record_flow(mass_flow_kg_s)
 
     def note_saturated(self):

@@ -75,6 +75,10 @@ class Kind(enum.IntEnum):
 #: Longest a SETTLE runs on the valve's clock before it answers UNSETTLED [s].
 SETTLE_LIMIT_S = 60.0
 
+#: Ticks between the flow sensor's readings a :class:`TrialLog` carries (the valve reads
+#: its sensor every tick; the samples between readings, if any, hold none).
+LOG_FLOW_TICKS = 1
+
 
 class StatusCode(enum.IntEnum):
     """What a :class:`Status` reports (``detail`` carries a count or a cause)."""
