@@ -30,7 +30,7 @@ test: setup
 
 # The fault, hostile-input and recovery tests (doc/reliability.md), their figures in one table.
 reliability: setup
-	$(VENV)/bin/python -m pytest -m reliability --reliability-json doc/data/reliability.json $(PYTEST_ARGS)
+	$(VENV)/bin/python -m pytest test -m reliability --reliability-json doc/data/reliability.json $(PYTEST_ARGS)
 	$(VENV)/bin/python doc/generate.py
 
 lint: setup
