@@ -273,11 +273,19 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     pressure_gain = loop.pressure_feedforward(second.reference, AMBIENT_PA + reported)
     assert 10.0 < np.max(stiffness) < 1e3 and np.all(pressure_gain > 0.0)
     # What the valve ran: the rows of the program, as the bus carried them (int16). The
-    # record's reference came back quantised too, and the gain steps at the characteristic's
-    # knots: a sample within a quantisation step of a knot may take the other stretch.
+    # record's reference came back quantised too (and the program's went quantised), so
+    # every sample's gain is that of a reference within two of its quanta, to the gain's
+    # own quantum: where the gain climbs steeply with the opening (near a knot of the
+    # characteristic) a quantum of the reference is worth more than one of the gain.
     ran = firmware.valve_loop._stiffness
-    same = np.isclose(ran, stiffness, rtol=0.0, atol=np.max(stiffness) / 32767)
-    assert np.mean(same) > 0.99, np.flatnonzero(~same)[:10]
+    quantum = np.max(np.abs(second.reference)) / 32767
+    bounds = [loop.stiffness(second.reference + d, AMBIENT_PA + reported)
+              for d in (-2.0 * quantum, 2.0 * quantum)] + [stiffness]
+    slack = np.max(stiffness) / 32767
+    outside = (ran < np.min(bounds, axis=0) - slack) | (ran > np.max(bounds, axis=0) + slack)
+    assert not np.any(outside), (np.flatnonzero(outside)[:10], ran[outside][:10],
+                                 stiffness[outside][:10])
+    assert np.mean(np.isclose(ran, stiffness, rtol=0.0, atol=slack)) > 0.99
     assert firmware.valve_loop.loop.pressure_feedforward is not None
     readings = np.isfinite(first.mass_flow)
     print(f'\nflow step in the valve at {first.dp_init_pa * 1e-6:.3f} MPa: RMSE '
