@@ -135,6 +135,20 @@ def test_the_learning_options_reach_the_run_settings():
     assert training(build_parser().parse_args(['--offline'])) == {}
 
 
+def test_the_reference_keywords_name_the_built_in_sets():
+    from poppet_valve_ros.experiment.any_reference import BUILTIN_SET
+    from poppet_valve_ros.experiment.experiment import build_parser, reference_specs
+    from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
+
+    def specs(*args):
+        return reference_specs(build_parser().parse_args(list(args)), ('default',))
+    assert specs() == ('default',)
+    assert specs('--references', 'none') == ()
+    assert specs('--references', 'builtin') == BUILTIN_SET
+    assert specs('--references', 'flows') == BUILTIN_FLOW_PROFILES
+    assert all(spec['type'].startswith('flow_') for spec in BUILTIN_FLOW_PROFILES)
+
+
 @pytest.mark.parametrize('args, message', [
     (['--offline', '--iterations', '-1'], 'iterations'),
     (['--offline', '--eval-pressures', '0.9'], 'pressures'),

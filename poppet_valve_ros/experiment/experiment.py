@@ -81,7 +81,7 @@ def build_parser():
                         'table pressures and --eval-pressures (profiles above 0 MPa) with '
                         'feedback alone and with the generalising feedforward (default: '
                         'offline the built-in set, through ROS none; "none": skip; '
-                        '"builtin": the built-in set)')
+                        '"builtin": the built-in set; "flows": its mass-flow profiles)')
     parser.add_argument('--reference-floors', action='store_true',
                         help='offline: also learn a row on each reference alone at every '
                         'table pressure, the floor its generalising feedforward is judged by '
@@ -114,12 +114,15 @@ def build_parser():
 def reference_specs(args, default):
     """Return the references of ``--references``: ``default`` if not given (ValveError)."""
     from poppet_valve_ros.experiment.any_reference import BUILTIN_SET, load_references
+    from poppet_valve_ros.experiment.flow_tracking import BUILTIN_FLOW_PROFILES
     if args.references is None:
         return tuple(default)
     if args.references == 'none':
         return ()
     if args.references == 'builtin':
         return BUILTIN_SET
+    if args.references == 'flows':
+        return BUILTIN_FLOW_PROFILES
     return tuple(load_references(args.references))
 
 
