@@ -332,6 +332,43 @@ def test_pressure_feedforward_needs_the_air_force_and_feeds_a_trial_with_a_feedf
         rig.close()
 
 
+def test_the_pressure_feedforward_fades_in_over_dp_init_and_a_broken_fade_is_refused(context):
+    rig = Rig(context)
+    try:
+        loop = rig.controller.loop
+        assert _set_air_force(rig, pressure_feedforward=0.8) == []
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=4.0e5))
+        # A fade whose middle is the trial's dP_init: half the gain.
+        dp = rig.trial().dp_init_pa
+        assert 2.5e5 < dp < 3.3e5
+        assert rig.set(pressure_feedforward_fade=[dp - 1.0e5, dp + 1.0e5]) == []
+        record = rig.trial()
+        weight = (record.dp_init_pa - (dp - 1.0e5)) / 2.0e5
+        assert 0.4 < weight < 0.6
+        expected = weight * 0.8 * AIR.pressure_gain(record.reference,
+                                                    101_325.0 + record.dp_init_pa)
+        np.testing.assert_allclose(loop._kp, expected, rtol=1e-9)
+        # Whole above the fade, off below it (zeros: the term adds nothing).
+        assert rig.set(pressure_feedforward_fade=[0.0, 1.0e5]) == []
+        record = rig.trial()
+        np.testing.assert_allclose(loop._kp, 0.8 * AIR.pressure_gain(
+            record.reference, 101_325.0 + record.dp_init_pa), rtol=1e-9)
+        assert rig.set(pressure_feedforward_fade=[5.0e5, 6.0e5]) == []
+        rig.trial()
+        assert not np.any(loop._kp)
+        # A broken fade is refused with its reason; the one in use stays.
+        for bad, why in (([2.0e5, 1.0e5], 'fade must be'), ([1.0e5], 'fade must be'),
+                         ([float('nan'), 1.0e5], 'non-finite')):
+            reasons = rig.set(pressure_feedforward_fade=bad)
+            assert reasons and why in reasons[0], reasons
+        assert list(rig.controller.get_parameter('pressure_feedforward_fade').value) == [
+            5.0e5, 6.0e5]
+        rig.trial()
+        assert not np.any(loop._kp)
+    finally:
+        rig.close()
+
+
 def test_rows_of_the_references_own_are_added_in_its_general_trials(context):
     """
     ``profile_rows.*`` under the reference's name: added to feedforward ``general``.

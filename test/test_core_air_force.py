@@ -2,6 +2,8 @@
 
 import numpy as np
 from poppet_valve_ros.controllers.air_force import AirForce
+from poppet_valve_ros.controllers.air_force import check_fade
+from poppet_valve_ros.controllers.air_force import fade_weight
 from poppet_valve_ros.controllers.air_force import NOZZLE_CRITICAL_RATIO
 from poppet_valve_ros.controllers.air_force import SLOPE_STEP_M
 from poppet_valve_ros.controllers.control_loop import ControlLoop
@@ -77,6 +79,32 @@ def test_the_pressure_gain_is_the_holding_currents_slope_in_the_upstream_pressur
     momentum = TRUE[2] * (VALVE.mass_flow(y, p_low + delta)
                           - VALVE.mass_flow(y, p_low - delta)) / (2 * delta)
     np.testing.assert_allclose(low, TRUE[1] + momentum, rtol=1e-9)
+
+
+def test_the_pressure_feedforward_fades_in_over_the_trials_pressure_difference():
+    air = AirForce(TRUE, VALVE)
+    y = np.array([0.05e-3, 0.15e-3, 0.4e-3])
+    whole = air.pressure_feedforward(0.8)
+    faded = air.pressure_feedforward(0.8, (0.05e6, 0.10e6))
+    for dp, weight in ((0.0, 0.0), (0.05e6, 0.0), (0.06e6, 0.2), (0.075e6, 0.5),
+                       (0.10e6, 1.0), (0.3e6, 1.0)):
+        expected = 0.8 * air.pressure_gain(y, P2 + dp)
+        np.testing.assert_allclose(whole(y, P2 + dp), expected, rtol=1e-12)
+        np.testing.assert_allclose(faded(y, P2 + dp), weight * expected, rtol=1e-9, atol=0.0)
+        assert fade_weight((0.05e6, 0.10e6), dp) == pytest.approx(weight)
+    assert np.all(np.abs(air.pressure_gain(y, P2 + 0.3e6)) > 1.0e-6)   # [A/Pa]
+    assert fade_weight((), 0.0) == 1.0
+    assert air.pressure_feedforward(0.0, (0.05e6, 0.10e6)) is None
+
+
+@pytest.mark.parametrize('fade', [[1.0], [2.0e5, 1.0e5], [1.0e5, 1.0e5], [-1.0, 1.0e5],
+                                  [float('nan'), 1.0e5], [0.0, float('inf')], ['a', 'b'],
+                                  [1.0, 2.0, 3.0]])
+def test_a_broken_fade_is_refused_with_its_reason(fade):
+    with pytest.raises(ValveConfigError, match='fade must be'):
+        check_fade(fade)
+    with pytest.raises(ValveConfigError, match='fade must be'):
+        AirForce(TRUE, VALVE).pressure_feedforward(1.0, fade)
 
 
 @pytest.mark.parametrize('args, match', [

@@ -129,9 +129,10 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
 def test_the_learning_options_reach_the_run_settings():
     from poppet_valve_ros.experiment.experiment import build_parser, training
     args = build_parser().parse_args(['--offline', '--training-iterations', '0',
-                                      '--flow-learning-trials', '1', '--flow-row-trials', '4'])
+                                      '--flow-learning-trials', '1', '--flow-row-trials', '4',
+                                      '--pressure-feedforward-fade', '0.05', '0.1'])
     assert training(args) == {'training_iterations': 0, 'flow_learning_trials': 1,
-                              'flow_row_trials': 4}
+                              'flow_row_trials': 4, 'pressure_feedforward_fade_mpa': (0.05, 0.1)}
     assert training(build_parser().parse_args(['--offline'])) == {}
 
 

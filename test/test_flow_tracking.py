@@ -320,7 +320,7 @@ def test_trials_are_counted_in_words():
 def tracked(bench, spec, characteristic, air_force, config, trials=3):
     """Return the position RMSE [mm] of ``trials`` trials of a profile, feedforward 'general'."""
     bench.set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation,
-                           config.pressure_feedforward)
+                           config.pressure_feedforward, config.pressure_fade_pa)
     bench.run_trial(feedforward='general')      # anticipation: the pressure's trace
     return [bench.run_trial(feedforward='general').rmse_mm for _ in range(trials)]
 
@@ -342,11 +342,11 @@ def test_the_profiles_learn_at_each_table_pressure_above_zero_in_turn():
 
     bench, specs = Bench(), [{'name': 'a'}, {'name': 'b'}]
     config = ExperimentConfig(table_pressures_mpa=(0.2, 0.0, 0.1), stiffness_compensation=2.0,
-                              pressure_feedforward=0.5)
+                              pressure_feedforward=0.5, pressure_feedforward_fade_mpa=(0.05, 0.1))
     got = [(p, spec['name'], j) for p, spec, j in profile_trials(bench, specs, 'C', 'A',
                                                                  config, 2)]
     assert got == [(p, n, j) for p in (0.1, 0.2) for n in 'ab' for j in range(2)]
-    settings = ('C', 'A', 2.0, 0.5)
+    settings = ('C', 'A', 2.0, 0.5, (50_000.0, 100_000.0))
     assert bench.calls == [('supply', 100_000), ('profile', 'a', settings),
                            ('profile', 'b', settings), ('supply', 200_000),
                            ('profile', 'a', settings), ('profile', 'b', settings)]
@@ -396,6 +396,15 @@ def test_the_feedforward_learns_a_profile_online_and_the_rows_stay_counted():
     assert np.mean(rmse['learned']) < 0.7 * np.mean(rmse['before'])
     with pytest.raises(ValveConfigError, match='flow_learning_trials'):
         ExperimentConfig(flow_learning_trials=-1)
+
+
+@pytest.mark.parametrize('fade', [(0.1, 0.05), (0.05,), (-0.01, 0.05)])
+def test_a_broken_pressure_feedforward_fade_is_refused_by_the_run_settings(fade):
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    with pytest.raises(ValveConfigError, match='fade must be'):
+        ExperimentConfig(pressure_feedforward_fade_mpa=fade)
+    assert ExperimentConfig(pressure_feedforward_fade_mpa=(0.05, 0.1)).pressure_fade_pa == (
+        50_000.0, 100_000.0)
 
 
 @pytest.mark.slow

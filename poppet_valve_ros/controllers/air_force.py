@@ -122,6 +122,27 @@ class AirForce:
         return (self.current(position_m, p1 + PRESSURE_STEP_PA)
                 - self.current(position_m, p1 - PRESSURE_STEP_PA)) / (2.0 * PRESSURE_STEP_PA)
 
+    def pressure_feedforward(self, gain, fade_pa=()):
+        """
+        Return the loop's pressure feedforward ``(r, p_init) -> g_k`` [A/Pa], or None if off.
+
+        ``g_k = gain w(dP_init) (di_s/dp_1)(r_k, p_init)`` along the reference ``r`` [m] at
+        the trial's absolute pressure ``p_init`` [Pa] (``ControlLoop.pressure_feedforward``);
+        ``w`` is :func:`fade_weight` of ``fade_pa``, 1 at every pressure when it is empty.
+        ``gain`` [1]: 1 as identified, 0 (or below) off.
+        """
+        fade = check_fade(fade_pa)
+        if not math.isfinite(gain):
+            raise ValveConfigError(f'the pressure feedforward gain must be finite, got {gain!r}')
+        if gain <= 0.0:
+            return None
+        ambient = self.characteristic.ambient_pressure_pa
+
+        def term(positions, p_init):
+            weight = gain * fade_weight(fade, float(p_init) - ambient)
+            return weight * self.pressure_gain(positions, p_init)
+        return term
+
     @classmethod
     def fit(cls, characteristic, position_m, upstream_pressure_pa, current_a):
         """
@@ -167,6 +188,43 @@ class AirForce:
         model = cls(tuple(coefficients / scale), characteristic)
         rms = float(np.sqrt(np.mean((model.current(y, p1) - i) ** 2)))
         return model, rms
+
+
+def check_fade(fade_pa):
+    """
+    Return the pressure feedforward's fade ``(start, full)`` [Pa], or () for none.
+
+    Two pressure differences ``0 <= start < full``: the term is off at a ``dP_init`` at or
+    below ``start`` and whole at or above ``full``, linear between (:func:`fade_weight`).
+    Raises ValveConfigError for anything else, with the reason.
+    """
+    try:
+        fade = tuple(float(v) for v in fade_pa)
+    except (TypeError, ValueError):
+        fade = (math.nan,)
+    if not fade:
+        return ()
+    if len(fade) != 2 or not all(math.isfinite(v) for v in fade) \
+            or not 0.0 <= fade[0] < fade[1]:
+        raise ValveConfigError(f'the pressure feedforward fade must be [] or two pressure '
+                               f'differences 0 <= start < full [Pa], got {list(fade_pa)!r}')
+    return fade
+
+
+def fade_weight(fade_pa, dp_init_pa):
+    """
+    Return the pressure feedforward's weight at ``dP_init`` [Pa]: 0 to 1 [1].
+
+    0 at or below ``fade_pa[0]``, 1 at or above ``fade_pa[1]``, linear between; 1 when
+    ``fade_pa`` is empty. Where the jet is not choked (below about 0.09 MPa on the emulated
+    rig) and the supply line barely rings, the identified slope ``di_s/dp_1`` is not the
+    air's, and the term doubled the position error of the mass-flow profiles at 0.05 MPa
+    (doc/mass_flow.md): a fade scheduled on ``dP_init`` leaves it out there.
+    """
+    if not fade_pa:
+        return 1.0
+    start, full = fade_pa
+    return float(min(max((dp_init_pa - start) / (full - start), 0.0), 1.0))
 
 
 def _levels(pressures_pa):

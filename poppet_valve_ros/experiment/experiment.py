@@ -98,6 +98,10 @@ def build_parser():
                         help="with mass-flow profiles: trials of each at every table "
                         "pressure above 0, after those, that learn the profile's own rows "
                         '(ILC on what the generalising feedforward leaves; default 0: none)')
+    parser.add_argument('--pressure-feedforward-fade', type=float, nargs=2, default=None,
+                        metavar=('START', 'FULL'), help='with mass-flow profiles: the '
+                        'pressure feedforward off at a dP_init at or below START, whole at or '
+                        'above FULL, linear between [MPa] (default: whole at every pressure)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
                         metavar='MPA', help='pressures beyond the table where, after the '
                         'evaluation, 8 trials run and the table grows a row (default: '
@@ -134,6 +138,8 @@ def training(args):
         out['flow_learning_trials'] = args.flow_learning_trials
     if args.flow_row_trials is not None:
         out['flow_row_trials'] = args.flow_row_trials
+    if args.pressure_feedforward_fade is not None:
+        out['pressure_feedforward_fade_mpa'] = tuple(args.pressure_feedforward_fade)
     return out
 
 

@@ -27,6 +27,7 @@ import inspect
 import numpy as np
 
 from poppet_valve_ros.controllers.air_force import AirForce
+from poppet_valve_ros.controllers.air_force import fade_weight
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_characteristic import fit_sensor_lag
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
@@ -152,9 +153,11 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
 
     At each pressure and for each profile the bench takes the profile
     (``set_flow_profile(spec, characteristic, air_force, config.stiffness_compensation,
-    config.pressure_feedforward)``: with ``air_force`` the feedback compensates the air's
-    negative stiffness, and the feedforward mode feeds the measured upstream pressure's
-    change of the air force forward); for each mode
+    config.pressure_feedforward, config.pressure_fade_pa)``: with ``air_force`` the
+    feedback compensates the air's negative stiffness, and the feedforward mode feeds the
+    measured upstream pressure's change of the air force forward, faded in over
+    ``dP_init``; the row's ``pressure_feedforward`` is the gain at its pressure); for each
+    mode
     (``ff: none``, feedback alone, and ``ff: general``) ``anticipation_trials`` trials run
     first (their pressure traces predict the next trial's, counted as
     ``anticipation_trials`` in the rows), then ``config.eval_trials`` trials, each
@@ -174,7 +177,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
         for spec in specs:
             profile = flow_profile(spec, rate)
             bench.set_flow_profile(spec, characteristic, air_force,
-                                   config.stiffness_compensation, config.pressure_feedforward)
+                                   config.stiffness_compensation, config.pressure_feedforward,
+                                   config.pressure_fade_pa)
             for ff in ('none', 'general'):
                 for _ in range(anticipation_trials):
                     bench.run_trial(feedforward=ff)
@@ -202,6 +206,7 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'stiffness_compensation': config.stiffness_compensation
                              if air_force is not None else 0.0,
                              'pressure_feedforward': config.pressure_feedforward
+                             * fade_weight(config.pressure_fade_pa, p_mpa * MPA)
                              if air_force is not None and ff != 'none' else 0.0})
                 if progress:
                     progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0,
@@ -285,14 +290,16 @@ def profile_trials(bench, specs, characteristic, air_force, config, trials):
     The table pressures above 0, in ascending order [MPa]: before the first trial of a
     pressure the bench's supply is set to it, before the first of a profile the bench takes
     the profile (``set_flow_profile(spec, characteristic, air_force,
-    config.stiffness_compensation, config.pressure_feedforward)``); ``j`` counts the trials
-    of that profile at that pressure from 0. The caller runs the trial.
+    config.stiffness_compensation, config.pressure_feedforward, config.pressure_fade_pa)``);
+    ``j`` counts the trials of that profile at that pressure from 0. The caller runs the
+    trial.
     """
     for p_mpa in flow_table_pressures(config):
         bench.set_supply(p_mpa * MPA)
         for spec in specs:
             bench.set_flow_profile(spec, characteristic, air_force,
-                                   config.stiffness_compensation, config.pressure_feedforward)
+                                   config.stiffness_compensation, config.pressure_feedforward,
+                                   config.pressure_fade_pa)
             for j in range(trials):
                 yield p_mpa, spec, j
 
@@ -610,6 +617,10 @@ def main(argv=None):
                         default=ExperimentConfig.pressure_feedforward,
                         help="gain on the air force's change with the measured upstream "
                         'pressure, fed forward (default %(default)s; 0: none)')
+    parser.add_argument('--pressure-feedforward-fade', type=float, nargs=2, default=(),
+                        metavar=('START', 'FULL'), help='the pressure feedforward off at a '
+                        'dP_init at or below START, whole at or above FULL, linear between '
+                        '[MPa] (default: whole at every pressure)')
     parser.add_argument('--pressures', type=float, nargs='+', default=FLOW_PRESSURES_MPA,
                         metavar='MPA', help='pressures of the profiles')
     parser.add_argument('--learning-trials', type=int,
@@ -627,6 +638,8 @@ def main(argv=None):
     t0 = time.perf_counter()
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation,
                               pressure_feedforward=args.pressure_feedforward,
+                              pressure_feedforward_fade_mpa=tuple(
+                                  args.pressure_feedforward_fade),
                               flow_learning_trials=args.learning_trials,
                               flow_row_trials=args.row_trials,
                               learned_pressure=args.learned_pressure)

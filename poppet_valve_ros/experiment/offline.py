@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from poppet_valve_ros.controllers.air_force import check_fade
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.ilc import IlcUpdate
@@ -100,6 +101,11 @@ class ExperimentConfig:
         Mass-flow profiles with a feedforward: the gain on the identified air force's change
         with the measured upstream pressure that the feedforward adds (``pressure_gain`` of
         :mod:`~poppet_valve_ros.controllers.air_force`; 1 as identified, 0 none) [1].
+    pressure_feedforward_fade_mpa : tuple of float
+        ``()`` (the default: the whole gain at every pressure) or ``(start, full)``: the
+        pressure feedforward off at a ``dP_init`` at or below ``start``, whole at or above
+        ``full``, linear between (:func:`~poppet_valve_ros.controllers.air_force.
+        fade_weight`) [MPa].
     flow_row_trials : int
         Trials of each mass-flow profile at every table pressure above 0, after those of
         ``flow_learning_trials``, that learn the profile's own row there: the ILC of eq. (5)
@@ -134,6 +140,7 @@ class ExperimentConfig:
     flow_period_s: float = 0.01
     stiffness_compensation: float = 5.0
     pressure_feedforward: float = 1.0
+    pressure_feedforward_fade_mpa: tuple = ()
     training_iterations: int = 2
     flow_learning_trials: int = 3
     flow_row_trials: int = 0
@@ -168,9 +175,15 @@ class ExperimentConfig:
                 and 0.0 <= self.pressure_feedforward <= 2.0):
             raise ValveConfigError(f'pressure_feedforward must be within [0, 2], got '
                                    f'{self.pressure_feedforward!r}')
+        check_fade(self.pressure_fade_pa)
         if self.references:
             from poppet_valve_ros.experiment.any_reference import check_references
             check_references(self.references, sample_rate_hz=self.sample_rate_hz)
+
+    @property
+    def pressure_fade_pa(self):
+        """``pressure_feedforward_fade_mpa`` in Pa (a tuple; () for none)."""
+        return tuple(p * 1.0e6 for p in self.pressure_feedforward_fade_mpa)
 
     @property
     def max_rows(self):
@@ -240,7 +253,7 @@ class OfflineBench:
         self._pressure_feedforward = None
 
     def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0,
-                         pressure_feedforward=0.0):
+                         pressure_feedforward=0.0, pressure_fade_pa=()):
         """
         Follow a mass-flow profile from the next trial on, as the controller does.
 
@@ -250,15 +263,15 @@ class OfflineBench:
         with ``air_force`` (an :class:`~poppet_valve_ros.controllers.air_force.AirForce`)
         the feedback cancels ``compensation`` times the air's negative stiffness, and a
         trial with a feedforward adds ``pressure_feedforward`` times the air force's change
-        with the measured upstream pressure (the loop's ``pressure_feedforward``).
+        with the measured upstream pressure (the loop's ``pressure_feedforward``), faded in
+        over ``dP_init`` by ``pressure_fade_pa`` (``AirForce.pressure_feedforward``).
         """
         self.flow_reference = FlowReference.from_spec(spec, characteristic,
                                                       self.config.sample_rate_hz)
         self.loop.stiffness = None if air_force is None or compensation <= 0.0 else (
             lambda y, p: compensation * air_force.stiffness_gain(y, p))
-        self._pressure_feedforward = (
-            None if air_force is None or pressure_feedforward <= 0.0
-            else lambda y, p: pressure_feedforward * air_force.pressure_gain(y, p))
+        self._pressure_feedforward = None if air_force is None else \
+            air_force.pressure_feedforward(pressure_feedforward, pressure_fade_pa)
 
     def use_table(self, table):
         """Run the next trials with ``table`` (a learning run passes its own each trial)."""

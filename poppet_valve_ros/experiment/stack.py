@@ -347,12 +347,13 @@ class RosBench:
         self.last_mass_flow = np.full(len(reference), np.nan)
 
     def set_flow_profile(self, spec, characteristic, air_force=None, compensation=1.0,
-                         pressure_feedforward=0.0):
+                         pressure_feedforward=0.0, pressure_fade_pa=()):
         """
         Follow a mass-flow profile from the next trial on: the controller's flow mode.
 
         The characteristic (``flow.*``), the air force (``air_force.coefficients``,
-        ``stiffness_compensation``, ``pressure_feedforward``) and the profile
+        ``stiffness_compensation``, ``pressure_feedforward``, ``pressure_feedforward_fade``
+        from ``pressure_fade_pa`` [Pa]) and the profile
         (``reference.*`` of type ``flow_step`` or ``flow_ramp``) in one atomic call with
         ``feedforward: none``; the controller makes each trial's position reference from
         the pressure the last trial of the same feedforward mode measured, and the trial
@@ -370,7 +371,8 @@ class RosBench:
                        'stiffness_compensation': 0.0 if air_force is None
                        else float(compensation),
                        'pressure_feedforward': 0.0 if air_force is None
-                       else float(pressure_feedforward)})
+                       else float(pressure_feedforward),
+                       'pressure_feedforward_fade': [float(x) for x in pressure_fade_pa]})
         self._set_reference_values(values, f'controller mass-flow profile {spec.get("name")}')
         self.reference = None           # each record carries its own
 

@@ -19,6 +19,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 import numpy as np
 from poppet_valve_ros.controllers.air_force import AirForce
+from poppet_valve_ros.controllers.air_force import check_fade
 from poppet_valve_ros.controllers.basis_feedforward import BasisFeedforward
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
 from poppet_valve_ros.controllers.control_loop import ControlLoop
@@ -151,6 +152,10 @@ PARAMETERS = ParameterSpec([
           "(feedforward 'table' or 'general'; 1: as identified; needs flow.* and "
           'air_force.coefficients; in valve-loop mode the program carries it per sample); '
           '0: none', '1', (0.0, 2.0), runtime=True),
+    Param('pressure_feedforward_fade', 'double_array', [], 'the pressure feedforward faded in '
+          'over dP_init: [start, full], off at or below start, whole at or above full, '
+          'linear between (0 <= start < full); []: whole at every pressure', 'Pa',
+          runtime=True),
     Param('sample_rate_hz', 'double', 16_000.0, 'rate of the valve/state stream (16000 in '
           'lockstep)', 'Hz', (1.0, 1.0e6)),
     Param('hold_time', 'double', float(_LOOP['hold_time']), 'minimum hold before a trial',
@@ -220,7 +225,7 @@ _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_rat
 _SENSOR_NAMES = frozenset(('flow.sensor_time_constant',))
 _STIFFNESS_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'stiffness_compensation'}
 _PRESSURE_FF_NAMES = _FLOW_NAMES | {'air_force.coefficients', 'pressure_feedforward',
-                                    'feedforward'}
+                                    'pressure_feedforward_fade', 'feedforward'}
 #: Parameters that make a new feedforward choice.
 _FEEDFORWARD_NAMES = frozenset(('feedforward', 'general.pressures_pa', 'general.weights',
                                 'current_limit')) | _REFERENCE_NAMES
@@ -658,11 +663,12 @@ class Controller(LifecycleNode):
 
     def _pressure_feedforward(self, v):
         """Return the loop's pressure feedforward of the values, or None (ValveConfigError)."""
+        fade = check_fade(v['pressure_feedforward_fade'])
         term = self._air_scale(v, 'pressure_feedforward')
         if term is None or v['feedforward'] == 'none':    # off, or feedback alone
             return None
         air, scale = term
-        return lambda y, p: scale * air.pressure_gain(y, p)
+        return air.pressure_feedforward(scale, fade)
 
     def _stiffness(self, v):
         """Return the loop's stiffness compensation of the values, or None (ValveConfigError)."""
