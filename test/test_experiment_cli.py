@@ -134,6 +134,12 @@ def test_the_learning_options_reach_the_run_settings():
     assert training(args) == {'training_iterations': 0, 'flow_learning_trials': 1,
                               'flow_row_trials': 4, 'pressure_feedforward_fade_mpa': (0.05, 0.1)}
     assert training(build_parser().parse_args(['--offline'])) == {}
+    # No values: the pressure feedforward whole at every pressure; the help names the default.
+    assert training(build_parser().parse_args(['--pressure-feedforward-fade'])) == {
+        'pressure_feedforward_fade_mpa': ()}
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    assert ExperimentConfig.pressure_feedforward_fade_mpa == (0.05, 0.10)
+    assert 'default: 0.05 0.1;' in ' '.join(build_parser().format_help().split())
 
 
 def test_the_reference_keywords_name_the_built_in_sets():

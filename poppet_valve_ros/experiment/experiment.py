@@ -98,10 +98,11 @@ def build_parser():
                         help="with mass-flow profiles: trials of each at every table "
                         "pressure above 0, after those, that learn the profile's own rows "
                         '(ILC on what the generalising feedforward leaves; default 0: none)')
-    parser.add_argument('--pressure-feedforward-fade', type=float, nargs=2, default=None,
-                        metavar=('START', 'FULL'), help='with mass-flow profiles: the '
-                        'pressure feedforward off at a dP_init at or below START, whole at or '
-                        'above FULL, linear between [MPa] (default: whole at every pressure)')
+    parser.add_argument('--pressure-feedforward-fade', type=float, nargs='*', default=None,
+                        metavar='MPA', help='with mass-flow profiles, START FULL: the pressure '
+                        'feedforward off at a dP_init at or below START, whole at or above '
+                        'FULL, linear between [MPa] (default: 0.05 0.1; no values: whole at '
+                        'every pressure)')
     parser.add_argument('--grow-pressures', type=float, nargs='*', default=None,
                         metavar='MPA', help='pressures beyond the table where, after the '
                         'evaluation, 8 trials run and the table grows a row (default: '

@@ -617,10 +617,11 @@ def main(argv=None):
                         default=ExperimentConfig.pressure_feedforward,
                         help="gain on the air force's change with the measured upstream "
                         'pressure, fed forward (default %(default)s; 0: none)')
-    parser.add_argument('--pressure-feedforward-fade', type=float, nargs=2, default=(),
-                        metavar=('START', 'FULL'), help='the pressure feedforward off at a '
-                        'dP_init at or below START, whole at or above FULL, linear between '
-                        '[MPa] (default: whole at every pressure)')
+    parser.add_argument('--pressure-feedforward-fade', type=float, nargs='*',
+                        default=ExperimentConfig.pressure_feedforward_fade_mpa, metavar='MPA',
+                        help='START FULL: the pressure feedforward off at a dP_init at or '
+                        'below START, whole at or above FULL, linear between [MPa] (default '
+                        '%(default)s; no values: whole at every pressure)')
     parser.add_argument('--pressures', type=float, nargs='+', default=FLOW_PRESSURES_MPA,
                         metavar='MPA', help='pressures of the profiles')
     parser.add_argument('--learning-trials', type=int,

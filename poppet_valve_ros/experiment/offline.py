@@ -102,10 +102,11 @@ class ExperimentConfig:
         with the measured upstream pressure that the feedforward adds (``pressure_gain`` of
         :mod:`~poppet_valve_ros.controllers.air_force`; 1 as identified, 0 none) [1].
     pressure_feedforward_fade_mpa : tuple of float
-        ``()`` (the default: the whole gain at every pressure) or ``(start, full)``: the
-        pressure feedforward off at a ``dP_init`` at or below ``start``, whole at or above
-        ``full``, linear between (:func:`~poppet_valve_ros.controllers.air_force.
-        fade_weight`) [MPa].
+        ``(start, full)``: the pressure feedforward off at a ``dP_init`` at or below
+        ``start``, whole at or above ``full``, linear between (:func:`~poppet_valve_ros.
+        controllers.air_force.fade_weight`), or ``()``: whole at every pressure [MPa].
+        Default 0.05 to 0.10 MPa: off at the lowest table pressure above 0, where the jet
+        is not choked and the term doubled the profiles' position error (doc/mass_flow.md).
     flow_row_trials : int
         Trials of each mass-flow profile at every table pressure above 0, after those of
         ``flow_learning_trials``, that learn the profile's own row there: the ILC of eq. (5)
@@ -140,7 +141,7 @@ class ExperimentConfig:
     flow_period_s: float = 0.01
     stiffness_compensation: float = 5.0
     pressure_feedforward: float = 1.0
-    pressure_feedforward_fade_mpa: tuple = ()
+    pressure_feedforward_fade_mpa: tuple = (0.05, 0.10)
     training_iterations: int = 2
     flow_learning_trials: int = 3
     flow_row_trials: int = 0
