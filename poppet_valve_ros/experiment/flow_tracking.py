@@ -157,9 +157,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
     feedback compensates the air's negative stiffness, and the feedforward mode feeds the
     measured upstream pressure's change of the air force forward, faded in over
     ``dP_init``; the row's ``pressure_feedforward`` is the gain at its pressure); for each
-    mode
-    (``ff: none``, feedback alone, and ``ff: general``) ``anticipation_trials`` trials run
-    first (their pressure traces predict the next trial's, counted as
+    mode (``ff: none``, feedback alone, and ``ff: general``) ``anticipation_trials`` trials
+    run first (their pressure traces predict the next trial's, counted as
     ``anticipation_trials`` in the rows), then ``config.eval_trials`` trials, each
     predicted from the one before, their errors averaged (the largest overshoot kept).
 
