@@ -92,6 +92,29 @@ def test_trial_starts_after_hold_time_and_settled_hold_and_records_3200_samples(
     assert loop.phase is Phase.HOLD
 
 
+@pytest.mark.parametrize('synchronised', [True, False])
+def test_every_trial_starts_at_the_same_phase_of_the_dither(synchronised):
+    bench = Bench(gauge_pa=0.2e6)
+    loop = bench.loop
+    loop.dither_synchronised = synchronised
+    loop.enable()
+    loop.auto_repeat = True
+    phases = []
+    while len(phases) < 4:
+        before = loop.phase
+        bench.step()
+        if before is not Phase.TRIAL and loop.phase is Phase.TRIAL:
+            phases.append(loop.dither.phase)    # that of the trial's first sample
+    step = 2.0 * np.pi * loop.dither.frequency_hz / FS
+    print('dither phase at each trial start [samples]', np.array(phases) / step)
+    if synchronised:
+        # Started at a period's first sample: the trial's first sample is the next one.
+        np.testing.assert_allclose(phases, step, atol=1e-9)
+    else:
+        # Any 16th sample of the hold: the phase wanders (16 of the period's 40 samples).
+        assert np.ptp(phases) > step
+
+
 def test_table_set_during_a_trial_applies_to_the_next():
     bench = Bench(gauge_pa=0.0, table=_const_table(0.01))
     loop = bench.loop

@@ -218,6 +218,36 @@ def test_dither_amplitude_and_400hz_peak():
     assert dither.next() == pytest.approx(0.0, abs=1e-12)
 
 
+@pytest.mark.parametrize('rate, frequency, period', [(16_000.0, 400.0, 40),
+                                                     (2_000.0, 400.0, 5),
+                                                     (1_000.0, 400.0, 2.5)])
+def test_dither_marks_one_sample_per_period_nearest_its_start(rate, frequency, period):
+    dither = Dither(amplitude=0.04, frequency_hz=frequency, sample_rate_hz=rate)
+    step = 2.0 * math.pi * frequency / rate
+    starts, phases = [], []
+    for k in range(4000):
+        if dither.at_period_start():
+            starts.append(k)
+            phases.append(dither.phase)
+        dither.next()
+    # One sample in every period (over 4000 samples 4000 / period of them) ...
+    assert len(starts) == pytest.approx(4000 / period, abs=1)
+    assert np.all(np.diff(starts) >= math.floor(period))
+    assert np.all(np.diff(starts) <= math.ceil(period))
+    # ... the one within half a step of the period's start (the phase's 0 modulo 2 pi).
+    distance = np.minimum(np.array(phases), 2.0 * math.pi - np.array(phases))
+    assert np.all(distance <= 0.5 * step + 1e-9)
+    if float(period).is_integer():      # a whole period: always its first sample
+        assert starts == list(range(0, 4000, int(period)))
+
+
+def test_dither_without_amplitude_has_no_period_to_wait_for():
+    dither = Dither(amplitude=0.0)
+    for _ in range(41):               # every sample of a 400 Hz period at 16 kHz, and one
+        assert dither.at_period_start()
+        dither.next()
+
+
 def test_dither_zero_amplitude_is_silent():
     dither = Dither(amplitude=0.0)
     assert all(dither.next() == 0.0 for _ in range(100))

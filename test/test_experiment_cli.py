@@ -107,15 +107,17 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     # 1 trial of the profile at each of the three pressures refined the feedforward first.
     assert flow['learning_trials'] == flow['learning']['trials'] == 3 * 1
     assert sorted(flow['learning']['rmse_mm']['flow_up']) == ['0.100', '0.200', '0.300']
-    assert flow['trials'] == 3 and flow['extra_trials'] == 3 + 3 * 1 + 2 * 4
-    assert flow['rows'] is None             # no rows of the profile's own by default
+    # By default then 6 trials at each of them learn the profile's own rows.
+    assert flow['rows']['trials'] == 3 * 6 and flow['rows']['trials_per_profile'] == 6
+    assert sorted(flow['rows']['rmse_mm']['flow_up']) == ['0.100', '0.200', '0.300']
+    assert flow['trials'] == 3 and flow['extra_trials'] == 3 + 3 * 1 + 3 * 6 + 2 * 4
     assert flow['plateaus'] > 50 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
     assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
     assert '## Mass-flow profiles' in report and '| flow_up | 0.150 |' in report
     assert 'flow_up (mass flow): overshoot within 5 %' in report
     assert 'refined on each profile by 1 trial at every table pressure' in report
-    assert "own rows" not in report
+    assert "plus each profile's own rows, learned by 6 more trials at every table" in report
     assert "through the sensor's identified lag" in report
     # Beyond the table (0.35 MPa by default): 8 trials, a row added after the second.
     growth = results['growth']['0.350']
@@ -140,6 +142,8 @@ def test_the_learning_options_reach_the_run_settings():
     from poppet_valve_ros.experiment.offline import ExperimentConfig
     assert ExperimentConfig.pressure_feedforward_fade_mpa == (0.05, 0.10)
     assert 'default: 0.05 0.1;' in ' '.join(build_parser().format_help().split())
+    assert ExperimentConfig.flow_row_trials == 6
+    assert 'leaves; default: 6; 0: none' in ' '.join(build_parser().format_help().split())
 
 
 def test_the_reference_keywords_name_the_built_in_sets():

@@ -6,7 +6,9 @@ trial is interpolated from the lookup table at the trial's initial pressure
 difference. Phases: ``HOLD`` at the reference's start position (the upstream pressure
 is averaged over the last ``pressure_window`` s), ``TRIAL`` along the reference,
 ``SETTLE`` back to the start (a minimum-jerk return while ``f`` fades linearly to 0),
-then ``HOLD`` again. A new table takes effect at the start of the next trial, never
+then ``HOLD`` again. A trial starts at the first sample of a dither period, so that
+every trial meets the dither at the same phase (a repeating disturbance, as the ILC
+assumes). A new table takes effect at the start of the next trial, never
 inside one. This class knows neither ROS nor CAN; the controller node and the offline
 experiment both drive it.
 """
@@ -144,6 +146,10 @@ class ControlLoop:
         self.sample_rate_hz = rate
         self.pid = PidController(gains, rate, current_limit)
         self.dither = Dither(dither_amplitude, dither_frequency_hz, rate)
+        #: True: a trial starts at the first sample of a dither period (every trial meets the
+        #: dither at the same phase); False: at any 16th sample of the hold, the phase
+        #: wandering from trial to trial (what a study of its effect compares with).
+        self.dither_synchronised = True
         self.ambient_pressure_pa = float(ambient_pressure_pa)
         self._hold_ticks = max(1, int(round(hold_time * rate)))
         self._window = max(1, int(round(pressure_window * rate)))
@@ -351,7 +357,7 @@ class ControlLoop:
                 self._ks_hold = float(self._stiffness(np.array([y_ref]),
                                                       upstream_pressure_pa)[0])
             if (k + 1 >= self._hold_ticks and (self._requested or self.auto_repeat)
-                    and slot % 16 == 0
+                    and self._at_start_sample(slot)
                     and np.max(np.abs(self._hold_errors)) <= self.hold_tolerance):
                 self._start_trial()
                 return self._hold_command(y_ref, position_m, f)
@@ -384,6 +390,24 @@ class ControlLoop:
                 return self._hold_command(y_ref, position_m, f)
         self._k = k + 1
         return self._hold_command(y_ref, position_m, f)
+
+    def _at_start_sample(self, slot):
+        """
+        Tell whether a trial may start at this sample of the hold.
+
+        With a dither, at the first sample of its period only: every trial then meets the
+        dither at the same phase along its reference (within half a sample where the rate is
+        no whole multiple of its frequency; at 16 kHz and at 2 kHz a 400 Hz dither's period
+        is 40 and 5 samples), a disturbance that repeats from trial to trial as the ILC of
+        eq. (5) assumes (with the phase wandering, the position error of a learned row grew
+        from 1.1 to 1.9 um over 12 trials on the emulated rig at 0.30 MPa, its drifts off;
+        ``benchmarks/study_dither_phase.py``). It costs at most one period of the dither
+        (2.5 ms at 400 Hz). Without one, every 16th sample, so that the test of the hold's errors
+        does not run at every sample (and so with :attr:`dither_synchronised` off).
+        """
+        if self.dither_synchronised and self.dither.amplitude > 0.0:
+            return self.dither.at_period_start()
+        return slot % 16 == 0
 
     def _command(self, y_ref, y, f):
         self.last_reference_m = y_ref

@@ -9,6 +9,12 @@ class Dither:
     """
     Sinusoidal dither ``a sin(2 pi f k / fs)``, continuous across trials.
 
+    A trial starts at the first sample of a dither period (:meth:`at_period_start`, which
+    :class:`~poppet_valve_ros.controllers.control_loop.ControlLoop` waits for), so every
+    trial meets the same dither along its reference: a disturbance that repeats from trial
+    to trial, which the ILC learns, rather than one whose phase wanders from trial to
+    trial, which it cannot.
+
     Parameters
     ----------
     amplitude : float
@@ -36,3 +42,22 @@ class Dither:
         value = self.amplitude * math.sin(self._phase)
         self._phase = (self._phase + self._phase_step) % (2.0 * math.pi)
         return value
+
+    @property
+    def phase(self):
+        """Phase of the next sample [rad], in [0, 2 pi)."""
+        return self._phase
+
+    def at_period_start(self):
+        """
+        Tell whether the next sample is the first of a dither period.
+
+        Its phase then lies within half a sample's step of 0 (modulo 2 pi): one sample in
+        every period, the one nearest the period's start where the rate is no whole
+        multiple of the frequency, and robust to the rounding of the accumulated phase.
+        Always True when the amplitude is 0: there is no period to wait for.
+        """
+        if self.amplitude == 0.0:
+            return True
+        phase = self._phase if self._phase < math.pi else self._phase - 2.0 * math.pi
+        return -0.5 * self._phase_step <= phase < 0.5 * self._phase_step

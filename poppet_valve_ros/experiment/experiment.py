@@ -97,7 +97,8 @@ def build_parser():
     parser.add_argument('--flow-row-trials', type=int, default=None, metavar='N',
                         help="with mass-flow profiles: trials of each at every table "
                         "pressure above 0, after those, that learn the profile's own rows "
-                        '(ILC on what the generalising feedforward leaves; default 0: none)')
+                        '(ILC on what the generalising feedforward leaves; default: 6; 0: '
+                        'none)')
     parser.add_argument('--pressure-feedforward-fade', type=float, nargs='*', default=None,
                         metavar='MPA', help='with mass-flow profiles, START FULL: the pressure '
                         'feedforward off at a dP_init at or below START, whole at or above '

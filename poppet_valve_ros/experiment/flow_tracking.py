@@ -532,7 +532,7 @@ def _cuts_and_overshoots(per_p, rmse_key, overshoot_key):
     return cuts, over
 
 
-def prepare_general(config, dither=None):
+def prepare_general(config, dither=None, synchronised=True):
     """
     Make an offline bench with the generalising feedforward and the flow identified.
 
@@ -542,7 +542,8 @@ def prepare_general(config, dither=None):
     summary)``: ``trainer`` the one that trained the feedforward (for
     :func:`learn_profiles`), ``summary`` that of :func:`identify_on`. ``dither``: the
     loop's :class:`~poppet_valve_ros.controllers.dither.Dither` for all of it (default:
-    the loop's own, 400 Hz and 0.04 A).
+    the loop's own, 400 Hz and 0.04 A); ``synchronised``: the loop's
+    ``dither_synchronised`` (False: every trial meets the dither at a phase of its own).
     """
     from poppet_valve_ros.experiment import any_reference
     from poppet_valve_ros.experiment.offline import learn_table
@@ -550,6 +551,7 @@ def prepare_general(config, dither=None):
     bench = OfflineBench(config)
     if dither is not None:
         bench.loop.dither = dither
+    bench.loop.dither_synchronised = synchronised
     _, _, records = learn_table(bench, config)
     trainer, _ = any_reference.learn_general_locally(
         bench, any_reference.learned_trials(records, config), config)
@@ -557,17 +559,19 @@ def prepare_general(config, dither=None):
     return bench, trainer, characteristic, air_force, summary
 
 
-def prepare(config, say=None):
+def prepare(config, say=None, synchronised=True):
     """
     Make an offline bench ready for the built-in profiles, as a study of them needs it.
 
     :func:`prepare_general`, then the feedforward refined on the profiles
     (``config.flow_learning_trials``, :func:`learn_profiles`) and their own rows
     (``config.flow_row_trials``, :func:`learn_profile_rows`). ``say`` (e.g. ``print``)
-    gets a line on each step. Returns ``(bench, characteristic, air_force)``.
+    gets a line on each step; ``synchronised`` as :func:`prepare_general`'s. Returns
+    ``(bench, characteristic, air_force)``.
     """
     say = say or (lambda line: None)
-    bench, trainer, characteristic, air_force, summary = prepare_general(config)
+    bench, trainer, characteristic, air_force, summary = prepare_general(
+        config, synchronised=synchronised)
     learned = []
     if config.flow_learning_trials:
         learned.append(('learned', learn_profiles(bench, BUILTIN_FLOW_PROFILES, characteristic,

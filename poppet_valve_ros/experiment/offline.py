@@ -113,6 +113,8 @@ class ExperimentConfig:
         on what the generalising feedforward leaves, the rows interpolated over
         ``dP_init`` by eq. (6) (:func:`~poppet_valve_ros.experiment.flow_tracking.
         learn_profile_rows`; 0: none; through ROS the ilc node learns them, its ``profile_rows``).
+        Default 6: with every trial meeting the dither at the same phase, the rows learn the
+        error the feedforward leaves down to the rig's floor (doc/mass_flow.md).
     learned_pressure : bool
         The generalising feedforward has pressure columns
         (:data:`~poppet_valve_ros.controllers.basis_feedforward.DEFAULT_PRESSURE_KNOTS_M`):
@@ -144,7 +146,7 @@ class ExperimentConfig:
     pressure_feedforward_fade_mpa: tuple = (0.05, 0.10)
     training_iterations: int = 2
     flow_learning_trials: int = 3
-    flow_row_trials: int = 0
+    flow_row_trials: int = 6
     learned_pressure: bool = False
 
     def __post_init__(self):
