@@ -343,9 +343,13 @@ def _flow_learning(flow):
     """Say how the generalising feedforward learned on the profiles (the run's summary)."""
     from poppet_valve_ros.experiment.report import learning_phrase
     phrase = learning_phrase(flow)
+    rows = flow.get('rows')
+    own = '' if not rows else (
+        f'each profile\'s own rows learned by {_trials(rows["trials_per_profile"])} of it at '
+        f'every table pressure above 0 ({_trials(rows["trials"])}); ')
     if phrase is None:
-        return 'the feedforward not refined on the profiles; '
-    return f'the feedforward {phrase} ({_trials(flow["learning"]["trials"])}); '
+        return 'the feedforward not refined on the profiles; ' + own
+    return f'the feedforward {phrase} ({_trials(flow["learning"]["trials"])}); ' + own
 
 
 def offline_growth():
