@@ -279,7 +279,9 @@ def offline_flow():
                     'estimate vs sensor', 'every sample: FB / general', 'below FB',
                     'overshoot, general', 'over a dither period'], rows)
             + f'\nFlow RMSE and overshoot against the profile\'s amplitude, from the sensor\'s '
-            f'readings as the host has them ({_every(flow["flow_period_s"])}); '
+            f'readings as the host has them ({_every(flow["flow_period_s"])}) against the '
+            f'profile as the sensor reads it (through its identified lag: what it would read '
+            f'of a flow that followed the profile exactly); '
             f'estimate: RMS of the characteristic\'s estimate, through the sensor\'s lag '
             f'identified on the same trials ({1e3 * flow["sensor_time_constant_s"]:.1f} ms), '
             f'minus the reading against the profile\'s end; every sample: the same errors of '

@@ -477,3 +477,64 @@ def test_the_flow_summary_counts_the_profiles_own_rows(monkeypatch):
         config, flow_row_trials=0), trainer=object())
     assert summary['rows'] is None and calls[-2:] == ['learn', 'evaluate']
     assert summary['extra_trials'] == 6 + 12 + 2 * n * len(specs)
+
+
+def test_the_readings_are_judged_against_the_profile_as_the_sensor_reads_it():
+    """
+    A flow that follows the profile exactly, read through a 1 ms lag: no error.
+
+    Against the profile itself the lag alone would count as an error of the flow (the
+    ``*_raw`` keys keep that); the sensor's identified lag is the characteristic's.
+    """
+    from poppet_valve_ros.experiment.flow_tracking import evaluate_flow_profiles
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    valve = dataclasses.replace(VALVE, sensor_time_constant_s=1.0e-3)
+    spec = dict(BUILTIN_FLOW_PROFILES[0])
+    q = flow_profile(spec, RATE)
+    p = np.full(q.size, 3.0e5)
+    ref = position_reference('s', q, p, valve, RATE).positions
+    zeros = np.zeros(q.size)
+    every = np.arange(q.size) % 160 == 0              # readings every 10 ms
+    # The 10 ms readings would miss the rise: one falls 2 ms into it, where the lag shows.
+    shift = int(round((spec['delay'] + 0.002) * RATE)) % 160
+
+    class Bench:
+        last_mass_flow = None
+
+        def set_supply(self, pa):
+            pass
+
+        def set_flow_profile(self, *args):
+            pass
+
+        def run_trial(self, feedforward):
+            true = q if feedforward == 'general' else q * 1.1
+            read = valve.as_sensed(true, RATE)
+            self.last_mass_flow = np.where(np.roll(every, shift), read, np.nan)
+            return TrialRecord(1, 2e5, RATE, 's', ref, ref, zeros, zeros, zeros, p)
+
+    config = ExperimentConfig(sample_rate_hz=RATE, eval_trials=2)
+    rows = evaluate_flow_profiles(Bench(), [spec], valve, config, pressures_mpa=(0.2,))
+    general = next(r for r in rows if r['ff'] == 'general')
+    none = next(r for r in rows if r['ff'] == 'none')
+    assert general['rmse_rel'] == pytest.approx(0.0, abs=1e-12)
+    assert general['overshoot_rel'] == pytest.approx(0.0, abs=1e-12)
+    # The profile itself against the lagged readings: the lag's error in the rise.
+    assert general['rmse_rel_raw'] > 0.01
+    lagged = valve.as_sensed(q, RATE)
+    assert np.max(np.abs(lagged - q)) / (q[-1] - q[0]) > 0.1    # 1 ms of an 8 ms rise
+    # Feedback alone 10 % above the profile: 10 % of its end, both ways.
+    assert none['rmse_rel'] > 0.1 and none['rmse_rel_raw'] > 0.1
+
+
+def test_the_sensor_reads_a_flow_through_its_identified_lag():
+    valve = dataclasses.replace(VALVE, sensor_time_constant_s=1.0e-3)
+    step = np.r_[np.zeros(100), np.ones(400)]
+    read = valve.as_sensed(step, RATE)
+    assert read[100 + 16] == pytest.approx(1.0 - np.exp(-1.0), abs=0.03)   # 1 ms: 63 %
+    assert read[0] == 0.0 and read[-1] == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_array_equal(VALVE.as_sensed(step, RATE), step)        # no lag
+    y = np.linspace(0.0, 0.5e-3, 500)
+    pressure = np.full(500, 3.0e5)
+    np.testing.assert_allclose(valve.sensed(y, pressure, RATE),
+                               valve.as_sensed(valve.mass_flow(y, pressure), RATE))

@@ -142,7 +142,19 @@ class FlowCharacteristic:
         ``sensor_time_constant_s`` (steady at the first sample; no lag: the estimate).
         """
         flow = np.asarray(self.mass_flow(position_m, upstream_pressure_pa), dtype=float)
-        return _lagged(flow, self.sensor_time_constant_s, sample_rate_hz)
+        return self.as_sensed(flow, sample_rate_hz)
+
+    def as_sensed(self, mass_flow_kg_s, sample_rate_hz):
+        """
+        Return a flow trace [kg/s] as the sensor reads it: through its identified lag.
+
+        The first-order lag ``sensor_time_constant_s``, steady at the first sample, over a
+        trace sampled at ``sample_rate_hz`` [Hz] (no lag: the trace as it is). A flow
+        profile through it is what a sensor with that lag would read of a flow that
+        followed the profile exactly: what its readings are compared with.
+        """
+        return _lagged(np.asarray(mass_flow_kg_s, dtype=float), self.sensor_time_constant_s,
+                       sample_rate_hz)
 
     def opening(self, mass_flow_kg_s, upstream_pressure_pa):
         """

@@ -9,9 +9,14 @@ alone or with the generalising feedforward (any reference, no learning trial on 
 
 Rows of ``results.json``: ``{"table": "references", "reference": NAME, "dp_init_mpa": P,
 "ff": "none" | "general", "rmse_rel": ..., "overshoot_rel": ..., "estimate_rel": ...,
-"rmse_mm": ...}``: ``rmse_rel`` the RMS of the sensor's reading minus the profile over the
-trial against the profile's amplitude, ``overshoot_rel`` the reading's largest excess over
-the profile's end against the amplitude (a step up; 0 when it stays below),
+"rmse_mm": ...}``: ``rmse_rel`` the RMS of the sensor's reading minus the profile as the
+sensor reads it (through its identified lag,
+:meth:`~poppet_valve_ros.controllers.flow_characteristic.FlowCharacteristic.as_sensed`:
+what it would read of a flow that followed the profile exactly) over the trial against the
+profile's amplitude, ``overshoot_rel`` the reading's largest excess over the profile's end
+against the amplitude (a step up; 0 when it stays below), ``rmse_rel_raw`` and
+``overshoot_rel_raw`` the same two against the profile itself (the sensor's lag counted as
+an error of the flow),
 ``estimate_rel`` the RMS of the characteristic's estimate minus the reading against the
 profile's end, ``rmse_rel_estimated`` and ``overshoot_rel_estimated`` the same two errors of
 the characteristic's estimate at every sample instead of the sparse readings
@@ -160,7 +165,9 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
     mode (``ff: none``, feedback alone, and ``ff: general``) ``anticipation_trials`` trials
     run first (their pressure traces predict the next trial's, counted as
     ``anticipation_trials`` in the rows), then ``config.eval_trials`` trials, each
-    predicted from the one before, their errors averaged (the largest overshoot kept).
+    predicted from the one before, their errors averaged (the largest overshoot kept). The
+    sensor's readings are compared with the profile through the sensor's identified lag
+    (``characteristic.as_sensed``), and, as ``*_raw``, with the profile itself.
 
     The bench takes ``set_supply``, ``set_flow_profile``, ``run_trial(feedforward=...)`` and
     gives ``last_mass_flow`` (the flow sensor per sample of the last trial, NaN where it
@@ -175,17 +182,19 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
         bench.set_supply(p_mpa * MPA)
         for spec in specs:
             profile = flow_profile(spec, rate)
+            read = characteristic.as_sensed(profile, rate)     # a perfect flow, as read
             bench.set_flow_profile(spec, characteristic, air_force,
                                    config.stiffness_compensation, config.pressure_feedforward,
                                    config.pressure_fade_pa)
             for ff in ('none', 'general'):
                 for _ in range(anticipation_trials):
                     bench.run_trial(feedforward=ff)
-                errors, estimates, rmse_mm, through, period = [], [], [], [], []
+                errors, raw, estimates, rmse_mm, through, period = [], [], [], [], [], []
                 for _ in range(config.eval_trials):
                     record = bench.run_trial(feedforward=ff)
                     flow = np.array(bench.last_mass_flow, dtype=float)
-                    errors.append(flow_errors(flow, profile))
+                    errors.append(flow_errors(flow, read))
+                    raw.append(flow_errors(flow, profile))
                     estimates.append(estimate_error(characteristic, record, flow, profile))
                     through.append(estimated_flow_errors(characteristic, record, profile))
                     period.append(period_overshoot(characteristic, record, profile, dither_hz))
@@ -195,6 +204,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'dp_init_mpa': p_mpa, 'ff': ff,
                              'rmse_rel': float(np.mean([e[0] for e in errors])),
                              'overshoot_rel': float(max(e[1] for e in errors)),
+                             'rmse_rel_raw': float(np.mean([e[0] for e in raw])),
+                             'overshoot_rel_raw': float(max(e[1] for e in raw)),
                              'estimate_rel': float(np.mean(estimates)),
                              'rmse_rel_estimated': float(np.mean([e[0] for e in through])),
                              'overshoot_rel_estimated': float(max(e[1] for e in through)),

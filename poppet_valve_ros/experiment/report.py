@@ -262,7 +262,9 @@ def _flow_lines(results):
              'alone and with the generalising feedforward' + _learning_text(flow) + ', '
              + _compensation_text(by, flow)
              + ' (`doc/mass_flow.md`). Flow RMSE and overshoot against the '
-             "profile's amplitude; estimate: RMS of the characteristic's estimate"
+             "profile's amplitude, the sensor's readings against the profile as the sensor "
+             'reads it (through its identified lag: what it would read of a flow that '
+             "followed the profile exactly); estimate: RMS of the characteristic's estimate"
              + _lag_text(flow) + " minus the sensor against the profile's end; every "
              "sample: the flow RMSE (FB only / general FF) and overshoot of the "
              "characteristic's estimate at each sample instead of the sensor's readings, "
