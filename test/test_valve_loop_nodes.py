@@ -149,9 +149,9 @@ def test_the_ticks_between_trials_do_not_depend_on_the_wall_clock(stack):
     """
     A lockstep valve parks at each trial's end; the next HOLD runs its settle and hold_time.
 
-    Between two trials it runs exactly the settle, the hold and the trial, whether the
-    host asked for the next one at once or a second later; the trial takes the dP_init
-    the valve reported when it held.
+    Between two trials it runs exactly the settle, the hold and the trial, up to the next
+    start of a dither period, whether the host asked for the next one at once or a second
+    later; the trial takes the dP_init the valve reported when it held.
     """
     import time
     firmware = stack.firmware
@@ -169,9 +169,15 @@ def test_the_ticks_between_trials_do_not_depend_on_the_wall_clock(stack):
     gaps = np.diff(ticks)
     n = len(paper_reference(RATE))
     hold, settle = round(0.1 * RATE), round(0.05 * RATE)    # the controller's defaults
+    # A trial starts at the first tick of a dither period (400 Hz, the default: 40 ticks),
+    # so the cycle is the least whole number of periods that holds the rest.
+    period = round(RATE / 400.0)
+    least = hold + 1 + n + settle
+    cycle = -(-least // period) * period
     print(f'\nticks between trials: {gaps.tolist()} (hold {hold} + 1 + trial {n} + settle '
-          f'{settle} = {hold + 1 + n + settle})')
-    assert gaps.tolist() == [hold + 1 + n + settle] * 3
+          f'{settle} = {least}, up to a whole number of {period}-tick dither periods: '
+          f'{cycle})')
+    assert gaps.tolist() == [cycle] * 3
     statuses = held[-1]
     assert len(statuses) == 3          # the first trial: no program yet, so no HOLD met
     record = _messages.unpack_trial(stack.heard.trials[-1])
