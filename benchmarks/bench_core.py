@@ -8,7 +8,8 @@ again (the ilc node fits each improved trial) [ms]; its row of a trial, with the
 built and from the basis built once (what the controller does at a trial's start) [ms];
 the simulated
 valve alone and valve plus control loop, in samples per second and as a multiple of
-real time at 16 kHz; the offline reproduction [s].
+real time at 16 kHz; one sample of the control loop alone in a hold waiting to start a
+trial [ns]; the offline reproduction [s].
 """
 
 import argparse
@@ -105,6 +106,29 @@ def bench_valve(seconds=2.0, with_loop=False):
     return n / (time.perf_counter() - t0)
 
 
+def bench_hold(seconds=2.0):
+    """
+    Return the time of one control-loop sample in a hold that waits to start a trial [s].
+
+    The loop alone, a trial requested and the poppet held 20 um off the reference's start,
+    so the hold never settles: every sample runs the whole test for a trial's start (the
+    hold time passed, a request, the start sample, the hold's errors on that sample), the
+    path a waiting hold takes at every sample.
+    """
+    ref = paper_reference(RATE_HZ)
+    loop = ControlLoop(ref)
+    loop.enable()
+    loop.request_trial()
+    y, p = ref.start + 20e-6, 400_000.0
+    for _ in range(int(0.2 * RATE_HZ)):               # past the hold time
+        loop.step(y, p)
+    n = int(seconds * RATE_HZ)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        loop.step(y, p)
+    return (time.perf_counter() - t0) / n
+
+
 def main():
     """Print the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
@@ -121,6 +145,7 @@ def main():
         rate = bench_valve(with_loop=with_loop)
         name = 'valve + control loop' if with_loop else 'simulated valve alone'
         print(f'{name:<34} {rate:8.0f} samples/s = {rate / RATE_HZ:5.1f} x real time at 16 kHz')
+    print(f'control loop alone, waiting hold:   {bench_hold() * 1e9:8.0f} ns a sample')
     if args.full:
         from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
 

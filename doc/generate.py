@@ -343,12 +343,9 @@ def offline_flow_gain():
 
 def _flow_learning(flow):
     """Say how the generalising feedforward learned on the profiles (the run's summary)."""
-    from poppet_valve_ros.experiment.report import learning_phrase
-    phrase = learning_phrase(flow)
-    rows = flow.get('rows')
-    own = '' if not rows else (
-        f'each profile\'s own rows learned by {_trials(rows["trials_per_profile"])} of it at '
-        f'every table pressure above 0 ({_trials(rows["trials"])}); ')
+    from poppet_valve_ros.experiment.report import learning_phrase, rows_phrase
+    phrase, rows = learning_phrase(flow), rows_phrase(flow)
+    own = '' if rows is None else f'{rows} ({_trials(flow["rows"]["trials"])}); '
     if phrase is None:
         return 'the feedforward not refined on the profiles; ' + own
     return f'the feedforward {phrase} ({_trials(flow["learning"]["trials"])}); ' + own

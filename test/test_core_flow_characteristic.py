@@ -6,6 +6,7 @@ import numpy as np
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
 from poppet_valve_ros.controllers.flow_characteristic import KNOTS_M
+from poppet_valve_ros.controllers.flow_characteristic import plateau_windows
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.offline import ExperimentConfig
 from poppet_valve_ros.experiment.offline import OfflineBench
@@ -150,9 +151,8 @@ def test_identified_on_the_rig_the_estimate_is_within_5_percent_of_the_sensor():
     openings = tuple(np.array([0.03, 0.05, 0.07, 0.09, 0.11, 0.13, 0.17, 0.21, 0.27, 0.33,
                                0.39, 0.7]) * 1e-3)
     report = []
-    n_avg = int(round(0.015 * bench.config.sample_rate_hz))     # identify's defaults
-    ends = [int(round(0.05 * (i + 2) * bench.config.sample_rate_hz))
-            for i in range(len(openings))]
+    windows = plateau_windows(len(openings), 0.05, 0.015,        # identify's defaults
+                              bench.config.sample_rate_hz)
     for p in (0.05, 0.10, 0.15, 0.20, 0.25, 0.30):
         true = {}
         bench.on_sample = lambda k, valve: true.__setitem__(k, valve.mass_flow)
@@ -167,8 +167,8 @@ def test_identified_on_the_rig_the_estimate_is_within_5_percent_of_the_sensor():
         # checked against the simulated flow over the same window (a test may read it; the
         # package never does), which the readings would bury.
         position = check.traces[0][0]
-        kept = {float(np.mean(position[end - n_avg:end])): end for end in ends}
-        truth = np.array([np.mean([true[k] for k in range(kept[y] - n_avg, kept[y])])
+        kept = {float(np.mean(position[w])): w for w in windows}
+        truth = np.array([np.mean([true[k] for k in range(kept[y].start, kept[y].stop)])
                           for y in check.position_m])
         small = np.abs(estimate - truth)[~large] / full
         report.append((p, large.sum(), rel.max(), small.max() if small.size else 0.0))

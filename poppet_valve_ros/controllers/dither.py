@@ -36,6 +36,9 @@ class Dither:
         self.frequency_hz = float(frequency_hz)
         self._phase_step = 2.0 * math.pi * frequency_hz / sample_rate_hz
         self._phase = 0.0
+        # A period's first sample: its phase within half a step of 0, modulo 2 pi.
+        self._start_below = 0.5 * self._phase_step
+        self._start_from = 2.0 * math.pi - 0.5 * self._phase_step
 
     def next(self):
         """Dither current of the next sample [A]."""
@@ -57,7 +60,6 @@ class Dither:
         multiple of the frequency, and robust to the rounding of the accumulated phase.
         Always True when the amplitude is 0: there is no period to wait for.
         """
-        if self.amplitude == 0.0:
-            return True
-        phase = self._phase if self._phase < math.pi else self._phase - 2.0 * math.pi
-        return -0.5 * self._phase_step <= phase < 0.5 * self._phase_step
+        phase = self._phase
+        return (phase < self._start_below or phase >= self._start_from
+                or self.amplitude == 0.0)

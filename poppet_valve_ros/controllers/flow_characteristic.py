@@ -403,6 +403,19 @@ def staircase(openings_m, plateau_s, rise_s, sample_rate_hz):
                       sample_rate_hz, name='flow identification')
 
 
+def plateau_windows(n_openings, plateau_s, average_s, sample_rate_hz):
+    """
+    Return the samples a staircase's plateaus are averaged over: one slice per plateau.
+
+    The last ``average_s`` [s] (at least a sample) of each plateau of ``plateau_s`` [s] of
+    :func:`staircase` (which holds the start for one plateau first), at ``sample_rate_hz``
+    [Hz]: what :func:`identify` averages, and what a check of it compares over.
+    """
+    n_avg = max(1, int(round(average_s * sample_rate_hz)))
+    ends = (int(round(plateau_s * (i + 2) * sample_rate_hz)) for i in range(n_openings))
+    return [slice(end - n_avg, end) for end in ends]
+
+
 def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s=0.015,
              rise_s=0.005):
     """
@@ -425,8 +438,7 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
     rate = bench.config.sample_rate_hz
     reference = staircase(openings_m, plateau_s, rise_s, rate)
     bench.set_reference(reference, staircase_spec(openings_m, plateau_s, rise_s))
-    n_avg = max(1, int(round(average_s * rate)))
-    ends = [int(round(plateau_s * (i + 2) * rate)) for i in range(len(openings_m))]
+    windows = plateau_windows(len(openings_m), plateau_s, average_s, rate)
     rows, unsteady, traces = [], 0, []
     for p in supply_mpa:
         bench.set_supply(p * 1e6)
@@ -435,12 +447,11 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
         n = min(flow.size, len(record.position))
         traces.append((np.asarray(record.position[:n]),
                        np.asarray(record.upstream_pressure[:n]), flow[:n]))
-        for end in ends:
-            window = slice(end - n_avg, end)
+        for window in windows:
             first, second = np.array_split(record.position[window], 2)
             readings = flow[window][np.isfinite(flow[window])]
-            if n_avg > 1 and abs(float(np.mean(second) - np.mean(first))) > STEADY_DRIFT_M \
-                    or readings.size == 0:
+            drift = abs(float(np.mean(second) - np.mean(first))) if second.size else 0.0
+            if drift > STEADY_DRIFT_M or readings.size == 0:
                 unsteady += 1            # still moving (flow and opening out of step), unread
                 continue
             rows.append((float(np.mean(record.position[window])),

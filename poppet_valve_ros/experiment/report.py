@@ -342,14 +342,26 @@ def _learning_text(flow):
     return f' {phrase} (basis-function ILC online)' + _rows_text(flow)
 
 
-def _rows_text(flow):
-    """Say how many trials of each profile learned its own rows (nothing without)."""
+def rows_phrase(flow):
+    """
+    Say how many trials of each profile learned its own rows, or return None.
+
+    From a run's ``"flow"`` summary, e.g. ``"each profile's own rows, learned by 6 more
+    trials at every table pressure above 0"``; None when the profiles had none.
+    """
     rows = flow.get('rows')
     if not rows:
+        return None
+    return (f"each profile's own rows, learned by "
+            f"{trials_text(rows['trials_per_profile'], 'more')} at every table pressure above 0")
+
+
+def _rows_text(flow):
+    """Say how many trials of each profile learned its own rows (nothing without)."""
+    phrase = rows_phrase(flow)
+    if phrase is None:
         return ''
-    return (f", plus each profile's own rows, learned by "
-            f"{trials_text(rows['trials_per_profile'], 'more')} at every table pressure above 0 "
-            '(ILC, eq. (5), on what the feedforward left)')
+    return f', plus {phrase} (ILC, eq. (5), on what the feedforward left)'
 
 
 def _compensation_text(by, flow):
