@@ -26,8 +26,11 @@ class Bench:
         self.positions = []
         self.commands = []
 
-    def step(self, n=1):
+    def step(self, n=1, readings=None):
+        """Step ``n`` samples; ``readings(tick)`` True: the flow sensor reads that tick's."""
         for _ in range(n):
+            if readings is not None and readings(self.m.tick):
+                self.loop.record_flow(self.m.mass_flow_kg_s)
             u = self.loop.step(self.m.position_m, self.m.upstream_pressure_pa)
             self.commands.append(u)
             self.phases.append(self.loop.phase)
@@ -113,6 +116,91 @@ def test_every_trial_starts_at_the_same_phase_of_the_dither(synchronised):
     else:
         # Any 16th sample of the hold: the phase wanders (16 of the period's 40 samples).
         assert np.ptp(phases) > step
+
+
+def _trial_starts(bench, trials, readings, wait=40_000):
+    """Run ``trials`` trials; return their records and first samples' ticks and phases."""
+    loop = bench.loop
+    loop.enable()
+    loop.auto_repeat = True
+    records, ticks, phases = [], [], []
+    for _ in range(wait * trials):
+        before = loop.phase
+        tick = bench.m.tick
+        bench.step(readings=readings)
+        if before is not Phase.TRIAL and loop.phase is Phase.TRIAL:
+            ticks.append(tick + 1)              # the trial's first sample
+            phases.append(loop.dither.phase)
+        records += loop.pop_completed()
+        if len(records) == trials:
+            return records, np.array(ticks), np.array(phases)
+    raise AssertionError(f'{len(records)} of {trials} trials finished')
+
+
+def test_with_the_flow_sensors_readings_every_trial_has_one_at_its_first_sample():
+    # 100 Hz readings at 16 kHz: every 160th tick, 4 dither periods (a 10 ms frame).
+    bench = Bench(gauge_pa=0.2e6)
+    records, ticks, phases = _trial_starts(bench, 4, lambda tick: tick % 160 == 37)
+    print('first ticks of the trials', ticks, 'mod 160:', ticks % 160)
+    np.testing.assert_array_equal(ticks % 160, 37)
+    step = 2.0 * np.pi * bench.loop.dither.frequency_hz / FS
+    np.testing.assert_allclose(phases, step, atol=1e-9)     # and a dither period's start
+    for record in records:
+        read = np.flatnonzero(np.isfinite(record.mass_flow))
+        np.testing.assert_array_equal(read, np.arange(0, 3200, 160))
+        assert record.is_valid
+
+
+def test_a_lost_reading_keeps_the_period_and_other_intervals_drop_it():
+    bench = Bench(gauge_pa=0.2e6)
+    lost = {160 * k + 5 for k in range(3, 400, 7)}      # every 7th reading lost
+    records, ticks, _ = _trial_starts(
+        bench, 3, lambda tick: tick % 160 == 5 and tick not in lost)
+    np.testing.assert_array_equal(ticks % 160, 5)
+    assert bench.loop.reading_period == 160
+    # Readings that come at no steady interval: no period, trials wait for the dither only.
+    bench2 = Bench(gauge_pa=0.2e6)
+    irregular = set(np.cumsum(np.random.default_rng(3).integers(90, 230, size=400)).tolist())
+    records, ticks, phases = _trial_starts(bench2, 3, lambda tick: tick in irregular)
+    assert bench2.loop.reading_period == 0
+    step = 2.0 * np.pi * bench2.loop.dither.frequency_hz / FS
+    np.testing.assert_allclose(phases, step, atol=1e-9)
+    assert len(records) == 3
+
+
+def test_readings_in_trials_only_align_the_dither_at_the_start_and_never_stall_it():
+    # The valve logs its readings in a trial only: the period comes from the first trial,
+    # the dither (at some other phase in the hold) is aligned at the next trial's start.
+    bench = Bench(gauge_pa=0.2e6)
+    records, ticks, phases = _trial_starts(
+        bench, 3, lambda tick: bench.loop.phase is Phase.TRIAL and tick % 160 == 3)
+    print('first ticks of the trials mod 160:', ticks % 160)
+    np.testing.assert_array_equal(ticks[1:] % 160, 3)
+    step = 2.0 * np.pi * bench.loop.dither.frequency_hz / FS
+    np.testing.assert_allclose(phases, step, atol=1e-9)
+    for record in records[1:]:
+        np.testing.assert_array_equal(np.flatnonzero(np.isfinite(record.mass_flow)),
+                                      np.arange(0, 3200, 160))
+
+
+def test_readings_at_no_whole_number_of_dither_periods_leave_the_start_to_the_dither():
+    # Every 100th tick: 2.5 periods of the 400 Hz dither. Aligning both cannot hold, so
+    # trials start at the dither's period (and do start: no wait for what never comes).
+    bench = Bench(gauge_pa=0.2e6)
+    records, ticks, phases = _trial_starts(bench, 3, lambda tick: tick % 100 == 0)
+    step = 2.0 * np.pi * bench.loop.dither.frequency_hz / FS
+    np.testing.assert_allclose(phases, step, atol=1e-9)
+    assert bench.loop.reading_period == 0 and len(records) == 3
+
+
+def test_the_readings_phase_wanders_without_the_synchronisation():
+    bench = Bench(gauge_pa=0.2e6)
+    bench.loop.readings_synchronised = False
+    _, ticks, phases = _trial_starts(bench, 4, lambda tick: tick % 160 == 0)
+    print('first ticks of the trials mod 160:', ticks % 160)
+    assert len(set((ticks % 160).tolist())) > 1
+    step = 2.0 * np.pi * bench.loop.dither.frequency_hz / FS
+    np.testing.assert_allclose(phases, step, atol=1e-9)     # the dither's still holds
 
 
 def test_table_set_during_a_trial_applies_to_the_next():

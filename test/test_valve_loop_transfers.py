@@ -369,6 +369,10 @@ def _host_trial(stiffness, pressure_gain, supply_gauge_pa=0.2e6, flow_ticks=160)
     loop.stiffness = lambda positions, pressure: stiffness(np.asarray(positions))
     loop.pressure_feedforward = lambda positions, pressure: pressure_gain(
         np.asarray(positions))
+    # The valve's loop keeps a reading at every tick of a trial and none in its hold, so it
+    # has no readings to start a trial on (the host loop's readings_synchronised): off here,
+    # both start on the dither alone.
+    loop.readings_synchronised = False
     loop.enable()
     loop.request_trial()
     m = valve.step(0.0)

@@ -150,6 +150,17 @@ class ControlLoop:
         #: dither at the same phase); False: at any 16th sample of the hold, the phase
         #: wandering from trial to trial (what a study of its effect compares with).
         self.dither_synchronised = True
+        #: True: once the flow sensor's readings (:meth:`record_flow`) come at a steady
+        #: period that is a whole number of dither periods, a trial starts so that its first
+        #: sample brings a reading, the dither's periods aligned to the readings: every trial
+        #: meets the sensor's sampling at the same phase as it meets the dither (a 10 ms
+        #: sensor samples an 8 ms rise once or not at all, so where its readings fall decided
+        #: a trial's flow error by the readings). False, or no such readings: as above.
+        self.readings_synchronised = True
+        self._n = 0                     # samples stepped: the index of the next one
+        self._reading_at = None         # sample of the newest reading
+        self._reading_interval = 0      # samples between the last two readings
+        self._reading_period = 0        # the readings' steady period [samples]; 0: none
         self.ambient_pressure_pa = float(ambient_pressure_pa)
         self._hold_ticks = max(1, int(round(hold_time * rate)))
         self._window = max(1, int(round(pressure_window * rate)))
@@ -255,6 +266,11 @@ class ControlLoop:
         self.reference = reference
 
     @property
+    def reading_period(self):
+        """int: the flow sensor's readings' steady period [samples]; 0: none (yet)."""
+        return self._reading_period
+
+    @property
     def table(self):
         """Return the table in use (a queued one replaces it at the next trial)."""
         return self._table
@@ -310,15 +326,48 @@ class ControlLoop:
 
     def record_flow(self, mass_flow_kg_s, steps_back=0):
         """
-        Keep a reading of the flow sensor in the running trial's record.
+        Keep a reading of the flow sensor in the running trial's record; note its sample.
 
         ``steps_back`` 0: the reading is of the sample the next :meth:`step` takes; 1: of
-        the sample the last one took. Outside a trial (or before its first sample) nothing.
+        the sample the last one took. Outside a trial (or before its first sample) it is
+        not kept, but its sample is noted in every phase: two equal intervals between
+        readings make their period, which :attr:`readings_synchronised` starts trials on
+        (a multiple of it between two readings, a lost one, keeps it; any other interval
+        drops it until two agree again).
         """
         if self.phase is Phase.TRIAL:
             k = self._k - steps_back
             if 0 <= k < self._rec_q.size:
                 self._rec_q[k] = mass_flow_kg_s
+        at = self._n - steps_back
+        last = self._reading_at
+        if last is not None:
+            if at <= last:
+                return                  # of a sample already noted
+            interval = at - last
+            period = self._reading_period
+            if not (period and interval % period == 0):
+                self._reading_period = interval if (
+                    interval == self._reading_interval and self._fits_dither(interval)) else 0
+            self._reading_interval = interval
+        self._reading_at = at
+        if (self._reading_period and self.readings_synchronised and self._dithered()
+                and self.phase is not Phase.TRIAL):
+            # The sample before a reading starts a dither period (phase 0 there), so the
+            # trial that starts there has a reading at its first sample (as trials start
+            # at a period's first sample, :meth:`_at_start_sample`).
+            self.dither.set_phase((self._n - at + 1) * self.dither.phase_step)
+
+    def _dithered(self):
+        """Tell whether trials wait for the dither's period (a dither, synchronised)."""
+        return self.dither_synchronised and self.dither.amplitude > 0.0
+
+    def _fits_dither(self, period):
+        """Tell whether ``period`` samples are a whole number of dither periods (or none)."""
+        if not self._dithered():
+            return True
+        cycles = period * self.dither.frequency_hz / self.sample_rate_hz
+        return abs(cycles - round(cycles)) < 1e-6
 
     def mark_fault(self, reason):
         """Mark the running trial invalid (a fault, a lost sample, a late command)."""
@@ -345,6 +394,7 @@ class ControlLoop:
 
         """
         phase = self.phase
+        self._n += 1
         if phase is Phase.DISABLED:
             return 0.0
         k = self._k
@@ -404,7 +454,22 @@ class ControlLoop:
         ``benchmarks/study_dither_phase.py``). It costs at most one period of the dither
         (2.5 ms at 400 Hz). Without one, every 16th sample, so that the test of the hold's errors
         does not run at every sample (and so with :attr:`dither_synchronised` off).
+
+        With the flow sensor's readings at a steady period (:attr:`readings_synchronised`),
+        only where the trial's first sample brings a reading as well: the readings fall at
+        the same samples of every trial's reference (at most one period of the readings
+        later, 10 ms at the VALVE_FLOW frame's 100 Hz). The dither's periods are aligned to
+        the readings, so the two coincide: in :meth:`record_flow` at a reading outside a
+        trial, or here, where readings came in trials only.
         """
+        period = self._reading_period
+        if period and self.readings_synchronised:
+            if (self._n - self._reading_at) % period:
+                return False
+            if self._dithered() and not self.dither.at_period_start():
+                # Not aligned yet (readings that came in trials only): align it here.
+                self.dither.set_phase(0.0)
+            return True
         if self.dither_synchronised and self.dither.amplitude > 0.0:
             return self.dither.at_period_start()
         return slot % 16 == 0

@@ -51,6 +51,17 @@ class Dither:
         """Phase of the next sample [rad], in [0, 2 pi)."""
         return self._phase
 
+    def set_phase(self, phase):
+        """Set the phase of the next sample [rad] (taken modulo 2 pi)."""
+        if not math.isfinite(phase):
+            raise ValveConfigError(f'dither phase must be finite, got {phase!r}')
+        self._phase = phase % (2.0 * math.pi)
+
+    @property
+    def phase_step(self):
+        """Phase advance of one sample [rad]."""
+        return self._phase_step
+
     def at_period_start(self):
         """
         Tell whether the next sample is the first of a dither period.

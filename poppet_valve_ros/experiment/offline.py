@@ -217,6 +217,7 @@ class OfflineBench:
                                 ambient_pressure_pa=config.params.supply.ambient_pressure)
         self.loop.enable()
         self._m = self.valve.step(0.0)
+        self._flow_ticks = max(1, int(round(config.flow_period_s * rate)))
         #: The flow sensor's readings per sample of the last trial [kg/s] (NaN between the
         #: samples it sends, ``config.flow_period_s``).
         self.last_mass_flow = np.zeros(0)
@@ -282,7 +283,10 @@ class OfflineBench:
 
     def _step(self):
         m = self._m
-        self._m = self.valve.step(self.loop.step(m.position_m, m.upstream_pressure_pa))
+        loop = self.loop
+        if m.tick % self._flow_ticks == 0:      # the flow sensor's reading of this sample
+            loop.record_flow(m.mass_flow_kg_s)
+        self._m = self.valve.step(loop.step(m.position_m, m.upstream_pressure_pa))
         return self._m
 
     def set_supply(self, dp_pa):
@@ -351,7 +355,7 @@ class OfflineBench:
             if mode == 'general' else None
         loop.request_trial()
         flow = np.full(len(self.reference), np.nan)
-        flow_ticks = max(1, int(round(self.config.flow_period_s * self.config.sample_rate_hz)))
+        flow_ticks = self._flow_ticks
         on_sample = self.on_sample
         for _ in range(int(self.config.max_wait * self.config.sample_rate_hz)):
             k, m = loop.trial_sample, self._m       # the sample this step answers
