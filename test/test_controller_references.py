@@ -262,12 +262,53 @@ def test_a_requested_trial_makes_the_profile_at_the_pressure_now(context):
         record = rig.trial()
         np.testing.assert_array_equal(record.reference, made)
         assert np.max(record.reference) > 1e-4
-        # Once a trial of the mode left its trace, a request keeps that trace's reference.
+        # Once a trial of the mode left its trace, a request at that pressure keeps that
+        # trace's reference (within 5 % of where the trace started) ...
         after = rig.controller.reference.positions.copy()
-        rig.controller.pressure_callback(FluidPressure(fluid_pressure=2.0e5))
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=3.1e5))
         assert rig.controller.start_trial_callback(Trigger.Request(),
                                                    Trigger.Response()).success
         np.testing.assert_array_equal(rig.controller.reference.positions, after)
+        rig.trial()
+        after = rig.controller.reference.positions.copy()
+        # ... and a request at another pressure opens for that pressure: the trace of
+        # 0.3 MPa says nothing there.
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=2.0e5))
+        assert rig.controller.start_trial_callback(Trigger.Request(),
+                                                   Trigger.Response()).success
+        np.testing.assert_allclose(VALVE.mass_flow(rig.controller.reference.positions, 2.0e5),
+                                   profile, rtol=1e-9)
+        assert not np.array_equal(rig.controller.reference.positions, after)
+    finally:
+        rig.close()
+
+
+def test_a_profile_set_again_anticipates_from_its_first_trial(context):
+    """Each profile keeps its traces while the characteristic stays; a new one drops them."""
+    rig = Rig(context)
+    try:
+        characteristic = {'flow.knots_m': list(VALVE.knots_m),
+                          'flow.conductances': list(VALVE.conductances),
+                          'flow.critical_ratio': VALVE.critical_ratio}
+        assert rig.set(**characteristic) == []
+        rig.controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+        assert rig.set(**dict(FLOW, feedforward='none')) == []
+
+        def sag(k):
+            return 3.0e5 - 4.0e4 * np.exp(-((k - 30) / 10.0) ** 2)
+        first, _ = _flow_trial(rig, sag)
+        anticipated = rig.controller.reference.positions.copy()
+        assert anticipated[30] > first.reference[30] * 1.02
+        # Another profile, then this one again: its next trial anticipates at once.
+        assert rig.set(**{'reference.flow_end': 6.0e-4}) == []
+        assert rig.controller.reference.positions[30] < anticipated[30]
+        assert rig.set(**{'reference.flow_end': FLOW['reference.flow_end']}) == []
+        np.testing.assert_array_equal(rig.controller.reference.positions, anticipated)
+        # Another characteristic: the traces were of the old one; the profile starts anew.
+        assert rig.set(**{'flow.critical_ratio': 0.45}) == []
+        assert rig.set(**{'reference.flow_end': 6.0e-4}) == []
+        assert rig.set(**{'reference.flow_end': FLOW['reference.flow_end']}) == []
+        assert rig.controller.flow_reference.trace('none', 3.0e5) is None
     finally:
         rig.close()
 

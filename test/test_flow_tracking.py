@@ -187,6 +187,44 @@ def test_each_mode_anticipates_from_its_own_last_valid_trial():
     assert flow.predicted_pressure('general', now) == pytest.approx(np.full(3200, now))
 
 
+def test_a_trace_predicts_at_its_own_pressure_only():
+    from poppet_valve_ros.controllers.flow_reference import MAX_TRACES, TRACE_TOLERANCE
+    spec = dict(BUILTIN_FLOW_PROFILES[0])
+    flow = FlowReference.from_spec(spec, VALVE, RATE)
+    k, zeros = np.arange(3200), np.zeros(3200)
+
+    def observe(level, depth, trial_id=1):
+        sag = level - depth * np.exp(-((k - 700) / 300.0) ** 2)
+        assert flow.observe('general', TrialRecord(trial_id, level - 1e5, RATE, spec['name'],
+                                                   zeros, zeros, zeros, zeros, zeros, sag))
+        return smoothed_pressure(sag, RATE)
+    high, low = observe(3.0e5, 4.0e4), observe(2.0e5, 2.0e4)
+    np.testing.assert_allclose(flow.predicted_pressure('general', 3.0e5), high)
+    np.testing.assert_allclose(flow.predicted_pressure('general', 2.0e5), low)
+    # Within the tolerance of where a trace started (a trial's end still sagged, say) ...
+    sagged = 3.0e5 * (1.0 - 0.9 * TRACE_TOLERANCE)
+    np.testing.assert_allclose(flow.predicted_pressure('general', sagged), high)
+    # ... but not between the two: the pressure now, flat.
+    assert flow.trace('general', 2.5e5) is None
+    np.testing.assert_array_equal(flow.predicted_pressure('general', 2.5e5), 2.5e5)
+    assert flow.trace('none', 3.0e5) is None                  # another mode: its own
+    # The last reference made says which trace it came from.
+    flow.reference('general', 3.0e5)
+    assert flow.predicts_as_made('general', 3.0e5)
+    assert not flow.predicts_as_made('general', 2.0e5)       # another trace predicts there
+    assert not flow.predicts_as_made('general', 2.5e5)       # none does
+    # A new trial at a pressure replaces that pressure's trace, and no other.
+    deeper = observe(3.02e5, 6.0e4, 2)
+    np.testing.assert_allclose(flow.predicted_pressure('general', 3.0e5), deeper)
+    np.testing.assert_allclose(flow.predicted_pressure('general', 2.0e5), low)
+    assert not flow.predicts_as_made('general', 3.0e5)       # made from the one replaced
+    # At most MAX_TRACES pressures: the oldest go.
+    for j in range(MAX_TRACES):
+        observe(5.0e5 + 1.0e5 * j, 1.0e4, 3 + j)
+    assert flow.trace('general', 3.0e5) is None and flow.trace('general', 2.0e5) is None
+    assert flow.trace('general', 5.0e5 + 1.0e5 * (MAX_TRACES - 1)) is not None
+
+
 def test_the_predicting_trace_keeps_the_sag_and_drops_the_sensors_noise():
     rng = np.random.default_rng(4)
     k = np.arange(3200)

@@ -7,13 +7,15 @@ FlowCharacteristic`) at the upstream pressure the trial will see. The upstream p
 drops and rings when the valve opens fast (Fig. 3 (b) of the paper): :class:`FlowReference`
 predicts it from the pressure the last valid trial of the same feedforward mode measured,
 sample by sample, so the reference opens further exactly where the pressure will sag
-(anticipated a trial ahead, like the ILC itself); with no such trial yet, from the
-pressure measured now. The trace is smoothed first (:func:`smoothed_pressure`): what the
-pressure sensor's noise and the supply line's ringing put into it would make the reference
-chatter at frequencies the poppet does not follow (at 0.05 MPa, where the opening's flow
-gain is small, the default offline run's flow step had 11.5 um of position error and 8.8 %
-overshoot with the raw trace, 6.4 um and 2.7 % smoothed); the ringing's force on the
-poppet is the pressure feedforward's part
+(anticipated a trial ahead, like the ILC itself); with no such trial yet, from the pressure
+measured now. A trace is kept per pressure, so a profile that comes back to a pressure
+after others anticipates from its first trial there (the controller keeps each profile's
+traces while its characteristic stays). The trace is smoothed first
+(:func:`smoothed_pressure`): what the pressure sensor's noise and the supply line's ringing
+put into it would make the reference chatter at frequencies the poppet does not follow (at
+0.05 MPa, where the opening's flow gain is small, the default offline run's flow step had
+11.5 um of position error and 8.8 % overshoot with the raw trace, 6.4 um and 2.7 %
+smoothed); the ringing's force on the poppet is the pressure feedforward's part
 (:meth:`~poppet_valve_ros.controllers.air_force.AirForce.pressure_gain`). The controller
 node and the offline bench both use it.
 """
@@ -36,6 +38,14 @@ MAX_FLOW_KG_S = 0.1
 #: Cutoff of the zero-phase low pass on a predicting pressure trace [Hz] (2nd-order
 #: Butterworth, forward and back): the sag of an opening passes, sensor noise does not.
 PREDICTION_CUTOFF_HZ = 50.0
+#: A trace predicts a trial whose upstream pressure now is within this share of the
+#: pressure the trace started at (absolute; the nearest such trace), else no trace does.
+#: 5 %: the pressure still sagged at a trial's end, when the next reference is made (2 %
+#: at 0.05 MPa gauge on the emulated rig), is within it; pressures 0.05 MPa apart (11 %
+#: of the absolute pressure at 0.125 MPa, 12 % at 0.30 MPa) are not.
+TRACE_TOLERANCE = 0.05
+#: Traces kept per feedforward mode (one per pressure visited, the oldest dropped).
+MAX_TRACES = 16
 
 
 def zero_phase_low_pass(trace, sample_rate_hz, cutoff_hz):
@@ -153,6 +163,8 @@ class FlowReference:
         self.characteristic = characteristic
         self.sample_rate_hz = float(sample_rate_hz)
         self._traces = {}
+        #: The trace the last :meth:`reference` was made from, None: the pressure then.
+        self.last_trace = None
 
     @classmethod
     def from_spec(cls, spec, characteristic, sample_rate_hz):
@@ -163,33 +175,54 @@ class FlowReference:
     def __len__(self):
         return self.profile.size
 
+    def trace(self, mode, upstream_pressure_pa):
+        """Return the trace of ``mode`` that predicts at ``upstream_pressure_pa``, or None."""
+        p = float(upstream_pressure_pa)
+        near = [(abs(start - p), trace) for start, trace in self._traces.get(mode, ())
+                if abs(start - p) <= TRACE_TOLERANCE * p]
+        return min(near, key=lambda item: item[0])[1] if near else None
+
     def predicted_pressure(self, mode, upstream_pressure_pa):
         """
         Return the upstream pressure the next trial of ``mode`` is predicted to see [Pa].
 
-        The trace of the last valid trial of that mode, else ``upstream_pressure_pa`` (the
-        pressure now, absolute) for every sample.
+        The trace of the last valid trial of that mode at this pressure (one that started
+        within :data:`TRACE_TOLERANCE` of ``upstream_pressure_pa``, the pressure now,
+        absolute; the nearest where several do), else the pressure now for every sample.
         """
-        trace = self._traces.get(mode)
+        trace = self.trace(mode, upstream_pressure_pa)
         if trace is not None:
             return trace
         return np.full(self.profile.size, float(upstream_pressure_pa))
 
-    def has_trace(self, mode):
-        """Tell whether a trial of ``mode`` left a trace that predicts the next one's."""
-        return mode in self._traces
-
     def reference(self, mode, upstream_pressure_pa):
-        """Return the position reference of the next trial of ``mode`` (Reference)."""
+        """
+        Return the position reference of the next trial of ``mode`` (Reference).
+
+        :attr:`last_trace` is then the trace it was made from (None: the pressure now).
+        """
+        self.last_trace = self.trace(mode, upstream_pressure_pa)
         return position_reference(self.name, self.profile,
                                   self.predicted_pressure(mode, upstream_pressure_pa),
                                   self.characteristic, self.sample_rate_hz)
+
+    def predicts_as_made(self, mode, upstream_pressure_pa):
+        """
+        Tell whether the last reference made still holds at this pressure [Pa].
+
+        True where the trace that predicts now is the one it was made from; False where
+        it was made from the pressure of then, or another trace predicts now.
+        """
+        trace = self.trace(mode, upstream_pressure_pa)
+        return trace is not None and trace is self.last_trace
 
     def observe(self, mode, record):
         """
         Take a finished trial of ``mode``: its smoothed pressure predicts the next one's.
 
-        The trace is smoothed by :func:`smoothed_pressure`.
+        The trace is smoothed by :func:`smoothed_pressure` and replaces the one of that
+        mode at the same pressure (its first sample within :data:`TRACE_TOLERANCE`); at
+        most :data:`MAX_TRACES` pressures are kept per mode, the oldest dropped.
 
         A trial with faults, or cut short, predicts nothing (returns False).
         """
@@ -197,9 +230,13 @@ class FlowReference:
         if not record.is_valid or trace.size != self.profile.size \
                 or not np.all(np.isfinite(trace)):
             return False
-        self._traces[mode] = smoothed_pressure(trace, self.sample_rate_hz)
+        smooth = smoothed_pressure(trace, self.sample_rate_hz)
+        start = float(smooth[0])
+        kept = [(p, t) for p, t in self._traces.get(mode, ())
+                if abs(p - start) > TRACE_TOLERANCE * start]
+        self._traces[mode] = (kept + [(start, smooth)])[-MAX_TRACES:]
         return True
 
     def forget(self):
-        """Drop every trace (the supply or the characteristic changed)."""
+        """Drop every trace (the rig changed: its supply line, say)."""
         self._traces.clear()

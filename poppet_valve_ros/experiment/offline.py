@@ -226,6 +226,7 @@ class OfflineBench:
         self.general = None
         #: The mass-flow profile followed (:meth:`set_flow_profile`), or None.
         self.flow_reference = None
+        self._flow_references = {}      # name -> FlowReference, per profile followed
         #: Each profile's own rows (name -> LookupTable, :func:`~poppet_valve_ros.
         #: experiment.flow_tracking.learn_profile_rows`), added to the generalising
         #: feedforward in its trials, interpolated at their ``dP_init`` (eq. 6).
@@ -263,15 +264,20 @@ class OfflineBench:
 
         Each trial's position reference is the profile through the inverse of
         ``characteristic`` at the pressure the last trial of the same feedforward mode
-        measured (:class:`~poppet_valve_ros.controllers.flow_reference.FlowReference`);
+        measured at this pressure (:class:`~poppet_valve_ros.controllers.flow_reference.
+        FlowReference`, kept with its traces while the profile and characteristic stay);
         with ``air_force`` (an :class:`~poppet_valve_ros.controllers.air_force.AirForce`)
         the feedback cancels ``compensation`` times the air's negative stiffness, and a
         trial with a feedforward adds ``pressure_feedforward`` times the air force's change
         with the measured upstream pressure (the loop's ``pressure_feedforward``), faded in
         over ``dP_init`` by ``pressure_fade_pa`` (``AirForce.pressure_feedforward``).
         """
-        self.flow_reference = FlowReference.from_spec(spec, characteristic,
-                                                      self.config.sample_rate_hz)
+        flow = FlowReference.from_spec(spec, characteristic, self.config.sample_rate_hz)
+        kept = self._flow_references.get(flow.name)
+        if kept is not None and kept.characteristic is characteristic \
+                and np.array_equal(kept.profile, flow.profile):
+            flow = kept                 # its traces with it, as the controller keeps them
+        self._flow_references[flow.name] = self.flow_reference = flow
         self.loop.stiffness = None if air_force is None or compensation <= 0.0 else (
             lambda y, p: compensation * air_force.stiffness_gain(y, p))
         self._pressure_feedforward = None if air_force is None else \

@@ -319,7 +319,11 @@ class Controller(LifecycleNode):
         self._pressure = values['ambient_pressure_pa']
         #: The mass-flow profile followed (reference.type flow_*), or None.
         self.flow_reference = None
+        #: The profiles followed so far, their pressure traces with them (:meth:`_flow_key`
+        #: -> FlowReference): a profile set again anticipates from its first trial.
+        self._flow_references = {}
         self.reference, self.flow_reference = self._make_reference(values)
+        self._keep_flow_reference(values)
         self._values = values
         self._basis = ReferenceBasis(values['sample_rate_hz'])
         self._build_loop()          # inconsistent parameters are an error at start
@@ -542,7 +546,8 @@ class Controller(LifecycleNode):
 
         A position reference: it, None. A mass-flow profile: the position reference of
         its next trial in the ``feedforward`` mode, and the FlowReference (``flow_reference``
-        when given: its traces kept).
+        when given, else the one this profile had while the characteristic was the same:
+        their traces kept).
         """
         spec = self._reference_spec(v)
         if spec['type'] not in FLOW_TYPES:
@@ -554,9 +559,28 @@ class Controller(LifecycleNode):
             if characteristic is None:
                 raise ValveConfigError(f"reference type {spec['type']!r} needs the valve's "
                                        'flow characteristic (flow.knots_m, flow.conductances)')
-            flow_reference = FlowReference.from_spec(dict(spec, name=spec_name(spec)),
-                                                     characteristic, v['sample_rate_hz'])
+            name = spec_name(spec)
+            flow_reference = self._flow_references.get(self._flow_key(v, name)) or \
+                FlowReference.from_spec(dict(spec, name=name), characteristic,
+                                        v['sample_rate_hz'])
         return flow_reference.reference(v['feedforward'], self._pressure), flow_reference
+
+    @staticmethod
+    def _flow_key(v, name):
+        """Key of a profile's FlowReference: its name, the rate and the characteristic."""
+        return (name, v['sample_rate_hz'], tuple(v['flow.knots_m']),
+                tuple(v['flow.conductances']), v['flow.critical_ratio'],
+                v['ambient_pressure_pa'])
+
+    def _keep_flow_reference(self, v):
+        """Keep the profile followed (and its traces); drop those of another characteristic."""
+        flow = self.flow_reference
+        if flow is None:
+            return
+        key = self._flow_key(v, flow.name)
+        self._flow_references = {k: f for k, f in self._flow_references.items()
+                                 if k[1:] == key[1:]}
+        self._flow_references[key] = flow
 
     def _feedforward(self, v, reference):
         """
@@ -765,6 +789,7 @@ class Controller(LifecycleNode):
                 self.reference, self.flow_reference = self._make_reference(
                     values, None if names & _REFERENCE_NAMES or new_flow
                     else self.flow_reference)
+            self._keep_flow_reference(values)
             if loop is not None:
                 loop.set_table(None)              # the table's length may change with it
                 loop.set_reference(self.reference)
@@ -1022,14 +1047,16 @@ class Controller(LifecycleNode):
 
     def _refresh_flow_reference(self):
         """
-        Make a flow profile's next reference at the pressure now, where no trace predicts it.
+        Make a flow profile's next reference anew where the pressure now asks for another.
 
-        The reference of a mode without a trial of its own was made when the profile was
-        set, at the pressure of then (the supply may have been off); a requested trial
-        takes the newest upstream pressure instead.
+        The reference of a mode without a trace at the pressure of then was made from that
+        pressure (the supply may have been off), and one made from a trace holds only at
+        that trace's pressure: a requested trial takes the trace that predicts at the
+        newest upstream pressure, else that pressure itself.
         """
         flow = self.flow_reference
-        if flow is not None and not flow.has_trace(self._values['feedforward']):
+        if flow is not None and not flow.predicts_as_made(self._values['feedforward'],
+                                                          self._pressure):
             self._use_flow_reference(flow)
 
     def _use_flow_reference(self, flow):
