@@ -283,6 +283,29 @@ def test_a_requested_trial_makes_the_profile_at_the_pressure_now(context):
         rig.close()
 
 
+def test_the_controllers_trials_start_at_a_reading_of_the_flow_sensor(context):
+    """Readings every 20 samples, in the hold too: a trial has one at its first sample."""
+    rig = Rig(context)
+    try:
+        controller, flow, count = rig.controller, Vector3Stamped(), [0]
+
+        def before(k, stamp):
+            count[0] += 1
+            if count[0] % 20 == 7:          # at some phase of the rig's own samples
+                flow.header.stamp.sec, flow.header.stamp.nanosec = divmod(stamp - 1000,
+                                                                          1_000_000_000)
+                flow.vector.x = 1.0e-4
+                controller.flow_callback(flow)
+        rig.trial(before)       # its hold (20 samples here) is over before two intervals
+        assert controller.loop.reading_period == 20
+        for _ in range(3):
+            record = rig.trial(before)
+            read = np.flatnonzero(np.isfinite(record.mass_flow))
+            np.testing.assert_array_equal(read, np.arange(0, len(record.mass_flow), 20))
+    finally:
+        rig.close()
+
+
 def test_a_profile_set_again_anticipates_from_its_first_trial(context):
     """Each profile keeps its traces while the characteristic stays; a new one drops them."""
     rig = Rig(context)

@@ -254,6 +254,21 @@ def test_the_offline_bench_keeps_the_flow_readings_the_bus_carries():
     assert ExperimentConfig().flow_period_s == pytest.approx(cycle * 1e-3)
 
 
+def test_the_offline_benchs_trials_have_a_reading_at_their_first_sample():
+    from poppet_valve_ros.experiment.offline import ExperimentConfig, OfflineBench
+    config = ExperimentConfig(seed=2)
+    bench = OfflineBench(config)
+    bench.set_supply(0.2e6)
+    every = round(config.flow_period_s * config.sample_rate_hz)
+    for _ in range(3):
+        record = bench.run_trial(feedforward='none')
+        read = np.flatnonzero(np.isfinite(bench.last_mass_flow))
+        np.testing.assert_array_equal(read, np.arange(0, len(record.position), every))
+        # The loop kept the same readings in the trial's record.
+        np.testing.assert_array_equal(record.mass_flow[read], bench.last_mass_flow[read])
+    assert bench.loop.reading_period == every
+
+
 def test_a_study_sees_the_simulated_valve_at_every_sample_of_a_trial():
     from poppet_valve_ros.experiment.offline import ExperimentConfig, OfflineBench
     bench = OfflineBench(ExperimentConfig(seed=2))
