@@ -2,14 +2,15 @@
 Study of the mass flow's errors with the simulated rig's true flow beside them; prints figures.
 
 Run: ``.venv/bin/python benchmarks/study_flow_truth.py [--seed 1] [--pressures 0.2 0.3]
-[--trials 3] [--learning-trials 3] [--row-trials 0] [--quiet]``. It learns as ``python -m
+[--trials 3] [--learning-trials 3] [--row-trials 0] [--quiet | --no-drifts |
+--no-noise]``. It learns as ``python -m
 poppet_valve_ros.experiment.flow_tracking`` does (the table, the generalising
 feedforward, the flow characteristic and the air force, the learning on the profiles and,
 with ``--row-trials``, each profile's own rows), then runs each built-in profile at each
 pressure: with feedback alone, then with the generalising feedforward, each one
 anticipation trial, then ``--trials``. ``--quiet`` runs a rig without its slow drifts
 (supply regulator, friction) and without sensor noise: what is left from trial to trial is
-then the loop's own doing.
+then the loop's own doing. ``--no-drifts`` and ``--no-noise`` take away one of the two.
 
 For each trial it prints the flow's overshoot against the profile's amplitude three ways:
 
@@ -94,13 +95,17 @@ def split_at_peak(characteristic, record, profile, rate_hz):
     return k, reference_part, tracking_part, float(low(record.error)[k])
 
 
-def quiet_params():
-    """Return the rig's parameters without slow drifts and without sensor noise."""
+def quiet_params(drifts=True, noise=True):
+    """Return the rig's parameters without its slow drifts, its sensor noise, or both."""
     params = ValveParams()
-    sensors = dataclasses.replace(params.sensors, position_noise=0.0, pressure_noise=0.0,
-                                  current_noise=0.0, flow_noise=0.0)
-    return dataclasses.replace(params, sensors=sensors, variation=VariationParams(
-        supply_drift=0.0, friction_drift=0.0))
+    if noise:
+        params = dataclasses.replace(params, sensors=dataclasses.replace(
+            params.sensors, position_noise=0.0, pressure_noise=0.0, current_noise=0.0,
+            flow_noise=0.0))
+    if drifts:
+        params = dataclasses.replace(params, variation=VariationParams(
+            supply_drift=0.0, friction_drift=0.0))
+    return params
 
 
 def run_mode(bench, characteristic, profile, truth, feedforward, trials, rate):
@@ -149,11 +154,17 @@ def main(argv=None):
     parser.add_argument('--row-trials', type=int, default=0)
     parser.add_argument('--quiet', action='store_true',
                         help='a rig without slow drifts and without sensor noise')
+    parser.add_argument('--no-drifts', action='store_true',
+                        help='a rig without slow drifts (its sensors as they are)')
+    parser.add_argument('--no-noise', action='store_true',
+                        help='a rig without sensor noise (its drifts as they are)')
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
+    drifts, noise = args.quiet or args.no_drifts, args.quiet or args.no_noise
     config = ExperimentConfig(seed=args.seed, flow_learning_trials=args.learning_trials,
                               flow_row_trials=args.row_trials,
-                              params=quiet_params() if args.quiet else ValveParams())
+                              params=quiet_params(drifts, noise) if drifts or noise
+                              else ValveParams())
     bench, characteristic, air_force = prepare(config, print)
     truth = keep_true_flow(bench)
     rate = config.sample_rate_hz
