@@ -327,7 +327,16 @@ def test_a_profile_set_again_anticipates_from_its_first_trial(context):
         assert rig.controller.reference.positions[30] < anticipated[30]
         assert rig.set(**{'reference.flow_end': FLOW['reference.flow_end']}) == []
         np.testing.assert_array_equal(rig.controller.reference.positions, anticipated)
+        # The profiles followed longest ago go first, beyond the bound.
+        from poppet_valve_ros.nodes.controller import MAX_PROFILES_KEPT
+        for j in range(MAX_PROFILES_KEPT + 2):
+            assert rig.set(**{'reference.flow_end': 5.0e-4 + 1.0e-5 * j}) == []
+        assert len(rig.controller._flow_references) == MAX_PROFILES_KEPT
+        assert rig.set(**{'reference.flow_end': FLOW['reference.flow_end']}) == []
+        assert rig.controller.flow_reference.trace('none', 3.0e5) is None
         # Another characteristic: the traces were of the old one; the profile starts anew.
+        first, _ = _flow_trial(rig, sag)
+        assert rig.controller.flow_reference.trace('none', 3.0e5) is not None
         assert rig.set(**{'flow.critical_ratio': 0.45}) == []
         assert rig.set(**{'reference.flow_end': 6.0e-4}) == []
         assert rig.set(**{'reference.flow_end': FLOW['reference.flow_end']}) == []

@@ -220,6 +220,8 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.levels', 'reference.times', 'reference.flow_start',
                               'reference.flow_end'))
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
+#: Mass-flow profiles whose pressure traces the controller keeps (the most recent ones).
+MAX_PROFILES_KEPT = 8
 #: The sensor's lag: how the estimate is compared with the readings, nothing else (the
 #: flow reference, feedforward and stiffness stay).
 _SENSOR_NAMES = frozenset(('flow.sensor_time_constant',))
@@ -573,14 +575,19 @@ class Controller(LifecycleNode):
                 v['ambient_pressure_pa'])
 
     def _keep_flow_reference(self, v):
-        """Keep the profile followed (and its traces); drop those of another characteristic."""
+        """
+        Keep the profile followed (and its traces); drop those of another characteristic.
+
+        At most :data:`MAX_PROFILES_KEPT` profiles, the one followed longest ago dropped.
+        """
         flow = self.flow_reference
         if flow is None:
             return
         key = self._flow_key(v, flow.name)
-        self._flow_references = {k: f for k, f in self._flow_references.items()
-                                 if k[1:] == key[1:]}
-        self._flow_references[key] = flow
+        kept = {k: f for k, f in self._flow_references.items()
+                if k[1:] == key[1:] and k != key}
+        kept[key] = flow                # the newest last
+        self._flow_references = dict(list(kept.items())[-MAX_PROFILES_KEPT:])
 
     def _feedforward(self, v, reference):
         """
