@@ -328,7 +328,7 @@ def test_a_profile_set_again_anticipates_from_its_first_trial(context):
         assert rig.set(**{'reference.flow_end': FLOW['reference.flow_end']}) == []
         np.testing.assert_array_equal(rig.controller.reference.positions, anticipated)
         # The profiles followed longest ago go first, beyond the bound.
-        from poppet_valve_ros.nodes.controller import MAX_PROFILES_KEPT
+        from poppet_valve_ros.controllers.flow_reference import MAX_PROFILES_KEPT
         for j in range(MAX_PROFILES_KEPT + 2):
             assert rig.set(**{'reference.flow_end': 5.0e-4 + 1.0e-5 * j}) == []
         assert len(rig.controller._flow_references) == MAX_PROFILES_KEPT

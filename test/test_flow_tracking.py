@@ -225,6 +225,27 @@ def test_a_trace_predicts_at_its_own_pressure_only():
     assert flow.trace('general', 5.0e5 + 1.0e5 * (MAX_TRACES - 1)) is not None
 
 
+def test_kept_flow_references_serve_a_profile_set_again_under_the_same_key():
+    from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
+    kept = KeptFlowReferences(limit=2)
+    step, ramp = (dict(spec) for spec in BUILTIN_FLOW_PROFILES)
+    first = FlowReference.from_spec(step, VALVE, RATE)
+    kept.keep(first, 'A')
+    assert kept.find(FlowReference.from_spec(step, VALVE, RATE), 'A') is first
+    fresh = FlowReference.from_spec(step, VALVE, RATE)
+    assert kept.find(fresh, 'B') is fresh                    # another characteristic
+    other = FlowReference.from_spec(dict(step, end=step['end'] / 2), VALVE, RATE)
+    assert kept.find(other, 'A') is other                    # same name, another profile
+    kept.keep(FlowReference.from_spec(ramp, VALVE, RATE), 'A')
+    kept.keep(FlowReference.from_spec(dict(ramp, name='third'), VALVE, RATE), 'A')
+    assert len(kept) == 2                                    # the oldest went
+    assert kept.find(FlowReference.from_spec(step, VALVE, RATE), 'A') is not first
+    kept.keep(fresh, 'B')                                    # another key drops the rest
+    assert len(kept) == 1
+    with pytest.raises(ValveConfigError):
+        KeptFlowReferences(limit=0)
+
+
 def test_the_predicting_trace_keeps_the_sag_and_drops_the_sensors_noise():
     rng = np.random.default_rng(4)
     k = np.arange(3200)

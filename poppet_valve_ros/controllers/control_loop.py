@@ -470,7 +470,7 @@ class ControlLoop:
                 # Not aligned yet (readings that came in trials only): align it here.
                 self.dither.set_phase(0.0)
             return True
-        if self.dither_synchronised and self.dither.amplitude > 0.0:
+        if self._dithered():
             return self.dither.at_period_start()
         return slot % 16 == 0
 

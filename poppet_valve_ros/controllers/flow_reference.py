@@ -46,6 +46,8 @@ PREDICTION_CUTOFF_HZ = 50.0
 TRACE_TOLERANCE = 0.05
 #: Traces kept per feedforward mode (one per pressure visited, the oldest dropped).
 MAX_TRACES = 16
+#: Mass-flow profiles whose FlowReferences (and pressure traces) are kept, the most recent.
+MAX_PROFILES_KEPT = 8
 
 
 def zero_phase_low_pass(trace, sample_rate_hz, cutoff_hz):
@@ -240,3 +242,45 @@ class FlowReference:
     def forget(self):
         """Drop every trace (the rig changed: its supply line, say)."""
         self._traces.clear()
+
+
+class KeptFlowReferences:
+    """
+    The FlowReferences of the profiles followed last, their pressure traces with them.
+
+    A profile set again, after others, is served by its kept FlowReference, so it
+    anticipates from its first trial; that holds while the characteristic it was made with
+    stays (``key``: whatever names it, the same for the same characteristic). Keeping one of
+    another key drops the others; at most ``limit`` are kept, the one followed longest ago
+    dropped first. The controller node and the offline bench both keep theirs here.
+
+    Parameters
+    ----------
+    limit : int
+        Profiles kept, >= 1.
+
+    """
+
+    def __init__(self, limit=MAX_PROFILES_KEPT):
+        if int(limit) < 1:
+            raise ValveConfigError(f'limit must be >= 1, got {limit!r}')
+        self.limit = int(limit)
+        self._kept = {}                 # name -> (key, FlowReference), the newest last
+
+    def __len__(self):
+        return len(self._kept)
+
+    def find(self, flow, key):
+        """Return the kept FlowReference of ``flow``'s profile under ``key``, else ``flow``."""
+        kept = self._kept.get(flow.name)
+        if kept is not None and kept[0] == key and np.array_equal(kept[1].profile,
+                                                                  flow.profile):
+            return kept[1]
+        return flow
+
+    def keep(self, flow, key):
+        """Keep ``flow`` (the profile followed now) under ``key``."""
+        kept = {name: item for name, item in self._kept.items()
+                if item[0] == key and name != flow.name}
+        kept[flow.name] = (key, flow)
+        self._kept = dict(list(kept.items())[-self.limit:])

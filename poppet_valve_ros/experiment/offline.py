@@ -22,6 +22,7 @@ import numpy as np
 from poppet_valve_ros.controllers.air_force import check_fade
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_reference import FlowReference
+from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
@@ -226,7 +227,7 @@ class OfflineBench:
         self.general = None
         #: The mass-flow profile followed (:meth:`set_flow_profile`), or None.
         self.flow_reference = None
-        self._flow_references = {}      # name -> FlowReference, per profile followed
+        self._flow_references = KeptFlowReferences()    # as the controller keeps them
         #: Each profile's own rows (name -> LookupTable, :func:`~poppet_valve_ros.
         #: experiment.flow_tracking.learn_profile_rows`), added to the generalising
         #: feedforward in its trials, interpolated at their ``dP_init`` (eq. 6).
@@ -272,12 +273,11 @@ class OfflineBench:
         with the measured upstream pressure (the loop's ``pressure_feedforward``), faded in
         over ``dP_init`` by ``pressure_fade_pa`` (``AirForce.pressure_feedforward``).
         """
-        flow = FlowReference.from_spec(spec, characteristic, self.config.sample_rate_hz)
-        kept = self._flow_references.get(flow.name)
-        if kept is not None and kept.characteristic is characteristic \
-                and np.array_equal(kept.profile, flow.profile):
-            flow = kept                 # its traces with it, as the controller keeps them
-        self._flow_references[flow.name] = self.flow_reference = flow
+        key = id(characteristic)        # alive while a FlowReference kept holds it
+        flow = self._flow_references.find(
+            FlowReference.from_spec(spec, characteristic, self.config.sample_rate_hz), key)
+        self._flow_references.keep(flow, key)
+        self.flow_reference = flow
         self.loop.stiffness = None if air_force is None or compensation <= 0.0 else (
             lambda y, p: compensation * air_force.stiffness_gain(y, p))
         self._pressure_feedforward = None if air_force is None else \

@@ -29,6 +29,7 @@ from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import SensedEstimate
 from poppet_valve_ros.controllers.flow_reference import FLOW_TYPES
 from poppet_valve_ros.controllers.flow_reference import FlowReference
+from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
 from poppet_valve_ros.controllers.flow_reference import MAX_FLOW_KG_S
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.pid import PidController
@@ -220,8 +221,6 @@ _REFERENCE_NAMES = frozenset(('reference.type', 'reference.start', 'reference.en
                               'reference.levels', 'reference.times', 'reference.flow_start',
                               'reference.flow_end'))
 _FLOW_NAMES = frozenset(('flow.knots_m', 'flow.conductances', 'flow.critical_ratio'))
-#: Mass-flow profiles whose pressure traces the controller keeps (the most recent ones).
-MAX_PROFILES_KEPT = 8
 #: The sensor's lag: how the estimate is compared with the readings, nothing else (the
 #: flow reference, feedforward and stiffness stay).
 _SENSOR_NAMES = frozenset(('flow.sensor_time_constant',))
@@ -321,9 +320,9 @@ class Controller(LifecycleNode):
         self._pressure = values['ambient_pressure_pa']
         #: The mass-flow profile followed (reference.type flow_*), or None.
         self.flow_reference = None
-        #: The profiles followed so far, their pressure traces with them (:meth:`_flow_key`
-        #: -> FlowReference): a profile set again anticipates from its first trial.
-        self._flow_references = {}
+        #: The profiles followed last, their pressure traces with them (under
+        #: :meth:`_flow_key`): a profile set again anticipates from its first trial.
+        self._flow_references = KeptFlowReferences()
         self.reference, self.flow_reference = self._make_reference(values)
         self._keep_flow_reference(values)
         self._values = values
@@ -561,33 +560,21 @@ class Controller(LifecycleNode):
             if characteristic is None:
                 raise ValveConfigError(f"reference type {spec['type']!r} needs the valve's "
                                        'flow characteristic (flow.knots_m, flow.conductances)')
-            name = spec_name(spec)
-            flow_reference = self._flow_references.get(self._flow_key(v, name)) or \
-                FlowReference.from_spec(dict(spec, name=name), characteristic,
-                                        v['sample_rate_hz'])
+            flow_reference = self._flow_references.find(
+                FlowReference.from_spec(dict(spec, name=spec_name(spec)), characteristic,
+                                        v['sample_rate_hz']), self._flow_key(v))
         return flow_reference.reference(v['feedforward'], self._pressure), flow_reference
 
     @staticmethod
-    def _flow_key(v, name):
-        """Key of a profile's FlowReference: its name, the rate and the characteristic."""
-        return (name, v['sample_rate_hz'], tuple(v['flow.knots_m']),
-                tuple(v['flow.conductances']), v['flow.critical_ratio'],
-                v['ambient_pressure_pa'])
+    def _flow_key(v):
+        """Key of the characteristic a FlowReference is made with (its lag aside), the rate."""
+        return (v['sample_rate_hz'], tuple(v['flow.knots_m']), tuple(v['flow.conductances']),
+                v['flow.critical_ratio'], v['ambient_pressure_pa'])
 
     def _keep_flow_reference(self, v):
-        """
-        Keep the profile followed (and its traces); drop those of another characteristic.
-
-        At most :data:`MAX_PROFILES_KEPT` profiles, the one followed longest ago dropped.
-        """
-        flow = self.flow_reference
-        if flow is None:
-            return
-        key = self._flow_key(v, flow.name)
-        kept = {k: f for k, f in self._flow_references.items()
-                if k[1:] == key[1:] and k != key}
-        kept[key] = flow                # the newest last
-        self._flow_references = dict(list(kept.items())[-MAX_PROFILES_KEPT:])
+        """Keep the profile followed (and its traces); drop those of another characteristic."""
+        if self.flow_reference is not None:
+            self._flow_references.keep(self.flow_reference, self._flow_key(v))
 
     def _feedforward(self, v, reference):
         """
