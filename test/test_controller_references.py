@@ -500,3 +500,74 @@ def test_rows_of_the_references_own_are_added_in_its_general_trials(context):
         np.testing.assert_array_equal(record.feedforward, 0.0)
     finally:
         rig.close()
+
+
+def test_friction_tracking_adds_the_change_probed_in_the_hold_to_general_flow_trials(context):
+    """
+    ``friction_tracking``: the hold's dither probes the friction from valve/state's effort.
+
+    The poppet moves with the dither by 2 um and the measured current has a part in phase
+    with its velocity, 10 mA in the first trials (the baseline) and 12 mA after: a flow
+    profile's trial with feedforward ``general`` adds pi/4 of the 2 mA along its reference
+    (the friction function of the basis), its record keeps the feedforward without it;
+    with the parameter off, or feedback alone, nothing is added (the probe still runs).
+    """
+    from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
+    rig = Rig(context, dither_amplitude=0.04)
+    controller = rig.controller
+    basis = ReferenceBasis(RATE)
+    w = 2 * np.pi * 400.0 / RATE
+
+    def trial(quadrature_a):
+        loop, n = controller.loop, len(rig.records)
+        start = loop.trial_id
+        loop.request_trial()
+        state = JointState(name=['poppet'], position=[0.0], effort=[0.0])
+        for _ in range(MAX_SAMPLES):
+            if loop.trial_id > start and loop.trial_sample < 0:
+                break
+            k = rig._k
+            stamp = 1_000_000_000 + 500_000 * k
+            controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+            state.position[0] = 0.9 * loop.last_reference_m + 2e-6 * np.sin(w * k)
+            state.effort[0] = 0.1 + 0.03 * np.sin(w * k) + quadrature_a * np.cos(w * k)
+            state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            controller.state_callback(state)
+            rig._k += 1
+        for _ in range(400):
+            if len(rig.records) > n:
+                break
+            rig.executor.spin_once(timeout_sec=0.05)
+        assert len(rig.records) == n + 1, 'no trial record'
+        return rig.records[-1]
+    try:
+        assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
+                          'flow.conductances': list(VALVE.conductances),
+                          'flow.critical_ratio': VALVE.critical_ratio,
+                          'general.pressures_pa': [0.0],
+                          'general.weights': [0.0] * basis.size}) == []
+        controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+        assert rig.set(**dict(FLOW, feedforward='general', friction_tracking=True)) == []
+        loop = controller.loop
+        assert isinstance(loop.friction, FrictionTracker) and loop.friction_feedforward
+        trial(0.010)                                # the first probe: no change yet
+        assert loop.friction.last_change_a == 0.0
+        record = trial(0.012)
+        change = loop.friction.last_change_a
+        assert change == pytest.approx(0.25 * np.pi * 0.002, rel=0.02)
+        np.testing.assert_allclose(loop._kc, change * basis.friction_shape(record.reference))
+        assert np.max(np.abs(loop._kc)) > 0.9 * change
+        np.testing.assert_array_equal(record.feedforward, 0.0)
+        # Off, or feedback alone: the probe runs, nothing is added.
+        for values in ({'friction_tracking': False}, {'friction_tracking': True,
+                                                      'feedforward': 'none'}):
+            assert rig.set(**values) == []
+            assert not loop.friction_feedforward
+            probes = loop.friction.probes
+            trial(0.012)
+            assert loop._kc is None and loop.friction.probes == probes + 1
+        # Position references never take it.
+        assert rig.set(**{'reference.type': 'step', 'feedforward': 'general'}) == []
+        assert not loop.friction_feedforward
+    finally:
+        rig.close()

@@ -243,13 +243,13 @@ class ReferenceBasis:
         if r.ndim != 1 or r.size < 3 or not np.all(np.isfinite(r)):
             raise ValveConfigError(f'a reference needs >= 3 finite samples, got {r.shape}')
         pressure = self.pressure_columns(r, pressure_deviation_pa)
-        fs, n = self.sample_rate_hz, min(self.delay_samples, r.size - 1)
-        r = np.concatenate([r[n:], np.full(n, r[-1])])   # advanced by the dead time
+        fs = self.sample_rate_hz
+        r = self._advanced(r)
         velocity = np.gradient(r) * fs
         acceleration = np.gradient(velocity) * fs
         columns = [acceleration * self.plant.mass / self.plant.force_constant,
                    velocity * self.plant.damping / self.plant.force_constant,
-                   np.tanh(velocity / self.friction_velocity_m_s) * _FRICTION_A]
+                   self._friction(velocity) * _FRICTION_A]
         for knot in self.knots_m:
             columns.append(self._opening(r, knot))
         for knot in self.dynamic_knots_m:
@@ -267,6 +267,25 @@ class ReferenceBasis:
             columns += [ring, np.gradient(ring) * (fs / w)]
         matrix = np.stack(columns, axis=1)
         return matrix if pressure is None else np.concatenate([matrix, pressure], axis=1)
+
+    def friction_shape(self, positions):
+        """
+        Return the friction function along a reference, ``tanh(r' / v_f)`` [1].
+
+        ``r'`` the velocity of the reference advanced by the dead time, as the friction
+        column of :meth:`matrix` has it (that column is this times 0.01 A): the sign of the
+        friction the poppet meets along the reference, smoothed over ``v_f``.
+        """
+        r = self._advanced(np.asarray(positions, dtype=float))
+        return self._friction(np.gradient(r) * self.sample_rate_hz)
+
+    def _advanced(self, r):
+        """Return the reference ``r`` advanced by the dead time, its end held."""
+        n = min(self.delay_samples, r.size - 1)
+        return np.concatenate([r[n:], np.full(n, r[-1])])
+
+    def _friction(self, velocity):
+        return np.tanh(velocity / self.friction_velocity_m_s)
 
     def pressure_columns(self, positions, pressure_deviation_pa):
         """

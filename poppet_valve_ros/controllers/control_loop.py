@@ -198,6 +198,18 @@ class ControlLoop:
         #: trial's record keeps it in its feedforward (the fit learns its gains).
         self.learned_pressure_gain = None
         self._kl = None
+        #: Friction tracking: None, or a :class:`~poppet_valve_ros.controllers.
+        #: friction_tracking.FrictionTracker` that the dither probes in every hold (the
+        #: measured coil current handed to :meth:`step`); a trial with
+        #: :attr:`friction_feedforward` on adds the change of the friction since the
+        #: tracker's baseline along its reference. The trial's record keeps its feedforward
+        #: without it (a row learns the baseline's friction; each trial meets its own).
+        self.friction = None
+        #: True: the next trials add the friction tracker's change (see :attr:`friction`).
+        self.friction_feedforward = False
+        self._kc = None
+        self._probe_y = np.zeros(self._hold_ticks)      # the hold's last hold_time
+        self._probe_i = np.zeros(self._hold_ticks)
         #: The trial's feedforward as recorded (with the learned term): None without one.
         self._rec_f = None
         self._p_init = 0.0
@@ -376,7 +388,7 @@ class ControlLoop:
 
     # -- the sample -------------------------------------------------------------------
 
-    def step(self, position_m, upstream_pressure_pa):
+    def step(self, position_m, upstream_pressure_pa, current_a=math.nan):
         """
         One control sample.
 
@@ -386,6 +398,9 @@ class ControlLoop:
             Measured poppet position [m].
         upstream_pressure_pa : float
             Measured upstream absolute pressure [Pa].
+        current_a : float
+            Measured coil current of the same sample [A] (NaN: none); the hold's friction
+            probe (:attr:`friction`) takes it.
 
         Returns
         -------
@@ -403,13 +418,17 @@ class ControlLoop:
             slot = k % self._window
             self._pressures[slot] = upstream_pressure_pa
             self._hold_errors[slot] = y_ref - position_m
+            if self.friction is not None:
+                j = k % self._hold_ticks
+                self._probe_y[j] = position_m
+                self._probe_i[j] = current_a
             if self._stiffness is not None and k % 256 == 0:
                 self._ks_hold = float(self._stiffness(np.array([y_ref]),
                                                       upstream_pressure_pa)[0])
             if (k + 1 >= self._hold_ticks and (self._requested or self.auto_repeat)
                     and self._at_start_sample(slot)
                     and np.max(np.abs(self._hold_errors)) <= self.hold_tolerance):
-                self._start_trial()
+                self._start_trial(k)
                 return self._hold_command(y_ref, position_m, f)
         elif phase is Phase.TRIAL:
             y_ref = self._ref_array[k]
@@ -419,6 +438,8 @@ class ControlLoop:
                 self._rec_f[k] = f
             if self._kp is not None:
                 f += self._kp[k] * (upstream_pressure_pa - self._p_init)
+            if self._kc is not None:
+                f += self._kc[k]
             ks = self._ks
             u = self._command(y_ref, position_m, f) if ks is None else \
                 self._stiff_command(y_ref, position_m, f, ks[k])
@@ -527,7 +548,7 @@ class ControlLoop:
         self.trial_id += 1
         return ff
 
-    def _start_trial(self):
+    def _start_trial(self, held=None):
         n = len(self.reference)
         self._dp_init = self._window_dp()
         ff = self.next_feedforward(self._dp_init)
@@ -547,6 +568,17 @@ class ControlLoop:
             raise ValveConfigError(f'the learned pressure gain must have {n} samples, got '
                                    f'{self._kl.shape}')
         self._rec_f = None if self._kl is None else ff.astype(float)
+        self._kc = None
+        if self.friction is not None and held is not None:
+            # The hold's last hold_time (it held at least that long), oldest sample first.
+            n_probe = self._hold_ticks
+            order = np.arange(held + 1, held + 1 + n_probe) % n_probe
+            dither = self.dither
+            change = self.friction.probe(
+                p_init, self.reference.start, self._probe_y[order], self._probe_i[order],
+                dither.frequency_hz if dither.amplitude > 0.0 else 0.0)
+            if change is not None and self.friction_feedforward:
+                self._kc = self.friction.feedforward(change, self._ref_array)
         self._p_init = p_init
         self._rec_y = np.empty(n)
         self._rec_u = np.empty(n)

@@ -217,7 +217,9 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              if air_force is not None else 0.0,
                              'pressure_feedforward': config.pressure_feedforward
                              * fade_weight(config.pressure_fade_pa, p_mpa * MPA)
-                             if air_force is not None and ff != 'none' else 0.0})
+                             if air_force is not None and ff != 'none' else 0.0,
+                             'friction_tracking': bool(config.friction_tracking
+                                                       and ff == 'general')})
                 if progress:
                     progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0,
                              rows[-1]['rmse_mm'], None)
@@ -610,7 +612,7 @@ def main(argv=None):
 
     ``python -m poppet_valve_ros.experiment.flow_tracking [--seed N] [--anticipation K]
     [--compensation S] [--pressure-feedforward G] [--learning-trials N] [--row-trials N]
-    [--learned-pressure] [--pressures MPA ...]``: prints the
+    [--learned-pressure] [--no-friction-tracking] [--pressures MPA ...]``: prints the
     identification, the learning and one line per row (each the mean of 3 trials).
     """
     import argparse
@@ -649,9 +651,12 @@ def main(argv=None):
     parser.add_argument('--learned-pressure', action='store_true',
                         help="the generalising feedforward's pressure columns: the measured "
                         "pressure's deviation fed forward with gains learned per row")
+    parser.add_argument('--no-friction-tracking', action='store_true',
+                        help="trials without the friction's change probed in the hold")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     config = ExperimentConfig(seed=args.seed, stiffness_compensation=args.compensation,
+                              friction_tracking=not args.no_friction_tracking,
                               pressure_feedforward=args.pressure_feedforward,
                               pressure_feedforward_fade_mpa=tuple(
                                   args.pressure_feedforward_fade),

@@ -23,6 +23,7 @@ from poppet_valve_ros.controllers.air_force import check_fade
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
+from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
 from poppet_valve_ros.controllers.pid import PidGains
@@ -116,6 +117,11 @@ class ExperimentConfig:
         learn_profile_rows`; 0: none; through ROS the ilc node learns them, its ``profile_rows``).
         Default 6: with every trial meeting the dither at the same phase, the rows learn the
         error the feedforward leaves down to the rig's floor (doc/mass_flow.md).
+    friction_tracking : bool
+        Mass-flow profiles with the generalising feedforward: each trial adds the change
+        of the friction since its hold's baseline, probed by the dither in the hold before
+        it (:mod:`~poppet_valve_ros.controllers.friction_tracking`; the profiles' own rows
+        learn with it on). The probe runs in every hold either way.
     learned_pressure : bool
         The generalising feedforward has pressure columns
         (:data:`~poppet_valve_ros.controllers.basis_feedforward.DEFAULT_PRESSURE_KNOTS_M`):
@@ -148,6 +154,7 @@ class ExperimentConfig:
     training_iterations: int = 2
     flow_learning_trials: int = 3
     flow_row_trials: int = 6
+    friction_tracking: bool = True
     learned_pressure: bool = False
 
     def __post_init__(self):
@@ -216,6 +223,7 @@ class OfflineBench:
         self.loop = ControlLoop(self.reference, gains=PidGains(),
                                 current_limit=config.params.poppet.current_limit,
                                 ambient_pressure_pa=config.params.supply.ambient_pressure)
+        self.loop.friction = FrictionTracker(rate)
         self.loop.enable()
         self._m = self.valve.step(0.0)
         self._flow_ticks = max(1, int(round(config.flow_period_s * rate)))
@@ -292,7 +300,8 @@ class OfflineBench:
         loop = self.loop
         if m.tick % self._flow_ticks == 0:      # the flow sensor's reading of this sample
             loop.record_flow(m.mass_flow_kg_s)
-        self._m = self.valve.step(loop.step(m.position_m, m.upstream_pressure_pa))
+        self._m = self.valve.step(loop.step(m.position_m, m.upstream_pressure_pa,
+                                            m.coil_current_a))
         return self._m
 
     def set_supply(self, dp_pa):
@@ -359,6 +368,8 @@ class OfflineBench:
         loop.pressure_feedforward = None if mode == 'none' else self._pressure_feedforward
         loop.learned_pressure_gain = self.general.pressure_gains_of(self.reference.positions) \
             if mode == 'general' else None
+        loop.friction_feedforward = (self.config.friction_tracking and mode == 'general'
+                                     and self.flow_reference is not None)
         loop.request_trial()
         flow = np.full(len(self.reference), np.nan)
         flow_ticks = self._flow_ticks

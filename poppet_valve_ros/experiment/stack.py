@@ -353,7 +353,8 @@ class RosBench:
 
         The characteristic (``flow.*``), the air force (``air_force.coefficients``,
         ``stiffness_compensation``, ``pressure_feedforward``, ``pressure_feedforward_fade``
-        from ``pressure_fade_pa`` [Pa]) and the profile
+        from ``pressure_fade_pa`` [Pa]), ``friction_tracking`` as the run's config has it,
+        and the profile
         (``reference.*`` of type ``flow_step`` or ``flow_ramp``) in one atomic call with
         ``feedforward: none``; the controller makes each trial's position reference from
         the pressure the last trial of the same feedforward mode measured, and the trial
@@ -372,7 +373,8 @@ class RosBench:
                        else float(compensation),
                        'pressure_feedforward': 0.0 if air_force is None
                        else float(pressure_feedforward),
-                       'pressure_feedforward_fade': [float(x) for x in pressure_fade_pa]})
+                       'pressure_feedforward_fade': [float(x) for x in pressure_fade_pa],
+                       'friction_tracking': bool(self.config.friction_tracking)})
         self._set_reference_values(values, f'controller mass-flow profile {spec.get("name")}')
         self.reference = None           # each record carries its own
 

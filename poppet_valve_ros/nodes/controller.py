@@ -31,6 +31,7 @@ from poppet_valve_ros.controllers.flow_reference import FLOW_TYPES
 from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
 from poppet_valve_ros.controllers.flow_reference import MAX_FLOW_KG_S
+from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.pid import PidController
 from poppet_valve_ros.controllers.pid import PidGains
@@ -153,6 +154,11 @@ PARAMETERS = ParameterSpec([
           "(feedforward 'table' or 'general'; 1: as identified; needs flow.* and "
           'air_force.coefficients; in valve-loop mode the program carries it per sample); '
           '0: none', '1', (0.0, 2.0), runtime=True),
+    Param('friction_tracking', 'bool', False, "mass-flow profiles with feedforward "
+          "'general': each trial adds the change of the poppet's friction since its hold's "
+          'baseline, probed by the dither in the hold before it from valve/state position '
+          'and effort (the measured coil current); the record keeps the feedforward without '
+          'it', runtime=True),
     Param('pressure_feedforward_fade', 'double_array', [], 'the pressure feedforward faded in '
           'over dP_init: [start, full], off at or below start, whole at or above full, '
           'linear between (0 <= start < full); []: whole at every pressure', 'Pa',
@@ -469,7 +475,14 @@ class Controller(LifecycleNode):
         loop.profile_rows = self._profile_rows_for(values, self.reference)
         loop.stiffness = self._stiffness(values)
         loop.pressure_feedforward = self._pressure_feedforward(values)
+        loop.friction = FrictionTracker(loop.sample_rate_hz)
+        loop.friction_feedforward = self._friction_on(values)
         return loop
+
+    def _friction_on(self, v):
+        """Tell whether trials add the friction's change: a flow profile, 'general'."""
+        return bool(v['friction_tracking'] and v['feedforward'] == 'general'
+                    and self.flow_reference is not None)
 
     def on_activate(self, state):
         """Start answering samples; enable the loop if ``start_enabled``."""
@@ -804,6 +817,8 @@ class Controller(LifecycleNode):
             loop.stiffness = self._stiffness(values)       # from the next trial (or hold)
         if names & _PRESSURE_FF_NAMES and loop is not None:
             loop.pressure_feedforward = self._pressure_feedforward(values)  # next trial
+        if loop is not None:
+            loop.friction_feedforward = self._friction_on(values)           # next trial
         if (names & _FEEDFORWARD_NAMES or new_flow) and loop is not None:
             loop.feedforward_override = checked[3] if fresh and checked[3] is not None \
                 else self._feedforward(values, self.reference)
@@ -917,7 +932,7 @@ class Controller(LifecycleNode):
                 fault = self.supervisor.sample_gap_fault(self._last_stamp, stamp_ns, gap)
                 if fault is not None:
                     loop.mark_fault(fault)
-            u = loop.step(y, self._pressure)
+            u = loop.step(y, self._pressure, msg.effort[0] if len(msg.effort) else math.nan)
         self._last_stamp, self._last_command, self._position = stamp_ns, u, y
         command.effort[0] = u
         self._command_pub.publish(command)

@@ -1,0 +1,228 @@
+r"""
+The poppet's friction followed from trial to trial: the hold's dither as its probe.
+
+A feedforward learned on earlier trials (a table row, a profile's own rows) holds the
+friction of the trials it learned from. A valve's friction wanders (seal temperature,
+lubrication, wear; on the emulated rig 10 % RMS, correlated over about 1 s), and a row
+learned at one friction overshoots at a lower one: the poppet gains on its reference over
+a fast opening. Rows learned on earlier trials cannot follow that; a measurement just
+before each trial can.
+
+The hold before a trial keeps the poppet at the reference's start with the dither of the
+loop (0.04 A at 400 Hz: about 2 um and 6 mm/s at the poppet, past the Stribeck velocity,
+so it slides). Over the hold's last window ``W`` the first harmonics at the dither's
+frequency ``omega`` of the measured position ``Y`` and the measured coil current ``I``
+(phasors, the lock-in of a whole number of periods) give the current in phase with the
+poppet's velocity,
+
+.. math::
+
+    g = \frac{\operatorname{Im}(I \bar{Y})}{|Y|}
+      = \omega D |Y| + \frac{4}{\pi} F_c + \ldots \quad [A],
+
+the describing function of a Coulomb friction ``F_c`` (the first harmonic of a square
+wave in phase with the velocity, [1]_) beside the viscous and air damping ``omega D
+|Y|``, with ``Kf`` = 1 N/A as eq. (7) has it. Position and current come from the same
+sample of the valve, so no latency of the path between valve and host enters ``g``. The
+damping's share is not known well (the air's part changes with the pressure and the
+opening), but it does not change from one trial to the next where friction does: at each
+hold (pressure and start position) the first :data:`BASELINE_PROBES` probes make a
+baseline ``g_0``, and a trial starts with the change of the friction since then,
+
+.. math::
+
+    \Delta F = \frac{\pi}{4} (g - g_0) \quad [A],
+
+added to its feedforward along its reference as the friction column of the generalising
+feedforward's basis (:func:`~poppet_valve_ros.controllers.basis_feedforward.
+friction_shape`, ``tanh(r' / v_f)`` of the reference advanced by the dead time). The
+trial's record keeps its feedforward without it, so a row learns the feedforward of the
+baseline's friction and each trial meets the friction of its own hold.
+
+Assumptions: (1) the friction's change scales the whole friction curve (Coulomb and
+break-away alike), so the change at the dither's velocity is the change along a fast
+reference (on the emulated rig the probe reads 1.05 times the Coulomb friction, the
+Stribeck share at 6 mm/s); (2) it changes slowly against the hold and the trial (their
+0.3 s against a correlation of about 1 s); (3) the poppet slides in the hold (a poppet on
+its seat or stuck has no first harmonic: ``|Y|`` below :data:`MIN_AMPLITUDE_M`, no
+probe); (4) the hold is as steady as a trial's start needs (the loop's
+``hold_tolerance``). Where it fails: friction that changes within a trial, and a hold
+with the dither off.
+
+References
+----------
+.. [1] B. Armstrong-Helouvry, P. Dupont, C. Canudas de Wit, "A survey of models,
+   analysis tools and compensation methods for the control of machines with friction",
+   Automatica 30(7), 1994 (describing functions of friction, dither).
+
+"""
+
+from collections import Counter
+import math
+
+import numpy as np
+
+from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.errors import ValveConfigError
+
+#: Probes at one hold that make its baseline, after which it stays [1].
+BASELINE_PROBES = 8
+#: Smallest first-harmonic amplitude of the position a probe takes [m] (0.2 um: the
+#: dither moves the poppet by about 2 um where it slides).
+MIN_AMPLITUDE_M = 2.0e-7
+#: Largest change of the friction a trial takes [A] (4 mA: half the emulated valve's
+#: Coulomb friction, five times its RMS drift); a larger one is refused as no probe.
+MAX_CHANGE_A = 4.0e-3
+#: Holds whose pressures lie within this share of the absolute pressure (and whose start
+#: positions within :data:`POSITION_TOLERANCE_M`) share a baseline [1].
+PRESSURE_TOLERANCE = 0.05
+#: Start positions within this share one baseline [m].
+POSITION_TOLERANCE_M = 5.0e-6
+#: Baselines kept (one per hold visited, the oldest dropped).
+MAX_BASELINES = 32
+
+
+def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz):
+    """
+    Return ``(g, amplitude)``: the current in phase with the velocity [A], ``|Y|`` [m].
+
+    The first harmonics at ``frequency_hz`` of ``positions_m`` and ``currents_a`` (the
+    same samples, oldest first) over the largest whole number of periods at the window's
+    end, fitted by least squares with a mean and a linear trend (the hold's slow creep is
+    no harmonic);
+    ``g = Im(I conj(Y)) / |Y|`` (module docstring). NaN for
+    both where the window holds less than one period or a value that is not finite.
+    """
+    y = np.asarray(positions_m, dtype=float)
+    i = np.asarray(currents_a, dtype=float)
+    period = sample_rate_hz / frequency_hz
+    n = int(math.floor(y.size / period + 1e-9) * period + 0.5)
+    if n < period or n < 2 or not (np.all(np.isfinite(y[-n:])) and np.all(np.isfinite(i[-n:]))):
+        return float('nan'), float('nan')
+    t = np.arange(n) - 0.5 * (n - 1)
+    w = 2.0 * math.pi * frequency_hz / sample_rate_hz * t
+    basis = np.stack([np.ones(n), t / n, np.cos(w), np.sin(w)], axis=1)
+    # Least squares of both on mean, trend, cosine and sine; a cos + b sin is a - jb.
+    (cos_y, cos_i), (sin_y, sin_i) = np.linalg.lstsq(
+        basis, np.stack([y[-n:], i[-n:]], axis=1), rcond=None)[0][2:]
+    big_y, big_i = complex(cos_y, -sin_y), complex(cos_i, -sin_i)
+    amplitude = abs(big_y)
+    if amplitude == 0.0:
+        return float('nan'), 0.0
+    return float((big_i * big_y.conjugate()).imag / amplitude), float(amplitude)
+
+
+class FrictionTracker:
+    """
+    The friction's change since a baseline, probed in each hold (module docstring).
+
+    Parameters
+    ----------
+    sample_rate_hz : float
+        The loop's rate [Hz].
+    baseline_probes : int
+        Probes that make a hold's baseline.
+    max_change_a : float
+        Largest change taken [A]; a larger one is refused.
+    basis : ReferenceBasis, optional
+        Whose :meth:`~poppet_valve_ros.controllers.basis_feedforward.ReferenceBasis.
+        friction_shape` the change follows along a reference (default: the basis of the
+        nominal plant at ``sample_rate_hz``).
+
+    Attributes
+    ----------
+    last_change_a : float or None
+        The change the last probe gave [A] (None: that probe was refused).
+    refused : collections.Counter
+        Probes refused, by reason.
+    probes : int
+        Probes taken.
+
+    """
+
+    def __init__(self, sample_rate_hz, baseline_probes=BASELINE_PROBES,
+                 max_change_a=MAX_CHANGE_A, basis=None):
+        if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
+            raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
+        if not (isinstance(baseline_probes, int) and baseline_probes >= 1):
+            raise ValveConfigError(f'baseline_probes must be an int >= 1, got '
+                                   f'{baseline_probes!r}')
+        if not (math.isfinite(max_change_a) and max_change_a > 0.0):
+            raise ValveConfigError(f'max_change_a must be > 0 A, got {max_change_a!r}')
+        self.basis = ReferenceBasis(sample_rate_hz) if basis is None else basis
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.baseline_probes = baseline_probes
+        self.max_change_a = float(max_change_a)
+        self._baselines = []            # [pressure_pa, position_m, sum of g, count]
+        self.last_change_a = None
+        self.refused = Counter()
+        self.probes = 0
+
+    def probe(self, upstream_pressure_pa, start_m, positions_m, currents_a, dither_hz):
+        """
+        Take the hold that just ended; return the friction's change since its baseline [A].
+
+        ``positions_m`` and ``currents_a``: the hold's last window, measured position [m]
+        and coil current [A] of the same samples, oldest first, with a dither of
+        ``dither_hz`` [Hz] (0: none); ``upstream_pressure_pa`` the hold's mean [Pa,
+        absolute] and ``start_m`` the position held [m] key the baseline. The probe adds to
+        its baseline while that has fewer than ``baseline_probes``. Returns None (and
+        counts the reason in :attr:`refused`) where the window tells nothing: no dither, a
+        value that is not finite (no current measured), a poppet that did not move with the
+        dither, a change beyond ``max_change_a``.
+        """
+        change = None
+        if not 0.0 < dither_hz < 0.5 * self.sample_rate_hz:
+            self._refuse('no dither in the hold (or one at or above half the rate)')
+            self.last_change_a = None
+            return None
+        g, amplitude = quadrature_current(positions_m, currents_a, dither_hz,
+                                          self.sample_rate_hz)
+        if not math.isfinite(g):
+            self._refuse('no finite current and position over a dither period')
+        elif amplitude < MIN_AMPLITUDE_M:
+            self._refuse('the poppet did not move with the dither (stuck or on its seat)')
+        else:
+            base = self._baseline(float(upstream_pressure_pa), float(start_m))
+            if base[3]:
+                change = 0.25 * math.pi * (g - base[2] / base[3])
+            else:
+                change = 0.0
+            if abs(change) > self.max_change_a:
+                self._refuse(f'a change beyond {self.max_change_a * 1e3:g} mA')
+                change = None
+            else:
+                self.probes += 1
+                if base[3] < self.baseline_probes:
+                    base[2] += g
+                    base[3] += 1
+        self.last_change_a = change
+        return change
+
+    def feedforward(self, change_a, positions_m):
+        """Return the feedforward of a change ``change_a`` [A] along a reference [A]."""
+        return change_a * self.basis.friction_shape(positions_m)
+
+    def baseline_a(self, upstream_pressure_pa, start_m):
+        """Return the baseline ``g_0`` of a hold [A], or None before its first probe."""
+        for p, y, total, count in self._baselines:
+            if self._matches(p, y, float(upstream_pressure_pa), float(start_m)) and count:
+                return total / count
+        return None
+
+    def _baseline(self, p, y):
+        near = [b for b in self._baselines if self._matches(b[0], b[1], p, y)]
+        if near:
+            return min(near, key=lambda b: abs(b[0] - p))
+        base = [p, y, 0.0, 0]
+        self._baselines.append(base)
+        if len(self._baselines) > MAX_BASELINES:
+            self._baselines.pop(0)
+        return base
+
+    @staticmethod
+    def _matches(p0, y0, p, y):
+        return abs(p0 - p) <= PRESSURE_TOLERANCE * p and abs(y0 - y) <= POSITION_TOLERANCE_M
+
+    def _refuse(self, reason):
+        self.refused[reason] += 1
