@@ -10,9 +10,9 @@ before each trial can.
 
 The hold before a trial keeps the poppet at the reference's start with the dither of the
 loop (0.04 A at 400 Hz: about 2 um and 6 mm/s at the poppet, past the Stribeck velocity,
-so it slides). Over the hold's last window ``W`` the first harmonics at the dither's
+so it slides). Over the hold's last ``hold_time`` the first harmonics at the dither's
 frequency ``omega`` of the measured position ``Y`` and the measured coil current ``I``
-(phasors, the lock-in of a whole number of periods) give the current in phase with the
+(phasors, fitted over a whole number of periods) give the current in phase with the
 poppet's velocity,
 
 .. math::
@@ -34,20 +34,20 @@ baseline ``g_0``, and a trial starts with the change of the friction since then,
     \Delta F = \frac{\pi}{4} (g - g_0) \quad [A],
 
 added to its feedforward along its reference as the friction column of the generalising
-feedforward's basis (:func:`~poppet_valve_ros.controllers.basis_feedforward.
-friction_shape`, ``tanh(r' / v_f)`` of the reference advanced by the dead time). The
+feedforward's basis (:meth:`~poppet_valve_ros.controllers.basis_feedforward.
+ReferenceBasis.friction_shape`, ``tanh(r' / v_f)`` of the reference advanced by the dead time). The
 trial's record keeps its feedforward without it, so a row learns the feedforward of the
 baseline's friction and each trial meets the friction of its own hold.
 
 Assumptions: (1) the friction's change scales the whole friction curve (Coulomb and
 break-away alike), so the change at the dither's velocity is the change along a fast
-reference (on the emulated rig the probe reads 1.05 times the Coulomb friction, the
-Stribeck share at 6 mm/s); (2) it changes slowly against the hold and the trial (their
-0.3 s against a correlation of about 1 s); (3) the poppet slides in the hold (a poppet on
-its seat or stuck has no first harmonic: ``|Y|`` below :data:`MIN_AMPLITUDE_M`, no
-probe); (4) the hold is as steady as a trial's start needs (the loop's
-``hold_tolerance``). Where it fails: friction that changes within a trial, and a hold
-with the dither off.
+reference (on the emulated rig the probe read 0.85 to 1.05 times a change of the
+Coulomb friction: the Stribeck share at 6 mm/s, the hold's creep); (2) it changes slowly
+against the hold and the trial (their 0.3 s against a correlation of about 1 s); (3) the
+poppet slides in the hold (a poppet on its seat or stuck has no first harmonic: ``|Y|``
+below :data:`MIN_AMPLITUDE_M`, no probe); (4) the hold is as steady as a trial's start
+needs (the loop's ``hold_tolerance``). Where it fails: friction that changes within a
+trial, a hold with the dither off, a hold not yet steady (the first trial at a pressure).
 
 References
 ----------
@@ -162,7 +162,7 @@ class FrictionTracker:
         """
         Take the hold that just ended; return the friction's change since its baseline [A].
 
-        ``positions_m`` and ``currents_a``: the hold's last window, measured position [m]
+        ``positions_m`` and ``currents_a``: the hold's last samples, measured position [m]
         and coil current [A] of the same samples, oldest first, with a dither of
         ``dither_hz`` [Hz] (0: none); ``upstream_pressure_pa`` the hold's mean [Pa,
         absolute] and ``start_m`` the position held [m] key the baseline. The probe adds to
