@@ -55,24 +55,29 @@ class Rig:
             self.executor.add_node(node)
         self._k = 0
 
-    def trial(self, before=None):
+    def trial(self, before=None, fill=None):
         """
         Run one trial, the poppet lagging its reference by 10 %; return its record.
 
         ``before(k, stamp_ns)`` runs ahead of each state sample (k: the trial sample it
-        will be, -1 outside the trial).
+        will be, -1 outside the trial); ``fill(n, state)``, where given, fills the state
+        message of the rig's n-th sample (``position`` and ``effort``) instead.
         """
         loop, n = self.controller.loop, len(self.records)
         start = loop.trial_id
         loop.request_trial()
-        state = JointState(name=['poppet'], position=[0.0])
+        state = JointState(name=['poppet'], position=[0.0],
+                           effort=[] if fill is None else [0.0])
         for _ in range(MAX_SAMPLES):
             if loop.trial_id > start and loop.trial_sample < 0:
                 break
             stamp = 1_000_000_000 + 500_000 * self._k
             if before is not None:
                 before(loop.trial_sample, stamp)
-            state.position[0] = 0.9 * loop.last_reference_m
+            if fill is None:
+                state.position[0] = 0.9 * loop.last_reference_m
+            else:
+                fill(self._k, state)
             state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             self.controller.state_callback(state)
             self._k += 1
@@ -519,27 +524,13 @@ def test_friction_tracking_adds_the_change_probed_in_the_hold_to_general_flow_tr
     w = 2 * np.pi * 400.0 / RATE
 
     def trial(quadrature_a):
-        loop, n = controller.loop, len(rig.records)
-        start = loop.trial_id
-        loop.request_trial()
-        state = JointState(name=['poppet'], position=[0.0], effort=[0.0])
-        for _ in range(MAX_SAMPLES):
-            if loop.trial_id > start and loop.trial_sample < 0:
-                break
-            k = rig._k
-            stamp = 1_000_000_000 + 500_000 * k
-            controller.pressure_callback(FluidPressure(fluid_pressure=3.0e5))
+        loop = controller.loop
+
+        def fill(k, state):
             state.position[0] = 0.9 * loop.last_reference_m + 2e-6 * np.sin(w * k)
             state.effort[0] = 0.1 + 0.03 * np.sin(w * k) + quadrature_a * np.cos(w * k)
-            state.header.stamp.sec, state.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-            controller.state_callback(state)
-            rig._k += 1
-        for _ in range(400):
-            if len(rig.records) > n:
-                break
-            rig.executor.spin_once(timeout_sec=0.05)
-        assert len(rig.records) == n + 1, 'no trial record'
-        return rig.records[-1]
+        return rig.trial(lambda k, stamp: controller.pressure_callback(
+            FluidPressure(fluid_pressure=3.0e5)), fill)
     try:
         assert rig.set(**{'flow.knots_m': list(VALVE.knots_m),
                           'flow.conductances': list(VALVE.conductances),
