@@ -23,11 +23,17 @@ P = 250_000.0
 
 
 def hold(n=800, amplitude=2e-6, in_phase=0.03, quadrature=0.01, phase=0.3, rate=RATE):
-    """Position and current of a dithered hold: ``quadrature`` in phase with the velocity."""
+    """
+    Position and current of a dithered hold: ``quadrature`` in phase with the velocity.
+
+    The current of a sample is the one of half a sample before its position (the current
+    held over the tick that ended with the position's measurement).
+    """
     t = np.arange(n) / rate
+    ti = t - 0.5 / rate
     w = 2 * math.pi * DITHER
     y = 4e-5 + amplitude * np.sin(w * t + phase)
-    i = 0.1 + in_phase * np.sin(w * t + phase) + quadrature * np.cos(w * t + phase)
+    i = 0.1 + in_phase * np.sin(w * ti + phase) + quadrature * np.cos(w * ti + phase)
     return y, i
 
 
@@ -40,6 +46,12 @@ def test_quadrature_current_is_the_current_in_phase_with_the_velocity(rate):
     # A current lagging the position (negative damping) reads negative.
     g, _ = quadrature_current(y, 0.1 - (i - 0.1), DITHER, rate)
     assert g == pytest.approx(-0.01, rel=1e-9)
+    # Taken at the position's time, the current reads as the samples give it.
+    i = 0.1 + 0.03 * (y - 4e-5) / 2e-6
+    assert quadrature_current(y, i, DITHER, rate, current_delay_samples=0.0)[0] == \
+        pytest.approx(0.0, abs=1e-12)
+    assert quadrature_current(y, i, DITHER, rate)[0] == pytest.approx(
+        0.03 * math.sin(2 * math.pi * DITHER / rate * 0.5), rel=1e-9)
 
 
 def test_quadrature_current_takes_whole_periods_at_the_window_end():

@@ -80,18 +80,26 @@ PRESSURE_TOLERANCE = 0.05
 POSITION_TOLERANCE_M = 5.0e-6
 #: Baselines kept (one per hold visited, the oldest dropped).
 MAX_BASELINES = 32
+#: How much earlier a sample's coil current is than its position [samples]: the current a
+#: sample reports is the one the driver held over the tick that ended with the position's
+#: measurement, centred half a tick before it. Unaligned, at 2 kHz the 400 Hz dither's
+#: phase shifts by 36 degrees and a probe read 0.55 of a change of the friction, at 16 kHz
+#: 0.95 (the emulated valve, a rig without drifts, the friction scaled by hand).
+CURRENT_DELAY_SAMPLES = 0.5
 
 
-def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz):
+def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz,
+                       current_delay_samples=CURRENT_DELAY_SAMPLES):
     """
     Return ``(g, amplitude)``: the current in phase with the velocity [A], ``|Y|`` [m].
 
     The first harmonics at ``frequency_hz`` of ``positions_m`` and ``currents_a`` (the
     same samples, oldest first) over the largest whole number of periods at the window's
     end, fitted by least squares with a mean and a linear trend (the hold's slow creep is
-    no harmonic);
-    ``g = Im(I conj(Y)) / |Y|`` (module docstring). NaN for
-    both where the window holds less than one period or a value that is not finite.
+    no harmonic), the current's taken ``current_delay_samples`` earlier than the
+    position's (:data:`CURRENT_DELAY_SAMPLES`); ``g = Im(I conj(Y)) / |Y|`` (module
+    docstring). NaN for both where the window holds less than one period or a value that
+    is not finite.
     """
     y = np.asarray(positions_m, dtype=float)
     i = np.asarray(currents_a, dtype=float)
@@ -106,6 +114,8 @@ def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz):
     (cos_y, cos_i), (sin_y, sin_i) = np.linalg.lstsq(
         basis, np.stack([y[-n:], i[-n:]], axis=1), rcond=None)[0][2:]
     big_y, big_i = complex(cos_y, -sin_y), complex(cos_i, -sin_i)
+    lead = 2.0 * math.pi * frequency_hz / sample_rate_hz * current_delay_samples
+    big_i *= complex(math.cos(lead), math.sin(lead))    # the current at the position's time
     amplitude = abs(big_y)
     if amplitude == 0.0:
         return float('nan'), 0.0
