@@ -317,7 +317,8 @@ class ValveFirmware:
         Fault injection: False stops the heartbeats of both nodes (a firmware whose
         heartbeat task died) while samples go on; may be set from another thread.
     last_heartbeat_s : float or None
-        ``time.monotonic()`` of the last valve heartbeat sent [s].
+        ``time.monotonic()`` just before the last valve heartbeat was sent [s] (no receiver
+        can have it earlier).
     command_gaps : poppet_valve_ros.tick_timing.TickGaps
         Wall-clock gaps between consecutive valid commands while ACTIVE [s]: what the
         watchdog watches (a gap that tripped it is recorded too).
@@ -1177,12 +1178,15 @@ class ValveFirmware:
                 state = (FirmwareState.BOOT if self.state is FirmwareState.BOOT
                          else FirmwareState.READY)
                 fault = ErrorCode.NO_ERROR
+            # Stamped before the send: a receiver in another thread may take the frame
+            # before this thread runs on, and no receiver can take it before it is sent.
+            sending_at = time.monotonic()
             if self._encode_and_send(self.protocol.encode_heartbeat, state, self.boot_id,
                                      fault, select, min(counts[select], COUNTER_MAX),
                                      node_id=node):
                 self.stats['heartbeats_sent'] += 1
                 if node == self.config.node_id:
-                    self.last_heartbeat_s = time.monotonic()
+                    self.last_heartbeat_s = sending_at
 
     def _send_emcy(self, code, register):
         if self._encode_and_send(self.protocol.encode_emcy, code, register,
