@@ -8,6 +8,7 @@ lockstep. They check the ordering of the cases, not timing.
 """
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -77,6 +78,33 @@ def test_a_flow_row_is_compared_from_the_sensor_and_at_every_sample():
     assert ('2 of 3 rows within 15 % of the offline run (flow from the sensor 0 of 1, flow at '
             'every sample 1 of 1, position 1 of 1)') in text
     assert 'references q (flow RMSE / amplitude, every sample) | 0.200' in text
+
+
+def test_a_flagged_row_is_judged_against_the_spread_of_its_trials():
+    """Beyond 15 %, but within twice the standard error of the difference of the means."""
+    def flow(trials, p=0.2):
+        return dict(_row('references', p, 'general', 0.002), reference='q',
+                    rmse_rel=float(np.mean(trials)), rmse_rel_trials=trials,
+                    rmse_rel_estimated=0.03)
+    ros = {'rows': [flow([0.010, 0.020, 0.030]), flow([0.0300, 0.0310, 0.0320], 0.1),
+                    _row('II', 0.25, 'table', 0.0050)],
+           'sample_rate_hz': 2000.0, 'seed': 1, 'learning': {}}
+    offline = {'rows': [flow([0.013, 0.016, 0.019]), flow([0.0200, 0.0205, 0.0210], 0.1),
+                        _row('II', 0.25, 'table', 0.0040)]}
+    pairs = compare_rows(ros, offline)
+    noisy, clear = pairs[0], pairs[2]
+    assert noisy['flagged'] and clear['flagged']
+    # 0.020 vs 0.016: SE sqrt(0.01^2/3 + 0.003^2/3) = 0.00603, 0.377 of 0.016; +25 % < 2 SE.
+    assert noisy['noise'] == pytest.approx(math.sqrt(1e-4 / 3 + 9e-6 / 3) / 0.016)
+    assert noisy['beyond_noise'] is False
+    assert clear['beyond_noise'] is True                     # +51 %, SE 3 %
+    # No trials (every sample here, and the position row): not judged.
+    assert pairs[1]['noise'] is None and pairs[1]['beyond_noise'] is None
+    assert pairs[4]['flagged'] and pairs[4]['beyond_noise'] is None
+    text = render_comparison(ros, offline)
+    assert ('Of the 2 flagged rows with their trials, 1 differ by more than twice the standard '
+            'error of the difference of the two means') in text
+    assert ': references q (flow RMSE / amplitude) 0.100 general.' in text
 
 
 def test_the_offline_runs_range_over_seeds_beside_the_flag():

@@ -212,6 +212,7 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'overshoot_rel_period': float(max(period)),
                              'rmse_mm': float(np.mean(rmse_mm)),
                              'rmse_rel_trials': [float(e[0]) for e in errors],
+                             'rmse_rel_estimated_trials': [float(e[0]) for e in through],
                              'anticipation_trials': anticipation_trials,
                              'stiffness_compensation': config.stiffness_compensation
                              if air_force is not None else 0.0,

@@ -8,7 +8,10 @@ finished. :func:`render_comparison` is the report section of the ROS run beside 
 offline run at the same rate and seed, and the paper.
 """
 
+import math
 import time
+
+import numpy as np
 
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.offline import conditions_of
@@ -194,7 +197,11 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE, others=()):
         ``offline_range`` (``[least, largest]`` of the row over the offline run and
         ``others``; ``None`` without ``others`` or where one of them lacks the row) and
         ``within_range`` (the ROS figure within that range widened by the tolerance on
-        either side; ``None`` without a range).
+        either side; ``None`` without a range), ``noise`` (the standard error of the
+        difference of the two means, relative to the offline figure, from the rows' trials
+        ``<metric>_trials``; ``None`` where either row lacks two) and ``beyond_noise``
+        (``|diff|`` above twice ``noise``: a difference the trials' spread does not explain;
+        ``None`` without ``noise``).
 
     """
     off = {_key(r): r for r in (offline or {}).get('rows', [])}
@@ -208,6 +215,7 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE, others=()):
             diff = None if not value else (r[metric] - value) / value
             span = _offline_range(value, [rows.get(_key(r), {}).get(metric)
                                           for rows in other_rows])
+            noise = None if not value else _difference_noise(r, o, metric, value)
             out.append({'table': r['table'], 'dp_init_mpa': r['dp_init_mpa'], 'ff': r['ff'],
                         'case': r.get('case'), 'reference': r.get('reference'),
                         'metric': metric, 'ros_mm': r[metric], 'offline_mm': value,
@@ -216,8 +224,22 @@ def compare_rows(ros, offline, tolerance=ROW_TOLERANCE, others=()):
                         'offline_range': span,
                         'within_range': None if span is None else bool(
                             span[0] * (1.0 - tolerance) <= r[metric]
-                            <= span[1] * (1.0 + tolerance))})
+                            <= span[1] * (1.0 + tolerance)),
+                        'noise': noise,
+                        'beyond_noise': None if noise is None or diff is None
+                        else bool(abs(diff) > 2.0 * noise)})
     return out
+
+
+def _difference_noise(ros_row, offline_row, metric, value):
+    """Return the standard error of the ROS mean minus the offline mean, over ``value``."""
+    variance = 0.0
+    for row in (ros_row, offline_row):
+        trials = [t for t in row.get(metric + '_trials') or () if t is not None]
+        if len(trials) < 2:
+            return None
+        variance += float(np.var(trials, ddof=1)) / len(trials)
+    return math.sqrt(variance) / value
 
 
 def _offline_range(value, others):
@@ -306,6 +328,15 @@ def render_comparison(ros, offline, phases=None, transport=None, others=()):
               f'{100 * ROW_TOLERANCE:.0f} % of the offline run' + _by_metric(pairs)
               + (': flagged ' + ', '.join(f'{_table_name(p)} {p["dp_init_mpa"]:.3f} {p["ff"]}'
                                           for p in flagged) if flagged else '') + '.', '']
+    judged = [p for p in flagged if p['beyond_noise'] is not None]
+    if judged:
+        beyond = [p for p in judged if p['beyond_noise']]
+        lines += [f'Of the {len(judged)} flagged rows with their trials, {len(beyond)} differ '
+                  'by more than twice the standard error of the difference of the two means '
+                  '(the spread of their trials; the others lie within what that many trials '
+                  'tell apart)' + (': ' + ', '.join(
+                      f'{_table_name(p)} {p["dp_init_mpa"]:.3f} {p["ff"]}' for p in beyond)
+                      if beyond else '') + '.', '']
     if others:
         lines += [_range_text(pairs, flagged, seeds), '']
         itself = [compare_rows(other, offline) for other in others]
