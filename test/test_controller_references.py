@@ -512,9 +512,10 @@ def test_friction_tracking_adds_the_change_probed_in_the_hold_to_general_flow_tr
     ``friction_tracking``: the hold's dither probes the friction from valve/state's effort.
 
     The poppet moves with the dither by 2 um and the measured current has a part in phase
-    with its velocity, 10 mA in the first trials (the baseline) and 12 mA after: a flow
-    profile's trial with feedforward ``general`` adds pi/4 of the 2 mA along its reference
-    (the friction function of the basis), its record keeps the feedforward without it;
+    with its velocity, 10 mA in the first trials (the baseline) and 12 mA after: the probe
+    reads pi/4 of the 2 mA, and a flow profile's trial with feedforward ``general`` adds it,
+    filtered, along its reference (the friction function of the basis), its record keeps
+    the feedforward without it;
     with the parameter off, or feedback alone, nothing is added (the probe still runs).
     """
     from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
@@ -528,7 +529,8 @@ def test_friction_tracking_adds_the_change_probed_in_the_hold_to_general_flow_tr
 
         def fill(k, state):
             state.position[0] = 0.9 * loop.last_reference_m + 2e-6 * np.sin(w * k)
-            state.effort[0] = 0.1 + 0.03 * np.sin(w * k) + quadrature_a * np.cos(w * k)
+            held = w * (k - 0.5)        # the tick's current, half a sample before
+            state.effort[0] = 0.1 + 0.03 * np.sin(held) + quadrature_a * np.cos(held)
         return rig.trial(lambda k, stamp: controller.pressure_callback(
             FluidPressure(fluid_pressure=3.0e5)), fill)
     try:
@@ -544,8 +546,9 @@ def test_friction_tracking_adds_the_change_probed_in_the_hold_to_general_flow_tr
         trial(0.010)                                # the first probe: no change yet
         assert loop.friction.last_change_a == 0.0
         record = trial(0.012)
-        change = loop.friction.last_change_a
-        assert change == pytest.approx(0.25 * np.pi * 0.002, rel=0.02)
+        assert loop.friction.last_probe_a == pytest.approx(0.25 * np.pi * 0.002, rel=0.02)
+        change = loop.friction.last_change_a        # filtered: 20 samples tell little
+        assert 0.0 < change < loop.friction.last_probe_a
         np.testing.assert_allclose(loop._kc, change * basis.friction_shape(record.reference))
         assert np.max(np.abs(loop._kc)) > 0.9 * change
         np.testing.assert_array_equal(record.feedforward, 0.0)

@@ -40,11 +40,16 @@ def hold(n=800, amplitude=2e-6, in_phase=0.03, quadrature=0.01, phase=0.3, rate=
 @pytest.mark.parametrize('rate', [16_000.0, 2_000.0])
 def test_quadrature_current_is_the_current_in_phase_with_the_velocity(rate):
     y, i = hold(n=int(0.05 * rate), rate=rate)
-    g, amplitude = quadrature_current(y, i, DITHER, rate)
+    g, amplitude, error = quadrature_current(y, i, DITHER, rate)
     assert g == pytest.approx(0.01, rel=1e-9)
     assert amplitude == pytest.approx(2e-6, rel=1e-9)
+    assert error < 1e-9                  # nothing but the harmonics: no residual
+    noisy = quadrature_current(y + np.random.default_rng(1).normal(0.0, 4e-7, y.size), i,
+                               DITHER, rate)
+    assert noisy.current_a == pytest.approx(0.01, abs=5 * noisy.standard_error_a)
+    assert 0.0 < noisy.standard_error_a < 0.01
     # A current lagging the position (negative damping) reads negative.
-    g, _ = quadrature_current(y, 0.1 - (i - 0.1), DITHER, rate)
+    g, _, _ = quadrature_current(y, 0.1 - (i - 0.1), DITHER, rate)
     assert g == pytest.approx(-0.01, rel=1e-9)
     # Taken at the position's time, the current reads as the samples give it.
     i = 0.1 + 0.03 * (y - 4e-5) / 2e-6
@@ -57,7 +62,7 @@ def test_quadrature_current_is_the_current_in_phase_with_the_velocity(rate):
 def test_quadrature_current_takes_whole_periods_at_the_window_end():
     y, i = hold(n=830)                   # 20.75 periods: the first 30 samples are left out
     y[:30] = i[:30] = 1e3
-    g, amplitude = quadrature_current(y, i, DITHER, RATE)
+    g, amplitude, _ = quadrature_current(y, i, DITHER, RATE)
     assert g == pytest.approx(0.01, rel=1e-9)
     assert amplitude == pytest.approx(2e-6, rel=1e-9)
 
@@ -70,9 +75,10 @@ def test_quadrature_current_is_nan_without_a_period_or_with_nan():
     assert all(math.isnan(v) for v in quadrature_current(y, i, DITHER, RATE))
 
 
-def probe(tracker, quadrature, pressure=P, start=4e-5, **kwargs):
+def probe(tracker, quadrature, pressure=P, start=4e-5, time_s=0.0, **kwargs):
     y, i = hold(quadrature=quadrature, **kwargs)
-    return tracker.probe(pressure, start, y, i, DITHER)
+    tracker.probe(pressure, start, y, i, DITHER, time_s)
+    return tracker.last_probe_a
 
 
 def test_the_change_is_pi_over_4_of_the_quadrature_current_above_the_baseline():
@@ -84,8 +90,33 @@ def test_the_change_is_pi_over_4_of_the_quadrature_current_above_the_baseline():
     # Three probes made it: it stays.
     assert probe(tracker, 0.013) == pytest.approx(0.25 * math.pi * 0.002)
     assert tracker.baseline_a(P, 4e-5) == pytest.approx(0.011)
-    assert tracker.last_change_a == pytest.approx(0.25 * math.pi * 0.002)
     assert tracker.probes == 4 and not tracker.refused
+
+
+def test_a_holds_changes_are_filtered_by_the_drift_and_the_probes_noise():
+    """The scalar Kalman filter: the gain of the drift's variance against the noise's."""
+    # Noise over the hold's 800 samples equal to the drift: R = 1e-6 A^2 = drift_a^2.
+    tracker = FrictionTracker(RATE, drift_a=1e-3, drift_time_s=1.0,
+                              probe_noise_a=math.sqrt(0.5e-6))
+    y, i = hold(quadrature=0.010)
+    assert tracker.probe(P, 4e-5, y, i, DITHER, 0.0) == 0.0     # prior 0, variance 0.5e-6
+    # Long after (the drift forgotten: variance 1e-6 again): half of the probe's change.
+    y, i = hold(quadrature=0.012)
+    first = tracker.probe(P, 4e-5, y, i, DITHER, 100.0)
+    raw = tracker.last_probe_a
+    assert raw == pytest.approx(0.25 * math.pi * 0.002)          # above the first
+    assert first == pytest.approx(0.5 * raw)
+    # At once after (nothing drifted, variance 0.5e-6): a third of the way to the next.
+    y, i = hold(quadrature=0.013)
+    second = tracker.probe(P, 4e-5, y, i, DITHER, 100.0)
+    assert second == pytest.approx(first + (tracker.last_probe_a - first) / 3.0)
+    assert tracker.last_change_a == second
+    # A quiet probe (tiny noise) is taken nearly as it is.
+    quiet = FrictionTracker(RATE, probe_noise_a=1e-9)
+    for q, t in ((0.010, 0.0), (0.012, 0.3)):
+        y, i = hold(quadrature=q)
+        quiet.probe(P, 4e-5, y, i, DITHER, t)
+    assert quiet.last_change_a == pytest.approx(quiet.last_probe_a, rel=1e-6)
 
 
 def test_holds_at_other_pressures_or_positions_have_baselines_of_their_own():
@@ -106,12 +137,12 @@ def test_probes_that_tell_nothing_are_refused_with_a_reason():
     tracker = FrictionTracker(RATE)
     probe(tracker, 0.010)
     y, i = hold()
-    assert tracker.probe(P, 4e-5, y, i, 0.0) is None
+    assert tracker.probe(P, 4e-5, y, i, 0.0, 0.1) is None
     assert probe(tracker, 0.010, amplitude=1e-7) is None        # stuck
     i[5] = math.nan
-    assert tracker.probe(P, 4e-5, y, i, DITHER) is None
+    assert tracker.probe(P, 4e-5, y, i, DITHER, 0.2) is None
     assert probe(tracker, 0.020) is None                         # 7.9 mA: beyond 4 mA
-    assert tracker.last_change_a is None
+    assert tracker.last_change_a is None and tracker.last_probe_a is None
     assert sorted(tracker.refused.values()) == [1, 1, 1, 1]
     assert any('stuck' in reason for reason in tracker.refused)
     # Nothing refused entered the baseline.
@@ -121,7 +152,10 @@ def test_probes_that_tell_nothing_are_refused_with_a_reason():
 
 def test_wrong_settings_are_refused():
     for kwargs in ({'sample_rate_hz': 0.0}, {'sample_rate_hz': RATE, 'baseline_probes': 0},
-                   {'sample_rate_hz': RATE, 'max_change_a': -1.0}):
+                   {'sample_rate_hz': RATE, 'max_change_a': -1.0},
+                   {'sample_rate_hz': RATE, 'drift_a': 0.0},
+                   {'sample_rate_hz': RATE, 'drift_time_s': math.nan},
+                   {'sample_rate_hz': RATE, 'probe_noise_a': -1e-3}):
         with pytest.raises(ValveConfigError):
             FrictionTracker(**kwargs)
 

@@ -576,7 +576,8 @@ class ControlLoop:
             dither = self.dither
             change = self.friction.probe(
                 p_init, self.reference.start, self._probe_y[order], self._probe_i[order],
-                dither.frequency_hz if dither.amplitude > 0.0 else 0.0)
+                dither.frequency_hz if dither.amplitude > 0.0 else 0.0,
+                self._n / self.sample_rate_hz)
             if change is not None and self.friction_feedforward:
                 self._kc = self.friction.feedforward(change, self._ref_array)
         self._p_init = p_init

@@ -33,11 +33,15 @@ baseline ``g_0``, and a trial starts with the change of the friction since then,
 
     \Delta F = \frac{\pi}{4} (g - g_0) \quad [A],
 
-added to its feedforward along its reference as the friction column of the generalising
-feedforward's basis (:meth:`~poppet_valve_ros.controllers.basis_feedforward.
-ReferenceBasis.friction_shape`, ``tanh(r' / v_f)`` of the reference advanced by the dead time). The
-trial's record keeps its feedforward without it, so a row learns the feedforward of the
-baseline's friction and each trial meets the friction of its own hold.
+filtered over the hold's probes by a scalar Kalman filter (an assumed drift,
+:data:`DRIFT_A` over :data:`DRIFT_TIME_S`, against the probe's noise, which grows as a
+probe fits fewer samples: at 2 kHz the 0.1 s hold is 200 samples, and a probe there was
+as noisy as the drift itself), and added to its feedforward along its reference as the
+friction column of the generalising feedforward's basis
+(:meth:`~poppet_valve_ros.controllers.basis_feedforward.ReferenceBasis.friction_shape`,
+``tanh(r' / v_f)`` of the reference advanced by the dead time). The trial's record keeps
+its feedforward without it, so a row learns the feedforward of the baseline's friction
+and each trial meets the friction of its own hold.
 
 Assumptions: (1) the friction's change scales the whole friction curve (Coulomb and
 break-away alike), so the change at the dither's velocity is the change along a fast
@@ -58,6 +62,7 @@ References
 """
 
 from collections import Counter
+from collections import namedtuple
 import math
 
 import numpy as np
@@ -80,6 +85,18 @@ PRESSURE_TOLERANCE = 0.05
 POSITION_TOLERANCE_M = 5.0e-6
 #: Baselines kept (one per hold visited, the oldest dropped).
 MAX_BASELINES = 32
+#: The friction's drift the filter over probes assumes: RMS [A] and correlation time [s]
+#: (an Ornstein-Uhlenbeck process; 0.8 mA: 10 % of the emulated valve's 8 mN Coulomb
+#: friction over 1 s, as valve_model/params.py states its drift; for another valve, the
+#: spread of its probes over a run less their noise, and how far apart they decorrelate).
+DRIFT_A = 0.8e-3
+DRIFT_TIME_S = 1.0
+#: A probe's noise about the friction's own change [A] over this many samples [1]; it
+#: scales as one over the root of the samples a probe fits (measured on the emulated rig:
+#: 0.32 mA over 0.1 s at 16 kHz, 0.76 mA over 0.1 s at 2 kHz, a flow profile's hold at
+#: 0.20 MPa, 52 probes each).
+PROBE_NOISE_A = 0.32e-3
+PROBE_NOISE_SAMPLES = 1600
 #: How much earlier a sample's coil current is than its position [samples]: the current a
 #: sample reports is the one the driver held over the tick that ended with the position's
 #: measurement, centred half a tick before it. Unaligned, at 2 kHz the 400 Hz dither's
@@ -88,38 +105,54 @@ MAX_BASELINES = 32
 CURRENT_DELAY_SAMPLES = 0.5
 
 
+#: A probe's figures: ``current_a`` the current in phase with the velocity ``g`` [A],
+#: ``amplitude_m`` the position's first harmonic ``|Y|`` [m], ``standard_error_a`` the
+#: standard error of ``g`` from the fit's residuals [A] (NaN: none).
+Quadrature = namedtuple('Quadrature', ['current_a', 'amplitude_m', 'standard_error_a'])
+_NONE = Quadrature(float('nan'), float('nan'), float('nan'))
+
+
 def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz,
                        current_delay_samples=CURRENT_DELAY_SAMPLES):
     """
-    Return ``(g, amplitude)``: the current in phase with the velocity [A], ``|Y|`` [m].
+    Return the :data:`Quadrature` of a dithered hold: ``g``, ``|Y|``, the error of ``g``.
 
     The first harmonics at ``frequency_hz`` of ``positions_m`` and ``currents_a`` (the
     same samples, oldest first) over the largest whole number of periods at the window's
     end, fitted by least squares with a mean and a linear trend (the hold's slow creep is
     no harmonic), the current's taken ``current_delay_samples`` earlier than the
     position's (:data:`CURRENT_DELAY_SAMPLES`); ``g = Im(I conj(Y)) / |Y|`` (module
-    docstring). NaN for both where the window holds less than one period or a value that
+    docstring), [A]. Its standard error propagates the fit's residuals to first order:
+    the current's component across ``Y`` and the phase of ``Y``, ``var g = v_I +
+    Re(I conj(Y) / |Y|)^2 v_Y / |Y|^2`` with ``v`` the variance of a harmonic's
+    coefficient. NaN for all where the window holds less than one period or a value that
     is not finite.
     """
     y = np.asarray(positions_m, dtype=float)
     i = np.asarray(currents_a, dtype=float)
     period = sample_rate_hz / frequency_hz
     n = int(math.floor(y.size / period + 1e-9) * period + 0.5)
-    if n < period or n < 2 or not (np.all(np.isfinite(y[-n:])) and np.all(np.isfinite(i[-n:]))):
-        return float('nan'), float('nan')
+    if n < period or n < 5 or not (np.all(np.isfinite(y[-n:])) and np.all(np.isfinite(i[-n:]))):
+        return _NONE
     t = np.arange(n) - 0.5 * (n - 1)
     w = 2.0 * math.pi * frequency_hz / sample_rate_hz * t
     basis = np.stack([np.ones(n), t / n, np.cos(w), np.sin(w)], axis=1)
     # Least squares of both on mean, trend, cosine and sine; a cos + b sin is a - jb.
-    (cos_y, cos_i), (sin_y, sin_i) = np.linalg.lstsq(
-        basis, np.stack([y[-n:], i[-n:]], axis=1), rcond=None)[0][2:]
+    data = np.stack([y[-n:], i[-n:]], axis=1)
+    coefficients = np.linalg.lstsq(basis, data, rcond=None)[0]
+    (cos_y, cos_i), (sin_y, sin_i) = coefficients[2:]
+    residual = np.sum((data - basis @ coefficients) ** 2, axis=0) / (n - 4)
+    unit = float(np.mean(np.diag(np.linalg.inv(basis.T @ basis))[2:]))
+    var_y, var_i = residual * unit
     big_y, big_i = complex(cos_y, -sin_y), complex(cos_i, -sin_i)
     lead = 2.0 * math.pi * frequency_hz / sample_rate_hz * current_delay_samples
     big_i *= complex(math.cos(lead), math.sin(lead))    # the current at the position's time
     amplitude = abs(big_y)
     if amplitude == 0.0:
-        return float('nan'), 0.0
-    return float((big_i * big_y.conjugate()).imag / amplitude), float(amplitude)
+        return Quadrature(float('nan'), 0.0, float('nan'))
+    across = big_i * big_y.conjugate() / amplitude      # the current in Y's frame
+    error = math.sqrt(var_i + across.real ** 2 * var_y / amplitude ** 2)
+    return Quadrature(float(across.imag), float(amplitude), error)
 
 
 class FrictionTracker:
@@ -138,11 +171,18 @@ class FrictionTracker:
         Whose :meth:`~poppet_valve_ros.controllers.basis_feedforward.ReferenceBasis.
         friction_shape` the change follows along a reference (default: the basis of the
         nominal plant at ``sample_rate_hz``).
+    drift_a, drift_time_s : float
+        The drift the filter over a hold's probes assumes: RMS [A], correlation time [s].
+    probe_noise_a : float
+        A probe's noise over :data:`PROBE_NOISE_SAMPLES` samples [A] (scaled to the
+        samples each probe fits).
 
     Attributes
     ----------
     last_change_a : float or None
-        The change the last probe gave [A] (None: that probe was refused).
+        The change the last probe gave, filtered [A] (None: that probe was refused).
+    last_probe_a : float or None
+        The same probe's change before the filter [A].
     refused : collections.Counter
         Probes refused, by reason.
     probes : int
@@ -151,7 +191,8 @@ class FrictionTracker:
     """
 
     def __init__(self, sample_rate_hz, baseline_probes=BASELINE_PROBES,
-                 max_change_a=MAX_CHANGE_A, basis=None):
+                 max_change_a=MAX_CHANGE_A, basis=None, drift_a=DRIFT_A,
+                 drift_time_s=DRIFT_TIME_S, probe_noise_a=PROBE_NOISE_A):
         if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
             raise ValveConfigError(f'sample_rate_hz must be > 0 Hz, got {sample_rate_hz!r}')
         if not (isinstance(baseline_probes, int) and baseline_probes >= 1):
@@ -159,35 +200,55 @@ class FrictionTracker:
                                    f'{baseline_probes!r}')
         if not (math.isfinite(max_change_a) and max_change_a > 0.0):
             raise ValveConfigError(f'max_change_a must be > 0 A, got {max_change_a!r}')
+        for name, value in (('drift_a', drift_a), ('drift_time_s', drift_time_s),
+                            ('probe_noise_a', probe_noise_a)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValveConfigError(f'{name} must be > 0, got {value!r}')
+        self.drift_a, self.drift_time_s = float(drift_a), float(drift_time_s)
+        self.probe_noise_a = float(probe_noise_a)
         self.basis = ReferenceBasis(sample_rate_hz) if basis is None else basis
         self.sample_rate_hz = float(sample_rate_hz)
         self.baseline_probes = baseline_probes
         self.max_change_a = float(max_change_a)
-        self._baselines = []            # [pressure_pa, position_m, sum of g, count]
+        # [pressure_pa, position_m, sum of g, count, estimate_a, variance_a2, time_s]
+        self._baselines = []
         self.last_change_a = None
+        self.last_probe_a = None
         self.refused = Counter()
         self.probes = 0
 
-    def probe(self, upstream_pressure_pa, start_m, positions_m, currents_a, dither_hz):
+    def probe(self, upstream_pressure_pa, start_m, positions_m, currents_a, dither_hz,
+              time_s):
         """
         Take the hold that just ended; return the friction's change since its baseline [A].
 
         ``positions_m`` and ``currents_a``: the hold's last samples, measured position [m]
         and coil current [A] of the same samples, oldest first, with a dither of
         ``dither_hz`` [Hz] (0: none); ``upstream_pressure_pa`` the hold's mean [Pa,
-        absolute] and ``start_m`` the position held [m] key the baseline. The probe adds to
-        its baseline while that has fewer than ``baseline_probes``. Returns None (and
-        counts the reason in :attr:`refused`) where the window tells nothing: no dither, a
-        value that is not finite (no current measured), a poppet that did not move with the
-        dither, a change beyond ``max_change_a``.
+        absolute] and ``start_m`` the position held [m] key the baseline; ``time_s`` [s]
+        the hold's end on the loop's clock. The probe adds to its baseline while that has
+        fewer than ``baseline_probes``. Its change ``pi/4 (g - g_0)`` is filtered with the
+        hold's earlier ones (a scalar Kalman filter [2]_ on the drift ``drift_a``,
+        ``drift_time_s`` and the probe's noise ``probe_noise_a``, a probe over fewer
+        samples noisier): what is returned. Returns None (and counts the reason in
+        :attr:`refused`) where the window tells nothing: no dither, a value that is not
+        finite (no current measured), a poppet that did not move with the dither, a change
+        beyond ``max_change_a``.
+
+        References
+        ----------
+        .. [2] R. E. Kalman, "A new approach to linear filtering and prediction problems",
+           Journal of Basic Engineering 82(1), 1960.
+
         """
         change = None
+        self.last_probe_a = None
         if not 0.0 < dither_hz < 0.5 * self.sample_rate_hz:
             self._refuse('no dither in the hold (or one at or above half the rate)')
             self.last_change_a = None
             return None
-        g, amplitude = quadrature_current(positions_m, currents_a, dither_hz,
-                                          self.sample_rate_hz)
+        g, amplitude, _ = quadrature_current(positions_m, currents_a, dither_hz,
+                                             self.sample_rate_hz)
         if not math.isfinite(g):
             self._refuse('no finite current and position over a dither period')
         elif amplitude < MIN_AMPLITUDE_M:
@@ -206,8 +267,24 @@ class FrictionTracker:
                 if base[3] < self.baseline_probes:
                     base[2] += g
                     base[3] += 1
+                self.last_probe_a = change
+                change = self._filtered(base, change, float(time_s), len(positions_m))
         self.last_change_a = change
         return change
+
+    def _filtered(self, base, change, time_s, samples):
+        """Return the hold's drift estimate after a probe ``change`` (predict, update)."""
+        estimate, variance, then = base[4], base[5], base[6]
+        if then is None:
+            estimate, variance = 0.0, self.drift_a ** 2
+        else:
+            a = math.exp(-max(0.0, time_s - then) / self.drift_time_s)
+            estimate, variance = a * estimate, a * a * variance + self.drift_a ** 2 * (1 - a * a)
+        noise = self.probe_noise_a ** 2 * PROBE_NOISE_SAMPLES / max(samples, 1)
+        gain = variance / (variance + noise)
+        estimate += gain * (change - estimate)
+        base[4], base[5], base[6] = estimate, (1.0 - gain) * variance, time_s
+        return estimate
 
     def feedforward(self, change_a, positions_m):
         """Return the feedforward of a change ``change_a`` [A] along a reference [A]."""
@@ -215,7 +292,7 @@ class FrictionTracker:
 
     def baseline_a(self, upstream_pressure_pa, start_m):
         """Return the baseline ``g_0`` of a hold [A], or None before its first probe."""
-        for p, y, total, count in self._baselines:
+        for p, y, total, count, *_ in self._baselines:
             if self._matches(p, y, float(upstream_pressure_pa), float(start_m)) and count:
                 return total / count
         return None
@@ -224,7 +301,7 @@ class FrictionTracker:
         near = [b for b in self._baselines if self._matches(b[0], b[1], p, y)]
         if near:
             return min(near, key=lambda b: abs(b[0] - p))
-        base = [p, y, 0.0, 0]
+        base = [p, y, 0.0, 0, 0.0, 0.0, None]
         self._baselines.append(base)
         if len(self._baselines) > MAX_BASELINES:
             self._baselines.pop(0)
