@@ -40,16 +40,16 @@ def hold(n=800, amplitude=2e-6, in_phase=0.03, quadrature=0.01, phase=0.3, rate=
 @pytest.mark.parametrize('rate', [16_000.0, 2_000.0])
 def test_quadrature_current_is_the_current_in_phase_with_the_velocity(rate):
     y, i = hold(n=int(0.05 * rate), rate=rate)
-    g, amplitude, error = quadrature_current(y, i, DITHER, rate)
+    g, amplitude = quadrature_current(y, i, DITHER, rate)
     assert g == pytest.approx(0.01, rel=1e-9)
     assert amplitude == pytest.approx(2e-6, rel=1e-9)
-    assert error < 1e-9                  # nothing but the harmonics: no residual
-    noisy = quadrature_current(y + np.random.default_rng(1).normal(0.0, 4e-7, y.size), i,
-                               DITHER, rate)
-    assert noisy.current_a == pytest.approx(0.01, abs=5 * noisy.standard_error_a)
-    assert 0.0 < noisy.standard_error_a < 0.01
+    # A creep of the hold (a linear trend) is no harmonic.
+    ramp = np.linspace(0.0, 1.0, y.size)
+    g, amplitude = quadrature_current(y + 1e-6 * ramp, i + 0.01 * ramp, DITHER, rate)
+    assert g == pytest.approx(0.01, rel=1e-9)
+    assert amplitude == pytest.approx(2e-6, rel=1e-9)
     # A current lagging the position (negative damping) reads negative.
-    g, _, _ = quadrature_current(y, 0.1 - (i - 0.1), DITHER, rate)
+    g, _ = quadrature_current(y, 0.1 - (i - 0.1), DITHER, rate)
     assert g == pytest.approx(-0.01, rel=1e-9)
     # Taken at the position's time, the current reads as the samples give it.
     i = 0.1 + 0.03 * (y - 4e-5) / 2e-6
@@ -62,7 +62,7 @@ def test_quadrature_current_is_the_current_in_phase_with_the_velocity(rate):
 def test_quadrature_current_takes_whole_periods_at_the_window_end():
     y, i = hold(n=830)                   # 20.75 periods: the first 30 samples are left out
     y[:30] = i[:30] = 1e3
-    g, amplitude, _ = quadrature_current(y, i, DITHER, RATE)
+    g, amplitude = quadrature_current(y, i, DITHER, RATE)
     assert g == pytest.approx(0.01, rel=1e-9)
     assert amplitude == pytest.approx(2e-6, rel=1e-9)
 

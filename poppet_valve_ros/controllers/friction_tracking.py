@@ -106,27 +106,26 @@ CURRENT_DELAY_SAMPLES = 0.5
 
 
 #: A probe's figures: ``current_a`` the current in phase with the velocity ``g`` [A],
-#: ``amplitude_m`` the position's first harmonic ``|Y|`` [m], ``standard_error_a`` the
-#: standard error of ``g`` from the fit's residuals [A] (NaN: none).
-Quadrature = namedtuple('Quadrature', ['current_a', 'amplitude_m', 'standard_error_a'])
-_NONE = Quadrature(float('nan'), float('nan'), float('nan'))
+#: ``amplitude_m`` the position's first harmonic ``|Y|`` [m].
+Quadrature = namedtuple('Quadrature', ['current_a', 'amplitude_m'])
+_NONE = Quadrature(float('nan'), float('nan'))
 
 
 def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz,
                        current_delay_samples=CURRENT_DELAY_SAMPLES):
     """
-    Return the :data:`Quadrature` of a dithered hold: ``g``, ``|Y|``, the error of ``g``.
+    Return the :data:`Quadrature` of a dithered hold: ``g`` [A] and ``|Y|`` [m].
 
     The first harmonics at ``frequency_hz`` of ``positions_m`` and ``currents_a`` (the
     same samples, oldest first) over the largest whole number of periods at the window's
     end, fitted by least squares with a mean and a linear trend (the hold's slow creep is
     no harmonic), the current's taken ``current_delay_samples`` earlier than the
     position's (:data:`CURRENT_DELAY_SAMPLES`); ``g = Im(I conj(Y)) / |Y|`` (module
-    docstring), [A]. Its standard error propagates the fit's residuals to first order:
-    the current's component across ``Y`` and the phase of ``Y``, ``var g = v_I +
-    Re(I conj(Y) / |Y|)^2 v_Y / |Y|^2`` with ``v`` the variance of a harmonic's
-    coefficient. NaN for all where the window holds less than one period or a value that
-    is not finite.
+    docstring). NaN for both where the window holds less than one period or a value that
+    is not finite. (The fit's residuals are no measure of a probe's noise: they hold the
+    friction's own harmonics, repeatable; taken for white noise they made a probe's error
+    seven to nine times what the probes' spread about the friction's change was, which
+    :data:`PROBE_NOISE_A` states.)
     """
     y = np.asarray(positions_m, dtype=float)
     i = np.asarray(currents_a, dtype=float)
@@ -138,21 +137,15 @@ def quadrature_current(positions_m, currents_a, frequency_hz, sample_rate_hz,
     w = 2.0 * math.pi * frequency_hz / sample_rate_hz * t
     basis = np.stack([np.ones(n), t / n, np.cos(w), np.sin(w)], axis=1)
     # Least squares of both on mean, trend, cosine and sine; a cos + b sin is a - jb.
-    data = np.stack([y[-n:], i[-n:]], axis=1)
-    coefficients = np.linalg.lstsq(basis, data, rcond=None)[0]
-    (cos_y, cos_i), (sin_y, sin_i) = coefficients[2:]
-    residual = np.sum((data - basis @ coefficients) ** 2, axis=0) / (n - 4)
-    unit = float(np.mean(np.diag(np.linalg.inv(basis.T @ basis))[2:]))
-    var_y, var_i = residual * unit
+    (cos_y, cos_i), (sin_y, sin_i) = np.linalg.lstsq(
+        basis, np.stack([y[-n:], i[-n:]], axis=1), rcond=None)[0][2:]
     big_y, big_i = complex(cos_y, -sin_y), complex(cos_i, -sin_i)
     lead = 2.0 * math.pi * frequency_hz / sample_rate_hz * current_delay_samples
     big_i *= complex(math.cos(lead), math.sin(lead))    # the current at the position's time
     amplitude = abs(big_y)
     if amplitude == 0.0:
-        return Quadrature(float('nan'), 0.0, float('nan'))
-    across = big_i * big_y.conjugate() / amplitude      # the current in Y's frame
-    error = math.sqrt(var_i + across.real ** 2 * var_y / amplitude ** 2)
-    return Quadrature(float(across.imag), float(amplitude), error)
+        return Quadrature(float('nan'), 0.0)
+    return Quadrature(float((big_i * big_y.conjugate()).imag / amplitude), float(amplitude))
 
 
 class FrictionTracker:
@@ -247,8 +240,8 @@ class FrictionTracker:
             self._refuse('no dither in the hold (or one at or above half the rate)')
             self.last_change_a = None
             return None
-        g, amplitude, _ = quadrature_current(positions_m, currents_a, dither_hz,
-                                             self.sample_rate_hz)
+        g, amplitude = quadrature_current(positions_m, currents_a, dither_hz,
+                                          self.sample_rate_hz)
         if not math.isfinite(g):
             self._refuse('no finite current and position over a dither period')
         elif amplitude < MIN_AMPLITUDE_M:
