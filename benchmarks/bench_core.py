@@ -9,7 +9,8 @@ built and from the basis built once (what the controller does at a trial's start
 the simulated
 valve alone and valve plus control loop, in samples per second and as a multiple of
 real time at 16 kHz; one sample of the control loop alone in a hold waiting to start a
-trial [ns]; the offline reproduction [s].
+trial, without and with the friction tracker's probe [ns]; the probe of a 0.1 s hold at a
+trial's start [ms]; the offline reproduction [s].
 """
 
 import argparse
@@ -18,6 +19,7 @@ import time
 import numpy as np
 
 from poppet_valve_ros.controllers.control_loop import ControlLoop
+from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.references import paper_reference
 from poppet_valve_ros.valve_model.valve import SimulatedValve
@@ -106,27 +108,44 @@ def bench_valve(seconds=2.0, with_loop=False):
     return n / (time.perf_counter() - t0)
 
 
-def bench_hold(seconds=2.0):
+def bench_hold(seconds=2.0, friction=False):
     """
     Return the time of one control-loop sample in a hold that waits to start a trial [s].
 
     The loop alone, a trial requested and the poppet held 20 um off the reference's start,
     so the hold never settles: every sample runs the whole test for a trial's start (the
     hold time passed, a request, the start sample, the hold's errors on that sample), the
-    path a waiting hold takes at every sample.
+    path a waiting hold takes at every sample; with ``friction`` the friction tracker's
+    probe keeps each sample's position and current as well.
     """
     ref = paper_reference(RATE_HZ)
     loop = ControlLoop(ref)
+    if friction:
+        loop.friction = FrictionTracker(RATE_HZ)
     loop.enable()
     loop.request_trial()
-    y, p = ref.start + 20e-6, 400_000.0
+    y, p, i = ref.start + 20e-6, 400_000.0, 0.1
     for _ in range(int(0.2 * RATE_HZ)):               # past the hold time
-        loop.step(y, p)
+        loop.step(y, p, i)
     n = int(seconds * RATE_HZ)
     t0 = time.perf_counter()
     for _ in range(n):
-        loop.step(y, p)
+        loop.step(y, p, i)
     return (time.perf_counter() - t0) / n
+
+
+def bench_probe(repeats=200):
+    """Return the median time of the friction probe of a 0.1 s hold at 16 kHz [s]."""
+    tracker = FrictionTracker(RATE_HZ)
+    t = np.arange(int(0.1 * RATE_HZ)) / RATE_HZ
+    y = 4e-5 + 2e-6 * np.sin(2 * np.pi * 400.0 * t)
+    i = 0.1 + 0.03 * np.sin(2 * np.pi * 400.0 * t) + 0.01 * np.cos(2 * np.pi * 400.0 * t)
+    times = []
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        tracker.probe(2.5e5, 4e-5, y, i, 400.0, 0.35 * k)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
 
 
 def main():
@@ -145,7 +164,9 @@ def main():
         rate = bench_valve(with_loop=with_loop)
         name = 'valve + control loop' if with_loop else 'simulated valve alone'
         print(f'{name:<34} {rate:8.0f} samples/s = {rate / RATE_HZ:5.1f} x real time at 16 kHz')
-    print(f'control loop alone, waiting hold:   {bench_hold() * 1e9:8.0f} ns a sample')
+    print(f'control loop alone, waiting hold:   {bench_hold() * 1e9:8.0f} ns a sample, '
+          f'{bench_hold(friction=True) * 1e9:.0f} ns with the friction probe')
+    print(f'friction probe of a 0.1 s hold:     {bench_probe() * 1e3:8.2f} ms (median)')
     if args.full:
         from poppet_valve_ros.experiment.offline import ExperimentConfig, run_offline
 
