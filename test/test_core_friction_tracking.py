@@ -211,8 +211,9 @@ def test_on_the_emulated_valve_the_probe_follows_the_friction_and_the_trial_meet
             trial(bench, zeros, False)
             probes.append(tracker.last_change_a)
         changes[scale] = np.mean(probes)
-    # The probe reads the change of the Coulomb friction (measured: 0.85 to 1.05 times it,
-    # 0.3 mA of noise a probe): within 30 % of 1.6 mA, and near 0 at the baseline.
+    # The probe reads the change of the Coulomb friction (measured, 3 probes after a step:
+    # raw 1.24 to 1.72 mA, filtered 1.18 to 1.48 mA for 1.6): within 30 %, near 0 at the
+    # baseline.
     assert changes[0.8] == pytest.approx(-0.2 * coulomb, rel=0.3)
     assert changes[1.2] == pytest.approx(0.2 * coulomb, rel=0.3)
     assert abs(changes[1.0]) < 0.05 * coulomb

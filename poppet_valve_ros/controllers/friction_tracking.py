@@ -45,8 +45,8 @@ and each trial meets the friction of its own hold.
 
 Assumptions: (1) the friction's change scales the whole friction curve (Coulomb and
 break-away alike), so the change at the dither's velocity is the change along a fast
-reference (on the emulated rig the probe read 0.85 to 1.05 times a change of the
-Coulomb friction: the Stribeck share at 6 mm/s, the hold's creep); (2) it changes slowly
+reference (on the emulated rig the probe read 0.97 to 1.09 times a change of the
+Coulomb friction, at 16 and 2 kHz: the Stribeck share at 6 mm/s); (2) it changes slowly
 against the hold and the trial (their 0.3 s against a correlation of about 1 s); (3) the
 poppet slides in the hold (a poppet on its seat or stuck has no first harmonic: ``|Y|``
 below :data:`MIN_AMPLITUDE_M`, no probe); (4) the hold is as steady as a trial's start
