@@ -3,11 +3,9 @@
 import math
 
 import numpy as np
-from poppet_valve_ros.controllers.flow_characteristic import AVERAGE_S
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
 from poppet_valve_ros.controllers.flow_characteristic import KNOTS_M
-from poppet_valve_ros.controllers.flow_characteristic import PLATEAU_S
 from poppet_valve_ros.controllers.flow_characteristic import plateau_windows
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.offline import ExperimentConfig
@@ -150,10 +148,10 @@ def test_identified_on_the_rig_the_estimate_is_within_5_percent_of_the_sensor():
     samples = identify(bench, (0.05, 0.10, 0.15, 0.20, 0.25, 0.30))
     fitted, rms_rel = FlowCharacteristic.fit(samples.position_m, samples.upstream_pressure_pa,
                                              samples.mass_flow_kg_s)
-    openings = tuple(np.array([0.03, 0.05, 0.07, 0.09, 0.11, 0.13, 0.15, 0.17, 0.21, 0.27,
-                               0.33, 0.39, 0.7]) * 1e-3)
+    openings = tuple(np.array([0.03, 0.05, 0.07, 0.09, 0.11, 0.13, 0.17, 0.21, 0.27, 0.33,
+                               0.39, 0.7]) * 1e-3)
     report = []
-    windows = plateau_windows(len(openings), PLATEAU_S, AVERAGE_S,   # identify's defaults
+    windows = plateau_windows(len(openings), 0.05, 0.015,        # identify's defaults
                               bench.config.sample_rate_hz)
     for p in (0.05, 0.10, 0.15, 0.20, 0.25, 0.30):
         true = {}

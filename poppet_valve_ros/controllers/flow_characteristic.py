@@ -45,14 +45,6 @@ OPENINGS_M = tuple(np.round(np.arange(0.02, 0.47, 0.02), 5) * 1e-3) + (0.6e-3, 0
 #: opening reached from below and from above, so friction's share of the holding current
 #: averages out (:class:`~poppet_valve_ros.controllers.air_force.AirForce`).
 UP_DOWN_OPENINGS_M = OPENINGS_M + tuple(reversed(OPENINGS_M[:-1]))
-#: Length of a plateau of the identification's staircase [s], and the end of it that is
-#: averaged [s]: six of the flow sensor's 100 Hz readings. Plateaus of 50 ms averaged over
-#: their last 15 ms (one or two readings) left the conductance at the openings a flow
-#: profile starts from (0.06 to 0.08 mm) 4 to 5 % off the simulated valve's on some seeds,
-#: the fit's RMS 6.6 to 8.6 %; these, within 2 % and 2.9 to 3.8 % (seeds 1 to 3, the
-#: staircase up and down at the six table pressures above 0).
-PLATEAU_S = 0.1
-AVERAGE_S = 0.06
 #: Knots of the conductance map [m]: every 25 um where the conductance bends most.
 KNOTS_M = tuple(np.round(np.arange(0.0, 0.26, 0.025), 5) * 1e-3) + (
     0.3e-3, 0.35e-3, 0.4e-3, 0.5e-3, 0.7e-3, 1.0e-3)
@@ -424,8 +416,8 @@ def plateau_windows(n_openings, plateau_s, average_s, sample_rate_hz):
     return [slice(end - n_avg, end) for end in ends]
 
 
-def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=PLATEAU_S,
-             average_s=AVERAGE_S, rise_s=0.005):
+def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s=0.015,
+             rise_s=0.005):
     """
     Run the identification on a bench: one staircase trial per supply pressure.
 
