@@ -129,7 +129,7 @@ def test_holds_at_other_pressures_or_positions_have_baselines_of_their_own():
     assert tracker.baseline_a(2.0 * P, 4e-5) is None
     for k in range(MAX_BASELINES + 2):
         probe(tracker, 0.01, pressure=P * 1.5 ** (k + 1))
-    assert len(tracker._baselines) == MAX_BASELINES
+    assert len(tracker._holds) == MAX_BASELINES
     assert tracker.baseline_a(P, 4e-5) is None                 # the oldest dropped
 
 

@@ -548,7 +548,8 @@ class ControlLoop:
         self.trial_id += 1
         return ff
 
-    def _start_trial(self, held=None):
+    def _start_trial(self, held):
+        """Start a trial after ``held`` + 1 samples of hold (its last one this sample)."""
         n = len(self.reference)
         self._dp_init = self._window_dp()
         ff = self.next_feedforward(self._dp_init)
@@ -569,7 +570,7 @@ class ControlLoop:
                                    f'{self._kl.shape}')
         self._rec_f = None if self._kl is None else ff.astype(float)
         self._kc = None
-        if self.friction is not None and held is not None:
+        if self.friction is not None:
             # The hold's last hold_time (it held at least that long), oldest sample first.
             n_probe = self._hold_ticks
             order = np.arange(held + 1, held + 1 + n_probe) % n_probe

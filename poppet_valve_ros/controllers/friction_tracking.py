@@ -63,6 +63,7 @@ References
 
 from collections import Counter
 from collections import namedtuple
+from dataclasses import dataclass
 import math
 
 import numpy as np
@@ -203,8 +204,7 @@ class FrictionTracker:
         self.sample_rate_hz = float(sample_rate_hz)
         self.baseline_probes = baseline_probes
         self.max_change_a = float(max_change_a)
-        # [pressure_pa, position_m, sum of g, count, estimate_a, variance_a2, time_s]
-        self._baselines = []
+        self._holds = []                # _Hold per hold visited, the newest last
         self.last_change_a = None
         self.last_probe_a = None
         self.refused = Counter()
@@ -234,50 +234,31 @@ class FrictionTracker:
            Journal of Basic Engineering 82(1), 1960.
 
         """
-        change = None
-        self.last_probe_a = None
+        self.last_probe_a = self.last_change_a = None
         if not 0.0 < dither_hz < 0.5 * self.sample_rate_hz:
-            self._refuse('no dither in the hold (or one at or above half the rate)')
-            self.last_change_a = None
-            return None
+            return self._refuse('no dither in the hold (or one at or above half the rate)')
         g, amplitude = quadrature_current(positions_m, currents_a, dither_hz,
                                           self.sample_rate_hz)
         if not math.isfinite(g):
-            self._refuse('no finite current and position over a dither period')
-        elif amplitude < MIN_AMPLITUDE_M:
-            self._refuse('the poppet did not move with the dither (stuck or on its seat)')
-        else:
-            base = self._baseline(float(upstream_pressure_pa), float(start_m))
-            if base[3]:
-                change = 0.25 * math.pi * (g - base[2] / base[3])
-            else:
-                change = 0.0
-            if abs(change) > self.max_change_a:
-                self._refuse(f'a change beyond {self.max_change_a * 1e3:g} mA')
-                change = None
-            else:
-                self.probes += 1
-                if base[3] < self.baseline_probes:
-                    base[2] += g
-                    base[3] += 1
-                self.last_probe_a = change
-                change = self._filtered(base, change, float(time_s), len(positions_m))
-        self.last_change_a = change
-        return change
+            return self._refuse('no finite current and position over a dither period')
+        if amplitude < MIN_AMPLITUDE_M:
+            return self._refuse('the poppet did not move with the dither (stuck or on its seat)')
+        hold = self._hold(float(upstream_pressure_pa), float(start_m))
+        change = 0.25 * math.pi * (g - hold.baseline_a) if hold.count else 0.0
+        if abs(change) > self.max_change_a:
+            return self._refuse(f'a change beyond {self.max_change_a * 1e3:g} mA')
+        self.probes += 1
+        if hold.count < self.baseline_probes:
+            hold.total_a += g
+            hold.count += 1
+        self.last_probe_a = change
+        self.last_change_a = hold.filtered(change, float(time_s), self._noise_a2(
+            len(positions_m)), self.drift_a, self.drift_time_s)
+        return self.last_change_a
 
-    def _filtered(self, base, change, time_s, samples):
-        """Return the hold's drift estimate after a probe ``change`` (predict, update)."""
-        estimate, variance, then = base[4], base[5], base[6]
-        if then is None:
-            estimate, variance = 0.0, self.drift_a ** 2
-        else:
-            a = math.exp(-max(0.0, time_s - then) / self.drift_time_s)
-            estimate, variance = a * estimate, a * a * variance + self.drift_a ** 2 * (1 - a * a)
-        noise = self.probe_noise_a ** 2 * PROBE_NOISE_SAMPLES / max(samples, 1)
-        gain = variance / (variance + noise)
-        estimate += gain * (change - estimate)
-        base[4], base[5], base[6] = estimate, (1.0 - gain) * variance, time_s
-        return estimate
+    def _noise_a2(self, samples):
+        """Return a probe's noise variance over ``samples`` samples [A^2]."""
+        return self.probe_noise_a ** 2 * PROBE_NOISE_SAMPLES / max(samples, 1)
 
     def feedforward(self, change_a, positions_m):
         """Return the feedforward of a change ``change_a`` [A] along a reference [A]."""
@@ -285,24 +266,60 @@ class FrictionTracker:
 
     def baseline_a(self, upstream_pressure_pa, start_m):
         """Return the baseline ``g_0`` of a hold [A], or None before its first probe."""
-        for p, y, total, count, *_ in self._baselines:
-            if self._matches(p, y, float(upstream_pressure_pa), float(start_m)) and count:
-                return total / count
+        for hold in self._holds:
+            if hold.matches(float(upstream_pressure_pa), float(start_m)) and hold.count:
+                return hold.baseline_a
         return None
 
-    def _baseline(self, p, y):
-        near = [b for b in self._baselines if self._matches(b[0], b[1], p, y)]
+    def _hold(self, p, y):
+        """Return the hold of pressure ``p`` and start ``y`` (the nearest; a new one)."""
+        near = [h for h in self._holds if h.matches(p, y)]
         if near:
-            return min(near, key=lambda b: abs(b[0] - p))
-        base = [p, y, 0.0, 0, 0.0, 0.0, None]
-        self._baselines.append(base)
-        if len(self._baselines) > MAX_BASELINES:
-            self._baselines.pop(0)
-        return base
-
-    @staticmethod
-    def _matches(p0, y0, p, y):
-        return abs(p0 - p) <= PRESSURE_TOLERANCE * p and abs(y0 - y) <= POSITION_TOLERANCE_M
+            return min(near, key=lambda h: abs(h.pressure_pa - p))
+        hold = _Hold(p, y)
+        self._holds.append(hold)
+        if len(self._holds) > MAX_BASELINES:
+            self._holds.pop(0)
+        return hold
 
     def _refuse(self, reason):
+        """Count a refused probe by ``reason``; return None (no change)."""
         self.refused[reason] += 1
+        return None
+
+
+@dataclass
+class _Hold:
+    """One hold's baseline and its drift estimate (the Kalman filter's state)."""
+
+    pressure_pa: float
+    start_m: float
+    total_a: float = 0.0          # sum of the baseline's probes g [A]
+    count: int = 0                # probes in the baseline
+    estimate_a: float = 0.0       # the drift's estimate [A]
+    variance_a2: float = 0.0      # its variance [A^2]
+    time_s: float = None          # of the last probe [s]; None: none yet
+
+    @property
+    def baseline_a(self):
+        """Return ``g_0``, the mean of the baseline's probes [A]."""
+        return self.total_a / self.count
+
+    def matches(self, p, y):
+        """Tell whether a hold at pressure ``p`` [Pa] and start ``y`` [m] is this one."""
+        return (abs(self.pressure_pa - p) <= PRESSURE_TOLERANCE * p
+                and abs(self.start_m - y) <= POSITION_TOLERANCE_M)
+
+    def filtered(self, change_a, time_s, noise_a2, drift_a, drift_time_s):
+        """Return the drift estimate after a probe ``change_a``: predict, then update."""
+        if self.time_s is None:
+            estimate, variance = 0.0, drift_a ** 2
+        else:
+            a = math.exp(-max(0.0, time_s - self.time_s) / drift_time_s)
+            estimate = a * self.estimate_a
+            variance = a * a * self.variance_a2 + drift_a ** 2 * (1.0 - a * a)
+        gain = variance / (variance + noise_a2)
+        self.estimate_a = estimate + gain * (change_a - estimate)
+        self.variance_a2 = (1.0 - gain) * variance
+        self.time_s = time_s
+        return self.estimate_a
