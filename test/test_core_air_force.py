@@ -39,12 +39,11 @@ def test_the_gain_cancels_the_negative_stiffness_and_nothing_else():
     y = np.linspace(0.01e-3, 0.5e-3, 50)
     p1 = P2 + 0.3e6
     gain = air.stiffness_gain(y, p1)
-    # Inside a segment of the conductance map (0.11 mm: 0.1-0.2 mm) the slope of the
-    # thrust minus the momentum: the conductance's slope times the thrust's pressure
-    # term, plus the momentum's (the flow at a choked p1 is the conductance times a
-    # constant of p1).
-    assert 0.1e-3 < y[10] - SLOPE_STEP_M and y[10] + SLOPE_STEP_M < 0.2e-3
-    slope_c = (4.5e-9 - 1.5e-9) / 0.1e-3
+    # At 0.11 mm the slope of the thrust minus the momentum: the conductance's slope (over
+    # the same central difference) times the thrust's pressure term, plus the momentum's
+    # (the flow at a choked p1 is the conductance times a constant of p1).
+    slope_c = float(VALVE.conductance(y[10] + SLOPE_STEP_M)
+                    - VALVE.conductance(y[10] - SLOPE_STEP_M)) / (2 * SLOPE_STEP_M)
     flow_per_c = VALVE.mass_flow(y[10], p1) / VALVE.conductance(y[10])
     expected = -(TRUE[2] * slope_c * flow_per_c
                  + TRUE[3] * slope_c * (NOZZLE_CRITICAL_RATIO * p1 - P2))

@@ -438,9 +438,9 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     """
     A mass-flow profile through ROS: identified, followed, compared with the offline run.
 
-    The flow characteristic identified through ROS (one staircase at 0.25 MPa, the
-    table's only pressure above 0), the profile followed by the controller at 0.25 MPa,
-    the sensor's readings in the controller's trial records, compared with the offline
+    The flow characteristic identified through ROS (a staircase up and one down at
+    0.25 MPa, the table's only pressure above 0), the profile followed by the controller at
+    0.25 MPa, the sensor's readings in the controller's trial records, compared with the offline
     run by their flow RMSE. Before the evaluation, three trials of the profile at 0.25 MPa
     refine the generalising feedforward: the ilc node takes each into the row's fit and
     pushes the weights; then one learns the profile's own row there (the ilc node's
@@ -451,7 +451,7 @@ def test_a_mass_flow_profile_through_ros(tmp_path):
     # Each row compared by the sensor's readings and by the flow at every sample.
     proc, results, flows = _flow_up_run(tmp_path)
     assert all(r['ros_mm'] > 0.0 and r['offline_mm'] > 0.0 for r in flows.values())
-    assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
+    assert results['flow']['trials'] == 2 and results['flow']['plateaus'] >= 10
     learning = results['flow']['learning']
     print('learning trials through ROS [mm]:', learning['rmse_mm'])
     assert learning['trials'] == 3 and list(learning['rmse_mm']['flow_up']) == ['0.250']
@@ -499,7 +499,7 @@ def test_a_mass_flow_profile_through_ros_in_valve_loop_mode(tmp_path):
     assert '[ERROR]' not in proc.stderr, proc.stderr[-3000:]
     assert 'valve-loop mode' in results['transport'] and results['sample_rate_hz'] == 16000.0
     # The identification had the valve's flow readings: steady plateaus to fit.
-    assert results['flow']['trials'] == 1 and results['flow']['plateaus'] >= 10
+    assert results['flow']['trials'] == 2 and results['flow']['plateaus'] >= 10
     assert results['flow']['learning']['trials'] == 3
     rows = results['flow']['rows']
     assert rows['trials'] == 1 and list(rows['rmse_mm']['flow_up']) == ['0.250']

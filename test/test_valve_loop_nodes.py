@@ -103,6 +103,24 @@ def test_the_flow_readings_come_in_the_log_only_when_asked_for(stack):
     assert np.all(np.isfinite(asked.mass_flow))            # every tick's, the valve's own
 
 
+def test_a_feedforward_beyond_the_current_limit_goes_clipped_to_it(stack):
+    """The valve refuses a program whose row exceeds the limit: the controller clips it."""
+    stack.enable()
+    loop = stack.controller.loop
+    n = len(loop.reference)
+    limit = loop.pid.current_limit
+    row = np.zeros(n)
+    row[n // 3] = 1.3 * limit            # a peak the valve would refuse, and one below
+    row[n // 2] = -0.5 * limit
+    loop.feedforward_override = lambda dp: row
+    stack.trial()
+    assert wait_for(lambda: stack.heard.trials, 5.0)
+    record = _messages.unpack_trial(stack.heard.trials[-1])
+    assert record.is_valid and not stack.heard.refusals()
+    np.testing.assert_allclose(record.feedforward, np.clip(row, -limit, limit), atol=1e-4)
+    assert stack.firmware.stats['programs_refused'] == 0
+
+
 def test_per_tick_commands_and_bad_programs_are_refused(stack):
     stack.enable()
     heard, firmware = stack.heard, stack.firmware

@@ -10,14 +10,24 @@ ISO 6358-1:2013 sonic-conductance form, eq. (1) and (2) of the standard:
     \sqrt{1 - \left(\frac{p_2/p_1 - b}{1 - b}\right)^2} & \text{otherwise}
     \end{cases}
 
-with the sonic conductance ``C(y)`` [m^3/(s Pa)] a map of the poppet opening ``y`` (linear
-between knots, non-decreasing: a wider opening passes no less air) and the critical pressure
-ratio ``b``, both fitted (:meth:`FlowCharacteristic.fit`) to steady samples the rig measures:
+with the sonic conductance ``C(y)`` [m^3/(s Pa)] a map of the poppet opening ``y``
+(non-decreasing: a wider opening passes no less air) and the critical pressure ratio ``b``,
+both fitted (:meth:`FlowCharacteristic.fit`) to steady samples the rig measures:
 opening, upstream pressure ``p_1`` and the mass-flow sensor's reading. ``p_2`` is the
 ambient pressure (the valve exhausts to atmosphere); ``T_1 = T_0`` (no temperature sensor:
 the supply air at the reference temperature, an assumption). The fit knows nothing of the
 simulator: :func:`identify` runs a staircase of openings through the control loop at each
 supply pressure and averages the end of every plateau. Standard library, numpy and scipy.
+
+Between its knots the map is the monotone piecewise cubic Hermite interpolant of the knots'
+conductances (PCHIP: F. N. Fritsch and R. E. Carlson, "Monotone piecewise cubic
+interpolation", SIAM J. Numer. Anal. 17 (2), 1980), which stays non-decreasing where the
+knots are. Near the seat the conductance bends sharply (it grows about as ``y^3`` on the
+emulated valve below 0.1 mm): straight lines between knots 25 um apart missed it there by 4
+to 9 % between the knots and by about 20 % at 0.05 mm (the fit trading one stretch against
+the next), the cubic by 2.1 to 4.1 % from 0.06 mm up and 2.3 to 3.1 % at 0.04 to 0.06 mm
+(seeds 1 to 3, identified up and down at the six table pressures above 0, against the
+simulated valve's conductance).
 """
 
 import dataclasses
@@ -28,6 +38,8 @@ from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.references import multi_step
 from poppet_valve_ros.valve_model.pneumatics import iso6358_flow_factor
 from poppet_valve_ros.valve_model.pneumatics import RHO_0
+from scipy.interpolate import PchipInterpolator
+from scipy.optimize import least_squares
 from scipy.optimize import nnls
 from scipy.signal import lfilter
 
@@ -38,16 +50,39 @@ FLOW_FLOOR_KG_S = 2.0e-5
 #: Largest drift of the opening over a plateau's averaging window, the mean of its second
 #: half against its first, of a steady sample [m] (position noise and dither average out).
 STEADY_DRIFT_M = 3.0e-6
+#: Largest standard deviation of the opening over a plateau's averaging window of a sample
+#: the flow characteristic is fitted to [m] (:meth:`FlowSamples.held`). The dither and the
+#: sensor's noise make 1.4 to 2.6 um; with feedback alone the poppet oscillates at some
+#: openings at the higher pressures (std 4 to 100 um at 0.1 to 0.2 mm, 0.2 to 0.3 MPa, on
+#: the emulated valve), where the readings' mean is no flow of the mean opening (the
+#: conductance bends: a wide swing passes more on average).
+STEADY_SPREAD_M = 3.0e-6
 #: Openings of the identification [m]: dense where the flow grows with the opening (the
 #: curtain area below the seat's), a few beyond, where it no longer does.
 OPENINGS_M = tuple(np.round(np.arange(0.02, 0.47, 0.02), 5) * 1e-3) + (0.6e-3, 0.8e-3)
-#: The identification's staircase up through ``OPENINGS_M`` and down again [m]: every
-#: opening reached from below and from above, so friction's share of the holding current
-#: averages out (:class:`~poppet_valve_ros.controllers.air_force.AirForce`).
-UP_DOWN_OPENINGS_M = OPENINGS_M + tuple(reversed(OPENINGS_M[:-1]))
+#: The identification's staircases [m]: one up through ``OPENINGS_M`` from the seat, one
+#: down through them from the top, each a trial of its own: every opening reached from below
+#: and from above, so friction's share of the holding current averages out
+#: (:class:`~poppet_valve_ros.controllers.air_force.AirForce`). Split, each trial of
+#: ``PLATEAU_S`` plateaus is 41,680 samples at 16 kHz, within a valve-loop program's 65,535
+#: (one staircase up and down again would be 80,080).
+UP_DOWN_STAIRCASES_M = (OPENINGS_M, tuple(reversed(OPENINGS_M)))
+#: Length of a plateau of the identification's staircase [s], and the end of it that is
+#: averaged [s]: six of the flow sensor's 100 Hz readings. Plateaus of 50 ms averaged over
+#: their last 15 ms (one or two readings) left the conductance at the openings a flow
+#: profile starts from (0.06 to 0.08 mm) up to 5.3 % off the simulated valve's on some
+#: seeds; these, within 2.1 % (seeds 1 to 3, the six table pressures above 0).
+PLATEAU_S = 0.1
+AVERAGE_S = 0.06
 #: Knots of the conductance map [m]: every 25 um where the conductance bends most.
 KNOTS_M = tuple(np.round(np.arange(0.0, 0.26, 0.025), 5) * 1e-3) + (
     0.3e-3, 0.35e-3, 0.4e-3, 0.5e-3, 0.7e-3, 1.0e-3)
+#: Points the map is tabulated at between its first and last knot (0.25 um apart over 1 mm):
+#: the cubic's values there, straight between them.
+TABLE_POINTS = 4097
+#: Critical pressure ratios on either side of the straight-line fit's best that the cubic's
+#: fit tries again (:meth:`FlowCharacteristic.fit`).
+REFINED_RATIOS = 3
 #: Time constants of the flow sensor's lag that :func:`fit_sensor_lag` tries [s].
 SENSOR_LAGS_S = tuple(np.round(np.arange(0.0, 5.01e-3, 1.0e-4), 6))
 
@@ -62,7 +97,8 @@ class FlowCharacteristic:
     knots_m : tuple of float
         Openings of the conductance map [m], increasing, the first at the seat (0).
     conductances : tuple of float
-        ``C`` at each knot [m^3/(s Pa)], non-negative and non-decreasing.
+        ``C`` at each knot [m^3/(s Pa)], non-negative and non-decreasing; between knots the
+        monotone cubic (PCHIP) through them, tabulated at ``TABLE_POINTS`` openings.
     critical_ratio : float within (0, 1)
         ISO 6358 ``b`` [1].
     ambient_pressure_pa : float
@@ -103,17 +139,18 @@ class FlowCharacteristic:
                                    f'{self.sensor_time_constant_s!r}')
         object.__setattr__(self, 'knots_m', tuple(float(v) for v in y))
         object.__setattr__(self, 'conductances', tuple(float(v) for v in c))
+        table_y, table_c = _tabulated(y, c)
+        object.__setattr__(self, '_table_y', table_y)
+        object.__setattr__(self, '_table_c', table_c)
 
     def conductance(self, position_m):
         """Return ``C(y)`` [m^3/(s Pa)] (the end knots' values beyond them)."""
-        return np.interp(position_m, self.knots_m, self.conductances)
+        return np.interp(position_m, self._table_y, self._table_c)
 
     def _pressure_term(self, upstream_pressure_pa):
         """Return ``rho_0 p_1 phi(p_2/p_1)`` [kg/m^3 Pa]: 0 where no air flows out."""
-        p1 = np.maximum(np.asarray(upstream_pressure_pa, dtype=float), 1.0)
-        ratio = self.ambient_pressure_pa / p1
-        factor = iso6358_flow_factor(ratio, self.critical_ratio)
-        return np.where(ratio < 1.0, RHO_0 * p1 * factor, 0.0)
+        return _pressure_term(upstream_pressure_pa, self.critical_ratio,
+                              self.ambient_pressure_pa)
 
     def mass_flow(self, position_m, upstream_pressure_pa):
         """Return the mass flow [kg/s] at the openings [m] and upstream pressures [Pa]."""
@@ -123,11 +160,11 @@ class FlowCharacteristic:
         """
         Return ``d q_m / d y`` [kg/s per m] at the openings [m] and upstream pressures [Pa].
 
-        The slope of the conductance map (linear between knots: the slope of the stretch
-        that starts at or below the opening; 0 beyond the last knot) times the pressure term:
-        how much flow a micrometre of position error costs there.
+        The slope of the conductance map (of its table: the stretch that starts at or below
+        the opening; 0 beyond the last knot) times the pressure term: how much flow a
+        micrometre of position error costs there.
         """
-        y, c = np.asarray(self.knots_m), np.asarray(self.conductances)
+        y, c = self._table_y, self._table_c
         slopes = np.append(np.diff(c) / np.diff(y), 0.0)
         at = np.clip(np.searchsorted(y, np.asarray(position_m, dtype=float), side='right') - 1,
                      0, y.size - 1)
@@ -168,7 +205,7 @@ class FlowCharacteristic:
         flow = np.maximum(np.asarray(mass_flow_kg_s, dtype=float), 0.0)
         needed = np.divide(flow, term, out=np.zeros(np.broadcast(flow, term).shape),
                            where=term > 0.0)
-        c, y = np.asarray(self.conductances), np.asarray(self.knots_m)
+        c, y = self._table_c, self._table_y
         keep = np.concatenate([[True], np.diff(c) > 0.0])   # a flat stretch: its start
         return np.interp(needed, c[keep], y[keep])
 
@@ -178,10 +215,17 @@ class FlowCharacteristic:
         """
         Fit the map and ``b`` to steady samples; return ``(characteristic, rms_rel)``.
 
-        For each ``b`` of ``ratios`` the conductances follow from a non-negative least
-        squares fit of the relative error (their increments are the unknowns, so the map
-        cannot fall); the ``b`` of the smallest error wins. ``rms_rel`` is its RMS of
-        ``(estimate - measured) / max(measured, FLOW_FLOOR_KG_S)`` [1].
+        The error fitted is ``(estimate - measured) / max(measured, FLOW_FLOOR_KG_S)``,
+        with a light penalty on the map's curvature. The map keeps the knots of
+        ``knots_m`` that have a sample between their neighbours (the first and the last
+        always): a stretch without samples (openings the loop could not hold steady) is
+        bridged by the cubic between the knots on either side, not left to knots that
+        nothing fixes (flat stretches, whose inverse would jump). First, for each ``b`` of
+        ``ratios``, a map straight between the knots by non-negative least squares (the
+        conductances' increments are the unknowns, so the map cannot fall); then, at the
+        best ``b`` and the ``REFINED_RATIOS`` on either side of it, the monotone cubic
+        through the knots (the class's map) by bounded least squares from that start. The
+        ``b`` of the smallest error wins; ``rms_rel`` is its RMS of the relative error [1].
 
         Raises
         ------
@@ -198,6 +242,11 @@ class FlowCharacteristic:
                                    f'{p1.size} and {q.size}')
         if not all(np.all(np.isfinite(a)) for a in (y, p1, q)):
             raise ValveConfigError('flow samples must be finite')
+        if knots.ndim != 1 or knots.size < 2 or not np.all(np.isfinite(knots)) \
+                or np.any(np.diff(knots) <= 0.0):
+            raise ValveConfigError(f'knots must be >= 2, finite and increasing, got '
+                                   f'{knots_m!r}')
+        knots = _supported(knots, y)
         # Hat functions of the knots, then their running sums: C = hats @ cumsum(d), d >= 0.
         hats = np.stack([np.interp(y, knots, np.eye(knots.size)[k])
                          for k in range(knots.size)], axis=1)
@@ -211,20 +260,65 @@ class FlowCharacteristic:
         curvature = smoothing * np.sqrt(y.size) * (
             np.eye(knots.size, k=1)[:-1] - np.eye(knots.size)[:-1]) @ per_span
         curvature[0] = 0.0               # the seat's leak: no slope before it
-        best = None
+        ratios = [float(b) for b in ratios]
+        straight = []
         for b in ratios:
-            probe = cls((0.0, 1.0), (0.0, 1.0), float(b), ambient_pressure_pa)
-            term = probe._pressure_term(p1)
+            term = _pressure_term(p1, b, ambient_pressure_pa)
             a = ramps * (term * weight)[:, None]
             scale = np.max(np.abs(a)) or 1.0
             rows = np.vstack([a / scale, curvature])
             steps, _ = nnls(rows, np.concatenate([q * weight, np.zeros(knots.size - 1)]))
-            c = np.cumsum(steps / scale)
-            err = float(np.sqrt(np.mean((hats @ c * term - q) ** 2 * weight ** 2)))
+            steps = steps / scale
+            err = float(np.sqrt(np.mean((ramps @ steps * term - q) ** 2 * weight ** 2)))
+            straight.append((err, steps))
+        first = int(np.argmin([err for err, _ in straight]))
+        start = straight[first][1]
+        unit = float(np.sum(start)) or 1.0       # the increments in units of the full map
+        x0 = np.maximum(start / unit, 1e-9)      # none flat: every increment can move
+        y_in = np.clip(y, knots[0], knots[-1])
+        best = None
+        for j in range(max(0, first - REFINED_RATIOS),
+                       min(len(ratios), first + REFINED_RATIOS + 1)):
+            term = _pressure_term(p1, ratios[j], ambient_pressure_pa)
+
+            def residual(x, term=term):
+                flow = PchipInterpolator(knots, np.cumsum(x) * unit)(y_in) * term
+                return np.concatenate([(flow - q) * weight, curvature @ x])
+
+            solved = least_squares(residual, x0, bounds=(0.0, np.inf), x_scale='jac')
+            err = float(np.sqrt(np.mean(solved.fun[:y.size] ** 2)))
             if best is None or err < best[0]:
-                best = (err, c, float(b))
+                best = (err, np.cumsum(solved.x) * unit, ratios[j])
         err, c, b = best
         return cls(tuple(knots), tuple(c), b, ambient_pressure_pa), err
+
+
+def _supported(knots, positions):
+    """Return the knots with a sample strictly between their neighbours, and both ends."""
+    below = np.concatenate([[-np.inf], knots[:-1]])
+    above = np.concatenate([knots[1:], [np.inf]])
+    y = np.sort(positions)
+    count = np.searchsorted(y, above, side='left') - np.searchsorted(y, below, side='right')
+    keep = count > 0
+    keep[0] = keep[-1] = True
+    return knots[keep]
+
+
+def _pressure_term(upstream_pressure_pa, critical_ratio, ambient_pressure_pa):
+    """Return ``rho_0 p_1 phi(p_2/p_1)`` [kg/m^3 Pa] for a ``b``: 0 where no air flows out."""
+    p1 = np.maximum(np.asarray(upstream_pressure_pa, dtype=float), 1.0)
+    ratio = ambient_pressure_pa / p1
+    factor = iso6358_flow_factor(ratio, critical_ratio)
+    return np.where(ratio < 1.0, RHO_0 * p1 * factor, 0.0)
+
+
+def _tabulated(knots_m, conductances):
+    """Return the map's table ``(openings [m], conductances)``: the PCHIP at TABLE_POINTS."""
+    y = np.linspace(knots_m[0], knots_m[-1], TABLE_POINTS)
+    c = np.asarray(PchipInterpolator(knots_m, conductances)(y), dtype=float)
+    y[-1], c[0], c[-1] = knots_m[-1], conductances[0], conductances[-1]
+    # PCHIP keeps the knots' order; the running maximum only irons out rounding.
+    return y, np.maximum.accumulate(np.maximum(c, 0.0))
 
 
 #: Lags of the flow sensor a :class:`SensedEstimate` keeps samples for: what it leaves out
@@ -370,6 +464,9 @@ class FlowSamples:
         Per trial ``(position_m, upstream_pressure_pa, mass_flow_kg_s)``, every sample
         (the readings NaN where none came): the transients that fit the sensor's lag
         (:func:`fit_sensor_lag`).
+    swing_m : numpy.ndarray or None
+        Standard deviation of the opening over each sample's window [m]: beyond
+        ``STEADY_SPREAD_M`` the poppet swung there (:meth:`held` leaves it out).
 
     """
 
@@ -381,6 +478,32 @@ class FlowSamples:
     unsteady: int = 0
     current_a: np.ndarray = None
     traces: tuple = ()
+    swing_m: np.ndarray = None
+
+    def held(self, max_swing_m=STEADY_SPREAD_M):
+        """
+        Return the samples where the poppet held still: a swing within ``max_swing_m`` [m].
+
+        What the flow characteristic is fitted to: where the poppet swings the readings'
+        mean is no flow of the mean opening (the conductance bends). The coil current's
+        mean there still balances the mean force, so the air force keeps them (the whole
+        samples). Without ``swing_m``, all of them.
+        """
+        if self.swing_m is None:
+            return self
+        keep = np.asarray(self.swing_m) <= max_swing_m
+        current = None if self.current_a is None else np.asarray(self.current_a)[keep]
+        return dataclasses.replace(
+            self, position_m=self.position_m[keep],
+            upstream_pressure_pa=self.upstream_pressure_pa[keep],
+            mass_flow_kg_s=self.mass_flow_kg_s[keep], supply_mpa=self.supply_mpa[keep],
+            current_a=current, swing_m=np.asarray(self.swing_m)[keep])
+
+    @property
+    def swinging(self):
+        """int: samples where the poppet swung beyond ``STEADY_SPREAD_M``."""
+        return 0 if self.swing_m is None else int(np.sum(np.asarray(self.swing_m)
+                                                         > STEADY_SPREAD_M))
 
 
 def staircase_spec(openings_m, plateau_s, rise_s):
@@ -416,19 +539,22 @@ def plateau_windows(n_openings, plateau_s, average_s, sample_rate_hz):
     return [slice(end - n_avg, end) for end in ends]
 
 
-def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s=0.015,
-             rise_s=0.005):
+def identify(bench, supply_mpa, staircases_m=(OPENINGS_M,), plateau_s=PLATEAU_S,
+             average_s=AVERAGE_S, rise_s=0.005):
     """
-    Run the identification on a bench: one staircase trial per supply pressure.
+    Run the identification on a bench: one trial per staircase and supply pressure.
 
     The bench (:class:`~poppet_valve_ros.experiment.offline.OfflineBench`, the ROS bench
     of :mod:`poppet_valve_ros.experiment.stack`, or one with their interface:
     ``set_supply``, ``set_reference``, ``run_trial`` and ``last_mass_flow``, the flow
-    sensor's reading per sample of the last trial, NaN where it sent none) follows the
-    staircase with feedback alone; the last ``average_s`` of every plateau gives one
-    sample: the means of the opening, the upstream pressure, the readings and the coil
-    current there. A plateau whose opening still drifts, or without a reading, is left
-    out. The whole trials are kept too (``traces``: the sensor's lag).
+    sensor's reading per sample of the last trial, NaN where it sent none) follows each
+    staircase of ``staircases_m`` (a sequence of sequences of openings [m], each from the
+    seat through its openings: :func:`staircase`) with feedback alone; the last
+    ``average_s`` of every plateau gives one sample: the means of the opening, the upstream
+    pressure, the readings and the coil current there, and the opening's swing (its
+    standard deviation: :meth:`FlowSamples.held`). A plateau whose opening still drifts
+    (``STEADY_DRIFT_M``), or without a reading, is left out. The whole trials are kept too
+    (``traces``: the sensor's lag), in the order they ran: per pressure, each staircase.
 
     Returns
     -------
@@ -436,28 +562,32 @@ def identify(bench, supply_mpa, openings_m=OPENINGS_M, plateau_s=0.05, average_s
 
     """
     rate = bench.config.sample_rate_hz
-    reference = staircase(openings_m, plateau_s, rise_s, rate)
-    bench.set_reference(reference, staircase_spec(openings_m, plateau_s, rise_s))
-    windows = plateau_windows(len(openings_m), plateau_s, average_s, rate)
+    stairs = [tuple(openings) for openings in staircases_m]
+    if not stairs or not all(stairs):
+        raise ValveConfigError('the identification needs at least one staircase of openings')
     rows, unsteady, traces = [], 0, []
     for p in supply_mpa:
         bench.set_supply(p * 1e6)
-        record = bench.run_trial(table=None, feedforward=np.zeros(len(reference)))
-        flow = np.asarray(bench.last_mass_flow, dtype=float)
-        n = min(flow.size, len(record.position))
-        traces.append((np.asarray(record.position[:n]),
-                       np.asarray(record.upstream_pressure[:n]), flow[:n]))
-        for window in windows:
-            first, second = np.array_split(record.position[window], 2)
-            readings = flow[window][np.isfinite(flow[window])]
-            drift = abs(float(np.mean(second) - np.mean(first))) if second.size else 0.0
-            if drift > STEADY_DRIFT_M or readings.size == 0:
-                unsteady += 1            # still moving (flow and opening out of step), unread
-                continue
-            rows.append((float(np.mean(record.position[window])),
-                         float(np.mean(record.upstream_pressure[window])),
-                         float(np.mean(readings)), float(p),
-                         float(np.mean(record.current[window]))))
-    y, p1, q, supply, i = (np.array(col) for col in zip(*rows)) if rows \
-        else [np.zeros(0)] * 5
-    return FlowSamples(y, p1, q, supply, len(supply_mpa), unsteady, i, tuple(traces))
+        for openings in stairs:
+            reference = staircase(openings, plateau_s, rise_s, rate)
+            bench.set_reference(reference, staircase_spec(openings, plateau_s, rise_s))
+            record = bench.run_trial(table=None, feedforward=np.zeros(len(reference)))
+            flow = np.asarray(bench.last_mass_flow, dtype=float)
+            n = min(flow.size, len(record.position))
+            traces.append((np.asarray(record.position[:n]),
+                           np.asarray(record.upstream_pressure[:n]), flow[:n]))
+            for window in plateau_windows(len(openings), plateau_s, average_s, rate):
+                first, second = np.array_split(record.position[window], 2)
+                readings = flow[window][np.isfinite(flow[window])]
+                drift = abs(float(np.mean(second) - np.mean(first))) if second.size else 0.0
+                if drift > STEADY_DRIFT_M or readings.size == 0:
+                    unsteady += 1        # still moving (flow and opening out of step), unread
+                    continue
+                rows.append((float(np.mean(record.position[window])),
+                             float(np.mean(record.upstream_pressure[window])),
+                             float(np.mean(readings)), float(p),
+                             float(np.mean(record.current[window])),
+                             float(np.std(record.position[window]))))
+    y, p1, q, supply, i, swing = (np.array(col) for col in zip(*rows)) if rows \
+        else [np.zeros(0)] * 6
+    return FlowSamples(y, p1, q, supply, len(traces), unsteady, i, tuple(traces), swing)

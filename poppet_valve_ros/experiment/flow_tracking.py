@@ -37,7 +37,7 @@ from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_characteristic import fit_sensor_lag
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
-from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_OPENINGS_M
+from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_STAIRCASES_M
 from poppet_valve_ros.controllers.flow_reference import flow_profile
 from poppet_valve_ros.controllers.flow_reference import period_mean
 from poppet_valve_ros.controllers.flow_reference import zero_phase_low_pass
@@ -247,9 +247,13 @@ def identify_on(bench, config, progress=None):
     """
     Identify the flow characteristic on a bench at the table pressures above 0.
 
-    One staircase trial per pressure, up through the openings and down again.
+    Two staircase trials per pressure: up through the openings from the seat, and down
+    through them from the top.
 
-    The same plateaus' coil currents then fit the static air force
+    The characteristic is fitted to the plateaus where the poppet held still
+    (:meth:`~poppet_valve_ros.controllers.flow_characteristic.FlowSamples.held`); their
+    coil currents, and those where it swung (the mean current still balances the mean
+    force), then fit the static air force
     (:class:`~poppet_valve_ros.controllers.air_force.AirForce`); where they cannot (no
     current in the records, a single pressure) there is none, and ``air_force_error`` says
     why: the profiles then run without stiffness compensation.
@@ -258,7 +262,9 @@ def identify_on(bench, config, progress=None):
     -------
     (FlowCharacteristic, AirForce or None, dict)
         The characteristic, the air force and their summary for ``results.json``:
-        ``trials``, ``plateaus``, ``left_out``, ``fit_rms_rel``, ``critical_ratio``,
+        ``trials``, ``plateaus`` (those the characteristic is fitted to), ``left_out``
+        (still drifting, unread or swinging), ``swinging`` (fitted by the air force
+        only), ``fit_rms_rel``, ``critical_ratio``,
         ``knots_m``, ``conductances``, ``sensor_time_constant_s`` (the sensor's lag,
         fitted to the same trials: :func:`~poppet_valve_ros.controllers.
         flow_characteristic.fit_sensor_lag`), ``sensor_lag_rms_kg_s`` (its residual),
@@ -268,9 +274,10 @@ def identify_on(bench, config, progress=None):
     pressures = flow_table_pressures(config)
     if not pressures:
         raise ValveConfigError('the flow characteristic needs a table pressure above 0')
-    samples = identify(bench, pressures, UP_DOWN_OPENINGS_M)
+    samples = identify(bench, pressures, UP_DOWN_STAIRCASES_M)
+    held = samples.held()
     characteristic, rms_rel = FlowCharacteristic.fit(
-        samples.position_m, samples.upstream_pressure_pa, samples.mass_flow_kg_s,
+        held.position_m, held.upstream_pressure_pa, held.mass_flow_kg_s,
         ambient_pressure_pa=config.params.supply.ambient_pressure)
     lag_s, lag_rms = fit_sensor_lag(characteristic, samples.traces, config.sample_rate_hz)
     characteristic = dataclasses.replace(characteristic, sensor_time_constant_s=lag_s)
@@ -286,8 +293,9 @@ def identify_on(bench, config, progress=None):
     if progress:
         progress('flow identification', samples.trials, 0.0, None)
     return characteristic, air_force, {
-        'trials': samples.trials, 'plateaus': int(samples.position_m.size),
-        'left_out': samples.unsteady, 'fit_rms_rel': float(rms_rel),
+        'trials': samples.trials, 'plateaus': int(held.position_m.size),
+        'left_out': samples.unsteady + samples.swinging, 'swinging': samples.swinging,
+        'fit_rms_rel': float(rms_rel),
         'critical_ratio': characteristic.critical_ratio,
         'sensor_time_constant_s': lag_s, 'sensor_lag_rms_kg_s': lag_rms,
         'knots_m': [float(x) for x in characteristic.knots_m],

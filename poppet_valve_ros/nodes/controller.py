@@ -1118,7 +1118,16 @@ class Controller(LifecycleNode):
             self._apply_live()
         loop, values = self.loop, self._values
         try:
-            feedforward = loop.next_feedforward(dp)
+            feedforward = np.asarray(loop.next_feedforward(dp), dtype=float)
+            # A program carries a feedforward within the current limit (the valve refuses
+            # one beyond); the loop saturates its output there, as the host loop does.
+            limit = loop.pid.current_limit
+            peak = float(np.max(np.abs(feedforward))) if feedforward.size else 0.0
+            if peak > limit:
+                self.get_logger().warn(
+                    f'trial {loop.trial_id + 1}: feedforward peak {peak:.4f} A beyond the '
+                    f'current limit {limit:.4f} A, clipped to it in the program')
+                feedforward = np.clip(feedforward, -limit, limit)
             # The air-force terms as the host loop takes them at a trial's start: along the
             # reference at the absolute pressure of dP_init.
             positions, p_init = self.reference.positions, loop.ambient_pressure_pa + dp
