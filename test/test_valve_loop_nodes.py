@@ -39,11 +39,14 @@ class Heard:
     """What the checker node hears: trial records, trial statuses."""
 
     def __init__(self):
-        self.trials, self.statuses = [], []
+        self.trials, self.statuses, self.not_run = [], [], []
 
     def setup(self, node):
+        from std_msgs.msg import String
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         node.create_subscription(Float64MultiArray, 'controller/trial', self.trials.append, 10)
+        node.create_subscription(String, 'controller/trial_not_run', self.not_run.append,
+                                 reliable)
         node.create_subscription(DiagnosticStatus, 'valve/trial_status', self.statuses.append,
                                  reliable)
         self.program_pub = node.create_publisher(Float64MultiArray, 'valve/trial_program',
@@ -119,6 +122,26 @@ def test_a_feedforward_beyond_the_current_limit_goes_clipped_to_it(stack):
     assert record.is_valid and not stack.heard.refusals()
     np.testing.assert_allclose(record.feedforward, np.clip(row, -limit, limit), atol=1e-4)
     assert stack.firmware.stats['programs_refused'] == 0
+
+
+def test_a_trial_the_valve_refuses_ends_unrun_and_says_so(stack):
+    """A program the valve refuses: no record, and ``controller/trial_not_run`` says why."""
+    from std_srvs.srv import Trigger
+    stack.enable()
+    loop = stack.controller.loop
+    row = np.zeros(len(loop.reference))
+    row[10] = np.nan                     # no finite feedforward: the program cannot go
+    loop.feedforward_override = lambda dp: row
+    assert stack.call(Trigger, 'controller/start_trial', Trigger.Request()).success
+    assert wait_for(lambda: stack.heard.not_run, 10.0)
+    print(f'\ncontroller/trial_not_run: {stack.heard.not_run[-1].data}')
+    assert 'not run' in stack.heard.not_run[-1].data
+    assert not stack.heard.trials and stack.controller._mode_name() != 'trial'
+    # The next trial runs as ever.
+    loop.feedforward_override = None
+    stack.trial()
+    assert wait_for(lambda: stack.heard.trials, 5.0)
+    assert len(stack.heard.not_run) == 1
 
 
 def test_per_tick_commands_and_bad_programs_are_refused(stack):

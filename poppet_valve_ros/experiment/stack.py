@@ -130,12 +130,16 @@ class RosBench:
         self.recorder = recorder
         self.valve_loop = loop == 'valve'
         self._settled = None        # valve-loop mode: setpoints the bridge saw settle [Pa]
+        #: Valve-loop mode: the controller's word on requested trials that did not run.
+        self.not_run = []
         if self.valve_loop:
             from diagnostic_msgs.msg import DiagnosticStatus
             self._settled = []
-            node.create_subscription(
-                DiagnosticStatus, 'valve/trial_status', self._on_trial_status,
-                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+            reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+            node.create_subscription(DiagnosticStatus, 'valve/trial_status',
+                                     self._on_trial_status, reliable)
+            node.create_subscription(String, 'controller/trial_not_run', self._on_not_run,
+                                     reliable)
         self.reference = paper_reference(config.sample_rate_hz)
         self.ambient_pa = config.params.supply.ambient_pressure
         self.timeout = wall_timeout(config)
@@ -177,6 +181,10 @@ class RosBench:
     def _on_trial(self, msg):
         with self._lock:
             self.records.append(msg)
+
+    def _on_not_run(self, msg):
+        with self._lock:
+            self.not_run.append(msg.data)
 
     def _on_diagnostics(self, msg):
         for status in msg.status:
@@ -409,11 +417,18 @@ class RosBench:
             self._set_table(table)
             self._set_mode('table')
         with self._lock:
-            n = len(self.records)
+            n, refused = len(self.records), len(self.not_run)
         response = self.call(self._start, self._trigger.Request(), 'start_trial')
         if not response.success:
             raise StackError(f'controller/start_trial: {response.message}')
-        self.wait_ticking(lambda: self._recorded(n), self.config.max_wait, 'trial record')
+        # In valve-loop mode a trial the valve refused, or whose program was not made,
+        # ends at once and says so: no record comes.
+        self.wait_ticking(lambda: self._recorded(n) or len(self.not_run) > refused,
+                          self.config.max_wait, 'trial record')
+        if not self._recorded(n):
+            with self._lock:
+                reason = self.not_run[-1]
+            raise StackError(f'controller: {reason}')
         with self._lock:
             msg = self.records[n]
         record = self._messages.unpack_trial(msg)

@@ -414,6 +414,9 @@ class Controller(LifecycleNode):
             self.create_subscription(Float64MultiArray, 'valve/trial_log', self.log_callback,
                                      reliable)
             self._hold_pub = self.create_publisher(UInt32, 'valve/trial_hold', reliable)
+            #: A requested trial that ended without running says so here, with the reason.
+            self._not_run_pub = self.create_publisher(String, 'controller/trial_not_run',
+                                                      reliable)
             self.create_subscription(DiagnosticStatus, 'valve/trial_status',
                                      self.trial_status_callback, reliable)
         PARAMETERS.attach(self, self._values, check=self.parameters_callback,
@@ -1141,12 +1144,18 @@ class Controller(LifecycleNode):
                 log_mass_flow=values['log_mass_flow'])
             message = _messages.pack_program(program)
         except (ValveConfigError, ValueError) as exc:
-            self.get_logger().error(f'trial program not made: {exc}')
+            self._trial_not_run(f'trial {loop.trial_id + 1} not run: its program not made: '
+                                f'{exc}')
             return
         self._program = (program.program_id, loop.trial_id, loop.pid.gains,
                          self.reference.name, loop.last_profile_part)
         self._program_pub.publish(message)
         self._publish_mode()
+
+    def _trial_not_run(self, text):
+        """Log and publish (``controller/trial_not_run``) a requested trial that did not run."""
+        self.get_logger().error(text)
+        self._not_run_pub.publish(String(data=text))
 
     def log_callback(self, msg):
         """Publish the trial record of the valve's log of the program in flight."""
@@ -1199,11 +1208,11 @@ class Controller(LifecycleNode):
         if msg.level == DiagnosticStatus.OK:
             return                  # news (the supply settled), not a refusal
         if self._program is not None and program_id in ('None', str(self._program[0])):
-            self.get_logger().error(f'trial {self._program[1]} not run: {msg.message}')
+            self._trial_not_run(f'trial {self._program[1]} not run: {msg.message}')
             self._program = None
             self._publish_mode()
         elif self._program is None and self._trial_requested and program_id == 'None':
-            self.get_logger().error(f'trial {self.loop.trial_id + 1} not run: {msg.message}')
+            self._trial_not_run(f'trial {self.loop.trial_id + 1} not run: {msg.message}')
             self._trial_requested = False
             self._publish_mode()
 
