@@ -1120,6 +1120,7 @@ class Controller(LifecycleNode):
         if self._pending_live is not None:
             self._apply_live()
         loop, values = self.loop, self._values
+        trial = loop.trial_id + 1           # the one next_feedforward counts
         try:
             feedforward = np.asarray(loop.next_feedforward(dp), dtype=float)
             # A program carries a feedforward within the current limit (the valve refuses
@@ -1128,8 +1129,8 @@ class Controller(LifecycleNode):
             peak = float(np.max(np.abs(feedforward))) if feedforward.size else 0.0
             if peak > limit:
                 self.get_logger().warn(
-                    f'trial {loop.trial_id + 1}: feedforward peak {peak:.4f} A beyond the '
-                    f'current limit {limit:.4f} A, clipped to it in the program')
+                    f'trial {trial}: feedforward peak {peak:.4f} A beyond the current limit '
+                    f'{limit:.4f} A, clipped to it in the program')
                 feedforward = np.clip(feedforward, -limit, limit)
             # The air-force terms as the host loop takes them at a trial's start: along the
             # reference at the absolute pressure of dP_init.
@@ -1144,8 +1145,7 @@ class Controller(LifecycleNode):
                 log_mass_flow=values['log_mass_flow'])
             message = _messages.pack_program(program)
         except (ValveConfigError, ValueError) as exc:
-            self._trial_not_run(f'trial {loop.trial_id + 1} not run: its program not made: '
-                                f'{exc}')
+            self._trial_not_run(f'trial {trial} not run: its program not made: {exc}')
             return
         self._program = (program.program_id, loop.trial_id, loop.pid.gains,
                          self.reference.name, loop.last_profile_part)
