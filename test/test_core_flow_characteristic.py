@@ -4,6 +4,7 @@ import dataclasses
 import math
 
 import numpy as np
+from poppet_valve_ros.can_codec.valve_loop_layout import MAX_SAMPLES
 from poppet_valve_ros.controllers.flow_characteristic import AVERAGE_S
 from poppet_valve_ros.controllers.flow_characteristic import FlowCharacteristic
 from poppet_valve_ros.controllers.flow_characteristic import identify
@@ -12,7 +13,6 @@ from poppet_valve_ros.controllers.flow_characteristic import PLATEAU_S
 from poppet_valve_ros.controllers.flow_characteristic import plateau_windows
 from poppet_valve_ros.controllers.flow_characteristic import staircase
 from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_STAIRCASES_M
-from poppet_valve_ros.can_codec.valve_loop_layout import MAX_SAMPLES
 from poppet_valve_ros.errors import ValveConfigError
 from poppet_valve_ros.experiment.offline import ExperimentConfig
 from poppet_valve_ros.experiment.offline import OfflineBench
