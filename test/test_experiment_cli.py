@@ -110,7 +110,8 @@ def test_offline_run_tracks_a_flow_profile_and_grows_the_table(tmp_path):
     # By default then 6 trials at each of them learn the profile's own rows.
     assert flow['rows']['trials'] == 3 * 6 and flow['rows']['trials_per_profile'] == 6
     assert sorted(flow['rows']['rmse_mm']['flow_up']) == ['0.100', '0.200', '0.300']
-    assert flow['trials'] == 3 and flow['extra_trials'] == 3 + 3 * 1 + 3 * 6 + 2 * 4
+    # (the identification: a staircase up and one down at each of the three)
+    assert flow['trials'] == 2 * 3 and flow['extra_trials'] == 2 * 3 + 3 * 1 + 3 * 6 + 2 * 4
     assert flow['plateaus'] > 50 and 0.5e-3 < flow['sensor_time_constant_s'] < 2e-3
     assert len(flow['air_force']) == 4 and flow['air_force_error'] is None
     assert len(flow['knots_m']) == len(flow['conductances'])
