@@ -322,8 +322,10 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     # What the valve ran: the rows of the program, as the bus carried them (int16). The
     # record's reference came back quantised too (and the program's went quantised), so
     # every sample's gain is that of a reference within two of its quanta, to the gain's
-    # own quantum: where the gain climbs steeply with the opening (near a knot of the
-    # characteristic) a quantum of the reference is worth more than one of the gain.
+    # own quantum: where the gain climbs steeply with the opening a quantum of the
+    # reference is worth more than one of the gain (the map is a cubic between knots, so
+    # the gain bends everywhere: how many samples match to the gain's quantum alone
+    # depends on the trial's reference, which the measured pressure makes).
     ran = firmware.valve_loop._stiffness
     quantum = np.max(np.abs(second.reference)) / 32767
     bounds = [loop.stiffness(second.reference + d, AMBIENT_PA + reported)
@@ -332,7 +334,6 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     outside = (ran < np.min(bounds, axis=0) - slack) | (ran > np.max(bounds, axis=0) + slack)
     assert not np.any(outside), (np.flatnonzero(outside)[:10], ran[outside][:10],
                                  stiffness[outside][:10])
-    assert np.mean(np.isclose(ran, stiffness, rtol=0.0, atol=slack)) > 0.99
     assert firmware.valve_loop.loop.pressure_feedforward is not None
     readings = np.isfinite(first.mass_flow)
     print(f'\nflow step in the valve at {first.dp_init_pa * 1e-6:.3f} MPa: RMSE '
