@@ -22,6 +22,14 @@ import pytest
 KNOWN = FlowCharacteristic((0.0, 0.1e-3, 0.3e-3, 1.0e-3), (1e-12, 1e-9, 6e-9, 6.3e-9), 0.35)
 
 
+def _cubic_law():
+    """Return a characteristic growing as y^3 near the seat, then saturating."""
+    fine = np.linspace(0.0, 1.0e-3, 1001)
+    grows = (fine / 0.15e-3) ** 3
+    return FlowCharacteristic(tuple(fine),
+                              tuple(1e-13 + 6e-9 * grows / (1 + grows ** 2) ** 0.5), 0.4)
+
+
 def test_mass_flow_is_the_iso_6358_form():
     y, p1 = np.array([0.0, 0.05e-3, 0.2e-3, 0.5e-3]), np.array([1.5e5, 2.0e5, 3.0e5, 4.0e5])
     expected = [iso6358_mass_flow(float(KNOWN.conductance(a)), b, 101_325.0, 0.35)
@@ -65,10 +73,7 @@ def test_between_knots_the_map_is_the_monotone_cubic_through_them():
     # (5.5 %).
     openings = np.tile(np.arange(0.02e-3, 0.30e-3, 0.02e-3), 2)
     p1 = np.repeat([2.0e5, 3.5e5], openings.size // 2)
-    fine = np.linspace(0.0, 1.0e-3, 1001)
-    grows = (fine / 0.15e-3) ** 3
-    law = FlowCharacteristic(tuple(fine), tuple(1e-13 + 6e-9 * grows / (1 + grows ** 2) ** 0.5),
-                             0.4)
+    law = _cubic_law()
     fitted, _ = FlowCharacteristic.fit(openings, p1, law.mass_flow(openings, p1))
     between = np.arange(0.05e-3, 0.28e-3, 0.02e-3)
     rel = fitted.conductance(between) / law.conductance(between) - 1.0
@@ -96,10 +101,7 @@ def test_a_stretch_without_samples_is_bridged_not_left_flat():
     # 0.25 MPa with feedback alone): the knots there have no sample beside them and are
     # dropped, the cubic bridges the gap, the map rises through it, and the opening for a
     # flow ramp across it moves by a fraction of a micrometre per step instead of jumping.
-    fine = np.linspace(0.0, 1.0e-3, 1001)
-    grows = (fine / 0.15e-3) ** 3
-    law = FlowCharacteristic(tuple(fine), tuple(1e-13 + 6e-9 * grows / (1 + grows ** 2) ** 0.5),
-                             0.4)
+    law = _cubic_law()
     openings = np.concatenate([np.arange(0.02e-3, 0.07e-3, 0.02e-3),
                                np.arange(0.24e-3, 0.47e-3, 0.02e-3), [0.6e-3, 0.8e-3]])
     p1 = np.full(openings.size, 3.5e5)
