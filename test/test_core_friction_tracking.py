@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+from poppet_valve_ros.controllers.friction_tracking import adds_change
 from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.friction_tracking import MAX_BASELINES
 from poppet_valve_ros.controllers.friction_tracking import quadrature_current
@@ -148,6 +149,13 @@ def test_probes_that_tell_nothing_are_refused_with_a_reason():
     # Nothing refused entered the baseline.
     assert tracker.baseline_a(P, 4e-5) == pytest.approx(0.010)
     assert tracker.probes == 1
+
+
+def test_only_a_flow_profiles_general_trials_add_the_change():
+    assert adds_change(True, 'general', True)
+    for enabled, mode, flow in ((False, 'general', True), (True, 'table', True),
+                                (True, 'none', True), (True, 'general', False)):
+        assert not adds_change(enabled, mode, flow)
 
 
 def test_wrong_settings_are_refused():

@@ -97,6 +97,14 @@ def test_program_with_the_air_terms_round_trip_and_each_alone():
     assert len(asked) == len(program().encode())
     assert blocks.TrialProgram.decode(asked).log_mass_flow
     assert not blocks.TrialProgram.decode(program().encode()).log_mass_flow
+    # Asking the valve to follow the friction adds none either; the two flags stay apart.
+    both = blocks.TrialProgram.decode(program(log_mass_flow=True,
+                                              follow_friction=True).encode())
+    assert both.follow_friction and both.log_mass_flow
+    alone = blocks.TrialProgram.decode(program(follow_friction=True).encode())
+    assert alone.follow_friction and not alone.log_mass_flow and alone.stiffness is None
+    assert len(program(follow_friction=True).encode()) == len(program().encode())
+    assert not blocks.TrialProgram.decode(program().encode()).follow_friction
 
 
 def test_log_mass_flow_keeps_its_gaps():
@@ -119,7 +127,7 @@ def test_log_mass_flow_keeps_its_gaps():
 def _hostile_flagged():
     with_terms = program(stiffness=STIFFNESS).encode()
     unknown = bytearray(program().encode())
-    unknown[5] |= 0x08                          # a flag nothing answers to
+    unknown[5] |= 0x10                          # a flag nothing answers to
     missing = bytearray(program().encode())
     missing[5] |= 0x01                          # stiffness named, its samples absent
     zero_scale = bytearray(with_terms)

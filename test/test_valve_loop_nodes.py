@@ -161,7 +161,10 @@ def test_per_tick_commands_and_bad_programs_are_refused(stack):
     assert 'layout' in heard.refusals()[-1].message
 
     reference = paper_reference(RATE)
-    beyond = program_for(9, 0, reference, np.full(len(reference), 1.9), 0.0, PidGains(), 1.0)
+    # Not from program_for, which clips to the limit: a host that does not.
+    beyond = dataclasses.replace(program_for(9, 0, reference, np.zeros(len(reference)), 0.0,
+                                             PidGains(), 1.0),
+                                 feedforward=np.full(len(reference), 1.9))
     heard.program_pub.publish(_messages.pack_program(beyond))
     assert wait_for(lambda: len(heard.refusals()) >= 2, 10.0), [
         s.message for s in heard.statuses]
@@ -256,17 +259,20 @@ def test_program_and_log_messages_carry_the_optional_rows():
     n = len(reference)
     stiffness = np.linspace(50.0, 350.0, n)
     program = program_for(4, 0, reference, np.zeros(n), 2.5e5, PidGains(), 2.0,
-                          stiffness=stiffness, log_mass_flow=True)
+                          stiffness=stiffness, log_mass_flow=True, follow_friction=True)
     back = _messages.unpack_program(_messages.pack_program(program), boot_id=9)
     assert back.boot_id == 9 and back.log_mass_flow and back.pressure_gain is None
+    assert back.follow_friction
     np.testing.assert_array_equal(back.stiffness, stiffness)
     plain = _messages.unpack_program(_messages.pack_program(
         program_for(5, 0, reference, np.zeros(n), 2.5e5, PidGains(), 2.0)), boot_id=9)
     assert plain.stiffness is None and plain.pressure_gain is None and not plain.log_mass_flow
-    msg = _messages.pack_program(program)
-    msg.data[11] = 2.0                                  # log_mass_flow neither 0 nor 1
-    with pytest.raises(ValueError, match='log_mass_flow'):
-        _messages.unpack_program(msg, boot_id=9)
+    assert not plain.follow_friction
+    for index, flag in ((11, 'log_mass_flow'), (12, 'follow_friction')):
+        msg = _messages.pack_program(program)
+        msg.data[index] = 2.0                           # neither 0 nor 1
+        with pytest.raises(ValueError, match=flag):
+            _messages.unpack_program(msg, boot_id=9)
     flow = np.where(np.arange(n) % 160 == 0, 4.0e-4, np.nan)
     log = blocks.TrialLog(4, 9, blocks.LogFault.NONE, 1, RATE, 2.5e5, reference.positions,
                           reference.positions, np.zeros(n), np.zeros(n), np.full(n, 3.5e5),
@@ -350,3 +356,38 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     assert np.nanmax(first.mass_flow) > 3 * np.nanmin(first.mass_flow)
     # The second trial's reference: the profile at the first one's pressure trace.
     assert not np.allclose(second.reference, first.reference)
+
+
+def test_a_general_flow_profile_asks_the_valve_to_follow_the_friction(stack):
+    """
+    ``friction_tracking`` in valve-loop mode: the program asks the valve to follow it.
+
+    A mass-flow profile with feedforward ``general`` and ``friction_tracking`` on sends
+    programs with ``follow_friction``; the valve probes each hold from its own position and
+    coil current (the probe runs and has a current), and adds the change only where asked.
+    """
+    from poppet_valve_ros.controllers.basis_feedforward import ReferenceBasis
+    from rclpy.parameter import Parameter
+    controller, firmware = stack.controller, stack.firmware
+    stack.enable(supply_pa=AMBIENT_PA + 0.25e6)
+    values = dict(FLOW_PARAMS, feedforward='general', friction_tracking=True, **{
+        'general.pressures_pa': [0.0], 'general.weights': [0.0] * ReferenceBasis(RATE).size})
+    results = controller.set_parameters_atomically([
+        Parameter(name, Parameter.Type.DOUBLE_ARRAY, value) if isinstance(value, list)
+        else Parameter(name, value=value) for name, value in values.items()])
+    assert results.successful, results.reason
+    asked = []
+    for on in (True, False):
+        if not on:
+            assert controller.set_parameters([Parameter('friction_tracking', value=False)])[
+                0].successful
+        before = len(stack.heard.trials)
+        stack.trial()
+        assert wait_for(lambda: len(stack.heard.trials) > before, 5.0)
+        loop = firmware.valve_loop.loop
+        asked.append((loop.friction_feedforward, loop._kc is not None,
+                      loop.friction.probes + sum(loop.friction.refused.values())))
+        assert _messages.unpack_trial(stack.heard.trials[-1]).is_valid
+    assert [a[:2] for a in asked] == [(True, True), (False, False)], asked
+    assert asked[1][2] == asked[0][2] + 1 >= 2          # a probe in every hold
+    assert not any('finite' in reason for reason in firmware.valve_loop.loop.friction.refused)

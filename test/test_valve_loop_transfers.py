@@ -7,6 +7,7 @@ refuse what does not fit with its cause (nothing is applied), and a reboot of th
 the middle of a download leaves it with no program at all.
 """
 
+import dataclasses
 import threading
 import time
 import uuid
@@ -33,8 +34,10 @@ from poppet_valve_ros.valve_loop.blocks import TransferCause
 from poppet_valve_ros.valve_loop.host import TransferRefused
 from poppet_valve_ros.valve_loop.host import ValveLoopHost
 from poppet_valve_ros.valve_loop.host import ValveRebooted
+from poppet_valve_ros.valve_loop.records import beyond_limit
 from poppet_valve_ros.valve_loop.records import program_for
 from poppet_valve_ros.valve_model.params import ValveParams
+from poppet_valve_ros.valve_model.params import VariationParams
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 import pytest
 
@@ -440,6 +443,86 @@ def test_the_valves_loop_runs_a_programs_air_force_terms_as_the_host_loop():
     without, plain_log = _replay(plain, inputs, flows)
     assert np.max(np.abs(without - host)) > 1e-2
     assert plain_log.mass_flow is None              # not asked for
+
+
+def test_program_for_clips_a_feedforward_beyond_the_limit_and_tells_its_peak():
+    """The maker of programs keeps them within the limit the valve checks; a caller can say so."""
+    row = np.zeros(len(REFERENCE))
+    row[100], row[200] = 2.6, -0.4
+    program = program_for(1, 5, REFERENCE, row, 0.0, PidGains(), 2.0)
+    np.testing.assert_array_equal(program.feedforward, np.clip(row, -2.0, 2.0))
+    assert blocks.TrialProgram.decode(program.encode()).feedforward[100] == pytest.approx(2.0)
+    assert beyond_limit(row, 2.0) == pytest.approx(2.6)
+    assert beyond_limit(np.clip(row, -2.0, 2.0), 2.0) is None
+    assert beyond_limit(np.zeros(0), 2.0) is None
+
+
+def _valve_trials(loop, valve, m, programs):
+    """
+    Run ``programs`` one after the other in the valve's own loop, closed on ``valve``.
+
+    Each is loaded and started as soon as the trial before it is logged (the valve then
+    settles, holds and runs it); returns ``(logs, m)``, ``m`` the valve's last measurement.
+    """
+    logs = []
+    for program in programs:
+        assert loop.load(program, engaged=True) is TransferCause.NONE
+        assert loop.start(program.program_id, 5, engaged=True) is TransferCause.NONE
+        for _ in range(int(2.0 * RATE)):
+            m = valve.step(loop.step(m.position_m, m.upstream_pressure_pa, m.coil_current_a))
+            log = loop.finished()
+            if log is not None:
+                logs.append(log)
+                break
+        else:
+            raise AssertionError(f'program {program.program_id} ran no trial')
+    return logs, m
+
+
+def test_the_valves_loop_follows_the_friction_its_hold_probed_where_the_program_asks():
+    """
+    A program's ``follow_friction``: the valve probes its hold as the host loop does.
+
+    On a rig without slow drifts the valve's own probe reads a change of the poppet's
+    friction, and the trial adds it along the reference (the log's feedforward without it);
+    a program that does not ask adds nothing.
+    """
+    params = dataclasses.replace(ValveParams(), variation=VariationParams(
+        supply_drift=0.0, friction_drift=0.0))
+    valve = SimulatedValve(params, RATE, seed=3)
+    valve.reset(supply_gauge_pa=0.15e6, position_m=REFERENCE.start)
+    m = valve.step(0.0)
+    loop = FirmwareLoop(RATE, 5, params.supply.ambient_pressure, (-2e-4, 5e-3))
+    zeros = np.zeros(len(REFERENCE))
+    ids = iter(range(1, 100))
+
+    def programs(n, follow):
+        return [program_for(next(ids), 5, REFERENCE, zeros, 0.15e6, PidGains(), 2.0,
+                            follow_friction=follow) for _ in range(n)]
+
+    first = programs(1, True)[0]
+    assert loop.load(first, engaged=True) is TransferCause.NONE
+    loop.engage()
+    logs, m = _valve_trials(loop, valve, m, [first] + programs(8, True))
+    tracker = loop.loop.friction
+    assert tracker.probes == 9 and not tracker.refused
+    assert abs(tracker.last_change_a) < 0.05 * params.poppet.coulomb_friction
+    valve._friction_scale = 0.8
+    logs, m = _valve_trials(loop, valve, m, programs(1, True))  # the first hold at 0.8
+    probes = []
+    for _ in range(3):
+        logs, m = _valve_trials(loop, valve, m, programs(1, True))
+        probes.append(tracker.last_probe_a)
+    change = tracker.last_change_a
+    coulomb = params.poppet.coulomb_friction            # [N], 1 A per N (eq. 7's Kf)
+    print(f'\nprobes {np.round(np.array(probes) * 1e3, 2)} mA, filtered {change * 1e3:.2f} mA '
+          f'against {-0.2 * coulomb * 1e3:.2f} mA')
+    assert np.mean(probes) == pytest.approx(-0.2 * coulomb, rel=0.3)
+    assert change < -0.1 * coulomb
+    np.testing.assert_allclose(loop.loop._kc, tracker.feedforward(change, REFERENCE.positions))
+    np.testing.assert_array_equal(logs[-1].feedforward, zeros)
+    logs, m = _valve_trials(loop, valve, m, programs(1, False))
+    assert loop.loop._kc is None and tracker.probes == 14
 
 
 def test_hold_reports_the_valves_dp_init_and_parks():

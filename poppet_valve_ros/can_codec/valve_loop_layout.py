@@ -34,7 +34,8 @@ MAX_SAMPLES = 0xFFFF
 BLOCK_SIZE = 16
 
 #: Program header: kind, version, program_id, boot_id, flags (bit ``i``: optional channel
-#: ``i`` of :data:`PROGRAM_OPTIONAL` follows; :data:`LOG_MASS_FLOW`), samples,
+#: ``i`` of :data:`PROGRAM_OPTIONAL` follows; :data:`LOG_MASS_FLOW`, :data:`FOLLOW_FRICTION`),
+#: samples,
 #: telemetry_decimation, then float32 sample_rate_hz, kp, ki, kd, td, current_limit_a,
 #: dither_amplitude_a, dither_frequency_hz, dp_init_pa, and the scales of reference [m],
 #: feedforward [A], stiffness [A/m] and pressure gain [A/Pa] (0 for a channel left out).
@@ -74,6 +75,12 @@ LOG_OPTIONAL = ('mass_flow',)
 #: Program flag after those of its channels: the host asks for the log's mass-flow channel
 #: (the valve's flow sensor's readings in the trial).
 LOG_MASS_FLOW = 1 << len(PROGRAM_OPTIONAL)
+#: Program flag after that: the valve follows the poppet's friction, the change its own
+#: hold's dither probed since that hold's baseline added along the trial's reference
+#: (:mod:`~poppet_valve_ros.controllers.friction_tracking`, as the host loop does).
+FOLLOW_FRICTION = LOG_MASS_FLOW << 1
+#: The program flags that name no channel.
+PROGRAM_MODE_FLAGS = LOG_MASS_FLOW | FOLLOW_FRICTION
 
 
 def transfer_ids(node_id):

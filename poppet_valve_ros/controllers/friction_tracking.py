@@ -106,6 +106,19 @@ PROBE_NOISE_SAMPLES = 1600
 CURRENT_DELAY_SAMPLES = 0.5
 
 
+def adds_change(enabled, feedforward_mode, flow_profile):
+    """
+    Tell whether a trial adds the friction's change its hold probed.
+
+    Only a mass-flow profile's trial (``flow_profile``) with the generalising feedforward
+    (``feedforward_mode`` ``'general'``) and the tracking ``enabled``: the change is a
+    correction of the basis's friction column, and the position references keep the
+    paper's method. The controller, the offline bench and the evaluation's rows decide by
+    this one rule.
+    """
+    return bool(enabled and feedforward_mode == 'general' and flow_profile)
+
+
 #: A probe's figures: ``current_a`` the current in phase with the velocity ``g`` [A],
 #: ``amplitude_m`` the position's first harmonic ``|Y|`` [m].
 Quadrature = namedtuple('Quadrature', ['current_a', 'amplitude_m'])

@@ -41,6 +41,7 @@ from poppet_valve_ros.controllers.flow_characteristic import UP_DOWN_STAIRCASES_
 from poppet_valve_ros.controllers.flow_reference import flow_profile
 from poppet_valve_ros.controllers.flow_reference import period_mean
 from poppet_valve_ros.controllers.flow_reference import zero_phase_low_pass
+from poppet_valve_ros.controllers.friction_tracking import adds_change
 from poppet_valve_ros.errors import ValveConfigError
 
 MPA = 1.0e6
@@ -219,8 +220,8 @@ def evaluate_flow_profiles(bench, specs, characteristic, config, pressures_mpa=N
                              'pressure_feedforward': config.pressure_feedforward
                              * fade_weight(config.pressure_fade_pa, p_mpa * MPA)
                              if air_force is not None and ff != 'none' else 0.0,
-                             'friction_tracking': bool(config.friction_tracking
-                                                       and ff == 'general')})
+                             'friction_tracking': adds_change(config.friction_tracking,
+                                                              ff, True)})
                 if progress:
                     progress(f'flow {spec["name"]} {p_mpa:.3f} MPa {ff}', 0,
                              rows[-1]['rmse_mm'], None)

@@ -23,6 +23,7 @@ from poppet_valve_ros.controllers.air_force import check_fade
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
+from poppet_valve_ros.controllers.friction_tracking import adds_change
 from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.ilc import IlcUpdate
 from poppet_valve_ros.controllers.lookup_table import LookupTable
@@ -368,8 +369,8 @@ class OfflineBench:
         loop.pressure_feedforward = None if mode == 'none' else self._pressure_feedforward
         loop.learned_pressure_gain = self.general.pressure_gains_of(self.reference.positions) \
             if mode == 'general' else None
-        loop.friction_feedforward = (self.config.friction_tracking and mode == 'general'
-                                     and self.flow_reference is not None)
+        loop.friction_feedforward = adds_change(self.config.friction_tracking, mode,
+                                                self.flow_reference is not None)
         loop.request_trial()
         flow = np.full(len(self.reference), np.nan)
         flow_ticks = self._flow_ticks

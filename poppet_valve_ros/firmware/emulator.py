@@ -676,7 +676,8 @@ class ValveFirmware:
 
     def _valve_loop_tick(self, now):
         sample = self._sample
-        current = self.valve_loop.step(sample.position_m, sample.upstream_pressure_pa)
+        current = self.valve_loop.step(sample.position_m, sample.upstream_pressure_pa,
+                                       sample.coil_current_a)
         send = (sample.tick + 1) % self._decimation == 0
         self._advance(self.safe_current_a if current is None else current, now, send)
         if self._saturated:

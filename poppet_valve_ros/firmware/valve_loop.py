@@ -6,7 +6,8 @@ the one :class:`~poppet_valve_ros.valve_loop.blocks.TrialProgram` that was loade
 checked, runs it when a START names it (the core's
 :class:`~poppet_valve_ros.controllers.control_loop.ControlLoop`: hold at the reference's
 start, the trial, the settle back, exactly as the host loop does, with the host loop's
-air-force terms where the program carries them), keeps the flow sensor's readings in the
+air-force terms where the program carries them, and the friction's change its own hold
+probed where the program asks for it), keeps the flow sensor's readings in the
 running trial (:meth:`FirmwareLoop.record_flow`, in the log where the program asks for
 them), and turns each finished trial into a
 :class:`~poppet_valve_ros.valve_loop.blocks.TrialLog`. A program is
@@ -20,6 +21,7 @@ import numpy as np
 from poppet_valve_ros.controllers.control_loop import ControlLoop
 from poppet_valve_ros.controllers.control_loop import Phase
 from poppet_valve_ros.controllers.dither import Dither
+from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.pid import PidController
 from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.errors import ValveConfigError
@@ -191,11 +193,16 @@ class FirmwareLoop:
             dropped, self.running = self.running.program_id, None
         return log, dropped
 
-    def step(self, position_m, upstream_pressure_pa):
-        """Return the coil current of this tick [A] (None before any program)."""
+    def step(self, position_m, upstream_pressure_pa, current_a=math.nan):
+        """
+        Return the coil current of this tick [A] (None before any program).
+
+        ``current_a``: the coil current measured with the position [A] (NaN: none), which
+        the hold's friction probe takes.
+        """
         if self.loop is None:
             return None
-        return self.loop.step(position_m, upstream_pressure_pa)
+        return self.loop.step(position_m, upstream_pressure_pa, current_a)
 
     @property
     def keeps_flow(self):
@@ -262,6 +269,9 @@ class FirmwareLoop:
                                 current_limit=program.current_limit_a,
                                 ambient_pressure_pa=self.ambient_pressure_pa)
         self.loop.dither = _dither(program, self.rate_hz)
+        # The valve's own probe of the friction in every hold (its baselines stay while it
+        # runs); a program's follow_friction decides whether its trial adds the change.
+        self.loop.friction = FrictionTracker(self.rate_hz)
         self._air_terms(program)
         self.loop.enable(True)
 
@@ -283,6 +293,7 @@ class FirmwareLoop:
         feedforward = np.asarray(program.feedforward, dtype=float)
         loop.set_table(None)
         loop.feedforward_override = lambda dp_init_pa: feedforward
+        loop.friction_feedforward = program.follow_friction
         self._air_terms(program)
 
     def _air_terms(self, program):

@@ -38,9 +38,10 @@ log on ``valve/trial_log`` (both ``Float64MultiArray``, the fields of
 :class:`~poppet_valve_ros.valve_loop.blocks.TrialProgram` and
 :class:`~poppet_valve_ros.valve_loop.blocks.TrialLog` in SI units)::
 
-    program: data_offset 12: program_id, sample_rate_hz, kp, ki, kd, td, current_limit_a,
+    program: data_offset 13: program_id, sample_rate_hz, kp, ki, kd, td, current_limit_a,
              dither_amplitude_a, dither_frequency_hz, dp_init_pa, telemetry_decimation,
-             log_mass_flow (1: the log is to carry the flow sensor's readings, else 0);
+             log_mass_flow (1: the log is to carry the flow sensor's readings, else 0),
+             follow_friction (1: the valve adds the friction's change its hold probed);
              dim[0] 'program' size 2 (rows: reference [m], feedforward [A]) or 4 (and
              stiffness [A/m], pressure gain [A/Pa]; a row all NaN: that term off),
              dim[1] 'samples' size n (the bridge adds the valve's boot id)
@@ -145,11 +146,11 @@ def unpack_trial(msg):
 
 _PROGRAM_HEADER = ('program_id', 'sample_rate_hz', 'kp', 'ki', 'kd', 'td', 'current_limit_a',
                    'dither_amplitude_a', 'dither_frequency_hz', 'dp_init_pa',
-                   'telemetry_decimation', 'log_mass_flow')
+                   'telemetry_decimation', 'log_mass_flow', 'follow_friction')
 _LOG_HEADER = ('program_id', 'boot_id', 'faults', 'trial_counter', 'sample_rate_hz',
                'dp_init_pa')
 _INTEGER_FIELDS = ('program_id', 'boot_id', 'faults', 'trial_counter', 'telemetry_decimation',
-                   'log_mass_flow')
+                   'log_mass_flow', 'follow_friction')
 
 
 def _pack_rows(label, header, rows):
@@ -209,9 +210,10 @@ def unpack_program(msg, boot_id):
     """
     header, rows = _unpack_rows(msg, 'program', _PROGRAM_HEADER,
                                 (2, 2 + len(blocks.PROGRAM_OPTIONAL)))
-    if header['log_mass_flow'] > 1:
-        raise ValveConfigError(f'program log_mass_flow={header["log_mass_flow"]} is not 0 or 1')
-    header['log_mass_flow'] = bool(header['log_mass_flow'])
+    for flag in ('log_mass_flow', 'follow_friction'):
+        if header[flag] > 1:
+            raise ValveConfigError(f'program {flag}={header[flag]} is not 0 or 1')
+        header[flag] = bool(header[flag])
     optional = {name: None if np.all(np.isnan(row)) else row
                 for name, row in zip(blocks.PROGRAM_OPTIONAL, rows[2:])}
     return blocks.TrialProgram(boot_id=boot_id, reference=rows[0], feedforward=rows[1],

@@ -31,6 +31,7 @@ from poppet_valve_ros.controllers.flow_reference import FLOW_TYPES
 from poppet_valve_ros.controllers.flow_reference import FlowReference
 from poppet_valve_ros.controllers.flow_reference import KeptFlowReferences
 from poppet_valve_ros.controllers.flow_reference import MAX_FLOW_KG_S
+from poppet_valve_ros.controllers.friction_tracking import adds_change
 from poppet_valve_ros.controllers.friction_tracking import FrictionTracker
 from poppet_valve_ros.controllers.lookup_table import PAPER_PRESSURES_PA
 from poppet_valve_ros.controllers.pid import PidController
@@ -55,6 +56,7 @@ from poppet_valve_ros.references import ramp
 from poppet_valve_ros.references import Reference
 from poppet_valve_ros.references import smooth_step
 from poppet_valve_ros.references import spec_name
+from poppet_valve_ros.valve_loop.records import beyond_limit
 from poppet_valve_ros.valve_loop.records import program_for
 from poppet_valve_ros.valve_loop.records import record_of
 from rclpy.lifecycle import LifecycleNode
@@ -157,8 +159,9 @@ PARAMETERS = ParameterSpec([
     Param('friction_tracking', 'bool', False, "mass-flow profiles with feedforward "
           "'general': each trial adds the change of the poppet's friction since its hold's "
           'baseline, probed by the dither in the hold before it from valve/state position '
-          'and effort (the measured coil current); the record keeps the feedforward without '
-          'it', runtime=True),
+          'and effort (the measured coil current; in valve-loop mode the valve probes its own '
+          'hold, asked by the program); the record keeps the feedforward without it',
+          runtime=True),
     Param('pressure_feedforward_fade', 'double_array', [], 'the pressure feedforward faded in '
           'over dP_init: [start, full], off at or below start, whole at or above full, '
           'linear between (0 <= start < full); []: whole at every pressure', 'Pa',
@@ -484,8 +487,8 @@ class Controller(LifecycleNode):
 
     def _friction_on(self, v):
         """Tell whether trials add the friction's change: a flow profile, 'general'."""
-        return bool(v['friction_tracking'] and v['feedforward'] == 'general'
-                    and self.flow_reference is not None)
+        return adds_change(v['friction_tracking'], v['feedforward'],
+                           self.flow_reference is not None)
 
     def on_activate(self, state):
         """Start answering samples; enable the loop if ``start_enabled``."""
@@ -1123,15 +1126,13 @@ class Controller(LifecycleNode):
         trial = loop.trial_id + 1           # the one next_feedforward counts
         try:
             feedforward = np.asarray(loop.next_feedforward(dp), dtype=float)
-            # A program carries a feedforward within the current limit (the valve refuses
-            # one beyond); the loop saturates its output there, as the host loop does.
-            limit = loop.pid.current_limit
-            peak = float(np.max(np.abs(feedforward))) if feedforward.size else 0.0
-            if peak > limit:
+            # The program clips a feedforward beyond the current limit to it (the valve
+            # refuses one beyond; the loop saturates there, as the host loop does).
+            peak = beyond_limit(feedforward, loop.pid.current_limit)
+            if peak is not None:
                 self.get_logger().warn(
                     f'trial {trial}: feedforward peak {peak:.4f} A beyond the current limit '
-                    f'{limit:.4f} A, clipped to it in the program')
-                feedforward = np.clip(feedforward, -limit, limit)
+                    f'{loop.pid.current_limit:.4f} A, clipped to it in the program')
             # The air-force terms as the host loop takes them at a trial's start: along the
             # reference at the absolute pressure of dP_init.
             positions, p_init = self.reference.positions, loop.ambient_pressure_pa + dp
@@ -1142,7 +1143,8 @@ class Controller(LifecycleNode):
                 None if loop.stiffness is None else loop.stiffness(positions, p_init),
                 None if loop.pressure_feedforward is None
                 else loop.pressure_feedforward(positions, p_init),
-                log_mass_flow=values['log_mass_flow'])
+                log_mass_flow=values['log_mass_flow'],
+                follow_friction=loop.friction_feedforward)
             message = _messages.pack_program(program)
         except (ValveConfigError, ValueError) as exc:
             self._trial_not_run(f'trial {trial} not run: its program not made: {exc}')

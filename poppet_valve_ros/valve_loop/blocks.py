@@ -36,6 +36,7 @@ from poppet_valve_ros.can_codec.valve_loop_layout import ALL_SEGMENTS
 from poppet_valve_ros.can_codec.valve_loop_layout import CONTROL
 from poppet_valve_ros.can_codec.valve_loop_layout import CRC_BYTES
 from poppet_valve_ros.can_codec.valve_loop_layout import DP_UNIT_PA
+from poppet_valve_ros.can_codec.valve_loop_layout import FOLLOW_FRICTION
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_CHANNELS
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_HEADER
 from poppet_valve_ros.can_codec.valve_loop_layout import LOG_MASS_FLOW
@@ -44,6 +45,7 @@ from poppet_valve_ros.can_codec.valve_loop_layout import log_size  # noqa: F401 
 from poppet_valve_ros.can_codec.valve_loop_layout import MAX_SAMPLES
 from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_CHANNELS
 from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_HEADER
+from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_MODE_FLAGS
 from poppet_valve_ros.can_codec.valve_loop_layout import PROGRAM_OPTIONAL
 from poppet_valve_ros.can_codec.valve_loop_layout import program_size  # noqa: F401
 from poppet_valve_ros.can_codec.valve_loop_layout import RAW_MAX
@@ -287,6 +289,11 @@ class TrialProgram:
     log_mass_flow : bool
         Ask the valve to log its flow sensor's readings in the trial (the log's
         ``mass_flow``; a sixth channel on the bus).
+    follow_friction : bool
+        Ask the valve to follow the poppet's friction: its hold's dither probes the
+        friction's change since that hold's baseline, added along the reference for this
+        trial (:mod:`~poppet_valve_ros.controllers.friction_tracking`, the host loop's
+        ``ControlLoop.friction_feedforward``); the log's feedforward is without it.
 
     """
 
@@ -307,6 +314,7 @@ class TrialProgram:
     stiffness: np.ndarray = None
     pressure_gain: np.ndarray = None
     log_mass_flow: bool = False
+    follow_friction: bool = False
 
     def encode(self):
         """
@@ -332,7 +340,8 @@ class TrialProgram:
         scales = [0.0 if r is None else _scale(r, name) for r, name in zip(rows, names)]
         header = PROGRAM_HEADER.pack(
             Kind.PROGRAM, VERSION, self.program_id, self.boot_id,
-            _flags(self, PROGRAM_OPTIONAL) | (LOG_MASS_FLOW if self.log_mass_flow else 0),
+            _flags(self, PROGRAM_OPTIONAL) | (LOG_MASS_FLOW if self.log_mass_flow else 0)
+            | (FOLLOW_FRICTION if self.follow_friction else 0),
             n, self.telemetry_decimation,
             self.sample_rate_hz, self.kp, self.ki, self.kd, self.td, self.current_limit_a,
             self.dither_amplitude_a, self.dither_frequency_hz, self.dp_init_pa, *scales)
@@ -351,11 +360,12 @@ class TrialProgram:
 
         """
         fields, raw = _open(block, Kind.PROGRAM, PROGRAM_HEADER, 5, lambda f: (
-            PROGRAM_CHANNELS + tuple(_optional(f[4] & ~LOG_MASS_FLOW, PROGRAM_OPTIONAL,
+            PROGRAM_CHANNELS + tuple(_optional(f[4] & ~PROGRAM_MODE_FLAGS, PROGRAM_OPTIONAL,
                                                'program'))))
         (_, _, program_id, boot_id, flags, _n, decimation, rate, kp, ki, kd, td, limit,
          dither_a, dither_f, dp_init, ref_scale, ff_scale) = fields[:18]
-        optional = {'log_mass_flow': bool(flags & LOG_MASS_FLOW)}
+        optional = {'log_mass_flow': bool(flags & LOG_MASS_FLOW),
+                    'follow_friction': bool(flags & FOLLOW_FRICTION)}
         for name, scale in zip(PROGRAM_OPTIONAL, fields[18:]):
             if name in raw:
                 _finite_positive('%s scale' % name, scale, '')
