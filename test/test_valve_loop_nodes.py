@@ -391,3 +391,38 @@ def test_a_general_flow_profile_asks_the_valve_to_follow_the_friction(stack):
     assert [a[:2] for a in asked] == [(True, True), (False, False)], asked
     assert asked[1][2] == asked[0][2] + 1 >= 2          # a probe in every hold
     assert not any('finite' in reason for reason in firmware.valve_loop.loop.friction.refused)
+
+
+def test_the_experiments_bench_stops_on_a_trial_that_did_not_run():
+    """
+    The experiment's bench (RosBench) ends a trial the controller says did not run.
+
+    In valve-loop mode a refused or unmade program brings no record: the bench takes
+    ``controller/trial_not_run`` as the trial's end and raises with its reason (instead of
+    waiting out its timeout for a record); the next trial runs as ever.
+    """
+    import time
+    from poppet_valve_ros.experiment.offline import ExperimentConfig
+    from poppet_valve_ros.experiment.stack import RosBench
+    from poppet_valve_ros.experiment.stack import StackError
+    made = {}
+
+    def setup(node):
+        made['bench'] = RosBench(node, ExperimentConfig(sample_rate_hz=RATE), loop='valve')
+
+    with InProcessStack(RATE, controller_params=VALVE_LOOP, bridge_params=VALVE_LOOP,
+                        checker_setup=setup) as stack:
+        stack.enable()
+        bench, loop = made['bench'], stack.controller.loop
+        row = np.zeros(len(loop.reference))
+        row[10] = np.nan                 # no finite feedforward: the program cannot go
+        loop.feedforward_override = lambda dp: row
+        start = time.monotonic()
+        with pytest.raises(StackError, match='not run') as raised:
+            bench.run_trial()
+        print(f'\n{raised.value} ({time.monotonic() - start:.2f} s; the bench would wait '
+              f'{bench.timeout:.0f} s for a record)')
+        assert bench.not_run and not bench.records
+        loop.feedforward_override = None
+        record = bench.run_trial()
+        assert record.is_valid and len(bench.records) == 1
