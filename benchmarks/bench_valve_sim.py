@@ -3,8 +3,8 @@ Benchmark of the firmware emulator: lockstep ticks per second with a minimal ech
 
 In one process over python-can's ``virtual`` interface: the emulator in a thread, the
 :class:`~poppet_valve_ros.testing.echo_host.EchoHost` in the main thread answering every
-state. Also times the pieces of one tick in isolation (physics step, encoding, decoding)
-to show where the time goes. Run::
+state. Also times the pieces of one tick in isolation (physics step, encoding, decoding,
+the valve's own loop over one program) to show where the time goes. Run::
 
     .venv/bin/python benchmarks/bench_valve_sim.py [--ticks 5000] [--rate 16000]
 """
@@ -13,13 +13,19 @@ import argparse
 import time
 
 import can
+import numpy as np
 from poppet_valve_ros.can_codec import FrameDecodeError
 from poppet_valve_ros.can_codec import ValveMode
 from poppet_valve_ros.can_codec import ValveProtocol
+from poppet_valve_ros.controllers.pid import PidGains
 from poppet_valve_ros.firmware.emulator import FirmwareConfig
 from poppet_valve_ros.firmware.emulator import ValveFirmware
+from poppet_valve_ros.firmware.valve_loop import FirmwareLoop
+from poppet_valve_ros.references import paper_reference
 from poppet_valve_ros.testing.echo_host import emulated_valve
 from poppet_valve_ros.testing.echo_host import sine_policy
+from poppet_valve_ros.valve_loop.records import program_for
+from poppet_valve_ros.valve_model.params import ValveParams
 from poppet_valve_ros.valve_model.valve import SimulatedValve
 
 
@@ -67,7 +73,50 @@ def bench_pieces(rate_hz, repeat=5000):
         'receive command (decode + E2E)': _per_call_us(receive, repeat),
     }
     pieces.update(bench_valve_tick(rate_hz, repeat))
+    pieces['valve loop step, one program'] = bench_firmware_loop(rate_hz)
     return pieces
+
+
+def bench_firmware_loop(rate_hz, repeats=15):
+    """
+    Time the valve's own loop (``FirmwareLoop.step``) over one program of the paper's trial.
+
+    The inputs (position, pressure, coil current of each tick) are those of one run closed
+    on the simulated valve at 0.15 MPa, from the program's start through its settle, hold
+    (the friction probe keeping each sample) and trial to its log; each repeat replays them
+    into a fresh loop with the program loaded, so only the loop's own work is timed.
+
+    Returns
+    -------
+    float
+        Median microseconds per tick over ``repeats`` replays.
+
+    """
+    reference = paper_reference(rate_hz)
+    params = ValveParams()
+    program = program_for(1, 5, reference, np.zeros(len(reference)), 0.15e6, PidGains(), 2.0)
+
+    def started():
+        loop = FirmwareLoop(rate_hz, 5, params.supply.ambient_pressure, (-2e-4, 5e-3))
+        loop.load(program, engaged=True)
+        loop.engage()
+        loop.start(program.program_id, 5, engaged=True)
+        return loop
+
+    valve = SimulatedValve(params, rate_hz, seed=3)
+    valve.reset(supply_gauge_pa=0.15e6, position_m=reference.start)
+    m, loop, inputs = valve.step(0.0), started(), []
+    while loop.finished() is None:
+        inputs.append((m.position_m, m.upstream_pressure_pa, m.coil_current_a))
+        m = valve.step(loop.step(*inputs[-1]))
+    times = []
+    for _ in range(repeats):
+        loop = started()
+        start = time.perf_counter()
+        for position, pressure, current in inputs:
+            loop.step(position, pressure, current)
+        times.append((time.perf_counter() - start) / len(inputs))
+    return 1e6 * float(np.median(times))
 
 
 def bench_valve_tick(rate_hz, repeat=5000):

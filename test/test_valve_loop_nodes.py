@@ -295,6 +295,15 @@ FLOW_PARAMS = {'flow.knots_m': [0.0, 50e-6, 100e-6, 150e-6, 200e-6, 300e-6],
                'feedforward': 'table'}
 
 
+def _set_at_once(controller, values):
+    """Set ``values`` (name -> value, a list a double array) on ``controller`` atomically."""
+    from rclpy.parameter import Parameter
+    results = controller.set_parameters_atomically([
+        Parameter(name, Parameter.Type.DOUBLE_ARRAY, value) if isinstance(value, list)
+        else Parameter(name, value=value) for name, value in values.items()])
+    assert results.successful, results.reason
+
+
 def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     """
     The controller follows a mass-flow profile in valve-loop mode, as in the host loop.
@@ -304,13 +313,9 @@ def test_a_mass_flow_profile_runs_in_the_valve_with_the_air_force_terms(stack):
     for the flow readings: the record has the sensor's reading of every tick, and
     the next trial's reference comes from this one's pressure trace.
     """
-    from rclpy.parameter import Parameter
     controller, firmware = stack.controller, stack.firmware
     stack.enable(supply_pa=AMBIENT_PA + 0.25e6)     # the profile is made at this pressure
-    results = controller.set_parameters_atomically([
-        Parameter(name, Parameter.Type.DOUBLE_ARRAY, value) if isinstance(value, list)
-        else Parameter(name, value=value) for name, value in FLOW_PARAMS.items()])
-    assert results.successful, results.reason
+    _set_at_once(controller, FLOW_PARAMS)
     stack.trial()
     assert wait_for(lambda: stack.heard.trials, 5.0)
     first = _messages.unpack_trial(stack.heard.trials[-1])
@@ -372,10 +377,7 @@ def test_a_general_flow_profile_asks_the_valve_to_follow_the_friction(stack):
     stack.enable(supply_pa=AMBIENT_PA + 0.25e6)
     values = dict(FLOW_PARAMS, feedforward='general', friction_tracking=True, **{
         'general.pressures_pa': [0.0], 'general.weights': [0.0] * ReferenceBasis(RATE).size})
-    results = controller.set_parameters_atomically([
-        Parameter(name, Parameter.Type.DOUBLE_ARRAY, value) if isinstance(value, list)
-        else Parameter(name, value=value) for name, value in values.items()])
-    assert results.successful, results.reason
+    _set_at_once(controller, values)
     asked = []
     for on in (True, False):
         if not on:
